@@ -1,0 +1,216 @@
+"""The paper's generalized endoscope model (seed: "Generalized endoscope model", Appendix A).
+
+Frames (DESIGN.md): {i} the incision frame, its z axis the inward normal of the body wall;
+{t} the distal tip of the straight shaft, z along the shaft; {c} the camera (OpenCV: z
+forward, x right, y down). Poses are 4x4 homogeneous arrays X_AB (frame B in frame A), metres.
+
+Configuration q = (theta1, theta2, l[, roll]):
+    X_IT(q) = [R_y(theta1) R_x(theta2) R_z(roll) | l R_y(theta1) R_x(theta2) e3]
+    X_TC    = [R_x(oblique_angle) | camera_offset]
+At q = 0 the tip frame coincides with the incision frame. The paper's model has three joints;
+the optional fourth, roll about the shaft, is ours: roll = 0 is the paper's chain, whose x axis
+stays in the x-z plane of {i} (the level horizon of an ideal horizon controller).
+
+Pure numpy; no Drake.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+ArrayLike = Sequence[float] | np.ndarray
+
+__all__ = [
+    "EndoscopeModel",
+    "ViewUnreachableError",
+    "as_finite_vector",
+    "homogeneous",
+    "rot_x",
+    "rot_y",
+    "rot_z",
+    "skew",
+]
+
+
+class ViewUnreachableError(ValueError):
+    """No configuration with l > 0 puts the point at the desired position in the camera."""
+
+
+def rot_x(angle: float) -> np.ndarray:
+    """Rotation matrix about x by `angle` (rad)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(angle: float) -> np.ndarray:
+    """Rotation matrix about y by `angle` (rad)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(angle: float) -> np.ndarray:
+    """Rotation matrix about z by `angle` (rad)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def skew(p: ArrayLike) -> np.ndarray:
+    """The skew-symmetric matrix [p]x with [p]x @ a == cross(p, a)."""
+    x, y, z = np.asarray(p, dtype=float)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def homogeneous(R: np.ndarray, p: ArrayLike) -> np.ndarray:
+    """The 4x4 transform with rotation R (3x3) and translation p (3,)."""
+    X = np.eye(4)
+    X[:3, :3] = R
+    X[:3, 3] = p
+    return X
+
+
+def _wrap(angle: float) -> float:
+    """Angle wrapped to (-pi, pi]."""
+    return float(-np.remainder(-angle + np.pi, 2.0 * np.pi) + np.pi)
+
+
+def as_finite_vector(name: str, value: ArrayLike, size: int | tuple[int, ...]) -> np.ndarray:
+    """`value` as a flat float array of one of the allowed sizes; ValueError naming `name`."""
+    v = np.asarray(value, dtype=float).reshape(-1)
+    sizes = (size,) if isinstance(size, int) else size
+    if v.size not in sizes:
+        raise ValueError(f"{name} must have {' or '.join(map(str, sizes))} entries, got {v.size}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} must be finite, got {v.tolist()}")
+    return v
+
+
+@dataclasses.dataclass(frozen=True)
+class EndoscopeModel:
+    """A rigid endoscope through an incision: straight shaft plus a camera at an offset.
+
+    Args:
+        oblique_angle: rotation of the camera about the tip's x axis, rad (30 deg Tipcam).
+        camera_offset: p^t_c, the camera's optical centre in {t}, m (bent tips, stereo lens).
+    """
+
+    oblique_angle: float = float(np.deg2rad(30.0))
+    camera_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        offset = as_finite_vector("camera_offset", self.camera_offset, 3)
+        if not np.isfinite(self.oblique_angle):
+            raise ValueError(f"oblique_angle must be finite, got {self.oblique_angle}")
+        object.__setattr__(self, "oblique_angle", float(self.oblique_angle))
+        object.__setattr__(self, "camera_offset", tuple(float(x) for x in offset))
+
+    @property
+    def X_TC(self) -> np.ndarray:
+        """The camera frame in the tip frame, 4x4."""
+        return homogeneous(rot_x(self.oblique_angle), self.camera_offset)
+
+    @staticmethod
+    def tip_rotation(q: ArrayLike) -> np.ndarray:
+        """R_IT(q), the tip frame's orientation in {i}."""
+        q = as_finite_vector("q", q, (3, 4))
+        R = rot_y(q[0]) @ rot_x(q[1])
+        return R @ rot_z(q[3]) if q.size == 4 else R
+
+    @staticmethod
+    def tip_position(q: ArrayLike) -> np.ndarray:
+        """p^i_t(q) = l (sin th1 cos th2, -sin th2, cos th1 cos th2), m."""
+        q = as_finite_vector("q", q, (3, 4))
+        th1, th2, l = q[:3]
+        return l * np.array([np.sin(th1) * np.cos(th2), -np.sin(th2), np.cos(th1) * np.cos(th2)])
+
+    def tip_pose(self, q: ArrayLike) -> np.ndarray:
+        """X_IT(q), 4x4, for q = (theta1, theta2, l[, roll])."""
+        return homogeneous(self.tip_rotation(q), self.tip_position(q))
+
+    def camera_pose(self, q: ArrayLike) -> np.ndarray:
+        """X_IC(q) = X_IT(q) X_TC, 4x4."""
+        return self.tip_pose(q) @ self.X_TC
+
+    def view_solutions(self, p_I: ArrayLike, s_star: ArrayLike, roll: float = 0.0) -> np.ndarray:
+        """All real (theta1, theta2, l) with camera_pose(q) @ [s_star, 1] == [p_I, 1].
+
+        Appendix A's problem, solved in closed form: with w = R_z(roll)(R_x(alpha) s* + p^t_c)
+        the condition is R_y(th1) R_x(th2) (w + l e3) = p_I. Rotations keep length, so
+        |w + l e3| = |p_I| gives l = -w_z +- sqrt(|p_I|^2 - w_x^2 - w_y^2); the x row gives
+        p_x cos th1 - p_z sin th1 = w_x (two supplementary th1); th2 is then the plane rotation
+        taking (w_y, w_z + l) to (p_y, p_x sin th1 + p_z cos th1). Up to four solutions,
+        returned as rows of an (n, 3) array, n in {0, 2, 4}; l may be <= 0 in some of them.
+        """
+        p = as_finite_vector("p_I", p_I, 3)
+        w = rot_z(roll) @ (rot_x(self.oblique_angle) @ as_finite_vector("s_star", s_star, 3)
+                           + np.asarray(self.camera_offset))
+        rho = np.hypot(p[0], p[2])
+        h_sq = p @ p - w[0] ** 2 - w[1] ** 2
+        scale = max(np.linalg.norm(p), np.linalg.norm(w), 1e-12)
+        tol = 1e-12 * scale
+        if rho + tol < abs(w[0]) or h_sq < -tol * scale:
+            return np.zeros((0, 3))
+        if rho <= tol:  # p on the y axis of {i} (and w_x == 0): theta1 is free, take 0
+            theta1s = [0.0]
+        else:
+            phi = np.arctan2(p[2], p[0])
+            delta = np.arccos(np.clip(w[0] / rho, -1.0, 1.0))
+            theta1s = [_wrap(-phi + delta), _wrap(-phi - delta)]
+        root = np.sqrt(max(h_sq, 0.0))
+        solutions = []
+        for h in (root, -root):
+            for th1 in theta1s:
+                r = p[0] * np.sin(th1) + p[2] * np.cos(th1)
+                a_y, a_z = w[1], h
+                th2 = np.arctan2(a_y * r - a_z * p[1], a_y * p[1] + a_z * r)
+                solutions.append((th1, _wrap(th2), h - w[2]))
+        return np.unique(np.round(np.array(solutions), 15), axis=0)
+
+    def solve_view(self, p_I: ArrayLike, s_star: ArrayLike, roll: float = 0.0) -> np.ndarray:
+        """q* = (theta1*, theta2*, l*): the camera then sees p_I (in {i}) at s_star (in {c}).
+
+        Of the up to four solutions (view_solutions) it keeps those with l* > 0 whose tip is
+        inside the body (cos theta1* cos theta2* > 0: z of the tip in {i} positive) and returns
+        the one with the smallest theta1*^2 + theta2*^2. `roll` is the shaft roll the camera
+        will have (0 for the paper's model).
+
+        Raises:
+            ViewUnreachableError: no such solution, e.g. the point is closer to the incision
+                than the desired view allows, or outside the body wall.
+        """
+        solutions = self.view_solutions(p_I, s_star, roll)
+        inside = np.cos(solutions[:, 0]) * np.cos(solutions[:, 1]) > 0.0
+        valid = solutions[(solutions[:, 2] > 0.0) & inside]
+        if valid.size == 0:
+            raise ViewUnreachableError(
+                f"no endoscope configuration with l > 0 and the tip inside the body shows "
+                f"p_I={np.round(p_I, 6).tolist()} m at s*={np.round(s_star, 6).tolist()} m "
+                f"(real solutions: {len(solutions)}, none valid)")
+        best = np.argmin(valid[:, 0] ** 2 + valid[:, 1] ** 2)
+        return valid[best].copy()
+
+    def configuration_rate(self, q: ArrayLike, v_tip: ArrayLike, roll_rate: float = 0.0
+                           ) -> np.ndarray:
+        """dq/dt (4,) when the tip moves with linear velocity v_tip (v^t_t, in {t}, m/s).
+
+        The shaft pivots about the incision, so its angular velocity is that of J_i plus
+        `roll_rate`, the angular velocity about the shaft (rad/s, z of {t}). The chain's own
+        roll coordinate then moves by roll_rate + dtheta1 sin(theta2); roll_rate =
+        -dtheta1 sin(theta2) keeps roll constant (an ideal horizon controller).
+
+        Raises:
+            np.linalg.LinAlgError: at l = 0 or theta2 = +-pi/2, where the chain is singular.
+        """
+        q = as_finite_vector("q", q, (3, 4))
+        th1, th2, l = q[:3]
+        s1, c1, s2, c2 = np.sin(th1), np.cos(th1), np.sin(th2), np.cos(th2)
+        J_p = np.array([
+            [l * c1 * c2, -l * s1 * s2, s1 * c2],
+            [0.0, -l * c2, -s2],
+            [-l * s1 * c2, -l * c1 * s2, c1 * c2],
+        ])
+        v_I = self.tip_rotation(q) @ as_finite_vector("v_tip", v_tip, 3)
+        dq = np.linalg.solve(J_p, v_I)
+        return np.array([dq[0], dq[1], dq[2], roll_rate + dq[0] * s2])

@@ -1,0 +1,25 @@
+"""Where the repository's data folders are (a source checkout: `pip install -e .`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+#: SDFormat models, a ROS-style package named "endo_drake" (sdf/package.xml).
+SDF_DIR = REPO_ROOT / "sdf"
+
+__all__ = ["REPO_ROOT", "SDF_DIR", "register_package"]
+
+
+def register_package(package_map) -> None:
+    """Add package://endo_drake/ (the sdf/ folder) to a pydrake PackageMap.
+
+    Raises:
+        FileNotFoundError: sdf/package.xml is missing (not a source checkout).
+    """
+    package_xml = SDF_DIR / "package.xml"
+    if not package_xml.is_file():
+        raise FileNotFoundError(f"{package_xml} is missing: endo_drake's models need a source "
+                                "checkout installed with `pip install -e .`")
+    if not package_map.Contains("endo_drake"):
+        package_map.AddPackageXml(str(package_xml))

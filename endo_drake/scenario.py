@@ -1,0 +1,390 @@
+"""Typed scenarios: every number of a run, with its unit, loaded from YAML.
+
+(No `from __future__ import annotations` here: yaml_load_typed reads real field types.)
+
+A scenario is a tree of dataclasses read with pydrake.common.yaml.yaml_load_typed. The
+defaults are the paper's numbers (DESIGN.md); `endo_drake/scenarios/default.yaml` writes
+them out. Each field's metadata carries its valid range, so an unknown key, a wrong type or an
+out-of-range value is a ScenarioError that names the file and the dotted field.
+
+    scenario = load_scenario("default", overrides={"servo.gain_per_s": 2.0})
+
+Later stages add their sections here.
+"""
+
+
+import dataclasses
+import math
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+
+from endo_drake.kinematics import EndoscopeModel
+from endo_drake.servo import METHODS
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+
+__all__ = [
+    "SCENARIO_DIR",
+    "Scenario",
+    "ScenarioError",
+    "available_scenarios",
+    "load_scenario",
+    "parse_override",
+    "scenario_to_yaml",
+]
+
+
+class ScenarioError(ValueError):
+    """A scenario file or override is wrong; the message names the source and the field."""
+
+
+def _field(default: Any, *, ge: float | None = None, gt: float | None = None,
+           le: float | None = None, lt: float | None = None,
+           choices: tuple[str, ...] | None = None, length: int | None = None) -> Any:
+    """A dataclass field with its valid range (applied to each entry of a list)."""
+    metadata = {"ge": ge, "gt": gt, "le": le, "lt": lt, "choices": choices, "length": length}
+    metadata = {k: v for k, v in metadata.items() if v is not None}
+    if isinstance(default, list):
+        return dataclasses.field(default_factory=lambda: list(default), metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+@dataclasses.dataclass
+class EndoscopeConfig:
+    """The endoscope (Karl Storz Tipcam1 S 3D ORL in the paper)."""
+
+    oblique_angle_deg: float = _field(30.0, ge=-90.0, le=90.0)
+    # p^t_c, the camera's optical centre in the shaft tip frame {t}, m.
+    camera_offset_m: list[float] = _field([0.0, 0.0, 0.0], ge=-0.1, le=0.1, length=3)
+    shaft_diameter_mm: float = _field(4.0, gt=0.0, le=20.0)
+    # Distance between the left and right optical centres.
+    stereo_baseline_mm: float = _field(1.6, gt=0.0, le=20.0)
+    # Full field of view (the paper's servo simulation used 120 deg).
+    field_of_view_deg: float = _field(120.0, gt=0.0, lt=180.0)
+
+    def model(self) -> EndoscopeModel:
+        """The kinematic model of this endoscope."""
+        return EndoscopeModel(np.deg2rad(self.oblique_angle_deg), tuple(self.camera_offset_m))
+
+
+@dataclasses.dataclass
+class CameraConfig:
+    """The stereo video chain (Image1 S D3-LINK + Epiphan DVI2PCIe Duo in the paper)."""
+
+    width_px: int = _field(1920, gt=0)
+    height_px: int = _field(1080, gt=0)
+    frame_rate_hz: float = _field(60.0, gt=0.0)
+    # Framegrabber frames hold the pair row-interleaved (left even rows, right odd rows).
+    row_interleaved_stereo: bool = True
+    # Side of the square crop of the circular content area, at full resolution.
+    content_crop_px: int = _field(495, gt=0)
+    # Side of the image the segmenter and the localizer work on.
+    localization_size_px: int = _field(256, gt=0)
+
+    def _check(self, path: str) -> None:
+        if self.content_crop_px > min(self.width_px, self.height_px):
+            raise ScenarioError(f"{path}.content_crop_px: {self.content_crop_px} exceeds the "
+                                f"image ({self.width_px}x{self.height_px} px)")
+
+
+@dataclasses.dataclass
+class MeasurementConfig:
+    """When tip measurements reach the controller."""
+
+    # Frame to measurement: 230 ms framegrabber + 110 ms pipeline in the paper.
+    delay_s: float = _field(0.34, ge=0.0, le=10.0)
+    rate_hz: float = _field(9.0, gt=0.0, le=1000.0)
+
+
+@dataclasses.dataclass
+class ServoConfig:
+    """The visual servo (seed: "Configuration of the autonomous endoscope for the study")."""
+
+    method: str = _field("hybrid", choices=METHODS)
+    # lambda: the inverse of the error's time constant (not given in the paper; ours).
+    gain_per_s: float = _field(1.0, gt=0.0, le=100.0)
+    # z* of s* = (0, 0, z*): the desired camera-to-tip distance.
+    depth_target_m: float = _field(0.08, gt=0.0, le=1.0)
+    tip_speed_limit_m_per_s: float = _field(0.02, gt=0.0, le=1.0)
+    # Hybrid: PBVS while ||e_n|| >= blend_start, 3D IBVS once ||e_n|| <= blend_end.
+    blend_start: float = _field(0.6, ge=0.0)
+    blend_end: float = _field(0.3, ge=0.0)
+
+    @property
+    def blend(self) -> tuple[float, float]:
+        """(start, end) as servo.tip_velocity takes it."""
+        return (self.blend_start, self.blend_end)
+
+    @property
+    def s_star(self) -> np.ndarray:
+        """s* = (0, 0, z*) in {c}, m."""
+        return np.array([0.0, 0.0, self.depth_target_m])
+
+    def _check(self, path: str) -> None:
+        if not self.blend_start > self.blend_end:
+            raise ScenarioError(f"{path}.blend_start: {self.blend_start} must be greater than "
+                                f"{path}.blend_end ({self.blend_end})")
+
+
+@dataclasses.dataclass
+class FixtureConfig:
+    """The soft virtual fixture that makes the arm track the servo's trajectory."""
+
+    stiffness_n_per_mm: float = _field(0.3, gt=0.0, le=100.0)
+
+
+@dataclasses.dataclass
+class HysteresisConfig:
+    """Zones A (target), B (transition), C (violation), in the image and along the view."""
+
+    # Fractions of the endoscopic image radius: A is the inner 40 %, B the next 20 %.
+    image_target_fraction: float = _field(0.4, gt=0.0, lt=1.0)
+    image_transition_fraction: float = _field(0.2, ge=0.0, lt=1.0)
+    # Depth: A is z* +- 3 cm, C starts 5 cm away from z*.
+    depth_target_m: float = _field(0.03, gt=0.0, le=1.0)
+    depth_violation_m: float = _field(0.05, gt=0.0, le=1.0)
+
+    def _check(self, path: str) -> None:
+        if self.image_target_fraction + self.image_transition_fraction > 1.0:
+            raise ScenarioError(f"{path}: image_target_fraction + image_transition_fraction "
+                                "must not exceed 1")
+        if not self.depth_violation_m >= self.depth_target_m:
+            raise ScenarioError(f"{path}.depth_violation_m: {self.depth_violation_m} must be >= "
+                                f"{path}.depth_target_m ({self.depth_target_m})")
+
+
+@dataclasses.dataclass
+class EstimationConfig:
+    """The tip EKF."""
+
+    # Dead reckoning bridges gaps up to this long; after it the estimate is stale.
+    max_gap_s: float = _field(1.0, gt=0.0, le=60.0)
+
+
+@dataclasses.dataclass
+class SupervisionConfig:
+    """Operating modes."""
+
+    # Instruments lost for longer than this: fall back to comanipulation.
+    instruments_lost_timeout_s: float = _field(10.0, gt=0.0)
+
+
+@dataclasses.dataclass
+class RobotConfig:
+    """The Haption Virtuose 6D holding the endoscope."""
+
+    workspace_cube_mm: float = _field(450.0, gt=0.0)
+    envelope_mm: list[float] = _field([1330.0, 575.0, 1020.0], gt=0.0, length=3)
+    peak_force_n: float = _field(35.0, gt=0.0)
+    continuous_force_n: float = _field(10.0, gt=0.0)
+    gravity_compensation_n: float = _field(8.0, ge=0.0)
+
+    def _check(self, path: str) -> None:
+        if self.continuous_force_n > self.peak_force_n:
+            raise ScenarioError(f"{path}.continuous_force_n: {self.continuous_force_n} exceeds "
+                                f"{path}.peak_force_n ({self.peak_force_n})")
+
+
+@dataclasses.dataclass
+class Scenario:
+    """Everything one run needs; see the section classes for units."""
+
+    name: str = "default"
+    endoscope: EndoscopeConfig = dataclasses.field(default_factory=EndoscopeConfig)
+    camera: CameraConfig = dataclasses.field(default_factory=CameraConfig)
+    measurement: MeasurementConfig = dataclasses.field(default_factory=MeasurementConfig)
+    servo: ServoConfig = dataclasses.field(default_factory=ServoConfig)
+    fixture: FixtureConfig = dataclasses.field(default_factory=FixtureConfig)
+    hysteresis: HysteresisConfig = dataclasses.field(default_factory=HysteresisConfig)
+    estimation: EstimationConfig = dataclasses.field(default_factory=EstimationConfig)
+    supervision: SupervisionConfig = dataclasses.field(default_factory=SupervisionConfig)
+    robot: RobotConfig = dataclasses.field(default_factory=RobotConfig)
+
+    def _check(self, path: str) -> None:
+        if not self.name:
+            raise ScenarioError("name: must not be empty")
+
+
+# ---------------------------------------------------------------------------------------------
+# Checking raw YAML against the schema (so errors name the dotted field).
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _is_number_text(value: Any) -> bool:
+    """YAML 1.1 reads '1e-2' as a string; Drake's loader takes it as a float, so do we."""
+    if not isinstance(value, str):
+        return False
+    try:
+        float(value)
+    except ValueError:
+        return False
+    return True
+
+
+def _check_raw(value: Any, tp: Any, path: str) -> None:
+    """Raise ScenarioError when raw YAML `value` cannot be a `tp` (recursing into dataclasses)."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            raise ScenarioError(f"{path or '<top>'}: expected a mapping of "
+                                f"{_type_name(tp)} fields, got {value!r}")
+        hints = typing.get_type_hints(tp)
+        known = [f.name for f in dataclasses.fields(tp)]
+        for key, item in value.items():
+            sub = f"{path}.{key}" if path else str(key)
+            if key not in known:
+                raise ScenarioError(f"{sub}: unknown field; {_type_name(tp)} has "
+                                    f"{', '.join(known)}")
+            _check_raw(item, hints[key], sub)
+    elif origin is list:
+        if not isinstance(value, list):
+            raise ScenarioError(f"{path}: expected a list, got {value!r}")
+        (item_tp,) = typing.get_args(tp)
+        for i, item in enumerate(value):
+            _check_raw(item, item_tp, f"{path}[{i}]")
+    elif tp is float:
+        if isinstance(value, bool) or not (isinstance(value, int | float)
+                                           or _is_number_text(value)):
+            raise ScenarioError(f"{path}: expected a number, got {value!r}")
+    elif tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"{path}: expected an integer, got {value!r}")
+    elif tp is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{path}: expected true or false, got {value!r}")
+    elif tp is str:
+        if not isinstance(value, str):
+            raise ScenarioError(f"{path}: expected a string, got {value!r}")
+    else:  # pragma: no cover - a schema type this checker does not know yet
+        raise TypeError(f"{path}: scenario field type {tp} is not supported by the checker")
+
+
+def _check_value(value: Any, meta: Mapping[str, Any], path: str) -> None:
+    if isinstance(value, list):
+        if "length" in meta and len(value) != meta["length"]:
+            raise ScenarioError(f"{path}: expected {meta['length']} entries, got {len(value)}")
+        for i, item in enumerate(value):
+            _check_value(item, meta, f"{path}[{i}]")
+        return
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ScenarioError(f"{path}: must be finite, got {value}")
+    if "choices" in meta and value not in meta["choices"]:
+        raise ScenarioError(f"{path}: {value!r} is not one of {', '.join(meta['choices'])}")
+    bounds = {"ge": (lambda a, b: a >= b, ">="), "gt": (lambda a, b: a > b, ">"),
+              "le": (lambda a, b: a <= b, "<="), "lt": (lambda a, b: a < b, "<")}
+    for key, (ok, symbol) in bounds.items():
+        if key in meta and not ok(value, meta[key]):
+            raise ScenarioError(f"{path}: {value} is out of range (must be {symbol} {meta[key]})")
+
+
+def _validate(obj: Any, path: str = "") -> None:
+    """Ranges from field metadata, then each section's cross-field checks."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        sub = f"{path}.{f.name}" if path else f.name
+        if dataclasses.is_dataclass(value):
+            _validate(value, sub)
+        else:
+            _check_value(value, f.metadata, sub)
+    check = getattr(obj, "_check", None)
+    if check is not None:
+        check(path)
+
+
+# ---------------------------------------------------------------------------------------------
+
+def available_scenarios() -> list[str]:
+    """Names of the scenario files shipped in endo_drake/scenarios/."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
+
+
+def _resolve(name_or_path: str | Path) -> Path:
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml") and path.is_file():
+        return path
+    shipped = SCENARIO_DIR / f"{path.stem if path.suffix else path.name}.yaml"
+    if path.parent == Path(".") and shipped.is_file():
+        return shipped
+    raise ScenarioError(f"{name_or_path}: no such scenario file; shipped scenarios are "
+                        f"{', '.join(available_scenarios())}")
+
+
+def _nest(overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """{"a.b": 1} -> {"a": {"b": 1}}."""
+    nested: dict[str, Any] = {}
+    for dotted, value in overrides.items():
+        keys = str(dotted).split(".")
+        if not all(keys):
+            raise ScenarioError(f"override {dotted!r}: empty field name")
+        node = nested
+        for key in keys[:-1]:
+            node = node.setdefault(key, {})
+            if not isinstance(node, dict):
+                raise ScenarioError(f"override {dotted!r}: {key} is set to a value and a section")
+        node[keys[-1]] = value
+    return nested
+
+
+def _load(schema: type, text: str, defaults: Any, source: str) -> Any:
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ScenarioError(f"{source}: not valid YAML: {e}") from e
+    raw = {} if raw is None else raw
+    try:
+        _check_raw(raw, schema, "")
+    except ScenarioError as e:
+        raise ScenarioError(f"{source}: {e}") from None
+    try:
+        return yaml_load_typed(schema=schema, data=text, defaults=defaults)
+    except (RuntimeError, ValueError, TypeError) as e:
+        raise ScenarioError(f"{source}: {e}") from e
+
+
+def load_scenario(name_or_path: str | Path = "default",
+                  overrides: Mapping[str, Any] | None = None) -> Scenario:
+    """Load a scenario by name (a file in endo_drake/scenarios/) or by path to a YAML file.
+
+    Keys absent from the file keep the defaults of the dataclasses. `overrides` maps dotted
+    field names to values, e.g. {"servo.method": "pbvs", "endoscope.camera_offset_m": [0, 0,
+    0.01]}, applied after the file.
+
+    Raises:
+        ScenarioError: the file is missing or not YAML, a key is unknown, a value has the wrong
+            type or is out of range; the message names the file (or override) and the field.
+    """
+    path = _resolve(name_or_path)
+    scenario = _load(Scenario, path.read_text(), Scenario(), str(path))
+    if overrides:
+        text = yaml.safe_dump(_nest(overrides))
+        scenario = _load(Scenario, text, scenario, f"{path} (overrides)")
+    try:
+        _validate(scenario)
+    except ScenarioError as e:
+        source = f"{path} (overrides)" if overrides else str(path)
+        raise ScenarioError(f"{source}: {e}") from None
+    return scenario
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """'servo.gain_per_s=2' -> ("servo.gain_per_s", 2); the value is read as YAML."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise ScenarioError(f"override {text!r}: expected dotted.key=value")
+    try:
+        return key.strip(), yaml.safe_load(value)
+    except yaml.YAMLError as e:
+        raise ScenarioError(f"override {text!r}: value is not valid YAML: {e}") from e
+
+
+def scenario_to_yaml(scenario: Scenario) -> str:
+    """The scenario as YAML that load_scenario reads back to an equal Scenario."""
+    return yaml_dump_typed(scenario)

@@ -1,0 +1,52 @@
+# endo-drake default scenario: the numbers of the paper (DESIGN.md, "Numbers from the paper").
+# Units are in the field names. Load with endo_drake.scenario.load_scenario("default").
+name: default
+
+endoscope:                    # Karl Storz Tipcam1 S 3D ORL
+  oblique_angle_deg: 30.0     # camera rotated about the tip's x axis
+  camera_offset_m: [0.0, 0.0, 0.0]   # p^t_c: optical centre in the shaft tip frame {t}
+  shaft_diameter_mm: 4.0
+  stereo_baseline_mm: 1.6     # between the left and right optical centres
+  field_of_view_deg: 120.0    # as in the paper's servo simulation
+
+camera:                       # Image1 S D3-LINK -> Epiphan DVI2PCIe Duo framegrabber
+  width_px: 1920
+  height_px: 1080
+  frame_rate_hz: 60.0
+  row_interleaved_stereo: true   # 1920x540 frames: left on even rows, right on odd rows
+  content_crop_px: 495        # square crop of the circular content area
+  localization_size_px: 256   # segmentation and localization image
+
+measurement:
+  delay_s: 0.34               # 230 ms framegrabber + 110 ms pipeline (GTX Titan X)
+  rate_hz: 9.0
+
+servo:
+  method: hybrid              # ibvs | ibvs_dc | ibvs_3d | pbvs | hybrid
+  gain_per_s: 1.0             # lambda; not given in the paper (ours)
+  depth_target_m: 0.08        # z* of s* = (0, 0, z*)
+  tip_speed_limit_m_per_s: 0.02
+  blend_start: 0.6            # hybrid: PBVS while ||e_n|| >= 0.6 ...
+  blend_end: 0.3              # ... 3D IBVS once ||e_n|| <= 0.3
+
+fixture:
+  stiffness_n_per_mm: 0.3     # soft virtual fixture tracking the servo trajectory
+
+hysteresis:
+  image_target_fraction: 0.4      # zone A: inner 40 % of the image radius
+  image_transition_fraction: 0.2  # zone B: the next 20 %; zone C: the rest
+  depth_target_m: 0.03            # zone A along the view: z* +- 3 cm
+  depth_violation_m: 0.05         # zone C beyond 5 cm from z*
+
+estimation:
+  max_gap_s: 1.0              # the EKF bridges measurement gaps up to 1 s
+
+supervision:
+  instruments_lost_timeout_s: 10.0   # then the comanipulation fallback
+
+robot:                        # Haption Virtuose 6D
+  workspace_cube_mm: 450.0
+  envelope_mm: [1330.0, 575.0, 1020.0]
+  peak_force_n: 35.0
+  continuous_force_n: 10.0
+  gravity_compensation_n: 8.0

@@ -1,0 +1,61 @@
+"""The `endo-drake` command line."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from endo_drake.cli import main
+
+
+def test_console_script_help_lists_the_subcommands():
+    exe = shutil.which("endo-drake") or str(__import__("pathlib").Path(sys.executable).parent
+                                              / "endo-drake")
+    out = subprocess.run([exe, "--help"], capture_output=True, text=True, check=True).stdout
+    assert "analyze" in out and "scenario" in out
+
+
+@pytest.mark.parametrize("argv", [["analyze"], ["analyze", "vs-methods"], ["scenario"],
+                                  ["scenario", "show"], ["scenario", "list"]])
+def test_each_subcommand_has_help(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        main([*argv, "--help"])
+    assert info.value.code == 0
+    assert "usage: endo-drake" in capsys.readouterr().out
+
+
+def test_scenario_show_applies_overrides(capsys):
+    assert main(["scenario", "show", "--set", "servo.method=pbvs"]) == 0
+    out = capsys.readouterr().out
+    assert "method: pbvs" in out and "oblique_angle_deg: 30.0" in out
+
+
+def test_bad_override_is_a_clear_error(capsys):
+    assert main(["scenario", "show", "--set", "servo.gain_per_s=-3"]) == 2
+    err = capsys.readouterr().err
+    assert "servo.gain_per_s" in err and "out of range" in err
+
+
+def test_scenario_list(capsys):
+    assert main(["scenario", "list"]) == 0
+    assert "default" in capsys.readouterr().out.split()
+
+
+def test_vs_methods_writes_figure_and_table(tmp_path, capsys):
+    out = tmp_path / "vs"
+    assert main(["analyze", "vs-methods", "--out", str(out), "--duration", "3", "--dt",
+                 "0.05", "--v-max", "none"]) == 0
+    printed = capsys.readouterr()
+    assert "| case | method |" in printed.out and str(out / "vs_methods.png") in printed.out
+    assert "converged" in printed.err  # progress
+    assert (out / "vs_methods.png").is_file() and (out / "vs_methods.md").is_file()
+    assert len(json.loads((out / "vs_methods.json").read_text())["results"]) == 10
+
+
+def test_bad_numeric_option_is_rejected(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["analyze", "vs-methods", "--dt", "-1"])
+    assert info.value.code == 2
+    assert "must be > 0" in capsys.readouterr().err

@@ -1,0 +1,119 @@
+"""Scenario files: the paper's defaults, round trips, and errors that name the field."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from endo_drake.scenario import (
+    SCENARIO_DIR,
+    Scenario,
+    ScenarioError,
+    available_scenarios,
+    load_scenario,
+    parse_override,
+    scenario_to_yaml,
+)
+
+
+def test_default_file_holds_the_dataclass_defaults_and_the_papers_numbers():
+    s = load_scenario("default")
+    assert s == Scenario()
+    assert s.endoscope.oblique_angle_deg == 30.0
+    assert s.endoscope.stereo_baseline_mm == 1.6 and s.endoscope.shaft_diameter_mm == 4.0
+    assert (s.camera.width_px, s.camera.height_px, s.camera.frame_rate_hz) == (1920, 1080, 60.0)
+    assert s.camera.content_crop_px == 495 and s.camera.localization_size_px == 256
+    assert s.measurement.delay_s == 0.34 and s.measurement.rate_hz == 9.0
+    assert s.servo.method == "hybrid" and s.servo.blend == (0.6, 0.3)
+    np.testing.assert_array_equal(s.servo.s_star, [0.0, 0.0, 0.08])
+    assert s.servo.tip_speed_limit_m_per_s == 0.02 and s.fixture.stiffness_n_per_mm == 0.3
+    assert (s.hysteresis.image_target_fraction, s.hysteresis.image_transition_fraction) == (0.4,
+                                                                                          0.2)
+    assert (s.hysteresis.depth_target_m, s.hysteresis.depth_violation_m) == (0.03, 0.05)
+    assert s.estimation.max_gap_s == 1.0 and s.supervision.instruments_lost_timeout_s == 10.0
+    model = s.endoscope.model()
+    assert np.isclose(model.oblique_angle, np.deg2rad(30.0))
+
+
+def test_round_trip_through_yaml(tmp_path):
+    s = load_scenario("default", overrides={"servo.method": "pbvs",
+                                            "endoscope.camera_offset_m": [0.0, 0.001, 0.002]})
+    path = tmp_path / "mine.yaml"
+    path.write_text(scenario_to_yaml(s))
+    assert load_scenario(path) == s
+    assert load_scenario(str(path)) == s
+
+
+def test_every_shipped_scenario_loads():
+    assert "default" in available_scenarios()
+    for name in available_scenarios():
+        assert isinstance(load_scenario(name), Scenario)
+        assert (SCENARIO_DIR / f"{name}.yaml").is_file()
+
+
+def test_partial_file_keeps_defaults(tmp_path):
+    path = tmp_path / "fast.yaml"
+    path.write_text("name: fast\nmeasurement:\n  rate_hz: 30\n  delay_s: 5.0e-2\n")
+    s = load_scenario(path)
+    assert s.name == "fast" and s.measurement.rate_hz == 30.0 and s.measurement.delay_s == 0.05
+    assert s.servo == Scenario().servo
+
+
+@pytest.mark.parametrize(("text", "field", "problem"), [
+    ("servo:\n  gian: 2.0\n", "servo.gian", "unknown field"),
+    ("sevro:\n  gain_per_s: 2.0\n", "sevro", "unknown field"),
+    ("servo:\n  gain_per_s: fast\n", "servo.gain_per_s", "expected a number"),
+    ("servo:\n  gain_per_s: -1.0\n", "servo.gain_per_s", "out of range"),
+    ("servo:\n  gain_per_s: .nan\n", "servo.gain_per_s", "must be finite"),
+    ("servo:\n  method: magic\n", "servo.method", "not one of"),
+    ("servo: 3\n", "servo", "expected a mapping"),
+    ("camera:\n  width_px: 19.5\n", "camera.width_px", "expected an integer"),
+    ("camera:\n  row_interleaved_stereo: 1\n", "camera.row_interleaved_stereo", "true or false"),
+    ("endoscope:\n  camera_offset_m: [0, 0]\n", "endoscope.camera_offset_m", "expected 3"),
+    ("endoscope:\n  camera_offset_m: [0, x, 0]\n", "endoscope.camera_offset_m[1]", "number"),
+    ("endoscope:\n  camera_offset_m: [0, 0, 5.0]\n", "endoscope.camera_offset_m[2]", "range"),
+    ("servo:\n  blend_start: 0.2\n", "servo.blend_start", "greater than"),
+    ("hysteresis:\n  image_target_fraction: 0.9\n", "hysteresis", "must not exceed 1"),
+    ("camera:\n  content_crop_px: 2000\n", "camera.content_crop_px", "exceeds"),
+    ("servo: [1, 2\n", "", "not valid YAML"),
+])
+def test_bad_files_name_the_file_and_the_field(tmp_path, text, field, problem):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    message = str(info.value)
+    assert str(path) in message and field in message and problem in message
+
+
+def test_overrides_apply_after_the_file_and_are_checked():
+    s = load_scenario("default", overrides={"servo.gain_per_s": 2, "measurement.rate_hz": "30"})
+    assert s.servo.gain_per_s == 2.0 and s.measurement.rate_hz == 30.0
+    with pytest.raises(ScenarioError, match=r"\(overrides\): servo\.gian: unknown field"):
+        load_scenario("default", overrides={"servo.gian": 2})
+    with pytest.raises(ScenarioError, match=r"servo\.tip_speed_limit_m_per_s: .*out of range"):
+        load_scenario("default", overrides={"servo.tip_speed_limit_m_per_s": 0.0})
+    with pytest.raises(ScenarioError, match="empty field name"):
+        load_scenario("default", overrides={"servo..gain_per_s": 2})
+
+
+def test_unknown_scenario_name_lists_the_shipped_ones():
+    with pytest.raises(ScenarioError, match=r"no such scenario.*default"):
+        load_scenario("does-not-exist")
+
+
+def test_parse_override_reads_values_as_yaml():
+    assert parse_override("servo.gain_per_s=2.5") == ("servo.gain_per_s", 2.5)
+    assert parse_override("endoscope.camera_offset_m=[0, 0, 0.01]") == (
+        "endoscope.camera_offset_m", [0, 0, 0.01])
+    assert parse_override("servo.method=pbvs") == ("servo.method", "pbvs")
+    with pytest.raises(ScenarioError, match=r"expected dotted\.key=value"):
+        parse_override("servo.gain_per_s")
+
+
+def test_every_field_has_a_default():
+    def walk(cls):
+        for f in dataclasses.fields(cls):
+            assert f.default is not dataclasses.MISSING or f.default_factory is not \
+                dataclasses.MISSING, f"{cls.__name__}.{f.name}"
+    walk(Scenario)
