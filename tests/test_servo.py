@@ -69,7 +69,7 @@ def test_twist_transform_matches_finite_differences():
 
 def test_incision_jacobian_matches_the_kinematics_and_fixes_the_incision():
     rng = np.random.default_rng(2)
-    model = EndoscopeModel()
+    model = EndoscopeModel(np.deg2rad(30), (0.001, -0.002, 0.003))
     for _ in range(30):
         q = np.array([rng.uniform(-0.8, 0.8), rng.uniform(-0.8, 0.8), rng.uniform(0.02, 0.2),
                       rng.uniform(-3, 3)])
@@ -83,6 +83,9 @@ def test_incision_jacobian_matches_the_kinematics_and_fixes_the_incision():
         dq = model.configuration_rate(q, v, roll_rate=0.0)
         t_fd = _twist_fd(lambda dt, q=q, dq=dq: model.tip_pose(q + dt * dq))
         np.testing.assert_allclose(t_fd, twist, atol=1e-8)
+        # The camera's twist, from the forward kinematics, is J^c_t J_i v.
+        c_fd = _twist_fd(lambda dt, q=q, dq=dq: model.camera_pose(q + dt * dq))
+        np.testing.assert_allclose(c_fd, twist_transform(model.X_TC) @ twist, atol=1e-8)
         # ... and the incision point stays on the shaft line.
         p_I_in_t = np.linalg.inv(model.tip_pose(q + 1e-4 * dq))[:3, 3]
         assert np.linalg.norm(p_I_in_t[:2]) < 1e-10
