@@ -65,6 +65,28 @@ def _cmd_vs_methods(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_ekf(args: argparse.Namespace) -> int:
+    from endo_drake.analysis import ekf_accuracy
+    ekf_accuracy.main(Path(args.out), seeds=args.seeds, duration_s=args.duration)
+    return 0
+
+
+def _cmd_instruct(args: argparse.Namespace) -> int:
+    from endo_drake.supervision import InstructionError, accepted_phrases, parse_instruction
+    if args.list:
+        print("\n".join(accepted_phrases()))
+        return 0
+    if not args.phrase:
+        print("endo-drake instruct: give a phrase, or --list", file=sys.stderr)
+        return 2
+    try:
+        print(parse_instruction(" ".join(args.phrase)))
+    except InstructionError as e:
+        print(f"endo-drake: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def _cmd_scenario_show(args: argparse.Namespace) -> int:
     print(scenario_to_yaml(_scenario(args)), end="")
     return 0
@@ -102,6 +124,24 @@ def build_parser() -> argparse.ArgumentParser:
                     help="tip speed limit, m/s, 'none', or 'scenario' for the scenario's "
                          "servo.tip_speed_limit_m_per_s (default: %(default)s)")
     vs.set_defaults(func=_cmd_vs_methods)
+    ekf = studies.add_parser(
+        "ekf", help="tip EKF vs raw stereo triangulation: depth RMS, gaps",
+        description="Simulated Tipcam at 9 Hz with 0.5 px noise: depth and image RMS of the EKF "
+                    "and of raw triangulation for several tip motions, and the error after a "
+                    "1 s measurement gap. Writes ekf_accuracy.md, .json and .png.")
+    ekf.add_argument("--out", default=str(DEFAULT_OUT / "ekf"),
+                     help="output folder (default: %(default)s)")
+    ekf.add_argument("--seeds", type=int, default=4, help="runs per motion (default: 4)")
+    ekf.add_argument("--duration", type=_positive, default=60.0,
+                     help="simulated time per run, s (default: %(default)s)")
+    ekf.set_defaults(func=_cmd_ekf)
+
+    instruct = sub.add_parser(
+        "instruct", help="parse an AIT instruction phrase (e.g. \"zoom to 6 cm\")",
+        description="Show the typed instruction a phrase becomes, or list the accepted phrases.")
+    instruct.add_argument("phrase", nargs="*", help="the words of the instruction")
+    instruct.add_argument("--list", action="store_true", help="list the accepted phrases")
+    instruct.set_defaults(func=_cmd_instruct)
 
     scenario = sub.add_parser("scenario", help="list or show scenarios",
                               description="Inspect scenario files.")

@@ -24,8 +24,10 @@ import numpy as np
 import yaml
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
+from endo_drake.estimation import EKFNoise
 from endo_drake.kinematics import EndoscopeModel
 from endo_drake.servo import METHODS
+from endo_drake.supervision import SupervisorConfig, Target
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
@@ -161,10 +163,26 @@ class HysteresisConfig:
 
 @dataclasses.dataclass
 class EstimationConfig:
-    """The tip EKF."""
+    """The tip EKF (estimation.TipEKF; the noise defaults are explained in EKFNoise)."""
 
     # Dead reckoning bridges gaps up to this long; after it the estimate is stale.
     max_gap_s: float = _field(1.0, gt=0.0, le=60.0)
+    # Velocity decay lambda_s = exp(-dt / this) per step.
+    velocity_time_constant_s: float = _field(2.0, gt=0.0)
+    pixel_noise_px: float = _field(2.0, gt=0.0)
+    disparity_noise_px: float = _field(2.0, gt=0.0)
+    acceleration_noise_m_s2: float = _field(0.03, gt=0.0)
+    position_noise_m_sqrt_s: float = _field(0.0005, gt=0.0)
+    maneuver_speed_m_s: float = _field(0.02, gt=0.0)
+    # Squared Mahalanobis distance above which a measurement is rejected (chi2, 3 dof, 99.9 %).
+    gate_mahalanobis_sq: float = _field(16.266, gt=0.0)
+
+    def noise(self) -> EKFNoise:
+        """The EKF's noise model."""
+        return EKFNoise(pixel_px=self.pixel_noise_px, disparity_px=self.disparity_noise_px,
+                        acceleration_m_s2=self.acceleration_noise_m_s2,
+                        position_m_sqrt_s=self.position_noise_m_sqrt_s,
+                        maneuver_speed_m_s=self.maneuver_speed_m_s)
 
 
 @dataclasses.dataclass
@@ -173,6 +191,33 @@ class SupervisionConfig:
 
     # Instruments lost for longer than this: fall back to comanipulation.
     instruments_lost_timeout_s: float = _field(10.0, gt=0.0)
+    # The human grabs the scope above grab_force_n; AIT resumes once the force stayed below
+    # release_force_n for release_time_s.
+    grab_force_n: float = _field(3.0, gt=0.0)
+    release_force_n: float = _field(1.0, gt=0.0)
+    release_time_s: float = _field(1.0, ge=0.0)
+    # What AIT tracks at start (the paper's users: the right, dominant hand) and w_d.
+    initial_target: str = _field("right", choices=("left", "right", "between"))
+    dominance: float = _field(0.5, ge=0.0, le=1.0)
+    # "zoom in" / "zoom out" change z* by this; z* stays within [zoom_min_m, zoom_max_m].
+    zoom_step_m: float = _field(0.01, gt=0.0)
+    zoom_min_m: float = _field(0.03, gt=0.0)
+    zoom_max_m: float = _field(0.15, gt=0.0)
+    # Horizon controller: roll about the shaft so the image's x axis is horizontal; "up" in {i}.
+    horizon_enabled: bool = True
+    horizon_gain_per_s: float = _field(2.0, gt=0.0)
+    horizon_max_rate_rad_s: float = _field(0.5, gt=0.0)
+    horizon_up_in_incision: list[float] = _field([0.0, -1.0, 0.0], ge=-1.0, le=1.0, length=3)
+
+    def _check(self, path: str) -> None:
+        if self.release_force_n > self.grab_force_n:
+            raise ScenarioError(f"{path}.release_force_n: {self.release_force_n} exceeds "
+                                f"{path}.grab_force_n ({self.grab_force_n})")
+        if not self.zoom_min_m < self.zoom_max_m:
+            raise ScenarioError(f"{path}.zoom_min_m: must be below {path}.zoom_max_m")
+        if np.linalg.norm(self.horizon_up_in_incision) < 0.5:
+            raise ScenarioError(f"{path}.horizon_up_in_incision: must be a direction "
+                                f"(norm about 1), got {self.horizon_up_in_incision}")
 
 
 @dataclasses.dataclass
@@ -209,6 +254,31 @@ class Scenario:
     def _check(self, path: str) -> None:
         if not self.name:
             raise ScenarioError("name: must not be empty")
+        z = self.servo.depth_target_m
+        sup = self.supervision
+        if not sup.zoom_min_m <= z <= sup.zoom_max_m:
+            raise ScenarioError(f"servo.depth_target_m: {z} is outside supervision.zoom_min_m.."
+                                f"zoom_max_m ({sup.zoom_min_m}..{sup.zoom_max_m})")
+        if not self.estimation.max_gap_s < sup.instruments_lost_timeout_s:
+            raise ScenarioError("estimation.max_gap_s: must be shorter than "
+                                "supervision.instruments_lost_timeout_s")
+
+    def supervisor_config(self) -> SupervisorConfig:
+        """The supervisor's configuration from the hysteresis, supervision, servo, estimation
+        and endoscope sections."""
+        h, sup = self.hysteresis, self.supervision
+        return SupervisorConfig(
+            image_radius=float(np.tan(np.deg2rad(self.endoscope.field_of_view_deg) / 2.0)),
+            image_target_fraction=h.image_target_fraction,
+            image_transition_fraction=h.image_transition_fraction,
+            depth_target_m=h.depth_target_m, depth_violation_m=h.depth_violation_m,
+            z_star_m=self.servo.depth_target_m, zoom_step_m=sup.zoom_step_m,
+            zoom_min_m=sup.zoom_min_m, zoom_max_m=sup.zoom_max_m,
+            max_gap_s=self.estimation.max_gap_s,
+            lost_timeout_s=sup.instruments_lost_timeout_s, grab_force_n=sup.grab_force_n,
+            release_force_n=sup.release_force_n, release_time_s=sup.release_time_s,
+            target=Target(sup.initial_target), dominance=sup.dominance,
+            horizon_enabled=sup.horizon_enabled)
 
 
 # ---------------------------------------------------------------------------------------------

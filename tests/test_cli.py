@@ -17,7 +17,8 @@ def test_console_script_help_lists_the_subcommands():
     assert "analyze" in out and "scenario" in out
 
 
-@pytest.mark.parametrize("argv", [["analyze"], ["analyze", "vs-methods"], ["scenario"],
+@pytest.mark.parametrize("argv", [["analyze"], ["analyze", "vs-methods"], ["analyze", "ekf"],
+                                  ["instruct"], ["scenario"],
                                   ["scenario", "show"], ["scenario", "list"]])
 def test_each_subcommand_has_help(argv, capsys):
     with pytest.raises(SystemExit) as info:
@@ -59,3 +60,22 @@ def test_bad_numeric_option_is_rejected(capsys):
         main(["analyze", "vs-methods", "--dt", "-1"])
     assert info.value.code == 2
     assert "must be > 0" in capsys.readouterr().err
+
+
+def test_instruct_parses_and_rejects(capsys):
+    assert main(["instruct", "zoom", "to", "6", "cm"]) == 0
+    assert "SetZoom(depth_m=0.06)" in capsys.readouterr().out
+    assert main(["instruct", "make", "coffee"]) == 2
+    assert "accepted phrases" in capsys.readouterr().err
+    assert main(["instruct", "--list"]) == 0
+    assert "go home" in capsys.readouterr().out
+
+
+def test_analyze_ekf_writes_tables(tmp_path, capsys):
+    out = tmp_path / "ekf"
+    assert main(["analyze", "ekf", "--out", str(out), "--seeds", "1", "--duration", "10"]) == 0
+    printed = capsys.readouterr().out
+    assert "depth RMS raw (mm)" in printed and "error after a 1 s gap" in printed
+    data = json.loads((out / "ekf_accuracy.json").read_text())
+    assert len(data["motions"]) == 6 and len(data["gaps"]) == 3
+    assert (out / "ekf_accuracy.png").stat().st_size > 10_000

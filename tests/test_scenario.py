@@ -117,3 +117,29 @@ def test_every_field_has_a_default():
             assert f.default is not dataclasses.MISSING or f.default_factory is not \
                 dataclasses.MISSING, f"{cls.__name__}.{f.name}"
     walk(Scenario)
+
+
+def test_scenario_configures_the_supervisor_and_the_ekf():
+    from endo_drake.supervision import Target
+    s = load_scenario("default", overrides={"supervision.initial_target": "between",
+                                            "servo.depth_target_m": 0.06})
+    cfg = s.supervisor_config()
+    assert cfg.target is Target.BETWEEN and cfg.z_star_m == 0.06
+    assert np.isclose(cfg.image_radius, np.tan(np.deg2rad(60.0)))
+    assert (cfg.max_gap_s, cfg.lost_timeout_s) == (1.0, 10.0)
+    assert (cfg.image_target_fraction, cfg.depth_violation_m) == (0.4, 0.05)
+    noise = s.estimation.noise()
+    assert noise.disparity_px == s.estimation.disparity_noise_px
+
+
+@pytest.mark.parametrize(("overrides", "field"), [
+    ({"servo.depth_target_m": 0.5}, "servo.depth_target_m"),
+    ({"estimation.max_gap_s": 20.0}, "estimation.max_gap_s"),
+    ({"supervision.release_force_n": 5.0}, "supervision.release_force_n"),
+    ({"supervision.initial_target": "middle"}, "supervision.initial_target"),
+    ({"supervision.horizon_up_in_incision": [0.0, 0.0, 0.0]},
+     "supervision.horizon_up_in_incision"),
+])
+def test_cross_section_checks_name_the_field(overrides, field):
+    with pytest.raises(ScenarioError, match=field.replace(".", r"\.")):
+        load_scenario("default", overrides=overrides)

@@ -38,11 +38,30 @@ hysteresis:
   depth_target_m: 0.03            # zone A along the view: z* +- 3 cm
   depth_violation_m: 0.05         # zone C beyond 5 cm from z*
 
-estimation:
+estimation:                   # tip EKF; noise defaults explained in estimation.EKFNoise
   max_gap_s: 1.0              # the EKF bridges measurement gaps up to 1 s
+  velocity_time_constant_s: 2.0   # lambda_s = exp(-dt / 2 s) per step (ours)
+  pixel_noise_px: 2.0
+  disparity_noise_px: 2.0
+  acceleration_noise_m_s2: 0.03
+  position_noise_m_sqrt_s: 0.0005
+  maneuver_speed_m_s: 0.02    # outside the gate: re-tested as an abrupt start at this speed
+  gate_mahalanobis_sq: 16.266 # chi-square, 3 dof, 99.9 %
 
 supervision:
   instruments_lost_timeout_s: 10.0   # then the comanipulation fallback
+  grab_force_n: 3.0           # the human grabs the scope: comanipulation (ours)
+  release_force_n: 1.0        # ... back to AIT after 1 s below this
+  release_time_s: 1.0
+  initial_target: right       # left | right | between (the paper's users: right hand)
+  dominance: 0.5              # w_d: s = (1 - w_d) s_left + w_d s_right
+  zoom_step_m: 0.01           # "zoom in" / "zoom out"
+  zoom_min_m: 0.03
+  zoom_max_m: 0.15
+  horizon_enabled: true       # roll keeps the image horizon level (the paper's choice)
+  horizon_gain_per_s: 2.0
+  horizon_max_rate_rad_s: 0.5
+  horizon_up_in_incision: [0.0, -1.0, 0.0]   # "up" in {i}
 
 robot:                        # Haption Virtuose 6D
   workspace_cube_mm: 450.0

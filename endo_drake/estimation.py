@@ -1,0 +1,325 @@
+"""Extended Kalman filter for a tool tip's 3D position (seed: "EKF for tooltip 3D position
+reconstruction").
+
+State x = [s^c; sdot^i]: the tip position in the camera frame {c} (m) and its velocity in the
+incision frame {i} (m/s). Transition, per step of dt seconds:
+
+    s_k    = s + dt (R^c_i sdot + L_3D(s) t^c_c)      (own motion + the camera's apparent motion)
+    sdot_k = decay * sdot                              (dead reckoning fades)
+
+Observation, pixels of the rectified left image: z = [u, v, d] with u = x fx / z + cx,
+v = y fy / z + cy, d = baseline fx / z (disparity = u_left - u_right).
+
+Pure numpy; no Drake.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from endo_drake.kinematics import as_finite_vector, skew
+
+ArrayLike = Sequence[float] | np.ndarray
+
+#: 99.9 % quantile of chi-square with 3 degrees of freedom: the default Mahalanobis gate.
+CHI2_3DOF_999 = 16.266
+
+__all__ = [
+    "CHI2_3DOF_999",
+    "EKFNoise",
+    "TipEKF",
+    "UpdateResult",
+    "project",
+    "triangulate",
+]
+
+
+def project(s: ArrayLike, fx: float, fy: float, cx: float, cy: float,
+            baseline: float) -> np.ndarray:
+    """h(s): [u, v, d] in pixels for a point s in {c} (m) in front of the camera."""
+    x, y, z = np.asarray(s, dtype=float)
+    return np.array([x * fx / z + cx, y * fy / z + cy, baseline * fx / z])
+
+
+def triangulate(meas: ArrayLike, fx: float, fy: float, cx: float, cy: float,
+                baseline: float) -> np.ndarray:
+    """The inverse of project: s in {c} (m) from [u, v, d] (px), d > 0."""
+    u, v, d = np.asarray(meas, dtype=float)
+    z = baseline * fx / d
+    return np.array([(u - cx) * z / fx, (v - cy) * z / fy, z])
+
+
+@dataclasses.dataclass(frozen=True)
+class EKFNoise:
+    """Noise model (standard deviations), defaults chosen for the Tipcam at about 8 cm.
+
+    Attributes:
+        pixel_px: tip localization noise of u and v. 2 px at 1080p: the localizer's tip
+            jitters by a few pixels between frames on a 200 px tool end.
+        disparity_px: stereo matching noise of d. 2 px: NCC on a 64x64 window along rows
+            (about 1 px) plus rectification error.
+        acceleration_m_s2: the tip's unmodelled acceleration, held over a step, as a random walk
+            on sdot^i; 3 cm/s^2, scaled up by maneuver detection (below).
+        position_m_sqrt_s: a random walk on s^c for model error (calibration, the first-order
+            L_3D integration); 0.5 mm/sqrt(s).
+        initial_velocity_m_s: prior on sdot^i at initialization; 2 cm/s.
+        maneuver_max_scale: maneuver detection multiplies the acceleration variance by the
+            smoothed normalized innovation squared over its mean (3), up to this factor (25:
+            the acceleration noise up to 15 cm/s^2 while the tip changes course).
+        maneuver_smoothing: weight of the newest innovation in that average.
+        maneuver_speed_m_s: a measurement outside the gate is re-tested with the covariance of
+            a tip that moved at up to this speed since the last step (an abrupt start), and
+            accepted if it then passes; jumps larger than about 1 cm at 8 cm depth stay
+            rejected as outliers (a wrong tip).
+
+    How they were chosen: on the simulated Tipcam (fx = 1400 px, 1.6 mm baseline, depth about
+    8 cm, disparity about 28 px), tips moving on circles and reach-and-hold paths at 0.5-4 cm/s,
+    measured at 9 Hz with 0.5 px noise, over a grid of these values: the defaults keep the depth
+    error at or below raw triangulation's everywhere, halve it for tips moving at about 1 cm/s,
+    and never diverge. `endo-drake analyze ekf` prints the figures.
+    """
+
+    pixel_px: float = 2.0
+    disparity_px: float = 2.0
+    acceleration_m_s2: float = 0.03
+    position_m_sqrt_s: float = 0.0005
+    initial_velocity_m_s: float = 0.02
+    maneuver_max_scale: float = 25.0
+    maneuver_smoothing: float = 0.3
+    maneuver_speed_m_s: float = 0.02
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if not (np.isfinite(value) and value > 0.0):
+                raise ValueError(f"EKFNoise.{f.name} must be > 0, got {value}")
+        if self.maneuver_max_scale < 1.0 or self.maneuver_smoothing > 1.0:
+            raise ValueError("EKFNoise: maneuver_max_scale must be >= 1 and "
+                             "maneuver_smoothing <= 1")
+
+
+@dataclasses.dataclass(frozen=True)
+class UpdateResult:
+    """What update() did with a measurement.
+
+    Attributes:
+        accepted: the measurement corrected (or initialized) the estimate.
+        reason: "initialized", "updated", "reinitialized", "non-finite", "non-positive
+            disparity" or "gate" (Mahalanobis distance above the gate).
+        mahalanobis_sq: squared Mahalanobis distance of the innovation (nan when not computed).
+    """
+
+    accepted: bool
+    reason: str
+    mahalanobis_sq: float = float("nan")
+
+
+class TipEKF:
+    """EKF for one tool tip; see the module docstring for the models.
+
+    Args:
+        fx, fy, cx, cy: intrinsics of the rectified left camera, px.
+        baseline: distance between the optical centres, m (1.6 mm for the Tipcam).
+        dt: prediction step, s (1/9 s for the paper's measurement rate).
+        decay: lambda_s in (0, 1], the per-step velocity factor; None gives
+            exp(-dt / velocity_time_constant).
+        velocity_time_constant: s, used when decay is None.
+        noise: EKFNoise.
+        gate: squared Mahalanobis distance above which a measurement is rejected.
+        max_gap: s without an accepted measurement after which the estimate is stale.
+        reinit_after: consecutive gate rejections after which the filter restarts from the
+            next measurement (a tip that really jumped, e.g. another instrument took over).
+    """
+
+    def __init__(self, fx: float, fy: float, cx: float, cy: float, baseline: float, dt: float,
+                 decay: float | None = None, velocity_time_constant: float = 2.0,
+                 noise: EKFNoise | None = None, gate: float = CHI2_3DOF_999,
+                 max_gap: float = 1.0, reinit_after: int = 3) -> None:
+        for name, value in (("fx", fx), ("fy", fy), ("baseline", baseline), ("dt", dt),
+                            ("velocity_time_constant", velocity_time_constant),
+                            ("gate", gate), ("max_gap", max_gap)):
+            if not (np.isfinite(value) and value > 0.0):
+                raise ValueError(f"TipEKF: {name} must be > 0, got {value}")
+        if not (np.isfinite(cx) and np.isfinite(cy)):
+            raise ValueError(f"TipEKF: cx, cy must be finite, got {cx}, {cy}")
+        if decay is None:
+            decay = float(np.exp(-dt / velocity_time_constant))
+        if not 0.0 < decay <= 1.0:
+            raise ValueError(f"TipEKF: decay must be in (0, 1], got {decay}")
+        if reinit_after < 1:
+            raise ValueError(f"TipEKF: reinit_after must be >= 1, got {reinit_after}")
+        self.fx, self.fy, self.cx, self.cy = float(fx), float(fy), float(cx), float(cy)
+        self.baseline, self.dt, self.decay = float(baseline), float(dt), float(decay)
+        self.noise = noise or EKFNoise()
+        self.gate, self.max_gap, self.reinit_after = float(gate), float(max_gap), reinit_after
+        self.R = np.diag([self.noise.pixel_px**2, self.noise.pixel_px**2,
+                          self.noise.disparity_px**2])
+        # Position: a random walk for model error. Velocity: the acceleration, held over a step,
+        # changes sdot^i by acceleration * dt.
+        self._Q_s = np.eye(3) * self.noise.position_m_sqrt_s**2 * dt
+        self._Q_v = np.eye(3) * (self.noise.acceleration_m_s2 * dt) ** 2
+        self.reset()
+
+    # -- state ---------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget the tip: the next accepted measurement initializes the filter."""
+        self.x = np.zeros(6)
+        self.P = np.eye(6)
+        self.initialized = False
+        self.time_since_update = float("inf")
+        self.rejected_in_a_row = 0
+        self.nis = 3.0
+        self.maneuver_scale = 1.0
+        self.counts = {"accepted": 0, "non-finite": 0, "non-positive disparity": 0, "gate": 0,
+                       "maneuver": 0, "reinitialized": 0}
+
+    @property
+    def position(self) -> np.ndarray:
+        """s^c, m (copy)."""
+        return self.x[:3].copy()
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """sdot^i, m/s (copy)."""
+        return self.x[3:].copy()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """P, 6x6 (copy)."""
+        return self.P.copy()
+
+    @property
+    def stale(self) -> bool:
+        """True before the first measurement and once time_since_update exceeds max_gap."""
+        return not self.initialized or self.time_since_update > self.max_gap + 1e-9
+
+    # -- models ----------------------------------------------------------------------------------
+
+    def transition(self, x: np.ndarray, camera_twist: np.ndarray, R_ci: np.ndarray) -> np.ndarray:
+        """g(x, t^c_c): the state after one step."""
+        s, sdot = x[:3], x[3:]
+        v, w = camera_twist[:3], camera_twist[3:]
+        s_next = s + self.dt * (R_ci @ sdot - v + np.cross(s, w))  # L_3D(s) t = -v + s x w
+        return np.concatenate([s_next, self.decay * sdot])
+
+    def transition_jacobian(self, camera_twist: np.ndarray, R_ci: np.ndarray) -> np.ndarray:
+        """dg/dx (6x6); d(s x w)/ds = -[w]x."""
+        F = np.eye(6)
+        F[:3, :3] -= self.dt * skew(camera_twist[3:])
+        F[:3, 3:] = self.dt * R_ci
+        F[3:, 3:] *= self.decay
+        return F
+
+    def observe(self, x: np.ndarray) -> np.ndarray:
+        """h(x) = [u, v, d], px."""
+        return project(x[:3], self.fx, self.fy, self.cx, self.cy, self.baseline)
+
+    def observation_jacobian(self, x: np.ndarray) -> np.ndarray:
+        """dh/dx (3x6)."""
+        px, py, pz = x[:3]
+        H = np.zeros((3, 6))
+        H[0, 0], H[0, 2] = self.fx / pz, -px * self.fx / pz**2
+        H[1, 1], H[1, 2] = self.fy / pz, -py * self.fy / pz**2
+        H[2, 2] = -self.baseline * self.fx / pz**2
+        return H
+
+    def process_noise(self) -> np.ndarray:
+        """Q (6x6) for one step, with the current maneuver scale on the velocity part."""
+        Q = np.zeros((6, 6))
+        Q[:3, :3] = self._Q_s
+        Q[3:, 3:] = self.maneuver_scale * self._Q_v
+        return Q
+
+    # -- filter ----------------------------------------------------------------------------------
+
+    def predict(self, camera_twist: ArrayLike = (0.0,) * 6,
+                R_ci: ArrayLike | None = None) -> None:
+        """Advance one step dt. camera_twist: [v; w] of {c} in {c} (m/s, rad/s) over the step;
+        R_ci: R^c_i, {i} in {c} (identity when None). Before initialization only time moves."""
+        twist = as_finite_vector("camera_twist", camera_twist, 6)
+        R = np.eye(3) if R_ci is None else np.asarray(R_ci, dtype=float)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+            raise ValueError(f"R_ci must be a finite 3x3 rotation, got shape {R.shape}")
+        self.time_since_update += self.dt
+        if not self.initialized:
+            return
+        F = self.transition_jacobian(twist, R)
+        self.x = self.transition(self.x, twist, R)
+        self.P = F @ self.P @ F.T + self.process_noise()
+
+    def _initialize(self, z: np.ndarray) -> None:
+        s = triangulate(z, self.fx, self.fy, self.cx, self.cy, self.baseline)
+        u, v, d = z
+        # ds/dz of the triangulation, to carry the measurement noise into P.
+        zz = s[2]
+        J = np.array([
+            [zz / self.fx, 0.0, -(u - self.cx) * zz / (self.fx * d)],
+            [0.0, zz / self.fy, -(v - self.cy) * zz / (self.fy * d)],
+            [0.0, 0.0, -zz / d],
+        ])
+        self.x = np.concatenate([s, np.zeros(3)])
+        self.P = np.zeros((6, 6))
+        self.P[:3, :3] = J @ self.R @ J.T
+        self.P[3:, 3:] = np.eye(3) * self.noise.initial_velocity_m_s**2
+        self.initialized = True
+        self.time_since_update = 0.0
+        self.rejected_in_a_row = 0
+
+    def update(self, z: ArrayLike) -> UpdateResult:
+        """Correct with a measurement z = [u, v, d] (px). Never raises on bad data: a
+        non-finite or non-positive-disparity measurement, or one outside the Mahalanobis gate,
+        is rejected and counted, and the result says why."""
+        z = np.asarray(z, dtype=float).reshape(-1)
+        if z.size != 3 or not np.all(np.isfinite(z)):
+            self.counts["non-finite"] += 1
+            return UpdateResult(False, "non-finite")
+        if z[2] <= 0.0:
+            self.counts["non-positive disparity"] += 1
+            return UpdateResult(False, "non-positive disparity")
+        if not self.initialized or self.stale:
+            restarted = self.initialized
+            self._initialize(z)
+            self.counts["accepted"] += 1
+            self.counts["reinitialized"] += int(restarted)
+            return UpdateResult(True, "reinitialized" if restarted else "initialized")
+        H = self.observation_jacobian(self.x)
+        innovation = z - self.observe(self.x)
+        S = H @ self.P @ H.T + self.R
+        m2 = float(innovation @ np.linalg.solve(S, innovation))
+        # Maneuver detection: innovations larger than the model expects (their mean is 3)
+        # scale the acceleration noise up for the next predictions, gated ones included.
+        a = self.noise.maneuver_smoothing
+        self.nis = (1 - a) * self.nis + a * min(m2, 10 * self.gate)
+        self.maneuver_scale = float(np.clip(self.nis / 3.0, 1.0, self.noise.maneuver_max_scale))
+        if m2 > self.gate:
+            # A maneuver the model did not expect, or an outlier? Re-test with the covariance
+            # of a tip that may have moved at up to maneuver_speed since the last step.
+            P_m = self.P.copy()
+            P_m[:3, :3] += np.eye(3) * (self.noise.maneuver_speed_m_s * self.dt) ** 2
+            P_m[3:, 3:] += np.eye(3) * self.noise.maneuver_speed_m_s**2
+            S_m = H @ P_m @ H.T + self.R
+            m2_m = float(innovation @ np.linalg.solve(S_m, innovation))
+            if m2_m <= self.gate:
+                self.P, S, m2 = P_m, S_m, m2_m
+                self.counts["maneuver"] += 1
+        if m2 > self.gate:
+            self.counts["gate"] += 1
+            self.rejected_in_a_row += 1
+            if self.rejected_in_a_row >= self.reinit_after:
+                self._initialize(z)
+                self.counts["reinitialized"] += 1
+                self.counts["accepted"] += 1
+                return UpdateResult(True, "reinitialized", m2)
+            return UpdateResult(False, "gate", m2)
+        K = self.P @ H.T @ np.linalg.inv(S)
+        self.x = self.x + K @ innovation
+        I_KH = np.eye(6) - K @ H
+        self.P = I_KH @ self.P @ I_KH.T + K @ self.R @ K.T  # Joseph form: stays symmetric PSD
+        self.time_since_update = 0.0
+        self.rejected_in_a_row = 0
+        self.counts["accepted"] += 1
+        return UpdateResult(True, "updated", m2)

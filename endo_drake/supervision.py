@@ -1,0 +1,616 @@
+"""Zone hysteresis, AIT instructions, operating modes and the horizon controller (seed:
+"Centering instrument tips in FoV", "Comanipulation fallback", "Configuration of the autonomous
+endoscope for the study").
+
+Points are in the camera frame {c} (m); times are seconds on the caller's clock (pass a fake one
+in tests). Pure Python + numpy; no Drake.
+
+Modes (`Mode`) and what moves them:
+
+    HOLDING  <-> TRACKING        hysteresis: the point enters zone C -> track; reaches A -> hold
+    HOLDING/TRACKING -> STALE    no measurement of the tracked point for > max_gap (1 s): hold
+    STALE -> HOLDING/TRACKING    a fresh measurement again
+    any AIT mode -> STOPPED      "stop tracking"; a track instruction resumes
+    AIT/STALE -> COMANIPULATION  tracked point lost > lost_timeout (10 s), or the human grabs the
+                                 scope (external force above grab_force)
+    COMANIPULATION -> HOLDING    after a grab, once the force stayed below release_force for
+                                 release_time; after a loss only through a reset (homing)
+    any -> HOMING                "go home" or the manual reset; HOMING -> HOLDING when home
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import logging
+import re
+from collections.abc import Sequence
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+ArrayLike = Sequence[float] | np.ndarray
+
+__all__ = [
+    "ChangeDominance",
+    "GoHome",
+    "Hysteresis",
+    "Instruction",
+    "InstructionError",
+    "Mode",
+    "ModeTransition",
+    "SetDominance",
+    "SetHorizon",
+    "SetZoom",
+    "StopTracking",
+    "Supervisor",
+    "SupervisorConfig",
+    "SupervisorOutput",
+    "Target",
+    "TipObservation",
+    "TrackBetween",
+    "TrackTool",
+    "Zone",
+    "ZoomStep",
+    "accepted_phrases",
+    "depth_zone",
+    "horizon_angle",
+    "horizon_roll_rate",
+    "image_radius_fraction",
+    "image_zone",
+    "parse_instruction",
+    "tracked_point",
+]
+
+
+# ---------------------------------------------------------------------------------------------
+# Zones and hysteresis
+
+class Zone(enum.Enum):
+    """A: target, B: transition (tolerated), C: violation (triggers re-positioning)."""
+
+    A = "A"
+    B = "B"
+    C = "C"
+
+
+def image_radius_fraction(s: ArrayLike, image_radius: float) -> float:
+    """Distance of s's projection from the image centre over the image radius (both in
+    normalized image units; image_radius = tan(FoV / 2)). A point not in front is at inf."""
+    x, y, z = np.asarray(s, dtype=float)
+    if not z > 0.0:
+        return float("inf")
+    return float(np.hypot(x / z, y / z) / image_radius)
+
+
+def image_zone(radius_fraction: float, target_fraction: float = 0.4,
+               transition_fraction: float = 0.2) -> Zone:
+    """A within target_fraction of the radius, B within the next transition_fraction, else C."""
+    if radius_fraction <= target_fraction:
+        return Zone.A
+    if radius_fraction <= target_fraction + transition_fraction:
+        return Zone.B
+    return Zone.C
+
+
+def depth_zone(depth_error: float, target: float = 0.03, violation: float = 0.05) -> Zone:
+    """A for |z - z*| <= target (m), C beyond violation (m), B in between."""
+    e = abs(depth_error)
+    if e <= target:
+        return Zone.A
+    return Zone.B if e <= violation else Zone.C
+
+
+class Hysteresis:
+    """Position hysteresis of one axis group: active from entering C until reaching A.
+
+    Entering C means a sample in C whose previous sample was in A or B (a jump A -> C between
+    samples counts as crossing B -> C). A first sample in C (no previous one) does not start
+    tracking, unless request() was called: after an explicit instruction, a point outside A
+    starts tracking at the next sample. step(None) (no measurement) keeps the state.
+    """
+
+    def __init__(self) -> None:
+        self.active = False
+        self.previous: Zone | None = None
+        self.requested = False
+
+    def reset(self) -> None:
+        """Inactive, no memory of the previous zone."""
+        self.active, self.previous, self.requested = False, None, False
+
+    def request(self) -> None:
+        """Start at the next sample if the point is not in A (an instruction asked for it)."""
+        self.requested = True
+
+    def step(self, zone: Zone | None) -> bool:
+        """Feed one sample; returns whether the group is active."""
+        if zone is None:
+            return self.active
+        if self.requested:
+            self.active = zone is not Zone.A
+            self.requested = False
+        elif zone is Zone.A:
+            self.active = False
+        elif zone is Zone.C and self.previous in (Zone.A, Zone.B):
+            self.active = True
+        self.previous = zone
+        return self.active
+
+
+# ---------------------------------------------------------------------------------------------
+# Instructions
+
+class Target(enum.Enum):
+    """Which point AIT tracks."""
+
+    LEFT = "left"
+    RIGHT = "right"
+    BETWEEN = "between"
+
+
+class InstructionError(ValueError):
+    """An instruction that cannot be applied or a phrase that is not understood."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackTool:
+    """Track the tip of the left or right instrument."""
+
+    target: Target
+
+    def __post_init__(self) -> None:
+        if self.target not in (Target.LEFT, Target.RIGHT):
+            raise InstructionError(
+                f"TrackTool takes Target.LEFT or Target.RIGHT, got {self.target}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackBetween:
+    """Track s = (1 - w_d) s_l + w_d s_r; dominance None keeps the current w_d."""
+
+    dominance: float | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class SetDominance:
+    """Set w_d in [0, 1], the weight of the right instrument."""
+
+    dominance: float
+
+
+@dataclasses.dataclass(frozen=True)
+class ChangeDominance:
+    """Shift w_d by delta (positive: towards the right instrument), clipped to [0, 1]."""
+
+    delta: float
+
+
+@dataclasses.dataclass(frozen=True)
+class SetZoom:
+    """Set the desired camera-to-tip depth z*, m."""
+
+    depth_m: float
+
+
+@dataclasses.dataclass(frozen=True)
+class ZoomStep:
+    """Change z* by steps of the configured zoom step: -1 zooms in (closer), +1 out."""
+
+    steps: int
+
+
+@dataclasses.dataclass(frozen=True)
+class StopTracking:
+    """Disable AIT: the view is held until a track instruction."""
+
+
+@dataclasses.dataclass(frozen=True)
+class GoHome:
+    """Move the endoscope to its safe home pose."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SetHorizon:
+    """Enable or disable the horizon (roll) controller."""
+
+    enabled: bool
+
+
+Instruction = (TrackTool | TrackBetween | SetDominance | ChangeDominance | SetZoom | ZoomStep
+               | StopTracking | GoHome | SetHorizon)
+
+_NUM = r"(\d+(?:\.\d+)?)"
+_TOOL = r"(?:the |my )?(?:{side})(?: (?:tool|instrument|hand|one|grasper))?"
+_PHRASES: list[tuple[str, str, object]] = [
+    # (example, regex, builder(match) -> Instruction)
+    ("track the right tool", r"(?:track|follow|focus on) " + _TOOL.format(side="right"),
+     lambda m: TrackTool(Target.RIGHT)),
+    ("focus on my left instrument", r"(?:track|follow|focus on) " + _TOOL.format(side="left"),
+     lambda m: TrackTool(Target.LEFT)),
+    ("focus between the instruments",
+     r"(?:track|follow|focus)(?: on)? (?:between|both)(?: the)?(?: (?:tools|instruments))?",
+     lambda m: TrackBetween()),
+    ("dominance 70 % right", r"(?:set )?dominance(?: factor)?(?: to)? " + _NUM
+     + r" ?% ?(?:to )?(?:the )?(right|left)",
+     lambda m: SetDominance(_dominance(float(m.group(1)), m.group(2)))),
+    ("change dominance 10 % to the left",
+     r"(?:change|shift) (?:the )?dominance(?: factor)?(?: by)? " + _NUM
+     + r" ?% ?(?:to )?(?:the )?(right|left)",
+     lambda m: ChangeDominance((1 if m.group(2) == "right" else -1) * float(m.group(1)) / 100)),
+    ("zoom in", r"zoom in", lambda m: ZoomStep(-1)),
+    ("zoom out", r"zoom out", lambda m: ZoomStep(+1)),
+    ("zoom to 6 cm", r"zoom(?: to)? " + _NUM + r" ?(cm|mm)",
+     lambda m: SetZoom(float(m.group(1)) * (0.01 if m.group(2) == "cm" else 0.001))),
+    ("stop tracking", r"stop(?: tracking)?|hold(?: still)?", lambda m: StopTracking()),
+    ("go home", r"(?:go )?home", lambda m: GoHome()),
+    ("horizon on", r"(?:horizon on|level(?: the)? horizon|keep(?: the)? horizon level)",
+     lambda m: SetHorizon(True)),
+    ("horizon off", r"(?:horizon off|free(?: the)? horizon)", lambda m: SetHorizon(False)),
+]
+
+
+def _dominance(percent: float, side: str) -> float:
+    if not 0.0 <= percent <= 100.0:
+        raise InstructionError(f"dominance must be between 0 and 100 %, got {percent:g} %")
+    w = percent / 100.0 if side == "right" else 1.0 - percent / 100.0
+    return round(w, 9)
+
+
+def accepted_phrases() -> list[str]:
+    """One example of each phrase the parser accepts."""
+    return [example for example, _, _ in _PHRASES]
+
+
+def parse_instruction(text: str) -> Instruction:
+    """A spoken or typed phrase -> an Instruction (case and punctuation do not matter).
+
+    Raises:
+        InstructionError: the phrase is not understood; the message lists the accepted ones.
+    """
+    norm = re.sub(r"[^a-z0-9.% ]+", " ", str(text).lower())
+    norm = re.sub(r"\s+", " ", norm).strip().rstrip(".")
+    norm = re.sub(r"^(?:please )|(?: please)$", "", norm).strip()
+    for _, pattern, build in _PHRASES:
+        m = re.fullmatch(pattern, norm)
+        if m:
+            return build(m)
+    raise InstructionError(f"instruction not understood: {text!r}; accepted phrases, e.g.: "
+                           + "; ".join(f'"{p}"' for p in accepted_phrases()))
+
+
+def tracked_point(target: Target, s_left: np.ndarray | None, s_right: np.ndarray | None,
+                  dominance: float) -> tuple[np.ndarray | None, str]:
+    """The point AIT tracks and where it came from.
+
+    BETWEEN gives (1 - w_d) s_l + w_d s_r when both tips are known and falls back to the
+    visible one when the other is missing (the paper's users found the virtual point confusing
+    when a tool leaves the view); LEFT/RIGHT give that tip or None (never the other tool).
+    """
+    if target is Target.LEFT:
+        return (s_left, "left") if s_left is not None else (None, "left missing")
+    if target is Target.RIGHT:
+        return (s_right, "right") if s_right is not None else (None, "right missing")
+    if s_left is not None and s_right is not None:
+        return (1.0 - dominance) * s_left + dominance * s_right, "between"
+    if s_right is not None:
+        return s_right, "right (left missing)"
+    if s_left is not None:
+        return s_left, "left (right missing)"
+    return None, "both missing"
+
+
+# ---------------------------------------------------------------------------------------------
+# Horizon
+
+def horizon_angle(R_IC: np.ndarray, up_I: ArrayLike) -> float:
+    """Roll of the image against the world's up (rad, 0 = level): atan2(x_c . up, -y_c . up).
+
+    Level means the camera's x axis is horizontal and its y axis (image down) points down.
+    nan when the camera looks along up (no horizon).
+    """
+    up = np.asarray(up_I, dtype=float)
+    a, b = R_IC[:, 0] @ up, -(R_IC[:, 1] @ up)
+    if np.hypot(a, b) < 1e-6 * np.linalg.norm(up):
+        return float("nan")
+    return float(np.arctan2(a, b))
+
+
+def horizon_roll_rate(X_IT: np.ndarray, X_IC: np.ndarray, up_I: ArrayLike, gain: float,
+                      max_rate: float) -> float:
+    """Roll rate about the shaft (rad/s, z of {t}) that levels the horizon with time constant
+    1/gain, limited to max_rate; 0 where the horizon is undefined."""
+    up = np.asarray(up_I, dtype=float)
+    R = X_IC[:3, :3]
+    phi = horizon_angle(R, up)
+    if not np.isfinite(phi):
+        return 0.0
+    axis = X_IT[:3, 2]
+    a, b = R[:, 0] @ up, -(R[:, 1] @ up)
+    da, db = np.cross(axis, R[:, 0]) @ up, -(np.cross(axis, R[:, 1]) @ up)
+    dphi = (b * da - a * db) / (a * a + b * b)  # d(phi)/d(roll about the shaft)
+    dphi = np.sign(dphi) * max(abs(dphi), 0.2) if dphi != 0.0 else 1.0
+    return float(np.clip(-gain * phi / dphi, -max_rate, max_rate))
+
+
+# ---------------------------------------------------------------------------------------------
+# The supervisor
+
+class Mode(enum.Enum):
+    """Operating modes; station_mode is the station's mode_command (DESIGN.md)."""
+
+    HOLDING = "holding"
+    TRACKING = "tracking"
+    STALE = "stale"
+    STOPPED = "stopped"
+    COMANIPULATION = "comanipulation"
+    HOMING = "homing"
+
+    @property
+    def station_mode(self) -> int:
+        """0 track/hold, 1 comanipulation, 2 go home."""
+        return {Mode.COMANIPULATION: 1, Mode.HOMING: 2}.get(self, 0)
+
+
+@dataclasses.dataclass(frozen=True)
+class SupervisorConfig:
+    """Zones, timeouts and instruction limits (scenario: hysteresis, supervision, servo)."""
+
+    image_radius: float = float(np.tan(np.deg2rad(60.0)))  # tan(FoV / 2), normalized units
+    image_target_fraction: float = 0.4
+    image_transition_fraction: float = 0.2
+    depth_target_m: float = 0.03
+    depth_violation_m: float = 0.05
+    z_star_m: float = 0.08
+    zoom_step_m: float = 0.01
+    zoom_min_m: float = 0.03
+    zoom_max_m: float = 0.15
+    max_gap_s: float = 1.0
+    lost_timeout_s: float = 10.0
+    grab_force_n: float = 3.0
+    release_force_n: float = 1.0
+    release_time_s: float = 1.0
+    target: Target = Target.RIGHT
+    dominance: float = 0.5
+    horizon_enabled: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.zoom_min_m <= self.z_star_m <= self.zoom_max_m:
+            raise ValueError(f"SupervisorConfig: need 0 < zoom_min_m <= z_star_m <= zoom_max_m, "
+                             f"got {self.zoom_min_m}, {self.z_star_m}, {self.zoom_max_m}")
+        if not 0.0 <= self.dominance <= 1.0:
+            raise ValueError(f"SupervisorConfig.dominance must be in [0, 1], got {self.dominance}")
+        if not 0.0 < self.max_gap_s < self.lost_timeout_s:
+            raise ValueError("SupervisorConfig: need 0 < max_gap_s < lost_timeout_s")
+        if not 0.0 < self.release_force_n <= self.grab_force_n:
+            raise ValueError("SupervisorConfig: need 0 < release_force_n <= grab_force_n")
+
+
+@dataclasses.dataclass(frozen=True)
+class TipObservation:
+    """A tip estimate: position s^c (m) and the time since it was last measured (s)."""
+
+    position: np.ndarray
+    age_s: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ModeTransition:
+    """A logged mode change."""
+
+    time: float
+    previous: Mode
+    mode: Mode
+    cause: str
+
+
+@dataclasses.dataclass(frozen=True)
+class SupervisorOutput:
+    """What the servo and the station need from one supervisor step.
+
+    Attributes:
+        mode: the operating mode; station_mode its number for the station.
+        move: the servo should move the endoscope (mode TRACKING).
+        s: the tracked point in {c}, m (None when there is none).
+        s_star: the servo's goal in {c}, m: (0, 0, z*) when both groups are active, (0, 0, z)
+            for the image group alone, the same image point at depth z* for depth alone, s when
+            holding (zero error).
+        image_zone, depth_zone: zones of s (None without s).
+        image_active, depth_active: the hysteresis state of each group.
+        source: where s came from ("right", "between", "left (right missing)", ...).
+        horizon_enabled: whether the horizon controller should act.
+    """
+
+    mode: Mode
+    station_mode: int
+    move: bool
+    s: np.ndarray | None
+    s_star: np.ndarray | None
+    image_zone: Zone | None
+    depth_zone: Zone | None
+    image_active: bool
+    depth_active: bool
+    target: Target
+    dominance: float
+    z_star_m: float
+    source: str
+    horizon_enabled: bool
+
+
+class Supervisor:
+    """Decides when and where the endoscope moves; see the module docstring for the modes.
+
+    Call instruct() when the surgeon speaks and step() at every measurement. Every mode change
+    is appended to `transitions` (and logged) with its time and cause.
+    """
+
+    def __init__(self, config: SupervisorConfig | None = None) -> None:
+        self.config = config or SupervisorConfig()
+        c = self.config
+        self.target, self.dominance, self.z_star = c.target, c.dominance, c.z_star_m
+        self.horizon_enabled = c.horizon_enabled
+        self.image = Hysteresis()
+        self.depth = Hysteresis()
+        self.mode = Mode.HOLDING
+        self.transitions: list[ModeTransition] = []
+        self._last_measured_t = -np.inf
+        self._released_since: float | None = None
+        self._grabbed = False
+
+    # -- mode bookkeeping --------------------------------------------------------------------
+
+    def _set_mode(self, t: float, mode: Mode, cause: str) -> None:
+        if mode is self.mode:
+            return
+        tr = ModeTransition(float(t), self.mode, mode, cause)
+        self.transitions.append(tr)
+        log.info("t=%.3f s: %s -> %s (%s)", t, tr.previous.value, mode.value, cause)
+        self.mode = mode
+
+    # -- instructions ---------------------------------------------------------------------------
+
+    def instruct(self, instruction: Instruction | str, t: float) -> Instruction:
+        """Apply an instruction (or a phrase, parsed) at time t; returns what was applied.
+
+        Raises:
+            InstructionError: unknown phrase, or a value outside its limits (zoom range,
+                dominance in [0, 1]); the supervisor's state is then unchanged.
+        """
+        ins = parse_instruction(instruction) if isinstance(instruction, str) else instruction
+        c = self.config
+        if isinstance(ins, TrackTool | TrackBetween):
+            if isinstance(ins, TrackBetween) and ins.dominance is not None:
+                self._check_dominance(ins.dominance)
+                self.dominance = float(ins.dominance)
+            self.target = ins.target if isinstance(ins, TrackTool) else Target.BETWEEN
+            self.image.request()
+            self.depth.request()
+            if self.mode is Mode.STOPPED:
+                self._set_mode(t, Mode.HOLDING, f"instruction: track {self.target.value}")
+        elif isinstance(ins, SetDominance):
+            self._check_dominance(ins.dominance)
+            self.dominance = float(ins.dominance)
+        elif isinstance(ins, ChangeDominance):
+            self.dominance = float(np.clip(self.dominance + ins.delta, 0.0, 1.0))
+        elif isinstance(ins, SetZoom | ZoomStep):
+            z = ins.depth_m if isinstance(ins, SetZoom) else self.z_star + ins.steps * c.zoom_step_m
+            if not c.zoom_min_m - 1e-9 <= z <= c.zoom_max_m + 1e-9:
+                raise InstructionError(f"zoom to {100 * z:.1f} cm is outside "
+                                       f"[{100 * c.zoom_min_m:g}, {100 * c.zoom_max_m:g}] cm")
+            self.z_star = float(np.clip(z, c.zoom_min_m, c.zoom_max_m))
+            self.depth.request()
+        elif isinstance(ins, StopTracking):
+            if self.mode in (Mode.HOLDING, Mode.TRACKING, Mode.STALE):
+                self.image.reset()
+                self.depth.reset()
+                self._set_mode(t, Mode.STOPPED, "instruction: stop tracking")
+        elif isinstance(ins, GoHome):
+            self._set_mode(t, Mode.HOMING, "instruction: go home")
+        elif isinstance(ins, SetHorizon):
+            self.horizon_enabled = bool(ins.enabled)
+        else:
+            raise InstructionError(f"not an instruction: {ins!r}")
+        return ins
+
+    @staticmethod
+    def _check_dominance(w: float) -> None:
+        if not 0.0 <= w <= 1.0:
+            raise InstructionError(f"dominance must be in [0, 1], got {w}")
+
+    # -- the step -------------------------------------------------------------------------------
+
+    def step(self, t: float, left: TipObservation | None = None,
+             right: TipObservation | None = None, external_force_n: float = 0.0,
+             reset: bool = False, home_reached: bool = False) -> SupervisorOutput:
+        """One decision at time t (s).
+
+        Args:
+            left, right: the instruments' tip estimates (None: not known).
+            external_force_n: magnitude of the human's force on the scope, N.
+            reset: the manual reset (e.g. a button): go home.
+            home_reached: the station reports the home pose reached (ends HOMING).
+        """
+        c = self.config
+        force = float(external_force_n) if np.isfinite(external_force_n) else 0.0
+
+        # Human grab, from any mode.
+        if force > c.grab_force_n:
+            self._grabbed = True
+            self._released_since = None
+            self._set_mode(t, Mode.COMANIPULATION, f"external force {force:.1f} N > "
+                                                   f"{c.grab_force_n:g} N")
+        elif self.mode is Mode.COMANIPULATION and self._grabbed and force < c.release_force_n:
+            if self._released_since is None:
+                self._released_since = t
+            if t - self._released_since >= c.release_time_s:
+                self._grabbed = False
+                self._released_since = None
+                self.image.reset()  # the view the human chose stays until a new B -> C
+                self.depth.reset()
+                self._set_mode(t, Mode.HOLDING, f"released for {c.release_time_s:g} s")
+        elif self.mode is Mode.COMANIPULATION:
+            self._released_since = None
+
+        if reset and self.mode is not Mode.HOMING and not self._grabbed:
+            self._set_mode(t, Mode.HOMING, "manual reset")
+        if self.mode is Mode.HOMING and home_reached:
+            self.image.reset()
+            self.depth.reset()
+            self._last_measured_t = t  # the lost clock restarts at home
+            self._set_mode(t, Mode.HOLDING, "home reached")
+
+        # The tracked point, from tips measured within max_gap; the lost clock runs from the
+        # latest measurement of a tip the target uses.
+        def usable(o: TipObservation | None) -> np.ndarray | None:
+            return None if o is None or o.age_s > c.max_gap_s else np.asarray(o.position, float)
+
+        s, source = tracked_point(self.target, usable(left), usable(right), self.dominance)
+        for side, o in (("left", left), ("right", right)):
+            if o is not None and (self.target is Target.BETWEEN or self.target.value == side):
+                self._last_measured_t = max(self._last_measured_t, t - o.age_s)
+        lost_for = t - self._last_measured_t
+
+        image_z = depth_z = None
+        if s is not None:
+            image_z = image_zone(image_radius_fraction(s, c.image_radius),
+                                 c.image_target_fraction, c.image_transition_fraction)
+            depth_z = depth_zone(s[2] - self.z_star, c.depth_target_m, c.depth_violation_m)
+
+        if self.mode in (Mode.HOLDING, Mode.TRACKING, Mode.STALE):
+            if s is None and lost_for > c.lost_timeout_s:
+                self._set_mode(t, Mode.COMANIPULATION,
+                               f"instruments lost for {lost_for:.1f} s > {c.lost_timeout_s:g} s")
+            elif s is None:
+                self._set_mode(t, Mode.STALE, f"no measurement of the {self.target.value} "
+                                              f"target for > {c.max_gap_s:g} s ({source})")
+            else:
+                image_on = self.image.step(image_z)
+                depth_on = self.depth.step(depth_z)
+                if image_on or depth_on:
+                    which = " and ".join(n for n, on in (("image", image_on), ("depth", depth_on))
+                                         if on)
+                    self._set_mode(t, Mode.TRACKING, f"{which} zone C entered")
+                else:
+                    cause = "target back in view" if self.mode is Mode.STALE else "zone A reached"
+                    self._set_mode(t, Mode.HOLDING, cause)
+
+        move = self.mode is Mode.TRACKING
+        return SupervisorOutput(
+            mode=self.mode, station_mode=self.mode.station_mode, move=move, s=s,
+            s_star=self._goal(s, move), image_zone=image_z, depth_zone=depth_z,
+            image_active=self.image.active, depth_active=self.depth.active, target=self.target,
+            dominance=self.dominance, z_star_m=self.z_star, source=source,
+            horizon_enabled=self.horizon_enabled)
+
+    def _goal(self, s: np.ndarray | None, move: bool) -> np.ndarray | None:
+        if s is None:
+            return None
+        if not move:
+            return s.copy()
+        image_on, depth_on = self.image.active, self.depth.active
+        if image_on and depth_on:
+            return np.array([0.0, 0.0, self.z_star])
+        if image_on:
+            return np.array([0.0, 0.0, s[2]])
+        return np.array([s[0] / s[2] * self.z_star, s[1] / s[2] * self.z_star, self.z_star])

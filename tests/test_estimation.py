@@ -1,0 +1,212 @@
+"""The tip EKF: models, Jacobians, accuracy against raw triangulation, gaps, bad data."""
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from endo_drake.analysis import ekf_accuracy
+from endo_drake.estimation import EKFNoise, TipEKF, project, triangulate
+from endo_drake.kinematics import skew
+
+FX, FY, CX, CY, B = ekf_accuracy.TIPCAM
+DT = 1.0 / 9.0
+
+
+def make(**kwargs) -> TipEKF:
+    return TipEKF(FX, FY, CX, CY, B, DT, **kwargs)
+
+
+def test_projection_and_triangulation_are_inverse():
+    s = np.array([0.012, -0.007, 0.08])
+    z = project(s, FX, FY, CX, CY, B)
+    assert np.isclose(z[2], B * FX / 0.08)  # 28 px at 8 cm: "a few tens of pixels"
+    np.testing.assert_allclose(triangulate(z, FX, FY, CX, CY, B), s)
+
+
+def test_jacobians_match_finite_differences():
+    rng = np.random.default_rng(0)
+    ekf = make()
+    h = 1e-7
+    for _ in range(20):
+        x = np.concatenate([[rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03),
+                             rng.uniform(0.04, 0.15)], rng.uniform(-0.03, 0.03, 3)])
+        twist = rng.uniform(-0.05, 0.05, 6) * [1, 1, 1, 10, 10, 10]
+        R_ci = expm(skew(rng.uniform(-2, 2, 3)))
+        F_fd = np.column_stack([(ekf.transition(x + h * e, twist, R_ci)
+                                 - ekf.transition(x - h * e, twist, R_ci)) / (2 * h)
+                                for e in np.eye(6)])
+        np.testing.assert_allclose(ekf.transition_jacobian(twist, R_ci), F_fd, atol=1e-7)
+        H_fd = np.column_stack([(ekf.observe(x + h * e) - ekf.observe(x - h * e)) / (2 * h)
+                                for e in np.eye(6)])
+        np.testing.assert_allclose(ekf.observation_jacobian(x), H_fd, rtol=1e-6, atol=1e-3)
+
+
+def test_transition_is_the_papers_model():
+    ekf = make(decay=0.9)
+    x = np.array([0.01, 0.02, 0.08, 0.01, 0.0, -0.02])
+    twist = np.array([0.001, -0.002, 0.003, 0.1, -0.2, 0.3])
+    R_ci = expm(skew([0.1, 0.2, -0.3]))
+    L3 = np.hstack([-np.eye(3), skew(x[:3])])
+    expected = np.concatenate([x[:3] + DT * (R_ci @ x[3:] + L3 @ twist), 0.9 * x[3:]])
+    np.testing.assert_allclose(ekf.transition(x, twist, R_ci), expected)
+    assert np.isclose(make().decay, np.exp(-DT / 2.0))  # default: 2 s velocity time constant
+
+
+def test_first_measurement_initializes_by_triangulation():
+    ekf = make()
+    assert ekf.stale and not ekf.initialized
+    z = project([0.01, 0.0, 0.09], FX, FY, CX, CY, B)
+    result = ekf.update(z)
+    assert result.accepted and result.reason == "initialized"
+    np.testing.assert_allclose(ekf.position, [0.01, 0.0, 0.09])
+    np.testing.assert_allclose(ekf.velocity, 0.0)
+    assert ekf.time_since_update == 0.0 and not ekf.stale
+    P = ekf.covariance
+    np.testing.assert_allclose(P, P.T)
+    assert np.sqrt(P[2, 2]) > 5 * np.sqrt(P[0, 0])  # depth is the uncertain direction
+
+
+def test_depth_error_at_least_halved_for_a_tip_moving_at_1_cm_per_s():
+    motion = ekf_accuracy.motions()[0]  # across the view at 8 cm, about 0.9 cm/s
+    assert 0.008 < motion.speed_m_s < 0.011
+    errors = ekf_accuracy.pooled_errors(motion, seeds=4, duration_s=60.0)
+    assert errors["raw_depth_rms_m"] > 1e-3  # 0.5 px of disparity noise: about 1.4 mm
+    assert errors["ratio"] >= 2.0
+    assert errors["ekf_image_rms_px"] <= errors["raw_image_rms_px"]
+    assert errors["gated"] == 0
+
+
+@pytest.mark.parametrize("motion", ekf_accuracy.motions(), ids=lambda m: m.name)
+def test_filter_never_worse_than_triangulation_in_depth(motion):
+    r = ekf_accuracy.run_motion(motion, seed=1, duration_s=30.0)
+    assert r["ekf_depth_rms_m"] < r["raw_depth_rms_m"]
+    assert r["ekf_image_rms_px"] < 1.5  # the image position is not dragged behind
+
+
+def test_one_second_gap_stays_bounded():
+    for speed, bound in ((0.01, 0.005), (0.02, 0.016)):
+        g = ekf_accuracy.gap_error(speed, gap_s=1.0)
+        # Dead reckoning beats holding the last estimate and stays within the bound ...
+        assert g["dead_reckoning_error_m"] < bound
+        assert g["dead_reckoning_error_m"] < 0.7 * g["hold_error_m"]
+        # ... the estimate is not yet stale at 1 s and the next measurement is accepted.
+        assert not g["stale_at_end_of_gap"]
+        assert g["first_measurement_after_gap"] == "updated"
+
+
+def test_stale_after_max_gap_and_reinitialized_by_the_next_measurement():
+    ekf = make(max_gap=1.0)
+    ekf.update(project([0.0, 0.0, 0.08], FX, FY, CX, CY, B))
+    for _ in range(9):
+        ekf.predict()
+    assert not ekf.stale and np.isclose(ekf.time_since_update, 1.0)
+    ekf.predict()
+    assert ekf.stale
+    result = ekf.update(project([0.03, 0.0, 0.08], FX, FY, CX, CY, B))  # far away: no gate
+    assert result.reason == "reinitialized" and not ekf.stale
+    np.testing.assert_allclose(ekf.position, [0.03, 0.0, 0.08])
+
+
+def test_moving_camera_prediction_follows_the_apparent_motion():
+    """A fixed tip, a camera moving with a known twist: predict() alone tracks the tip."""
+    p_world = np.array([0.015, -0.01, 0.08])  # in the camera's frame at t = 0
+    twist = np.array([0.01, 0.005, -0.01, 0.05, -0.1, 0.15])  # [v; w] of {c} in {c}
+    hat = np.zeros((4, 4))
+    hat[:3, :3], hat[:3, 3] = skew(twist[3:]), twist[:3]
+
+    def truth(t):  # the fixed point seen from the camera at time t
+        X_C0C = expm(hat * t)
+        return (np.linalg.inv(X_C0C) @ np.append(p_world, 1.0))[:3]
+
+    ekf = make()
+    ekf.update(project(p_world, FX, FY, CX, CY, B))
+    n = 9  # one second at 9 Hz
+    for k in range(1, n + 1):
+        R_ci = expm(hat * k * DT)[:3, :3].T  # {i} = the camera's frame at t = 0
+        ekf.predict(twist, R_ci)
+    apparent = np.linalg.norm(truth(n * DT) - p_world)
+    assert apparent > 0.01  # the tip moved more than 1 cm in the image's frame
+    assert np.linalg.norm(ekf.position - truth(n * DT)) < 0.1 * apparent
+    # Without the twist the prediction would not move at all.
+    still = make()
+    still.update(project(p_world, FX, FY, CX, CY, B))
+    for _ in range(n):
+        still.predict()
+    np.testing.assert_allclose(still.position, p_world)
+
+
+def test_moving_camera_with_measurements_keeps_the_tip_still_in_the_incision_frame():
+    rng = np.random.default_rng(5)
+    p_world = np.array([0.0, 0.01, 0.09])
+    twist = np.array([0.005, 0.0, 0.0, 0.0, 0.05, 0.0])
+    hat = np.zeros((4, 4))
+    hat[:3, :3], hat[:3, 3] = skew(twist[3:]), twist[:3]
+    ekf = make()
+    for k in range(90):
+        X = expm(hat * k * DT)
+        s = (np.linalg.inv(X) @ np.append(p_world, 1.0))[:3]
+        if k:
+            ekf.predict(twist, X[:3, :3].T)
+        ekf.update(project(s, FX, FY, CX, CY, B) + rng.normal(0, 0.5, 3))
+    assert np.linalg.norm(ekf.velocity) < 0.003  # the camera's motion explains the images
+    assert np.linalg.norm(ekf.position - s) < 0.002
+
+
+@pytest.mark.parametrize(("z", "reason"), [
+    ([np.nan, 500.0, 28.0], "non-finite"),
+    ([np.inf, 500.0, 28.0], "non-finite"),
+    ([960.0, 540.0], "non-finite"),
+    ([960.0, 540.0, 0.0], "non-positive disparity"),
+    ([960.0, 540.0, -3.0], "non-positive disparity"),
+])
+def test_bad_measurements_are_rejected_and_counted(z, reason):
+    ekf = make()
+    ekf.update(project([0.0, 0.0, 0.08], FX, FY, CX, CY, B))
+    before = ekf.position
+    result = ekf.update(z)
+    assert not result.accepted and result.reason == reason
+    assert ekf.counts[reason] == 1
+    np.testing.assert_allclose(ekf.position, before)
+
+
+def test_gate_rejects_an_outlier_and_a_persistent_jump_reinitializes():
+    ekf = make()
+    s = np.array([0.0, 0.0, 0.08])
+    for k in range(20):
+        if k:
+            ekf.predict()
+        ekf.update(project(s, FX, FY, CX, CY, B))
+    far = project(s + np.array([0.03, 0.0, 0.0]), FX, FY, CX, CY, B)  # 3 cm away: another tip
+    first = ekf.update(far)
+    assert not first.accepted and first.reason == "gate" and first.mahalanobis_sq > ekf.gate
+    np.testing.assert_allclose(ekf.position, s, atol=1e-6)
+    assert ekf.update(far).reason == "gate"
+    third = ekf.update(far)  # three in a row: the tip really is there
+    assert third.accepted and third.reason == "reinitialized"
+    np.testing.assert_allclose(ekf.position, s + np.array([0.03, 0.0, 0.0]), atol=1e-9)
+    assert ekf.counts["gate"] == 3 and ekf.counts["reinitialized"] == 1
+
+
+def test_abrupt_start_is_a_maneuver_not_an_outlier():
+    ekf = make()
+    s = np.array([0.0, 0.0, 0.08])
+    for k in range(30):
+        if k:
+            ekf.predict()
+        ekf.update(project(s, FX, FY, CX, CY, B))
+    ekf.predict()
+    moved = s + np.array([0.02 * DT, 0.0, 0.0])  # starts at 2 cm/s
+    result = ekf.update(project(moved, FX, FY, CX, CY, B))
+    assert result.accepted and ekf.counts["maneuver"] == 1
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"decay": 1.5}, "decay"),
+    ({"max_gap": 0.0}, "max_gap"),
+    ({"gate": -1.0}, "gate"),
+])
+def test_bad_parameters(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        make(**kwargs)
+    with pytest.raises(ValueError, match="pixel_px"):
+        EKFNoise(pixel_px=0.0)
