@@ -76,10 +76,13 @@ class EKFNoise:
             rejected as outliers (a wrong tip).
 
     How they were chosen: on the simulated Tipcam (fx = 1400 px, 1.6 mm baseline, depth about
-    8 cm, disparity about 28 px), tips moving on circles and reach-and-hold paths at 0.5-4 cm/s,
-    measured at 9 Hz with 0.5 px noise, over a grid of these values: the defaults keep the depth
-    error at or below raw triangulation's everywhere, halve it for tips moving at about 1 cm/s,
-    and never diverge. `endo-drake analyze ekf` prints the figures.
+    8 cm, disparity about 28 px), tips moving on ellipses and reach-and-hold paths at 1-3.3 cm/s,
+    measured at 9 Hz with 0.5 px noise, over a grid of these values and of the velocity time
+    constant. With the defaults the depth RMS error is 2.1x lower than raw triangulation's for
+    a tip moving at about 1 cm/s, 1.3-2.1x lower for faster or abrupt motion, never higher, and
+    no maneuver is rejected as an outlier; the image error stays within 1 px of raw. Lower
+    acceleration noise smooths depth more but lags (and gates) abrupt starts. `endo-drake
+    analyze ekf` prints the figures.
     """
 
     pixel_px: float = 2.0

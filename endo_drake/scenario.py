@@ -27,7 +27,7 @@ from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from endo_drake.estimation import EKFNoise
 from endo_drake.kinematics import EndoscopeModel
 from endo_drake.servo import METHODS
-from endo_drake.supervision import SupervisorConfig, Target
+from endo_drake.supervision import HorizonController, SupervisorConfig, Target
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
@@ -262,6 +262,12 @@ class Scenario:
         if not self.estimation.max_gap_s < sup.instruments_lost_timeout_s:
             raise ScenarioError("estimation.max_gap_s: must be shorter than "
                                 "supervision.instruments_lost_timeout_s")
+
+    def horizon_controller(self) -> HorizonController:
+        """The horizon (roll) controller of the supervision section."""
+        sup = self.supervision
+        return HorizonController(tuple(sup.horizon_up_in_incision), sup.horizon_gain_per_s,
+                                 sup.horizon_max_rate_rad_s)
 
     def supervisor_config(self) -> SupervisorConfig:
         """The supervisor's configuration from the hysteresis, supervision, servo, estimation

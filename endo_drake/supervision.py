@@ -35,6 +35,7 @@ ArrayLike = Sequence[float] | np.ndarray
 __all__ = [
     "ChangeDominance",
     "GoHome",
+    "HorizonController",
     "Hysteresis",
     "Instruction",
     "InstructionError",
@@ -332,6 +333,26 @@ def horizon_roll_rate(X_IT: np.ndarray, X_IC: np.ndarray, up_I: ArrayLike, gain:
     dphi = (b * da - a * db) / (a * a + b * b)  # d(phi)/d(roll about the shaft)
     dphi = np.sign(dphi) * max(abs(dphi), 0.2) if dphi != 0.0 else 1.0
     return float(np.clip(-gain * phi / dphi, -max_rate, max_rate))
+
+
+@dataclasses.dataclass(frozen=True)
+class HorizonController:
+    """Keeps the image horizon level by rolling the scope about its shaft (the paper's choice).
+
+    Attributes:
+        up_I: the world's up direction in {i} (for the paper's roll-free chain: -y of {i}).
+        gain: 1/s; max_rate: rad/s.
+    """
+
+    up_I: tuple[float, float, float] = (0.0, -1.0, 0.0)
+    gain: float = 2.0
+    max_rate: float = 0.5
+
+    def roll_rate(self, X_IT: np.ndarray, X_IC: np.ndarray, enabled: bool = True) -> float:
+        """Roll rate about the shaft, rad/s; 0 when disabled or the horizon is undefined."""
+        if not enabled:
+            return 0.0
+        return horizon_roll_rate(X_IT, X_IC, self.up_I, self.gain, self.max_rate)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -7,6 +7,7 @@ from endo_drake.kinematics import EndoscopeModel
 from endo_drake.supervision import (
     ChangeDominance,
     GoHome,
+    HorizonController,
     Hysteresis,
     InstructionError,
     Mode,
@@ -360,3 +361,36 @@ def test_horizon_undefined_when_looking_along_up():
     assert np.isnan(horizon_angle(model.camera_pose([0, 0, 0.1])[:3, :3], up_along_view))
     assert horizon_roll_rate(model.tip_pose([0, 0, 0.1]), model.camera_pose([0, 0, 0.1]),
                              up_along_view, 2.0, 1.0) == 0.0
+
+
+def test_horizon_controller_can_be_disabled():
+    model = EndoscopeModel()
+    q = [0.1, 0.1, 0.1, 0.4]
+    ctrl = HorizonController()
+    rate = ctrl.roll_rate(model.tip_pose(q), model.camera_pose(q))
+    assert rate != 0.0 and abs(rate) <= ctrl.max_rate
+    assert ctrl.roll_rate(model.tip_pose(q), model.camera_pose(q), enabled=False) == 0.0
+
+
+def test_each_typed_instruction_applies():
+    sup = Supervisor()
+    assert sup.instruct(TrackTool(Target.LEFT), 0.0) == TrackTool(Target.LEFT)
+    assert sup.target is Target.LEFT
+    sup.instruct(TrackBetween(), 0.0)
+    assert sup.target is Target.BETWEEN and sup.dominance == 0.5
+    sup.instruct(SetDominance(0.2), 0.0)
+    assert sup.dominance == 0.2
+    sup.instruct(ChangeDominance(-0.1), 0.0)
+    assert np.isclose(sup.dominance, 0.1)
+    sup.instruct(SetZoom(0.1), 0.0)
+    assert sup.z_star == 0.1
+    sup.instruct(ZoomStep(-2), 0.0)
+    assert np.isclose(sup.z_star, 0.08)
+    sup.instruct(SetHorizon(False), 0.0)
+    assert not sup.horizon_enabled
+    sup.instruct(StopTracking(), 0.0)
+    assert sup.mode is Mode.STOPPED
+    sup.instruct(GoHome(), 0.0)
+    assert sup.mode is Mode.HOMING
+    with pytest.raises(InstructionError, match="not an instruction"):
+        sup.instruct(42, 0.0)
