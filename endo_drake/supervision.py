@@ -478,6 +478,8 @@ class Supervisor:
         self._last_measured_t = -np.inf
         self._released_since: float | None = None
         self._grabbed = False
+        #: tip estimates with a non-finite or malformed position, ignored
+        self.bad_inputs = 0
 
     # -- mode bookkeeping --------------------------------------------------------------------
 
@@ -581,15 +583,22 @@ class Supervisor:
             self._last_measured_t = t  # the lost clock restarts at home
             self._set_mode(t, Mode.HOLDING, "home reached")
 
-        # The tracked point, from tips measured within max_gap; the lost clock runs from the
-        # latest measurement of a tip the target uses.
-        def usable(o: TipObservation | None) -> np.ndarray | None:
-            return None if o is None or o.age_s > c.max_gap_s else np.asarray(o.position, float)
-
-        s, source = tracked_point(self.target, usable(left), usable(right), self.dominance)
+        # The tracked point, from valid tips measured within max_gap; the lost clock runs from
+        # the latest measurement of a valid tip the target uses.
+        valid: dict[str, TipObservation] = {}
         for side, o in (("left", left), ("right", right)):
-            if o is not None and (self.target is Target.BETWEEN or self.target.value == side):
+            if o is None:
+                continue
+            p = np.asarray(o.position, dtype=float).reshape(-1)
+            if p.size != 3 or not np.all(np.isfinite(p)) or not np.isfinite(o.age_s):
+                self.bad_inputs += 1  # a broken estimate counts as no estimate
+                continue
+            valid[side] = TipObservation(p, float(o.age_s))
+            if self.target is Target.BETWEEN or self.target.value == side:
                 self._last_measured_t = max(self._last_measured_t, t - o.age_s)
+        fresh = {k: o.position for k, o in valid.items() if o.age_s <= c.max_gap_s}
+        s, source = tracked_point(self.target, fresh.get("left"), fresh.get("right"),
+                                  self.dominance)
         lost_for = t - self._last_measured_t
 
         image_z = depth_z = None
@@ -603,18 +612,18 @@ class Supervisor:
                 self._set_mode(t, Mode.COMANIPULATION,
                                f"instruments lost for {lost_for:.1f} s > {c.lost_timeout_s:g} s")
             elif s is None:
-                self._set_mode(t, Mode.STALE, f"no measurement of the {self.target.value} "
-                                              f"target for > {c.max_gap_s:g} s ({source})")
+                self._set_mode(t, Mode.STALE, f"no estimate of the {self.target.value} target "
+                                              f"measured within {c.max_gap_s:g} s ({source})")
             else:
                 image_on = self.image.step(image_z)
                 depth_on = self.depth.step(depth_z)
-                if image_on or depth_on:
-                    which = " and ".join(n for n, on in (("image", image_on), ("depth", depth_on))
-                                         if on)
-                    self._set_mode(t, Mode.TRACKING, f"{which} zone C entered")
+                which = " and ".join(n for n, on in (("image", image_on), ("depth", depth_on))
+                                     if on)
+                if self.mode is Mode.STALE:
+                    cause = "measured again"
                 else:
-                    cause = "target back in view" if self.mode is Mode.STALE else "zone A reached"
-                    self._set_mode(t, Mode.HOLDING, cause)
+                    cause = f"{which} zone C entered" if which else "zone A reached"
+                self._set_mode(t, Mode.TRACKING if which else Mode.HOLDING, cause)
 
         move = self.mode is Mode.TRACKING
         return SupervisorOutput(

@@ -254,6 +254,7 @@ def test_gap_makes_the_estimate_stale_after_one_second_and_recovers():
     out = sup.step(5.1, right=tip(0.8))                                     # measured again
     assert out.mode is Mode.TRACKING   # it was being tracked when it was lost
     assert _modes(sup)[-2:] == [(Mode.TRACKING, Mode.STALE), (Mode.STALE, Mode.TRACKING)]
+    assert sup.transitions[-1].cause == "measured again"
 
 
 def test_lost_for_ten_seconds_falls_back_to_comanipulation_until_reset():
@@ -394,3 +395,14 @@ def test_each_typed_instruction_applies():
     assert sup.mode is Mode.HOMING
     with pytest.raises(InstructionError, match="not an instruction"):
         sup.instruct(42, 0.0)
+
+
+def test_broken_tip_estimate_is_ignored_and_counted():
+    sup = Supervisor()
+    sup.step(0.0, right=tip(0.3))
+    out = sup.step(0.1, right=TipObservation(np.array([np.nan, 0.0, 0.08])))
+    assert out.s is None and sup.bad_inputs == 1
+    assert sup.step(0.2, right=TipObservation(np.array([0.0, 0.08])), external_force_n=np.nan
+                    ).mode in (Mode.HOLDING, Mode.STALE)
+    assert sup.bad_inputs == 2
+    assert sup.step(0.3, right=tip(0.3)).mode is Mode.HOLDING
