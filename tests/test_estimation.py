@@ -169,13 +169,19 @@ def test_bad_measurements_are_rejected_and_counted(z, reason):
     np.testing.assert_allclose(ekf.position, before)
 
 
-def test_gate_rejects_an_outlier_and_a_persistent_jump_reinitializes():
+def settled_on(s: np.ndarray, steps: int) -> TipEKF:
+    """A filter that has measured a still tip at s for `steps` steps."""
     ekf = make()
-    s = np.array([0.0, 0.0, 0.08])
-    for k in range(20):
+    for k in range(steps):
         if k:
             ekf.predict()
         ekf.update(project(s, FX, FY, CX, CY, B))
+    return ekf
+
+
+def test_gate_rejects_an_outlier_and_a_persistent_jump_reinitializes():
+    s = np.array([0.0, 0.0, 0.08])
+    ekf = settled_on(s, 20)
     far = project(s + np.array([0.03, 0.0, 0.0]), FX, FY, CX, CY, B)  # 3 cm away: another tip
     first = ekf.update(far)
     assert not first.accepted and first.reason == "gate" and first.mahalanobis_sq > ekf.gate
@@ -188,12 +194,8 @@ def test_gate_rejects_an_outlier_and_a_persistent_jump_reinitializes():
 
 
 def test_abrupt_start_is_a_maneuver_not_an_outlier():
-    ekf = make()
     s = np.array([0.0, 0.0, 0.08])
-    for k in range(30):
-        if k:
-            ekf.predict()
-        ekf.update(project(s, FX, FY, CX, CY, B))
+    ekf = settled_on(s, 30)
     ekf.predict()
     moved = s + np.array([0.02 * DT, 0.0, 0.0])  # starts at 2 cm/s
     result = ekf.update(project(moved, FX, FY, CX, CY, B))
