@@ -1,0 +1,1 @@
+"""Vision stages: content area, tooltip localization, stereo, preprocessing, metrics."""

@@ -1,0 +1,138 @@
+"""The paper's tip detection protocol and a distance-based variant (seed: "Validation of
+instrument localization pipeline").
+
+Paper: a 200 x 200 px box around each predicted and true tip at 1080p (the side scales with the
+image height), Hungarian matching, IoU >= 0.5 is a true positive; precision, recall and the
+fraction of frames with at least one correct tip. Variant: a match is correct when the tips are
+within a distance (default 2.5 % of the image width).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+__all__ = ["DetectionCounts", "box_iou", "box_side", "evaluate_frames", "match_frame"]
+
+Point = tuple[float, float]
+
+
+def box_side(image_height: int) -> float:
+    """The paper's box side, 200 px at 1080p, in pixels of an image `image_height` high."""
+    return 200.0 * image_height / 1080.0
+
+
+def box_iou(a: Point, b: Point, side: float) -> float:
+    """IoU of two axis-aligned squares of `side` centred at a and b."""
+    ox = max(0.0, side - abs(a[0] - b[0]))
+    oy = max(0.0, side - abs(a[1] - b[1]))
+    inter = ox * oy
+    return inter / (2.0 * side * side - inter)
+
+
+@dataclasses.dataclass
+class DetectionCounts:
+    """Counts over frames; precision, recall and the frame fractions derive from them."""
+
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    frames_with_tools: int = 0
+    frames_with_a_correct_tip: int = 0
+    two_tool_frames: int = 0
+    two_tool_frames_sides_right: int = 0
+
+    @property
+    def precision(self) -> float:
+        """TP / (TP + FP); 1.0 with no predictions."""
+        return self.tp / (self.tp + self.fp) if self.tp + self.fp else 1.0
+
+    @property
+    def recall(self) -> float:
+        """TP / (TP + FN); 1.0 with no true tips."""
+        return self.tp / (self.tp + self.fn) if self.tp + self.fn else 1.0
+
+    @property
+    def frames_correct(self) -> float:
+        """Fraction of frames with tools where at least one tip is correct."""
+        return (self.frames_with_a_correct_tip / self.frames_with_tools
+                if self.frames_with_tools else 1.0)
+
+    @property
+    def side_accuracy(self) -> float:
+        """Fraction of two-tool frames where both instruments got the right side."""
+        return (self.two_tool_frames_sides_right / self.two_tool_frames
+                if self.two_tool_frames else 1.0)
+
+    def summary(self) -> dict[str, float]:
+        """The figures as a dict."""
+        return {"precision": self.precision, "recall": self.recall,
+                "frames_with_a_correct_tip": self.frames_correct,
+                "side_accuracy": self.side_accuracy, "tp": self.tp, "fp": self.fp,
+                "fn": self.fn, "frames_with_tools": self.frames_with_tools,
+                "two_tool_frames": self.two_tool_frames}
+
+
+def match_frame(pred: Sequence[Point], truth: Sequence[Point], image_shape: tuple[int, int],
+                mode: str = "iou", distance_fraction: float = 0.025
+                ) -> list[tuple[int, int]]:
+    """Hungarian matching of predicted to true tips; returns the correct (pred, truth) pairs.
+
+    mode "iou": the paper's boxes with IoU >= 0.5; "distance": within distance_fraction of the
+    image width.
+    """
+    if not pred or not truth:
+        return []
+    h, w = image_shape
+    P, T = np.asarray(pred, float), np.asarray(truth, float)
+    if mode == "iou":
+        side = box_side(h)
+        score = np.array([[box_iou(p, t, side) for t in T] for p in P])
+        ok = score >= 0.5
+    elif mode == "distance":
+        score = -np.linalg.norm(P[:, None, :] - T[None, :, :], axis=2)
+        ok = -score <= distance_fraction * w
+    else:
+        raise ValueError(f"mode must be 'iou' or 'distance', got {mode!r}")
+    rows, cols = linear_sum_assignment(-score)
+    return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if ok[r, c]]
+
+
+def evaluate_frames(frames: Iterable[tuple[list, list, tuple[int, int]]], mode: str = "iou",
+                    distance_fraction: float = 0.025) -> DetectionCounts:
+    """Count over frames of (predicted instruments, true tools, image shape).
+
+    Instruments and tools are objects with `.side` and `.tips` (localize()'s Instrument,
+    synthetic.SyntheticTool or anything alike). Side accuracy: in frames with two true tools and
+    two predictions, each predicted side must hold a correct tip of the true tool of that side.
+    """
+    counts = DetectionCounts()
+    for pred, truth, shape in frames:
+        p_tips = [tuple(t) for inst in pred for t in inst.tips]
+        t_tips = [tuple(t) for tool in truth for t in tool.tips]
+        pairs = match_frame(p_tips, t_tips, shape, mode, distance_fraction)
+        counts.tp += len(pairs)
+        counts.fp += len(p_tips) - len(pairs)
+        counts.fn += len(t_tips) - len(pairs)
+        if t_tips:
+            counts.frames_with_tools += 1
+            counts.frames_with_a_correct_tip += int(bool(pairs))
+        if len(truth) == 2:
+            counts.two_tool_frames += 1
+            counts.two_tool_frames_sides_right += int(_sides_right(pred, truth, shape, mode,
+                                                                   distance_fraction))
+    return counts
+
+
+def _sides_right(pred, truth, shape, mode, distance_fraction) -> bool:
+    if len(pred) != 2 or {p.side for p in pred} != {"left", "right"}:
+        return False
+    for tool in truth:
+        inst = next(p for p in pred if p.side == tool.side)
+        if not match_frame([tuple(t) for t in inst.tips], [tuple(t) for t in tool.tips],
+                           shape, mode, distance_fraction):
+            return False
+    return True

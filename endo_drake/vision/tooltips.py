@@ -1,0 +1,473 @@
+"""Markerless tooltip localization from a tool mask (seed: "Instrument localization pipeline").
+
+mask -> skeleton (Lee 1994) -> pixel graph -> entry nodes where the tool crosses the content
+border -> prune what no entry reaches -> leaves -> dot-product traversal leaf -> entry, labelling
+the edges -> hidden leaves (2 or 3 neighbours whose edges carry different entries) and
+4-neighbour overlaps are split, and the traversal runs again -> unmatched entries take their
+furthest node -> at most max_tips tips per instrument, max_instruments instruments -> left/right.
+
+Every length is relative to the content area's radius or to the tool's local width, so the same
+code works at any resolution. Points are (x, y) = (column, row) in the mask's pixels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+
+import cv2
+import numpy as np
+
+from endo_drake.vision.content import border_distance
+from endo_drake.vision.skeleton_graph import SkeletonGraph, build_graph, skeletonize_mask
+
+__all__ = ["Instrument", "Localization", "localize", "localize_detailed"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Instrument:
+    """One instrument: its side, entry point, tips (x, y) and longest entry->tip path (px)."""
+
+    side: str
+    entry: tuple[float, float]
+    tips: list[tuple[float, float]]
+    chain_length: float
+
+
+@dataclasses.dataclass
+class Localization:
+    """The instruments and the intermediate results (for overlays and debugging).
+
+    Attributes:
+        instruments: as localize() returns them.
+        mask: the cleaned mask (inside the content, islands removed).
+        skeleton: the mask's skeleton.
+        graph: the final skeleton graph (after collapsing entries and splitting overlaps).
+        entry_nodes: graph node ids of the entries.
+        entry_zone: bool mask of the entry regions along the content border.
+        hidden_leaves: positions of the nodes split as hidden leaves or overlaps.
+    """
+
+    instruments: list[Instrument]
+    mask: np.ndarray
+    skeleton: np.ndarray
+    graph: SkeletonGraph
+    entry_nodes: list[int]
+    entry_zone: np.ndarray
+    hidden_leaves: list[tuple[float, float]]
+
+
+def localize(mask: np.ndarray, content: np.ndarray | None = None, max_instruments: int = 2,
+             max_tips: int = 2) -> list[Instrument]:
+    """The instruments in a binary tool mask: side ("left"/"right"), entry and tips.
+
+    Args:
+        mask: (H, W) tool mask (nonzero = tool).
+        content: (H, W) bool visible area; None: the whole frame.
+        max_instruments, max_tips: at most this many instruments, tips per instrument.
+
+    Never raises on the mask's content (empty, full, loops, tips on the border); raises
+    ValueError for arrays of the wrong shape.
+    """
+    return localize_detailed(mask, content, max_instruments, max_tips).instruments
+
+
+def _tangent(path: np.ndarray, window: int) -> np.ndarray:
+    """Unit direction of a pixel path leaving its first point."""
+    k = min(len(path) - 1, window)
+    if k < 1:
+        return np.zeros(2)
+    d = path[k] - path[0]
+    n = np.linalg.norm(d)
+    return d / n if n > 0 else np.zeros(2)
+
+
+class _Pipeline:
+    """State of one localization run."""
+
+    def __init__(self, mask: np.ndarray, content: np.ndarray, max_instruments: int,
+                 max_tips: int) -> None:
+        self.max_instruments, self.max_tips = max_instruments, max_tips
+        self.content = content
+        self.h, self.w = mask.shape
+        self.radius = max(float(np.sqrt(content.sum() / np.pi)), 1.0)
+        self.band = max(2.0, 0.02 * self.radius)
+        self.window = max(3, int(round(0.04 * self.radius)))
+        self.dist_border = border_distance(content)
+        self.mask = mask & content
+        # Distance to the tool's sides, the content's exterior counting as tool (the tool goes
+        # on outside the view): about the half-width anywhere along the tool.
+        ext = np.pad((self.mask | ~content).astype(np.uint8), 1, constant_values=1)
+        self.half_width = np.minimum(cv2.distanceTransform(ext, cv2.DIST_L2, 3)[1:-1, 1:-1],
+                                     self.radius)
+        self.hidden: list[tuple[float, float]] = []
+        self.split_nodes: set[int] = set()  # copies made by splitting: tips where they are
+
+    def hw(self, p: np.ndarray) -> float:
+        """Local tool half-width at a point, px."""
+        x = int(np.clip(round(p[0]), 0, self.w - 1))
+        y = int(np.clip(round(p[1]), 0, self.h - 1))
+        return max(float(self.half_width[y, x]), 1.0)
+
+    # -- mask and entries ----------------------------------------------------------------------
+
+    def clean_mask(self) -> None:
+        """Keep the mask's islands that touch the content border."""
+        ring = self.dist_border <= self.band
+        _, labels = cv2.connectedComponents(self.mask.astype(np.uint8), connectivity=8)
+        touching = np.unique(labels[self.mask & ring])
+        touching = touching[touching > 0]
+        self.mask = np.isin(labels, touching) & self.mask
+
+    def entry_zone(self) -> np.ndarray:
+        """Mask pixels near the border, within the band plus 1.5 local half-widths."""
+        return self.mask & (self.dist_border <= self.band + 1.5 * self.half_width)
+
+    def collapse_entries(self, g: SkeletonGraph, zone: np.ndarray) -> list[int]:
+        """One entry node per connected part of the entry zone, at the centroid of the graph
+        nodes inside it (or where an edge crosses it); returns the entry node ids."""
+        n, labels = cv2.connectedComponents(zone.astype(np.uint8), connectivity=8)
+        members: dict[int, list[int]] = {}
+        for node, p in g.pos.items():
+            lab = labels[int(round(p[1])), int(round(p[0]))]
+            if lab:
+                members.setdefault(int(lab), []).append(node)
+        for lab in range(1, n):
+            if lab in members:
+                continue
+            # No node inside: split an edge that passes through, nearest the border.
+            best = None
+            for eid, e in g.edges.items():
+                ij = np.round(e.path).astype(int)
+                inside = labels[ij[:, 1], ij[:, 0]] == lab
+                if inside.any():
+                    idx = np.flatnonzero(inside)
+                    k = idx[np.argmin(self.dist_border[ij[idx, 1], ij[idx, 0]])]
+                    if 0 < k < len(e.path) - 1:
+                        best = (eid, int(k))
+                        break
+            if best is not None:
+                eid, k = best
+                e = g.edges[eid]
+                mid = g.add_node(e.path[k])
+                g.remove_edge(eid)
+                g.add_edge(e.u, mid, e.path[: k + 1])
+                g.add_edge(mid, e.v, e.path[k:])
+                members[lab] = [mid]
+        entries = []
+        for nodes in members.values():
+            entry = g.add_node(np.mean([g.pos[m] for m in nodes], axis=0))
+            group = set(nodes)
+            for m in nodes:
+                for eid in list(g.adj[m]):
+                    e = g.edges[eid]
+                    other = e.other(m)
+                    path = e.path_from(m)
+                    g.remove_edge(eid)
+                    if other not in group:
+                        g.add_edge(entry, other, path)
+                g.remove_node(m)
+            entries.append(entry)
+        return entries
+
+    # -- graph clean-up --------------------------------------------------------------------------
+
+    @staticmethod
+    def prune_unreachable(g: SkeletonGraph, entries: list[int]) -> None:
+        """Delete nodes no entry reaches."""
+        reach, stack = set(entries), list(entries)
+        while stack:
+            n = stack.pop()
+            for m in g.neighbours(n):
+                if m not in reach:
+                    reach.add(m)
+                    stack.append(m)
+        for n in [n for n in g.pos if n not in reach]:
+            g.remove_node(n)
+
+    def simplify(self, g: SkeletonGraph, entries: set[int]) -> None:
+        """Drop self-loops and short spurs off junctions; merge junctions joined by an edge
+        shorter than the local half-width (two close forks are one crossing)."""
+        changed = True
+        while changed:
+            changed = False
+            for eid, e in list(g.edges.items()):
+                if eid not in g.edges:
+                    continue
+                if e.u == e.v:
+                    g.remove_edge(eid)
+                    changed = True
+                    continue
+                du, dv = g.degree(e.u), g.degree(e.v)
+                for leaf, junction, dl, dj in ((e.u, e.v, du, dv), (e.v, e.u, dv, du)):
+                    if (dl == 1 and dj >= 3 and leaf not in entries
+                            and e.length < 0.5 * self.hw(g.pos[junction])):
+                        g.remove_node(leaf)
+                        changed = True
+                        break
+                else:
+                    if (du >= 3 and dv >= 3 and e.u not in entries and e.v not in entries
+                            and e.length < self.hw(0.5 * (g.pos[e.u] + g.pos[e.v]))):
+                        self.merge(g, e.u, e.v, eid)
+                        changed = True
+
+    @staticmethod
+    def merge(g: SkeletonGraph, a: int, b: int, eid: int) -> None:
+        """Contract edge eid between a and b into a (at their midpoint)."""
+        g.remove_edge(eid)
+        g.pos[a] = 0.5 * (g.pos[a] + g.pos[b])
+        for e2 in list(g.adj[b]):
+            e = g.edges[e2]
+            other = e.other(b)
+            path = e.path_from(b)
+            g.remove_edge(e2)
+            g.add_edge(a, a if other == b else other, path)
+        g.remove_node(b)
+
+    def split_bridges(self, g: SkeletonGraph, entries: set[int]) -> None:
+        """An edge from one entry straight to another is two tools meeting tip to tip (or one
+        tool crossing the view): cut it at its narrowest point, away from the entries, into
+        two leaves (a hidden leaf with two neighbours that the skeleton has no node for)."""
+        for eid, e in list(g.edges.items()):
+            if e.u == e.v or e.u not in entries or e.v not in entries or len(e.path) < 5:
+                continue
+            widths = np.array([self.hw(p) for p in e.path])
+            along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(e.path, axis=0),
+                                                                    axis=1))])
+            inner = np.flatnonzero((along > 2 * widths[0])
+                                   & (along < along[-1] - 2 * widths[-1]))
+            if not inner.size:
+                continue
+            narrow = widths[inner].min()
+            shafts = min(np.median(widths[: max(2, inner[0])]),
+                         np.median(widths[inner[-1]:]))
+            if narrow > 0.8 * shafts:
+                continue  # no narrower part: one tool across the view, not two tips meeting
+            # The middle of the narrowest stretch: where the two (equally thin) jaws meet.
+            run = inner[widths[inner] <= narrow + max(1.0, 0.15 * narrow)]
+            k = int(run[len(run) // 2])
+            self.hidden.append((float(e.path[k][0]), float(e.path[k][1])))
+            g.remove_edge(eid)
+            a, b = g.add_node(e.path[k]), g.add_node(e.path[k])
+            self.split_nodes |= {a, b}
+            g.add_edge(e.u, a, e.path[: k + 1])
+            g.add_edge(b, e.v, e.path[k:])
+
+    # -- traversal -----------------------------------------------------------------------------
+
+    def traverse(self, g: SkeletonGraph, leaf: int, entries: set[int]
+                 ) -> tuple[int, list[int], float] | None:
+        """Dot-product recursive traversal from a leaf: (entry, edge ids, length) or None."""
+        if not g.adj[leaf]:
+            return None
+        cur, e_in = leaf, g.adj[leaf][0]
+        visited, edges, length = {leaf}, [], 0.0
+        while True:
+            e = g.edges[e_in]
+            nxt = e.other(cur)
+            edges.append(e_in)
+            length += e.length
+            if nxt in entries:
+                return nxt, edges, length
+            if nxt in visited:
+                return None
+            visited.add(nxt)
+            arriving = -_tangent(e.path_from(nxt), self.window)
+            best, best_dot = None, -np.inf
+            for cand in g.adj[nxt]:
+                if cand == e_in:
+                    continue
+                c = g.edges[cand]
+                if c.other(nxt) in visited and c.other(nxt) not in entries:
+                    continue
+                dot = float(arriving @ _tangent(c.path_from(nxt), self.window))
+                if dot > best_dot:
+                    best, best_dot = cand, dot
+            if best is None:
+                return None
+            cur, e_in = nxt, best
+
+    def match(self, g: SkeletonGraph, entries: set[int]
+              ) -> tuple[dict[int, list[tuple[int, float]]], dict[int, set[int]],
+                         dict[int, set[int]]]:
+        """Traverse from every leaf. Returns matches entry -> [(leaf, length)], the labels of
+        the traversed edges (edge -> entries), and those plus the edges at each entry."""
+        matches: dict[int, list[tuple[int, float]]] = {e: [] for e in entries}
+        traversed: dict[int, set[int]] = {}
+        for leaf in [n for n in g.pos if g.degree(n) == 1 and n not in entries]:
+            found = self.traverse(g, leaf, entries)
+            if found is None:
+                continue
+            entry, path, length = found
+            matches[entry].append((leaf, length))
+            for eid in path:
+                traversed.setdefault(eid, set()).add(entry)
+        labels = {eid: set(s) for eid, s in traversed.items()}
+        for entry in entries:
+            for eid in g.adj[entry]:
+                labels.setdefault(eid, set()).add(entry)
+        return matches, traversed, labels
+
+    def split_overlaps(self, g: SkeletonGraph, labels: dict[int, set[int]],
+                       entries: set[int]) -> bool:
+        """Duplicate hidden leaves and split 4-neighbour overlaps; True when the graph changed."""
+        changed = False
+        for node in list(g.pos):
+            if node in entries or node not in g.pos:
+                continue
+            incident = list(g.adj[node])
+            if len(incident) not in (2, 3, 4) or any(e not in labels for e in incident):
+                continue
+            single = [next(iter(labels[e])) for e in incident if len(labels[e]) == 1]
+            groups: list[list[int]] = []
+            if len(single) == len(incident) and len(set(single)) >= 2:
+                by_label: dict[int, list[int]] = {}
+                for e in incident:
+                    by_label.setdefault(next(iter(labels[e])), []).append(e)
+                groups = list(by_label.values())
+            elif len(incident) == 4:
+                groups = self._straight_pairs(g, node, incident)
+            if len(groups) < 2:
+                continue
+            self.hidden.append((float(g.pos[node][0]), float(g.pos[node][1])))
+            self.split_nodes.add(node)
+            for group in groups[1:]:
+                copy = g.add_node(g.pos[node].copy())
+                self.split_nodes.add(copy)
+                for eid in group:
+                    e = g.edges[eid]
+                    other, path = e.other(node), e.path_from(node)
+                    g.remove_edge(eid)
+                    g.add_edge(copy, other, path)
+            changed = True
+        return changed
+
+    def _straight_pairs(self, g: SkeletonGraph, node: int, incident: list[int]
+                        ) -> list[list[int]]:
+        """Two pairs of edges that continue each other best (a crossing)."""
+        d = {e: _tangent(g.edges[e].path_from(node), self.window) for e in incident}
+        a = incident[0]
+        partner = min(incident[1:], key=lambda e: float(d[a] @ d[e]))
+        rest = [e for e in incident[1:] if e != partner]
+        return [[a, partner], rest]
+
+    def furthest(self, g: SkeletonGraph, entry: int, labels: dict[int, set[int]],
+                 entries: set[int]) -> tuple[int, float] | None:
+        """The node furthest (along the graph) from an entry, not crossing edges of other
+        entries; another entry only if nothing else is reachable."""
+        dist = {entry: 0.0}
+        heap = [(0.0, entry)]
+        while heap:
+            d, n = heapq.heappop(heap)
+            if d > dist.get(n, np.inf) or (n != entry and n in entries):
+                continue
+            for eid in g.adj[n]:
+                if labels.get(eid, {entry}) - {entry}:
+                    continue
+                m = g.edges[eid].other(n)
+                nd = d + g.edges[eid].length
+                if nd < dist.get(m, np.inf):
+                    dist[m] = nd
+                    heapq.heappush(heap, (nd, m))
+        others = {n: d for n, d in dist.items() if n != entry and n not in entries}
+        if not others:
+            others = {n: d for n, d in dist.items() if n != entry}
+        if not others:
+            return None
+        node = max(others, key=others.get)
+        return node, others[node]
+
+    # -- tips ---------------------------------------------------------------------------------
+
+    def refine_tip(self, g: SkeletonGraph, leaf: int) -> tuple[float, float]:
+        """The skeleton ends inside the tool: go on along its direction to the mask's edge."""
+        p = g.pos[leaf]
+        if g.adj[leaf]:
+            e = g.edges[g.adj[leaf][0]]
+            direction = -_tangent(e.path_from(leaf), self.window)
+            reach = 2.0 * self.hw(p) + 2.0
+            for step in np.arange(1.0, reach, 0.5):
+                q = p + step * direction
+                x, y = int(round(q[0])), int(round(q[1]))
+                if not (0 <= x < self.w and 0 <= y < self.h) or not self.mask[y, x]:
+                    p = p + (step - 0.5) * direction
+                    break
+            else:
+                p = p + (reach - 0.5) * direction
+        x = float(np.clip(p[0], 0, self.w - 1))
+        y = float(np.clip(p[1], 0, self.h - 1))
+        return x, y
+
+    def sides(self, entries: list[tuple[float, float]]) -> list[str]:
+        """Left/right from the entry points (the paper's rule)."""
+        if len(entries) == 2:
+            mid = 0.5 * (entries[0][0] + entries[1][0])
+            if entries[0][0] == entries[1][0]:
+                return ["left", "right"] if entries[0][1] > entries[1][1] else ["right", "left"]
+            return ["left" if x < mid else "right" for x, _ in entries]
+        cx = self.w / 2.0
+        return ["left" if x < cx else "right" for x, _ in entries]
+
+
+def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
+                      max_instruments: int = 2, max_tips: int = 2) -> Localization:
+    """localize() with the intermediate results; see localize for the arguments."""
+    m = np.asarray(mask)
+    if m.ndim == 3:
+        m = m.max(axis=2)
+    if m.ndim != 2 or min(m.shape) < 1:
+        raise ValueError(f"mask must be a 2D array, got shape {np.shape(mask)}")
+    m = m > 0
+    c = np.ones_like(m) if content is None else np.asarray(content).astype(bool)
+    if c.shape != m.shape:
+        raise ValueError(f"content shape {c.shape} differs from mask shape {m.shape}")
+    if max_instruments < 1 or max_tips < 1:
+        raise ValueError("max_instruments and max_tips must be >= 1")
+    pipe = _Pipeline(m, c, max_instruments, max_tips)
+    pipe.clean_mask()
+    skeleton = skeletonize_mask(pipe.mask) if pipe.mask.any() else np.zeros_like(m)
+    g = build_graph(skeleton)
+    zone = pipe.entry_zone()
+    entries = pipe.collapse_entries(g, zone)
+    pipe.prune_unreachable(g, entries)
+    entry_set = set(entries)
+    pipe.simplify(g, entry_set)
+    pipe.split_bridges(g, entry_set)
+    matches, traversed, labels = pipe.match(g, entry_set)
+    for _ in range(3):  # split hidden leaves / overlaps, then match again
+        if not pipe.split_overlaps(g, labels, entry_set):
+            break
+        matches, traversed, labels = pipe.match(g, entry_set)
+
+    found = []
+    for entry in entries:
+        tips = sorted(matches[entry], key=lambda t: -t[1])
+        if not tips:
+            far = pipe.furthest(g, entry, traversed, entry_set)
+            if far is None:
+                continue
+            tips = [far]
+        found.append((entry, tips))
+    # An entry that is only another entry's far end (a tool touching the border twice): keep
+    # the wider contact as the entry.
+    kept = []
+    for entry, tips in found:
+        if len(tips) == 1 and tips[0][0] in entry_set:
+            other = tips[0][0]
+            if pipe.hw(g.pos[entry]) < pipe.hw(g.pos[other]) or (
+                    pipe.hw(g.pos[entry]) == pipe.hw(g.pos[other]) and entry > other):
+                continue
+        kept.append((entry, tips[: max_tips]))
+    kept.sort(key=lambda et: -et[1][0][1])
+    kept = kept[: max_instruments]
+    points = [(float(g.pos[e][0]), float(g.pos[e][1])) for e, _ in kept]
+    sides = pipe.sides(points)
+    instruments = []
+    for (_, tips), side, point in zip(kept, sides, points, strict=True):
+        tip_xy = [pipe.refine_tip(g, leaf) if g.degree(leaf) == 1
+                  and leaf not in pipe.split_nodes else
+                  (float(g.pos[leaf][0]), float(g.pos[leaf][1])) for leaf, _ in tips]
+        instruments.append(Instrument(side, point, tip_xy, float(tips[0][1])))
+    instruments.sort(key=lambda i: i.side)
+    return Localization(instruments, pipe.mask, skeleton, g, [e for e, _ in kept], zone,
+                        pipe.hidden)

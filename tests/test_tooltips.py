@@ -1,0 +1,243 @@
+"""Tooltip localization on synthetic masks with known tips: the cases of the paper's Fig. 5,
+edge cases, resolutions, and a property test on random masks."""
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from endo_drake.vision.content import content_from_circle, find_content_area
+from endo_drake.vision.metrics import evaluate_frames, match_frame
+from endo_drake.vision.skeleton_graph import build_graph, skeletonize_mask
+from endo_drake.vision.synthetic import SyntheticTool, draw_tool, random_scene
+from endo_drake.vision.tooltips import localize, localize_detailed
+
+
+def scene(size=256, circle=True):
+    mask = np.zeros((size, size), np.uint8)
+    content = (content_from_circle((size, size), size / 2, size / 2, 0.48 * size).mask
+               if circle else np.ones((size, size), bool))
+    return mask, content
+
+
+def tool(mask, side, entry, wrist, opening=0.8, shaft=0.07, jaw=0.1, s=256):
+    return draw_tool(mask, side, entry, wrist, shaft * s, jaw * s, 0.45 * shaft * s, opening)
+
+
+def assert_found(instruments, tools, shape, tol_fraction=0.025):
+    pred = [t for i in instruments for t in i.tips]
+    truth = [t for tl in tools for t in tl.tips]
+    pairs = match_frame(pred, truth, shape, "distance", tol_fraction)
+    assert len(pairs) == len(truth) == len(pred), (pred, truth)
+    for inst in instruments:
+        same = [tl for tl in tools if tl.side == inst.side]
+        assert len(same) == 1, f"side {inst.side} of {inst} not among {[t.side for t in tools]}"
+        assert len(match_frame(inst.tips, list(same[0].tips), shape, "distance",
+                               tol_fraction)) == len(same[0].tips)
+
+
+# -- the graph ---------------------------------------------------------------------------------
+
+def test_graph_of_a_fork_has_three_ends_and_a_junction():
+    mask = np.zeros((100, 100), np.uint8)
+    cv2.line(mask, (5, 50), (50, 50), 1, 3)
+    cv2.line(mask, (50, 50), (90, 20), 1, 3)
+    cv2.line(mask, (50, 50), (90, 80), 1, 3)
+    g = build_graph(skeletonize_mask(mask))
+    degrees = sorted(g.degree(n) for n in g.pos)
+    assert degrees == [1, 1, 1, 3]
+    assert abs(sum(e.length for e in g.edges.values()) - (45 + 2 * 50)) < 15
+
+
+def test_graph_of_a_ring_is_one_self_loop():
+    mask = np.zeros((60, 60), np.uint8)
+    cv2.circle(mask, (30, 30), 20, 1, 3)
+    g = build_graph(skeletonize_mask(mask))
+    assert len(g.pos) == 1 and len(g.edges) == 1
+    (e,) = g.edges.values()
+    assert e.u == e.v and 100 < e.length < 140
+
+
+# -- the paper's cases --------------------------------------------------------------------------
+
+def test_chain_closed_jaws_one_tip():
+    mask, content = scene()
+    t = tool(mask, "right", (250, 140), (150, 120), opening=0.0)
+    inst = localize(mask & content, content)
+    assert len(inst) == 1 and inst[0].side == "right" and len(inst[0].tips) == 1
+    assert_found(inst, [t], mask.shape)
+
+
+def test_bifurcation_open_jaws_two_tips():
+    mask, content = scene()
+    t = tool(mask, "left", (6, 120), (110, 130), opening=0.9)
+    inst = localize(mask & content, content)
+    assert_found(inst, [t], mask.shape)
+    assert inst[0].entry[0] < 40  # entry on the left border
+
+
+def test_two_tools_left_and_right():
+    mask, content = scene()
+    a = tool(mask, "left", (8, 150), (95, 120), opening=0.8)
+    b = tool(mask, "right", (248, 110), (165, 140), opening=0.0)
+    inst = localize(mask & content, content)
+    assert [i.side for i in inst] == ["left", "right"]
+    assert_found(inst, [a, b], mask.shape)
+
+
+def test_hidden_leaf_with_three_neighbours_tip_on_the_other_shaft():
+    """The left tool's closed tip rests on the right tool's shaft (a T in the skeleton)."""
+    mask, content = scene()
+    b = tool(mask, "right", (250, 100), (110, 160), opening=0.0, shaft=0.06)
+    # Left tool: ends on b's shaft, below its axis.
+    a = tool(mask, "left", (10, 60), (140, 128), opening=0.0, jaw=0.06)
+    res = localize_detailed(mask & content, content)
+    # The true tip is hidden under b's shaft; the junction is the best the mask shows.
+    assert_found(res.instruments, [a, b], mask.shape, tol_fraction=0.05)
+
+
+def test_hidden_leaf_with_two_neighbours_tips_touching():
+    mask, content = scene()
+    a = tool(mask, "left", (8, 180), (110, 126), opening=0.0, jaw=0.05)
+    b = tool(mask, "right", (248, 180), (140, 126), opening=0.0, jaw=0.05)
+    res = localize_detailed(mask & content, content)
+    assert res.hidden_leaves
+    assert [i.side for i in res.instruments] == ["left", "right"]
+    meeting = 0.5 * (np.array(a.tips[0]) + np.array(b.tips[0]))
+    assert np.linalg.norm(np.subtract(a.tips[0], b.tips[0])) < 6  # the tips touch
+    for inst in res.instruments:
+        assert len(inst.tips) == 1
+        assert np.linalg.norm(np.subtract(inst.tips[0], meeting)) < 0.025 * 256
+
+
+def test_four_neighbour_overlap_crossing_shafts():
+    mask, content = scene()
+    a = tool(mask, "left", (10, 200), (190, 70), opening=0.0, shaft=0.05, jaw=0.06)
+    b = tool(mask, "right", (246, 200), (66, 70), opening=0.0, shaft=0.05, jaw=0.06)
+    inst = localize(mask & content, content)
+    assert [i.side for i in inst] == ["left", "right"]
+    assert_found(inst, [a, b], mask.shape, tol_fraction=0.04)
+
+
+# -- edge cases ----------------------------------------------------------------------------------
+
+def test_no_tool():
+    mask, content = scene()
+    assert localize(mask, content) == []
+    assert localize(np.zeros((0 + 5, 7), np.uint8)) == []
+
+
+def test_islands_that_do_not_touch_the_border_are_ignored():
+    mask, content = scene()
+    t = tool(mask, "right", (250, 128), (150, 128), opening=0.0)
+    cv2.circle(mask, (70, 70), 12, 1, -1)  # a false-positive blob in the middle
+    inst = localize(mask & content, content)
+    assert_found(inst, [t], mask.shape)
+
+
+def test_ragged_border_of_the_mask():
+    rng = np.random.default_rng(3)
+    mask, content = scene()
+    t = tool(mask, "left", (6, 128), (120, 110), opening=0.8)
+    noise = rng.random(mask.shape) < 0.15
+    edge = cv2.morphologyEx(mask, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)).astype(bool)
+    mask[edge & noise] ^= 1
+    inst = localize(mask & content, content)
+    assert_found(inst, [t], mask.shape)
+
+
+@pytest.mark.parametrize("size", [128, 256, 495, 1080])
+def test_other_resolutions(size):
+    k = size / 256
+    mask, content = scene(size)
+    t = tool(mask, "left", (6 * k, 150 * k), (120 * k, 110 * k), opening=0.8, s=size)
+    u = tool(mask, "right", (250 * k, 120 * k), (160 * k, 150 * k), opening=0.0, s=size)
+    inst = localize(mask & content, content)
+    assert_found(inst, [t, u], mask.shape)
+
+
+def test_tool_entering_at_the_frame_edge_of_a_cut_circle():
+    mask = np.zeros((360, 640), np.uint8)
+    content = content_from_circle((360, 640), 320, 180, 285).mask  # cut at top and bottom
+    t = tool(mask, "right", (420, 0), (380, 150), opening=0.9, s=360)
+    inst = localize(mask & content, content)
+    assert_found(inst, [t], mask.shape)
+    assert inst[0].entry[1] < 0.1 * 360  # enters through the top edge
+
+
+def test_loop_skeleton_full_mask_and_tip_on_the_border_do_not_raise():
+    mask, content = scene()
+    cv2.circle(mask, (128, 128), 80, 1, 20)
+    cv2.line(mask, (0, 128), (60, 128), 1, 15)  # the ring is attached to the border
+    assert isinstance(localize(mask & content, content), list)
+    full = content.astype(np.uint8)
+    assert isinstance(localize(full, content), list)
+    across = np.zeros((256, 256), np.uint8)
+    cv2.line(across, (0, 128), (255, 128), 1, 20)  # a tool from border to border
+    inst = localize(across)
+    assert len(inst) == 1 and len(inst[0].tips) >= 1
+
+
+def test_bad_arguments_raise():
+    with pytest.raises(ValueError, match="2D"):
+        localize(np.zeros(10))
+    with pytest.raises(ValueError, match="content shape"):
+        localize(np.zeros((10, 10)), np.ones((5, 5), bool))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), h=st.integers(16, 160), w=st.integers(16, 160),
+       density=st.floats(0.0, 0.8), blobs=st.integers(0, 6))
+def test_random_masks_never_raise_and_tips_lie_in_the_content(seed, h, w, density, blobs):
+    rng = np.random.default_rng(seed)
+    mask = (rng.random((h, w)) < density * 0.1).astype(np.uint8)
+    for _ in range(blobs):
+        p = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        q = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        cv2.line(mask, p, q, 1, int(rng.integers(1, 12)))
+    content = content_from_circle((h, w), w / 2, h / 2, rng.uniform(0.3, 0.8) * max(h, w)).mask
+    inst = localize(mask, content)
+    assert len(inst) <= 2
+    for i in inst:
+        assert i.side in ("left", "right") and 1 <= len(i.tips) <= 2
+        for x, y in i.tips:
+            assert 0 <= x <= w - 1 and 0 <= y <= h - 1
+            assert content[int(round(y)), int(round(x))]
+
+
+# -- synthetic evaluation -----------------------------------------------------------------------
+
+def test_synthetic_benchmark_meets_the_targets():
+    rng = np.random.default_rng(2024)
+    frames = []
+    for i in range(200):
+        sc = random_scene(rng, crossing=(i % 5 == 4))
+        frames.append((localize(sc.mask, sc.content), sc.tools, sc.mask.shape))
+    counts = evaluate_frames(frames, "iou")
+    assert counts.precision >= 0.95
+    assert counts.recall >= 0.9
+    assert counts.frames_correct >= 0.97
+    dist = evaluate_frames(frames, "distance")
+    assert dist.precision >= 0.95 and dist.recall >= 0.9
+
+
+def test_content_area_of_a_synthetic_frame():
+    img = np.zeros((360, 640, 3), np.uint8)
+    cv2.circle(img, (320, 185), 280, (120, 90, 200), -1)
+    cv2.circle(img, (200, 300), 40, (5, 5, 5), -1)  # dark tissue near the rim
+    c = find_content_area(img)
+    assert c.circle is not None and c.cut_by_frame
+    cx, cy, r = c.circle
+    assert abs(cx - 320) < 3 and abs(cy - 185) < 3 and abs(r - 280) < 3
+    assert not find_content_area(np.full((50, 80), 200, np.uint8)).mask.size == 0
+    assert find_content_area(np.full((50, 80), 200, np.uint8)).mask.all()
+
+
+def test_synthetic_tool_tips_are_at_the_jaw_ends():
+    mask = np.zeros((256, 256), np.uint8)
+    t = draw_tool(mask, "left", (0, 128), (100, 128), 16, 30, 6, 0.0)
+    assert isinstance(t, SyntheticTool) and len(t.tips) == 1
+    x, y = t.tips[0]
+    assert abs(x - (100 + 30 + 0.8 * 6)) < 1e-9 and abs(y - 128) < 1e-9
+    assert mask[128, int(x) - 2] and not mask[128, int(x) + 3]
