@@ -1,0 +1,129 @@
+"""Tooltip stereo matching on rectified pairs (seed: "Tooltip stereo matching").
+
+A window around the tip in the left image is searched for along the same row of the right
+image, in one direction (the right view sees the point further left: disparity
+d = x_left - x_right >= 0), by normalized cross-correlation; the peak is refined to sub-pixel
+precision with a parabola. A window cut by the image edge shrinks (keeping the tip where it is);
+a window with no texture, or with no clear peak, gives NaN and says why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+__all__ = ["Disparity", "match_disparity", "triangulate"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Disparity:
+    """A disparity measurement.
+
+    Attributes:
+        value: x_left - x_right, px (sub-pixel); NaN when there is no trustworthy match.
+        score: the NCC peak in [-1, 1] (NaN when not computed).
+        reason: "ok", "outside the image", "window cut too small", "untextured",
+            "search range empty" or "no clear match".
+    """
+
+    value: float
+    score: float
+    reason: str
+
+    @property
+    def ok(self) -> bool:
+        """True when value is a measurement."""
+        return self.reason == "ok"
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img[..., :3].astype(np.uint8) if img.dtype != np.uint8 else
+                           img[..., :3], cv2.COLOR_BGR2GRAY)
+    return img.astype(np.float32)
+
+
+def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: int,
+               max_disparity: float | None, min_disparity: float, min_score: float,
+               min_texture: float) -> Disparity:
+    h, w = left.shape
+    xi, yi = int(round(x)), int(round(y))
+    if not (0 <= xi < w and 0 <= yi < h):
+        return Disparity(float("nan"), float("nan"), "outside the image")
+    half = window // 2
+    x0, x1 = max(0, xi - half), min(w, xi + half)
+    y0, y1 = max(0, yi - half), min(h, yi + half)
+    if (x1 - x0) * (y1 - y0) < 0.3 * window * window or min(x1 - x0, y1 - y0) < 4:
+        return Disparity(float("nan"), float("nan"), "window cut too small")
+    template = left[y0:y1, x0:x1]
+    if float(template.std()) < min_texture:
+        return Disparity(float("nan"), float("nan"), "untextured")
+    d_max = x0 if max_disparity is None else min(float(max_disparity), x0)
+    d_min = max(0.0, float(min_disparity))
+    # Right-image columns the template's left edge may take: x0 - d for d in [d_min, d_max].
+    c_lo, c_hi = int(np.floor(x0 - d_max)), int(np.ceil(x0 - d_min))
+    c_lo, c_hi = max(c_lo, 0), min(c_hi, w - (x1 - x0))
+    if c_hi < c_lo:
+        return Disparity(float("nan"), float("nan"), "search range empty")
+    strip = right[y0:y1, c_lo:c_hi + (x1 - x0)]
+    scores = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED).ravel()
+    k = int(np.argmax(scores))
+    best = float(scores[k])
+    if not np.isfinite(best) or best < min_score:
+        return Disparity(float("nan"), best, "no clear match")
+    offset = 0.0
+    if 0 < k < len(scores) - 1:
+        a, b, c = scores[k - 1], scores[k], scores[k + 1]
+        denom = a - 2 * b + c
+        if denom < 0:
+            offset = float(np.clip(0.5 * (a - c) / denom, -0.5, 0.5))
+    column = c_lo + k + offset
+    return Disparity(float(x0 - column), best, "ok")
+
+
+def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | np.ndarray,
+                    window: int = 64, max_disparity: float | None = None,
+                    min_disparity: float = 0.0, min_score: float = 0.5,
+                    min_texture: float = 2.0) -> Disparity | list[Disparity]:
+    """Disparity of the left-image point(s) xy by NCC along the row in the right image.
+
+    Args:
+        left, right: rectified images (gray or BGR/RGB, same shape).
+        xy: one point (x, y) or an (N, 2) array of points, in left-image pixels.
+        window: side of the square template, px (64 as the paper at 1080p).
+        max_disparity: largest disparity searched (None: up to the image's left edge).
+        min_disparity: smallest disparity searched.
+        min_score: NCC below this is "no clear match".
+        min_texture: template standard deviation (grey levels) below this is "untextured".
+
+    Returns a Disparity for one point, a list for several.
+    """
+    L, R = _gray(left), _gray(right)
+    if L.shape != R.shape:
+        raise ValueError(f"left {L.shape} and right {R.shape} images differ in size")
+    if window < 4:
+        raise ValueError(f"window must be >= 4 px, got {window}")
+    pts = np.asarray(xy, dtype=float)
+    single = pts.ndim == 1
+    pts = pts.reshape(-1, 2)
+    out = [_match_one(L, R, x, y, window, max_disparity, min_disparity, min_score, min_texture)
+           if np.isfinite(x) and np.isfinite(y) else
+           Disparity(float("nan"), float("nan"), "outside the image") for x, y in pts]
+    return out[0] if single else out
+
+
+def triangulate(xy: Sequence[float], disparity: float, fx: float, fy: float, cx: float,
+                cy: float, baseline: float) -> np.ndarray:
+    """(x, y, z) in the left camera frame {c} (m) of a left-image point with its disparity.
+
+    NaN for a non-positive or NaN disparity.
+    """
+    u, v = float(xy[0]), float(xy[1])
+    if not (np.isfinite(disparity) and disparity > 0):
+        return np.full(3, np.nan)
+    z = baseline * fx / disparity
+    return np.array([(u - cx) * z / fx, (v - cy) * z / fy, z])

@@ -1,0 +1,93 @@
+"""NCC stereo matching: known shifts of synthetic textures, edges, no texture, real pairs."""
+
+import numpy as np
+import pytest
+
+from endo_drake.analysis import stereo_dvrk
+from endo_drake.vision.stereo import match_disparity, triangulate
+
+
+def texture(h=240, w=400, seed=0):
+    rng = np.random.default_rng(seed)
+    base = rng.random((h // 4 + 2, w // 4 + 2))
+    import cv2
+    img = cv2.resize(base, (w + 8, h + 8), interpolation=cv2.INTER_CUBIC)[4:-4, 4:-4]
+    return (255 * (img - img.min()) / np.ptp(img)).astype(np.float32)
+
+
+def shifted(img, d):
+    """The right view of a fronto-parallel plane: right(x) = left(x + d), sub-pixel."""
+    import cv2
+    M = np.float32([[1, 0, -d], [0, 1, 0]])  # forward map: x_right = x_left - d
+    return cv2.warpAffine(img, M, (img.shape[1], img.shape[0]), flags=cv2.INTER_CUBIC,
+                          borderMode=cv2.BORDER_REFLECT)
+
+
+@pytest.mark.parametrize("d", [0.0, 3.25, 17.5, 40.8, 101.4])
+def test_known_subpixel_disparity(d):
+    left = texture()
+    right = shifted(left, d)
+    for xy in [(200, 120), (250.0, 60.0), (330, 200)]:
+        r = match_disparity(left, right, xy, window=32)
+        assert r.ok and r.score > 0.95
+        assert abs(r.value - d) < 0.15
+
+
+def test_several_points_and_colour_images():
+    left = np.repeat(texture()[..., None], 3, axis=2).astype(np.uint8)
+    right = np.repeat(shifted(texture(), 12.0)[..., None], 3, axis=2).astype(np.uint8)
+    out = match_disparity(left, right, np.array([[150, 100], [300, 150]]), window=32)
+    assert len(out) == 2 and all(abs(o.value - 12.0) < 0.3 for o in out)
+
+
+def test_window_at_the_image_edge_shrinks_and_still_matches():
+    left = texture()
+    right = shifted(left, 10.0)
+    r = match_disparity(left, right, (395, 5), window=32)  # corner: window cut
+    assert r.ok and abs(r.value - 10.0) < 0.3
+    assert match_disparity(left, right, (399, 239), window=64).reason == "window cut too small"
+    assert match_disparity(left, right, (500, 10)).reason == "outside the image"
+    assert match_disparity(left, right, (np.nan, 10)).reason == "outside the image"
+
+
+def test_untextured_window_and_empty_search_give_nan_with_a_reason():
+    flat = np.full((100, 200), 128, np.float32)
+    r = match_disparity(flat, flat, (100, 50), window=32)
+    assert np.isnan(r.value) and r.reason == "untextured"
+    left = texture(100, 200)
+    r = match_disparity(left, left, (20, 50), window=32, min_disparity=30)
+    assert np.isnan(r.value) and r.reason == "search range empty"
+    noise = np.random.default_rng(1).random((100, 200)).astype(np.float32) * 255
+    r = match_disparity(left, noise, (100, 50), window=32, min_score=0.8)
+    assert np.isnan(r.value) and r.reason == "no clear match"
+
+
+def test_max_disparity_limits_the_search():
+    left = texture()
+    right = shifted(left, 50.0)
+    r = match_disparity(left, right, (250, 120), window=32, max_disparity=20)
+    assert not (r.ok and abs(r.value - 50.0) < 1.0)
+
+
+def test_triangulate():
+    p = triangulate((700.0, 300.0), 28.0, 1400.0, 1400.0, 960.0, 540.0, 0.0016)
+    np.testing.assert_allclose(p, [(700 - 960) * 0.08 / 1400, (300 - 540) * 0.08 / 1400, 0.08])
+    assert np.all(np.isnan(triangulate((1, 1), 0.0, 1, 1, 0, 0, 1)))
+    assert np.all(np.isnan(triangulate((1, 1), np.nan, 1, 1, 0, 0, 1)))
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="differ in size"):
+        match_disparity(np.zeros((10, 10)), np.zeros((10, 12)), (5, 5))
+    with pytest.raises(ValueError, match="window"):
+        match_disparity(np.zeros((10, 10)), np.zeros((10, 10)), (5, 5), window=2)
+
+
+@pytest.mark.skipif(not (stereo_dvrk.DVRK_DIR / "annotations.json").is_file(),
+                    reason="../shared/realdata/dvrk-stereo-tips is absent")
+def test_real_dvrk_pairs_meet_the_targets():
+    result = stereo_dvrk.evaluate()
+    assert result["matched"] >= 48
+    assert result["median_abs_disparity_error_px"] <= 1.5
+    assert result["rms_3d_ours_m"] <= 0.003
+    assert result["rms_3d_ours_m"] < result["rms_3d_hand_clicks_m"]
