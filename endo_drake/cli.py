@@ -87,6 +87,131 @@ def _cmd_instruct(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Progress:
+    """A one-line progress bar on stderr."""
+
+    def __init__(self, total: int | None, label: str) -> None:
+        self.total, self.label, self.done = total, label, 0
+
+    def step(self, note: str = "") -> None:
+        self.done += 1
+        if self.total:
+            width = 30
+            filled = int(width * self.done / self.total)
+            bar = "#" * filled + "-" * (width - filled)
+            text = f"\r{self.label} [{bar}] {self.done}/{self.total} {note}"
+        else:
+            text = f"\r{self.label} {self.done} {note}"
+        print(text[:120].ljust(60), end="", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        print(file=sys.stderr)
+
+
+def _cmd_localize(args: argparse.Namespace) -> int:
+    import json
+
+    import cv2
+
+    from endo_drake.vision.frames import count_frames, read_frames
+    from endo_drake.vision.overlay import draw_localization
+    from endo_drake.vision.pipeline import localize_frame
+    from endo_drake.vision.preprocess import StereoCalibration
+
+    if args.mask is None:
+        print("endo-drake localize: --mask is required (the segmenter is not part of the "
+              "project yet)", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    calib = StereoCalibration.load(args.calibration) if args.calibration else None
+    intrinsics = (calib.fx, calib.fy, calib.cx, calib.cy, calib.baseline) if calib else None
+    masks = read_frames(args.mask, cv2.IMREAD_GRAYSCALE)
+    rights = read_frames(args.stereo) if args.stereo else None
+    progress = _Progress(count_frames(args.input), "localize")
+    frames = []
+    for index, (name, image) in enumerate(read_frames(args.input)):
+        try:
+            _, mask = next(masks)
+        except StopIteration:
+            progress.close()
+            print(f"endo-drake localize: {args.mask} has fewer frames than {args.input} "
+                  f"(ran out at frame {index}, {name})", file=sys.stderr)
+            return 2
+        right = None
+        if rights is not None:
+            try:
+                _, right = next(rights)
+            except StopIteration:
+                progress.close()
+                print(f"endo-drake localize: {args.stereo} has fewer frames than "
+                      f"{args.input} (ran out at frame {index}, {name})", file=sys.stderr)
+                return 2
+            if calib is not None:
+                image, right = calib.rectify(image, right)
+        result = localize_frame(image, mask, size=args.size or None, right=right,
+                                intrinsics=intrinsics, max_instruments=args.max_instruments,
+                                max_tips=args.max_tips)
+        frames.append({"index": index, "frame": name, **result.to_json()})
+        if args.overlays and index % args.overlay_every == 0:
+            picture = draw_localization(result.localization, _crop_for(result, image))
+            cv2.imwrite(str(out / f"{Path(name).stem}_overlay.png"), picture)
+        progress.step(name)
+    progress.close()
+    path = out / "tips.json"
+    path.write_text(json.dumps({"input": args.input, "mask": args.mask, "stereo": args.stereo,
+                                "frames": frames}, indent=1) + "\n")
+    with_tips = sum(1 for f in frames if any(i["tips"] for i in f["instruments"]))
+    print(f"{len(frames)} frames, {with_tips} with tips; tips: {path}"
+          + (f"; overlays: {out}" if args.overlays else ""))
+    return 0
+
+
+def _crop_for(result, image):
+    """The frame as the localization saw it (the content square at its size)."""
+    from endo_drake.vision.preprocess import content_crop
+    if result.crop is None:
+        return image
+    small, _ = content_crop(image, result.content, result.crop.out_size)
+    return small
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from endo_drake.vision.frames import read_frames
+    from endo_drake.vision.preprocess import calibrate_stereo, split_interleaved
+
+    try:
+        cols, rows = (int(v) for v in args.pattern.lower().split("x"))
+    except ValueError:
+        print(f"endo-drake calibrate: --pattern must be COLSxROWS of inner corners, got "
+              f"{args.pattern!r}", file=sys.stderr)
+        return 2
+    if args.interleaved:
+        pairs = [split_interleaved(f, height=args.height) for _, f in
+                 read_frames(args.interleaved)]
+        lefts, rights = [p[0] for p in pairs], [p[1] for p in pairs]
+    elif args.left and args.right:
+        lefts = [f for _, f in read_frames(args.left)]
+        rights = [f for _, f in read_frames(args.right)]
+    else:
+        print("endo-drake calibrate: give --left and --right, or --interleaved",
+              file=sys.stderr)
+        return 2
+    progress = _Progress(len(lefts), "chessboards")
+    found = []
+
+    def step(i, ok):
+        found.append(ok)
+        progress.step("found" if ok else "not found")
+
+    calib = calibrate_stereo(lefts, rights, (cols, rows), args.square_mm / 1000.0, step)
+    progress.close()
+    calib.save(args.out)
+    print(f"{sum(found)}/{len(found)} pairs used, RMS {calib.rms_px:.3f} px; rectified fx "
+          f"{calib.fx:.1f} px, baseline {1000 * calib.baseline:.3f} mm; written to {args.out}")
+    return 0
+
+
 def _cmd_scenario_show(args: argparse.Namespace) -> int:
     print(scenario_to_yaml(_scenario(args)), end="")
     return 0
@@ -143,6 +268,46 @@ def build_parser() -> argparse.ArgumentParser:
     instruct.add_argument("--list", action="store_true", help="list the accepted phrases")
     instruct.set_defaults(func=_cmd_instruct)
 
+    loc = sub.add_parser(
+        "localize", help="tool tips (and stereo 3D) from frames and their tool masks",
+        description="Markerless tooltip localization (the paper's pipeline) on an image, a "
+                    "folder or glob of images, or a video, with its tool masks; optional "
+                    "stereo from the right views. Writes tips.json and overlay images.")
+    loc.add_argument("input", metavar="IMAGE_OR_VIDEO", help="left frames")
+    loc.add_argument("--mask", help="tool masks matching the frames (image, folder, glob or "
+                                    "video; nonzero = tool); required until the segmenter lands")
+    loc.add_argument("--stereo", metavar="RIGHT", help="right frames, for disparities")
+    loc.add_argument("--calibration", help="stereo calibration JSON (endo-drake calibrate): "
+                                           "rectify the pairs and give 3D positions")
+    loc.add_argument("--out", default=str(DEFAULT_OUT / "localize"),
+                     help="output folder (default: %(default)s)")
+    loc.add_argument("--size", type=int, default=256,
+                     help="side of the localization image; 0 for the full frame (default 256)")
+    loc.add_argument("--max-instruments", type=int, default=2)
+    loc.add_argument("--max-tips", type=int, default=2)
+    loc.add_argument("--no-overlays", dest="overlays", action="store_false",
+                     help="do not write overlay images")
+    loc.add_argument("--overlay-every", type=int, default=1, metavar="N",
+                     help="write the overlay of every N-th frame (default 1)")
+    loc.set_defaults(func=_cmd_localize)
+
+    cal = sub.add_parser(
+        "calibrate", help="stereo calibration from chessboard images",
+        description="Calibrate the stereo endoscope from chessboard views (separate left and "
+                    "right images, or row-interleaved framegrabber frames) and write the JSON "
+                    "that `localize --calibration` and the preprocessing read.")
+    cal.add_argument("--left", help="left images (folder or glob)")
+    cal.add_argument("--right", help="right images (folder or glob), in the same order")
+    cal.add_argument("--interleaved", help="row-interleaved frames (left even rows)")
+    cal.add_argument("--height", type=int, default=None,
+                     help="rows of each view after upsampling interleaved frames "
+                          "(default: the frame's height)")
+    cal.add_argument("--pattern", default="9x6", help="inner corners COLSxROWS (default 9x6)")
+    cal.add_argument("--square-mm", type=_positive, default=1.1,
+                     help="chessboard square side, mm (default 1.1, the paper's plate)")
+    cal.add_argument("--out", default="calibration.json", help="output JSON")
+    cal.set_defaults(func=_cmd_calibrate)
+
     scenario = sub.add_parser("scenario", help="list or show scenarios",
                               description="Inspect scenario files.")
     scen_sub = scenario.add_subparsers(dest="action", metavar="ACTION", required=True)
@@ -163,6 +328,9 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ScenarioError as e:
         print(f"endo-drake: scenario error: {e}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError) as e:  # bad inputs: frames, calibrations
+        print(f"endo-drake {args.command}: {e}", file=sys.stderr)
         return 2
 
 

@@ -91,7 +91,7 @@ class _Pipeline:
         self.content = content
         self.h, self.w = mask.shape
         self.radius = max(float(np.sqrt(content.sum() / np.pi)), 1.0)
-        self.band = max(2.0, 0.02 * self.radius)
+        self.band = max(2.0, 0.035 * self.radius)  # real masks stop a few px short of the edge
         self.window = max(3, int(round(0.04 * self.radius)))
         self.dist_border = border_distance(content)
         self.mask = mask & content
