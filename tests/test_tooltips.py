@@ -174,9 +174,11 @@ def test_loop_skeleton_full_mask_and_tip_on_the_border_do_not_raise():
     full = content.astype(np.uint8)
     assert isinstance(localize(full, content), list)
     across = np.zeros((256, 256), np.uint8)
-    cv2.line(across, (0, 128), (255, 128), 1, 20)  # a tool from border to border
+    cv2.line(across, (0, 128), (255, 128), 1, 20)  # border to border: two tools meeting
     inst = localize(across)
-    assert len(inst) == 1 and len(inst[0].tips) >= 1
+    assert [i.side for i in inst] == ["left", "right"]
+    for i in inst:
+        assert len(i.tips) == 1 and abs(i.tips[0][0] - 128) < 10
 
 
 def test_bad_arguments_raise():

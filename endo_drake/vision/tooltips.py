@@ -225,9 +225,9 @@ class _Pipeline:
         g.remove_node(b)
 
     def split_bridges(self, g: SkeletonGraph, entries: set[int]) -> None:
-        """An edge from one entry straight to another is two tools meeting tip to tip (or one
-        tool crossing the view): cut it at its narrowest point, away from the entries, into
-        two leaves (a hidden leaf with two neighbours that the skeleton has no node for)."""
+        """An edge from one entry straight to another is two tools meeting tip to tip (the
+        paper's pin passing; every entry is an instrument): cut it into two leaves at its
+        narrowest stretch (the jaws), or halfway when it is equally wide throughout."""
         for eid, e in list(g.edges.items()):
             if e.u == e.v or e.u not in entries or e.v not in entries or len(e.path) < 5:
                 continue
@@ -241,10 +241,11 @@ class _Pipeline:
             narrow = widths[inner].min()
             shafts = min(np.median(widths[: max(2, inner[0])]),
                          np.median(widths[inner[-1]:]))
-            if narrow > 0.8 * shafts:
-                continue  # no narrower part: one tool across the view, not two tips meeting
-            # The middle of the narrowest stretch: where the two (equally thin) jaws meet.
-            run = inner[widths[inner] <= narrow + max(1.0, 0.15 * narrow)]
+            if narrow <= 0.8 * shafts:
+                # The middle of the narrowest stretch: where the two (thin) jaws meet.
+                run = inner[widths[inner] <= narrow + max(1.0, 0.15 * narrow)]
+            else:
+                run = np.flatnonzero(along >= 0.5 * along[-1])[:1]
             k = int(run[len(run) // 2])
             self.hidden.append((float(e.path[k][0]), float(e.path[k][1])))
             g.remove_edge(eid)
