@@ -71,6 +71,19 @@ def _cmd_ekf(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_stereo(args: argparse.Namespace) -> int:
+    from endo_drake.analysis import stereo_dvrk
+    stereo_dvrk.main(Path(args.out), window=args.window)
+    return 0
+
+
+def _cmd_localize_eval(args: argparse.Namespace) -> int:
+    from endo_drake.analysis import localize_eval
+    localize_eval.main(Path(args.out), frames=args.frames,
+                       figures_dir=Path(args.figures) if args.figures else None)
+    return 0
+
+
 def _cmd_instruct(args: argparse.Namespace) -> int:
     from endo_drake.supervision import InstructionError, accepted_phrases, parse_instruction
     if args.list:
@@ -260,6 +273,27 @@ def build_parser() -> argparse.ArgumentParser:
     ekf.add_argument("--duration", type=_positive, default=60.0,
                      help="simulated time per run, s (default: %(default)s)")
     ekf.set_defaults(func=_cmd_ekf)
+    st = studies.add_parser(
+        "stereo", help="NCC stereo on the real dVRK pairs: disparity and 3D errors",
+        description="Match the hand-clicked left tips of ../shared/realdata/dvrk-stereo-tips "
+                    "in the right images; disparity error against the clicks and 3D RMS after a "
+                    "rigid fit to the robot's tip positions.")
+    st.add_argument("--out", default=str(DEFAULT_OUT / "stereo"),
+                    help="output folder (default: %(default)s)")
+    st.add_argument("--window", type=int, default=64, help="NCC window, px (default 64)")
+    st.set_defaults(func=_cmd_stereo)
+    le = studies.add_parser(
+        "localize", help="tooltip localization: precision, recall, sides, ms/frame",
+        description="The localizer on synthetic masks with known tips and on the real "
+                    "CholecSeg8k frames (annotated tips), with the paper's protocol and a "
+                    "distance variant. Writes localize.md, .json and overlays.")
+    le.add_argument("--out", default=str(DEFAULT_OUT / "localize_eval"),
+                    help="output folder (default: %(default)s)")
+    le.add_argument("--frames", type=int, default=300, help="synthetic frames (default 300)")
+    le.add_argument("--figures", default=None,
+                    help="also write a sheet of real-frame overlays into this folder "
+                         "(analysis/figures for the committed one)")
+    le.set_defaults(func=_cmd_localize_eval)
 
     instruct = sub.add_parser(
         "instruct", help="parse an AIT instruction phrase (e.g. \"zoom to 6 cm\")",

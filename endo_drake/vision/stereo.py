@@ -3,7 +3,8 @@
 A window around the tip in the left image is searched for along the same row of the right
 image, in one direction (the right view sees the point further left: disparity
 d = x_left - x_right >= 0), by normalized cross-correlation; the peak is refined to sub-pixel
-precision with a parabola. A window cut by the image edge shrinks (keeping the tip where it is);
+precision with a parabola. A window cut by the image edge shrinks (keeping the tip where it is)
+down to 30 % of its area;
 a window with no texture, or with no clear peak, gives NaN and says why.
 """
 
@@ -39,18 +40,20 @@ class Disparity:
         return self.reason == "ok"
 
 
-def _gray(image: np.ndarray) -> np.ndarray:
-    img = np.asarray(image)
-    if img.ndim == 3:
-        img = cv2.cvtColor(img[..., :3].astype(np.uint8) if img.dtype != np.uint8 else
-                           img[..., :3], cv2.COLOR_BGR2GRAY)
-    return img.astype(np.float32)
+def _gray(patch: np.ndarray) -> np.ndarray:
+    """A patch as float32 gray (colour patches: OpenCV's BGR weights)."""
+    if patch.ndim == 3:
+        p = patch[..., :3]
+        p = p if p.dtype == np.uint8 else np.clip(p, 0, 255).astype(np.uint8)
+        return cv2.cvtColor(np.ascontiguousarray(p), cv2.COLOR_BGR2GRAY).astype(np.float32)
+    return patch.astype(np.float32)
 
 
 def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: int,
                max_disparity: float | None, min_disparity: float, min_score: float,
                min_texture: float) -> Disparity:
-    h, w = left.shape
+    """Works on the two strips it needs only (no full-frame conversion)."""
+    h, w = left.shape[:2]
     xi, yi = int(round(x)), int(round(y))
     if not (0 <= xi < w and 0 <= yi < h):
         return Disparity(float("nan"), float("nan"), "outside the image")
@@ -59,7 +62,7 @@ def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: 
     y0, y1 = max(0, yi - half), min(h, yi + half)
     if (x1 - x0) * (y1 - y0) < 0.3 * window * window or min(x1 - x0, y1 - y0) < 4:
         return Disparity(float("nan"), float("nan"), "window cut too small")
-    template = left[y0:y1, x0:x1]
+    template = _gray(left[y0:y1, x0:x1])
     if float(template.std()) < min_texture:
         return Disparity(float("nan"), float("nan"), "untextured")
     d_max = x0 if max_disparity is None else min(float(max_disparity), x0)
@@ -69,7 +72,7 @@ def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: 
     c_lo, c_hi = max(c_lo, 0), min(c_hi, w - (x1 - x0))
     if c_hi < c_lo:
         return Disparity(float("nan"), float("nan"), "search range empty")
-    strip = right[y0:y1, c_lo:c_hi + (x1 - x0)]
+    strip = _gray(right[y0:y1, c_lo:c_hi + (x1 - x0)])
     scores = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED).ravel()
     k = int(np.argmax(scores))
     best = float(scores[k])
@@ -102,8 +105,8 @@ def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | n
 
     Returns a Disparity for one point, a list for several.
     """
-    L, R = _gray(left), _gray(right)
-    if L.shape != R.shape:
+    L, R = np.asarray(left), np.asarray(right)
+    if L.shape[:2] != R.shape[:2] or L.ndim not in (2, 3):
         raise ValueError(f"left {L.shape} and right {R.shape} images differ in size")
     if window < 4:
         raise ValueError(f"window must be >= 4 px, got {window}")

@@ -102,6 +102,7 @@ class _Pipeline:
                                      self.radius)
         self.hidden: list[tuple[float, float]] = []
         self.split_nodes: set[int] = set()  # copies made by splitting: tips where they are
+        self.loop_direction: dict[int, np.ndarray] = {}  # far end of a loop -> outward
 
     def hw(self, p: np.ndarray) -> float:
         """Local tool half-width at a point, px."""
@@ -155,8 +156,14 @@ class _Pipeline:
                 g.add_edge(mid, e.v, e.path[k:])
                 members[lab] = [mid]
         entries = []
-        for nodes in members.values():
-            entry = g.add_node(np.mean([g.pos[m] for m in nodes], axis=0))
+        contact = self.dist_border <= self.band
+        for lab, nodes in members.items():
+            # The entry point: where the tool crosses the border (the paper collapses the
+            # nodes at their centroid; the crossing is steadier for left/right).
+            ys, xs = np.nonzero((labels == lab) & contact)
+            point = (np.array([xs.mean(), ys.mean()]) if xs.size
+                     else np.mean([g.pos[m] for m in nodes], axis=0))
+            entry = g.add_node(point)
             group = set(nodes)
             for m in nodes:
                 for eid in list(g.adj[m]):
@@ -195,7 +202,19 @@ class _Pipeline:
                 if eid not in g.edges:
                     continue
                 if e.u == e.v:
+                    # A loop: a hole in the mask (a hollow jaw, a clip). Small ones are noise;
+                    # a real one gets a node at its far end, which can be a tip.
                     g.remove_edge(eid)
+                    if e.length >= 2.0 * self.hw(g.pos[e.u]):
+                        half = np.concatenate([[0.0], np.cumsum(np.linalg.norm(
+                            np.diff(e.path, axis=0), axis=1))])
+                        k = int(np.searchsorted(half, 0.5 * half[-1]))
+                        k = min(max(k, 1), len(e.path) - 2)
+                        far = g.add_node(e.path[k])
+                        g.add_edge(e.u, far, e.path[: k + 1])
+                        g.add_edge(far, e.u, e.path[k:])
+                        d = e.path[k] - g.pos[e.u]
+                        self.loop_direction[far] = d / max(np.linalg.norm(d), 1e-9)
                     changed = True
                     continue
                 du, dv = g.degree(e.u), g.degree(e.v)
@@ -381,11 +400,16 @@ class _Pipeline:
     # -- tips ---------------------------------------------------------------------------------
 
     def refine_tip(self, g: SkeletonGraph, leaf: int) -> tuple[float, float]:
-        """The skeleton ends inside the tool: go on along its direction to the mask's edge."""
+        """The skeleton ends inside the tool: go on along its direction to the mask's edge
+        (for a leaf, along its edge; for the far end of a loop, away from the loop's base).
+        Split nodes and junctions stay where they are (the tip lies on the other tool)."""
         p = g.pos[leaf]
-        if g.adj[leaf]:
-            e = g.edges[g.adj[leaf][0]]
-            direction = -_tangent(e.path_from(leaf), self.window)
+        direction = None
+        if leaf in self.loop_direction:
+            direction = self.loop_direction[leaf]
+        elif leaf not in self.split_nodes and g.degree(leaf) == 1:
+            direction = -_tangent(g.edges[g.adj[leaf][0]].path_from(leaf), self.window)
+        if direction is not None:
             reach = 2.0 * self.hw(p) + 2.0
             for step in np.arange(1.0, reach, 0.5):
                 q = p + step * direction
@@ -443,11 +467,16 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
     found = []
     for entry in entries:
         tips = sorted(matches[entry], key=lambda t: -t[1])
+        far = pipe.furthest(g, entry, traversed, entry_set)
         if not tips:
-            far = pipe.furthest(g, entry, traversed, entry_set)
             if far is None:
                 continue
             tips = [far]
+        elif far is not None and far[0] not in {leaf for leaf, _ in tips} \
+                and far[1] > tips[0][1] + pipe.hw(g.pos[far[0]]):
+            # A node beyond every leaf: the far end of a loop (a hollow tool end, a hole in
+            # the mask), where the skeleton has no leaf.
+            tips = [far, *tips]
         found.append((entry, tips))
     # An entry that is only another entry's far end (a tool touching the border twice): keep
     # the wider contact as the entry.
@@ -465,9 +494,7 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
     sides = pipe.sides(points)
     instruments = []
     for (_, tips), side, point in zip(kept, sides, points, strict=True):
-        tip_xy = [pipe.refine_tip(g, leaf) if g.degree(leaf) == 1
-                  and leaf not in pipe.split_nodes else
-                  (float(g.pos[leaf][0]), float(g.pos[leaf][1])) for leaf, _ in tips]
+        tip_xy = [pipe.refine_tip(g, leaf) for leaf, _ in tips]
         instruments.append(Instrument(side, point, tip_xy, float(tips[0][1])))
     instruments.sort(key=lambda i: i.side)
     return Localization(instruments, pipe.mask, skeleton, g, [e for e, _ in kept], zone,
