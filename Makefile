@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.endo_drake_installed
 TORCH := torch==2.13.0
 
-.PHONY: test demo lint venv clean
+.PHONY: test demo lint bench venv clean
 
 venv: $(STAMP)
 
@@ -23,6 +23,9 @@ test: $(STAMP)
 demo: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/endo-drake analyze vs-methods --out analysis/out/vs_methods
 	@echo "figure: analysis/out/vs_methods/vs_methods.png (table: analysis/out/vs_methods/vs_methods.md)"
+
+bench: $(STAMP)
+	$(BIN)/endo-drake bench --json analysis/out/bench.json
 
 lint: $(STAMP)
 	$(BIN)/ruff check endo_drake tests analysis

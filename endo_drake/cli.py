@@ -84,6 +84,12 @@ def _cmd_localize_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from endo_drake import bench
+    bench.main(Path(args.json) if args.json else None, repeats=args.repeats)
+    return 0
+
+
 def _cmd_instruct(args: argparse.Namespace) -> int:
     from endo_drake.supervision import InstructionError, accepted_phrases, parse_instruction
     if args.list:
@@ -294,6 +300,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also write a sheet of real-frame overlays into this folder "
                          "(analysis/figures for the committed one)")
     le.set_defaults(func=_cmd_localize_eval)
+
+    bn = sub.add_parser(
+        "bench", help="time each stage (median, p90, max, peak memory)",
+        description="Benchmarks of the stages that exist: mask -> tips at 256x256, stereo of "
+                    "two tips at 1920x1080, interleaved-frame preprocessing, EKF step, servo "
+                    "step. Prints the machine and a table; --json writes "
+                    "{stage: {median_s, p90_s, max_s, peak_rss_mb}}.")
+    bn.add_argument("--json", help="write the results to this JSON file")
+    bn.add_argument("--repeats", type=int, default=200, help="timed runs per stage")
+    bn.set_defaults(func=_cmd_bench)
 
     instruct = sub.add_parser(
         "instruct", help="parse an AIT instruction phrase (e.g. \"zoom to 6 cm\")",

@@ -49,8 +49,8 @@ def synthetic_eval(frames: int = 300, seed: int = 0, size: int = 256,
     rng = np.random.default_rng(seed)
     results, times = [], []
     for i in range(frames):
-        sc = random_scene(rng, (size, size), crossing=(crossing_every > 0
-                                                       and i % crossing_every == crossing_every - 1))
+        crossing = crossing_every > 0 and i % crossing_every == crossing_every - 1
+        sc = random_scene(rng, (size, size), crossing=crossing)
         t0 = time.perf_counter()
         inst = localize(sc.mask, sc.content)
         times.append(time.perf_counter() - t0)

@@ -31,13 +31,11 @@ class Edge:
     u: int
     v: int
     path: np.ndarray
+    length: float = dataclasses.field(init=False)  # of the pixel path, px
 
-    @property
-    def length(self) -> float:
-        """Length of the pixel path, px."""
-        if len(self.path) < 2:
-            return 0.0
-        return float(np.sum(np.linalg.norm(np.diff(self.path, axis=0), axis=1)))
+    def __post_init__(self) -> None:
+        self.length = (float(np.sum(np.linalg.norm(np.diff(self.path, axis=0), axis=1)))
+                       if len(self.path) >= 2 else 0.0)
 
     def other(self, node: int) -> int:
         """The node at the other end."""

@@ -82,6 +82,20 @@ def _tangent(path: np.ndarray, window: int) -> np.ndarray:
     return d / n if n > 0 else np.zeros(2)
 
 
+_BORDER_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def _border_distance_cached(content: np.ndarray) -> np.ndarray:
+    """border_distance, remembered for the last few content areas (a video has one)."""
+    key = (content.shape, hash(np.packbits(content).tobytes()))
+    if key not in _BORDER_CACHE:
+        if len(_BORDER_CACHE) >= 8:
+            _BORDER_CACHE.pop(next(iter(_BORDER_CACHE)))
+        _BORDER_CACHE[key] = border_distance(content)
+        _BORDER_CACHE[key].setflags(write=False)
+    return _BORDER_CACHE[key]
+
+
 class _Pipeline:
     """State of one localization run."""
 
@@ -93,7 +107,7 @@ class _Pipeline:
         self.radius = max(float(np.sqrt(content.sum() / np.pi)), 1.0)
         self.band = max(2.0, 0.035 * self.radius)  # real masks stop a few px short of the edge
         self.window = max(3, int(round(0.04 * self.radius)))
-        self.dist_border = border_distance(content)
+        self.dist_border = _border_distance_cached(content)
         self.mask = mask & content
         # Distance to the tool's sides, the content's exterior counting as tool (the tool goes
         # on outside the view): about the half-width anywhere along the tool.
