@@ -80,9 +80,7 @@ def localize_frame(image: np.ndarray, mask: np.ndarray, size: int | None = 256,
         small_mask, crop = content_crop(m * 255, content, size, cv2.INTER_AREA)
         small_content, _ = content_crop(content.mask.astype(np.uint8) * 255, content, size,
                                         cv2.INTER_AREA)
-        # Thin tool ends (jaws, clips) must survive the downsampling: a pixel a quarter
-        # covered by tool is tool.
-        loc = localize_detailed(small_mask > 63, small_content > 127, max_instruments,
+        loc = localize_detailed(small_mask > 127, small_content > 127, max_instruments,
                                 max_tips)
         to_full = crop.to_full
     else:
