@@ -112,9 +112,9 @@ def test_real_cholecseg_frames():
     summary, per_frame = localize_eval.real_eval()
     assert summary["frames"] == 20 and len(per_frame) == 20
     iou = summary["iou"]
-    # Measured 0.77 / 0.74 / 0.89 (see the closing note); a floor against regressions.
-    assert iou["precision"] >= 0.7 and iou["recall"] >= 0.7
-    assert iou["frames_with_a_correct_tip"] >= 0.85
+    # Measured 0.96 / 0.85 / 0.94 (see the closing note); a floor against regressions.
+    assert iou["precision"] >= 0.9 and iou["recall"] >= 0.8
+    assert iou["frames_with_a_correct_tip"] >= 0.9
     names = {name for name, *_ in per_frame}
     assert {"video01_000003", "video01_000004"} <= names
     for name, _, result, tools in per_frame:
