@@ -501,7 +501,7 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
             if pipe.hw(g.pos[entry]) < pipe.hw(g.pos[other]) or (
                     pipe.hw(g.pos[entry]) == pipe.hw(g.pos[other]) and entry > other):
                 continue
-        # A second tip far behind the first is a spur, not a jaw (jaws are about as long).
+        # A second tip far behind the first (< 70 % of its path) is a spur, not a jaw.
         tips = [tips[0]] + [tp for tp in tips[1:] if tp[1] >= 0.7 * tips[0][1]]
         kept.append((entry, tips[: max_tips]))
     kept.sort(key=lambda et: -et[1][0][1])
