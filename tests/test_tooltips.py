@@ -220,6 +220,7 @@ def test_synthetic_benchmark_meets_the_targets():
     assert counts.precision >= 0.95
     assert counts.recall >= 0.9
     assert counts.frames_correct >= 0.97
+    assert counts.side_accuracy >= 0.97
     dist = evaluate_frames(frames, "distance")
     assert dist.precision >= 0.95 and dist.recall >= 0.9
 

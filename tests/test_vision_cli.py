@@ -115,6 +115,7 @@ def test_real_cholecseg_frames():
     # Measured 0.96 / 0.85 / 0.94 (see the closing note); a floor against regressions.
     assert iou["precision"] >= 0.9 and iou["recall"] >= 0.8
     assert iou["frames_with_a_correct_tip"] >= 0.9
+    assert iou["side_accuracy"] == 1.0
     names = {name for name, *_ in per_frame}
     assert {"video01_000003", "video01_000004"} <= names
     for name, _, result, tools in per_frame:

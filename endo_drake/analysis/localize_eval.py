@@ -107,7 +107,8 @@ def overlay(image: np.ndarray, result: FrameResult, tools: list) -> np.ndarray:
 def _row(label: str, s: dict) -> str:
     return (f"| {label} | {s['precision']:.3f} | {s['recall']:.3f} | "
             f"{s['frames_with_a_correct_tip']:.3f} | {s['side_accuracy']:.3f} | "
-            f"{s['frames_with_tools']} | {s['two_tool_frames']} |")
+            f"{s['two_tool_all_right']:.3f} | {s['frames_with_tools']} | "
+            f"{s['two_tool_frames']} |")
 
 
 def main(out_dir: Path, frames: int = 300, figures_dir: Path | None = None) -> dict[str, Path]:
@@ -116,8 +117,9 @@ def main(out_dir: Path, frames: int = 300, figures_dir: Path | None = None) -> d
     print(f"synthetic: {frames} frames ...", file=sys.stderr, flush=True)
     syn = synthetic_eval(frames)
     lines = ["| set, protocol | precision | recall | frames with a correct tip | "
-             "left/right right (two-tool frames) | frames with tools | two-tool frames |",
-             "|---|---|---|---|---|---|---|",
+             "left/right right (two-tool frames) | two-tool frames with sides and all tips "
+             "right | frames with tools | two-tool frames |",
+             "|---|---|---|---|---|---|---|---|",
              _row("synthetic, IoU >= 0.5 (paper)", syn["iou"]),
              _row("synthetic, within 2.5 % of the width", syn["distance"])]
     real = None

@@ -44,6 +44,7 @@ class DetectionCounts:
     frames_with_a_correct_tip: int = 0
     two_tool_frames: int = 0
     two_tool_frames_sides_right: int = 0
+    two_tool_frames_all_right: int = 0  # sides right and every true tip found
 
     @property
     def precision(self) -> float:
@@ -67,11 +68,18 @@ class DetectionCounts:
         return (self.two_tool_frames_sides_right / self.two_tool_frames
                 if self.two_tool_frames else 1.0)
 
+    @property
+    def two_tool_all_right(self) -> float:
+        """Fraction of two-tool frames with the sides right and every true tip found."""
+        return (self.two_tool_frames_all_right / self.two_tool_frames
+                if self.two_tool_frames else 1.0)
+
     def summary(self) -> dict[str, float]:
         """The figures as a dict."""
         return {"precision": self.precision, "recall": self.recall,
                 "frames_with_a_correct_tip": self.frames_correct,
-                "side_accuracy": self.side_accuracy, "tp": self.tp, "fp": self.fp,
+                "side_accuracy": self.side_accuracy,
+                "two_tool_all_right": self.two_tool_all_right, "tp": self.tp, "fp": self.fp,
                 "fn": self.fn, "frames_with_tools": self.frames_with_tools,
                 "two_tool_frames": self.two_tool_frames}
 
@@ -106,8 +114,10 @@ def evaluate_frames(frames: Iterable[tuple[list, list, tuple[int, int]]], mode: 
     """Count over frames of (predicted instruments, true tools, image shape).
 
     Instruments and tools are objects with `.side` and `.tips` (localize()'s Instrument,
-    synthetic.SyntheticTool or anything alike). Side accuracy: in frames with two true tools and
-    two predictions, each predicted side must hold a correct tip of the true tool of that side.
+    synthetic.SyntheticTool or anything alike). Side accuracy: in frames with two true tools,
+    two instruments must be predicted, and pairing them with the true tools by their closest
+    tips must pair equal sides (whether the tips are within the tolerance is what precision and
+    recall measure).
     """
     counts = DetectionCounts()
     for pred, truth, shape in frames:
@@ -122,17 +132,18 @@ def evaluate_frames(frames: Iterable[tuple[list, list, tuple[int, int]]], mode: 
             counts.frames_with_a_correct_tip += int(bool(pairs))
         if len(truth) == 2:
             counts.two_tool_frames += 1
-            counts.two_tool_frames_sides_right += int(_sides_right(pred, truth, shape, mode,
-                                                                   distance_fraction))
+            sides = _sides_right(pred, truth)
+            counts.two_tool_frames_sides_right += int(sides)
+            counts.two_tool_frames_all_right += int(sides and len(pairs) == len(t_tips))
     return counts
 
 
-def _sides_right(pred, truth, shape, mode, distance_fraction) -> bool:
+def _sides_right(pred, truth) -> bool:
+    """Two instruments predicted, and pairing them with the true tools by their closest tips
+    (Hungarian) pairs equal sides: the left/right identification, apart from tip accuracy."""
     if len(pred) != 2 or {p.side for p in pred} != {"left", "right"}:
         return False
-    for tool in truth:
-        inst = next(p for p in pred if p.side == tool.side)
-        if not match_frame([tuple(t) for t in inst.tips], [tuple(t) for t in tool.tips],
-                           shape, mode, distance_fraction):
-            return False
-    return True
+    cost = np.array([[min(np.hypot(a[0] - b[0], a[1] - b[1]) for a in p.tips for b in t.tips)
+                      if p.tips and t.tips else 1e9 for t in truth] for p in pred])
+    rows, cols = linear_sum_assignment(cost)
+    return all(pred[r].side == truth[c].side for r, c in zip(rows, cols, strict=True))
