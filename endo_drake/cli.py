@@ -28,6 +28,11 @@ def _add_scenario_args(parser: argparse.ArgumentParser) -> None:
                              "(repeatable; the value is read as YAML)")
 
 
+def _add_out(parser: argparse.ArgumentParser, name: str) -> None:
+    parser.add_argument("--out", default=str(DEFAULT_OUT / name),
+                        help="output folder (default: %(default)s)")
+
+
 def _scenario(args: argparse.Namespace):
     overrides = dict(parse_override(text) for text in args.overrides)
     return load_scenario(args.scenario, overrides=overrides)
@@ -258,8 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "endoscope, for a small and a large initial depth error. Writes "
                     "vs_methods.png, vs_methods_errors.png, vs_methods.md and vs_methods.json.")
     _add_scenario_args(vs)
-    vs.add_argument("--out", default=str(DEFAULT_OUT / "vs_methods"),
-                    help="output folder (default: %(default)s)")
+    _add_out(vs, "vs_methods")
     vs.add_argument("--duration", type=_positive, default=20.0,
                     help="simulated time per run, s (default: %(default)s)")
     vs.add_argument("--dt", type=_positive, default=0.01,
@@ -273,8 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Simulated Tipcam at 9 Hz with 0.5 px noise: depth and image RMS of the EKF "
                     "and of raw triangulation for several tip motions, and the error after a "
                     "1 s measurement gap. Writes ekf_accuracy.md, .json and .png.")
-    ekf.add_argument("--out", default=str(DEFAULT_OUT / "ekf"),
-                     help="output folder (default: %(default)s)")
+    _add_out(ekf, "ekf")
     ekf.add_argument("--seeds", type=int, default=4, help="runs per motion (default: 4)")
     ekf.add_argument("--duration", type=_positive, default=60.0,
                      help="simulated time per run, s (default: %(default)s)")
@@ -284,8 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Match the hand-clicked left tips of ../shared/realdata/dvrk-stereo-tips "
                     "in the right images; disparity error against the clicks and 3D RMS after a "
                     "rigid fit to the robot's tip positions.")
-    st.add_argument("--out", default=str(DEFAULT_OUT / "stereo"),
-                    help="output folder (default: %(default)s)")
+    _add_out(st, "stereo")
     st.add_argument("--window", type=int, default=64, help="NCC window, px (default 64)")
     st.set_defaults(func=_cmd_stereo)
     le = studies.add_parser(
@@ -293,8 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="The localizer on synthetic masks with known tips and on the real "
                     "CholecSeg8k frames (annotated tips), with the paper's protocol and a "
                     "distance variant. Writes localize.md, .json and overlays.")
-    le.add_argument("--out", default=str(DEFAULT_OUT / "localize_eval"),
-                    help="output folder (default: %(default)s)")
+    _add_out(le, "localize_eval")
     le.add_argument("--frames", type=int, default=300, help="synthetic frames (default 300)")
     le.add_argument("--figures", default=None,
                     help="also write a sheet of real-frame overlays into this folder "
@@ -329,8 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--stereo", metavar="RIGHT", help="right frames, for disparities")
     loc.add_argument("--calibration", help="stereo calibration JSON (endo-drake calibrate): "
                                            "rectify the pairs and give 3D positions")
-    loc.add_argument("--out", default=str(DEFAULT_OUT / "localize"),
-                     help="output folder (default: %(default)s)")
+    _add_out(loc, "localize")
     loc.add_argument("--size", type=int, default=256,
                      help="side of the localization image; 0 for the full frame (default 256)")
     loc.add_argument("--max-instruments", type=int, default=2)

@@ -92,23 +92,16 @@ class SkeletonGraph:
         del self.adj[node]
         del self.pos[node]
 
-    def components(self) -> list[set[int]]:
-        """Connected components as node sets."""
-        seen: set[int] = set()
-        out = []
-        for start in self.pos:
-            if start in seen:
-                continue
-            comp, stack = {start}, [start]
-            while stack:
-                n = stack.pop()
-                for m in self.neighbours(n):
-                    if m not in comp:
-                        comp.add(m)
-                        stack.append(m)
-            seen |= comp
-            out.append(comp)
-        return out
+    def reachable(self, starts: list[int] | set[int]) -> set[int]:
+        """The nodes connected to any of `starts` (depth-first search)."""
+        seen, stack = set(starts), list(starts)
+        while stack:
+            n = stack.pop()
+            for m in self.neighbours(n):
+                if m not in seen:
+                    seen.add(m)
+                    stack.append(m)
+        return seen
 
 
 def build_graph(skeleton: np.ndarray) -> SkeletonGraph:

@@ -196,13 +196,7 @@ class _Pipeline:
     @staticmethod
     def prune_unreachable(g: SkeletonGraph, entries: list[int]) -> None:
         """Delete nodes no entry reaches."""
-        reach, stack = set(entries), list(entries)
-        while stack:
-            n = stack.pop()
-            for m in g.neighbours(n):
-                if m not in reach:
-                    reach.add(m)
-                    stack.append(m)
+        reach = g.reachable(entries)
         for n in [n for n in g.pos if n not in reach]:
             g.remove_node(n)
 
