@@ -237,6 +237,35 @@ class RobotConfig:
 
 
 @dataclasses.dataclass
+class StationConfig:
+    """The simulated station (stations.sim): geometry, plant, fixture and rendering."""
+
+    time_step_s: float = _field(0.001, gt=0.0, le=0.01)
+    # Incision point of the endoscope on the trainer's top wall, world frame (z up), m.
+    incision_position_m: list[float] = _field([0.0, 0.0, 0.25], ge=-2.0, le=2.0, length=3)
+    arm_base_position_m: list[float] = _field([-0.45, 0.0, 0.25], ge=-2.0, le=2.0, length=3)
+    endoscope_length_m: float = _field(0.30, gt=0.05, le=1.0)
+    # (theta1, theta2, l, roll) of the endoscope at start and of the "home" overview pose.
+    initial_q: list[float] = _field([0.0, 0.0, 0.08, 0.0], ge=-3.2, le=3.2, length=4)
+    home_q: list[float] = _field([0.0, 0.0, 0.06, 0.0], ge=-3.2, le=3.2, length=4)
+    # The RCM: a stiff spring pulling the shaft's line through the incision (ours).
+    rcm_stiffness_n_per_mm: float = _field(5.0, gt=0.0)
+    # The reference's acceleration limit (the speed limit is servo.tip_speed_limit_m_per_s).
+    tip_acceleration_limit_m_s2: float = _field(0.1, gt=0.0)
+    damping_ratio: float = _field(1.0, gt=0.0, le=5.0)
+    # Joint damping in comanipulation ("tremor-eliminating"), N m s/rad.
+    comanipulation_damping: float = _field(0.5, ge=0.0)
+    # Rendered images: the camera's resolution scaled by this (1920x1080 * 0.25 = 480x270).
+    render_scale: float = _field(0.25, gt=0.0, le=1.0)
+    render_rate_hz: float = _field(10.0, gt=0.0, le=240.0)
+
+    def _check(self, path: str) -> None:
+        for name in ("initial_q", "home_q"):
+            if not getattr(self, name)[2] > 0.0:
+                raise ScenarioError(f"{path}.{name}[2]: the inserted length l must be > 0")
+
+
+@dataclasses.dataclass
 class Scenario:
     """Everything one run needs; see the section classes for units."""
 
@@ -250,6 +279,7 @@ class Scenario:
     estimation: EstimationConfig = dataclasses.field(default_factory=EstimationConfig)
     supervision: SupervisionConfig = dataclasses.field(default_factory=SupervisionConfig)
     robot: RobotConfig = dataclasses.field(default_factory=RobotConfig)
+    station: StationConfig = dataclasses.field(default_factory=StationConfig)
 
     def _check(self, path: str) -> None:
         if not self.name:

@@ -69,3 +69,17 @@ robot:                        # Haption Virtuose 6D
   peak_force_n: 35.0
   continuous_force_n: 10.0
   gravity_compensation_n: 8.0
+
+station:                      # the simulated station (ours: geometry of the scene and the fixture)
+  time_step_s: 0.001
+  incision_position_m: [0.0, 0.0, 0.25]    # on the trainer's top wall, world z up
+  arm_base_position_m: [-0.45, 0.0, 0.25]
+  endoscope_length_m: 0.30
+  initial_q: [0.0, 0.0, 0.08, 0.0]         # (theta1, theta2, l, roll)
+  home_q: [0.0, 0.0, 0.06, 0.0]            # safe overview pose near the incision
+  rcm_stiffness_n_per_mm: 5.0              # keeps the shaft through the incision
+  tip_acceleration_limit_m_s2: 0.1         # of the reference trajectory
+  damping_ratio: 1.0                        # of the fixture, from the arm's effective inertia
+  comanipulation_damping: 0.5              # N m s/rad per joint
+  render_scale: 0.25                       # 1920x1080 -> 480x270 rendered
+  render_rate_hz: 10.0

@@ -1,0 +1,1 @@
+"""Stations: the simulated scene (sim.MakeSimStation) and, later, the hardware station."""

@@ -1,0 +1,257 @@
+"""The endoscope holder's controller in the simulated station: reference trajectory and the
+soft virtual fixture with the remote centre of motion (seed: "Configuration of the autonomous
+endoscope for the study", "Comanipulation fallback").
+
+`TipReference` integrates the servo's tip velocity v^t_t (in {t}) and roll rate into a
+reference tip position in the incision frame {i}, limited to the speed limit; it follows the
+actual tip in comanipulation and moves to the home pose on "go home".
+
+`FixtureController` turns the arm state and the reference into joint torques:
+gravity compensation + a Cartesian spring-damper on the tip towards the reference (the soft
+fixture, 0.3 N/mm) + a stiff spring-damper pulling the shaft's line through the incision point
+(the RCM, kept in every mode: it stands in for the body wall) + a torsional spring on the roll
++ light joint damping. In comanipulation only gravity compensation, damping and the RCM act, so
+an external wrench moves the scope.
+"""
+
+from __future__ import annotations
+
+import enum
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import Frame, JacobianWrtVariable, ModelInstanceIndex
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+__all__ = ["FixtureController", "FixtureGains", "Mode", "TipReference", "critical_damping",
+           "roll_angle"]
+
+
+class Mode(enum.IntEnum):
+    """The station's mode_command (DESIGN.md)."""
+
+    TRACK = 0
+    COMANIPULATION = 1
+    HOME = 2
+
+
+def roll_angle(R_IT: np.ndarray) -> float:
+    """Roll of the shaft: the angle of {t}'s x axis from the paper's roll-free chain, rad.
+
+    The roll-free chain R_y(th1) R_x(th2) keeps x_t in the x-z plane of {i}; roll rotates it
+    about z_t (see kinematics.EndoscopeModel)."""
+    z = R_IT[:, 2]
+    th1 = np.arctan2(z[0], z[2])
+    th2 = np.arctan2(-z[1], np.hypot(z[0], z[2]))
+    x0 = np.array([np.cos(th1), 0.0, -np.sin(th1)])  # R_y(th1) R_x(th2) e_x
+    y0 = np.cross(z, x0)
+    x = R_IT[:, 0]
+    return float(np.arctan2(x @ y0, x @ x0))
+
+
+class FixtureGains:
+    """Stiffnesses of the fixture: tip (N/m), RCM (N/m), roll (N m/rad); the damping of each is
+    set at run time from the arm's effective inertia in that direction for `damping_ratio`
+    (so the soft fixture does not overshoot whatever the arm's posture)."""
+
+    def __init__(self, tip_stiffness: float, rcm_stiffness: float, damping_ratio: float = 1.0,
+                 roll_stiffness: float = 2.0, joint_damping: float = 0.02,
+                 comanipulation_damping: float = 0.5) -> None:
+        self.Kt, self.Kr, self.Kroll = tip_stiffness, rcm_stiffness, roll_stiffness
+        self.zeta = damping_ratio
+        self.Dq, self.Dcomanip = joint_damping, comanipulation_damping
+
+
+def _task_inertia(J: np.ndarray, M_inv: np.ndarray) -> np.ndarray:
+    """Lambda = (J M^-1 J^T)^-1 of a task Jacobian J (k x n), pseudo-inverse near singularity."""
+    return np.linalg.pinv(J @ M_inv @ J.T, rcond=1e-9)
+
+
+def critical_damping(Lam: np.ndarray, K: np.ndarray, zeta: float) -> np.ndarray:
+    """Damping D that gives every mode of Lam e'' + D e' + K e = 0 the damping ratio zeta
+    (modal damping: with L L^T = Lam and L^-1 K L^-T = V W^2 V^T, D = 2 zeta L V W V^T L^T)."""
+    L = np.linalg.cholesky(0.5 * (Lam + Lam.T) + 1e-12 * np.eye(len(Lam)))
+    L_inv = np.linalg.inv(L)
+    w2, V = np.linalg.eigh(L_inv @ K @ L_inv.T)
+    return 2.0 * zeta * L @ (V * np.sqrt(np.clip(w2, 0.0, None))) @ V.T @ L.T
+
+
+class _Kinematics:
+    """Tip, shaft and incision kinematics of the arm's plant at a state."""
+
+    def __init__(self, plant: MultibodyPlant, arm: ModelInstanceIndex, tip: Frame,
+                 X_WI: RigidTransform) -> None:
+        self.plant, self.arm, self.tip = plant, arm, tip
+        self.context = plant.CreateDefaultContext()
+        self.X_WI = X_WI
+        self.p_WInc = X_WI.translation()
+        self.world = plant.world_frame()
+        joints = [plant.get_joint(j) for j in plant.GetJointIndices(arm)]
+        self.columns = np.array([j.velocity_start() + k for j in joints
+                                 for k in range(j.num_velocities())], dtype=int)
+
+    def set(self, x: np.ndarray) -> None:
+        self.plant.SetPositionsAndVelocities(self.context, self.arm, x)
+
+    def tip_pose(self) -> RigidTransform:
+        return self.plant.CalcRelativeTransform(self.context, self.world, self.tip)
+
+    def jacobian(self, p_TQ: np.ndarray) -> np.ndarray:
+        """6 x nv spatial Jacobian (rows [w; v]) of a point fixed on the tip frame, in W,
+        restricted to the arm's velocities."""
+        J = self.plant.CalcJacobianSpatialVelocity(
+            self.context, JacobianWrtVariable.kV, self.tip, p_TQ, self.world, self.world)
+        return J[:, self.columns]
+
+
+class TipReference(LeafSystem):
+    """Reference of the tip: position, velocity and acceleration in {i}, roll, mode.
+
+    Inputs: tip_velocity_command (3, in {t}, m/s), roll_rate_command (1, rad/s),
+    mode_command (1), tip_pose (abstract RigidTransform X_IT, the actual tip).
+    Output: reference (11) = [p_ref_I (3), v_ref_I (3), a_ref_I (3), roll_ref, mode], from
+    state. The velocity is limited to v_max and changes by at most a_max (m/s^2), so the soft
+    fixture can follow it without overshooting the speed limit.
+    """
+
+    SIZE = 11
+
+    def __init__(self, period: float, v_max: float, a_max: float, home_tip_I: np.ndarray,
+                 home_roll: float, initial_tip_I: np.ndarray, initial_roll: float) -> None:
+        super().__init__()
+        self.v_max, self.a_max = float(v_max), float(a_max)
+        self.home, self.home_roll = np.asarray(home_tip_I, float), float(home_roll)
+        self.DeclareVectorInputPort("tip_velocity_command", 3)
+        self.DeclareVectorInputPort("roll_rate_command", 1)
+        self.DeclareVectorInputPort("mode_command", 1)
+        self.DeclareAbstractInputPort("tip_pose", AbstractValue.Make(RigidTransform()))
+        x0 = np.concatenate([initial_tip_I, np.zeros(6), [initial_roll, Mode.TRACK]])
+        self._state = self.DeclareDiscreteState(x0)
+        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        self.DeclareStateOutputPort("reference", self._state)
+        self.period = period
+        self.bad_commands = 0
+
+    def _mode(self, context) -> Mode:
+        value = float(self.get_input_port(2).Eval(context)[0])
+        if not np.isfinite(value) or round(value) not in (0, 1, 2):
+            self.bad_commands += 1
+            return Mode.TRACK
+        return Mode(int(round(value)))
+
+    def _limit(self, v_old: np.ndarray, v_new: np.ndarray) -> np.ndarray:
+        speed = np.linalg.norm(v_new)
+        if speed > self.v_max:
+            v_new = v_new * (self.v_max / speed)
+        dv = v_new - v_old
+        step = self.a_max * self.period
+        n = np.linalg.norm(dv)
+        return v_old + (dv * (step / n) if n > step else dv)
+
+    def _update(self, context, discrete_state) -> None:
+        x = context.get_discrete_state(self._state).get_value()
+        X_IT: RigidTransform = self.get_input_port(3).Eval(context)
+        mode = self._mode(context)
+        p, v_old, roll = x[:3].copy(), x[3:6].copy(), float(x[9])
+        if mode is Mode.COMANIPULATION:
+            p, v, roll = X_IT.translation(), np.zeros(3), roll_angle(X_IT.rotation().matrix())
+            v_old = v
+        elif mode is Mode.HOME:
+            d = self.home - p
+            dist = np.linalg.norm(d)
+            # Slow down in time to stop at home: v <= sqrt(2 a d).
+            speed = min(self.v_max, np.sqrt(2.0 * self.a_max * dist))
+            v = self._limit(v_old, d / dist * speed if dist > 1e-9 else np.zeros(3))
+            p = p + v * self.period
+            roll += float(np.clip(self.home_roll - roll, -0.5 * self.period, 0.5 * self.period))
+        else:
+            v_t = np.asarray(self.get_input_port(0).Eval(context), float)
+            w = float(self.get_input_port(1).Eval(context)[0])
+            if not (np.all(np.isfinite(v_t)) and np.isfinite(w)):
+                self.bad_commands += 1  # hold on a bad command
+                v_t, w = np.zeros(3), 0.0
+            v = self._limit(v_old, X_IT.rotation().matrix() @ v_t)
+            p = p + v * self.period
+            roll += w * self.period
+        a = (v - v_old) / self.period
+        discrete_state.set_value(self._state, np.concatenate([p, v, a, [roll, float(mode)]]))
+
+
+class FixtureController(LeafSystem):
+    """Joint torques of the arm from its state and the tip reference (module docstring).
+
+    Inputs: arm_state (2n), reference (11, TipReference). Outputs: arm_torque (n),
+    rcm_deviation (1, m: distance from the shaft line to the incision point).
+    """
+
+    def __init__(self, plant: MultibodyPlant, arm: ModelInstanceIndex, tip: Frame,
+                 X_WI: RigidTransform, gains: FixtureGains) -> None:
+        super().__init__()
+        self.kin = _Kinematics(plant, arm, tip, X_WI)
+        self.gains = gains
+        self.n = plant.num_velocities(arm)
+        self.DeclareVectorInputPort("arm_state", 2 * self.n)
+        self.DeclareVectorInputPort("reference", TipReference.SIZE)
+        self.DeclareVectorOutputPort("arm_torque", self.n, self._torque)
+        self.DeclareVectorOutputPort("rcm_deviation", 1, self._rcm_deviation)
+
+    def _shaft_point(self, X_WT: RigidTransform) -> tuple[np.ndarray, float]:
+        """The shaft's point closest to the incision, in {t} (on the z axis), and its W position
+        offset (p_W of that point)."""
+        p_TInc = X_WT.inverse() @ self.kin.p_WInc
+        s = min(float(p_TInc[2]), 0.0)  # the shaft runs from the tip backwards (-z of {t})
+        return np.array([0.0, 0.0, s]), s
+
+    def _rcm_deviation(self, context, output: BasicVector) -> None:
+        self.kin.set(self.get_input_port(0).Eval(context))
+        X_WT = self.kin.tip_pose()
+        p_TQ, _ = self._shaft_point(X_WT)
+        output.SetAtIndex(0, float(np.linalg.norm(X_WT @ p_TQ - self.kin.p_WInc)))
+
+    def _torque(self, context, output: BasicVector) -> None:
+        """Task-space impedance: tasks = tip position (3), shaft across the incision (2),
+        roll (1); each a spring of the given stiffness, the damping modal-critical for the
+        arm's inertia in those tasks, plus the force the reference's acceleration needs."""
+        x = self.get_input_port(0).Eval(context)
+        ref = self.get_input_port(1).Eval(context)
+        g, kin = self.gains, self.kin
+        kin.set(x)
+        v = x[self.n:]
+        plant = kin.plant
+        tau = -plant.GetVelocitiesFromArray(kin.arm,
+                                            plant.CalcGravityGeneralizedForces(kin.context))
+        M = plant.CalcMassMatrix(kin.context)[np.ix_(kin.columns, kin.columns)]
+        M_inv = np.linalg.inv(M)
+        X_WT = kin.tip_pose()
+        R_WT = X_WT.rotation().matrix()
+        across = R_WT[:, :2].T  # two directions across the shaft (x, y of {t}), 2 x 3
+        p_TQ, _ = self._shaft_point(X_WT)
+        J_Q = kin.jacobian(p_TQ)[3:]
+        rows = [across @ J_Q]
+        errors = [across @ (kin.p_WInc - X_WT @ p_TQ)]
+        rates = [np.zeros(2)]
+        accels = [np.zeros(2)]
+        stiffness = [g.Kr, g.Kr]
+        mode = Mode(int(round(ref[10])))
+        if mode is not Mode.COMANIPULATION:
+            R_WI = kin.X_WI.rotation().matrix()
+            J_T = kin.jacobian(np.zeros(3))
+            roll = roll_angle(R_WI.T @ R_WT)
+            rows += [J_T[3:], (R_WT[:, 2] @ J_T[:3])[None, :]]
+            errors += [kin.X_WI @ ref[:3] - X_WT.translation(),
+                       [np.arctan2(np.sin(ref[9] - roll), np.cos(ref[9] - roll))]]
+            rates += [R_WI @ ref[3:6], [0.0]]
+            accels += [R_WI @ ref[6:9], [0.0]]
+            stiffness += [g.Kt, g.Kt, g.Kt, g.Kroll]
+        J = np.vstack(rows)
+        K = np.diag(stiffness)
+        Lam = _task_inertia(J, M_inv)
+        D = critical_damping(Lam, K, g.zeta)
+        e = np.concatenate(errors)
+        e_dot = np.concatenate(rates) - J @ v
+        F = K @ e + D @ e_dot + Lam @ np.concatenate(accels)
+        tau += J.T @ F
+        tau -= (g.Dcomanip if mode is Mode.COMANIPULATION else g.Dq) * v
+        output.SetFromVector(tau)

@@ -1,0 +1,222 @@
+"""The simulated station: `MakeSimStation(scenario)`.
+
+A MultibodyPlant with the Virtuose-like arm holding the endoscope through the incision of the
+trainer's top wall, the holder controller (stations.fixture), and the ports of DESIGN.md's
+"Station ports" table. World frame: z up; the incision frame {i} has z pointing down into the
+trainer. Status: arm, endoscope, fixture, comanipulation, home and the endoscope state ports;
+the rendered cameras, graspers and the simulated surgeon are the next steps of the scene issue.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.inverse_kinematics import InverseKinematics
+from pydrake.multibody.math import SpatialForce
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import (AddMultibodyPlantSceneGraph,
+                                     ExternallyAppliedSpatialForce, MultibodyPlant)
+from pydrake.multibody.tree import FixedOffsetFrame, Frame
+from pydrake.solvers import Solve
+from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
+
+from endo_drake.kinematics import EndoscopeModel
+from endo_drake.paths import SDF_DIR, register_package
+from endo_drake.scenario import Scenario
+from endo_drake.stations.fixture import FixtureController, FixtureGains, TipReference, roll_angle
+
+__all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "incision_frame"]
+
+
+def incision_frame(scenario: Scenario) -> RigidTransform:
+    """X_WI: the incision frame in the world, z pointing down into the trainer."""
+    return RigidTransform(RotationMatrix.MakeXRotation(np.pi),
+                          np.asarray(scenario.station.incision_position_m, float))
+
+
+def _endoscope_sdf(length: float) -> str:
+    """endoscope.sdf with the shaft length of the scenario."""
+    root = ET.parse(SDF_DIR / "endoscope.sdf").getroot()
+    for visual in root.iter("visual"):
+        if visual.get("name") == "shaft":
+            visual.find("pose").text = f"0 0 {-length / 2} 0 0 0"
+            visual.find("geometry/cylinder/length").text = str(length)
+    for frame in root.iter("frame"):
+        if frame.get("name") == "tip":
+            frame.find("pose").text = f"0 0 {-length} 3.141592653589793 0 0"
+    return ET.tostring(root, encoding="unicode")
+
+
+class EndoscopeState(LeafSystem):
+    """Endoscope state from the arm state: X_IT and X_IC (abstract), endoscope_q (4) =
+    (theta1, theta2, l, roll) and camera_twist (6, [v; w] of {c} in {c})."""
+
+    def __init__(self, plant: MultibodyPlant, arm, tip: Frame, camera: Frame,
+                 X_WI: RigidTransform) -> None:
+        super().__init__()
+        self.plant, self.arm, self.tip, self.camera, self.X_WI = plant, arm, tip, camera, X_WI
+        self.context = plant.CreateDefaultContext()
+        self.n = plant.num_velocities(arm)
+        self.DeclareVectorInputPort("arm_state", 2 * self.n)
+        self.DeclareAbstractOutputPort("tip_pose", lambda: AbstractValue.Make(RigidTransform()),
+                                       self._tip_pose)
+        self.DeclareAbstractOutputPort("camera_pose",
+                                       lambda: AbstractValue.Make(RigidTransform()),
+                                       self._camera_pose)
+        self.DeclareVectorOutputPort("endoscope_q", 4, self._q)
+        self.DeclareVectorOutputPort("camera_twist", 6, self._twist)
+
+    def _set(self, context) -> None:
+        self.plant.SetPositionsAndVelocities(self.context, self.arm,
+                                             self.get_input_port(0).Eval(context))
+
+    def _X_I(self, frame: Frame) -> RigidTransform:
+        return self.X_WI.inverse() @ self.plant.CalcRelativeTransform(
+            self.context, self.plant.world_frame(), frame)
+
+    def _tip_pose(self, context, output) -> None:
+        self._set(context)
+        output.set_value(self._X_I(self.tip))
+
+    def _camera_pose(self, context, output) -> None:
+        self._set(context)
+        output.set_value(self._X_I(self.camera))
+
+    def _q(self, context, output: BasicVector) -> None:
+        self._set(context)
+        X_IT = self._X_I(self.tip)
+        p = X_IT.translation()
+        l = float(np.linalg.norm(p))
+        th1 = float(np.arctan2(p[0], p[2]))
+        th2 = float(np.arctan2(-p[1], np.hypot(p[0], p[2])))
+        output.SetFromVector([th1, th2, l, roll_angle(X_IT.rotation().matrix())])
+
+    def _twist(self, context, output: BasicVector) -> None:
+        self._set(context)
+        V = self.plant.EvalBodySpatialVelocityInWorld(self.context, self.camera.body())
+        X_WC = self.plant.CalcRelativeTransform(self.context, self.plant.world_frame(),
+                                                self.camera)
+        R_CW = X_WC.rotation().inverse()
+        # Velocity of the camera's origin: the body's velocity shifted to that point.
+        p_BoCo_W = X_WC.translation() - self.plant.EvalBodyPoseInWorld(
+            self.context, self.camera.body()).translation()
+        v = V.translational() + np.cross(V.rotational(), p_BoCo_W)
+        output.SetFromVector(np.concatenate([R_CW @ v, R_CW @ V.rotational()]))
+
+
+class ExternalWrench(LeafSystem):
+    """applied_wrench (6) = [torque; force] in the world frame, N m and N, applied to the
+    endoscope at its holder (the model frame) -> the plant's applied spatial force port."""
+
+    def __init__(self, body_index) -> None:
+        super().__init__()
+        self.body_index = body_index
+        self.DeclareVectorInputPort("applied_wrench", 6)
+        self.DeclareAbstractOutputPort(
+            "spatial_forces", lambda: AbstractValue.Make([ExternallyAppliedSpatialForce()]),
+            self._calc)
+
+    def _calc(self, context, output) -> None:
+        w = np.asarray(self.get_input_port(0).Eval(context), float)
+        if not np.all(np.isfinite(w)):
+            w = np.zeros(6)
+        force = ExternallyAppliedSpatialForce()
+        force.body_index = self.body_index
+        force.p_BoBq_B = np.zeros(3)
+        force.F_Bq_W = SpatialForce(w[:3], w[3:])
+        output.set_value([force])
+
+
+def _solve_arm(plant: MultibodyPlant, arm, tip: Frame, X_WT: RigidTransform,
+               guess: np.ndarray) -> np.ndarray:
+    """Arm joint angles that put the tip frame at X_WT.
+
+    Raises:
+        RuntimeError: no solution (the pose is outside the arm's reach).
+    """
+    ik = InverseKinematics(plant)
+    ik.AddPositionConstraint(tip, np.zeros(3), plant.world_frame(),
+                             X_WT.translation() - 1e-5, X_WT.translation() + 1e-5)
+    ik.AddOrientationConstraint(tip, RotationMatrix(), plant.world_frame(), X_WT.rotation(),
+                                1e-4)
+    prog = ik.get_mutable_prog()
+    q = ik.q()
+    prog.SetInitialGuess(q, guess)
+    result = Solve(prog)
+    if not result.is_success():
+        raise RuntimeError(f"the arm cannot put the endoscope tip at "
+                           f"{np.round(X_WT.translation(), 4).tolist()} m")
+    return plant.GetPositionsFromArray(arm, result.GetSolution(q))
+
+
+def MakeSimStation(scenario: Scenario) -> Diagram:
+    """The simulated station Diagram with the ports of DESIGN.md (see the module docstring).
+
+    Inputs: tip_velocity_command (3), roll_rate_command (1), mode_command (1),
+    applied_wrench (6). Outputs: endoscope_q (4), camera_pose (X_IC), tip_pose (X_IT),
+    camera_twist (6), rcm_deviation (1), arm_state (12), reference (11).
+    """
+    st = scenario.station
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, st.time_step_s)
+    plant.set_name("plant")
+    parser = Parser(plant)
+    register_package(parser.package_map())
+    (arm,) = parser.AddModels(url="package://endo_drake/virtuose6d.sdf")
+    (scope,) = parser.AddModelsFromString(_endoscope_sdf(st.endoscope_length_m), "sdf")
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("base", arm),
+                     RigidTransform(np.asarray(st.arm_base_position_m, float)))
+    plant.WeldFrames(plant.GetFrameByName("flange", arm),
+                     plant.GetFrameByName("endoscope", scope))
+    # (The SDF's joint effort limits give each arm joint its actuator.)
+    tip = plant.GetFrameByName("tip", scope)
+    model = scenario.endoscope.model()
+    camera = plant.AddFrame(FixedOffsetFrame("camera", tip, RigidTransform(model.X_TC)))
+    plant.Finalize()
+
+    X_WI = incision_frame(scenario)
+    q_init = np.asarray(st.initial_q, float)
+    guess = np.array([0.0, -0.6, 1.5, 0.0, 0.6, 0.0])
+    X_WT0 = X_WI @ RigidTransform(model.tip_pose(q_init))
+    q_arm = _solve_arm(plant, arm, tip, X_WT0, guess)
+    plant.SetDefaultPositions(arm, q_arm)
+
+    period = st.time_step_s
+    home = np.asarray(st.home_q, float)
+    reference = builder.AddNamedSystem("tip_reference", TipReference(
+        period, scenario.servo.tip_speed_limit_m_per_s, st.tip_acceleration_limit_m_s2,
+        model.tip_position(home), home[3], model.tip_position(q_init), q_init[3]))
+    gains = FixtureGains(tip_stiffness=scenario.fixture.stiffness_n_per_mm * 1000.0,
+                         rcm_stiffness=st.rcm_stiffness_n_per_mm * 1000.0,
+                         damping_ratio=st.damping_ratio,
+                         comanipulation_damping=st.comanipulation_damping)
+    controller = builder.AddNamedSystem("fixture", FixtureController(plant, arm, tip, X_WI,
+                                                                     gains))
+    state = builder.AddNamedSystem("endoscope_state",
+                                   EndoscopeState(plant, arm, tip, camera, X_WI))
+    wrench = builder.AddNamedSystem("external_wrench", ExternalWrench(
+        plant.GetBodyByName("endoscope", scope).index()))
+
+    arm_state = plant.get_state_output_port(arm)
+    builder.Connect(arm_state, controller.get_input_port(0))
+    builder.Connect(arm_state, state.get_input_port(0))
+    builder.Connect(reference.get_output_port(0), controller.get_input_port(1))
+    builder.Connect(controller.get_output_port(0), plant.get_actuation_input_port(arm))
+    builder.Connect(state.GetOutputPort("tip_pose"), reference.GetInputPort("tip_pose"))
+    builder.Connect(wrench.get_output_port(0), plant.get_applied_spatial_force_input_port())
+
+    builder.ExportInput(reference.GetInputPort("tip_velocity_command"), "tip_velocity_command")
+    builder.ExportInput(reference.GetInputPort("roll_rate_command"), "roll_rate_command")
+    builder.ExportInput(reference.GetInputPort("mode_command"), "mode_command")
+    builder.ExportInput(wrench.get_input_port(0), "applied_wrench")
+    for name in ("endoscope_q", "camera_pose", "tip_pose", "camera_twist"):
+        builder.ExportOutput(state.GetOutputPort(name), name)
+    builder.ExportOutput(controller.GetOutputPort("rcm_deviation"), "rcm_deviation")
+    builder.ExportOutput(arm_state, "arm_state")
+    builder.ExportOutput(reference.get_output_port(0), "reference")
+    diagram = builder.Build()
+    diagram.set_name("sim_station")
+    return diagram
