@@ -44,8 +44,7 @@ def roll_angle(R_IT: np.ndarray) -> float:
     about z_t (see kinematics.EndoscopeModel)."""
     z = R_IT[:, 2]
     th1 = np.arctan2(z[0], z[2])
-    th2 = np.arctan2(-z[1], np.hypot(z[0], z[2]))
-    x0 = np.array([np.cos(th1), 0.0, -np.sin(th1)])  # R_y(th1) R_x(th2) e_x
+    x0 = np.array([np.cos(th1), 0.0, -np.sin(th1)])  # R_y(th1) R_x(th2) e_x: no th2 in it
     y0 = np.cross(z, x0)
     x = R_IT[:, 0]
     return float(np.arctan2(x @ y0, x @ x0))
@@ -187,8 +186,9 @@ class FixtureController(LeafSystem):
     """
 
     def __init__(self, plant: MultibodyPlant, arm: ModelInstanceIndex, tip: Frame,
-                 X_WI: RigidTransform, gains: FixtureGains) -> None:
+                 X_WI: RigidTransform, gains: FixtureGains, time_step: float) -> None:
         super().__init__()
+        self.time_step = float(time_step)
         self.kin = _Kinematics(plant, arm, tip, X_WI)
         self.gains = gains
         self.n = plant.num_velocities(arm)
@@ -253,5 +253,8 @@ class FixtureController(LeafSystem):
         e_dot = np.concatenate(rates) - J @ v
         F = K @ e + D @ e_dot + Lam @ np.concatenate(accels)
         tau += J.T @ F
-        tau -= (g.Dcomanip if mode is Mode.COMANIPULATION else g.Dq) * v
+        # Joint damping, capped per joint so that the explicit damping of a light joint (the
+        # wrist roll carries a few 1e-5 kg m^2) stays stable at the plant's time step.
+        d = g.Dcomanip if mode is Mode.COMANIPULATION else g.Dq
+        tau -= np.minimum(d, 0.5 * np.diag(M) / self.time_step) * v
         output.SetFromVector(tau)

@@ -17,13 +17,15 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.multibody.math import SpatialForce
 from pydrake.multibody.parsing import Parser
-from pydrake.multibody.plant import (AddMultibodyPlantSceneGraph,
-                                     ExternallyAppliedSpatialForce, MultibodyPlant)
+from pydrake.multibody.plant import (
+    AddMultibodyPlantSceneGraph,
+    ExternallyAppliedSpatialForce,
+    MultibodyPlant,
+)
 from pydrake.multibody.tree import FixedOffsetFrame, Frame
 from pydrake.solvers import Solve
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
 
-from endo_drake.kinematics import EndoscopeModel
 from endo_drake.paths import SDF_DIR, register_package
 from endo_drake.scenario import Scenario
 from endo_drake.stations.fixture import FixtureController, FixtureGains, TipReference, roll_angle
@@ -161,7 +163,7 @@ def MakeSimStation(scenario: Scenario) -> Diagram:
     """
     st = scenario.station
     builder = DiagramBuilder()
-    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, st.time_step_s)
+    plant, _ = AddMultibodyPlantSceneGraph(builder, st.time_step_s)
     plant.set_name("plant")
     parser = Parser(plant)
     register_package(parser.package_map())
@@ -194,7 +196,7 @@ def MakeSimStation(scenario: Scenario) -> Diagram:
                          damping_ratio=st.damping_ratio,
                          comanipulation_damping=st.comanipulation_damping)
     controller = builder.AddNamedSystem("fixture", FixtureController(plant, arm, tip, X_WI,
-                                                                     gains))
+                                                                     gains, period))
     state = builder.AddNamedSystem("endoscope_state",
                                    EndoscopeState(plant, arm, tip, camera, X_WI))
     wrench = builder.AddNamedSystem("external_wrench", ExternalWrench(

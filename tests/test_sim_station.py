@@ -1,0 +1,100 @@
+"""The simulated station: ports, the holder controller, comanipulation and home."""
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from endo_drake.scenario import load_scenario
+from endo_drake.stations.fixture import critical_damping, roll_angle
+from endo_drake.stations.sim import MakeSimStation
+
+INPUTS = {"tip_velocity_command": 3, "roll_rate_command": 1, "mode_command": 1,
+          "applied_wrench": 6}
+VECTOR_OUTPUTS = {"endoscope_q": 4, "camera_twist": 6, "rcm_deviation": 1}
+
+
+@pytest.fixture(scope="module")
+def station():
+    return MakeSimStation(load_scenario("default"))
+
+
+def run(station, duration, v=(0.0, 0.0, 0.0), mode=0, wrench=(0.0,) * 6, roll_rate=0.0,
+        samples=20):
+    ctx = station.CreateDefaultContext()
+    station.GetInputPort("tip_velocity_command").FixValue(ctx, np.asarray(v, float))
+    station.GetInputPort("roll_rate_command").FixValue(ctx, [roll_rate])
+    station.GetInputPort("mode_command").FixValue(ctx, [float(mode)])
+    station.GetInputPort("applied_wrench").FixValue(ctx, np.asarray(wrench, float))
+    sim = Simulator(station, ctx)
+    tips, rcm, qs = [], [], []
+    for k in range(samples + 1):
+        sim.AdvanceTo(duration * k / samples)
+        tips.append(station.GetOutputPort("tip_pose").Eval(ctx).translation().copy())
+        rcm.append(station.GetOutputPort("rcm_deviation").Eval(ctx)[0])
+        qs.append(station.GetOutputPort("endoscope_q").Eval(ctx).copy())
+    return np.array(tips), np.array(rcm), np.array(qs), ctx
+
+
+def test_ports_exist_with_their_sizes(station):
+    for name, size in INPUTS.items():
+        assert station.GetInputPort(name).size() == size
+    for name, size in VECTOR_OUTPUTS.items():
+        assert station.GetOutputPort(name).size() == size
+    ctx = station.CreateDefaultContext()
+    X_IC = station.GetOutputPort("camera_pose").Eval(ctx)
+    q = station.GetOutputPort("endoscope_q").Eval(ctx)
+    scenario = load_scenario("default")
+    np.testing.assert_allclose(q, scenario.station.initial_q, atol=1e-3)
+    model = scenario.endoscope.model()
+    np.testing.assert_allclose(X_IC.GetAsMatrix4(), model.camera_pose(q), atol=1e-3)
+
+
+def test_constant_command_moves_the_tip_at_the_speed_limit_and_keeps_the_rcm(station):
+    tips, rcm, _, _ = run(station, 2.0, v=(0.05, 0.0, 0.0), samples=40)
+    speeds = np.linalg.norm(np.diff(tips, axis=0), axis=1) / 0.05
+    assert np.all(speeds <= 0.02 * 1.03)  # the sampling of 1 ms steps in 50 ms: 3 %
+    assert np.median(speeds[10:]) > 0.019
+    assert rcm.max() < 0.001  # measured: 0.06 mm
+
+
+def test_slow_command_is_followed(station):
+    tips, _, _, _ = run(station, 2.0, v=(0.0, 0.005, 0.0), samples=20)
+    speeds = np.linalg.norm(np.diff(tips, axis=0), axis=1) / 0.1
+    assert abs(np.median(speeds[5:]) - 0.005) < 0.0005
+
+
+def test_holding_still_and_roll_rate(station):
+    tips, _, _, _ = run(station, 1.0)
+    assert np.linalg.norm(tips[-1] - tips[0]) < 1e-4
+    _, _, qs, _ = run(station, 1.0, roll_rate=0.2, samples=10)
+    assert abs(qs[-1][3] - 0.2 * 1.0) < 0.03
+
+
+def test_comanipulation_moves_with_a_force_and_stays_without(station):
+    still, rcm, _, _ = run(station, 1.0, mode=1)
+    assert np.linalg.norm(still[-1] - still[0]) < 5e-4
+    pushed, rcm, _, _ = run(station, 1.0, mode=1, wrench=[0, 0, 0, 2.0, 0, 0])
+    assert np.linalg.norm(pushed[-1] - pushed[0]) > 0.003
+    assert rcm.max() < 0.002  # the incision still holds the shaft
+
+
+def test_go_home(station):
+    scenario = load_scenario("default")
+    home = np.asarray(scenario.station.home_q)
+    _, _, qs, _ = run(station, 3.0, mode=2, samples=10)
+    np.testing.assert_allclose(qs[-1][:3], home[:3], atol=1e-3)
+
+
+def test_bad_mode_and_commands_hold(station):
+    tips, _, _, _ = run(station, 0.5, v=(np.nan, 0, 0), mode=7)
+    assert np.all(np.isfinite(tips)) and np.linalg.norm(tips[-1] - tips[0]) < 1e-4
+
+
+def test_roll_angle_and_critical_damping():
+    from endo_drake.kinematics import EndoscopeModel
+    m = EndoscopeModel()
+    for roll in (-0.5, 0.0, 0.3):
+        assert abs(roll_angle(m.tip_pose([0.2, -0.1, 0.1, roll])[:3, :3]) - roll) < 1e-12
+    Lam, K = np.diag([2.0, 0.5]), np.diag([300.0, 300.0])
+    D = critical_damping(Lam, K, 1.0)
+    np.testing.assert_allclose(D, np.diag(2 * np.sqrt([600.0, 150.0])), rtol=1e-9)
