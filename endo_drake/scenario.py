@@ -257,6 +257,14 @@ class StationConfig:
     comanipulation_damping: float = _field(0.5, ge=0.0)
     # Rendered images: the camera's resolution scaled by this (1920x1080 * 0.25 = 480x270).
     render_scale: float = _field(0.25, gt=0.0, le=1.0)
+    render_cameras: bool = True
+    vignetting: float = _field(0.45, ge=0.0, le=1.0)
+    # Grasper joints (pivot_y, pivot_x, insertion m, roll, jaw_a, jaw_b) held until the
+    # simulated surgeon drives them; the defaults put both tips in view.
+    left_grasper_q: list[float] = _field([0.4967, 0.5953, 0.1928, 0.0, 0.3, 0.3], ge=-3.2, le=3.2,
+                                          length=6)
+    right_grasper_q: list[float] = _field([-0.4967, 0.5952, 0.1928, 0.0, 0.0, 0.0], ge=-3.2, le=3.2,
+                                           length=6)
     render_rate_hz: float = _field(10.0, gt=0.0, le=240.0)
 
     def _check(self, path: str) -> None:

@@ -15,7 +15,8 @@ VECTOR_OUTPUTS = {"endoscope_q": 4, "camera_twist": 6, "rcm_deviation": 1}
 
 @pytest.fixture(scope="module")
 def station():
-    return MakeSimStation(load_scenario("default"))
+    """The station without rendering, for the dynamics (rendering: test_sim_cameras.py)."""
+    return MakeSimStation(load_scenario("default", overrides={"station.render_cameras": False}))
 
 
 def run(station, duration, v=(0.0, 0.0, 0.0), mode=0, wrench=(0.0,) * 6, roll_rate=0.0,

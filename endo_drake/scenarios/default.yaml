@@ -83,3 +83,9 @@ station:                      # the simulated station (ours: geometry of the sce
   comanipulation_damping: 0.5              # N m s/rad per joint
   render_scale: 0.25                       # 1920x1080 -> 480x270 rendered
   render_rate_hz: 10.0
+  render_cameras: true
+  vignetting: 0.45                         # brightness 1 - 0.45 r^2 in the content disc
+  # Grasper joints (pivot_y, pivot_x, insertion, roll, jaw_a, jaw_b): tips 18 mm left and right
+  # of the view's centre at 8 cm (stations.grasper.grasper_q), the left jaws open.
+  left_grasper_q: [0.4967, 0.5953, 0.1928, 0.0, 0.3, 0.3]
+  right_grasper_q: [-0.4967, 0.5952, 0.1928, 0.0, 0.0, 0.0]

@@ -13,6 +13,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 from pydrake.common.value import AbstractValue
+from pydrake.geometry import LightParameter, MakeRenderEngineVtk, RenderEngineVtkParams
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.multibody.math import SpatialForce
@@ -22,15 +23,24 @@ from pydrake.multibody.plant import (
     ExternallyAppliedSpatialForce,
     MultibodyPlant,
 )
-from pydrake.multibody.tree import FixedOffsetFrame, Frame
+from pydrake.multibody.tree import BodyIndex, FixedOffsetFrame, Frame, PdControllerGains
 from pydrake.solvers import Solve
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import ConstantVectorSource
+from pydrake.systems.sensors import RgbdSensor, RgbdSensorDiscrete
 
 from endo_drake.paths import SDF_DIR, register_package
 from endo_drake.scenario import Scenario
+from endo_drake.stations.camera import (
+    EndoscopeOptics,
+    ImageTime,
+    TrueTips,
+    camera_info,
+    render_cameras,
+)
 from endo_drake.stations.fixture import FixtureController, FixtureGains, TipReference, roll_angle
 
-__all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "incision_frame"]
+__all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "body_labels", "incision_frame"]
 
 
 def incision_frame(scenario: Scenario) -> RigidTransform:
@@ -146,12 +156,66 @@ def _solve_arm(plant: MultibodyPlant, arm, tip: Frame, X_WT: RigidTransform,
                                 1e-4)
     prog = ik.get_mutable_prog()
     q = ik.q()
-    prog.SetInitialGuess(q, guess)
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, arm, guess)
+    prog.SetInitialGuess(q, plant.GetPositions(context))
     result = Solve(prog)
     if not result.is_success():
         raise RuntimeError(f"the arm cannot put the endoscope tip at "
                            f"{np.round(X_WT.translation(), 4).tolist()} m")
     return plant.GetPositionsFromArray(arm, result.GetSolution(q))
+
+
+def _add_cameras(builder: DiagramBuilder, plant: MultibodyPlant, scene_graph,
+                 scenario: Scenario, camera: Frame, graspers: dict) -> None:
+    """Left/right RgbdSensors on the endoscope's camera frames (1.6 mm apart along x of {c}),
+    rendered at the scenario's rate with a light on the endoscope, through the optics; the
+    ground-truth tips. Exports the image ports."""
+    st = scenario.station
+    params = RenderEngineVtkParams()
+    params.default_clear_color = [0.0, 0.0, 0.0]
+    params.lights = [LightParameter(type="spot", frame="camera", position=[0.0, 0.0, 0.0],
+                                    direction=[0.0, 0.0, 1.0], cone_angle=75.0,
+                                    intensity=1.6, attenuation_values=[0.3, 0.0, 12.0])]
+    scene_graph.AddRenderer("endoscope", MakeRenderEngineVtk(params))
+    width = max(16, int(round(scenario.camera.width_px * st.render_scale)))
+    height = max(16, int(round(scenario.camera.height_px * st.render_scale)))
+    info = camera_info(width, height, scenario.endoscope.field_of_view_deg)
+    color, depth = render_cameras(info, "endoscope")
+    body = camera.body()
+    parent = plant.GetBodyFrameIdOrThrow(body.index())
+    X_BC = camera.GetFixedPoseInBodyFrame()
+    baseline = scenario.endoscope.stereo_baseline_mm / 1000.0
+    period = 1.0 / st.render_rate_hz
+    for side, X in (("left", X_BC), ("right", X_BC @ RigidTransform([baseline, 0.0, 0.0]))):
+        sensor = RgbdSensorDiscrete(RgbdSensor(parent, X, color, depth), period, True)
+        sensor = builder.AddNamedSystem(f"{side}_camera", sensor)
+        builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
+        optics = builder.AddNamedSystem(f"{side}_optics",
+                                        EndoscopeOptics(width, height, st.vignetting))
+        builder.Connect(sensor.color_image_output_port(), optics.get_input_port(0))
+        builder.Connect(sensor.label_image_output_port(), optics.get_input_port(1))
+        builder.ExportOutput(optics.GetOutputPort("image"), f"{side}_image")
+        builder.ExportOutput(optics.GetOutputPort("label_image"), f"{side}_label_image")
+        if side == "left":
+            builder.ExportOutput(sensor.depth_image_32F_output_port(), "depth_image")
+            clock = builder.AddNamedSystem("image_time", ImageTime(period))
+            builder.ExportOutput(clock.get_output_port(0), "image_time")
+    tips = {(side, jaw): plant.GetFrameByName(f"tip_{jaw}", g)
+            for side, g in graspers.items() for jaw in ("a", "b")}
+    truth = builder.AddNamedSystem("true_tips", TrueTips(plant, camera, tips, info))
+    builder.Connect(plant.get_state_output_port(), truth.get_input_port(0))
+    builder.ExportOutput(truth.get_output_port(0), "true_tips")
+
+
+def body_labels(plant: MultibodyPlant) -> dict[int, str]:
+    """Render label value -> "model/body" it shows (MultibodyPlant labels each visual geometry
+    with its body's index), e.g. "left_grasper/jaw_a"."""
+    labels = {}
+    for i in range(plant.num_bodies()):
+        body = plant.get_body(BodyIndex(i))
+        labels[i] = f"{plant.GetModelInstanceName(body.model_instance())}/{body.name()}"
+    return labels
 
 
 def MakeSimStation(scenario: Scenario) -> Diagram:
@@ -163,7 +227,7 @@ def MakeSimStation(scenario: Scenario) -> Diagram:
     """
     st = scenario.station
     builder = DiagramBuilder()
-    plant, _ = AddMultibodyPlantSceneGraph(builder, st.time_step_s)
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, st.time_step_s)
     plant.set_name("plant")
     parser = Parser(plant)
     register_package(parser.package_map())
@@ -174,9 +238,25 @@ def MakeSimStation(scenario: Scenario) -> Diagram:
     plant.WeldFrames(plant.GetFrameByName("flange", arm),
                      plant.GetFrameByName("endoscope", scope))
     # (The SDF's joint effort limits give each arm joint its actuator.)
+    (trainer,) = parser.AddModels(url="package://endo_drake/lastt_trainer.sdf")
+    graspers = {}
+    grasper_sdf = (SDF_DIR / "grasper.sdf").read_text()
+    for side in ("left", "right"):
+        (g,) = parser.AddModelsFromString(
+            grasper_sdf.replace('<model name="grasper">', f'<model name="{side}_grasper">'),
+            "sdf")
+        plant.WeldFrames(plant.GetFrameByName(f"{side}_incision", trainer),
+                         plant.GetFrameByName("trocar", g))
+        graspers[side] = g
     tip = plant.GetFrameByName("tip", scope)
     model = scenario.endoscope.model()
     camera = plant.AddFrame(FixedOffsetFrame("camera", tip, RigidTransform(model.X_TC)))
+    gains = {"pivot_y": (20.0, 0.5), "pivot_x": (20.0, 0.5), "insertion": (400.0, 8.0),
+             "roll": (1.0, 0.02), "jaw_a_joint": (0.5, 0.005), "jaw_b_joint": (0.5, 0.005)}
+    for g in graspers.values():  # (actuator indices by model exist only after Finalize)
+        for name, (kp, kd) in gains.items():
+            plant.GetJointActuatorByName(name, g).set_controller_gains(
+                PdControllerGains(p=kp, d=kd))
     plant.Finalize()
 
     X_WI = incision_frame(scenario)
@@ -201,6 +281,16 @@ def MakeSimStation(scenario: Scenario) -> Diagram:
                                    EndoscopeState(plant, arm, tip, camera, X_WI))
     wrench = builder.AddNamedSystem("external_wrench", ExternalWrench(
         plant.GetBodyByName("endoscope", scope).index()))
+
+    for side, g in graspers.items():
+        q_d = np.asarray(getattr(st, f"{side}_grasper_q"), float)
+        hold = builder.AddNamedSystem(f"{side}_grasper_hold",
+                                      ConstantVectorSource(np.concatenate([q_d, np.zeros(6)])))
+        builder.Connect(hold.get_output_port(0), plant.get_desired_state_input_port(g))
+        plant.SetDefaultPositions(g, q_d)
+
+    if st.render_cameras:
+        _add_cameras(builder, plant, scene_graph, scenario, camera, graspers)
 
     arm_state = plant.get_state_output_port(arm)
     builder.Connect(arm_state, controller.get_input_port(0))

@@ -1,0 +1,131 @@
+"""The endoscope's cameras in the simulated station: rendering set-up, the optics that make
+the picture look endoscopic (circular content area on black, vignetting), and ground-truth
+tool tips.
+
+Camera frames follow Drake and OpenCV: x right, y down, z forward. The content area is the disc
+inscribed in the image height; the field of view (scenario endoscope.field_of_view_deg, the
+paper's simulation used 120 deg) spans that disc's diameter.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import (
+    ClippingRange,
+    ColorRenderCamera,
+    DepthRange,
+    DepthRenderCamera,
+    RenderCameraCore,
+    RenderLabel,
+)
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import Frame
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import CameraInfo, ImageLabel16I, ImageRgba8U
+
+__all__ = ["EndoscopeOptics", "ImageTime", "TrueTip", "TrueTips", "camera_info",
+           "render_cameras"]
+
+
+def camera_info(width: int, height: int, field_of_view_deg: float) -> CameraInfo:
+    """Intrinsics whose inscribed disc (radius height/2) spans the field of view."""
+    f = (height / 2.0) / np.tan(np.deg2rad(field_of_view_deg) / 2.0)
+    return CameraInfo(width, height, f, f, (width - 1) / 2.0, (height - 1) / 2.0)
+
+
+def render_cameras(info: CameraInfo, renderer: str) -> tuple[ColorRenderCamera,
+                                                              DepthRenderCamera]:
+    """Colour and depth cameras for an endoscope: clipping from 2 mm to 0.5 m."""
+    core = RenderCameraCore(renderer, info, ClippingRange(0.002, 0.5), RigidTransform())
+    return ColorRenderCamera(core), DepthRenderCamera(core, DepthRange(0.002, 0.5))
+
+
+class EndoscopeOptics(LeafSystem):
+    """Colour image -> endoscopic image: black outside the inscribed disc, vignetting inside
+    (brightness 1 - strength r^2, r the normalized radius). Label image -> the same with
+    RenderLabel.kEmpty outside the disc."""
+
+    def __init__(self, width: int, height: int, vignetting: float = 0.45) -> None:
+        super().__init__()
+        yy, xx = np.mgrid[0:height, 0:width]
+        r = np.hypot(xx - (width - 1) / 2.0, yy - (height - 1) / 2.0) / (height / 2.0)
+        self.inside = r <= 1.0
+        self.gain = np.where(self.inside, 1.0 - vignetting * r**2, 0.0)[..., None]
+        self.DeclareAbstractInputPort("color", AbstractValue.Make(ImageRgba8U(width, height)))
+        self.DeclareAbstractInputPort("label", AbstractValue.Make(ImageLabel16I(width, height)))
+        self.DeclareAbstractOutputPort("image", lambda: AbstractValue.Make(
+            ImageRgba8U(width, height)), self._color)
+        self.DeclareAbstractOutputPort("label_image", lambda: AbstractValue.Make(
+            ImageLabel16I(width, height)), self._label)
+
+    def _color(self, context, output) -> None:
+        src = self.get_input_port(0).Eval(context).data
+        img = output.get_mutable_value()
+        rgb = src[..., :3].astype(np.float32) * self.gain
+        img.mutable_data[..., :3] = np.clip(rgb, 0, 255).astype(np.uint8)
+        img.mutable_data[..., 3] = 255
+
+    def _label(self, context, output) -> None:
+        src = self.get_input_port(1).Eval(context).data
+        img = output.get_mutable_value()
+        img.mutable_data[:] = np.where(self.inside[..., None], src, int(RenderLabel.kEmpty))
+
+
+class ImageTime(LeafSystem):
+    """image_time (1): the time of the cameras' last sample, s (they sample periodically from
+    t = 0 with the same period; Drake's RgbdSensorDiscrete image_time port is abstract)."""
+
+    def __init__(self, period: float) -> None:
+        super().__init__()
+        state = self.DeclareDiscreteState(1)
+        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._sample)
+        self.DeclareStateOutputPort("image_time", state)
+
+    def _sample(self, context, discrete_state) -> None:
+        discrete_state.get_mutable_vector().SetAtIndex(0, context.get_time())
+
+
+@dataclasses.dataclass(frozen=True)
+class TrueTip:
+    """A jaw tip: side ("left"/"right"), jaw ("a"/"b"), position in {c} (m), pixel (x, y) in
+    the left image, and whether it is in view (in front, inside the content disc)."""
+
+    side: str
+    jaw: str
+    p_C: tuple[float, float, float]
+    pixel: tuple[float, float]
+    visible: bool
+
+
+class TrueTips(LeafSystem):
+    """Ground-truth tips of both graspers from the plant's state (abstract list[TrueTip])."""
+
+    def __init__(self, plant: MultibodyPlant, camera: Frame, tips: dict[tuple[str, str], Frame],
+                 info: CameraInfo) -> None:
+        super().__init__()
+        self.plant, self.camera, self.tips, self.info = plant, camera, tips, info
+        self.context = plant.CreateDefaultContext()
+        self.DeclareVectorInputPort("plant_state", plant.num_multibody_states())
+        self.DeclareAbstractOutputPort("true_tips", lambda: AbstractValue.Make([]), self._calc)
+
+    def _calc(self, context, output) -> None:
+        self.plant.SetPositionsAndVelocities(self.context, self.get_input_port(0).Eval(context))
+        info = self.info
+        out = []
+        for (side, jaw), frame in self.tips.items():
+            p = self.plant.CalcRelativeTransform(self.context, self.camera, frame).translation()
+            if p[2] > 1e-6:
+                u = info.focal_x() * p[0] / p[2] + info.center_x()
+                v = info.focal_y() * p[1] / p[2] + info.center_y()
+                r = np.hypot(u - (info.width() - 1) / 2.0, v - (info.height() - 1) / 2.0)
+                visible = bool(r <= info.height() / 2.0)
+            else:
+                u = v = float("nan")
+                visible = False
+            out.append(TrueTip(side, jaw, tuple(float(c) for c in p), (float(u), float(v)),
+                               visible))
+        output.set_value(out)

@@ -1,0 +1,34 @@
+"""Grasper kinematics about its trocar (sdf/grasper.sdf): joint values for a wanted tip.
+
+The chain pivot_y, pivot_x, insertion is the endoscope's (theta1, theta2, l) chain: the wrist is
+at d R_y(a) R_x(b) e3 in the trocar frame {g} (z into the body). Pure numpy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from endo_drake.kinematics import as_finite_vector
+
+__all__ = ["JAW_LENGTH_M", "grasper_q"]
+
+#: Jaw length of sdf/grasper.sdf, m.
+JAW_LENGTH_M = 0.015
+
+
+def grasper_q(p_G_tip: np.ndarray, opening: float = 0.0, roll: float = 0.0) -> np.ndarray:
+    """(pivot_y, pivot_x, insertion, roll, jaw_a, jaw_b) that put the closed jaws' end at
+    p_G_tip (m, in {g}); `opening` (rad) opens each jaw by half of it.
+
+    Raises:
+        ValueError: the tip is not in front of the trocar (z <= 0) or too close to it.
+    """
+    p = as_finite_vector("p_G_tip", p_G_tip, 3)
+    if p[2] <= 0.0 or np.linalg.norm(p) <= JAW_LENGTH_M + 0.01:
+        raise ValueError(f"grasper tip {p.tolist()} m is not reachable through the trocar")
+    direction = p / np.linalg.norm(p)
+    wrist = p - JAW_LENGTH_M * direction
+    d = float(np.linalg.norm(wrist))
+    a = float(np.arctan2(wrist[0], wrist[2]))
+    b = float(np.arctan2(-wrist[1], np.hypot(wrist[0], wrist[2])))
+    return np.array([a, b, d, roll, opening / 2.0, opening / 2.0])

@@ -1,0 +1,93 @@
+"""The simulated station's cameras: ports, endoscopic look, ground-truth tips vs labels."""
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from endo_drake.scenario import load_scenario
+from endo_drake.stations.grasper import grasper_q
+from endo_drake.stations.sim import MakeSimStation, body_labels
+
+
+@pytest.fixture(scope="module")
+def station():
+    return MakeSimStation(load_scenario("default"))
+
+
+def context(station):
+    ctx = station.CreateDefaultContext()
+    for name, value in (("tip_velocity_command", [0, 0, 0]), ("roll_rate_command", [0]),
+                        ("mode_command", [0.0]), ("applied_wrench", np.zeros(6))):
+        station.GetInputPort(name).FixValue(ctx, value)
+    return ctx
+
+
+def render(station, ctx, side="left"):
+    """Render now (the station's cameras sample at their rate; evaluate the sensor itself)."""
+    cam = station.GetSubsystemByName(f"{side}_camera")
+    sensor = cam.sensor()
+    cam_ctx = cam.GetMyContextFromRoot(ctx)
+    sensor_ctx = cam.GetSubsystemContext(sensor, cam_ctx)
+    optics = station.GetSubsystemByName(f"{side}_optics")
+    color = sensor.color_image_output_port().Eval(sensor_ctx)
+    label = sensor.label_image_output_port().Eval(sensor_ctx)
+    o_ctx = optics.CreateDefaultContext()
+    optics.get_input_port(0).FixValue(o_ctx, color)
+    optics.get_input_port(1).FixValue(o_ctx, label)
+    return (optics.GetOutputPort("image").Eval(o_ctx).data,
+            optics.GetOutputPort("label_image").Eval(o_ctx).data[..., 0])
+
+
+def test_image_ports_and_sizes(station):
+    ctx = context(station)
+    Simulator(station, ctx).AdvanceTo(0.15)
+    img = station.GetOutputPort("left_image").Eval(ctx)
+    assert (img.width(), img.height()) == (480, 270)
+    for name in ("right_image", "left_label_image", "right_label_image", "depth_image"):
+        port = station.GetOutputPort(name).Eval(ctx)
+        assert (port.width(), port.height()) == (480, 270)
+    assert station.GetOutputPort("image_time").Eval(ctx)[0] == pytest.approx(0.1)
+    assert len(station.GetOutputPort("true_tips").Eval(ctx)) == 4
+
+
+def test_endoscopic_look_and_both_tools_in_view(station):
+    ctx = context(station)
+    img, label = render(station, ctx)
+    assert np.all(img[0, 0, :3] == 0) and np.all(img[-1, -1, :3] == 0)  # black surround
+    centre = img[135, 240, :3].astype(int).sum()
+    rim = img[135, 110, :3].astype(int).sum()
+    assert centre > 0
+    names = body_labels(station.GetSubsystemByName("plant"))
+    seen = {names.get(int(v), "") for v in np.unique(label)}
+    assert {"left_grasper/shaft", "right_grasper/shaft"} <= seen
+    tips = station.GetOutputPort("true_tips").Eval(ctx)
+    assert all(t.visible for t in tips)
+    del rim
+
+
+def test_true_tip_pixels_are_labelled_as_their_jaw(station):
+    rng = np.random.default_rng(4)
+    plant = station.GetSubsystemByName("plant")
+    names = body_labels(plant)
+    checked = 0
+    for _ in range(8):
+        ctx = context(station)
+        pc = plant.GetMyContextFromRoot(ctx)
+        camera = plant.GetFrameByName("camera")
+        for side, sign in (("left", -1), ("right", 1)):
+            g = plant.GetModelInstanceByName(f"{side}_grasper")
+            X_GC = plant.CalcRelativeTransform(pc, plant.GetFrameByName("trocar", g), camera)
+            s = np.array([sign * rng.uniform(0.008, 0.02), rng.uniform(-0.012, 0.012),
+                          rng.uniform(0.06, 0.09)])
+            plant.SetPositions(pc, g, grasper_q(X_GC @ s, opening=rng.uniform(0.0, 0.8),
+                                                roll=rng.uniform(-1, 1)))
+        _, label = render(station, ctx)
+        for tip in station.GetOutputPort("true_tips").Eval(ctx):
+            if not tip.visible:
+                continue
+            x, y = int(round(tip.pixel[0])), int(round(tip.pixel[1]))
+            patch = label[max(0, y - 1):y + 2, max(0, x - 1):x + 2]
+            jaw = f"{tip.side}_grasper/jaw_{tip.jaw}"
+            assert jaw in {names.get(int(v), "") for v in np.unique(patch)}, (tip, jaw)
+            checked += 1
+    assert checked >= 24
