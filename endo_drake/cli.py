@@ -82,6 +82,12 @@ def _cmd_stereo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_station(args: argparse.Namespace) -> int:
+    from endo_drake.analysis import station_rtf
+    station_rtf.main(Path(args.out), Path(args.figures) if args.figures else None)
+    return 0
+
+
 def _cmd_localize_eval(args: argparse.Namespace) -> int:
     from endo_drake.analysis import localize_eval
     localize_eval.main(Path(args.out), frames=args.frames,
@@ -301,6 +307,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also write a sheet of real-frame overlays into this folder "
                          "(analysis/figures for the committed one)")
     le.set_defaults(func=_cmd_localize_eval)
+    sn = studies.add_parser(
+        "station", help="simulated station: real-time factor, RCM at the speed limit, picture",
+        description="Real-time factor of the simulated station alone and with both cameras at "
+                    "10 and 30 Hz, the RCM deviation at the speed limit, and (with --figures) "
+                    "a rendered left image beside its label image.")
+    _add_out(sn, "station")
+    sn.add_argument("--figures", default=None, help="write the picture into this folder")
+    sn.set_defaults(func=_cmd_station)
 
     bn = sub.add_parser(
         "bench", help="time each stage (median, p90, max, peak memory)",
