@@ -274,6 +274,20 @@ class StationConfig:
 
 
 @dataclasses.dataclass
+class SurgeonConfig:
+    """The simulated surgeon of the station (surgeon.plan_lastt)."""
+
+    enabled: bool = True
+    seed: int = _field(0, ge=0)
+    pins: int = _field(12, ge=1, le=12)
+    speed_m_s: float = _field(0.03, gt=0.0, le=1.0)
+    fast_speed_m_s: float = _field(0.12, gt=0.0, le=2.0)
+    fast_move_probability: float = _field(0.15, ge=0.0, le=1.0)
+    pause_s: float = _field(0.4, ge=0.0, le=10.0)
+    dominant: str = _field("right", choices=("left", "right"))
+
+
+@dataclasses.dataclass
 class Scenario:
     """Everything one run needs; see the section classes for units."""
 
@@ -288,6 +302,7 @@ class Scenario:
     supervision: SupervisionConfig = dataclasses.field(default_factory=SupervisionConfig)
     robot: RobotConfig = dataclasses.field(default_factory=RobotConfig)
     station: StationConfig = dataclasses.field(default_factory=StationConfig)
+    surgeon: SurgeonConfig = dataclasses.field(default_factory=SurgeonConfig)
 
     def _check(self, path: str) -> None:
         if not self.name:

@@ -85,7 +85,17 @@ station:                      # the simulated station (ours: geometry of the sce
   render_rate_hz: 10.0
   render_cameras: true
   vignetting: 0.45                         # brightness 1 - 0.45 r^2 in the content disc
-  # Grasper joints (pivot_y, pivot_x, insertion, roll, jaw_a, jaw_b): tips 18 mm left and right
-  # of the view's centre at 8 cm (stations.grasper.grasper_q), the left jaws open.
+  # Grasper joints (pivot_y, pivot_x, insertion, roll, jaw_a, jaw_b) when the surgeon is off:
+  # tips 18 mm left and right of the view's centre at 8 cm (stations.grasper.grasper_q).
   left_grasper_q: [0.4967, 0.5953, 0.1928, 0.0, 0.3, 0.3]
   right_grasper_q: [-0.4967, 0.5952, 0.1928, 0.0, 0.0, 0.0]
+
+surgeon:                      # the simulated surgeon doing the LASTT exercise (ours)
+  enabled: true
+  seed: 0
+  pins: 12
+  speed_m_s: 0.03             # usual tip speed
+  fast_speed_m_s: 0.12        # the fast moves that leave the view
+  fast_move_probability: 0.15 # per pin
+  pause_s: 0.4
+  dominant: right             # the paper's users: right-handed

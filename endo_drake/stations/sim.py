@@ -1,10 +1,11 @@
 """The simulated station: `MakeSimStation(scenario)`.
 
 A MultibodyPlant with the Virtuose-like arm holding the endoscope through the incision of the
-trainer's top wall, the holder controller (stations.fixture), and the ports of DESIGN.md's
-"Station ports" table. World frame: z up; the incision frame {i} has z pointing down into the
-trainer. Status: arm, endoscope, fixture, comanipulation, home and the endoscope state ports;
-the rendered cameras, graspers and the simulated surgeon are the next steps of the scene issue.
+trainer's top wall (the LASTT box trainer), the holder controller (stations.fixture), two
+PD-driven graspers through their trocars moved by the simulated surgeon (stations.surgeon), the
+stereo cameras (stations.camera), and the ports of DESIGN.md's "Station ports" table. World
+frame: z up, the trainer's floor at z = 0; the incision frame {i} has z pointing into the
+trainer.
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ from endo_drake.stations.camera import (
     render_cameras,
 )
 from endo_drake.stations.fixture import FixtureController, FixtureGains, TipReference, roll_angle
+from endo_drake.stations.surgeon import SimulatedSurgeon
+from endo_drake.surgeon import plan_lastt
 
 __all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "body_labels", "incision_frame"]
 
@@ -282,11 +285,25 @@ def MakeSimStation(scenario: Scenario) -> Diagram:
     wrench = builder.AddNamedSystem("external_wrench", ExternalWrench(
         plant.GetBodyByName("endoscope", scope).index()))
 
+    sur = scenario.surgeon
+    if sur.enabled:
+        plan = plan_lastt(sur.seed, sur.pins, sur.speed_m_s, sur.pause_s,
+                          sur.fast_move_probability, sur.fast_speed_m_s, sur.dominant)
+        context = plant.CreateDefaultContext()
+        X_WG = {side: plant.CalcRelativeTransform(context, plant.world_frame(),
+                                                  plant.GetFrameByName("trocar", g))
+                for side, g in graspers.items()}
+        surgeon = builder.AddNamedSystem("surgeon", SimulatedSurgeon(plan, X_WG))
     for side, g in graspers.items():
-        q_d = np.asarray(getattr(st, f"{side}_grasper_q"), float)
-        hold = builder.AddNamedSystem(f"{side}_grasper_hold",
-                                      ConstantVectorSource(np.concatenate([q_d, np.zeros(6)])))
-        builder.Connect(hold.get_output_port(0), plant.get_desired_state_input_port(g))
+        if sur.enabled:
+            source = surgeon.GetOutputPort(f"{side}_desired_state")
+            q_d = surgeon.q(side, 0.0)
+        else:
+            q_d = np.asarray(getattr(st, f"{side}_grasper_q"), float)
+            hold = builder.AddNamedSystem(
+                f"{side}_grasper_hold", ConstantVectorSource(np.concatenate([q_d, np.zeros(6)])))
+            source = hold.get_output_port(0)
+        builder.Connect(source, plant.get_desired_state_input_port(g))
         plant.SetDefaultPositions(g, q_d)
 
     if st.render_cameras:
