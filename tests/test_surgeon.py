@@ -32,7 +32,7 @@ def test_tools_stay_inside_the_trainer_and_keep_the_speed(seed):
     lo = np.array([r[0] for r in TRAINER_INTERIOR])
     hi = np.array([r[1] for r in TRAINER_INTERIOR])
     for hand in ("left", "right"):
-        ts, states = samples(plan, hand)
+        _, states = samples(plan, hand)
         ps = np.array([s[0] for s in states])
         assert np.all(ps >= lo - 1e-9) and np.all(ps <= hi + 1e-9)
         speeds = np.array([np.linalg.norm(s[1]) for s in states])
