@@ -62,24 +62,24 @@ class SurgeonPlan:
 
     frames: dict[str, list[Keyframe]]
 
-    @property
-    def duration(self) -> float:
-        """Length of one pass of the plan, s."""
-        return max(f[-1].t for f in self.frames.values())
+    def __post_init__(self) -> None:
+        self._times = {h: np.array([f.t for f in fs]) for h, fs in self.frames.items()}
+        self._points = {h: np.array([f.p for f in fs]) for h, fs in self.frames.items()}
+        self.duration = max(float(ts[-1]) for ts in self._times.values())  # one pass, s
 
     def evaluate(self, hand: str, t: float) -> tuple[np.ndarray, np.ndarray, float]:
         """(tip position, tip velocity, jaw opening) of a hand at time t."""
-        frames = self.frames[hand]
+        frames, times, points = self.frames[hand], self._times[hand], self._points[hand]
         t = float(t) % self.duration if self.duration > 0 else 0.0
-        k = int(np.searchsorted([f.t for f in frames], t, side="right"))
+        k = int(np.searchsorted(times, t, side="right"))
         if k <= 0:
-            return np.array(frames[0].p), np.zeros(3), frames[0].opening
+            return points[0].copy(), np.zeros(3), frames[0].opening
         if k >= len(frames):
-            return np.array(frames[-1].p), np.zeros(3), frames[-1].opening
+            return points[-1].copy(), np.zeros(3), frames[-1].opening
         a, b = frames[k - 1], frames[k]
         span = b.t - a.t
         s, ds = min_jerk((t - a.t) / span)
-        pa, pb = np.array(a.p), np.array(b.p)
+        pa, pb = points[k - 1], points[k]
         return pa + s * (pb - pa), ds / span * (pb - pa), a.opening + s * (b.opening - a.opening)
 
 
