@@ -112,8 +112,8 @@ def test_real_cholecseg_frames():
     summary, per_frame = localize_eval.real_eval()
     assert summary["frames"] == 20 and len(per_frame) == 20
     iou = summary["iou"]
-    # Measured 0.96 / 0.85 / 0.94 (see the closing note); a floor against regressions.
-    assert iou["precision"] >= 0.9 and iou["recall"] >= 0.8
+    # Measured 1.00 / 0.89 / 0.94 (see the closing note); a floor against regressions.
+    assert iou["precision"] >= 0.95 and iou["recall"] >= 0.85
     assert iou["frames_with_a_correct_tip"] >= 0.9
     assert iou["side_accuracy"] == 1.0
     names = {name for name, *_ in per_frame}

@@ -416,7 +416,9 @@ class _Pipeline:
         if leaf in self.loop_direction:
             direction = self.loop_direction[leaf]
         elif leaf not in self.split_nodes and g.degree(leaf) == 1:
-            direction = -_tangent(g.edges[g.adj[leaf][0]].path_from(leaf), self.window)
+            # the tool's direction over a few widths: the last pixels of a skeleton often hook
+            window = max(self.window, int(round(3 * self.hw(p))))
+            direction = -_tangent(g.edges[g.adj[leaf][0]].path_from(leaf), window)
         if direction is not None:
             reach = 2.0 * self.hw(p) + 2.0
             for step in np.arange(1.0, reach, 0.5):
