@@ -6,7 +6,7 @@ from pydrake.systems.analysis import Simulator
 
 from endo_drake.scenario import load_scenario
 from endo_drake.stations.grasper import grasper_q
-from endo_drake.stations.sim import MakeSimStation, body_labels
+from endo_drake.stations.sim import MakeSimStation, body_labels, fix_inputs
 
 
 @pytest.fixture(scope="module")
@@ -16,9 +16,7 @@ def station():
 
 def context(station):
     ctx = station.CreateDefaultContext()
-    for name, value in (("tip_velocity_command", [0, 0, 0]), ("roll_rate_command", [0]),
-                        ("mode_command", [0.0]), ("applied_wrench", np.zeros(6))):
-        station.GetInputPort(name).FixValue(ctx, value)
+    fix_inputs(station, ctx)
     return ctx
 
 

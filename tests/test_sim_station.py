@@ -6,7 +6,7 @@ from pydrake.systems.analysis import Simulator
 
 from endo_drake.scenario import load_scenario
 from endo_drake.stations.fixture import critical_damping, roll_angle
-from endo_drake.stations.sim import MakeSimStation
+from endo_drake.stations.sim import MakeSimStation, fix_inputs
 
 INPUTS = {"tip_velocity_command": 3, "roll_rate_command": 1, "mode_command": 1,
           "applied_wrench": 6}
@@ -22,10 +22,7 @@ def station():
 def run(station, duration, v=(0.0, 0.0, 0.0), mode=0, wrench=(0.0,) * 6, roll_rate=0.0,
         samples=20):
     ctx = station.CreateDefaultContext()
-    station.GetInputPort("tip_velocity_command").FixValue(ctx, np.asarray(v, float))
-    station.GetInputPort("roll_rate_command").FixValue(ctx, [roll_rate])
-    station.GetInputPort("mode_command").FixValue(ctx, [float(mode)])
-    station.GetInputPort("applied_wrench").FixValue(ctx, np.asarray(wrench, float))
+    fix_inputs(station, ctx, v, roll_rate, mode, wrench)
     sim = Simulator(station, ctx)
     tips, rcm, qs = [], [], []
     for k in range(samples + 1):

@@ -6,7 +6,7 @@ import pytest
 from pydrake.systems.analysis import Simulator
 
 from endo_drake.scenario import load_scenario
-from endo_drake.stations.sim import MakeSimStation
+from endo_drake.stations.sim import MakeSimStation, fix_inputs
 from endo_drake.surgeon import TRAINER_INTERIOR, min_jerk, pin_position, plan_lastt
 
 
@@ -65,9 +65,7 @@ def test_station_graspers_follow_the_surgeon():
     scenario = load_scenario("default", overrides={"station.render_cameras": False})
     station = MakeSimStation(scenario)
     ctx = station.CreateDefaultContext()
-    for name, value in (("tip_velocity_command", [0, 0, 0]), ("roll_rate_command", [0]),
-                        ("mode_command", [0.0]), ("applied_wrench", np.zeros(6))):
-        station.GetInputPort(name).FixValue(ctx, value)
+    fix_inputs(station, ctx)
     plant = station.GetSubsystemByName("plant")
     surgeon = station.GetSubsystemByName("surgeon")
     sim = Simulator(station, ctx)

@@ -17,17 +17,14 @@ import numpy as np
 from pydrake.systems.analysis import Simulator
 
 from endo_drake.scenario import Scenario, load_scenario
-from endo_drake.stations.sim import MakeSimStation
+from endo_drake.stations.sim import MakeSimStation, fix_inputs
 
 __all__ = ["main", "rcm_at_speed_limit", "real_time_factor", "snapshot"]
 
 
 def _context(station, v=(0.0, 0.0, 0.0)):
     ctx = station.CreateDefaultContext()
-    for name, value in (("tip_velocity_command", np.asarray(v, float)),
-                        ("roll_rate_command", [0.0]), ("mode_command", [0.0]),
-                        ("applied_wrench", np.zeros(6))):
-        station.GetInputPort(name).FixValue(ctx, value)
+    fix_inputs(station, ctx, tip_velocity=v)
     return ctx
 
 

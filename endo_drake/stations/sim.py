@@ -43,7 +43,19 @@ from endo_drake.stations.fixture import FixtureController, FixtureGains, TipRefe
 from endo_drake.stations.surgeon import SimulatedSurgeon
 from endo_drake.surgeon import plan_lastt
 
-__all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "body_labels", "incision_frame"]
+__all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "body_labels", "fix_inputs",
+           "incision_frame"]
+
+
+def fix_inputs(station: Diagram, context, tip_velocity=(0.0, 0.0, 0.0), roll_rate: float = 0.0,
+               mode: float = 0.0, wrench=(0.0,) * 6) -> None:
+    """Fix the station's command inputs in `context` (default: hold still, track mode, no
+    hand on the scope) for runs without a controller."""
+    station.GetInputPort("tip_velocity_command").FixValue(context, np.asarray(tip_velocity,
+                                                                              float))
+    station.GetInputPort("roll_rate_command").FixValue(context, [float(roll_rate)])
+    station.GetInputPort("mode_command").FixValue(context, [float(mode)])
+    station.GetInputPort("applied_wrench").FixValue(context, np.asarray(wrench, float))
 
 
 def incision_frame(scenario: Scenario) -> RigidTransform:
