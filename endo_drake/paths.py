@@ -7,12 +7,15 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parent.parent
 #: SDFormat models, a ROS-style package named "endo_drake" (sdf/package.xml).
 SDF_DIR = REPO_ROOT / "sdf"
+#: Trained segmentation weights and their model cards.
+MODELS_DIR = REPO_ROOT / "models"
 #: The shared real endoscopic evaluation sets beside the checkout (may be absent).
 REALDATA_DIR = REPO_ROOT.parent / "shared" / "realdata"
 #: Committed figures (overlays of real frames, ...).
 FIGURES_DIR = REPO_ROOT / "analysis" / "figures"
 
-__all__ = ["FIGURES_DIR", "REALDATA_DIR", "REPO_ROOT", "SDF_DIR", "register_package"]
+__all__ = ["FIGURES_DIR", "MODELS_DIR", "REALDATA_DIR", "REPO_ROOT", "SDF_DIR",
+           "register_package"]
 
 
 def register_package(package_map) -> None:

@@ -1,0 +1,103 @@
+"""Tool segmentation at run time: `Segmenter.load(path).predict(bgr) -> bool mask`.
+
+A weights file is a torch checkpoint with "format" ("endo_drake.unet/1"), "config" (the
+UNetConfig fields) and "state_dict". The prediction works on the content square of the frame at
+the model's input size and maps the mask back to the frame's size (outside the content: no tool).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from endo_drake.paths import MODELS_DIR
+from endo_drake.vision.content import find_content_area
+from endo_drake.vision.preprocess import content_crop
+from endo_drake.vision.unet import UNet, UNetConfig
+
+__all__ = ["DEFAULT_WEIGHTS", "FORMAT", "Segmenter", "WeightsError", "save_weights"]
+
+FORMAT = "endo_drake.unet/1"
+DEFAULT_WEIGHTS = MODELS_DIR / "unet_compact.pt"
+
+
+class WeightsError(RuntimeError):
+    """A weights file that is missing, truncated or not ours; the message says which."""
+
+
+def save_weights(model: UNet, path: str | Path, extra: dict | None = None) -> Path:
+    """Write a weights file that Segmenter.load reads."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"format": FORMAT, "config": model.config.__dict__,
+                "state_dict": model.state_dict(), **(extra or {})}, path)
+    return path
+
+
+class Segmenter:
+    """A trained U-Net ready to segment frames."""
+
+    def __init__(self, model: UNet, threads: int | None = None) -> None:
+        self.model = model.eval()
+        if threads is not None:
+            torch.set_num_threads(threads)
+
+    @classmethod
+    def load(cls, path: str | Path | None = None) -> Segmenter:
+        """Load a weights file (None: the shipped models/unet_compact.pt).
+
+        Raises:
+            WeightsError: the file is missing, unreadable or truncated, or not a weights file
+                of this project.
+        """
+        path = Path(path) if path is not None else DEFAULT_WEIGHTS
+        if not path.is_file():
+            raise WeightsError(f"{path}: no such weights file"
+                               + (" (the shipped weights come with the segmentation issue; "
+                                  "train with `endo-drake train`)" if path == DEFAULT_WEIGHTS
+                                  else ""))
+        try:
+            data = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # torch raises several types for bad files
+            raise WeightsError(f"{path}: not a readable weights file (truncated or corrupt?): "
+                               f"{type(e).__name__}: {e}") from None
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            raise WeightsError(f"{path}: not an endo-drake U-Net weights file "
+                               f"(format {data.get('format') if isinstance(data, dict) else None!r},"
+                               f" expected {FORMAT!r})")
+        try:
+            model = UNet(UNetConfig(**data["config"]))
+            model.load_state_dict(data["state_dict"])
+        except (KeyError, TypeError, RuntimeError) as e:
+            raise WeightsError(f"{path}: weights do not fit the model: {e}") from None
+        return cls(model)
+
+    @torch.inference_mode()
+    def probabilities(self, bgr: np.ndarray) -> np.ndarray:
+        """Tool probability (float32, the frame's size)."""
+        img = np.asarray(bgr)
+        if img.ndim != 3 or img.shape[2] < 3:
+            raise ValueError(f"expected a BGR image (H, W, 3), got shape {img.shape}")
+        h, w = img.shape[:2]
+        size = self.model.config.input_size
+        content = find_content_area(img[..., :3])
+        small, crop = content_crop(img[..., :3], content, size)
+        x = torch.from_numpy(cv2.cvtColor(small, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0)
+        logits = self.model(x.permute(2, 0, 1)[None])
+        p = torch.softmax(logits, dim=1)[0, 1].numpy()
+        # Back to the frame: the crop square (x0, y0, side) resized to the frame's pixels.
+        side = crop.side
+        full = cv2.resize(p, (int(round(side)), int(round(side))), interpolation=cv2.INTER_LINEAR)
+        out = np.zeros((h, w), np.float32)
+        x0, y0 = int(round(crop.x0)), int(round(crop.y0))
+        xs, ys = max(0, x0), max(0, y0)
+        xe, ye = min(w, x0 + full.shape[1]), min(h, y0 + full.shape[0])
+        out[ys:ye, xs:xe] = full[ys - y0:ye - y0, xs - x0:xe - x0]
+        return out * content.mask
+
+    def predict(self, bgr: np.ndarray) -> np.ndarray:
+        """Bool tool mask of the frame's height and width."""
+        return self.probabilities(bgr) > 0.5

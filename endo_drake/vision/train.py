@@ -1,0 +1,159 @@
+"""Training the U-Net (seed: "Instrument segmentation"): SGD with momentum 0.9 (the paper names
+no optimizer), LR halved every `halve_every` epochs, batch 4, left-right flips, soft IoU loss;
+validation tool IoU every epoch; checkpoints (last.pt to resume, best.pt = the weights file),
+a CSV/JSON log and a loss curve PNG."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from endo_drake.vision.segmentation import save_weights
+from endo_drake.vision.unet import COMPACT, UNet, UNetConfig, soft_iou_loss
+
+__all__ = ["TrainConfig", "tool_iou", "train"]
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Hyper-parameters (defaults: the paper's)."""
+
+    epochs: int = 100
+    lr: float = 1e-2
+    halve_every: int = 10
+    batch: int = 4
+    momentum: float = 0.9
+    flips: bool = True
+    seed: int = 0
+    device: str = "cpu"
+
+
+def tool_iou(logits: torch.Tensor, target: torch.Tensor) -> float:
+    """IoU of the tool class of thresholded predictions over a batch (1.0 if both empty)."""
+    pred = logits.argmax(dim=1).bool()
+    t = target.bool()
+    union = (pred | t).sum().item()
+    return 1.0 if union == 0 else (pred & t).sum().item() / union
+
+
+def _batches(n: int, size: int, rng: np.random.Generator):
+    order = rng.permutation(n)
+    for i in range(0, n, size):
+        yield order[i:i + size]
+
+
+def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
+          model_config: UNetConfig = COMPACT, config: TrainConfig | None = None,
+          val_images: np.ndarray | None = None, val_masks: np.ndarray | None = None,
+          resume: bool = False, progress: bool = True) -> list[dict]:
+    """Train on (N, 3, S, S) float images in [0, 1] and (N, S, S) 0/1 masks; returns the log.
+
+    Writes out_dir/last.pt (resumable), best.pt (weights, best validation IoU, or the last
+    epoch without validation), log.csv, log.json and loss.png.
+    """
+    cfg = config or TrainConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if images.ndim != 4 or images.shape[1] != 3 or masks.shape != (images.shape[0],
+                                                                    *images.shape[2:]):
+        raise ValueError(f"images must be (N, 3, S, S) and masks (N, S, S); got "
+                         f"{images.shape} and {masks.shape}")
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    device = torch.device(cfg.device)
+    model = UNet(model_config).to(device)
+    optimizer = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum)
+    schedule = torch.optim.lr_scheduler.StepLR(optimizer, cfg.halve_every, gamma=0.5)
+    log: list[dict] = []
+    start, best = 0, -1.0
+    last = out / "last.pt"
+    if resume and last.is_file():
+        state = torch.load(last, map_location=device, weights_only=False)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        schedule.load_state_dict(state["schedule"])
+        start, best, log = state["epoch"], state["best"], state["log"]
+        rng = np.random.default_rng(cfg.seed + start)
+    X = torch.from_numpy(np.ascontiguousarray(images, dtype=np.float32))
+    Y = torch.from_numpy(np.ascontiguousarray(masks, dtype=np.int64))
+    for epoch in range(start, cfg.epochs):
+        model.train()
+        t0, losses = time.perf_counter(), []
+        batches = list(_batches(len(X), cfg.batch, rng))
+        for b, idx in enumerate(batches):
+            x, y = X[idx].to(device), Y[idx].to(device)
+            if cfg.flips:
+                flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
+                x[flip] = x[flip].flip(-1)
+                y[flip] = y[flip].flip(-1)
+            optimizer.zero_grad()
+            loss = soft_iou_loss(model(x), y)
+            loss.backward()
+            optimizer.step()
+            losses.append(float(loss.detach()))
+            if progress:
+                done = int(30 * (b + 1) / len(batches))
+                print(f"\repoch {epoch + 1}/{cfg.epochs} [{'#' * done}{'-' * (30 - done)}] "
+                      f"loss {np.mean(losses):.4f}", end="", file=sys.stderr, flush=True)
+        schedule.step()
+        row = {"epoch": epoch + 1, "loss": float(np.mean(losses)),
+               "lr": optimizer.param_groups[0]["lr"], "seconds": time.perf_counter() - t0}
+        if val_images is not None and val_masks is not None:
+            row["val_iou"] = evaluate(model, val_images, val_masks, device)
+        log.append(row)
+        if progress:
+            extra = f" val IoU {row['val_iou']:.3f}" if "val_iou" in row else ""
+            print(f"  ({row['seconds']:.1f} s){extra}", file=sys.stderr, flush=True)
+        score = row.get("val_iou", -row["loss"])
+        if score > best:
+            best = score
+            save_weights(model, out / "best.pt", {"epoch": epoch + 1, "log": log})
+        torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                    "schedule": schedule.state_dict(), "epoch": epoch + 1, "best": best,
+                    "log": log}, last)
+        _write_log(log, out)
+    return log
+
+
+@torch.inference_mode()
+def evaluate(model: UNet, images: np.ndarray, masks: np.ndarray,
+             device: torch.device | str = "cpu", batch: int = 8) -> float:
+    """Tool IoU over a set (pixels pooled)."""
+    model.eval()
+    inter = union = 0
+    for i in range(0, len(images), batch):
+        x = torch.from_numpy(np.ascontiguousarray(images[i:i + batch], dtype=np.float32))
+        pred = model(x.to(device)).argmax(dim=1).cpu().bool()
+        t = torch.from_numpy(np.asarray(masks[i:i + batch]) > 0)
+        inter += int((pred & t).sum())
+        union += int((pred | t).sum())
+    return 1.0 if union == 0 else inter / union
+
+
+def _write_log(log: list[dict], out: Path) -> None:
+    keys = sorted({k for row in log for k in row})
+    with open(out / "log.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(log)
+    (out / "log.json").write_text(json.dumps(log, indent=1) + "\n")
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot([r["epoch"] for r in log], [r["loss"] for r in log], label="training loss")
+    if any("val_iou" in r for r in log):
+        ax.plot([r["epoch"] for r in log], [1 - r.get("val_iou", np.nan) for r in log],
+                label="1 - validation IoU")
+    ax.set(xlabel="epoch", ylabel="soft IoU loss", title="U-Net training")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "loss.png", dpi=100)
+    plt.close(fig)

@@ -1,0 +1,89 @@
+"""U-Net, soft IoU loss, training, weights files and the Segmenter."""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from endo_drake.vision.segmentation import Segmenter, WeightsError, save_weights
+from endo_drake.vision.synthetic import random_scene
+from endo_drake.vision.train import TrainConfig, tool_iou, train
+from endo_drake.vision.unet import COMPACT, PAPER, UNet, UNetConfig, soft_iou_loss
+
+TINY = UNetConfig("tiny", 4, 3, input_size=64)
+
+
+def test_configs():
+    assert PAPER.channels() == [32, 64, 128, 256, 512] and COMPACT.base_channels < 32
+    m = UNet(PAPER)
+    drops = [mod for mod in m.modules() if isinstance(mod, torch.nn.Dropout2d)]
+    assert drops and all(d.p == 0.5 for d in drops)  # only the 512-channel layers
+    assert UNet(COMPACT)(torch.rand(1, 3, 64, 64)).shape == (1, 2, 64, 64)
+
+
+def test_soft_iou_loss_is_one_minus_iou_on_hard_masks_and_differentiable():
+    rng = np.random.default_rng(0)
+    t = torch.from_numpy(rng.random((2, 16, 16)) < 0.3)
+    p = torch.from_numpy(rng.random((2, 16, 16)) < 0.4)
+    logits = torch.stack([(~p).float(), p.float()], dim=1) * 50.0  # hard probabilities
+    iou_tool = [((p[i] & t[i]).sum() / (p[i] | t[i]).sum()).item() for i in range(2)]
+    iou_back = [((~p[i] & ~t[i]).sum() / (~p[i] | ~t[i]).sum()).item() for i in range(2)]
+    expected = 1 - np.mean(iou_tool + iou_back)
+    assert abs(soft_iou_loss(logits, t).item() - expected) < 1e-5
+    x = torch.zeros(1, 2, 8, 8, requires_grad=True)
+    soft_iou_loss(x, torch.ones(1, 8, 8)).backward()
+    assert x.grad is not None and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
+    assert tool_iou(logits, t) == pytest.approx(
+        (p & t).sum().item() / (p | t).sum().item())
+
+
+def frames(n, size=64, seed=0):
+    """Images of synthetic tools (bright metal on tissue red) and their masks."""
+    rng = np.random.default_rng(seed)
+    imgs, masks = [], []
+    for _ in range(n):
+        sc = random_scene(rng, (size, size), n_tools=int(rng.integers(1, 3)))
+        img = np.zeros((size, size, 3), np.float32)
+        img[...] = (0.6, 0.2, 0.2)
+        img[sc.mask > 0] = (0.8, 0.8, 0.85)
+        img += rng.normal(0, 0.03, img.shape).astype(np.float32)
+        imgs.append(np.clip(img, 0, 1).transpose(2, 0, 1))
+        masks.append(sc.mask)
+    return np.array(imgs), np.array(masks)
+
+
+def test_tiny_model_overfits_a_few_frames(tmp_path):
+    X, Y = frames(8)
+    log = train(X, Y, tmp_path, TINY, TrainConfig(epochs=12, lr=0.05, halve_every=10),
+                val_images=X, val_masks=Y, progress=False)
+    assert log[-1]["loss"] < 0.6 * log[0]["loss"]
+    assert log[-1]["val_iou"] > 0.6
+    for name in ("best.pt", "last.pt", "log.csv", "log.json", "loss.png"):
+        assert (tmp_path / name).is_file()
+    more = train(X, Y, tmp_path, TINY, TrainConfig(epochs=14, lr=0.05), resume=True,
+                 progress=False)
+    assert [r["epoch"] for r in more] == list(range(1, 15))
+
+
+def test_weights_round_trip_and_prediction_size(tmp_path):
+    model = UNet(TINY)
+    path = save_weights(model, tmp_path / "w.pt")
+    seg = Segmenter.load(path)
+    img = np.zeros((120, 200, 3), np.uint8)
+    cv2.circle(img, (100, 60), 55, (60, 60, 180), -1)
+    mask = seg.predict(img)
+    assert mask.shape == (120, 200) and mask.dtype == bool
+    assert not mask[0, 0]  # outside the content area
+
+
+def test_missing_truncated_and_foreign_weights_are_clear_errors(tmp_path):
+    with pytest.raises(WeightsError, match="no such weights file"):
+        Segmenter.load(tmp_path / "none.pt")
+    path = save_weights(UNet(TINY), tmp_path / "w.pt")
+    data = path.read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(WeightsError, match="truncated or corrupt"):
+        Segmenter.load(tmp_path / "cut.pt")
+    torch.save({"something": 1}, tmp_path / "other.pt")
+    with pytest.raises(WeightsError, match="not an endo-drake"):
+        Segmenter.load(tmp_path / "other.pt")
