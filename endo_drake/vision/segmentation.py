@@ -64,10 +64,10 @@ class Segmenter:
         except Exception as e:  # torch raises several types for bad files
             raise WeightsError(f"{path}: not a readable weights file (truncated or corrupt?): "
                                f"{type(e).__name__}: {e}") from None
-        if not isinstance(data, dict) or data.get("format") != FORMAT:
+        found = data.get("format") if isinstance(data, dict) else None
+        if found != FORMAT:
             raise WeightsError(f"{path}: not an endo-drake U-Net weights file "
-                               f"(format {data.get('format') if isinstance(data, dict) else None!r},"
-                               f" expected {FORMAT!r})")
+                               f"(format {found!r}, expected {FORMAT!r})")
         try:
             model = UNet(UNetConfig(**data["config"]))
             model.load_state_dict(data["state_dict"])
