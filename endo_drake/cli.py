@@ -242,6 +242,71 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_dataset(args: argparse.Namespace) -> int:
+    from endo_drake.stations.dataset import generate
+    m = generate(args.out, args.frames, seed=args.seed, workers=args.workers)
+    print(f"{m['frames']} frames ({m['with_tools']} with tools, {m['without_tools']} without) "
+          f"in {args.out}")
+    return 0
+
+
+def _load_set(folder: str, size: int):
+    import numpy as np
+
+    from endo_drake.vision.datasets import find_pairs, load_pair
+    pairs = find_pairs(folder)
+    data = [load_pair(p, size) for p in pairs]
+    return (np.stack([d[0] for d in data]), np.stack([d[1] for d in data]),
+            [p.name for p in pairs])
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from endo_drake.vision.train import TrainConfig, train
+    from endo_drake.vision.unet import CONFIGS
+    model_config = CONFIGS[args.config]
+    X, Y, _ = _load_set(args.data, model_config.input_size)
+    val = _load_set(args.val, model_config.input_size)[:2] if args.val else (None, None)
+    print(f"training {args.config} on {len(X)} frames"
+          + (f", validating on {len(val[0])}" if args.val else ""), file=sys.stderr)
+    log = train(X, Y, args.out, model_config,
+                TrainConfig(epochs=args.epochs, lr=args.lr, halve_every=args.halve_every,
+                            batch=args.batch, device=args.device, seed=args.seed),
+                val_images=val[0], val_masks=val[1], resume=args.resume)
+    last = log[-1]
+    print(f"epoch {last['epoch']}: loss {last['loss']:.4f}"
+          + (f", validation IoU {last['val_iou']:.3f}" if "val_iou" in last else "")
+          + f"; weights: {Path(args.out) / 'best.pt'}")
+    return 0
+
+
+def _cmd_evaluate_segmentation(args: argparse.Namespace) -> int:
+    import json
+
+    import cv2
+    import numpy as np
+
+    from endo_drake.vision.datasets import find_pairs
+    from endo_drake.vision.segmentation import Segmenter
+    seg = Segmenter.load(args.weights)
+    rows, inter, union = [], 0, 0
+    for pair in find_pairs(args.data):
+        image = cv2.imread(str(pair.image))
+        truth = cv2.imread(str(pair.mask), cv2.IMREAD_GRAYSCALE) > 0
+        pred = seg.predict(image)
+        i, u = int((pred & truth).sum()), int((pred | truth).sum())
+        inter, union = inter + i, union + u
+        rows.append({"frame": pair.name, "iou": None if u == 0 else i / u,
+                     "tool_pixels": int(truth.sum())})
+    ious = [r["iou"] for r in rows if r["iou"] is not None]
+    summary = {"frames": len(rows), "mean_iou": float(np.mean(ious)) if ious else None,
+               "pooled_iou": inter / union if union else None, "per_frame": rows}
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=1) + "\n")
+    print(f"{len(rows)} frames: mean tool IoU {summary['mean_iou']:.3f} over {len(ious)} frames "
+          f"with tools or predictions, pooled {summary['pooled_iou']:.3f}")
+    return 0
+
+
 def _cmd_scenario_show(args: argparse.Namespace) -> int:
     print(scenario_to_yaml(_scenario(args)), end="")
     return 0
@@ -371,6 +436,46 @@ def build_parser() -> argparse.ArgumentParser:
                      help="chessboard square side, mm (default 1.1, the paper's plate)")
     cal.add_argument("--out", default="calibration.json", help="output JSON")
     cal.set_defaults(func=_cmd_calibrate)
+
+    ds = sub.add_parser(
+        "dataset", help="render a synthetic segmentation set from the simulated station",
+        description="Random endoscope and instrument poses in the simulated trainer (about 40 %% "
+                    "of frames without tools), domain randomization, images/ + masks/ PNG and a "
+                    "manifest. Deterministic for a seed; parallel over processes.")
+    ds.add_argument("--out", required=True, help="output folder")
+    ds.add_argument("--frames", type=int, default=1000)
+    ds.add_argument("--seed", type=int, default=0)
+    ds.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    ds.set_defaults(func=_cmd_dataset)
+
+    tr = sub.add_parser(
+        "train", help="train the U-Net on image/mask folders",
+        description="Train the segmenter (soft IoU loss, SGD, LR halved every N epochs, flips) "
+                    "on a folder of images/ + masks/ (or frames/ + masks/ as ../shared/realdata)"
+                    "; checkpoints, resume, validation IoU, log and loss curve in --out.")
+    tr.add_argument("--data", required=True)
+    tr.add_argument("--val", help="validation folder")
+    tr.add_argument("--config", choices=["compact", "paper"], default="compact")
+    tr.add_argument("--epochs", type=int, default=100)
+    tr.add_argument("--lr", type=float, default=1e-2)
+    tr.add_argument("--halve-every", type=int, default=10)
+    tr.add_argument("--batch", type=int, default=4)
+    tr.add_argument("--device", default="cpu")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--resume", action="store_true", help="continue from --out/last.pt")
+    _add_out(tr, "train")
+    tr.set_defaults(func=_cmd_train)
+
+    ev = sub.add_parser("evaluate", help="evaluate a stage on a labelled set",
+                        description="Evaluations on labelled data.")
+    ev_sub = ev.add_subparsers(dest="what", metavar="WHAT", required=True)
+    es = ev_sub.add_parser("segmentation", help="tool IoU of the segmenter on image/mask pairs",
+                           description="Mean and pooled tool IoU of a weights file on a folder "
+                                       "of image/mask pairs; --json writes per-frame IoU.")
+    es.add_argument("--data", required=True)
+    es.add_argument("--weights", default=None, help="weights file (default: the shipped one)")
+    es.add_argument("--json", default=None)
+    es.set_defaults(func=_cmd_evaluate_segmentation)
 
     scenario = sub.add_parser("scenario", help="list or show scenarios",
                               description="Inspect scenario files.")

@@ -259,6 +259,10 @@ class StationConfig:
     render_scale: float = _field(0.25, gt=0.0, le=1.0)
     render_cameras: bool = True
     vignetting: float = _field(0.45, ge=0.0, le=1.0)
+    # The spot light on the scope: intensity, cone (deg), quadratic attenuation (1/m^2).
+    light_intensity: float = _field(1.6, gt=0.0)
+    light_cone_deg: float = _field(75.0, gt=0.0, lt=180.0)
+    light_attenuation_quadratic: float = _field(12.0, ge=0.0)
     # Grasper joints (pivot_y, pivot_x, insertion m, roll, jaw_a, jaw_b) held until the
     # simulated surgeon drives them; the defaults put both tips in view.
     left_grasper_q: list[float] = _field([0.4967, 0.5953, 0.1928, 0.0, 0.3, 0.3], ge=-3.2, le=3.2,

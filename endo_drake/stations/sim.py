@@ -190,8 +190,10 @@ def _add_cameras(builder: DiagramBuilder, plant: MultibodyPlant, scene_graph,
     params = RenderEngineVtkParams()
     params.default_clear_color = [0.0, 0.0, 0.0]
     params.lights = [LightParameter(type="spot", frame="camera", position=[0.0, 0.0, 0.0],
-                                    direction=[0.0, 0.0, 1.0], cone_angle=75.0,
-                                    intensity=1.6, attenuation_values=[0.3, 0.0, 12.0])]
+                                    direction=[0.0, 0.0, 1.0], cone_angle=st.light_cone_deg,
+                                    intensity=st.light_intensity,
+                                    attenuation_values=[0.3, 0.0,
+                                                        st.light_attenuation_quadratic])]
     scene_graph.AddRenderer("endoscope", MakeRenderEngineVtk(params))
     width = max(16, int(round(scenario.camera.width_px * st.render_scale)))
     height = max(16, int(round(scenario.camera.height_px * st.render_scale)))

@@ -1,0 +1,207 @@
+"""Synthetic segmentation data from the simulated station: `endo-drake dataset`.
+
+Each frame: a random endoscope pose (arm by inverse kinematics), 0, 1 or 2 graspers in view
+(about 40 % of frames without tools, as the paper's data), random jaw openings; rendered left
+images and tool masks from the label image. Randomized: the light on the scope (intensity,
+cone, attenuation) per chunk of frames; in the image: instrument material (rendered metal,
+dull metal, black plastic), brightness, contrast, gamma, colour balance, tissue hue, specular
+glints, blur, noise, smoke-like haze and small occlusions (the mask loses the occluded tool
+pixels). The station's optics (content disc, vignetting) are applied as in the station.
+Deterministic for a seed: frame i draws from default_rng([seed, i]) and its chunk's light from
+default_rng([seed, 10**6 + chunk]).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from endo_drake.kinematics import EndoscopeModel
+from endo_drake.scenario import Scenario, load_scenario, scenario_to_yaml
+
+__all__ = ["augment", "generate", "render_frame"]
+
+CHUNK = 25
+
+
+def _station(scenario: Scenario, light_rng: np.random.Generator):
+    """A station without surgeon, with the chunk's random light on the scope."""
+    from endo_drake.stations.sim import MakeSimStation
+
+    st = scenario.station
+    st.light_intensity = float(light_rng.uniform(0.9, 2.4))
+    st.light_cone_deg = float(light_rng.uniform(55.0, 85.0))
+    st.light_attenuation_quadratic = float(light_rng.uniform(4.0, 20.0))
+    return MakeSimStation(scenario)
+
+
+def render_frame(station, context, rng: np.random.Generator, model: EndoscopeModel,
+                 scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Pose the scene at random, render the left camera: (BGR image, 0/1 tool mask)."""
+    from endo_drake.stations.grasper import grasper_q
+    from endo_drake.stations.sim import body_labels
+
+    plant = station.GetSubsystemByName("plant")
+    pc = plant.GetMyContextFromRoot(context)
+    arm = plant.GetModelInstanceByName("virtuose6d")
+    q_scope = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(0.05, 0.11),
+                        rng.uniform(-0.3, 0.3)])
+    q_arm = _arm_for(station, plant, q_scope, model, scenario)
+    if q_arm is not None:
+        plant.SetPositions(pc, arm, q_arm)
+    camera = plant.GetFrameByName("camera")
+    n_tools = int(rng.choice([0, 1, 2], p=[0.4, 0.3, 0.3]))
+    sides = ["left", "right"]
+    rng.shuffle(sides)
+    for k, side in enumerate(("left", "right")):
+        g = plant.GetModelInstanceByName(f"{side}_grasper")
+        if side in sides[:n_tools]:
+            X_GC = plant.CalcRelativeTransform(pc, plant.GetFrameByName("trocar", g), camera)
+            s = np.array([rng.uniform(-0.035, 0.035), rng.uniform(-0.03, 0.03),
+                          rng.uniform(0.04, 0.11)])
+            try:
+                q = grasper_q(X_GC @ s, opening=rng.uniform(0.0, 0.9), roll=rng.uniform(-1, 1))
+            except ValueError:
+                q = np.array([0.0, 0.0, 0.011, 0.0, 0.0, 0.0])
+        else:
+            q = np.array([0.0, 0.0, 0.011, 0.0, 0.0, 0.0])  # pulled back to its trocar
+        plant.SetPositions(pc, g, np.clip(q, [-1.2, -1.2, 0.011, -3.1, 0, 0],
+                                          [1.2, 1.2, 0.3, 3.1, 0.8, 0.8]))
+        del k
+    cam = station.GetSubsystemByName("left_camera")
+    sensor = cam.sensor()
+    sensor_ctx = cam.GetSubsystemContext(sensor, cam.GetMyContextFromRoot(context))
+    color = sensor.color_image_output_port().Eval(sensor_ctx).data[..., :3]
+    label = sensor.label_image_output_port().Eval(sensor_ctx).data[..., 0]
+    names = body_labels(plant)
+    tool_labels = [v for v, n in names.items() if "_grasper/" in n]
+    optics = station.GetSubsystemByName("left_optics")  # content disc and vignetting
+    mask = (np.isin(label, tool_labels) & optics.inside).astype(np.uint8)
+    image = np.clip(color.astype(np.float32) * optics.gain, 0, 255).astype(np.uint8)
+    return cv2.cvtColor(image, cv2.COLOR_RGB2BGR), mask
+
+
+_IK_CACHE: dict = {}
+
+
+def _arm_for(station, plant, q_scope, model, scenario):
+    from pydrake.math import RigidTransform
+
+    from endo_drake.stations.sim import _solve_arm, incision_frame
+    tip = plant.GetFrameByName("tip")
+    arm = plant.GetModelInstanceByName("virtuose6d")
+    X_WT = incision_frame(scenario) @ RigidTransform(model.tip_pose(q_scope))
+    guess = _IK_CACHE.get("last", np.array([0.0, -0.6, 1.5, 0.0, 0.6, 0.0]))
+    try:
+        q = _solve_arm(plant, arm, tip, X_WT, guess)
+    except RuntimeError:
+        return None
+    _IK_CACHE["last"] = q
+    return q
+
+
+def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Image-space domain randomization (module docstring); returns (image, mask)."""
+    img = image.astype(np.float32) / 255.0
+    inside = img.max(axis=2) > 0.01
+    h, w = mask.shape
+    m = mask.copy()
+    # Tissue hue: tint the non-tool pixels towards reds and pinks (BGR).
+    tint = np.array([rng.uniform(0.7, 1.1), rng.uniform(0.7, 1.1), rng.uniform(0.9, 1.3)])
+    img[m == 0] *= tint
+    # Instrument material: bright metal as rendered, dull metal, or black plastic.
+    tool = m > 0
+    if tool.any():
+        kind = rng.random()
+        if kind < 0.35:
+            img[tool] *= rng.uniform(0.12, 0.35)  # black plastic
+        elif kind < 0.7:
+            img[tool] = img[tool] * rng.uniform(0.45, 0.8) + rng.uniform(-0.05, 0.05, 3)
+    # Specular glints on the tools and the tissue.
+    for _ in range(int(rng.integers(0, 6))):
+        cx, cy = int(rng.integers(0, w)), int(rng.integers(0, h))
+        axes = (int(rng.integers(1, max(2, w // 40))), int(rng.integers(1, max(2, h // 60))))
+        cv2.ellipse(img, (cx, cy), axes, float(rng.uniform(0, 180)), 0, 360,
+                    (1.0, 1.0, 1.0), -1)
+    # Small occlusions (tissue blobs over parts of the tools).
+    for _ in range(int(rng.integers(0, 3))):
+        cx, cy = int(rng.integers(0, w)), int(rng.integers(0, h))
+        r = int(rng.integers(2, max(3, w // 25)))
+        colour = tuple(float(c) for c in rng.uniform([0.1, 0.1, 0.35], [0.3, 0.3, 0.7]))
+        cv2.circle(img, (cx, cy), r, colour, -1)
+        cv2.circle(m, (cx, cy), r, 0, -1)
+    # Global photometry.
+    img = img * rng.uniform(0.6, 1.4) + rng.uniform(-0.08, 0.08)
+    img = np.clip(img, 0, 1) ** rng.uniform(0.7, 1.4)
+    img *= rng.uniform(0.85, 1.15, 3)
+    # Haze, blur, noise.
+    if rng.random() < 0.4:
+        a = rng.uniform(0.05, 0.35)
+        img = (1 - a) * img + a * rng.uniform(0.6, 0.9)
+    if rng.random() < 0.5:
+        k = int(rng.choice([3, 5]))
+        img = cv2.GaussianBlur(img, (k, k), 0)
+    img += rng.normal(0, rng.uniform(0.0, 0.04), img.shape).astype(np.float32)
+    img[~inside] = 0.0  # keep the black surround
+    m[~inside] = 0
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8), m
+
+
+def _chunk(args) -> list[tuple[str, int]]:
+    seed, chunk, first, count, out, scenario_yaml = args
+    from pydrake.common.yaml import yaml_load_typed
+
+    scenario = yaml_load_typed(schema=Scenario, data=scenario_yaml)
+    station = _station(scenario, np.random.default_rng([seed, 10**6 + chunk]))
+    context = station.CreateDefaultContext()
+    model = scenario.endoscope.model()
+    written = []
+    for i in range(first, first + count):
+        rng = np.random.default_rng([seed, i])
+        image, mask = render_frame(station, context, rng, model, scenario)
+        image, mask = augment(image, mask, rng)
+        name = f"{i:06d}"
+        cv2.imwrite(str(out / "images" / f"{name}.png"), image)
+        cv2.imwrite(str(out / "masks" / f"{name}.png"), mask * 255)
+        written.append((name, int(mask.any())))
+    return written
+
+
+def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
+             scenario: Scenario | None = None, progress: bool = True) -> dict:
+    """Render `frames` frames into out_dir/images and out_dir/masks; write manifest.json."""
+    out = Path(out_dir)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "masks").mkdir(parents=True, exist_ok=True)
+    base = scenario or load_scenario("default")
+    overrides = {"surgeon.enabled": False, "station.render_cameras": True}
+    scen = load_scenario("default", overrides=overrides) if scenario is None else base
+    scen.surgeon.enabled = False
+    text = scenario_to_yaml(scen)
+    jobs = [(seed, c, c * CHUNK, min(CHUNK, frames - c * CHUNK), out, text)
+            for c in range((frames + CHUNK - 1) // CHUNK)]
+    t0, done, results = time.perf_counter(), 0, []
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(max(1, workers)) as pool:
+        for chunk in pool.imap(_chunk, jobs):
+            results += chunk
+            done += len(chunk)
+            if progress:
+                bar = int(30 * done / frames)
+                print(f"\rdataset [{'#' * bar}{'-' * (30 - bar)}] {done}/{frames} "
+                      f"({time.perf_counter() - t0:.0f} s)", end="", file=sys.stderr,
+                      flush=True)
+    if progress:
+        print(file=sys.stderr)
+    manifest = {"seed": seed, "frames": frames, "with_tools": sum(t for _, t in results),
+                "without_tools": sum(1 - t for _, t in results), "scenario": text,
+                "generator": "endo_drake.stations.dataset"}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    return manifest

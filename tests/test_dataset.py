@@ -1,0 +1,85 @@
+"""The synthetic segmentation data set and the folder loader."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from endo_drake.cli import main
+from endo_drake.stations.dataset import augment, generate
+from endo_drake.vision.datasets import DatasetError, find_pairs, load_pair
+
+
+@pytest.fixture(scope="module")
+def small_set(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    manifest = generate(out, 6, seed=3, workers=1, progress=False)
+    return out, manifest
+
+
+def test_generation_writes_pairs_and_a_manifest(small_set):
+    out, manifest = small_set
+    assert manifest["frames"] == 6 and manifest["with_tools"] + manifest["without_tools"] == 6
+    data = json.loads((out / "manifest.json").read_text())
+    assert data["seed"] == 3 and "station" in data["scenario"]
+    pairs = find_pairs(out)
+    assert len(pairs) == 6
+    img = cv2.imread(str(pairs[0].image))
+    mask = cv2.imread(str(pairs[0].mask), cv2.IMREAD_GRAYSCALE)
+    assert img.shape[:2] == mask.shape == (270, 480)
+    assert set(np.unique(mask)) <= {0, 255}
+    assert img[0, 0].sum() == 0  # black outside the content disc
+
+
+def test_generation_is_deterministic_for_a_seed(small_set, tmp_path):
+    out, _ = small_set
+    generate(tmp_path, 3, seed=3, workers=1, progress=False)
+    for name in ("000000", "000001", "000002"):
+        for sub in ("images", "masks"):
+            a = cv2.imread(str(out / sub / f"{name}.png"))
+            b = cv2.imread(str(tmp_path / sub / f"{name}.png"))
+            np.testing.assert_array_equal(a, b)
+    other = tmp_path / "other"
+    generate(other, 1, seed=4, workers=1, progress=False)
+    assert not np.array_equal(cv2.imread(str(other / "images" / "000000.png")),
+                              cv2.imread(str(out / "images" / "000000.png")))
+
+
+def test_augment_keeps_the_surround_black_and_the_mask_binary():
+    rng = np.random.default_rng(0)
+    img = np.zeros((100, 160, 3), np.uint8)
+    cv2.circle(img, (80, 50), 48, (60, 70, 180), -1)
+    mask = np.zeros((100, 160), np.uint8)
+    cv2.line(mask, (0, 50), (80, 50), 1, 8)
+    mask &= (img.max(axis=2) > 0).astype(np.uint8)
+    out, m = augment(img, mask, rng)
+    assert out.shape == img.shape and out[0, 0].sum() == 0
+    assert set(np.unique(m)) <= {0, 1} and m.sum() <= mask.sum()
+
+
+def test_loader_errors_name_the_problem(tmp_path):
+    with pytest.raises(DatasetError, match="no image/mask pairs"):
+        find_pairs(tmp_path)
+    (tmp_path / "images").mkdir()
+    (tmp_path / "masks").mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "a.png"), np.zeros((20, 30, 3), np.uint8))
+    with pytest.raises(DatasetError, match="have no mask"):
+        find_pairs(tmp_path)
+    cv2.imwrite(str(tmp_path / "masks" / "a.png"), np.zeros((10, 30), np.uint8))
+    (pair,) = find_pairs(tmp_path)
+    with pytest.raises(DatasetError, match="differ"):
+        load_pair(pair)
+
+
+def test_train_and_evaluate_cli(small_set, tmp_path, capsys):
+    out, _ = small_set
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(out), "--val", str(out), "--epochs", "1",
+                 "--out", str(run)]) == 0
+    assert (run / "best.pt").is_file() and (run / "loss.png").is_file()
+    assert main(["evaluate", "segmentation", "--data", str(out), "--weights",
+                 str(run / "best.pt"), "--json", str(tmp_path / "e.json")]) == 0
+    data = json.loads((tmp_path / "e.json").read_text())
+    assert data["frames"] == 6 and len(data["per_frame"]) == 6
+    assert "mean tool IoU" in capsys.readouterr().out
