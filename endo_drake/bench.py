@@ -1,9 +1,10 @@
 """`endo-drake bench`: timings of the stages that exist, on this machine.
 
-Each stage runs a warm-up, then `repeats` timed runs on one core (OpenCV limited to one
-thread); we report the median, p90 and max (seconds) and the process's peak resident memory
-after the stage (MB; it only grows). The JSON maps each stage name to
-{"median_s", "p90_s", "max_s", "peak_rss_mb"}.
+Each stage runs a warm-up, then `repeats` timed runs (a tenth for the paper's large U-Net),
+with OpenCV limited to one thread and torch at its default threads (channels_last); we report
+the median, p90 and max (seconds) and the process's peak resident memory after the stage (MB;
+it only grows). The JSON maps each stage name to {"median_s", "p90_s", "max_s",
+"peak_rss_mb"}.
 """
 
 from __future__ import annotations
@@ -121,7 +122,23 @@ def stages() -> dict[str, Callable[[], Callable[[], object]]]:
         q, s, s_star = np.array([0.1, 0.05, 0.1]), np.array([0.03, 0.01, 0.07]), [0, 0, 0.08]
         return lambda: tip_velocity("hybrid", s, s_star, q, model, 1.0)
 
-    return {"mask_to_tips_256": mask_to_tips, "stereo_two_tips_1080p": stereo_two_tips_1080p,
+    def segmentation(config_name: str):
+        def factory():
+            import torch
+
+            from endo_drake.vision.unet import CONFIGS, UNet
+            model = UNet(CONFIGS[config_name]).eval().to(memory_format=torch.channels_last)
+            x = torch.rand(1, 3, 256, 256).to(memory_format=torch.channels_last)
+
+            def run():
+                with torch.inference_mode():
+                    return model(x)
+            return run
+        return factory
+
+    return {"segmentation_compact_256": segmentation("compact"),
+            "segmentation_paper_256": segmentation("paper"),
+            "mask_to_tips_256": mask_to_tips, "stereo_two_tips_1080p": stereo_two_tips_1080p,
             "preprocess_interleaved_1080p": preprocess_interleaved_1080p,
             "ekf_step": ekf_step, "servo_step": servo_step}
 
@@ -134,7 +151,8 @@ def main(json_path: Path | None = None, repeats: int = 200) -> dict[str, dict[st
     results = {}
     for name, factory in stages().items():
         print(f"  {name} ...", file=sys.stderr, flush=True)
-        results[name] = measure(factory(), repeats, threads=1)
+        runs = repeats if not name.startswith("segmentation_paper") else max(3, repeats // 10)
+        results[name] = measure(factory(), runs, threads=1)
     print("| stage | median (ms) | p90 (ms) | max (ms) | peak RSS (MB) |")
     print("|---|---|---|---|---|")
     for name, r in results.items():

@@ -270,7 +270,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
           + (f", validating on {len(val[0])}" if args.val else ""), file=sys.stderr)
     log = train(X, Y, args.out, model_config,
                 TrainConfig(epochs=args.epochs, lr=args.lr, halve_every=args.halve_every,
-                            batch=args.batch, device=args.device, seed=args.seed),
+                            batch=args.batch, device=args.device, seed=args.seed,
+                            optimizer=args.optimizer),
                 val_images=val[0], val_masks=val[1], resume=args.resume)
     last = log[-1]
     print(f"epoch {last['epoch']}: loss {last['loss']:.4f}"
@@ -460,6 +461,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--lr", type=float, default=1e-2)
     tr.add_argument("--halve-every", type=int, default=10)
     tr.add_argument("--batch", type=int, default=4)
+    tr.add_argument("--optimizer", choices=["sgd", "adam"], default="sgd")
     tr.add_argument("--device", default="cpu")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--resume", action="store_true", help="continue from --out/last.pt")

@@ -41,7 +41,8 @@ class Segmenter:
     """A trained U-Net ready to segment frames."""
 
     def __init__(self, model: UNet, threads: int | None = None) -> None:
-        self.model = model.eval()
+        # channels_last: 26 ms instead of 35 ms for the compact model on one core here.
+        self.model = model.eval().to(memory_format=torch.channels_last)
         if threads is not None:
             torch.set_num_threads(threads)
 
@@ -86,7 +87,8 @@ class Segmenter:
         content = find_content_area(img[..., :3])
         small, crop = content_crop(img[..., :3], content, size)
         x = torch.from_numpy(cv2.cvtColor(small, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0)
-        logits = self.model(x.permute(2, 0, 1)[None])
+        logits = self.model(x.permute(2, 0, 1)[None].contiguous(
+            memory_format=torch.channels_last))
         p = torch.softmax(logits, dim=1)[0, 1].numpy()
         # Back to the frame: the crop square (x0, y0, side) resized to the frame's pixels.
         side = crop.side

@@ -1,7 +1,7 @@
-"""Training the U-Net (seed: "Instrument segmentation"): SGD with momentum 0.9 (the paper names
-no optimizer), LR halved every `halve_every` epochs, batch 4, left-right flips, soft IoU loss;
-validation tool IoU every epoch; checkpoints (last.pt to resume, best.pt = the weights file),
-a CSV/JSON log and a loss curve PNG."""
+"""Training the U-Net (seed: "Instrument segmentation"): SGD with momentum 0.9 or Adam (the
+paper names no optimizer), LR halved every `halve_every` epochs, batch 4, left-right flips,
+soft IoU loss; validation tool IoU every epoch; checkpoints (last.pt to resume, best.pt = the
+weights file), a CSV/JSON log and a loss curve PNG."""
 
 from __future__ import annotations
 
@@ -30,6 +30,7 @@ class TrainConfig:
     halve_every: int = 10
     batch: int = 4
     momentum: float = 0.9
+    optimizer: str = "sgd"  # "sgd" (with momentum) or "adam"
     flips: bool = True
     seed: int = 0
     device: str = "cpu"
@@ -69,7 +70,12 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
     rng = np.random.default_rng(cfg.seed)
     device = torch.device(cfg.device)
     model = UNet(model_config).to(device)
-    optimizer = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum)
+    if cfg.optimizer == "adam":
+        optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    elif cfg.optimizer == "sgd":
+        optimizer = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum)
+    else:
+        raise ValueError(f"optimizer must be 'sgd' or 'adam', got {cfg.optimizer!r}")
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, cfg.halve_every, gamma=0.5)
     log: list[dict] = []
     start, best = 0, -1.0
