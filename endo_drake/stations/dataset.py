@@ -59,7 +59,7 @@ def render_frame(station, context, rng: np.random.Generator, model: EndoscopeMod
     n_tools = int(rng.choice([0, 1, 2], p=[0.4, 0.3, 0.3]))
     sides = ["left", "right"]
     rng.shuffle(sides)
-    for k, side in enumerate(("left", "right")):
+    for side in ("left", "right"):
         g = plant.GetModelInstanceByName(f"{side}_grasper")
         if side in sides[:n_tools]:
             X_GC = plant.CalcRelativeTransform(pc, plant.GetFrameByName("trocar", g), camera)
@@ -73,7 +73,6 @@ def render_frame(station, context, rng: np.random.Generator, model: EndoscopeMod
             q = np.array([0.0, 0.0, 0.011, 0.0, 0.0, 0.0])  # pulled back to its trocar
         plant.SetPositions(pc, g, np.clip(q, [-1.2, -1.2, 0.011, -3.1, 0, 0],
                                           [1.2, 1.2, 0.3, 3.1, 0.8, 0.8]))
-        del k
     cam = station.GetSubsystemByName("left_camera")
     sensor = cam.sensor()
     sensor_ctx = cam.GetSubsystemContext(sensor, cam.GetMyContextFromRoot(context))
@@ -87,19 +86,21 @@ def render_frame(station, context, rng: np.random.Generator, model: EndoscopeMod
     return cv2.cvtColor(image, cv2.COLOR_RGB2BGR), mask
 
 
-_IK_CACHE: dict = {}
+_IK_CACHE: dict = {}  # the last arm solution of this process: a good guess for the next
 
 
 def _arm_for(station, plant, q_scope, model, scenario):
+    """Arm joints for an endoscope configuration, or None when out of reach (the arm then
+    keeps its pose)."""
     from pydrake.math import RigidTransform
 
-    from endo_drake.stations.sim import _solve_arm, incision_frame
+    from endo_drake.stations.sim import incision_frame, solve_arm
     tip = plant.GetFrameByName("tip")
     arm = plant.GetModelInstanceByName("virtuose6d")
     X_WT = incision_frame(scenario) @ RigidTransform(model.tip_pose(q_scope))
     guess = _IK_CACHE.get("last", np.array([0.0, -0.6, 1.5, 0.0, 0.6, 0.0]))
     try:
-        q = _solve_arm(plant, arm, tip, X_WT, guess)
+        q = solve_arm(plant, arm, tip, X_WT, guess)
     except RuntimeError:
         return None
     _IK_CACHE["last"] = q

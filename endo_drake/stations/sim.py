@@ -44,7 +44,7 @@ from endo_drake.stations.surgeon import SimulatedSurgeon
 from endo_drake.surgeon import plan_lastt
 
 __all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "body_labels", "fix_inputs",
-           "incision_frame"]
+           "incision_frame", "solve_arm"]
 
 
 def fix_inputs(station: Diagram, context, tip_velocity=(0.0, 0.0, 0.0), roll_rate: float = 0.0,
@@ -157,7 +157,7 @@ class ExternalWrench(LeafSystem):
         output.set_value([force])
 
 
-def _solve_arm(plant: MultibodyPlant, arm, tip: Frame, X_WT: RigidTransform,
+def solve_arm(plant: MultibodyPlant, arm, tip: Frame, X_WT: RigidTransform,
                guess: np.ndarray) -> np.ndarray:
     """Arm joint angles that put the tip frame at X_WT.
 
@@ -280,7 +280,7 @@ def MakeSimStation(scenario: Scenario) -> Diagram:
     q_init = np.asarray(st.initial_q, float)
     guess = np.array([0.0, -0.6, 1.5, 0.0, 0.6, 0.0])
     X_WT0 = X_WI @ RigidTransform(model.tip_pose(q_init))
-    q_arm = _solve_arm(plant, arm, tip, X_WT0, guess)
+    q_arm = solve_arm(plant, arm, tip, X_WT0, guess)
     plant.SetDefaultPositions(arm, q_arm)
 
     period = st.time_step_s
