@@ -160,6 +160,7 @@ def _chunk(args) -> list[tuple[str, int]]:
     from pydrake.common.yaml import yaml_load_typed
 
     scenario = yaml_load_typed(schema=Scenario, data=scenario_yaml)
+    _IK_CACHE.clear()  # a chunk's frames must not depend on which process ran before
     station = _station(scenario, np.random.default_rng([seed, 10**6 + chunk]))
     context = station.CreateDefaultContext()
     model = scenario.endoscope.model()
