@@ -144,7 +144,6 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     import cv2
 
     from endo_drake.vision.frames import count_frames, read_frames
-    from endo_drake.vision.overlay import draw_localization
     from endo_drake.vision.pipeline import localize_frame
     from endo_drake.vision.preprocess import StereoCalibration
 
@@ -184,8 +183,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
                                 max_tips=args.max_tips)
         frames.append({"index": index, "frame": name, **result.to_json()})
         if args.overlays and index % args.overlay_every == 0:
-            picture = draw_localization(result.localization, _crop_for(result, image))
-            cv2.imwrite(str(out / f"{Path(name).stem}_overlay.png"), picture)
+            cv2.imwrite(str(out / f"{Path(name).stem}_overlay.png"), result.overlay(image))
         progress.step(name)
     progress.close()
     path = out / "tips.json"
@@ -195,15 +193,6 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     print(f"{len(frames)} frames, {with_tips} with tips; tips: {path}"
           + (f"; overlays: {out}" if args.overlays else ""))
     return 0
-
-
-def _crop_for(result, image):
-    """The frame as the localization saw it (the content square at its size)."""
-    from endo_drake.vision.preprocess import content_crop
-    if result.crop is None:
-        return image
-    small, _ = content_crop(image, result.content, result.crop.out_size)
-    return small
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:

@@ -22,9 +22,7 @@ import numpy as np
 
 from endo_drake.paths import REALDATA_DIR, REPO_ROOT
 from endo_drake.vision.metrics import evaluate_frames
-from endo_drake.vision.overlay import draw_localization
 from endo_drake.vision.pipeline import FrameResult, localize_frame
-from endo_drake.vision.preprocess import content_crop
 from endo_drake.vision.synthetic import random_scene
 from endo_drake.vision.tooltips import localize
 
@@ -94,14 +92,8 @@ def real_eval(root: Path = CHOLEC_DIR, annotations: Path = CHOLEC_ANNOTATIONS,
 
 
 def overlay(image: np.ndarray, result: FrameResult, tools: list) -> np.ndarray:
-    """The localization picture of a real frame (content square at the localization size),
-    with the annotated tips as white crosses."""
-    if result.crop is None:
-        return draw_localization(result.localization, image,
-                                 [t for tl in tools for t in tl.tips])
-    small, _ = content_crop(image, result.content, result.crop.out_size)
-    truth = [result.crop.to_crop(t) for tl in tools for t in tl.tips]
-    return draw_localization(result.localization, small, truth)
+    """The localization picture of a real frame with the annotated tips as white crosses."""
+    return result.overlay(image, [t for tl in tools for t in tl.tips])
 
 
 def _row(label: str, s: dict) -> str:

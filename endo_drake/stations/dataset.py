@@ -52,7 +52,7 @@ def render_frame(station, context, rng: np.random.Generator, model: EndoscopeMod
     arm = plant.GetModelInstanceByName("virtuose6d")
     q_scope = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(0.05, 0.11),
                         rng.uniform(-0.3, 0.3)])
-    q_arm = _arm_for(station, plant, q_scope, model, scenario)
+    q_arm = _arm_for(plant, q_scope, model, scenario)
     if q_arm is not None:
         plant.SetPositions(pc, arm, q_arm)
     camera = plant.GetFrameByName("camera")
@@ -89,7 +89,7 @@ def render_frame(station, context, rng: np.random.Generator, model: EndoscopeMod
 _IK_CACHE: dict = {}  # the last arm solution of this process: a good guess for the next
 
 
-def _arm_for(station, plant, q_scope, model, scenario):
+def _arm_for(plant, q_scope, model, scenario):
     """Arm joints for an endoscope configuration, or None when out of reach (the arm then
     keeps its pose)."""
     from pydrake.math import RigidTransform

@@ -197,17 +197,16 @@ class FixtureController(LeafSystem):
         self.DeclareVectorOutputPort("arm_torque", self.n, self._torque)
         self.DeclareVectorOutputPort("rcm_deviation", 1, self._rcm_deviation)
 
-    def _shaft_point(self, X_WT: RigidTransform) -> tuple[np.ndarray, float]:
-        """The shaft's point closest to the incision, in {t} (on the z axis), and its W position
-        offset (p_W of that point)."""
+    def _shaft_point(self, X_WT: RigidTransform) -> np.ndarray:
+        """The shaft's point closest to the incision, in {t} (on its z axis)."""
         p_TInc = X_WT.inverse() @ self.kin.p_WInc
         s = min(float(p_TInc[2]), 0.0)  # the shaft runs from the tip backwards (-z of {t})
-        return np.array([0.0, 0.0, s]), s
+        return np.array([0.0, 0.0, s])
 
     def _rcm_deviation(self, context, output: BasicVector) -> None:
         self.kin.set(self.get_input_port(0).Eval(context))
         X_WT = self.kin.tip_pose()
-        p_TQ, _ = self._shaft_point(X_WT)
+        p_TQ = self._shaft_point(X_WT)
         output.SetAtIndex(0, float(np.linalg.norm(X_WT @ p_TQ - self.kin.p_WInc)))
 
     def _torque(self, context, output: BasicVector) -> None:
@@ -227,7 +226,7 @@ class FixtureController(LeafSystem):
         X_WT = kin.tip_pose()
         R_WT = X_WT.rotation().matrix()
         across = R_WT[:, :2].T  # two directions across the shaft (x, y of {t}), 2 x 3
-        p_TQ, _ = self._shaft_point(X_WT)
+        p_TQ = self._shaft_point(X_WT)
         J_Q = kin.jacobian(p_TQ)[3:]
         rows = [across @ J_Q]
         errors = [across @ (kin.p_WInc - X_WT @ p_TQ)]

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from endo_drake.vision.content import ContentArea, find_content_area
+from endo_drake.vision.overlay import draw_localization
 from endo_drake.vision.preprocess import CropTransform, content_crop
 from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
 from endo_drake.vision.tooltips import Instrument, Localization, localize_detailed
@@ -38,6 +39,17 @@ class FrameResult:
     content: ContentArea
     crop: CropTransform | None
     localization: Localization  # in the localization image's pixels
+
+    def overlay(self, image: np.ndarray,
+                truth: list[tuple[float, float]] | None = None) -> np.ndarray:
+        """The localization picture (overlay.draw_localization) on the frame as the localizer
+        saw it (the content square at the localization size), with true tips given at full
+        resolution drawn as crosses."""
+        if self.crop is None:
+            return draw_localization(self.localization, image, truth)
+        small, _ = content_crop(image, self.content, self.crop.out_size)
+        marks = None if truth is None else [self.crop.to_crop(t) for t in truth]
+        return draw_localization(self.localization, small, marks)
 
     def to_json(self) -> dict:
         """The frame's instruments and tips as plain JSON values."""
