@@ -297,6 +297,39 @@ def _cmd_evaluate_segmentation(args: argparse.Namespace) -> int:
     return 0
 
 
+def _instruction(text: str):
+    """'12.5:stop tracking' -> TimedInstruction(12.5, 'stop tracking') (checked phrase)."""
+    from endo_drake.supervision import parse_instruction
+    from endo_drake.systems.supervisor import TimedInstruction
+    when, sep, phrase = text.partition(":")
+    try:
+        t = float(when)
+    except ValueError:
+        t = float("nan")
+    if not sep or not (t >= 0.0):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected TIME:PHRASE, e.g. "
+                                         "'12.5:stop tracking'")
+    try:
+        parse_instruction(phrase)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return TimedInstruction(t, phrase.strip())
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from endo_drake.simulate import simulate, summary
+    scenario = _scenario(args)
+    oracle = None if args.oracle == "none" else args.oracle
+    report = simulate(scenario, args.duration, args.out, seed=args.seed, oracle=oracle,
+                      method=args.method, instructions=args.instruct,
+                      progress=not args.quiet, replay=not args.no_replay)
+    print(summary(report))
+    out = Path(args.out)
+    print(f"report: {out / 'report.json'}; plots: {out}/*.png"
+          + ("" if args.no_replay else f"; replay: open {out / 'replay.html'} in a browser"))
+    return 0
+
+
 def _cmd_scenario_show(args: argparse.Namespace) -> int:
     print(scenario_to_yaml(_scenario(args)), end="")
     return 0
@@ -467,6 +500,30 @@ def build_parser() -> argparse.ArgumentParser:
     es.add_argument("--weights", default=None, help="weights file (default: the shipped one)")
     es.add_argument("--json", default=None)
     es.set_defaults(func=_cmd_evaluate_segmentation)
+
+    sim = sub.add_parser(
+        "simulate", help="the closed loop in the simulated trainer: report, plots, replay",
+        description="The simulated surgeon does the LASTT exercise while the endoscope tracks "
+                    "the scenario's target (right hand) with the full vision loop (or an "
+                    "oracle). Writes report.json, summary.txt, plots and replay.html (Meshcat) "
+                    "to --out. Ctrl-C stops early and still writes the report.")
+    _add_scenario_args(sim)
+    _add_out(sim, "simulate")
+    sim.add_argument("--duration", type=_positive, default=60.0,
+                     help="simulated time, s (default: %(default)s)")
+    sim.add_argument("--seed", type=int, default=0, help="surgeon plan and oracle noise")
+    sim.add_argument("--method", choices=["ibvs", "ibvs_dc", "ibvs_3d", "pbvs", "hybrid"],
+                     default=None, help="servo law (default: the scenario's)")
+    sim.add_argument("--oracle", nargs="?", const="oracle-2d",
+                     choices=["none", "oracle-2d", "oracle-3d"], default="none",
+                     help="replace the vision stages by the simulator's truth (--oracle alone: "
+                          "oracle-2d, noisy projected tips; oracle-3d: exact s^c)")
+    sim.add_argument("--instruct", type=_instruction, action="append", default=[],
+                     metavar="TIME:PHRASE", help="an instruction at a time, e.g. "
+                     "'20:zoom in' (repeatable)")
+    sim.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay")
+    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    sim.set_defaults(func=_cmd_simulate)
 
     scenario = sub.add_parser("scenario", help="list or show scenarios",
                               description="Inspect scenario files.")

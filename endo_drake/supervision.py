@@ -475,7 +475,7 @@ class Supervisor:
         self.depth = Hysteresis()
         self.mode = Mode.HOLDING
         self.transitions: list[ModeTransition] = []
-        self._last_measured_t = -np.inf
+        self._last_measured_t = -np.inf  # the lost clock starts at the first step
         self._released_since: float | None = None
         self._grabbed = False
         #: tip estimates with a non-finite or malformed position, ignored
@@ -599,6 +599,8 @@ class Supervisor:
         fresh = {k: o.position for k, o in valid.items() if o.age_s <= c.max_gap_s}
         s, source = tracked_point(self.target, fresh.get("left"), fresh.get("right"),
                                   self.dominance)
+        if self._last_measured_t == -np.inf:
+            self._last_measured_t = t  # nothing measured yet: the lost clock starts now
         lost_for = t - self._last_measured_t
 
         image_z = depth_z = None

@@ -28,7 +28,7 @@ from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import CameraInfo, ImageLabel16I, ImageRgba8U
 
 __all__ = ["EndoscopeOptics", "ImageTime", "TrueTip", "TrueTips", "camera_info",
-           "render_cameras"]
+           "render_cameras", "true_tip"]
 
 
 def camera_info(width: int, height: int, field_of_view_deg: float) -> CameraInfo:
@@ -114,18 +114,22 @@ class TrueTips(LeafSystem):
 
     def _calc(self, context, output) -> None:
         self.plant.SetPositionsAndVelocities(self.context, self.get_input_port(0).Eval(context))
-        info = self.info
-        out = []
-        for (side, jaw), frame in self.tips.items():
-            p = self.plant.CalcRelativeTransform(self.context, self.camera, frame).translation()
-            if p[2] > 1e-6:
-                u = info.focal_x() * p[0] / p[2] + info.center_x()
-                v = info.focal_y() * p[1] / p[2] + info.center_y()
-                r = np.hypot(u - (info.width() - 1) / 2.0, v - (info.height() - 1) / 2.0)
-                visible = bool(r <= info.height() / 2.0)
-            else:
-                u = v = float("nan")
-                visible = False
-            out.append(TrueTip(side, jaw, tuple(float(c) for c in p), (float(u), float(v)),
-                               visible))
-        output.set_value(out)
+        output.set_value([
+            true_tip(side, jaw, self.plant.CalcRelativeTransform(
+                self.context, self.camera, frame).translation(), self.info)
+            for (side, jaw), frame in self.tips.items()])
+
+
+def true_tip(side: str, jaw: str, p_C: np.ndarray, info: CameraInfo) -> TrueTip:
+    """The TrueTip of a jaw tip at p_C (in {c}, m) seen by a camera with intrinsics `info`:
+    visible when in front and inside the content disc (radius height / 2)."""
+    p = np.asarray(p_C, float)
+    if p[2] > 1e-6:
+        u = info.focal_x() * p[0] / p[2] + info.center_x()
+        v = info.focal_y() * p[1] / p[2] + info.center_y()
+        r = np.hypot(u - (info.width() - 1) / 2.0, v - (info.height() - 1) / 2.0)
+        visible = bool(r <= info.height() / 2.0)
+    else:
+        u = v = float("nan")
+        visible = False
+    return TrueTip(side, jaw, tuple(float(c) for c in p), (float(u), float(v)), visible)

@@ -28,7 +28,7 @@ from pydrake.multibody.tree import BodyIndex, FixedOffsetFrame, Frame, PdControl
 from pydrake.solvers import Solve
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource
-from pydrake.systems.sensors import RgbdSensor, RgbdSensorDiscrete
+from pydrake.systems.sensors import CameraInfo, RgbdSensor, RgbdSensorDiscrete
 
 from endo_drake.paths import SDF_DIR, register_package
 from endo_drake.scenario import Scenario
@@ -44,7 +44,7 @@ from endo_drake.stations.surgeon import SimulatedSurgeon
 from endo_drake.surgeon import plan_lastt
 
 __all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "body_labels", "fix_inputs",
-           "incision_frame", "solve_arm"]
+           "incision_frame", "rendered_camera_info", "solve_arm"]
 
 
 def fix_inputs(station: Diagram, context, tip_velocity=(0.0, 0.0, 0.0), roll_rate: float = 0.0,
@@ -184,8 +184,8 @@ def solve_arm(plant: MultibodyPlant, arm, tip: Frame, X_WT: RigidTransform,
 def _add_cameras(builder: DiagramBuilder, plant: MultibodyPlant, scene_graph,
                  scenario: Scenario, camera: Frame, graspers: dict) -> None:
     """Left/right RgbdSensors on the endoscope's camera frames (1.6 mm apart along x of {c}),
-    rendered at the scenario's rate with a light on the endoscope, through the optics; the
-    ground-truth tips. Exports the image ports."""
+    rendered at the scenario's rate with a light on the endoscope, through the optics.
+    Exports the image ports."""
     st = scenario.station
     params = RenderEngineVtkParams()
     params.default_clear_color = [0.0, 0.0, 0.0]
@@ -195,9 +195,8 @@ def _add_cameras(builder: DiagramBuilder, plant: MultibodyPlant, scene_graph,
                                     attenuation_values=[0.3, 0.0,
                                                         st.light_attenuation_quadratic])]
     scene_graph.AddRenderer("endoscope", MakeRenderEngineVtk(params))
-    width = max(16, int(round(scenario.camera.width_px * st.render_scale)))
-    height = max(16, int(round(scenario.camera.height_px * st.render_scale)))
-    info = camera_info(width, height, scenario.endoscope.field_of_view_deg)
+    info = rendered_camera_info(scenario)
+    width, height = info.width(), info.height()
     color, depth = render_cameras(info, "endoscope")
     body = camera.body()
     parent = plant.GetBodyFrameIdOrThrow(body.index())
@@ -218,11 +217,15 @@ def _add_cameras(builder: DiagramBuilder, plant: MultibodyPlant, scene_graph,
             builder.ExportOutput(sensor.depth_image_32F_output_port(), "depth_image")
             clock = builder.AddNamedSystem("image_time", ImageTime(period))
             builder.ExportOutput(clock.get_output_port(0), "image_time")
-    tips = {(side, jaw): plant.GetFrameByName(f"tip_{jaw}", g)
-            for side, g in graspers.items() for jaw in ("a", "b")}
-    truth = builder.AddNamedSystem("true_tips", TrueTips(plant, camera, tips, info))
-    builder.Connect(plant.get_state_output_port(), truth.get_input_port(0))
-    builder.ExportOutput(truth.get_output_port(0), "true_tips")
+
+
+def rendered_camera_info(scenario: Scenario) -> CameraInfo:
+    """Intrinsics of the images the simulated cameras render (the camera's resolution times
+    station.render_scale)."""
+    st = scenario.station
+    width = max(16, int(round(scenario.camera.width_px * st.render_scale)))
+    height = max(16, int(round(scenario.camera.height_px * st.render_scale)))
+    return camera_info(width, height, scenario.endoscope.field_of_view_deg)
 
 
 def body_labels(plant: MultibodyPlant) -> dict[int, str]:
@@ -322,6 +325,13 @@ def MakeSimStation(scenario: Scenario) -> Diagram:
 
     if st.render_cameras:
         _add_cameras(builder, plant, scene_graph, scenario, camera, graspers)
+    # Ground-truth tips (in the rendered left image's pixels), with or without cameras.
+    tips = {(side, jaw): plant.GetFrameByName(f"tip_{jaw}", g)
+            for side, g in graspers.items() for jaw in ("a", "b")}
+    truth = builder.AddNamedSystem("true_tips", TrueTips(plant, camera, tips,
+                                                         rendered_camera_info(scenario)))
+    builder.Connect(plant.get_state_output_port(), truth.get_input_port(0))
+    builder.ExportOutput(truth.get_output_port(0), "true_tips")
 
     arm_state = plant.get_state_output_port(arm)
     builder.Connect(arm_state, controller.get_input_port(0))
@@ -340,6 +350,7 @@ def MakeSimStation(scenario: Scenario) -> Diagram:
     builder.ExportOutput(controller.GetOutputPort("rcm_deviation"), "rcm_deviation")
     builder.ExportOutput(arm_state, "arm_state")
     builder.ExportOutput(reference.get_output_port(0), "reference")
+    builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
     diagram = builder.Build()
     diagram.set_name("sim_station")
     return diagram

@@ -16,7 +16,8 @@ import dataclasses
 import cv2
 import numpy as np
 
-__all__ = ["ContentArea", "border_distance", "content_from_circle", "find_content_area"]
+__all__ = ["ContentArea", "border_distance", "content_from_circle", "find_content_area",
+           "segmentation_area"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,9 +63,13 @@ def _fit_circle(points: np.ndarray) -> tuple[float, float, float, float]:
     return float(cx), float(cy), r, residual
 
 
-def find_content_area(image: np.ndarray, min_fraction: float = 0.05) -> ContentArea:
+def find_content_area(image: np.ndarray, min_fraction: float = 0.05,
+                      above_dark: float | None = None) -> ContentArea:
     """The visible area of an endoscopic frame (RGB, BGR or gray, uint8 or float).
 
+    The area is what is brighter than a level: Otsu's, kept between the surround's level + 8
+    and 60, or, with `above_dark`, the surround's level + above_dark (finds the disc of dark
+    scenes too, where Otsu's level leaves their dark parts out).
     Falls back to the whole frame when no dark surround is found (already cropped images) or
     the bright region covers less than min_fraction of the frame.
     """
@@ -85,7 +90,7 @@ def find_content_area(image: np.ndarray, min_fraction: float = 0.05) -> ContentA
     if dark > 40:  # no black surround anywhere
         return whole
     level, _ = cv2.threshold(smooth, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    level = float(np.clip(level, dark + 8, 60))
+    level = float(np.clip(level, dark + 8, 60) if above_dark is None else dark + above_dark)
     bright = (smooth > level).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(bright, connectivity=8)
     if n <= 1:
@@ -124,6 +129,17 @@ def find_content_area(image: np.ndarray, min_fraction: float = 0.05) -> ContentA
         if residual < 0.01 * r + 1.0 and span > np.pi / 2 and r < 2 * max(h, w):
             return content_from_circle((h, w), cx, cy, r)
     return ContentArea(filled.astype(bool), None, cut)
+
+
+def segmentation_area(image: np.ndarray) -> ContentArea:
+    """The area the segmenter sees (training and inference alike): the content disc when one is
+    fitted, else the whole frame. A region without a fitted circle is only the bright part of a
+    dark scene, and cropping to it would cut instruments off."""
+    content = find_content_area(image, above_dark=12.0)
+    if content.circle is not None:
+        return content
+    h, w = np.asarray(image).shape[:2]
+    return ContentArea(np.ones((h, w), bool), None, True)
 
 
 def border_distance(content: np.ndarray) -> np.ndarray:

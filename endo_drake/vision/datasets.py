@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from endo_drake.vision.content import find_content_area
+from endo_drake.vision.content import segmentation_area
 from endo_drake.vision.preprocess import content_crop
 
 __all__ = ["DatasetError", "Pair", "find_pairs", "load_pair"]
@@ -56,7 +56,7 @@ def find_pairs(folder: str | Path) -> list[Pair]:
 
 def load_pair(pair: Pair, size: int = 256) -> tuple[np.ndarray, np.ndarray]:
     """(image float32 (3, size, size) in [0, 1] RGB, mask uint8 (size, size) 0/1), cropped to
-    the image's content square.
+    the square around the image's `segmentation_area` (as `Segmenter` sees it).
 
     Raises:
         DatasetError: unreadable files or image and mask of different sizes.
@@ -67,7 +67,7 @@ def load_pair(pair: Pair, size: int = 256) -> tuple[np.ndarray, np.ndarray]:
         raise DatasetError(f"{pair.image if image is None else pair.mask}: not a readable image")
     if image.shape[:2] != mask.shape:
         raise DatasetError(f"{pair.name}: image {image.shape[:2]} and mask {mask.shape} differ")
-    content = find_content_area(image)
+    content = segmentation_area(image)
     small, _ = content_crop(image, content, size)
     small_mask, _ = content_crop((mask > 0).astype(np.uint8) * 255, content, size,
                                  cv2.INTER_NEAREST)

@@ -69,8 +69,8 @@ class FrameResult:
 
 def localize_frame(image: np.ndarray, mask: np.ndarray, size: int | None = 256,
                    right: np.ndarray | None = None, intrinsics: tuple | None = None,
-                   max_instruments: int = 2, max_tips: int = 2, window: int = 64
-                   ) -> FrameResult:
+                   max_instruments: int = 2, max_tips: int = 2, window: int = 64,
+                   content: ContentArea | None = None) -> FrameResult:
     """Tips of one (left, rectified) frame from its tool mask.
 
     Args:
@@ -79,6 +79,8 @@ def localize_frame(image: np.ndarray, mask: np.ndarray, size: int | None = 256,
         size: side of the localization image (the content square resized), None: the frame.
         right: the rectified right view, for disparities.
         intrinsics: (fx, fy, cx, cy, baseline_m) of the rectified pair, for 3D positions.
+        content: the content area when it is known (a calibrated endoscope); None: found in
+            the frame.
     """
     h, w = image.shape[:2]
     m = np.asarray(mask)
@@ -87,7 +89,8 @@ def localize_frame(image: np.ndarray, mask: np.ndarray, size: int | None = 256,
     if m.shape != (h, w):
         m = cv2.resize((m > 0).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
     m = (m > 0).astype(np.uint8)
-    content = find_content_area(image)
+    if content is None:
+        content = find_content_area(image)
     if size:
         small_mask, crop = content_crop(m * 255, content, size, cv2.INTER_AREA)
         small_content, _ = content_crop(content.mask.astype(np.uint8) * 255, content, size,

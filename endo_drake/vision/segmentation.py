@@ -1,8 +1,9 @@
 """Tool segmentation at run time: `Segmenter.load(path).predict(bgr) -> bool mask`.
 
 A weights file is a torch checkpoint with "format" ("endo_drake.unet/1"), "config" (the
-UNetConfig fields) and "state_dict". The prediction works on the content square of the frame at
-the model's input size and maps the mask back to the frame's size (outside the content: no tool).
+UNetConfig fields) and "state_dict". The prediction works on the square around the frame's
+content disc (`segmentation_area`: the whole frame when no disc is fitted) at the model's input
+size and maps the mask back to the frame's size (outside the content: no tool).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import numpy as np
 import torch
 
 from endo_drake.paths import MODELS_DIR
-from endo_drake.vision.content import find_content_area
+from endo_drake.vision.content import segmentation_area
 from endo_drake.vision.preprocess import content_crop
 from endo_drake.vision.unet import UNet, UNetConfig
 
@@ -84,7 +85,7 @@ class Segmenter:
             raise ValueError(f"expected a BGR image (H, W, 3), got shape {img.shape}")
         h, w = img.shape[:2]
         size = self.model.config.input_size
-        content = find_content_area(img[..., :3])
+        content = segmentation_area(img[..., :3])
         small, crop = content_crop(img[..., :3], content, size)
         x = torch.from_numpy(cv2.cvtColor(small, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0)
         logits = self.model(x.permute(2, 0, 1)[None].contiguous(

@@ -1,0 +1,275 @@
+"""The controller and the closed loop, wired with one DiagramBuilder each (DESIGN.md "The loop").
+
+    MakeController(scenario)      camera frames -> latency -> segmenter -> localizer (+ stereo)
+                                  -> tip EKFs -> supervisor -> servo, a Diagram whose ports
+                                  match the station's (CONTROLLER_INPUTS / CONTROLLER_OUTPUTS)
+    MakeClosedLoop(scenario)      station (sim) + controller + recorder (+ Meshcat)
+
+Oracle variants replace the vision stages by the simulator's truth: "oracle-2d" (projected tips
+with noise, dropout and the same delay) and "oracle-3d" (exact s^c, as (u, v, d), into the EKF).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
+
+from endo_drake.estimation import TipEKF
+from endo_drake.measurement import StageTiming
+from endo_drake.scenario import Scenario
+from endo_drake.stations.sim import MakeSimStation, rendered_camera_info
+from endo_drake.systems.camera_source import FrameLatency
+from endo_drake.systems.estimator import TipEstimator
+from endo_drake.systems.localizer import TooltipLocalizer
+from endo_drake.systems.oracle import OracleNoise, OracleTips
+from endo_drake.systems.recorder import LoopRecorder
+from endo_drake.systems.segmenter import ToolSegmenter
+from endo_drake.systems.servo import ServoSystem
+from endo_drake.systems.supervisor import SupervisorSystem, TimedInstruction
+
+__all__ = ["CONTROLLER_INPUTS", "CONTROLLER_OUTPUTS", "ORACLES", "PLANTS", "CameraModel",
+           "ClosedLoop", "MakeClosedLoop", "MakeController", "closed_loop_scenario"]
+
+ORACLES = ("oracle-2d", "oracle-3d")
+PLANTS = ("arm", "ideal")
+
+#: the controller's input ports: name -> vector size, or "abstract"
+CONTROLLER_INPUTS = {
+    "left_image": "abstract", "right_image": "abstract", "image_time": 1,  # vision only
+    "true_tips": "abstract",  # oracle only
+    "endoscope_q": 4, "camera_pose": "abstract", "tip_pose": "abstract", "camera_twist": 6,
+    "external_wrench": 6, "instructions": "abstract",
+}
+#: the controller's output ports
+CONTROLLER_OUTPUTS = {
+    "tip_velocity_command": 3, "roll_rate_command": 1, "mode_command": 1, "servo_status": 4,
+    "tip_estimates": 8, "supervisor_output": "abstract", "tip_measurements": "abstract",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraModel:
+    """The rectified left camera of the images the controller gets: intrinsics (px), size,
+    stereo baseline (m), the scale of its pixels to the scenario camera's (the EKF's noise is
+    given in the latter) and the content disc (cx, cy, r) in px when it is known."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    baseline: float
+    pixel_scale: float = 1.0
+    content_circle: tuple[float, float, float] | None = None
+
+    def content(self):
+        """The content area (vision.content.ContentArea), or None when unknown."""
+        if self.content_circle is None:
+            return None
+        from endo_drake.vision.content import content_from_circle
+        return content_from_circle((self.height, self.width), *self.content_circle)
+
+    @classmethod
+    def simulated(cls, scenario: Scenario) -> CameraModel:
+        """The simulated station's rendered cameras."""
+        info = rendered_camera_info(scenario)
+        return cls(info.focal_x(), info.focal_y(), info.center_x(), info.center_y(),
+                   info.width(), info.height(), scenario.endoscope.stereo_baseline_mm / 1000.0,
+                   info.height() / scenario.camera.height_px,
+                   ((info.width() - 1) / 2.0, (info.height() - 1) / 2.0, info.height() / 2.0))
+
+
+def _timing(scenario: Scenario) -> StageTiming:
+    return StageTiming(scenario.measurement.rate_hz, scenario.measurement.delay_s,
+                       scenario.station.time_step_s)
+
+
+def _filter_factory(scenario: Scenario, camera: CameraModel, dt: float) -> Callable[[],
+                                                                                     TipEKF]:
+    est = scenario.estimation
+    noise = dataclasses.replace(est.noise(),
+                                pixel_px=est.pixel_noise_px * camera.pixel_scale,
+                                disparity_px=est.disparity_noise_px * camera.pixel_scale)
+
+    def make() -> TipEKF:
+        return TipEKF(camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline, dt,
+                      velocity_time_constant=est.velocity_time_constant_s, noise=noise,
+                      gate=est.gate_mahalanobis_sq, max_gap=est.max_gap_s)
+    return make
+
+
+def MakeController(scenario: Scenario, oracle: str | None = None, method: str | None = None,
+                   camera: CameraModel | None = None,
+                   segment: Callable[[np.ndarray], np.ndarray] | None = None,
+                   oracle_noise: OracleNoise | None = None, seed: int = 0) -> Diagram:
+    """The controller Diagram (ports: CONTROLLER_INPUTS / CONTROLLER_OUTPUTS; the vision
+    variant has no true_tips input, an oracle variant no image inputs).
+
+    Args:
+        oracle: None (full vision), "oracle-2d" or "oracle-3d".
+        method: servo law (default: the scenario's servo.method).
+        camera: the images' camera (default: the simulated station's).
+        segment: bgr -> bool mask (default: the shipped U-Net, Segmenter.load().predict).
+        oracle_noise: oracle-2d's noise (default OracleNoise()); oracle-3d is exact.
+        seed: oracle-2d's noise seed.
+    """
+    if oracle not in (None, *ORACLES):
+        raise ValueError(f"oracle must be None or one of {', '.join(ORACLES)}, got {oracle!r}")
+    camera = camera or CameraModel.simulated(scenario)
+    timing = _timing(scenario)
+    model = scenario.endoscope.model()
+    config = scenario.supervisor_config()
+    sv = scenario.servo
+    builder = DiagramBuilder()
+
+    if oracle is None:
+        if segment is None:
+            from endo_drake.vision.segmentation import Segmenter
+            segment = Segmenter.load().predict
+        latency = builder.AddNamedSystem("frame_latency", FrameLatency(
+            timing, camera.width, camera.height))
+        segmenter = builder.AddNamedSystem("segmenter", ToolSegmenter(segment, camera.height,
+                                                                      camera.width))
+        window = max(16, 2 * round(32 * camera.height / 1080.0))
+        localizer = builder.AddNamedSystem("localizer", TooltipLocalizer(
+            scenario.camera.localization_size_px, window, camera.content()))
+        builder.Connect(latency.GetOutputPort("frame"), segmenter.get_input_port(0))
+        builder.Connect(segmenter.get_output_port(0), localizer.get_input_port(0))
+        for name in ("left_image", "right_image", "image_time"):
+            builder.ExportInput(latency.GetInputPort(name), name)
+        measurements = localizer.GetOutputPort("tip_measurements")
+    else:
+        noise = OracleNoise(0.0, 0.0, 0.0) if oracle == "oracle-3d" else (oracle_noise
+                                                                           or OracleNoise())
+        source = builder.AddNamedSystem("oracle", OracleTips(
+            timing, camera.fx, camera.baseline, (camera.height, camera.width), noise, seed))
+        builder.ExportInput(source.GetInputPort("true_tips"), "true_tips")
+        measurements = source.GetOutputPort("tip_measurements")
+
+    estimator = builder.AddNamedSystem("estimator", TipEstimator(
+        timing, _filter_factory(scenario, camera, timing.period)))
+    supervisor = builder.AddNamedSystem("supervisor", SupervisorSystem(
+        timing, config, model, np.asarray(scenario.station.home_q, float)))
+    servo = builder.AddNamedSystem("servo", ServoSystem(
+        timing, method or sv.method, model, sv.gain_per_s, sv.tip_speed_limit_m_per_s,
+        (sv.blend_start, sv.blend_end), scenario.horizon_controller(), config))
+
+    builder.Connect(measurements, estimator.GetInputPort("tip_measurements"))
+    builder.Connect(estimator.GetOutputPort("tip_estimates"),
+                    supervisor.GetInputPort("tip_estimates"))
+    builder.Connect(supervisor.GetOutputPort("supervisor_output"),
+                    servo.GetInputPort("supervisor_output"))
+    builder.ExportInput(estimator.GetInputPort("camera_twist"), "camera_twist")
+    builder.ExportInput(estimator.GetInputPort("camera_pose"), "camera_pose")
+    builder.ConnectInput("camera_pose", servo.GetInputPort("camera_pose"))
+    builder.ExportInput(supervisor.GetInputPort("endoscope_q"), "endoscope_q")
+    builder.ConnectInput("endoscope_q", servo.GetInputPort("endoscope_q"))
+    builder.ExportInput(servo.GetInputPort("tip_pose"), "tip_pose")
+    builder.ExportInput(supervisor.GetInputPort("external_wrench"), "external_wrench")
+    builder.ExportInput(supervisor.GetInputPort("instructions"), "instructions")
+    for name in ("tip_velocity_command", "roll_rate_command", "mode_command", "servo_status"):
+        builder.ExportOutput(servo.GetOutputPort(name), name)
+    builder.ExportOutput(estimator.GetOutputPort("tip_estimates"), "tip_estimates")
+    builder.ExportOutput(supervisor.GetOutputPort("supervisor_output"), "supervisor_output")
+    builder.ExportOutput(measurements, "tip_measurements")
+    diagram = builder.Build()
+    diagram.set_name("controller")
+    return diagram
+
+
+def closed_loop_scenario(scenario: Scenario, oracle: str | None) -> Scenario:
+    """The station settings the closed loop needs: the cameras render at the measurement rate
+    (each capture takes a fresh frame) and not at all with an oracle."""
+    station = dataclasses.replace(scenario.station,
+                                  render_rate_hz=scenario.measurement.rate_hz,
+                                  render_cameras=oracle is None)
+    return dataclasses.replace(scenario, station=station)
+
+
+@dataclasses.dataclass
+class ClosedLoop:
+    """The closed-loop Diagram and its parts."""
+
+    diagram: Diagram
+    station: Diagram
+    controller: Diagram
+    recorder: LoopRecorder
+    scenario: Scenario
+    oracle: str | None
+    meshcat: object | None = None
+
+    def supervisor(self) -> SupervisorSystem:
+        return self.controller.GetSubsystemByName("supervisor")
+
+
+def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | None = None,
+                   method: str | None = None, plant: str = "arm",
+                   instructions: Sequence[TimedInstruction] = (),
+                   segment: Callable[[np.ndarray], np.ndarray] | None = None,
+                   oracle_noise: OracleNoise | None = None, seed: int = 0,
+                   log_rate_hz: float = 50.0, meshcat=None) -> ClosedLoop:
+    """Station + controller + recorder (+ a MeshcatVisualizer when `meshcat` is given).
+
+    Args:
+        hardware: the hardware station (LCM + capture); not available yet.
+        plant: "arm" (the simulated Virtuose arm, MultibodyPlant) or "ideal" (the ideal RCM
+            plant of stations.ideal: oracle loops only, no replay, much faster).
+        instructions: the surgeon's instructions over the run.
+        Others: as MakeController.
+    """
+    if hardware:
+        raise NotImplementedError("MakeClosedLoop(hardware=True): the hardware station "
+                                  "(LCM driver and camera capture) is not built yet; use the "
+                                  "simulated station")
+    if plant not in PLANTS:
+        raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {plant!r}")
+    if plant == "ideal" and (oracle is None or meshcat is not None):
+        raise ValueError("the ideal plant has no cameras and no geometry: use it with an "
+                         "oracle and without Meshcat")
+    scenario = closed_loop_scenario(scenario, oracle)
+    builder = DiagramBuilder()
+    if plant == "ideal":
+        from endo_drake.stations.ideal import MakeIdealStation
+        station = builder.AddNamedSystem("station", MakeIdealStation(scenario))
+    else:
+        station = builder.AddNamedSystem("station", MakeSimStation(scenario))
+    controller = builder.AddNamedSystem("controller", MakeController(
+        scenario, oracle, method, segment=segment, oracle_noise=oracle_noise, seed=seed))
+    timing = _timing(scenario)
+    recorder = builder.AddNamedSystem("recorder", LoopRecorder(
+        log_rate_hz, timing.period, timing.capture_offset, scenario.supervisor_config()))
+
+    if oracle is None:
+        for name in ("left_image", "right_image", "image_time"):
+            builder.Connect(station.GetOutputPort(name), controller.GetInputPort(name))
+    else:
+        builder.Connect(station.GetOutputPort("true_tips"), controller.GetInputPort("true_tips"))
+    for name in ("endoscope_q", "camera_pose", "tip_pose", "camera_twist"):
+        builder.Connect(station.GetOutputPort(name), controller.GetInputPort(name))
+    for name in ("tip_velocity_command", "roll_rate_command", "mode_command"):
+        builder.Connect(controller.GetOutputPort(name), station.GetInputPort(name))
+    wrench = builder.AddNamedSystem("no_hand_on_scope", ConstantVectorSource(np.zeros(6)))
+    builder.Connect(wrench.get_output_port(0), station.GetInputPort("applied_wrench"))
+    builder.Connect(wrench.get_output_port(0), controller.GetInputPort("external_wrench"))
+    script = builder.AddNamedSystem("instructions", ConstantValueSource(
+        AbstractValue.Make(tuple(sorted(instructions, key=lambda i: i.time_s)))))
+    builder.Connect(script.get_output_port(0), controller.GetInputPort("instructions"))
+
+    builder.Connect(station.GetOutputPort("true_tips"), recorder.GetInputPort("true_tips"))
+    for name in ("endoscope_q", "tip_pose", "rcm_deviation"):
+        builder.Connect(station.GetOutputPort(name), recorder.GetInputPort(name))
+    for name in ("supervisor_output", "tip_velocity_command", "tip_estimates",
+                 "tip_measurements"):
+        builder.Connect(controller.GetOutputPort(name), recorder.GetInputPort(name))
+    if meshcat is not None:
+        from pydrake.geometry import MeshcatVisualizer
+        MeshcatVisualizer.AddToBuilder(builder, station.GetOutputPort("query_object"), meshcat)
+    diagram = builder.Build()
+    diagram.set_name("closed_loop")
+    return ClosedLoop(diagram, station, controller, recorder, scenario, oracle, meshcat)

@@ -1,0 +1,192 @@
+"""The closed-loop report: the paper's metrics computed from a run's log (seed: "Results").
+
+Zones are those of the supervisor (supervision.image_zone / depth_zone) evaluated on the ground
+truth of the tracked point (the target and dominance in force at each sample). A violation of a
+group starts when the point enters zone C and is corrected when it next reaches zone A; its
+correction time is the time between. Presence fractions count only the samples in which the
+tracked point was in view. Pure Python + numpy; no Drake.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from endo_drake.supervision import (
+    SupervisorConfig,
+    Target,
+    Zone,
+    depth_zone,
+    image_radius_fraction,
+    image_zone,
+    tracked_point,
+)
+from endo_drake.vision.metrics import DetectionCounts, match_frame
+
+__all__ = ["MeasurementRecord", "RunLog", "Sample", "compute_report", "corrections",
+           "zone_presence"]
+
+
+@dataclasses.dataclass
+class Sample:
+    """The loop at one time t (s): q (4), the tip in {i} (m), the RCM deviation (m), the true
+    tool points {side: (p in {c}, visible)}, the supervisor's mode/target/dominance/z*, the
+    commanded tip velocity (m/s) and the tip estimates (8)."""
+
+    t: float
+    q: np.ndarray
+    tip_I: np.ndarray
+    rcm_deviation: float
+    truth: dict[str, tuple[np.ndarray, bool]]
+    mode: str
+    target: Target
+    dominance: float
+    z_star: float
+    command: np.ndarray
+    estimates: np.ndarray
+
+
+@dataclasses.dataclass
+class MeasurementRecord:
+    """A measurement as the EKF received it: when it arrived and was captured (s), its frame,
+    status, the detected jaw tips [(side, (x, y))] and the image size (h, w)."""
+
+    t: float
+    capture_time: float
+    frame: int
+    status: str
+    tips: list[tuple[str, tuple[float, float]]]
+    image_size: tuple[int, int]
+
+
+@dataclasses.dataclass
+class RunLog:
+    """Everything a run recorded; truth_at_capture maps a capture time (rounded to 1 us) to
+    the visible true jaw tips [(side, (x, y))] in the left image."""
+
+    samples: list[Sample] = dataclasses.field(default_factory=list)
+    measurements: list[MeasurementRecord] = dataclasses.field(default_factory=list)
+    truth_at_capture: dict[float, list] = dataclasses.field(default_factory=dict)
+
+
+def tracked_truth(sample: Sample) -> np.ndarray | None:
+    """The true tracked point in {c} (None when it is out of view)."""
+    seen = {side: p for side, (p, visible) in sample.truth.items() if visible}
+    s, _ = tracked_point(sample.target, seen.get("left"), seen.get("right"), sample.dominance)
+    return s
+
+
+def zones(samples: list[Sample], config: SupervisorConfig
+          ) -> tuple[list[Zone | None], list[Zone | None]]:
+    """The image and depth zones of the tracked true point at each sample (None: not in view)."""
+    image, depth = [], []
+    for sample in samples:
+        s = tracked_truth(sample)
+        if s is None or s[2] <= 0.0:
+            image.append(None)
+            depth.append(None)
+            continue
+        image.append(image_zone(image_radius_fraction(s, config.image_radius),
+                                config.image_target_fraction, config.image_transition_fraction))
+        depth.append(depth_zone(s[2] - sample.z_star, config.depth_target_m,
+                                config.depth_violation_m))
+    return image, depth
+
+
+def zone_presence(z: list[Zone | None]) -> dict[str, float]:
+    """Fractions of the in-view samples in A, B and C (0 when never in view)."""
+    seen = [x for x in z if x is not None]
+    n = len(seen)
+    return {k.value: (sum(x is k for x in seen) / n if n else 0.0)
+            for k in (Zone.A, Zone.B, Zone.C)}
+
+
+def corrections(times: np.ndarray, z: list[Zone | None]) -> tuple[list[float], int]:
+    """(correction times, s, of the violations corrected; number of violations started)."""
+    done, started, start = [], 0, None
+    previous = None
+    for t, zone in zip(times, z, strict=True):
+        if zone is Zone.C and previous is not Zone.C and start is None:
+            start, started = t, started + 1
+        elif zone is Zone.A and start is not None:
+            done.append(float(t - start))
+            start = None
+        if zone is not None:
+            previous = zone
+    return done, started
+
+
+def localization_counts(log: RunLog) -> DetectionCounts:
+    """The paper's tip detection counts of the measurements against the truth at capture."""
+    counts = DetectionCounts()
+    for m in log.measurements:
+        truth = log.truth_at_capture.get(round(m.capture_time, 6))
+        if truth is None or m.image_size == (0, 0):
+            continue
+        pred = [xy for _, xy in m.tips]
+        true = [xy for _, xy in truth]
+        pairs = match_frame(pred, true, m.image_size)
+        counts.tp += len(pairs)
+        counts.fp += len(pred) - len(pairs)
+        counts.fn += len(true) - len(pairs)
+        if true:
+            counts.frames_with_tools += 1
+            counts.frames_with_a_correct_tip += int(bool(pairs))
+    return counts
+
+
+def compute_report(log: RunLog, config: SupervisorConfig, speed_limit: float,
+                   rcm_bound: float, speed_tolerance: float = 0.05) -> dict:
+    """The report's metrics (the keys of the report.json contract that a log determines).
+
+    A safety violation is a sample run (consecutive samples) with the tip speed above
+    speed_limit * (1 + speed_tolerance), the RCM deviation above rcm_bound, or a non-finite
+    value in the logged signals.
+    """
+    samples = log.samples
+    if len(samples) < 2:
+        raise ValueError("the run logged fewer than two samples: nothing to report")
+    t = np.array([s.t for s in samples])
+    image, depth = zones(samples, config)
+    image_times, image_n = corrections(t, image)
+    depth_times, depth_n = corrections(t, depth)
+    dt = np.diff(t)
+    p = np.array([s.tip_I for s in samples])
+    speed = np.linalg.norm(np.diff(p, axis=0), axis=1) / dt
+    rcm = np.array([s.rcm_deviation for s in samples])
+    finite = np.array([np.all(np.isfinite(s.q)) and np.all(np.isfinite(s.tip_I))
+                       and np.all(np.isfinite(s.command)) and np.all(np.isfinite(s.estimates))
+                       and math.isfinite(s.rcm_deviation) for s in samples])
+    bad = np.zeros(len(samples), bool)
+    bad[1:] |= speed > speed_limit * (1.0 + speed_tolerance)
+    bad |= rcm > rcm_bound
+    bad |= ~finite
+    episodes = int(np.sum(bad[1:] & ~bad[:-1]) + bad[0])
+    visible = np.array([z is not None for z in image])
+    step = np.concatenate([dt, dt[-1:]])
+    counts = localization_counts(log)
+    statuses: dict[str, int] = {}
+    for m in log.measurements:
+        key = m.status.split(":")[0]
+        statuses[key] = statuses.get(key, 0) + 1
+
+    return {
+        "zone_presence": {"image": zone_presence(image), "depth": zone_presence(depth)},
+        "correction_times_s": {"image": image_times, "depth": depth_times},
+        "violations": image_n + depth_n,
+        "violations_by_group": {"image": image_n, "depth": depth_n},
+        "uncorrected_violations": {"image": image_n - len(image_times),
+                                   "depth": depth_n - len(depth_times)},
+        "time_lost_s": float(np.sum(step[~visible])),
+        "time_in_view_s": float(np.sum(step[visible])),
+        "localization": {"precision": counts.precision, "recall": counts.recall,
+                         "frames_with_a_correct_tip": counts.frames_correct,
+                         "tp": counts.tp, "fp": counts.fp, "fn": counts.fn},
+        "measurements": {"frames": len(log.measurements), "status": statuses},
+        "max_tip_speed_m_s": float(np.nanmax(speed)) if speed.size else 0.0,
+        "max_rcm_deviation_m": float(np.nanmax(rcm)),
+        "safety_violations": episodes,
+        "duration_s": float(t[-1] - t[0]),
+    }

@@ -1,0 +1,296 @@
+"""`endo-drake simulate`: the closed loop in the simulated trainer, its report, plots and a
+Meshcat replay (seed: "Results"; the paper's closed-loop metrics).
+
+The simulated surgeon does the LASTT exercise; the endoscope tracks the scenario's target
+(the right hand, as in the paper's study) from t = 0. Writes to the output folder:
+report.json (the contract keys below), summary.txt, image_trajectory.png, zone_presence.png,
+correction_times.png, tip_path_3d.png and replay.html (open it in a browser: it needs no
+server).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from endo_drake.diagram import ORACLES, MakeClosedLoop
+from endo_drake.report import compute_report, tracked_truth
+from endo_drake.scenario import Scenario
+from endo_drake.supervision import TrackTool
+from endo_drake.systems.supervisor import TimedInstruction
+
+log = logging.getLogger(__name__)
+
+__all__ = ["PAPER", "RCM_BOUND_M", "simulate", "write_plots"]
+
+#: the maximum RCM deviation the simulated station guarantees (the scene's bound)
+RCM_BOUND_M = 0.001
+#: the paper's closed-loop results (its Table / Fig. of the user study)
+PAPER = {"image": {"A": 0.46, "B": 0.23, "C": 0.31}, "depth": {"A": 0.66, "B": 0.22, "C": 0.12},
+         "correction_time_s": {"image": 3.0, "depth": 2.0}}
+
+
+class _Progress:
+    def __init__(self, duration: float, enabled: bool) -> None:
+        self.duration, self.enabled = duration, enabled
+        self.start = time.perf_counter()
+        self.shown = -1e9
+
+    def show(self, t: float, mode: str) -> None:
+        now = time.perf_counter()
+        if not self.enabled or (now - self.shown < 0.5 and t < self.duration):
+            return
+        self.shown = now
+        wall = now - self.start
+        done = int(30 * t / self.duration) if self.duration > 0 else 30
+        print(f"\r[{'#' * done}{'-' * (30 - done)}] {t:6.1f}/{self.duration:g} s sim, "
+              f"{t / wall if wall > 0 else 0:.2f}x real time, {mode:<14}", end="",
+              file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.enabled:
+            print(file=sys.stderr)
+
+
+def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = None,
+             seed: int = 0, oracle: str | None = None, method: str | None = None,
+             instructions: Sequence[TimedInstruction] = (), progress: bool = True,
+             replay: bool = True, plots: bool = True, segment=None,
+             plant: str = "arm", chunk_s: float = 0.5) -> dict:
+    """Run the closed loop for `duration` s and return the report (also written to out_dir).
+
+    Args:
+        seed: the surgeon's plan and the oracle's noise.
+        oracle: None (full vision), "oracle-2d" or "oracle-3d".
+        method: servo law (default: the scenario's).
+        instructions: more instructions (the first, at 0 s, tracks the scenario's target).
+        replay: record the run in Meshcat and save replay.html.
+        segment: bgr -> mask, instead of the shipped segmenter.
+        plant: "arm" (MultibodyPlant arm) or "ideal" (ideal RCM plant; oracle only, no
+            replay).
+    Ctrl-C stops the run early; the report then covers what ran.
+    """
+    from pydrake.systems.analysis import Simulator
+
+    if not (math.isfinite(duration) and duration > 0.0):
+        raise ValueError(f"duration must be > 0 s, got {duration}")
+    if oracle not in (None, *ORACLES):
+        raise ValueError(f"oracle must be one of {', '.join(ORACLES)} or None, got {oracle!r}")
+    scenario = dataclasses.replace(scenario, surgeon=dataclasses.replace(scenario.surgeon,
+                                                                         seed=seed))
+    config = scenario.supervisor_config()
+    script = [TimedInstruction(0.0, TrackTool(config.target)), *instructions]
+    meshcat = visualizer = None
+    if replay and out_dir is not None and plant == "arm":
+        from pydrake.geometry import Meshcat, MeshcatParams
+        meshcat = Meshcat(MeshcatParams(host="localhost"))
+    loop = MakeClosedLoop(scenario, oracle=oracle, method=method, instructions=script,
+                          segment=segment, seed=seed, meshcat=meshcat, plant=plant)
+    if meshcat is not None:
+        from pydrake.geometry import MeshcatVisualizer
+        visualizer = next(s for s in loop.diagram.GetSystems()
+                          if isinstance(s, MeshcatVisualizer))
+        visualizer.StartRecording(False)
+    simulator = Simulator(loop.diagram)
+    simulator.Initialize()
+    context = simulator.get_context()
+    bar = _Progress(duration, progress)
+    wall = time.perf_counter()
+    interrupted = False
+    try:
+        t = 0.0
+        while t < duration - 1e-9:
+            t = min(duration, t + chunk_s)
+            simulator.AdvanceTo(t)
+            stage = loop.supervisor().stage(context)
+            bar.show(t, stage.supervisor.mode.value)
+    except KeyboardInterrupt:
+        interrupted = True
+        log.warning("interrupted at %.2f s sim time: reporting what ran", context.get_time())
+    wall = time.perf_counter() - wall
+    bar.close()
+
+    sim_time = context.get_time()
+    stage = loop.supervisor().stage(context)
+    report = compute_report(loop.recorder.log, config, scenario.servo.tip_speed_limit_m_per_s,
+                            RCM_BOUND_M)
+    counts = {}
+    for name in ("segmenter", "localizer", "estimator"):
+        if loop.controller.HasSubsystemNamed(name):
+            sub = loop.controller.GetSubsystemByName(name)
+            if name == "estimator":
+                counts[name] = dict(sub.estimator_state(context).counts)
+            else:
+                counts[name] = dict(sub.counts)
+    report.update({
+        "real_time_factor": sim_time / wall if wall > 0 else float("inf"),
+        "wall_time_s": wall,
+        "sim_time_s": sim_time,
+        "interrupted": interrupted,
+        "mode_changes": [{"t": tr.time, "from": tr.previous.value, "to": tr.mode.value,
+                          "cause": tr.cause} for tr in stage.supervisor.transitions],
+        "instructions_refused": [{"t": t_, "why": why} for t_, why in stage.refused],
+        "degraded": counts,
+        "loop": {"oracle": oracle or "vision", "method": method or scenario.servo.method,
+                 "plant": plant,
+                 "measurement_rate_hz": scenario.measurement.rate_hz,
+                 "delay_s": scenario.measurement.delay_s},
+        "scenario": json.loads(json.dumps(dataclasses.asdict(scenario), default=str)),
+        "seed": seed,
+        "paper": PAPER,
+    })
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
+        (out / "summary.txt").write_text(summary(report) + "\n")
+        if plots:
+            write_plots(loop.recorder.log, config, scenario, report, out)
+        if visualizer is not None:
+            _add_tip_markers(visualizer, loop, scenario)
+            visualizer.PublishRecording()
+            (out / "replay.html").write_text(meshcat.StaticHtml())
+    return report
+
+
+def _add_tip_markers(visualizer, loop, scenario: Scenario) -> None:
+    """The EKF's tip estimates as spheres in the replay (green: right, blue: left)."""
+    from pydrake.geometry import Rgba, Sphere
+    from pydrake.math import RigidTransform
+
+    from endo_drake.stations.sim import incision_frame
+    animation = visualizer.get_mutable_recording()
+    model = scenario.endoscope.model()
+    X_WI = incision_frame(scenario).GetAsMatrix4()
+    fps = 64.0
+    mc = loop.meshcat
+    for side, color in (("left", Rgba(0.2, 0.4, 1.0, 0.9)), ("right", Rgba(0.1, 0.9, 0.2, 0.9))):
+        mc.SetObject(f"estimates/{side}", Sphere(0.003), color)
+    for sample in loop.recorder.log.samples[::2]:
+        X_WC = X_WI @ model.camera_pose(sample.q)
+        frame = int(round(sample.t * fps))
+        for i, side in enumerate(("left", "right")):
+            s, age = sample.estimates[4 * i:4 * i + 3], sample.estimates[4 * i + 3]
+            visible = age < scenario.estimation.max_gap_s
+            p = (X_WC @ np.append(s, 1.0))[:3] if visible else np.array([0.0, 0.0, -1.0])
+            animation.SetTransform(frame, f"/drake/estimates/{side}", RigidTransform(p))
+
+
+def summary(report: dict) -> str:
+    """A readable summary of a report, with the paper's numbers beside ours."""
+    zp, ct = report["zone_presence"], report["correction_times_s"]
+    loc = report["localization"]
+
+    def med(x):
+        return f"{np.median(x):.2f} s (n = {len(x)})" if x else "none"
+    lines = [
+        f"closed loop: {report['loop']['oracle']}, servo {report['loop']['method']}, "
+        f"{report['sim_time_s']:.1f} s simulated in {report['wall_time_s']:.1f} s "
+        f"(real-time factor {report['real_time_factor']:.2f}), seed {report['seed']}"
+        + (" [interrupted]" if report.get("interrupted") else ""),
+        "zone presence of the tracked tip (ours | paper):",
+    ]
+    for group in ("image", "depth"):
+        ours = " ".join(f"{k} {100 * zp[group][k]:4.1f} %" for k in "ABC")
+        paper = " ".join(f"{k} {100 * PAPER[group][k]:.0f} %" for k in "ABC")
+        lines.append(f"  {group:<6} {ours}   | {paper}")
+    lines += [
+        f"correction time, median: image {med(ct['image'])}, depth {med(ct['depth'])} "
+        f"(paper ~3 s, ~2 s)",
+        f"violations: {report['violations']} ({report['violations_by_group']}), uncorrected "
+        f"at the end {report['uncorrected_violations']}",
+        f"tracked tip out of view: {report['time_lost_s']:.1f} s",
+        f"localization: precision {loc['precision']:.3f}, recall {loc['recall']:.3f} over "
+        f"{report['measurements']['frames']} measurements {report['measurements']['status']}",
+        f"max tip speed {1000 * report['max_tip_speed_m_s']:.1f} mm/s, max RCM deviation "
+        f"{1000 * report['max_rcm_deviation_m']:.3f} mm, safety violations "
+        f"{report['safety_violations']}",
+        f"mode changes: {len(report['mode_changes'])}",
+    ]
+    for m in report["mode_changes"][:40]:
+        lines.append(f"  {m['t']:7.2f} s  {m['from']:>14} -> {m['to']:<14} {m['cause']}")
+    return "\n".join(lines)
+
+
+def write_plots(run_log, config, scenario: Scenario, report: dict, out: Path) -> None:
+    """image_trajectory.png, zone_presence.png, correction_times.png, tip_path_3d.png."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    samples = run_log.samples
+    t = np.array([s.t for s in samples])
+    pts = [tracked_truth(s) for s in samples]
+    r = config.image_radius
+
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for frac, color in ((config.image_target_fraction, "tab:green"),
+                        (config.image_target_fraction + config.image_transition_fraction,
+                         "tab:orange"), (1.0, "k")):
+        ax.add_patch(plt.Circle((0, 0), frac, fill=False, color=color, lw=1.5))
+    xy = np.array([[p[0] / p[2] / r, p[1] / p[2] / r] if p is not None and p[2] > 0
+                   else [np.nan, np.nan] for p in pts])
+    sc = ax.scatter(xy[:, 0], xy[:, 1], c=t, s=3, cmap="viridis")
+    fig.colorbar(sc, ax=ax, label="time (s)")
+    ax.set_xlim(-1.1, 1.1)
+    ax.set_ylim(1.1, -1.1)
+    ax.set_aspect("equal")
+    ax.set_title("tracked tip in the image (normalized radius)\nzones A (green), B (orange), "
+                 "C (outside)")
+    ax.set_xlabel("x / r")
+    ax.set_ylabel("y / r")
+    fig.tight_layout()
+    fig.savefig(out / "image_trajectory.png", dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3.5), sharey=True)
+    for ax, group in zip(axes, ("image", "depth"), strict=True):
+        ours = [report["zone_presence"][group][k] for k in "ABC"]
+        paper = [PAPER[group][k] for k in "ABC"]
+        x = np.arange(3)
+        ax.bar(x - 0.2, ours, 0.4, label="endo-drake (sim)")
+        ax.bar(x + 0.2, paper, 0.4, label="paper (users)")
+        ax.set_xticks(x, ["A", "B", "C"])
+        ax.set_title(f"{group} zone presence")
+    axes[0].set_ylabel("fraction of time in view")
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(out / "zone_presence.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ct = report["correction_times_s"]
+    top = max([1.0, *ct["image"], *ct["depth"]])
+    bins = np.linspace(0.0, top, 16)
+    ax.hist([ct["image"], ct["depth"]], bins=bins, label=["image plane", "depth"])
+    ax.axvline(3.0, color="tab:blue", ls="--", lw=1, label="paper ~3 s (image)")
+    ax.axvline(2.0, color="tab:orange", ls="--", lw=1, label="paper ~2 s (depth)")
+    ax.set_xlabel("correction time (s)")
+    ax.set_ylabel("violations")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "correction_times.png", dpi=110)
+    plt.close(fig)
+
+    p = np.array([s.tip_I for s in samples]) * 1000.0
+    fig = plt.figure(figsize=(6, 5))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(p[:, 0], p[:, 1], p[:, 2], lw=1)
+    ax.scatter(*p[0], color="g", label="start")
+    ax.scatter(*p[-1], color="r", label="end")
+    ax.set_xlabel("x_i (mm)")
+    ax.set_ylabel("y_i (mm)")
+    ax.set_zlabel("z_i (mm, into the body)")
+    ax.set_title("endoscope tip path in the incision frame")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "tip_path_3d.png", dpi=110)
+    plt.close(fig)

@@ -1,0 +1,180 @@
+"""The ideal station: `MakeIdealStation(scenario)`, an ideal 4-DoF RCM plant.
+
+The endoscope follows the holder's reference trajectory (stations.fixture.TipReference: speed
+and acceleration limits, homing) exactly, pivoting about the incision (RCM deviation 0); the
+graspers follow the simulated surgeon exactly (kinematics only). No cameras: it serves the
+oracle loops (fast runs, sweeps) and the delay/stiffness analysis. Its ports are the simulated
+station's, less the images, arm_state and query_object. Comanipulation holds the scope (no
+human in this model).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import ConstantVectorSource
+
+from endo_drake.kinematics import EndoscopeModel
+from endo_drake.paths import SDF_DIR, register_package
+from endo_drake.scenario import Scenario
+from endo_drake.stations.camera import true_tip
+from endo_drake.stations.fixture import TipReference
+from endo_drake.stations.sim import incision_frame, rendered_camera_info
+from endo_drake.stations.surgeon import SimulatedSurgeon
+from endo_drake.surgeon import plan_lastt
+
+__all__ = ["IdealEndoscope", "KinematicTrueTips", "MakeIdealStation", "configuration"]
+
+
+def configuration(p_I: np.ndarray, roll: float) -> np.ndarray:
+    """q = (theta1, theta2, l, roll) of the endoscope model whose tip is at p_I ({i}, m)."""
+    p = np.asarray(p_I, float)
+    length = float(np.linalg.norm(p))
+    if length <= 0.0:
+        raise ValueError("the tip cannot be at the incision point (l = 0)")
+    return np.array([np.arctan2(p[0], p[2]), np.arcsin(np.clip(-p[1] / length, -1.0, 1.0)),
+                     length, roll])
+
+
+def _vee(W: np.ndarray) -> np.ndarray:
+    return np.array([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]]) / 2.0
+
+
+class IdealEndoscope(LeafSystem):
+    """reference (11, TipReference), roll_rate_command (1) -> endoscope_q (4), tip_pose
+    (X_IT), camera_pose (X_IC), camera_twist (6, [v; w] of {c} in {c}), rcm_deviation (1, 0)."""
+
+    def __init__(self, model: EndoscopeModel) -> None:
+        super().__init__()
+        self.model = model
+        self.DeclareVectorInputPort("reference", TipReference.SIZE)
+        self.DeclareVectorInputPort("roll_rate_command", 1)
+        self.DeclareVectorOutputPort("endoscope_q", 4, lambda c, o: o.SetFromVector(self._q(c)))
+        self.DeclareAbstractOutputPort(
+            "tip_pose", lambda: AbstractValue.Make(RigidTransform()),
+            lambda c, o: o.set_value(RigidTransform(self.model.tip_pose(self._q(c)))))
+        self.DeclareAbstractOutputPort(
+            "camera_pose", lambda: AbstractValue.Make(RigidTransform()),
+            lambda c, o: o.set_value(RigidTransform(self.model.camera_pose(self._q(c)))))
+        self.DeclareVectorOutputPort("camera_twist", 6, self._twist)
+        self.DeclareVectorOutputPort("rcm_deviation", 1, lambda c, o: o.SetAtIndex(0, 0.0))
+
+    def _q(self, context) -> np.ndarray:
+        x = self.get_input_port(0).Eval(context)
+        return configuration(x[:3], x[9])
+
+    def _twist(self, context, output) -> None:
+        x = self.get_input_port(0).Eval(context)
+        w = float(self.get_input_port(1).Eval(context)[0])
+        h = 1e-4
+        X0 = self.model.camera_pose(configuration(x[:3], x[9]))
+        X1 = self.model.camera_pose(configuration(x[:3] + h * x[3:6], x[9] + h * w))
+        R0 = X0[:3, :3]
+        v_C = R0.T @ (X1[:3, 3] - X0[:3, 3]) / h
+        w_C = _vee(R0.T @ (X1[:3, :3] - R0) / h)
+        output.SetFromVector(np.concatenate([v_C, w_C]))
+
+
+class KinematicTrueTips(LeafSystem):
+    """left/right_desired_state (12 each, the surgeon's grasper joints) and camera_pose (X_IC)
+    -> true_tips (list of TrueTip, as the simulated station's)."""
+
+    def __init__(self, plant: MultibodyPlant, graspers: dict, X_WI: RigidTransform, info
+                 ) -> None:
+        super().__init__()
+        self.plant, self.graspers, self.info = plant, graspers, info
+        self.X_WI = X_WI
+        self.context = plant.CreateDefaultContext()
+        self.tips = {(side, jaw): plant.GetFrameByName(f"tip_{jaw}", g)
+                     for side, g in graspers.items() for jaw in ("a", "b")}
+        for side in graspers:
+            self.DeclareVectorInputPort(f"{side}_desired_state", 12)
+        self.DeclareAbstractInputPort("camera_pose", AbstractValue.Make(RigidTransform()))
+        self.DeclareAbstractOutputPort("true_tips", lambda: AbstractValue.Make([]), self._calc)
+
+    def _calc(self, context, output) -> None:
+        for i, g in enumerate(self.graspers.values()):
+            self.plant.SetPositions(self.context, g,
+                                    self.get_input_port(i).Eval(context)[:6])
+        X_CW = (self.X_WI @ self.get_input_port(len(self.graspers)).Eval(context)).inverse()
+        world = self.plant.world_frame()
+        output.set_value([
+            true_tip(side, jaw, X_CW @ self.plant.CalcRelativeTransform(
+                self.context, world, frame).translation(), self.info)
+            for (side, jaw), frame in self.tips.items()])
+
+
+def MakeIdealStation(scenario: Scenario, time_step: float = 0.01) -> Diagram:
+    """The ideal station (module docstring). Inputs: tip_velocity_command (3),
+    roll_rate_command (1), mode_command (1), applied_wrench (6, ignored). Outputs:
+    endoscope_q, camera_pose, tip_pose, camera_twist, rcm_deviation, reference, true_tips."""
+    st, sur = scenario.station, scenario.surgeon
+    model = scenario.endoscope.model()
+    builder = DiagramBuilder()
+    plant = MultibodyPlant(0.0)
+    parser = Parser(plant)
+    register_package(parser.package_map())
+    (trainer,) = parser.AddModels(url="package://endo_drake/lastt_trainer.sdf")
+    grasper_sdf = (SDF_DIR / "grasper.sdf").read_text()
+    graspers = {}
+    for side in ("left", "right"):
+        (g,) = parser.AddModelsFromString(
+            grasper_sdf.replace('<model name="grasper">', f'<model name="{side}_grasper">'),
+            "sdf")
+        plant.WeldFrames(plant.GetFrameByName(f"{side}_incision", trainer),
+                         plant.GetFrameByName("trocar", g))
+        graspers[side] = g
+    plant.Finalize()
+
+    q_init, home = np.asarray(st.initial_q, float), np.asarray(st.home_q, float)
+    reference = builder.AddNamedSystem("tip_reference", TipReference(
+        time_step, scenario.servo.tip_speed_limit_m_per_s, st.tip_acceleration_limit_m_s2,
+        model.tip_position(home), home[3], model.tip_position(q_init), q_init[3]))
+    scope = builder.AddNamedSystem("endoscope", IdealEndoscope(model))
+    X_WI = incision_frame(scenario)
+    truth = builder.AddNamedSystem("true_tips", KinematicTrueTips(
+        plant, graspers, X_WI, rendered_camera_info(scenario)))
+    context = plant.CreateDefaultContext()
+    X_WG = {side: plant.CalcRelativeTransform(context, plant.world_frame(),
+                                              plant.GetFrameByName("trocar", g))
+            for side, g in graspers.items()}
+    if sur.enabled:
+        plan = plan_lastt(sur.seed, sur.pins, sur.speed_m_s, sur.pause_s,
+                          sur.fast_move_probability, sur.fast_speed_m_s, sur.dominant)
+        surgeon = builder.AddNamedSystem("surgeon", SimulatedSurgeon(plan, X_WG))
+        sources = {side: surgeon.GetOutputPort(f"{side}_desired_state") for side in graspers}
+    else:
+        sources = {side: builder.AddNamedSystem(f"{side}_grasper_hold", ConstantVectorSource(
+            np.concatenate([np.asarray(getattr(st, f"{side}_grasper_q"), float),
+                            np.zeros(6)]))).get_output_port(0) for side in graspers}
+    for side, port in sources.items():
+        builder.Connect(port, truth.GetInputPort(f"{side}_desired_state"))
+
+    builder.Connect(reference.get_output_port(0), scope.GetInputPort("reference"))
+    builder.Connect(scope.GetOutputPort("tip_pose"), reference.GetInputPort("tip_pose"))
+    builder.Connect(scope.GetOutputPort("camera_pose"), truth.GetInputPort("camera_pose"))
+    builder.ExportInput(reference.GetInputPort("tip_velocity_command"), "tip_velocity_command")
+    builder.ExportInput(reference.GetInputPort("roll_rate_command"), "roll_rate_command")
+    builder.ConnectInput("roll_rate_command", scope.GetInputPort("roll_rate_command"))
+    builder.ExportInput(reference.GetInputPort("mode_command"), "mode_command")
+    sink = builder.AddNamedSystem("applied_wrench_ignored", _Sink(6))
+    builder.ExportInput(sink.get_input_port(0), "applied_wrench")
+    for name in ("endoscope_q", "camera_pose", "tip_pose", "camera_twist", "rcm_deviation"):
+        builder.ExportOutput(scope.GetOutputPort(name), name)
+    builder.ExportOutput(reference.get_output_port(0), "reference")
+    builder.ExportOutput(truth.GetOutputPort("true_tips"), "true_tips")
+    diagram = builder.Build()
+    diagram.set_name("ideal_station")
+    return diagram
+
+
+class _Sink(LeafSystem):
+    """An input that nothing reads (the ideal plant has no human on the scope)."""
+
+    def __init__(self, size: int) -> None:
+        super().__init__()
+        self.DeclareVectorInputPort("u", size)

@@ -1,0 +1,232 @@
+"""Frames into the controller: replayed or live sources, and the modelled latency.
+
+`FrameSource` plays a video file, an image folder or a V4L2 device (OpenCV) as the station's
+`left_image` / `right_image` / `image_time` ports. `FrameLatency` samples those ports at the
+measurement rate and releases each frame `delay` seconds after its capture (the paper: 230 ms
+framegrabber + 110 ms pipeline = 340 ms, at 9 Hz), as a `StereoFrame` on its `frame` port.
+Images inside the controller are BGR uint8 numpy arrays (OpenCV's order).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import ImageRgba8U
+
+from endo_drake.measurement import DelayLine, StageTiming
+from endo_drake.vision.preprocess import split_interleaved
+
+__all__ = ["FrameLatency", "FrameReader", "FrameSource", "StereoFrame", "open_frames"]
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+LAYOUTS = ("mono", "side-by-side", "interleaved")
+
+
+@dataclasses.dataclass(frozen=True)
+class StereoFrame:
+    """One captured frame: index (0, 1, ...), capture time (s), left and right BGR images
+    (right None for a mono source)."""
+
+    index: int
+    time: float
+    left: np.ndarray
+    right: np.ndarray | None
+
+
+class FrameReader:
+    """Frames from a folder of images (sorted by name; stereo when it has left/ and right/
+    subfolders), a video file, or a camera device ("device:N"), split by `layout`:
+    "mono", "side-by-side" (left half | right half) or "interleaved" (left on even rows).
+
+    Raises:
+        FileNotFoundError / ValueError: the source does not exist, cannot be opened, or holds
+            no frame; the message names it.
+    """
+
+    def __init__(self, source: str | Path, layout: str = "mono") -> None:
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+        self.source, self.layout = str(source), layout
+        self._files: list[Path] | None = None
+        self._right_files: list[Path] | None = None
+        self._capture = None
+        self._next = 0
+        text = str(source)
+        if text.startswith("device:"):
+            self._capture = cv2.VideoCapture(int(text.split(":", 1)[1]))
+            if not self._capture.isOpened():
+                raise ValueError(f"{text}: cannot open the camera device")
+        else:
+            path = Path(source)
+            if not path.exists():
+                raise FileNotFoundError(f"{path}: no such video file or image folder")
+            if path.is_dir():
+                if (path / "left").is_dir() and (path / "right").is_dir():
+                    self._files = self._images(path / "left")
+                    self._right_files = self._images(path / "right")
+                    if len(self._files) != len(self._right_files):
+                        raise ValueError(f"{path}: {len(self._files)} left and "
+                                         f"{len(self._right_files)} right images")
+                else:
+                    self._files = self._images(path)
+            else:
+                self._capture = cv2.VideoCapture(str(path))
+                if not self._capture.isOpened():
+                    raise ValueError(f"{path}: OpenCV cannot read this video file")
+        first = self.read()
+        if first is None:
+            raise ValueError(f"{self.source}: holds no frame")
+        self.first = first
+        self.shape = first[0].shape
+
+    @staticmethod
+    def _images(folder: Path) -> list[Path]:
+        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise ValueError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
+        return files
+
+    def _split(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        if self.layout == "side-by-side":
+            half = image.shape[1] // 2
+            return image[:, :half], image[:, half:2 * half]
+        if self.layout == "interleaved":
+            return split_interleaved(image)
+        return image, None
+
+    def read(self) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """The next (left, right) BGR pair, or None at the end of the stream."""
+        if self._files is not None:
+            if self._next >= len(self._files):
+                return None
+            path = self._files[self._next]
+            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if image is None:
+                raise ValueError(f"{path}: not a readable image")
+            right = None
+            if self._right_files is not None:
+                rpath = self._right_files[self._next]
+                right = cv2.imread(str(rpath), cv2.IMREAD_COLOR)
+                if right is None or right.shape != image.shape:
+                    raise ValueError(f"{rpath}: unreadable or not the size of {path.name}")
+            self._next += 1
+            return (image, right) if right is not None else self._split(image)
+        ok, image = self._capture.read()
+        if not ok:
+            return None
+        self._next += 1
+        return self._split(image)
+
+
+def open_frames(source: str | Path, layout: str = "mono") -> FrameReader:
+    """A FrameReader (see there)."""
+    return FrameReader(source, layout)
+
+
+def _to_rgba(bgr: np.ndarray | None, out: ImageRgba8U) -> None:
+    data = out.mutable_data
+    if bgr is None:
+        data[:] = 0
+        return
+    data[..., :3] = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    data[..., 3] = 255
+
+
+class FrameSource(LeafSystem):
+    """A FrameReader played at `frame_rate` (Hz) from t = 0; at the end of the stream the last
+    frame stays. Outputs left_image, right_image (ImageRgba8U; black for a mono source) and
+    image_time (1, the capture time of the frame on the ports). Reads its stream once: use one
+    FrameSource per simulation."""
+
+    def __init__(self, reader: FrameReader, frame_rate: float) -> None:
+        super().__init__()
+        if not frame_rate > 0.0:
+            raise ValueError(f"frame_rate must be > 0 Hz, got {frame_rate}")
+        self.reader, self.period = reader, 1.0 / frame_rate
+        h, w = reader.shape[:2]
+        self.frames_read = 0
+        self.finished = False
+        self._frame = self.DeclareAbstractState(AbstractValue.Make(
+            StereoFrame(0, 0.0, *reader.first)))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self.period, self.period, self._next)
+        for side in ("left", "right"):
+            self.DeclareAbstractOutputPort(
+                f"{side}_image", lambda: AbstractValue.Make(ImageRgba8U(w, h)),
+                lambda context, output, side=side: self._image(context, output, side),
+                prerequisites_of_calc={self.abstract_state_ticket(self._frame)})
+        self.DeclareVectorOutputPort("image_time", 1, self._time,
+                                     prerequisites_of_calc={
+                                         self.abstract_state_ticket(self._frame)})
+
+    def _next(self, context, state) -> None:
+        if self.finished:
+            return
+        pair = self.reader.read()
+        if pair is None:
+            self.finished = True
+            return
+        old = context.get_abstract_state(self._frame).get_value()
+        self.frames_read += 1
+        state.get_mutable_abstract_state(self._frame).set_value(
+            StereoFrame(old.index + 1, context.get_time(), *pair))
+
+    def _image(self, context, output, side: str) -> None:
+        frame = context.get_abstract_state(self._frame).get_value()
+        image = frame.left if side == "left" else frame.right
+        out = output.get_mutable_value()
+        if image is not None and image.shape[:2] != (out.height(), out.width()):
+            out.resize(image.shape[1], image.shape[0])
+        _to_rgba(image, out)
+
+    def _time(self, context, output) -> None:
+        output.SetAtIndex(0, context.get_abstract_state(self._frame).get_value().time)
+
+
+def _bgr(image: ImageRgba8U) -> np.ndarray:
+    return cv2.cvtColor(np.asarray(image.data)[..., :3], cv2.COLOR_RGB2BGR)
+
+
+class FrameLatency(LeafSystem):
+    """Samples left_image, right_image and image_time at the measurement rate and releases
+    each frame `timing.delay_s` after its capture on `frame` (abstract StereoFrame, or None
+    before the first release). Captures happen `timing.step_s` after each k T (after the
+    cameras have rendered). `stereo=False` leaves the right image out."""
+
+    def __init__(self, timing: StageTiming, width: int, height: int, stereo: bool = True
+                 ) -> None:
+        super().__init__()
+        self.timing, self.stereo = timing, stereo
+        self.DeclareAbstractInputPort("left_image", AbstractValue.Make(ImageRgba8U(width,
+                                                                                   height)))
+        self.DeclareAbstractInputPort("right_image", AbstractValue.Make(ImageRgba8U(width,
+                                                                                    height)))
+        self.DeclareVectorInputPort("image_time", 1)
+        self._line = self.DeclareAbstractState(AbstractValue.Make((0, DelayLine(
+            timing.delay_s))))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(timing.period, timing.capture_offset,
+                                                    self._capture)
+        self.DeclareAbstractOutputPort(
+            "frame", lambda: AbstractValue.Make(None), self._release,
+            prerequisites_of_calc={self.time_ticket(),
+                                   self.abstract_state_ticket(self._line)})
+
+    def _capture(self, context, state) -> None:
+        count, line = context.get_abstract_state(self._line).get_value()
+        t = float(self.get_input_port(2).Eval(context)[0])
+        if not math.isfinite(t) or (line.times and t <= line.times[-1]):
+            return  # no new frame since the last capture
+        left = _bgr(self.get_input_port(0).Eval(context))
+        right = _bgr(self.get_input_port(1).Eval(context)) if self.stereo else None
+        frame = StereoFrame(count, t, left, right)
+        state.get_mutable_abstract_state(self._line).set_value((count + 1,
+                                                                line.pushed(t, frame)))
+
+    def _release(self, context, output) -> None:
+        _, line = context.get_abstract_state(self._line).get_value()
+        output.set_value(line.latest(context.get_time()))

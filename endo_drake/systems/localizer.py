@@ -1,0 +1,85 @@
+"""Tooltip localizer stage: tool mask -> instrument tips (skeleton graph) -> disparity on the
+full-resolution stereo pair -> `TipMeasurements` (seed: Fig. 3)."""
+
+from __future__ import annotations
+
+import logging
+
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+
+from endo_drake.measurement import TipMeasurements, tool_tip
+from endo_drake.systems.segmenter import ToolMask
+from endo_drake.vision.content import ContentArea
+from endo_drake.vision.pipeline import localize_frame
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TooltipLocalizer", "measure"]
+
+
+def measure(tool_mask: ToolMask, size: int | None = 256, window: int = 64,
+            content: ContentArea | None = None) -> TipMeasurements:
+    """The TipMeasurements of a segmented frame (one ToolTip per instrument side, at the mean
+    of its jaw tips, with the mean of their disparities). Never raises: a localizer failure
+    is the status."""
+    frame = tool_mask.frame
+    if frame is None:
+        return TipMeasurements(status=tool_mask.status)
+    shape = frame.left.shape[:2]
+    if tool_mask.mask is None:
+        return TipMeasurements(frame.time, frame.index, (), tool_mask.status, shape)
+    try:
+        result = localize_frame(frame.left, tool_mask.mask, size, right=frame.right,
+                                window=window, content=content)
+    except Exception as e:  # never stop the loop on one frame
+        status = f"localizer failed: {type(e).__name__}: {e}"
+        log.warning("frame %d: %s", frame.index, status)
+        return TipMeasurements(frame.time, frame.index, (), status, shape)
+    tools = []
+    for inst in result.instruments:
+        if not inst.tips or any(t.side == inst.side for t in tools):
+            continue
+        tips = [t for t in result.tips if t.side == inst.side and t.xy in inst.tips]
+        disparities = [t.disparity.value if t.disparity is not None and t.disparity.ok
+                       else float("nan") for t in tips]
+        tools.append(tool_tip(inst.side, [t.xy for t in tips], disparities))
+    return TipMeasurements(frame.time, frame.index, tuple(tools),
+                           "ok" if tools else "no tips", shape)
+
+
+class TooltipLocalizer(LeafSystem):
+    """mask (ToolMask) -> tip_measurements (TipMeasurements), once per frame.
+
+    Args:
+        size: side of the localization image (the content square resized), px.
+        window: NCC window for the disparity, px of the frame (64 at 1080p in the paper).
+        content: the endoscope's content area in the frames (None: found in each frame).
+    """
+
+    def __init__(self, size: int = 256, window: int = 64, content: ContentArea | None = None
+                 ) -> None:
+        super().__init__()
+        self.size, self.window, self.content = size, window, content
+        self.counts = {"frames": 0, "no tips": 0, "localizer failed": 0}
+        self._memo = None
+        self.DeclareAbstractInputPort("mask", AbstractValue.Make(ToolMask(None, None,
+                                                                          "no frame")))
+        self.DeclareAbstractOutputPort("tip_measurements",
+                                       lambda: AbstractValue.Make(TipMeasurements()),
+                                       self._calc)
+
+    def _calc(self, context, output) -> None:
+        tool_mask = self.get_input_port(0).Eval(context)
+        frame = tool_mask.frame
+        key = None if frame is None else (frame.index, frame.time)
+        if key is None or self._memo is None or self._memo[0] != key:
+            result = measure(tool_mask, self.size, self.window, self.content)
+            if key is not None:
+                self.counts["frames"] += 1
+                if result.status == "no tips":
+                    self.counts["no tips"] += 1
+                elif result.status.startswith("localizer failed"):
+                    self.counts["localizer failed"] += 1
+            self._memo = (key, result)
+        output.set_value(self._memo[1])

@@ -1,0 +1,89 @@
+"""Oracle measurements for speed and analysis: the simulator's true tips replace the vision
+stages (segmenter, localizer, stereo), with the same timing (measurement rate and latency).
+
+"oracle-2d": the true jaw tips projected into the left image, with Gaussian pixel and
+disparity noise and a per-instrument dropout probability. "oracle-3d": the true s^c (exact
+projection and disparity, no noise, no dropout) into the EKF.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+
+from endo_drake.measurement import DelayLine, StageTiming, TipMeasurements, tool_tip
+
+__all__ = ["OracleNoise", "OracleTips", "oracle_measurements"]
+
+
+@dataclasses.dataclass(frozen=True)
+class OracleNoise:
+    """Noise of oracle-2d: pixel and disparity standard deviations (px of the controller's
+    images) and the probability that an instrument is missed in a frame."""
+
+    pixel_px: float = 0.5
+    disparity_px: float = 0.05
+    dropout: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.pixel_px < 0 or self.disparity_px < 0 or not 0.0 <= self.dropout <= 1.0:
+            raise ValueError(f"OracleNoise: need noise >= 0 and dropout in [0, 1], got {self}")
+
+
+EXACT = OracleNoise(0.0, 0.0, 0.0)
+
+
+def oracle_measurements(true_tips, t: float, index: int, fx: float, baseline: float,
+                        image_size: tuple[int, int], noise: OracleNoise = EXACT,
+                        seed: int = 0) -> TipMeasurements:
+    """TipMeasurements of the visible true jaw tips (stations.camera.TrueTip list) at time t,
+    frame `index`; the noise is drawn from a generator seeded by (seed, index)."""
+    rng = np.random.default_rng([seed, index])
+    tools = []
+    for side in ("left", "right"):
+        jaws = [tip for tip in true_tips if tip.side == side and tip.visible]
+        if not jaws or rng.random() < noise.dropout:
+            continue
+        xy = np.array([tip.pixel for tip in jaws], float)
+        d = np.array([fx * baseline / tip.p_C[2] for tip in jaws])
+        xy = xy + rng.normal(0.0, noise.pixel_px, xy.shape) if noise.pixel_px else xy
+        d = d + rng.normal(0.0, noise.disparity_px, d.shape) if noise.disparity_px else d
+        tools.append(tool_tip(side, xy, d))
+    return TipMeasurements(t, index, tuple(tools), "ok" if tools else "no tips", image_size)
+
+
+class OracleTips(LeafSystem):
+    """true_tips (abstract list of TrueTip) -> tip_measurements (TipMeasurements), sampled
+    like FrameLatency (at k T + step) and released `timing.delay_s` after capture."""
+
+    def __init__(self, timing: StageTiming, fx: float, baseline: float,
+                 image_size: tuple[int, int], noise: OracleNoise = EXACT, seed: int = 0
+                 ) -> None:
+        super().__init__()
+        self.timing, self.fx, self.baseline = timing, fx, baseline
+        self.image_size, self.noise, self.seed = image_size, noise, seed
+        self.DeclareAbstractInputPort("true_tips", AbstractValue.Make([]))
+        self._line = self.DeclareAbstractState(AbstractValue.Make((0, DelayLine(
+            timing.delay_s))))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(timing.period, timing.capture_offset,
+                                                    self._capture)
+        self.DeclareAbstractOutputPort(
+            "tip_measurements", lambda: AbstractValue.Make(TipMeasurements()), self._release,
+            prerequisites_of_calc={self.time_ticket(),
+                                   self.abstract_state_ticket(self._line)})
+
+    def _capture(self, context, state) -> None:
+        count, line = context.get_abstract_state(self._line).get_value()
+        # The frame time is the cameras' sample time k T (the capture runs one step later).
+        t = context.get_time() - self.timing.capture_offset
+        m = oracle_measurements(self.get_input_port(0).Eval(context), t, count, self.fx,
+                                self.baseline, self.image_size, self.noise, self.seed)
+        state.get_mutable_abstract_state(self._line).set_value((count + 1, line.pushed(t, m)))
+
+    def _release(self, context, output) -> None:
+        _, line = context.get_abstract_state(self._line).get_value()
+        m = line.latest(context.get_time())
+        output.set_value(TipMeasurements() if m is None else m)

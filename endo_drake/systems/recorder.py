@@ -1,0 +1,82 @@
+"""Logs a closed-loop run for the report: the state of the loop at a fixed rate, and every new
+measurement with the ground truth of its capture time (sim only).
+
+The log lives in the recorder (publish events append to it): use one recorder per simulation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+
+from endo_drake.measurement import TipMeasurements
+from endo_drake.report import MeasurementRecord, RunLog, Sample
+from endo_drake.supervision import SupervisorConfig
+from endo_drake.systems.supervisor import initial_output
+
+__all__ = ["LoopRecorder", "true_tool_points"]
+
+
+def true_tool_points(true_tips) -> dict[str, tuple[np.ndarray, bool]]:
+    """{side: (tool tip point in {c} = mean of its jaw tips, m; visible = a jaw in view)}."""
+    out = {}
+    for side in ("left", "right"):
+        jaws = [t for t in true_tips if t.side == side]
+        if jaws:
+            out[side] = (np.mean([t.p_C for t in jaws], axis=0),
+                         any(t.visible for t in jaws))
+    return out
+
+
+class LoopRecorder(LeafSystem):
+    """Inputs: true_tips, endoscope_q (4), tip_pose (X_IT), rcm_deviation (1),
+    supervisor_output, tip_velocity_command (3), tip_estimates (8), tip_measurements. Samples
+    at `rate_hz`; measurements and the truth at capture times (every `capture_period` s, at
+    `capture_offset`) as they come. `log` is the RunLog."""
+
+    def __init__(self, rate_hz: float, capture_period: float, capture_offset: float,
+                 config: SupervisorConfig) -> None:
+        super().__init__()
+        self.log = RunLog()
+        self._capture_offset = capture_offset
+        self.DeclareAbstractInputPort("true_tips", AbstractValue.Make([]))
+        self.DeclareVectorInputPort("endoscope_q", 4)
+        self.DeclareAbstractInputPort("tip_pose", AbstractValue.Make(RigidTransform()))
+        self.DeclareVectorInputPort("rcm_deviation", 1)
+        self.DeclareAbstractInputPort("supervisor_output",
+                                      AbstractValue.Make(initial_output(config)))
+        self.DeclareVectorInputPort("tip_velocity_command", 3)
+        self.DeclareVectorInputPort("tip_estimates", 8)
+        self.DeclareAbstractInputPort("tip_measurements", AbstractValue.Make(TipMeasurements()))
+        self.DeclarePeriodicPublishEvent(1.0 / rate_hz, 0.0, self._sample)
+        self.DeclarePeriodicPublishEvent(capture_period, capture_offset, self._truth)
+        self._last_frame = -1
+
+    def _truth(self, context) -> None:
+        t = context.get_time() - self._capture_offset
+        tips = self.get_input_port(0).Eval(context)
+        self.log.truth_at_capture[round(t, 6)] = [
+            (tip.side, tip.pixel) for tip in tips if tip.visible]
+
+    def _sample(self, context) -> None:
+        t = context.get_time()
+        out = self.get_input_port(4).Eval(context)
+        points = true_tool_points(self.get_input_port(0).Eval(context))
+        self.log.samples.append(Sample(
+            t=t,
+            q=np.array(self.get_input_port(1).Eval(context), float),
+            tip_I=self.get_input_port(2).Eval(context).translation().copy(),
+            rcm_deviation=float(self.get_input_port(3).Eval(context)[0]),
+            truth=points,
+            mode=out.mode.value, target=out.target, dominance=out.dominance,
+            z_star=out.z_star_m,
+            command=np.array(self.get_input_port(5).Eval(context), float),
+            estimates=np.array(self.get_input_port(6).Eval(context), float)))
+        m = self.get_input_port(7).Eval(context)
+        if m.frame >= 0 and m.frame != self._last_frame:
+            self._last_frame = m.frame
+            self.log.measurements.append(MeasurementRecord(
+                t, m.capture_time, m.frame, m.status,
+                [(tool.side, xy) for tool in m.tools for xy in tool.tips], m.image_size))
