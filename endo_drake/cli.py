@@ -320,13 +320,16 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from endo_drake.simulate import simulate, summary
     scenario = _scenario(args)
     oracle = None if args.oracle == "none" else args.oracle
+    if args.plant == "ideal" and oracle is None:
+        raise ValueError("--plant ideal has no cameras: use it with --oracle")
     report = simulate(scenario, args.duration, args.out, seed=args.seed, oracle=oracle,
                       method=args.method, instructions=args.instruct,
-                      progress=not args.quiet, replay=not args.no_replay)
+                      progress=not args.quiet, replay=not args.no_replay, plant=args.plant)
     print(summary(report))
     out = Path(args.out)
+    replay = out / "replay.html"
     print(f"report: {out / 'report.json'}; plots: {out}/*.png"
-          + ("" if args.no_replay else f"; replay: open {out / 'replay.html'} in a browser"))
+          + (f"; replay: open {replay} in a browser" if replay.is_file() else ""))
     return 0
 
 
@@ -521,6 +524,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--instruct", type=_instruction, action="append", default=[],
                      metavar="TIME:PHRASE", help="an instruction at a time, e.g. "
                      "'20:zoom in' (repeatable)")
+    sim.add_argument("--plant", choices=["arm", "ideal"], default="arm",
+                     help="arm: the Virtuose arm in MultibodyPlant; ideal: the ideal RCM plant "
+                          "(oracle only, no replay, fast)")
     sim.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(func=_cmd_simulate)

@@ -1,0 +1,191 @@
+"""The closed loop: controller ports, re-centring, safety invariants, degraded inputs, the
+simulate job (short runs)."""
+
+import json
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from endo_drake.cli import main
+from endo_drake.diagram import (
+    CONTROLLER_INPUTS,
+    CONTROLLER_OUTPUTS,
+    MakeClosedLoop,
+    MakeController,
+)
+from endo_drake.measurement import StageTiming
+from endo_drake.report import compute_report, zones
+from endo_drake.scenario import load_scenario
+from endo_drake.simulate import RCM_BOUND_M, simulate
+from endo_drake.supervision import Mode, Target, TrackTool, Zone
+from endo_drake.systems.supervisor import TimedInstruction
+
+#: the held right tool sits in zone C of this initial view (radius fraction 0.79)
+TOOL_IN_C = {"surgeon.enabled": False, "station.initial_q": [-0.45, 0.0, 0.08, 0.0]}
+TRACK_RIGHT = [TimedInstruction(0.0, TrackTool(Target.RIGHT))]
+
+
+def _ports(system, kind):
+    n = system.num_input_ports() if kind == "in" else system.num_output_ports()
+    get = system.get_input_port if kind == "in" else system.get_output_port
+    out = {}
+    for i in range(n):
+        port = get(i)
+        out[port.get_name()] = (port.size() if port.get_data_type().name == "kVectorValued"
+                                else "abstract")
+    return out
+
+
+def test_controller_ports_are_fixed():
+    scenario = load_scenario("default")
+    vision = MakeController(scenario, segment=lambda bgr: np.zeros(bgr.shape[:2], bool))
+    expected_in = {k: v for k, v in CONTROLLER_INPUTS.items() if k != "true_tips"}
+    assert _ports(vision, "in") == expected_in
+    assert _ports(vision, "out") == CONTROLLER_OUTPUTS
+    oracle = MakeController(scenario, oracle="oracle-2d")
+    assert _ports(oracle, "in") == {k: v for k, v in CONTROLLER_INPUTS.items()
+                                    if k not in ("left_image", "right_image", "image_time")}
+    assert _ports(oracle, "out") == CONTROLLER_OUTPUTS
+    with pytest.raises(ValueError, match="oracle must be"):
+        MakeController(scenario, oracle="oracle-4d")
+
+
+def _run(scenario, duration, **kw):
+    loop = MakeClosedLoop(scenario, **kw)
+    sim = Simulator(loop.diagram)
+    sim.AdvanceTo(duration)
+    return loop, sim.get_context()
+
+
+def _zones(loop, scenario):
+    return zones(loop.recorder.log.samples, scenario.supervisor_config())
+
+
+@pytest.mark.parametrize("plant", ["ideal", "arm"])
+def test_the_endoscope_recentres_a_tip_placed_in_zone_c(plant):
+    scenario = load_scenario("default", overrides=TOOL_IN_C)
+    loop, ctx = _run(scenario, 6.0 if plant == "arm" else 10.0, oracle="oracle-3d",
+                     plant=plant, instructions=TRACK_RIGHT)
+    image, _ = _zones(loop, scenario)
+    assert image[0] is Zone.C and image[-1] is Zone.A
+    modes = [(tr.previous, tr.mode) for tr in loop.supervisor().stage(ctx).supervisor.transitions]
+    assert (Mode.TRACKING, Mode.HOLDING) in modes
+    report = compute_report(loop.recorder.log, scenario.supervisor_config(), 0.02, RCM_BOUND_M)
+    assert len(report["correction_times_s"]["image"]) == 1
+    assert 0.5 < report["correction_times_s"]["image"][0] < 5.0
+    assert report["max_tip_speed_m_s"] <= 0.02 * 1.05
+    assert report["safety_violations"] == 0
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_safety_invariants_in_randomized_runs(seed):
+    rng = np.random.default_rng(seed)
+    q0 = [rng.uniform(-0.4, 0.4), rng.uniform(-0.3, 0.3), rng.uniform(0.06, 0.1), 0.0]
+    scenario = load_scenario("default", overrides={
+        "station.initial_q": q0, "surgeon.seed": seed,
+        "surgeon.fast_move_probability": 0.5, "servo.gain_per_s": float(rng.uniform(0.5, 3))})
+    loop, _ = _run(scenario, 40.0, oracle="oracle-2d", plant="ideal",
+                   instructions=TRACK_RIGHT, seed=seed)
+    log = loop.recorder.log
+    speeds = [np.linalg.norm(b.tip_I - a.tip_I) / (b.t - a.t)
+              for a, b in zip(log.samples, log.samples[1:], strict=False)]
+    assert max(speeds) <= 0.02 * (1 + 1e-6)
+    assert all(np.all(np.isfinite(s.q)) and np.all(np.isfinite(s.estimates))
+               and np.all(np.isfinite(s.command)) for s in log.samples)
+    assert max(np.linalg.norm(s.command) for s in log.samples) <= 0.02 + 1e-9
+
+
+def test_rcm_holds_with_the_arm():
+    scenario = load_scenario("default", overrides=TOOL_IN_C)
+    loop, _ = _run(scenario, 3.0, oracle="oracle-3d", instructions=TRACK_RIGHT)
+    rcm = max(s.rcm_deviation for s in loop.recorder.log.samples)
+    assert rcm < RCM_BOUND_M
+
+
+def test_lost_instrument_holds_then_comanipulation_after_10_s():
+    # The right tool far outside the view of the initial pose.
+    scenario = load_scenario("default", overrides={
+        "surgeon.enabled": False, "station.initial_q": [0.0, 0.6, 0.08, 0.0]})
+    loop, ctx = _run(scenario, 12.0, oracle="oracle-2d", plant="ideal",
+                     instructions=TRACK_RIGHT)
+    image, _ = _zones(loop, scenario)
+    assert all(z is None for z in image)  # never in view
+    log = loop.recorder.log.samples
+    assert all(np.allclose(s.command, 0.0) for s in log)  # the scope holds
+    moved = max(np.linalg.norm(s.tip_I - log[0].tip_I) for s in log)
+    assert moved < 1e-6
+    transitions = loop.supervisor().stage(ctx).supervisor.transitions
+    lost = [tr for tr in transitions if tr.mode is Mode.COMANIPULATION]
+    assert len(lost) == 1 and 10.0 <= lost[0].time <= 10.2
+    assert all(s.mode in ("stale", "holding") for s in log if s.t < 9.9)
+
+
+def test_stop_halts_the_command_within_one_control_period():
+    scenario = load_scenario("default", overrides=TOOL_IN_C)
+    stop_at = 1.0
+    loop, _ = _run(scenario, 2.5, oracle="oracle-3d", plant="ideal",
+                   instructions=[*TRACK_RIGHT, TimedInstruction(stop_at, "stop tracking")])
+    period = StageTiming(scenario.measurement.rate_hz, scenario.measurement.delay_s).period
+    samples = loop.recorder.log.samples
+    before = [s for s in samples if 0.5 < s.t < stop_at]
+    assert any(np.linalg.norm(s.command) > 1e-3 for s in before)  # it was moving
+    after = [s for s in samples if s.t >= stop_at + period + 0.01]
+    assert after and all(np.allclose(s.command, 0.0) for s in after)
+    assert all(s.mode == "stopped" for s in after)
+
+
+def test_full_vision_loop_survives_failing_and_corrupt_frames():
+    scenario = load_scenario("default", overrides=TOOL_IN_C)
+    calls = {"n": 0}
+
+    def flaky_segmenter(bgr):
+        calls["n"] += 1
+        if calls["n"] % 3 == 0:
+            raise RuntimeError("simulated model failure")
+        if calls["n"] % 3 == 1:
+            return np.zeros((3, 3), bool)  # the wrong size
+        # A crude tool mask: the instruments are grey (low saturation) and bright.
+        hsv = __import__("cv2").cvtColor(bgr, 40)  # COLOR_BGR2HSV
+        return (hsv[..., 1] < 40) & (hsv[..., 2] > 60)
+    loop, ctx = _run(scenario, 1.6, segment=flaky_segmenter, instructions=TRACK_RIGHT)
+    seg = loop.controller.GetSubsystemByName("segmenter")
+    assert seg.counts["segmenter failed"] >= 3 and seg.counts["segmented"] >= 3
+    statuses = {m.status.split(":")[0] for m in loop.recorder.log.measurements}
+    assert "segmenter failed" in statuses
+    assert all(np.all(np.isfinite(s.command)) for s in loop.recorder.log.samples)
+
+
+def test_simulate_job_writes_report_plots_and_replay(tmp_path):
+    scenario = load_scenario("default", overrides=TOOL_IN_C)
+    report = simulate(scenario, 3.0, tmp_path, oracle="oracle-2d", progress=False)
+    data = json.loads((tmp_path / "report.json").read_text())
+    for key in ("zone_presence", "correction_times_s", "violations", "time_lost_s",
+                "localization", "max_tip_speed_m_s", "max_rcm_deviation_m", "real_time_factor",
+                "safety_violations", "mode_changes", "scenario", "seed"):
+        assert key in data, key
+    for group in ("image", "depth"):
+        assert set(data["zone_presence"][group]) == {"A", "B", "C"}
+        assert abs(sum(data["zone_presence"][group].values()) - 1.0) < 1e-9
+    assert set(data["localization"]) >= {"precision", "recall"}
+    assert data["mode_changes"] and set(data["mode_changes"][0]) == {"t", "from", "to", "cause"}
+    assert data["scenario"]["station"]["initial_q"] == [-0.45, 0.0, 0.08, 0.0]
+    assert report["seed"] == 0
+    assert "zone presence" in (tmp_path / "summary.txt").read_text()
+    for name in ("image_trajectory.png", "zone_presence.png", "correction_times.png",
+                 "tip_path_3d.png"):
+        assert (tmp_path / name).stat().st_size > 1000, name
+    html = (tmp_path / "replay.html").read_text()
+    assert html.lstrip().startswith("<") and "meshcat" in html.lower()
+
+
+def test_simulate_cli(tmp_path, capsys):
+    assert main(["simulate", "--oracle", "--plant", "ideal", "--duration", "2", "--quiet",
+                 "--set", "surgeon.enabled=false", "--instruct", "1:zoom in",
+                 "--out", str(tmp_path)]) == 0
+    assert "zone presence" in capsys.readouterr().out
+    assert (tmp_path / "report.json").is_file() and not (tmp_path / "replay.html").exists()
+    assert main(["simulate", "--plant", "ideal", "--duration", "1", "--out",
+                 str(tmp_path)]) == 2
+    with pytest.raises(SystemExit):
+        main(["simulate", "--instruct", "soon:zoom in", "--out", str(tmp_path)])

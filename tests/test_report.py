@@ -1,0 +1,92 @@
+"""The closed-loop report on constructed logs with known answers."""
+
+import numpy as np
+import pytest
+
+from endo_drake.report import (
+    MeasurementRecord,
+    RunLog,
+    Sample,
+    compute_report,
+    corrections,
+    zone_presence,
+)
+from endo_drake.supervision import SupervisorConfig, Target, Zone
+
+CONFIG = SupervisorConfig()
+R = CONFIG.image_radius  # tan(60 deg)
+
+
+def point(fraction: float, depth_error: float = 0.0) -> np.ndarray:
+    """A point at an image radius fraction (along x) and depth z* + depth_error."""
+    z = CONFIG.z_star_m + depth_error
+    return np.array([fraction * R * z, 0.0, z])
+
+
+def sample(t, p, visible=True, tip_x=0.0, rcm=0.0, command=(0.0, 0.0, 0.0)):
+    truth = {"right": (p, visible), "left": (np.array([0.0, 0.0, 0.08]), True)}
+    return Sample(t=t, q=np.array([0.0, 0.0, 0.08, 0.0]), tip_I=np.array([tip_x, 0.0, 0.08]),
+                  rcm_deviation=rcm, truth=truth, mode="holding", target=Target.RIGHT,
+                  dominance=0.5, z_star=CONFIG.z_star_m, command=np.asarray(command, float),
+                  estimates=np.zeros(8))
+
+
+def test_zone_presence_and_corrections_of_a_known_sequence():
+    # 10 samples at 1 s: A A C C B A (lost) B A A -> image: one violation at t=2 corrected at
+    # t=5 (3 s); the lost sample is not counted in the presence.
+    fr = [0.1, 0.2, 0.8, 0.9, 0.5, 0.3, None, 0.45, 0.2, 0.1]
+    log = RunLog(samples=[sample(float(i), point(f if f is not None else 0.0), f is not None)
+                          for i, f in enumerate(fr)])
+    report = compute_report(log, CONFIG, speed_limit=0.02, rcm_bound=0.001)
+    zp = report["zone_presence"]["image"]
+    assert zp == pytest.approx({"A": 5 / 9, "B": 2 / 9, "C": 2 / 9})
+    assert report["correction_times_s"]["image"] == [3.0]
+    assert report["violations"] == 1 and report["violations_by_group"] == {"image": 1,
+                                                                           "depth": 0}
+    assert report["time_lost_s"] == pytest.approx(1.0)
+    assert report["zone_presence"]["depth"] == {"A": 1.0, "B": 0.0, "C": 0.0}
+
+
+def test_depth_violation_and_an_uncorrected_one():
+    errors = [0.0, 0.06, 0.06, 0.02, 0.0, -0.07, -0.07]   # A C C A A C C
+    log = RunLog(samples=[sample(0.5 * i, point(0.1, e)) for i, e in enumerate(errors)])
+    report = compute_report(log, CONFIG, 0.02, 0.001)
+    assert report["correction_times_s"]["depth"] == [1.0]
+    assert report["violations_by_group"]["depth"] == 2
+    assert report["uncorrected_violations"]["depth"] == 1
+
+
+def test_corrections_need_a_transition_into_c():
+    times = np.arange(5.0)
+    # Starting in C counts as entering it; staying in C is one violation.
+    done, started = corrections(times, [Zone.C, Zone.C, Zone.B, Zone.A, Zone.A])
+    assert done == [3.0] and started == 1
+    assert zone_presence([None, None]) == {"A": 0.0, "B": 0.0, "C": 0.0}
+
+
+def test_speed_rcm_and_nan_are_safety_violations():
+    xs = [0.0, 0.001, 0.002, 0.010, 0.011, 0.012, 0.013]  # 8 mm in 0.1 s: 8 cm/s once
+    samples = [sample(0.1 * i, point(0.1), tip_x=x) for i, x in enumerate(xs)]
+    samples[5].rcm_deviation = 0.002
+    samples[6].command = np.array([np.nan, 0.0, 0.0])
+    report = compute_report(RunLog(samples=samples), CONFIG, 0.02, 0.001)
+    assert report["max_tip_speed_m_s"] == pytest.approx(0.08)
+    assert report["max_rcm_deviation_m"] == pytest.approx(0.002)
+    assert report["safety_violations"] == 2  # the speed at 0.3 s; RCM + NaN at 0.5-0.6 s
+
+
+def test_localization_against_the_truth_at_capture():
+    log = RunLog(samples=[sample(0.0, point(0.1)), sample(1.0, point(0.1))])
+    log.truth_at_capture[0.0] = [("right", (100.0, 100.0)), ("right", (110.0, 100.0))]
+    # One tip right, one far off (a false positive and a miss).
+    log.measurements.append(MeasurementRecord(0.34, 0.0, 0, "ok",
+                                              [("right", (101.0, 99.0)),
+                                               ("right", (300.0, 200.0))], (270, 480)))
+    loc = compute_report(log, CONFIG, 0.02, 0.001)["localization"]
+    assert (loc["tp"], loc["fp"], loc["fn"]) == (1, 1, 1)
+    assert loc["precision"] == 0.5 and loc["recall"] == 0.5
+
+
+def test_report_needs_samples():
+    with pytest.raises(ValueError, match="fewer than two samples"):
+        compute_report(RunLog(samples=[sample(0.0, point(0.1))]), CONFIG, 0.02, 0.001)

@@ -1,0 +1,154 @@
+"""The controller's stages one by one: timing, frame sources and latency, segmenter and
+localizer on bad frames, the oracle."""
+
+import cv2
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+
+from endo_drake.measurement import DelayLine, StageTiming, TipMeasurements, tool_tip
+from endo_drake.stations.camera import TrueTip
+from endo_drake.systems.camera_source import FrameLatency, FrameSource, StereoFrame, open_frames
+from endo_drake.systems.localizer import measure
+from endo_drake.systems.oracle import OracleNoise, oracle_measurements
+from endo_drake.systems.segmenter import ToolMask, ToolSegmenter, check_frame
+
+
+def test_delay_line_releases_after_the_delay_and_forgets_old_samples():
+    line = DelayLine(0.3)
+    released = []
+    for k in range(10):  # capture at 0.1 k, look at 0.1 k + 0.05
+        line = line.pushed(0.1 * k, k)
+        released.append(line.latest(0.1 * k + 0.05))
+        assert len(line) <= 4  # what can never be released again is gone
+    assert released == [None, None, None, 0, 1, 2, 3, 4, 5, 6]
+    assert line.latest(0.9 + 0.3) == 9
+    assert line.pushed(0.5, "again") is line  # not newer than the last capture
+    with pytest.raises(ValueError):
+        DelayLine(-1.0)
+
+
+def test_stage_timing_offsets():
+    timing = StageTiming(9.0, 0.34, 0.001)
+    T = 1 / 9
+    assert timing.estimator_offset == pytest.approx(0.342 - 3 * T)
+    assert timing.servo_offset - timing.estimator_offset == pytest.approx(0.002)
+    assert timing.frame_to_command_s == pytest.approx(0.344)
+    assert StageTiming(60.0, 0.0).estimator_offset == pytest.approx(0.002)
+    with pytest.raises(ValueError, match="too short"):
+        StageTiming(500.0, 0.0, 0.001)
+
+
+def test_tool_tip_means_and_measurement():
+    t = tool_tip("right", [(10, 20), (14, 22)], [2.0, float("nan")])
+    assert t.xy == (12.0, 21.0) and t.disparity == 2.0
+    assert np.allclose(t.measurement, [12, 21, 2])
+    assert tool_tip("left", [(1, 1)], [float("nan")]).measurement is None
+    with pytest.raises(ValueError):
+        tool_tip("left", [], [])
+
+
+@pytest.fixture
+def frames(tmp_path):
+    images = []
+    for i in range(4):
+        img = np.zeros((40, 64, 3), np.uint8)
+        img[:, :32] = 30 + 40 * i   # left half
+        img[:, 32:] = 200           # right half
+        images.append(img)
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    for i, img in enumerate(images):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), img)
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 40))
+    for img in images:
+        writer.write(img)
+    writer.release()
+    return folder, video
+
+
+def test_frame_reader_folder_video_and_side_by_side(frames, tmp_path):
+    folder, video = frames
+    reader = open_frames(folder)
+    assert reader.shape == (40, 64, 3) and reader.first[1] is None
+    n = 1 + sum(1 for _ in iter(reader.read, None))
+    assert n == 4
+    sbs = open_frames(video, layout="side-by-side")
+    left, right = sbs.first
+    assert left.shape == (40, 32, 3) and right.shape == (40, 32, 3)
+    assert abs(int(right.mean()) - 200) < 10 and int(left.mean()) < 60
+    with pytest.raises(FileNotFoundError, match="no such"):
+        open_frames(tmp_path / "missing.avi")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="no images"):
+        open_frames(tmp_path / "empty")
+    with pytest.raises(ValueError, match="layout"):
+        open_frames(folder, layout="anaglyph")
+
+
+def test_frame_source_through_latency(frames):
+    folder, _ = frames
+    builder = DiagramBuilder()
+    source = builder.AddSystem(FrameSource(open_frames(folder, "side-by-side"), 10.0))
+    timing = StageTiming(10.0, 0.2, 0.001)
+    latency = builder.AddSystem(FrameLatency(timing, 32, 40))
+    for name in ("left_image", "right_image", "image_time"):
+        builder.Connect(source.GetOutputPort(name), latency.GetInputPort(name))
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    ctx = latency.GetMyContextFromRoot(sim.get_context())
+    sim.AdvanceTo(0.15)
+    assert latency.GetOutputPort("frame").Eval(ctx) is None  # nothing 0.2 s old yet
+    sim.AdvanceTo(0.35)
+    frame = latency.GetOutputPort("frame").Eval(ctx)
+    assert isinstance(frame, StereoFrame) and frame.time == pytest.approx(0.1)
+    assert frame.left.shape == (40, 32, 3) and frame.right is not None
+    assert int(frame.left.mean()) == 70  # the second image (30 + 40)
+    sim.AdvanceTo(1.0)
+    assert source.finished and source.frames_read == 3
+
+
+def _frame(h=40, w=64, value=100):
+    img = np.full((h, w, 3), value, np.uint8)
+    return StereoFrame(7, 1.5, img, img.copy())
+
+
+def test_bad_frames_and_segmenter_failures_are_statuses():
+    assert check_frame(_frame(), 40, 64) == "ok"
+    assert "expected (40, 64, 3)" in check_frame(_frame(30, 64), 40, 64)
+    assert "all black" in check_frame(_frame(value=0), 40, 64)
+
+    def broken(bgr):
+        raise RuntimeError("CUDA out of memory")
+    seg = ToolSegmenter(broken, 40, 64)
+    out = seg.mask(_frame())
+    assert out.mask is None and out.status.startswith("segmenter failed: RuntimeError")
+    assert seg.counts["segmenter failed"] == 1
+    assert seg.mask(_frame()) is out  # memoized by frame
+    m = measure(out)
+    assert m.tools == () and m.frame == 7 and m.status.startswith("segmenter failed")
+    nothing = measure(ToolMask(_frame(), np.zeros((40, 64), bool), "ok"))
+    assert nothing.status == "no tips" and nothing.capture_time == 1.5
+    assert measure(ToolMask(None, None, "no frame")) == TipMeasurements()
+
+
+def test_oracle_noise_dropout_and_determinism():
+    tips = [TrueTip("right", jaw, (0.01, 0.0, 0.08), (300.0 + i, 130.0), True)
+            for i, jaw in enumerate("ab")]
+    tips.append(TrueTip("left", "a", (0.0, 0.0, -0.01), (float("nan"),) * 2, False))
+    exact = oracle_measurements(tips, 1.0, 3, 78.0, 0.0016, (270, 480))
+    (tool,) = exact.tools
+    assert tool.side == "right" and tool.xy == (300.5, 130.0)
+    assert tool.disparity == pytest.approx(78.0 * 0.0016 / 0.08)
+    noisy = [oracle_measurements(tips, 1.0, k, 78.0, 0.0016, (270, 480), OracleNoise(1.0, 0.1,
+                                                                                     0.5))
+             for k in range(200)]
+    kept = sum(bool(m.tools) for m in noisy)
+    assert 70 < kept < 130  # dropout 0.5
+    again = oracle_measurements(tips, 1.0, 5, 78.0, 0.0016, (270, 480), OracleNoise(1.0, 0.1,
+                                                                                    0.5))
+    assert again == noisy[5]
+    with pytest.raises(ValueError):
+        OracleNoise(dropout=2.0)
