@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.endo_drake_installed
 TORCH := torch==2.13.0
 
-.PHONY: test demo lint bench venv clean
+.PHONY: test demo demo-servo lint bench venv clean
 
 venv: $(STAMP)
 
@@ -20,9 +20,14 @@ $(STAMP): pyproject.toml constraints.txt
 test: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q
 
+# The main job: the closed loop with the full vision pipeline in the simulated trainer.
 demo: $(STAMP)
+	MPLBACKEND=Agg $(BIN)/endo-drake simulate --out analysis/out/simulate
+	@echo "report: analysis/out/simulate/report.json; replay: open analysis/out/simulate/replay.html"
+
+# The paper's comparison of the servo laws (the first demo).
+demo-servo: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/endo-drake analyze vs-methods --out analysis/out/vs_methods
-	@echo "figure: analysis/out/vs_methods/vs_methods.png (table: analysis/out/vs_methods/vs_methods.md)"
 
 bench: $(STAMP)
 	$(BIN)/endo-drake bench --json analysis/out/bench.json

@@ -72,6 +72,9 @@ class TipMeasurements:
     status: str = "no frame"
     image_size: tuple[int, int] = (0, 0)
 
+    def __deepcopy__(self, memo) -> TipMeasurements:
+        return self  # immutable
+
     def side(self, side: str) -> ToolTip | None:
         """The instrument of that side, or None."""
         for t in self.tools:
@@ -97,6 +100,9 @@ class DelayLine:
 
     def __len__(self) -> int:
         return len(self.times)
+
+    def __deepcopy__(self, memo) -> DelayLine:
+        return self  # immutable (Drake deep-copies abstract state values on every update)
 
     def pushed(self, t: float, value: object) -> DelayLine:
         if self.times and t <= self.times[-1]:

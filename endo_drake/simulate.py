@@ -162,7 +162,8 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
 
 
 def _add_tip_markers(visualizer, loop, scenario: Scenario) -> None:
-    """The EKF's tip estimates as spheres in the replay (green: right, blue: left)."""
+    """The EKF's tip estimates as spheres in the replay (green: right, blue: left) and the
+    camera's view as a frustum (yellow, to z*)."""
     from pydrake.geometry import Rgba, Sphere
     from pydrake.math import RigidTransform
 
@@ -174,9 +175,18 @@ def _add_tip_markers(visualizer, loop, scenario: Scenario) -> None:
     mc = loop.meshcat
     for side, color in (("left", Rgba(0.2, 0.4, 1.0, 0.9)), ("right", Rgba(0.1, 0.9, 0.2, 0.9))):
         mc.SetObject(f"estimates/{side}", Sphere(0.003), color)
+    # The camera's view: a frustum to z* (8 cm) with the field of view of the scenario.
+    half = np.tan(np.deg2rad(scenario.endoscope.field_of_view_deg) / 2.0)
+    z = scenario.servo.depth_target_m
+    corners = [np.array([x, y, z]) for x, y in ((half * z, 0), (0, half * z), (-half * z, 0),
+                                                 (0, -half * z))]
+    starts = np.array([np.zeros(3)] * 4 + corners).T
+    ends = np.array(corners + corners[1:] + corners[:1]).T
+    mc.SetLineSegments("estimates/camera_view", starts, ends, 2.0, Rgba(1.0, 0.8, 0.1, 1.0))
     for sample in loop.recorder.log.samples[::2]:
         X_WC = X_WI @ model.camera_pose(sample.q)
         frame = int(round(sample.t * fps))
+        animation.SetTransform(frame, "/drake/estimates/camera_view", RigidTransform(X_WC))
         for i, side in enumerate(("left", "right")):
             s, age = sample.estimates[4 * i:4 * i + 3], sample.estimates[4 * i + 3]
             visible = age < scenario.estimation.max_gap_s

@@ -3,6 +3,7 @@ simulate job (short runs)."""
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
@@ -146,9 +147,9 @@ def test_full_vision_loop_survives_failing_and_corrupt_frames():
         if calls["n"] % 3 == 1:
             return np.zeros((3, 3), bool)  # the wrong size
         # A crude tool mask: the instruments are grey (low saturation) and bright.
-        hsv = __import__("cv2").cvtColor(bgr, 40)  # COLOR_BGR2HSV
+        hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
         return (hsv[..., 1] < 40) & (hsv[..., 2] > 60)
-    loop, ctx = _run(scenario, 1.6, segment=flaky_segmenter, instructions=TRACK_RIGHT)
+    loop, _ = _run(scenario, 1.6, segment=flaky_segmenter, instructions=TRACK_RIGHT)
     seg = loop.controller.GetSubsystemByName("segmenter")
     assert seg.counts["segmenter failed"] >= 3 and seg.counts["segmented"] >= 3
     statuses = {m.status.split(":")[0] for m in loop.recorder.log.measurements}

@@ -38,6 +38,9 @@ class StereoFrame:
     left: np.ndarray
     right: np.ndarray | None
 
+    def __deepcopy__(self, memo) -> StereoFrame:
+        return self  # the images are never written to: no copy on Drake's state updates
+
 
 class FrameReader:
     """Frames from a folder of images (sorted by name; stereo when it has left/ and right/

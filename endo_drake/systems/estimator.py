@@ -8,7 +8,6 @@ measurement (s; NEVER before the first one, with s = 0).
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 
 import numpy as np
@@ -68,7 +67,8 @@ class TipEstimator(LeafSystem):
             self._filters).get_value()
 
     def _step(self, context, state) -> None:
-        est = copy.deepcopy(context.get_abstract_state(self._filters).get_value())
+        # `state` starts as a copy of the context's state: change its filters in place.
+        est = state.get_mutable_abstract_state(self._filters).get_mutable_value()
         twist = np.asarray(self.get_input_port(1).Eval(context), float)
         R_ci = self.get_input_port(2).Eval(context).rotation().inverse().matrix()
         if not (np.all(np.isfinite(twist)) and np.all(np.isfinite(R_ci))):
@@ -97,5 +97,4 @@ class TipEstimator(LeafSystem):
                 out += [*ekf.position, min(ekf.time_since_update, NEVER)]
             else:
                 out += [0.0, 0.0, 0.0, NEVER]
-        state.get_mutable_abstract_state(self._filters).set_value(est)
         state.get_mutable_discrete_state(self._out).SetFromVector(out)

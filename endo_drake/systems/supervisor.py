@@ -8,7 +8,6 @@ that does not parse is logged and counted, never fatal.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import logging
 
@@ -87,7 +86,8 @@ class SupervisorSystem(LeafSystem):
 
     def _step(self, context, state) -> None:
         t = context.get_time()
-        stage = copy.deepcopy(context.get_abstract_state(self._stage).get_value())
+        # `state` starts as a copy of the context's state: change the supervisor in place.
+        stage = state.get_mutable_abstract_state(self._stage).get_mutable_value()
         sup = stage.supervisor
         pending = self.get_input_port(3).Eval(context) if self.get_input_port(3).HasValue(
             context) else ()
@@ -110,5 +110,4 @@ class SupervisorSystem(LeafSystem):
             self.model.tip_position(q) - self.home_tip) < self.home_tolerance)
         out = sup.step(t, observations.get("left"), observations.get("right"), force,
                        home_reached=home)
-        state.get_mutable_abstract_state(self._stage).set_value(stage)
         state.get_mutable_abstract_state(self._out).set_value(out)
