@@ -88,6 +88,19 @@ def _cmd_station(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_stability(args: argparse.Namespace) -> int:
+    from endo_drake.analysis import delay_stiffness
+    delay_stiffness.main(_scenario(args), Path(args.out), quick=args.quick,
+                         json_path=args.json, figures=args.figures)
+    return 0
+
+
+def _cmd_segmentation_eval(args: argparse.Namespace) -> int:
+    from endo_drake.analysis import segmentation_eval
+    segmentation_eval.main(Path(args.out), args.synthetic, args.weights, args.figures)
+    return 0
+
+
 def _cmd_localize_eval(args: argparse.Namespace) -> int:
     from endo_drake.analysis import localize_eval
     localize_eval.main(Path(args.out), frames=args.frames,
@@ -406,6 +419,30 @@ def build_parser() -> argparse.ArgumentParser:
     _add_out(sn, "station")
     sn.add_argument("--figures", default=None, help="write the picture into this folder")
     sn.set_defaults(func=_cmd_station)
+    sb = studies.add_parser(
+        "stability", help="delay/stiffness/gain/rate: stability region, step responses",
+        description="The analysis variant of the loop linearized with Drake (AutoDiffXd): "
+                    "spectral radius and dominant damping over latency, fixture stiffness, "
+                    "servo gain and measurement rate; the largest stable gain; step "
+                    "responses of the nonlinear variant. --json writes the contract "
+                    "{operating_point, max_stable_gain}.")
+    _add_scenario_args(sb)
+    _add_out(sb, "stability")
+    sb.add_argument("--quick", action="store_true", help="a coarse grid (under a minute)")
+    sb.add_argument("--json", default=None, help="also write the JSON here")
+    sb.add_argument("--figures", default=None, help="also write the figures here")
+    sb.set_defaults(func=_cmd_stability)
+    sg = studies.add_parser(
+        "segmentation", help="the segmenter on held-out synthetic and real frames, speed",
+        description="Tool IoU of a weights file (default: the shipped one) on a held-out "
+                    "synthetic set (--synthetic, e.g. `endo-drake dataset --seed 1`) and the "
+                    "real CholecSeg8k frames, an overlay sheet of the real frames, and the "
+                    "inference time of the compact and paper U-Nets on this CPU.")
+    _add_out(sg, "segmentation")
+    sg.add_argument("--synthetic", default=None, help="held-out image/mask folder")
+    sg.add_argument("--weights", default=None, help="weights file (default: the shipped one)")
+    sg.add_argument("--figures", default=None, help="also write the overlay sheet here")
+    sg.set_defaults(func=_cmd_segmentation_eval)
 
     bn = sub.add_parser(
         "bench", help="time each stage (median, p90, max, peak memory)",

@@ -27,7 +27,8 @@ from endo_drake.stations.sim import incision_frame, rendered_camera_info
 from endo_drake.stations.surgeon import SimulatedSurgeon
 from endo_drake.surgeon import plan_lastt
 
-__all__ = ["IdealEndoscope", "KinematicTrueTips", "MakeIdealStation", "configuration"]
+__all__ = ["IdealEndoscope", "KinematicTrueTips", "MakeIdealStation", "camera_twist",
+           "configuration"]
 
 
 def configuration(p_I: np.ndarray, roll: float) -> np.ndarray:
@@ -42,6 +43,18 @@ def configuration(p_I: np.ndarray, roll: float) -> np.ndarray:
 
 def _vee(W: np.ndarray) -> np.ndarray:
     return np.array([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]]) / 2.0
+
+
+def camera_twist(model: EndoscopeModel, p_I: np.ndarray, v_I: np.ndarray, roll: float = 0.0,
+                 roll_rate: float = 0.0, h: float = 1e-4) -> np.ndarray:
+    """[v; w] of {c} in {c} (m/s, rad/s) when the tip at p_I moves at v_I (both in {i}) and
+    the shaft rolls at roll_rate, pivoting about the incision (a forward difference over h s)."""
+    p, v = np.asarray(p_I, float), np.asarray(v_I, float)
+    X0 = model.camera_pose(configuration(p, roll))
+    X1 = model.camera_pose(configuration(p + h * v, roll + h * roll_rate))
+    R0 = X0[:3, :3]
+    return np.concatenate([R0.T @ (X1[:3, 3] - X0[:3, 3]) / h,
+                           _vee(R0.T @ (X1[:3, :3] - R0) / h)])
 
 
 class IdealEndoscope(LeafSystem):
@@ -70,13 +83,7 @@ class IdealEndoscope(LeafSystem):
     def _twist(self, context, output) -> None:
         x = self.get_input_port(0).Eval(context)
         w = float(self.get_input_port(1).Eval(context)[0])
-        h = 1e-4
-        X0 = self.model.camera_pose(configuration(x[:3], x[9]))
-        X1 = self.model.camera_pose(configuration(x[:3] + h * x[3:6], x[9] + h * w))
-        R0 = X0[:3, :3]
-        v_C = R0.T @ (X1[:3, 3] - X0[:3, 3]) / h
-        w_C = _vee(R0.T @ (X1[:3, :3] - R0) / h)
-        output.SetFromVector(np.concatenate([v_C, w_C]))
+        output.SetFromVector(camera_twist(self.model, x[:3], x[3:6], x[9], w))
 
 
 class KinematicTrueTips(LeafSystem):
