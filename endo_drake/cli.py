@@ -346,6 +346,47 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from endo_drake import sweep
+    seeds = [int(v) for v in args.seeds.split(",") if v.strip()]
+    points: list[dict] = []
+    if args.param:
+        grid = {}
+        for text in args.param:
+            key, sep, values = text.partition("=")
+            if not sep or not values:
+                raise ValueError(f"--param {text!r}: expected KEY=V1,V2,...")
+            grid[key.strip()] = sweep.parse_values(values)
+        points += sweep.grid_points(grid, seeds)
+    if args.range:
+        if not args.random:
+            raise ValueError("--range needs --random N (how many samples)")
+        ranges = {}
+        for text in args.range:
+            key, sep, bounds = text.partition("=")
+            lo, colon, hi = bounds.partition(":")
+            if not (sep and colon):
+                raise ValueError(f"--range {text!r}: expected KEY=LOW:HIGH")
+            ranges[key.strip()] = (float(lo), float(hi))
+        points += sweep.random_points(ranges, args.random, seed=seeds[0] if seeds else 0)
+    if not points:
+        raise ValueError("nothing to sweep: give --param KEY=V1,V2 and/or --random N "
+                         "--range KEY=LOW:HIGH")
+    from endo_drake.scenario import load_scenario
+    for p in points[:1]:  # a bad key or value fails here, once, with the field's name
+        load_scenario(args.scenario, overrides=p["overrides"])
+    oracle = None if args.oracle == "none" else args.oracle
+    rows = sweep.run_sweep(points, args.out, duration=args.duration, oracle=oracle,
+                           plant=args.plant, method=args.method, scenario=args.scenario,
+                           workers=args.workers, scheduler=args.scheduler,
+                           resume=not args.no_resume)
+    plot = sweep.summary_plots(rows, args.out)
+    bad = sum(1 for r in rows if r.get("error"))
+    print(f"{len(rows)} points ({bad} failed): {Path(args.out) / 'results.csv'}"
+          + (f", {plot}" if plot else ""))
+    return 0
+
+
 def _cmd_scenario_show(args: argparse.Namespace) -> int:
     print(scenario_to_yaml(_scenario(args)), end="")
     return 0
@@ -567,6 +608,31 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(func=_cmd_simulate)
+
+    sw = sub.add_parser(
+        "sweep", help="closed-loop runs over scenario fields (grid or random), local or Dask",
+        description="Each point is a closed-loop run (oracle-2d on the ideal plant by "
+                    "default) with its report metrics, in --out/results.csv (resumable) and "
+                    "sweep.png. Runs on a local process pool, or on a Dask cluster with "
+                    "--scheduler tcp://HOST:PORT.")
+    sw.add_argument("--scenario", default="default", help="scenario name or YAML path")
+    sw.add_argument("--param", action="append", default=[], metavar="KEY=V1,V2,...",
+                    help="a grid axis (repeatable)")
+    sw.add_argument("--random", type=int, default=0, metavar="N",
+                    help="N random samples of the --range fields")
+    sw.add_argument("--range", action="append", default=[], metavar="KEY=LOW:HIGH")
+    sw.add_argument("--seeds", default="0", help="seeds of each grid point (default 0)")
+    sw.add_argument("--duration", type=_positive, default=30.0, help="s per run")
+    sw.add_argument("--oracle", choices=["none", "oracle-2d", "oracle-3d"],
+                    default="oracle-2d")
+    sw.add_argument("--plant", choices=["arm", "ideal"], default="ideal")
+    sw.add_argument("--method", choices=["ibvs", "ibvs_dc", "ibvs_3d", "pbvs", "hybrid"],
+                    default=None)
+    sw.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
+    sw.add_argument("--scheduler", default=None, help="a Dask scheduler, tcp://HOST:PORT")
+    sw.add_argument("--no-resume", action="store_true", help="ignore an existing table")
+    _add_out(sw, "sweep")
+    sw.set_defaults(func=_cmd_sweep)
 
     scenario = sub.add_parser("scenario", help="list or show scenarios",
                               description="Inspect scenario files.")

@@ -1,0 +1,189 @@
+"""`endo-drake sweep`: closed-loop runs over a grid or random samples of scenario fields.
+
+Each point is a scenario override set plus a seed; each run is `simulate` (oracle-2d on the
+ideal plant by default: fast) and gives one row of report metrics. Rows go to a CSV table as
+they finish; a point that fails is recorded with its error; a sweep resumes from its table
+(points already there are skipped). Runs go to a local process pool, or to a Dask distributed
+cluster with `scheduler="tcp://HOST:PORT"`.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import itertools
+import json
+import math
+import sys
+import time
+import traceback
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+__all__ = ["METRICS", "grid_points", "random_points", "run_point", "run_sweep"]
+
+#: the report metrics of each row (besides the point's own columns)
+METRICS = ("image_A", "image_B", "image_C", "depth_A", "depth_B", "depth_C",
+           "median_correction_image_s", "median_correction_depth_s", "violations",
+           "time_lost_s", "max_tip_speed_m_s", "max_rcm_deviation_m", "safety_violations",
+           "precision", "recall", "real_time_factor", "wall_s", "error")
+#: columns that depend on the machine, not on the point (left out when comparing tables)
+TIMING = ("real_time_factor", "wall_s")
+
+
+def parse_values(text: str) -> list:
+    """'0.5,1,2' -> [0.5, 1, 2] (each read as YAML)."""
+    return [yaml.safe_load(v) for v in text.split(",") if v.strip()]
+
+
+def grid_points(params: dict[str, Sequence], seeds: Iterable[int] = (0,)) -> list[dict]:
+    """Every combination of the values (and seeds): [{"overrides": {...}, "seed": s}]."""
+    keys = list(params)
+    return [{"overrides": dict(zip(keys, combo, strict=True)), "seed": int(seed)}
+            for combo in itertools.product(*(params[k] for k in keys)) for seed in seeds]
+
+
+def random_points(ranges: dict[str, tuple[float, float]], n: int, seed: int = 0) -> list[dict]:
+    """n points with each field uniform in its (low, high); seeds 0..n-1."""
+    rng = np.random.default_rng(seed)
+    return [{"overrides": {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in ranges.items()},
+             "seed": i} for i in range(n)]
+
+
+def point_id(point: dict, settings: dict) -> str:
+    text = json.dumps({"p": point, "s": settings}, sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+def run_point(point: dict, settings: dict) -> dict:
+    """One closed-loop run; never raises (a failure is the row's `error`)."""
+    t0 = time.perf_counter()
+    row: dict = {"id": point_id(point, settings), "seed": point["seed"],
+                 **{f"set:{k}": v for k, v in point["overrides"].items()}}
+    try:
+        from endo_drake.scenario import load_scenario
+        from endo_drake.simulate import simulate
+        scenario = load_scenario(settings.get("scenario", "default"),
+                                 overrides=point["overrides"])
+        report = simulate(scenario, settings["duration"], None, seed=point["seed"],
+                          oracle=settings.get("oracle"), method=settings.get("method"),
+                          progress=False, replay=False, plots=False,
+                          plant=settings.get("plant", "ideal"))
+        for group in ("image", "depth"):
+            for zone in "ABC":
+                row[f"{group}_{zone}"] = report["zone_presence"][group][zone]
+            times = report["correction_times_s"][group]
+            row[f"median_correction_{group}_s"] = float(np.median(times)) if times else None
+        for key in ("violations", "time_lost_s", "max_tip_speed_m_s", "max_rcm_deviation_m",
+                    "safety_violations", "real_time_factor"):
+            row[key] = report[key]
+        row["precision"] = report["localization"]["precision"]
+        row["recall"] = report["localization"]["recall"]
+        row["error"] = ""
+    except Exception as e:  # a failed point is a row, not the end of the sweep
+        row["error"] = f"{type(e).__name__}: {e}"
+        row["traceback"] = traceback.format_exc(limit=3)
+    row["wall_s"] = time.perf_counter() - t0
+    return row
+
+
+def _read_table(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _write_table(path: Path, rows: list[dict]) -> None:
+    keys: list[str] = []
+    for row in rows:
+        for k in row:
+            if k not in keys and k != "traceback":
+                keys.append(k)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    tmp.replace(path)
+
+
+def run_sweep(points: list[dict], out: str | Path, duration: float = 30.0,
+              oracle: str | None = "oracle-2d", plant: str = "ideal",
+              method: str | None = None, scenario: str = "default", workers: int = 2,
+              scheduler: str | None = None, resume: bool = True,
+              progress: bool = True) -> list[dict]:
+    """Run the points (module docstring); returns all rows of the table (results.csv)."""
+    if not (math.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be > 0 s, got {duration}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    table = out / "results.csv"
+    settings = {"duration": duration, "oracle": oracle, "plant": plant, "method": method,
+                "scenario": scenario}
+    done = {r["id"]: r for r in _read_table(table)} if resume else {}
+    todo = [p for p in points if point_id(p, settings) not in done]
+    rows = list(done.values())
+    t0 = time.perf_counter()
+
+    def record(row: dict) -> None:
+        rows.append(row)
+        _write_table(table, rows)
+        if progress:
+            bad = sum(1 for r in rows if r.get("error"))
+            print(f"\rsweep: {len(rows) - len(done)}/{len(todo)} new points "
+                  f"({len(done)} from the table, {bad} failed), "
+                  f"{time.perf_counter() - t0:.0f} s", end="", file=sys.stderr, flush=True)
+
+    if scheduler:
+        from distributed import Client, as_completed as dask_completed
+        with Client(scheduler) as client:
+            futures = client.map(run_point, todo, settings=settings, pure=False)
+            for future in dask_completed(futures):
+                record(future.result())
+    elif workers <= 1:
+        for p in todo:
+            record(run_point(p, settings))
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(run_point, p, settings) for p in todo]
+            for future in as_completed(futures):
+                record(future.result())
+    if progress:
+        print(file=sys.stderr)
+    (out / "sweep.json").write_text(json.dumps({"settings": settings, "points": len(points),
+                                                "seconds": time.perf_counter() - t0},
+                                               indent=1) + "\n")
+    return rows
+
+
+def summary_plots(rows: list[dict], out: str | Path) -> Path | None:
+    """sweep.png: image-plane zone A presence and median correction time against each swept
+    field (one panel each)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fields = sorted({k for r in rows for k in r if k.startswith("set:")})
+    good = [r for r in rows if not r.get("error")]
+    if not fields or not good:
+        return None
+    fig, axes = plt.subplots(2, len(fields), figsize=(4 * len(fields), 6), squeeze=False)
+    for j, field in enumerate(fields):
+        x = [float(r[field]) for r in good]
+        for i, (metric, label) in enumerate((("image_A", "image zone A presence"),
+                                             ("median_correction_image_s",
+                                              "median image correction (s)"))):
+            y = [float(r[metric]) if r.get(metric) not in (None, "") else np.nan for r in good]
+            axes[i, j].plot(x, y, "o")
+            axes[i, j].set_xlabel(field[4:])
+            axes[i, j].set_ylabel(label)
+    fig.tight_layout()
+    path = Path(out) / "sweep.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -1,0 +1,73 @@
+"""Sweeps: grid and random points, failures recorded, resume, and the Dask path."""
+
+import csv
+
+import pytest
+
+from endo_drake import sweep
+from endo_drake.cli import main
+
+SHORT = {"surgeon.enabled": False, "station.initial_q": [-0.45, 0.0, 0.08, 0.0]}
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return {r["id"]: r for r in csv.DictReader(f)}
+
+
+def _same(a, b):
+    keys = [k for k in a if k not in sweep.TIMING]
+    return all(a[k] == b[k] for k in keys)
+
+
+def test_points():
+    grid = sweep.grid_points({"servo.gain_per_s": [0.5, 1.0], "measurement.delay_s": [0.1]},
+                             seeds=[0, 1])
+    assert len(grid) == 4 and grid[0] == {"overrides": {"servo.gain_per_s": 0.5,
+                                                        "measurement.delay_s": 0.1}, "seed": 0}
+    rnd = sweep.random_points({"servo.gain_per_s": (0.5, 2.0)}, 5, seed=3)
+    assert len(rnd) == 5 and all(0.5 <= p["overrides"]["servo.gain_per_s"] <= 2.0 for p in rnd)
+    assert rnd == sweep.random_points({"servo.gain_per_s": (0.5, 2.0)}, 5, seed=3)
+    assert sweep.parse_values("0.5, 1,true") == [0.5, 1, True]
+
+
+def test_local_sweep_records_failures_and_resumes(tmp_path):
+    points = [{"overrides": {**SHORT, "servo.gain_per_s": g}, "seed": 0} for g in (0.5, 2.0)]
+    points.append({"overrides": {**SHORT, "servo.gain_per_s": -1.0}, "seed": 0})  # invalid
+    rows = sweep.run_sweep(points, tmp_path, duration=2.0, workers=1, progress=False)
+    assert len(rows) == 3
+    failed = [r for r in rows if r["error"]]
+    assert len(failed) == 1 and "servo.gain_per_s" in failed[0]["error"]
+    good = [r for r in rows if not r["error"]]
+    assert all(0.0 <= r["image_A"] <= 1.0 for r in good)
+    table = _rows(tmp_path / "results.csv")
+    assert len(table) == 3
+    # Resume: nothing new to run, the table stays.
+    again = sweep.run_sweep(points, tmp_path, duration=2.0, workers=1, progress=False)
+    assert len(again) == 3 and _rows(tmp_path / "results.csv").keys() == table.keys()
+
+
+def test_dask_cluster_gives_the_local_table(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    points = [{"overrides": {**SHORT, "servo.gain_per_s": g}, "seed": 1} for g in (0.7, 1.5)]
+    local = tmp_path / "local"
+    sweep.run_sweep(points, local, duration=2.0, workers=1, progress=False)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  protocol="tcp://", host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        remote = tmp_path / "dask"
+        sweep.run_sweep(points, remote, duration=2.0, scheduler=cluster.scheduler_address,
+                        progress=False)
+    a, b = _rows(local / "results.csv"), _rows(remote / "results.csv")
+    assert a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+
+
+def test_sweep_cli(tmp_path, capsys):
+    args = ["sweep", "--param", "servo.gain_per_s=0.5,2", "--duration", "1.5",
+            "--workers", "1", "--out", str(tmp_path)]
+    assert main(args) == 0
+    assert "2 points (0 failed)" in capsys.readouterr().out
+    assert (tmp_path / "sweep.png").is_file()
+    assert main(["sweep", "--out", str(tmp_path)]) == 2
+    assert main(["sweep", "--param", "servo.nope=1", "--out", str(tmp_path / "x")]) == 2
