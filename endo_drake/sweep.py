@@ -140,7 +140,8 @@ def run_sweep(points: list[dict], out: str | Path, duration: float = 30.0,
                   f"{time.perf_counter() - t0:.0f} s", end="", file=sys.stderr, flush=True)
 
     if scheduler:
-        from distributed import Client, as_completed as dask_completed
+        from distributed import Client
+        from distributed import as_completed as dask_completed
         with Client(scheduler) as client:
             futures = client.map(run_point, todo, settings=settings, pure=False)
             for future in dask_completed(futures):
