@@ -130,9 +130,17 @@ def main(scenario: Scenario, out: str | Path, quick: bool = False,
                  "stiffness_n_per_mm": p.stiffness_n_per_mm,
                  "gain": max_stable_gain(model, p)} for p in (PAPER, ONE_FRAME_60HZ)]
     gains = (0.5, 1.0, 2.0, 4.0) if quick else (0.25, 0.5, 1.0, 2.0, 3.0, 4.0, 8.0)
-    grid = [operating_point(model, dataclasses.replace(PAPER, gain_per_s=g, rate_hz=r,
-                                                       delay_s=d))
-            for g in gains for r, d in ((9.0, 0.34), (60.0, 1.0 / 60.0))]
+    grid = []
+    for g in gains:
+        for r, d in ((9.0, 0.34), (60.0, 1.0 / 60.0)):
+            point = dataclasses.replace(PAPER, gain_per_s=g, rate_hz=r, delay_s=d)
+            row = operating_point(model, point)
+            if row["stable"]:  # the nonlinear variant's step response at the speed limit
+                step = step_response(model, dataclasses.replace(point, speed_limit_m_s=0.02),
+                                     duration=15.0)
+                row.update({k: step[k] for k in ("overshoot", "settling_time_s",
+                                                 "saturation_time_s", "converged")})
+            grid.append(row)
     limited = dataclasses.replace(PAPER, speed_limit_m_s=0.02)
     steps = {
         "paper: 340 ms, 9 Hz, gain 1": step_response(model, limited, duration=12.0),
@@ -162,6 +170,13 @@ def main(scenario: Scenario, out: str | Path, quick: bool = False,
     lines = ["| latency | rate | stiffness | largest stable gain |", "|---|---|---|---|"]
     lines += [f"| {1000 * r['delay_s']:.1f} ms | {r['rate_hz']:g} Hz | "
               f"{r['stiffness_n_per_mm']:g} N/mm | {r['gain']:.2f} 1/s |" for r in required]
+    lines += ["", "| latency | rate | gain | spectral radius | dominant damping | overshoot | "
+              "settling (2 %) | at the speed limit |", "|---|---|---|---|---|---|---|---|"]
+    for r in grid:
+        step = (f"{100 * r['overshoot']:.0f} % | {r['settling_time_s']:.2f} s | "
+                f"{r['saturation_time_s']:.2f} s" if "overshoot" in r else "- | - | -")
+        lines.append(f"| {1000 * r['delay_s']:.1f} ms | {r['rate_hz']:g} Hz | {r['gain']:g} | "
+                     f"{r['spectral_radius']:.4f} | {r['dominant_damping']:.2f} | {step} |")
     (out / "stability.md").write_text("\n".join(lines) + "\n")
     op = result["operating_point"]
     print(f"paper's point: spectral radius {op['spectral_radius']:.4f} "
