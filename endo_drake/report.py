@@ -23,7 +23,7 @@ from endo_drake.supervision import (
     image_zone,
     tracked_point,
 )
-from endo_drake.vision.metrics import DetectionCounts, match_frame
+from endo_drake.vision.metrics import DetectionCounts, count_tips
 
 __all__ = ["MeasurementRecord", "RunLog", "Sample", "compute_report", "corrections",
            "zone_presence"]
@@ -125,15 +125,7 @@ def localization_counts(log: RunLog) -> DetectionCounts:
         truth = log.truth_at_capture.get(round(m.capture_time, 6))
         if truth is None or m.image_size == (0, 0):
             continue
-        pred = [xy for _, xy in m.tips]
-        true = [xy for _, xy in truth]
-        pairs = match_frame(pred, true, m.image_size)
-        counts.tp += len(pairs)
-        counts.fp += len(pred) - len(pairs)
-        counts.fn += len(true) - len(pairs)
-        if true:
-            counts.frames_with_tools += 1
-            counts.frames_with_a_correct_tip += int(bool(pairs))
+        count_tips(counts, [xy for _, xy in m.tips], [xy for _, xy in truth], m.image_size)
     return counts
 
 

@@ -87,3 +87,24 @@ def test_missing_truncated_and_foreign_weights_are_clear_errors(tmp_path):
     torch.save({"something": 1}, tmp_path / "other.pt")
     with pytest.raises(WeightsError, match="not an endo-drake"):
         Segmenter.load(tmp_path / "other.pt")
+
+
+def test_shipped_weights_segment_a_rendered_frame_of_the_default_scene():
+    from pydrake.systems.analysis import Simulator
+
+    from endo_drake.scenario import load_scenario
+    from endo_drake.stations.sim import MakeSimStation, body_labels, fix_inputs
+    seg = Segmenter.load()  # models/unet_compact.pt, committed
+    station = MakeSimStation(load_scenario("default", overrides={"surgeon.enabled": False}))
+    sim = Simulator(station)
+    ctx = sim.get_mutable_context()
+    fix_inputs(station, ctx)
+    sim.AdvanceTo(0.0)
+    image = cv2.cvtColor(station.GetOutputPort("left_image").Eval(ctx).data[..., :3],
+                         cv2.COLOR_RGB2BGR)
+    labels = station.GetOutputPort("left_label_image").Eval(ctx).data[..., 0]
+    names = body_labels(station.GetSubsystemByName("plant"))
+    truth = np.isin(labels, [v for v, n in names.items() if "_grasper/" in n])
+    pred = seg.predict(image)
+    assert pred.shape == truth.shape and truth.sum() > 500
+    assert (pred & truth).sum() / (pred | truth).sum() >= 0.8

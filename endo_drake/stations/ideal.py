@@ -19,11 +19,15 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource
 
 from endo_drake.kinematics import EndoscopeModel
-from endo_drake.paths import SDF_DIR, register_package
+from endo_drake.paths import register_package
 from endo_drake.scenario import Scenario
 from endo_drake.stations.camera import true_tip
 from endo_drake.stations.fixture import TipReference
-from endo_drake.stations.sim import incision_frame, rendered_camera_info
+from endo_drake.stations.sim import (
+    add_trainer_and_graspers,
+    incision_frame,
+    rendered_camera_info,
+)
 from endo_drake.stations.surgeon import SimulatedSurgeon
 from endo_drake.surgeon import plan_lastt
 
@@ -125,16 +129,7 @@ def MakeIdealStation(scenario: Scenario, time_step: float = 0.01) -> Diagram:
     plant = MultibodyPlant(0.0)
     parser = Parser(plant)
     register_package(parser.package_map())
-    (trainer,) = parser.AddModels(url="package://endo_drake/lastt_trainer.sdf")
-    grasper_sdf = (SDF_DIR / "grasper.sdf").read_text()
-    graspers = {}
-    for side in ("left", "right"):
-        (g,) = parser.AddModelsFromString(
-            grasper_sdf.replace('<model name="grasper">', f'<model name="{side}_grasper">'),
-            "sdf")
-        plant.WeldFrames(plant.GetFrameByName(f"{side}_incision", trainer),
-                         plant.GetFrameByName("trocar", g))
-        graspers[side] = g
+    graspers = add_trainer_and_graspers(plant, parser)
     plant.Finalize()
 
     q_init, home = np.asarray(st.initial_q, float), np.asarray(st.home_q, float)

@@ -43,7 +43,8 @@ from endo_drake.stations.fixture import FixtureController, FixtureGains, TipRefe
 from endo_drake.stations.surgeon import SimulatedSurgeon
 from endo_drake.surgeon import plan_lastt
 
-__all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "body_labels", "fix_inputs",
+__all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "add_trainer_and_graspers",
+           "body_labels", "fix_inputs",
            "incision_frame", "rendered_camera_info", "solve_arm"]
 
 
@@ -219,6 +220,22 @@ def _add_cameras(builder: DiagramBuilder, plant: MultibodyPlant, scene_graph,
             builder.ExportOutput(clock.get_output_port(0), "image_time")
 
 
+def add_trainer_and_graspers(plant: MultibodyPlant, parser: Parser) -> dict:
+    """The LASTT trainer and the left and right graspers welded at their incisions; returns
+    {side: model instance}."""
+    (trainer,) = parser.AddModels(url="package://endo_drake/lastt_trainer.sdf")
+    grasper_sdf = (SDF_DIR / "grasper.sdf").read_text()
+    graspers = {}
+    for side in ("left", "right"):
+        (g,) = parser.AddModelsFromString(
+            grasper_sdf.replace('<model name="grasper">', f'<model name="{side}_grasper">'),
+            "sdf")
+        plant.WeldFrames(plant.GetFrameByName(f"{side}_incision", trainer),
+                         plant.GetFrameByName("trocar", g))
+        graspers[side] = g
+    return graspers
+
+
 def rendered_camera_info(scenario: Scenario) -> CameraInfo:
     """Intrinsics of the images the simulated cameras render (the camera's resolution times
     station.render_scale)."""
@@ -258,16 +275,7 @@ def MakeSimStation(scenario: Scenario) -> Diagram:
     plant.WeldFrames(plant.GetFrameByName("flange", arm),
                      plant.GetFrameByName("endoscope", scope))
     # (The SDF's joint effort limits give each arm joint its actuator.)
-    (trainer,) = parser.AddModels(url="package://endo_drake/lastt_trainer.sdf")
-    graspers = {}
-    grasper_sdf = (SDF_DIR / "grasper.sdf").read_text()
-    for side in ("left", "right"):
-        (g,) = parser.AddModelsFromString(
-            grasper_sdf.replace('<model name="grasper">', f'<model name="{side}_grasper">'),
-            "sdf")
-        plant.WeldFrames(plant.GetFrameByName(f"{side}_incision", trainer),
-                         plant.GetFrameByName("trocar", g))
-        graspers[side] = g
+    graspers = add_trainer_and_graspers(plant, parser)
     tip = plant.GetFrameByName("tip", scope)
     model = scenario.endoscope.model()
     camera = plant.AddFrame(FixedOffsetFrame("camera", tip, RigidTransform(model.X_TC)))

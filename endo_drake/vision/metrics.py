@@ -15,7 +15,8 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-__all__ = ["DetectionCounts", "box_iou", "box_side", "evaluate_frames", "match_frame"]
+__all__ = ["DetectionCounts", "box_iou", "box_side", "count_tips", "evaluate_frames",
+           "match_frame"]
 
 Point = tuple[float, float]
 
@@ -109,6 +110,21 @@ def match_frame(pred: Sequence[Point], truth: Sequence[Point], image_shape: tupl
     return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if ok[r, c]]
 
 
+def count_tips(counts: DetectionCounts, pred: Sequence[Point], truth: Sequence[Point],
+               image_shape: tuple[int, int], mode: str = "iou",
+               distance_fraction: float = 0.025) -> list[tuple[int, int]]:
+    """Add one frame's tips to counts (TP, FP, FN, frames with tools / with a correct tip);
+    returns the matched pairs."""
+    pairs = match_frame(pred, truth, image_shape, mode, distance_fraction)
+    counts.tp += len(pairs)
+    counts.fp += len(pred) - len(pairs)
+    counts.fn += len(truth) - len(pairs)
+    if truth:
+        counts.frames_with_tools += 1
+        counts.frames_with_a_correct_tip += int(bool(pairs))
+    return pairs
+
+
 def evaluate_frames(frames: Iterable[tuple[list, list, tuple[int, int]]], mode: str = "iou",
                     distance_fraction: float = 0.025) -> DetectionCounts:
     """Count over frames of (predicted instruments, true tools, image shape).
@@ -123,13 +139,7 @@ def evaluate_frames(frames: Iterable[tuple[list, list, tuple[int, int]]], mode: 
     for pred, truth, shape in frames:
         p_tips = [tuple(t) for inst in pred for t in inst.tips]
         t_tips = [tuple(t) for tool in truth for t in tool.tips]
-        pairs = match_frame(p_tips, t_tips, shape, mode, distance_fraction)
-        counts.tp += len(pairs)
-        counts.fp += len(p_tips) - len(pairs)
-        counts.fn += len(t_tips) - len(pairs)
-        if t_tips:
-            counts.frames_with_tools += 1
-            counts.frames_with_a_correct_tip += int(bool(pairs))
+        pairs = count_tips(counts, p_tips, t_tips, shape, mode, distance_fraction)
         if len(truth) == 2:
             counts.two_tool_frames += 1
             sides = _sides_right(pred, truth)
