@@ -190,3 +190,18 @@ def test_simulate_cli(tmp_path, capsys):
                  str(tmp_path)]) == 2
     with pytest.raises(SystemExit):
         main(["simulate", "--instruct", "soon:zoom in", "--out", str(tmp_path)])
+
+
+def test_ctrl_c_stops_cleanly_and_still_reports(tmp_path):
+    scenario = load_scenario("default", overrides=TOOL_IN_C)
+    calls = {"n": 0}
+
+    def interrupted_segmenter(bgr):
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt
+        return np.zeros(bgr.shape[:2], bool)
+    report = simulate(scenario, 5.0, tmp_path, segment=interrupted_segmenter, progress=False,
+                      replay=False, plots=False)
+    assert report["interrupted"] and 0.3 < report["sim_time_s"] < 1.5
+    assert json.loads((tmp_path / "report.json").read_text())["interrupted"] is True
