@@ -242,8 +242,11 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
     controller = builder.AddNamedSystem("controller", MakeController(
         scenario, oracle, method, segment=segment, oracle_noise=oracle_noise, seed=seed))
     timing = _timing(scenario)
+    # Closed jaws are one tip when closer than the detection protocol's distance tolerance.
+    width = CameraModel.simulated(scenario).width
     recorder = builder.AddNamedSystem("recorder", LoopRecorder(
-        log_rate_hz, timing.period, timing.capture_offset, scenario.supervisor_config()))
+        log_rate_hz, timing.period, timing.capture_offset, scenario.supervisor_config(),
+        merge_px=0.025 * width))
 
     if oracle is None:
         for name in ("left_image", "right_image", "image_time"):

@@ -152,3 +152,15 @@ def test_oracle_noise_dropout_and_determinism():
     assert again == noisy[5]
     with pytest.raises(ValueError):
         OracleNoise(dropout=2.0)
+
+
+def test_closed_jaws_are_one_true_tip():
+    from endo_drake.systems.recorder import visible_tips
+    closed = [TrueTip("right", "a", (0, 0, 0.08), (100.0, 50.0), True),
+              TrueTip("right", "b", (0, 0, 0.08), (103.0, 54.0), True),
+              TrueTip("left", "a", (0, 0, 0.08), (10.0, 50.0), True),
+              TrueTip("left", "b", (0, 0, 0.08), (40.0, 50.0), True)]
+    assert visible_tips(closed, 12.0) == [("left", (10.0, 50.0)), ("left", (40.0, 50.0)),
+                                          ("right", (101.5, 52.0))]
+    hidden = [TrueTip("right", "a", (0, 0, 0.08), (100.0, 50.0), False)]
+    assert visible_tips(hidden, 12.0) == []

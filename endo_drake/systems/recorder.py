@@ -16,7 +16,20 @@ from endo_drake.report import MeasurementRecord, RunLog, Sample
 from endo_drake.supervision import SupervisorConfig
 from endo_drake.systems.supervisor import initial_output
 
-__all__ = ["LoopRecorder", "true_tool_points"]
+__all__ = ["LoopRecorder", "true_tool_points", "visible_tips"]
+
+
+def visible_tips(true_tips, merge_px: float) -> list[tuple[str, tuple[float, float]]]:
+    """The visible jaw tips [(side, (x, y))] as the localizer should find them: the two jaw
+    tips of a tool closer than merge_px (closed jaws) count as one tip at their midpoint."""
+    out = []
+    for side in ("left", "right"):
+        jaws = [t.pixel for t in true_tips if t.side == side and t.visible]
+        if len(jaws) == 2 and np.hypot(jaws[0][0] - jaws[1][0],
+                                       jaws[0][1] - jaws[1][1]) < merge_px:
+            jaws = [((jaws[0][0] + jaws[1][0]) / 2, (jaws[0][1] + jaws[1][1]) / 2)]
+        out += [(side, (float(x), float(y))) for x, y in jaws]
+    return out
 
 
 def true_tool_points(true_tips) -> dict[str, tuple[np.ndarray, bool]]:
@@ -37,9 +50,10 @@ class LoopRecorder(LeafSystem):
     `capture_offset`) as they come. `log` is the RunLog."""
 
     def __init__(self, rate_hz: float, capture_period: float, capture_offset: float,
-                 config: SupervisorConfig) -> None:
+                 config: SupervisorConfig, merge_px: float = 12.0) -> None:
         super().__init__()
         self.log = RunLog()
+        self.merge_px = merge_px
         self._capture_offset = capture_offset
         self.DeclareAbstractInputPort("true_tips", AbstractValue.Make([]))
         self.DeclareVectorInputPort("endoscope_q", 4)
@@ -56,9 +70,8 @@ class LoopRecorder(LeafSystem):
 
     def _truth(self, context) -> None:
         t = context.get_time() - self._capture_offset
-        tips = self.get_input_port(0).Eval(context)
-        self.log.truth_at_capture[round(t, 6)] = [
-            (tip.side, tip.pixel) for tip in tips if tip.visible]
+        self.log.truth_at_capture[round(t, 6)] = visible_tips(
+            self.get_input_port(0).Eval(context), self.merge_px)
 
     def _sample(self, context) -> None:
         t = context.get_time()
