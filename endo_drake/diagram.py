@@ -37,6 +37,9 @@ __all__ = ["CONTROLLER_INPUTS", "CONTROLLER_OUTPUTS", "ORACLES", "PLANTS", "Came
 
 ORACLES = ("oracle-2d", "oracle-3d")
 PLANTS = ("arm", "ideal")
+#: closed jaws are one tip when their tips are closer than this fraction of the image width
+#: (the detection protocol's distance tolerance)
+MERGE_FRACTION = 0.025
 
 #: the controller's input ports: name -> vector size, or "abstract"
 CONTROLLER_INPUTS = {
@@ -148,7 +151,8 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
         noise = OracleNoise(0.0, 0.0, 0.0) if oracle == "oracle-3d" else (oracle_noise
                                                                            or OracleNoise())
         source = builder.AddNamedSystem("oracle", OracleTips(
-            timing, camera.fx, camera.baseline, (camera.height, camera.width), noise, seed))
+            timing, camera.fx, camera.baseline, (camera.height, camera.width), noise, seed,
+            merge_px=MERGE_FRACTION * camera.width))
         builder.ExportInput(source.GetInputPort("true_tips"), "true_tips")
         measurements = source.GetOutputPort("tip_measurements")
 
@@ -242,11 +246,9 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
     controller = builder.AddNamedSystem("controller", MakeController(
         scenario, oracle, method, segment=segment, oracle_noise=oracle_noise, seed=seed))
     timing = _timing(scenario)
-    # Closed jaws are one tip when closer than the detection protocol's distance tolerance.
-    width = CameraModel.simulated(scenario).width
     recorder = builder.AddNamedSystem("recorder", LoopRecorder(
         log_rate_hz, timing.period, timing.capture_offset, scenario.supervisor_config(),
-        merge_px=0.025 * width))
+        merge_px=MERGE_FRACTION * CameraModel.simulated(scenario).width))
 
     if oracle is None:
         for name in ("left_image", "right_image", "image_time"):

@@ -147,7 +147,8 @@ def MakeIdealStation(scenario: Scenario, time_step: float = 0.01) -> Diagram:
     if sur.enabled:
         plan = plan_lastt(sur.seed, sur.pins, sur.speed_m_s, sur.pause_s,
                           sur.fast_move_probability, sur.fast_speed_m_s, sur.dominant)
-        surgeon = builder.AddNamedSystem("surgeon", SimulatedSurgeon(plan, X_WG))
+        # 50 Hz is plenty for kinematic graspers (the arm station's PD joints need 100 Hz).
+        surgeon = builder.AddNamedSystem("surgeon", SimulatedSurgeon(plan, X_WG, 0.02))
         sources = {side: surgeon.GetOutputPort(f"{side}_desired_state") for side in graspers}
     else:
         sources = {side: builder.AddNamedSystem(f"{side}_grasper_hold", ConstantVectorSource(

@@ -38,9 +38,10 @@ EXACT = OracleNoise(0.0, 0.0, 0.0)
 
 def oracle_measurements(true_tips, t: float, index: int, fx: float, baseline: float,
                         image_size: tuple[int, int], noise: OracleNoise = EXACT,
-                        seed: int = 0) -> TipMeasurements:
+                        seed: int = 0, merge_px: float = 0.0) -> TipMeasurements:
     """TipMeasurements of the visible true jaw tips (stations.camera.TrueTip list) at time t,
-    frame `index`; the noise is drawn from a generator seeded by (seed, index)."""
+    frame `index`; the noise is drawn from a generator seeded by (seed, index). Two jaw tips
+    closer than merge_px (closed jaws) are one tip, as the localizer sees them."""
     rng = np.random.default_rng([seed, index])
     tools = []
     for side in ("left", "right"):
@@ -49,6 +50,8 @@ def oracle_measurements(true_tips, t: float, index: int, fx: float, baseline: fl
             continue
         xy = np.array([tip.pixel for tip in jaws], float)
         d = np.array([fx * baseline / tip.p_C[2] for tip in jaws])
+        if len(jaws) == 2 and np.linalg.norm(xy[0] - xy[1]) < merge_px:
+            xy, d = xy.mean(axis=0, keepdims=True), d.mean(keepdims=True)
         xy = xy + rng.normal(0.0, noise.pixel_px, xy.shape) if noise.pixel_px else xy
         d = d + rng.normal(0.0, noise.disparity_px, d.shape) if noise.disparity_px else d
         tools.append(tool_tip(side, xy, d))
@@ -60,10 +63,10 @@ class OracleTips(LeafSystem):
     like FrameLatency (at k T + step) and released `timing.delay_s` after capture."""
 
     def __init__(self, timing: StageTiming, fx: float, baseline: float,
-                 image_size: tuple[int, int], noise: OracleNoise = EXACT, seed: int = 0
-                 ) -> None:
+                 image_size: tuple[int, int], noise: OracleNoise = EXACT, seed: int = 0,
+                 merge_px: float = 0.0) -> None:
         super().__init__()
-        self.timing, self.fx, self.baseline = timing, fx, baseline
+        self.timing, self.fx, self.baseline, self.merge_px = timing, fx, baseline, merge_px
         self.image_size, self.noise, self.seed = image_size, noise, seed
         self.DeclareAbstractInputPort("true_tips", AbstractValue.Make([]))
         self._line = self.DeclareAbstractState(AbstractValue.Make((0, DelayLine(
@@ -80,7 +83,8 @@ class OracleTips(LeafSystem):
         # The frame time is the cameras' sample time k T (the capture runs one step later).
         t = context.get_time() - self.timing.capture_offset
         m = oracle_measurements(self.get_input_port(0).Eval(context), t, count, self.fx,
-                                self.baseline, self.image_size, self.noise, self.seed)
+                                self.baseline, self.image_size, self.noise, self.seed,
+                                self.merge_px)
         state.get_mutable_abstract_state(self._line).set_value((count + 1, line.pushed(t, m)))
 
     def _release(self, context, output) -> None:
