@@ -4,8 +4,8 @@ Meshcat replay (seed: "Results"; the paper's closed-loop metrics).
 The simulated surgeon does the LASTT exercise; the endoscope tracks the scenario's target
 (the right hand, as in the paper's study) from t = 0. Writes to the output folder:
 report.json (the contract keys below), summary.txt, image_trajectory.png, zone_presence.png,
-correction_times.png, tip_path_3d.png and replay.html (open it in a browser: it needs no
-server).
+correction_times.png, depth_over_time.png, tip_path_3d.png and replay.html (open it in a
+browser: it needs no server).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import numpy as np
 from endo_drake.diagram import ORACLES, MakeClosedLoop
 from endo_drake.report import compute_report, tracked_truth
 from endo_drake.scenario import Scenario
-from endo_drake.supervision import TrackTool
+from endo_drake.supervision import Target, TrackTool
 from endo_drake.systems.supervisor import TimedInstruction
 
 log = logging.getLogger(__name__)
@@ -231,7 +231,8 @@ def summary(report: dict) -> str:
 
 
 def write_plots(run_log, config, scenario: Scenario, report: dict, out: Path) -> None:
-    """image_trajectory.png, zone_presence.png, correction_times.png, tip_path_3d.png."""
+    """image_trajectory.png, zone_presence.png, correction_times.png, depth_over_time.png,
+    tip_path_3d.png."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -288,6 +289,29 @@ def write_plots(run_log, config, scenario: Scenario, report: dict, out: Path) ->
     ax.legend()
     fig.tight_layout()
     fig.savefig(out / "correction_times.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    z_true = np.array([p[2] if p is not None else np.nan for p in pts])
+    side = {Target.LEFT: 0, Target.RIGHT: 1}
+    z_est = np.array([s.estimates[4 * side.get(s.target, 1) + 2]
+                      if s.estimates[4 * side.get(s.target, 1) + 3] < 1.0 else np.nan
+                      for s in samples])
+    z_star = np.array([s.z_star for s in samples])
+    ax.fill_between(t, 100 * (z_star - config.depth_target_m),
+                    100 * (z_star + config.depth_target_m), color="tab:green", alpha=0.15,
+                    label="zone A")
+    ax.fill_between(t, 100 * (z_star - config.depth_violation_m),
+                    100 * (z_star + config.depth_violation_m), color="tab:orange", alpha=0.1,
+                    label="zone B")
+    ax.plot(t, 100 * z_true, lw=1.5, label="tracked tip, truth")
+    ax.plot(t, 100 * z_est, lw=1, ls="--", label="EKF estimate")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("depth along the view (cm)")
+    ax.set_title("depth of the tracked tip")
+    ax.legend(fontsize=8, ncol=4)
+    fig.tight_layout()
+    fig.savefig(out / "depth_over_time.png", dpi=110)
     plt.close(fig)
 
     p = np.array([s.tip_I for s in samples]) * 1000.0

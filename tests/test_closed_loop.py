@@ -174,7 +174,7 @@ def test_simulate_job_writes_report_plots_and_replay(tmp_path):
     assert report["seed"] == 0
     assert "zone presence" in (tmp_path / "summary.txt").read_text()
     for name in ("image_trajectory.png", "zone_presence.png", "correction_times.png",
-                 "tip_path_3d.png"):
+                 "depth_over_time.png", "tip_path_3d.png"):
         assert (tmp_path / name).stat().st_size > 1000, name
     html = (tmp_path / "replay.html").read_text()
     assert html.lstrip().startswith("<") and "meshcat" in html.lower()

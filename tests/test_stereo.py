@@ -91,3 +91,25 @@ def test_real_dvrk_pairs_meet_the_targets():
     assert result["median_abs_disparity_error_px"] <= 1.5
     assert result["rms_3d_ours_m"] <= 0.003
     assert result["rms_3d_ours_m"] < result["rms_3d_hand_clicks_m"]
+
+
+def test_tool_mask_keeps_the_background_out_of_the_window():
+    # A textured tool (disparity 6 px) in front of a textured background (disparity 2 px); the
+    # window around the tool's tip holds mostly background.
+    rng = np.random.default_rng(4)
+    h, w = 80, 200
+    back = rng.uniform(0, 255, (h, w + 20)).astype(np.float32)
+    tool = rng.uniform(0, 255, (h, w + 20)).astype(np.float32)
+    inside = np.zeros((h, w), bool)
+    inside[36:44, 60:101] = True  # a bar ending at x = 100
+    left = np.where(inside, tool[:, 10:10 + w], back[:, 10:10 + w])
+    right_inside = np.zeros((h, w), bool)
+    right_inside[36:44, 54:95] = True  # the bar 6 px to the left in the right image
+    right = np.where(right_inside, tool[:, 16:16 + w], back[:, 12:12 + w])
+    left, right = left.astype(np.uint8), right.astype(np.uint8)
+    masked = match_disparity(left, right, (98, 40), window=32, mask=inside)
+    assert masked.ok and abs(masked.value - 6.0) < 0.3
+    plain = match_disparity(left, right, (98, 40), window=32)
+    assert not plain.ok or abs(plain.value - 6.0) > 1.0  # the background wins
+    with pytest.raises(ValueError, match="mask"):
+        match_disparity(left, right, (98, 40), mask=np.zeros((3, 3), bool))

@@ -77,7 +77,8 @@ def localize_frame(image: np.ndarray, mask: np.ndarray, size: int | None = 256,
         image: the frame (BGR or gray); its content area is found in it.
         mask: tool mask, any resolution (resized to the frame, nearest).
         size: side of the localization image (the content square resized), None: the frame.
-        right: the rectified right view, for disparities.
+        right: the rectified right view, for disparities (NCC on the tool's pixels of the
+            window, vision.stereo.match_disparity with the mask).
         intrinsics: (fx, fy, cx, cy, baseline_m) of the rectified pair, for 3D positions.
         content: the content area when it is known (a calibrated endoscope); None: found in
             the frame.
@@ -113,7 +114,7 @@ def localize_frame(image: np.ndarray, mask: np.ndarray, size: int | None = 256,
             if right is None:
                 tips.append(TipMeasurement(inst.side, xy))
                 continue
-            d = match_disparity(image, right, xy, window=window)
+            d = match_disparity(image, right, xy, window=window, mask=m > 0)
             pos = None
             if intrinsics is not None and d.ok:
                 p = triangulate(xy, d.value, *intrinsics)

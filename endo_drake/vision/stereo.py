@@ -40,6 +40,10 @@ class Disparity:
         return self.reason == "ok"
 
 
+#: the masked template needs the tool in at least this fraction of the window
+MIN_MASKED_FRACTION = 0.15
+
+
 def _gray(patch: np.ndarray) -> np.ndarray:
     """A patch as float32 gray (colour patches: OpenCV's BGR weights)."""
     if patch.ndim == 3:
@@ -51,7 +55,7 @@ def _gray(patch: np.ndarray) -> np.ndarray:
 
 def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: int,
                max_disparity: float | None, min_disparity: float, min_score: float,
-               min_texture: float) -> Disparity:
+               min_texture: float, mask: np.ndarray | None = None) -> Disparity:
     """Works on the two strips it needs only (no full-frame conversion)."""
     h, w = left.shape[:2]
     xi, yi = int(round(x)), int(round(y))
@@ -63,7 +67,16 @@ def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: 
     if (x1 - x0) * (y1 - y0) < 0.3 * window * window or min(x1 - x0, y1 - y0) < 4:
         return Disparity(float("nan"), float("nan"), "window cut too small")
     template = _gray(left[y0:y1, x0:x1])
-    if float(template.std()) < min_texture:
+    weights = None
+    if mask is not None:
+        # Only the tool's pixels (and a 1 px rim for its silhouette): the background behind
+        # a tip is further away and would pull the disparity down.
+        m = cv2.dilate(np.ascontiguousarray(mask[y0:y1, x0:x1], dtype=np.uint8),
+                       np.ones((3, 3), np.uint8))
+        if m.sum() >= MIN_MASKED_FRACTION * m.size:
+            weights = m.astype(np.float32)
+    texture = template[weights > 0] if weights is not None else template
+    if float(texture.std()) < min_texture:
         return Disparity(float("nan"), float("nan"), "untextured")
     d_max = x0 if max_disparity is None else min(float(max_disparity), x0)
     d_min = max(0.0, float(min_disparity))
@@ -73,7 +86,12 @@ def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: 
     if c_hi < c_lo:
         return Disparity(float("nan"), float("nan"), "search range empty")
     strip = _gray(right[y0:y1, c_lo:c_hi + (x1 - x0)])
-    scores = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED).ravel()
+    if weights is None:
+        scores = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED).ravel()
+    else:
+        scores = np.nan_to_num(cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED,
+                                                 mask=weights).ravel(), nan=-1.0,
+                               posinf=-1.0, neginf=-1.0)
     k = int(np.argmax(scores))
     best = float(scores[k])
     if not np.isfinite(best) or best < min_score:
@@ -91,7 +109,8 @@ def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: 
 def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | np.ndarray,
                     window: int = 64, max_disparity: float | None = None,
                     min_disparity: float = 0.0, min_score: float = 0.5,
-                    min_texture: float = 2.0) -> Disparity | list[Disparity]:
+                    min_texture: float = 2.0, mask: np.ndarray | None = None
+                    ) -> Disparity | list[Disparity]:
     """Disparity of the left-image point(s) xy by NCC along the row in the right image.
 
     Args:
@@ -102,6 +121,8 @@ def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | n
         min_disparity: smallest disparity searched.
         min_score: NCC below this is "no clear match".
         min_texture: template standard deviation (grey levels) below this is "untextured".
+        mask: the left image's tool mask (bool, its size): the template then counts only the
+            tool's pixels and a 1 px rim, where they fill at least 15 % of the window.
 
     Returns a Disparity for one point, a list for several.
     """
@@ -113,7 +134,10 @@ def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | n
     pts = np.asarray(xy, dtype=float)
     single = pts.ndim == 1
     pts = pts.reshape(-1, 2)
-    out = [_match_one(L, R, x, y, window, max_disparity, min_disparity, min_score, min_texture)
+    if mask is not None and np.asarray(mask).shape != L.shape[:2]:
+        raise ValueError(f"mask {np.asarray(mask).shape} is not the images' size {L.shape[:2]}")
+    out = [_match_one(L, R, x, y, window, max_disparity, min_disparity, min_score, min_texture,
+                      None if mask is None else np.asarray(mask))
            if np.isfinite(x) and np.isfinite(y) else
            Disparity(float("nan"), float("nan"), "outside the image") for x, y in pts]
     return out[0] if single else out
