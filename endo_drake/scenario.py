@@ -240,7 +240,7 @@ class RobotConfig:
 class StationConfig:
     """The simulated station (stations.sim): geometry, plant, fixture and rendering."""
 
-    time_step_s: float = _field(0.001, gt=0.0, le=0.01)
+    time_step_s: float = _field(0.002, gt=0.0, le=0.01)
     # Incision point of the endoscope on the trainer's top wall, world frame (z up), m.
     incision_position_m: list[float] = _field([0.0, 0.0, 0.25], ge=-2.0, le=2.0, length=3)
     arm_base_position_m: list[float] = _field([-0.45, 0.0, 0.25], ge=-2.0, le=2.0, length=3)

@@ -164,3 +164,33 @@ def test_closed_jaws_are_one_true_tip():
                                           ("right", (101.5, 52.0))]
     hidden = [TrueTip("right", "a", (0, 0, 0.08), (100.0, 50.0), False)]
     assert visible_tips(hidden, 12.0) == []
+
+
+def test_estimator_restarts_a_filter_behind_the_camera():
+    from pydrake.common.value import AbstractValue
+    from pydrake.math import RigidTransform
+    from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
+
+    from endo_drake.estimation import TipEKF
+    from endo_drake.systems.estimator import TipEstimator, unpack_estimates
+    timing = StageTiming(10.0, 0.0, 0.001)
+    builder = DiagramBuilder()
+    est = builder.AddSystem(TipEstimator(timing, lambda: TipEKF(78, 78, 240, 135, 0.0016,
+                                                                0.1)))
+    # A right tool measured at 8 cm, and the camera flying forward at 1 m/s: the prediction
+    # soon puts the tip behind the camera.
+    m = TipMeasurements(0.0, 0, (tool_tip("right", [(240.0, 135.0)], [78 * 0.0016 / 0.08]),),
+                        "ok", (270, 480))
+    builder.Connect(builder.AddSystem(ConstantValueSource(AbstractValue.Make(m)))
+                    .get_output_port(0), est.GetInputPort("tip_measurements"))
+    builder.Connect(builder.AddSystem(ConstantVectorSource([0, 0, 1.0, 0, 0, 0]))
+                    .get_output_port(0), est.GetInputPort("camera_twist"))
+    builder.Connect(builder.AddSystem(ConstantValueSource(AbstractValue.Make(RigidTransform())))
+                    .get_output_port(0), est.GetInputPort("camera_pose"))
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    sim.AdvanceTo(0.35)
+    ctx = est.GetMyContextFromRoot(sim.get_context())
+    (s, age) = unpack_estimates(est.GetOutputPort("tip_estimates").Eval(ctx))["right"]
+    assert est.estimator_state(sim.get_context()).counts["non-physical"] >= 1
+    assert age >= 1e9 and np.allclose(s, 0.0)  # no estimate rather than one behind the camera

@@ -71,7 +71,7 @@ robot:                        # Haption Virtuose 6D
   gravity_compensation_n: 8.0
 
 station:                      # the simulated station (ours: geometry of the scene and the fixture)
-  time_step_s: 0.001
+  time_step_s: 0.002
   incision_position_m: [0.0, 0.0, 0.25]    # on the trainer's top wall, world z up
   arm_base_position_m: [-0.45, 0.0, 0.25]
   endoscope_length_m: 0.30

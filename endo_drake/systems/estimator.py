@@ -3,7 +3,8 @@
 Each step predicts with the camera's twist and then corrects with the newest measurement if it
 is new (its frame index changed). Output `tip_estimates` (8) = [s_left (3), age_left,
 s_right (3), age_right]: s^c in {c} (m) and the time since the side's last accepted
-measurement (s; NEVER before the first one, with s = 0).
+measurement (s; NEVER before the first one, with s = 0). A filter whose estimate leaves the
+space in front of the camera (z <= MIN_DEPTH_M) restarts from its next measurement.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from endo_drake.measurement import StageTiming, TipMeasurements
 __all__ = ["NEVER", "SIDES", "EstimatorState", "TipEstimator", "unpack_estimates"]
 
 NEVER = 1.0e9
+#: an estimate closer to the camera than this (m) is not a tip: the filter restarts
+MIN_DEPTH_M = 0.005
 SIDES = ("left", "right")
 
 
@@ -32,7 +35,7 @@ class EstimatorState:
     last_frame: int = -1
     counts: dict[str, int] = dataclasses.field(default_factory=lambda: {
         "frames": 0, "measurements": 0, "accepted": 0, "rejected": 0, "no disparity": 0,
-        "bad inputs": 0})
+        "bad inputs": 0, "non-physical": 0})
 
 
 def unpack_estimates(v: np.ndarray) -> dict[str, tuple[np.ndarray, float]]:
@@ -93,7 +96,11 @@ class TipEstimator(LeafSystem):
         out = []
         for side in SIDES:
             ekf = est.filters[side]
-            if ekf.initialized and np.all(np.isfinite(ekf.x)):
+            if ekf.initialized and not (np.all(np.isfinite(ekf.x))
+                                        and ekf.x[2] > MIN_DEPTH_M):
+                ekf.reset()  # behind (or at) the camera: not a tip; wait for a measurement
+                est.counts["non-physical"] += 1
+            if ekf.initialized:
                 out += [*ekf.position, min(ekf.time_since_update, NEVER)]
             else:
                 out += [0.0, 0.0, 0.0, NEVER]
