@@ -115,7 +115,10 @@ def main(out: str | Path, synthetic: str | Path | None, weights: str | Path | No
         cv2.imwrite(str(out / "segmentation_cholecseg8k.png"), sheet)
         if figures is not None:
             Path(figures).mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(Path(figures) / "segmentation_cholecseg8k.png"), sheet)
+            small = cv2.resize(sheet, (sheet.shape[1] * 3 // 4, sheet.shape[0] * 3 // 4),
+                               interpolation=cv2.INTER_AREA)  # the committed copy: small
+            cv2.imwrite(str(Path(figures) / "segmentation_cholecseg8k.jpg"), small,
+                        [cv2.IMWRITE_JPEG_QUALITY, 85])
         r = result["real_cholecseg8k"]
         print(f"real CholecSeg8k: pooled IoU {r['pooled_iou']:.3f}, mean {r['mean_iou']:.3f}",
               file=sys.stderr)
