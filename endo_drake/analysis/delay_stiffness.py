@@ -74,30 +74,30 @@ def _plots(rows, steps, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    ax = axes[0]
-    for k in sorted({r["stiffness_n_per_mm"] for r in rows if r["rate_hz"] == 9.0}):
-        sel = [r for r in rows if r["rate_hz"] == 9.0 and r["stiffness_n_per_mm"] == k]
-        ax.plot([1000 * r["delay_s"] for r in sel], [r["gain"] for r in sel], "o-", ms=3,
-                label=f"{k:g} N/mm")
-    ax.plot([340], [PAPER.gain_per_s], "k*", ms=12, label="paper (340 ms, 9 Hz, gain 1)")
-    ax.set_yscale("log")
-    ax.set_xlabel("latency (ms)")
-    ax.set_ylabel("largest stable gain (1/s)")
-    ax.set_title("stability region at 9 Hz: stable below each curve")
-    ax.legend(fontsize=8)
-    ax = axes[1]
-    for rate in sorted({r["rate_hz"] for r in rows}):
-        sel = [r for r in rows if r["rate_hz"] == rate and r["stiffness_n_per_mm"] == 0.3]
-        if sel:
-            ax.plot([1000 * r["delay_s"] for r in sel], [r["gain"] for r in sel], "o-", ms=3,
-                    label=f"{rate:g} Hz")
-    ax.plot([340], [PAPER.gain_per_s], "k*", ms=12, label="paper")
-    ax.plot([1000 / 60], [PAPER.gain_per_s], "r*", ms=12, label="one 60 Hz frame")
-    ax.set_yscale("log")
-    ax.set_xlabel("latency (ms)")
-    ax.set_ylabel("largest stable gain (1/s)")
-    ax.set_title("0.3 N/mm, by measurement rate")
-    ax.legend(fontsize=8)
+    curves = [
+        (axes[0], "stability region at 9 Hz: stable below each curve",
+         [(f"{k:g} N/mm", [r for r in rows if r["rate_hz"] == 9.0
+                           and r["stiffness_n_per_mm"] == k])
+          for k in sorted({r["stiffness_n_per_mm"] for r in rows if r["rate_hz"] == 9.0})],
+         [(340, "k*", "paper (340 ms, 9 Hz, gain 1)")]),
+        (axes[1], "0.3 N/mm, by measurement rate",
+         [(f"{rate:g} Hz", [r for r in rows if r["rate_hz"] == rate
+                            and r["stiffness_n_per_mm"] == 0.3])
+          for rate in sorted({r["rate_hz"] for r in rows})],
+         [(340, "k*", "paper"), (1000 / 60, "r*", "one 60 Hz frame")]),
+    ]
+    for ax, title, lines, marks in curves:
+        for label, sel in lines:
+            if sel:
+                ax.plot([1000 * r["delay_s"] for r in sel], [r["gain"] for r in sel], "o-",
+                        ms=3, label=label)
+        for x, style, label in marks:
+            ax.plot([x], [PAPER.gain_per_s], style, ms=12, label=label)
+        ax.set_yscale("log")
+        ax.set_xlabel("latency (ms)")
+        ax.set_ylabel("largest stable gain (1/s)")
+        ax.set_title(title)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "stability_region.png", dpi=110)
     plt.close(fig)
