@@ -274,7 +274,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 TrainConfig(epochs=args.epochs, lr=args.lr, halve_every=args.halve_every,
                             batch=args.batch, device=args.device, seed=args.seed,
                             optimizer=args.optimizer),
-                val_images=val[0], val_masks=val[1], resume=args.resume)
+                val_images=val[0], val_masks=val[1], resume=args.resume,
+                init_weights=args.init)
     last = log[-1]
     print(f"epoch {last['epoch']}: loss {last['loss']:.4f}"
           + (f", validation IoU {last['val_iou']:.3f}" if "val_iou" in last else "")
@@ -568,6 +569,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--device", default="cpu")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--resume", action="store_true", help="continue from --out/last.pt")
+    tr.add_argument("--init", default=None, metavar="WEIGHTS",
+                    help="start from this weights file (fine-tuning)")
     _add_out(tr, "train")
     tr.set_defaults(func=_cmd_train)
 

@@ -63,6 +63,13 @@ def test_tiny_model_overfits_a_few_frames(tmp_path):
     more = train(X, Y, tmp_path, TINY, TrainConfig(epochs=14, lr=0.05), resume=True,
                  progress=False)
     assert [r["epoch"] for r in more] == list(range(1, 15))
+    # Fine-tuning from the trained weights starts where they left off.
+    tuned = train(X, Y, tmp_path / "tuned", TINY, TrainConfig(epochs=1, lr=1e-4),
+                  progress=False, init_weights=tmp_path / "best.pt")
+    assert tuned[0]["loss"] < 0.8 * log[0]["loss"]
+    with pytest.raises(ValueError, match="config"):
+        train(X, Y, tmp_path / "bad", UNetConfig("other", 8, 3, input_size=64),
+              TrainConfig(epochs=1), progress=False, init_weights=tmp_path / "best.pt")
 
 
 def test_weights_round_trip_and_prediction_size(tmp_path):

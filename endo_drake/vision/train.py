@@ -53,11 +53,13 @@ def _batches(n: int, size: int, rng: np.random.Generator):
 def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
           model_config: UNetConfig = COMPACT, config: TrainConfig | None = None,
           val_images: np.ndarray | None = None, val_masks: np.ndarray | None = None,
-          resume: bool = False, progress: bool = True) -> list[dict]:
+          resume: bool = False, progress: bool = True,
+          init_weights: str | Path | None = None) -> list[dict]:
     """Train on (N, 3, S, S) float images in [0, 1] and (N, S, S) 0/1 masks; returns the log.
 
     Writes out_dir/last.pt (resumable), best.pt (weights, best validation IoU, or the last
-    epoch without validation), log.csv, log.json and loss.png.
+    epoch without validation), log.csv, log.json and loss.png. init_weights: a weights file
+    to start from (fine-tuning) instead of a random initialization.
     """
     cfg = config or TrainConfig()
     out = Path(out_dir)
@@ -70,6 +72,14 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
     rng = np.random.default_rng(cfg.seed)
     device = torch.device(cfg.device)
     model = UNet(model_config).to(device)
+    if init_weights is not None:  # fine-tune: start from a weights file of the same config
+        from endo_drake.vision.segmentation import Segmenter
+        start_model = Segmenter.load(init_weights).model
+        if start_model.config != model_config:
+            raise ValueError(f"{init_weights}: weights of config {start_model.config.name!r}, "
+                             f"not {model_config.name!r}")
+        model.load_state_dict(start_model.state_dict())
+        model.to(memory_format=torch.contiguous_format)
     if cfg.optimizer == "adam":
         optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     elif cfg.optimizer == "sgd":
