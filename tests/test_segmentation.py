@@ -26,9 +26,9 @@ def test_soft_iou_loss_is_one_minus_iou_on_hard_masks_and_differentiable():
     t = torch.from_numpy(rng.random((2, 16, 16)) < 0.3)
     p = torch.from_numpy(rng.random((2, 16, 16)) < 0.4)
     logits = torch.stack([(~p).float(), p.float()], dim=1) * 50.0  # hard probabilities
-    iou_tool = [((p[i] & t[i]).sum() / (p[i] | t[i]).sum()).item() for i in range(2)]
-    iou_back = [((~p[i] & ~t[i]).sum() / (~p[i] | ~t[i]).sum()).item() for i in range(2)]
-    expected = 1 - np.mean(iou_tool + iou_back)
+    iou_tool = ((p & t).sum() / (p | t).sum()).item()  # pooled over the batch
+    iou_back = ((~p & ~t).sum() / (~p | ~t).sum()).item()
+    expected = 1 - np.mean([iou_tool, iou_back])
     assert abs(soft_iou_loss(logits, t).item() - expected) < 1e-5
     x = torch.zeros(1, 2, 8, 8, requires_grad=True)
     soft_iou_loss(x, torch.ones(1, 8, 8)).backward()

@@ -90,14 +90,16 @@ class UNet(nn.Module):
 def soft_iou_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     """The paper's loss: 1 - soft IoU, averaged over the two classes (Rahman & Wang 2016).
 
-    logits: (N, 2, H, W); target: (N, H, W) with 1 = tool, 0 = background. For hard (0/1)
-    probabilities it equals 1 - the mean of the two classes' IoU.
+    logits: (N, 2, H, W); target: (N, H, W) with 1 = tool, 0 = background. The IoU pools the
+    batch's pixels: per image, a frame without tools scores eps / (eps + sum p) and rewards
+    driving every tool probability to zero, which trained our models to miss tools. For hard
+    (0/1) probabilities it equals 1 - the mean of the two classes' pooled IoU.
     """
     p_tool = torch.softmax(logits, dim=1)[:, 1]
     t = target.float()
     losses = []
     for p, y in ((p_tool, t), (1.0 - p_tool, 1.0 - t)):
-        inter = (p * y).sum(dim=(1, 2))
-        union = (p + y - p * y).sum(dim=(1, 2))
+        inter = (p * y).sum()
+        union = (p + y - p * y).sum()
         losses.append((inter + eps) / (union + eps))
     return 1.0 - torch.stack(losses).mean()
