@@ -95,15 +95,9 @@ def _timing(scenario: Scenario) -> StageTiming:
 
 def _filter_factory(scenario: Scenario, camera: CameraModel, dt: float) -> Callable[[],
                                                                                      TipEKF]:
-    est = scenario.estimation
-    noise = dataclasses.replace(est.noise(),
-                                pixel_px=est.pixel_noise_px * camera.pixel_scale,
-                                disparity_px=est.disparity_noise_px * camera.pixel_scale)
-
     def make() -> TipEKF:
-        return TipEKF(camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline, dt,
-                      velocity_time_constant=est.velocity_time_constant_s, noise=noise,
-                      gate=est.gate_mahalanobis_sq, max_gap=est.max_gap_s)
+        return scenario.estimation.tip_filter(camera.fx, camera.fy, camera.cx, camera.cy,
+                                              camera.baseline, dt, camera.pixel_scale)
     return make
 
 

@@ -24,7 +24,7 @@ import numpy as np
 import yaml
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
-from endo_drake.estimation import EKFNoise
+from endo_drake.estimation import EKFNoise, TipEKF
 from endo_drake.kinematics import EndoscopeModel
 from endo_drake.servo import METHODS
 from endo_drake.supervision import HorizonController, SupervisorConfig, Target
@@ -177,12 +177,23 @@ class EstimationConfig:
     # Squared Mahalanobis distance above which a measurement is rejected (chi2, 3 dof, 99.9 %).
     gate_mahalanobis_sq: float = _field(16.266, gt=0.0)
 
-    def noise(self) -> EKFNoise:
-        """The EKF's noise model."""
-        return EKFNoise(pixel_px=self.pixel_noise_px, disparity_px=self.disparity_noise_px,
+    def noise(self, pixel_scale: float = 1.0) -> EKFNoise:
+        """The EKF's noise model; pixel_scale converts the scenario camera's pixels (in which
+        the pixel and disparity noise are given) to those of the images measured."""
+        return EKFNoise(pixel_px=self.pixel_noise_px * pixel_scale,
+                        disparity_px=self.disparity_noise_px * pixel_scale,
                         acceleration_m_s2=self.acceleration_noise_m_s2,
                         position_m_sqrt_s=self.position_noise_m_sqrt_s,
                         maneuver_speed_m_s=self.maneuver_speed_m_s)
+
+    def tip_filter(self, fx: float, fy: float, cx: float, cy: float, baseline: float,
+                   dt: float, pixel_scale: float = 1.0) -> TipEKF:
+        """A TipEKF for a rectified camera (px, m) stepped every dt s, with this section's
+        noise, velocity time constant, gate and gap."""
+        return TipEKF(fx, fy, cx, cy, baseline, dt,
+                      velocity_time_constant=self.velocity_time_constant_s,
+                      noise=self.noise(pixel_scale), gate=self.gate_mahalanobis_sq,
+                      max_gap=self.max_gap_s)
 
 
 @dataclasses.dataclass

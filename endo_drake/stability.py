@@ -31,7 +31,7 @@ from scipy.linalg import expm
 from endo_drake.estimation import TipEKF, project, triangulate
 from endo_drake.scenario import Scenario
 from endo_drake.servo import servo_command
-from endo_drake.stations.fixture import critical_damping
+from endo_drake.stations.fixture import critical_damping, task_inertia
 from endo_drake.stations.ideal import camera_twist, configuration
 
 __all__ = ["AnalysisModel", "LoopPoint", "MakeAnalysisLoop", "damping_of", "delay_steps",
@@ -78,25 +78,16 @@ def delay_steps(delay_s: float, rate_hz: float) -> int:
 def tip_inertia(scenario: Scenario) -> np.ndarray:
     """The Virtuose arm's effective inertia at the tip (3x3, kg, in {i}) at the initial pose:
     (J M^-1 J^T)^-1 with J the tip's translational Jacobian over the arm's joints."""
-    from pydrake.multibody.tree import JacobianWrtVariable
-
     from endo_drake.stations.sim import MakeSimStation, incision_frame
     st = dataclasses.replace(scenario.station, render_cameras=False)
     station = MakeSimStation(dataclasses.replace(
         scenario, station=st, surgeon=dataclasses.replace(scenario.surgeon, enabled=False)))
     plant = station.GetSubsystemByName("plant")
-    context = plant.CreateDefaultContext()
-    arm = plant.GetModelInstanceByName("virtuose6d")
-    tip = plant.GetFrameByName("tip")
-    J = plant.CalcJacobianTranslationalVelocity(context, JacobianWrtVariable.kV, tip,
-                                                np.zeros(3), plant.world_frame(),
-                                                plant.world_frame())
-    cols = [plant.get_joint(j).velocity_start() for j in plant.GetJointIndices(arm)
-            if plant.get_joint(j).num_velocities() == 1]
-    M = plant.CalcMassMatrix(context)
-    J = J[:, cols]
-    M_inv = np.linalg.inv(M)[np.ix_(cols, cols)]
-    Lam_W = np.linalg.inv(J @ M_inv @ J.T)
+    kin = station.GetSubsystemByName("fixture").kin  # the holder controller's kinematics
+    kin.set(plant.GetPositionsAndVelocities(plant.CreateDefaultContext(), kin.arm))
+    J = kin.jacobian(np.zeros(3))[3:]  # the tip's translational rows, in W
+    M = plant.CalcMassMatrix(kin.context)[np.ix_(kin.columns, kin.columns)]
+    Lam_W = task_inertia(J, np.linalg.inv(M))
     R_IW = incision_frame(scenario).rotation().matrix().T
     return R_IW @ Lam_W @ R_IW.T
 
@@ -158,10 +149,7 @@ class AnalysisModel:
         return v_I
 
     def ekf(self, period: float) -> TipEKF:
-        est = self.scenario.estimation
-        return TipEKF(*self.intrinsics, period,
-                      velocity_time_constant=est.velocity_time_constant_s, noise=est.noise(),
-                      gate=est.gate_mahalanobis_sq, max_gap=est.max_gap_s)
+        return self.scenario.estimation.tip_filter(*self.intrinsics, period)
 
     def steady_state_gain(self, period: float, iterations: int = 500) -> tuple[np.ndarray,
                                                                                float]:
@@ -198,9 +186,14 @@ class AnalysisModel:
         return E[:9, :9], E[:9, 9:], np.concatenate([self.x0, np.zeros(3), self.x0])
 
 
-def MakeAnalysisLoop(model: AnalysisModel, point: LoopPoint):
+def MakeAnalysisLoop(model: AnalysisModel, point: LoopPoint,
+                     target_I: np.ndarray | None = None):
     """The analysis Diagram at an operating point, its state at equilibrium in the default
-    context. Returns (diagram, parts) with parts naming the subsystems."""
+    context. Returns (diagram, parts) with parts naming the subsystems.
+
+    target_I: where the tracked target is, in {i} (default: at the goal of the initial pose).
+    The state starts at the equilibrium of the default target, so a moved target is a step at
+    t = 0."""
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import DiscreteTimeDelay
 
@@ -215,7 +208,8 @@ def MakeAnalysisLoop(model: AnalysisModel, point: LoopPoint):
     builder = DiagramBuilder()
     plant = builder.AddNamedSystem("plant", LiftedPlant(Ad, Bd, T, x0, model.camera,
                                                         point.speed_limit_m_s))
-    measure = builder.AddNamedSystem("measurement", VectorFunction(model.measure, 3, 3))
+    measure = builder.AddNamedSystem("measurement", VectorFunction(
+        model.measure if target_I is None else lambda x: model.measure(x, target_I), 3, 3))
     builder.Connect(plant.GetOutputPort("tip"), measure.get_input_port(0))
     z = measure.get_output_port(0)
     n = delay_steps(point.delay_s, point.rate_hz)
@@ -315,11 +309,10 @@ def step_response(model: AnalysisModel, point: LoopPoint, offset_m=(0.02, 0.0, 0
     initial error), the settling time (to 2 % of the initial error), the time at the speed
     limit, and whether it converged."""
     from pydrake.systems.analysis import Simulator
-    diagram, parts = MakeAnalysisLoop(model, point)
-    ctx = default_context(diagram, parts)
     R_IC = model.camera_pose(model.x0)[:3, :3]
     target = model.target_I + R_IC @ np.asarray(offset_m, float)
-    parts["measurement"].f = lambda x: model.measure(x, target)  # the moved target
+    diagram, parts = MakeAnalysisLoop(model, point, target)
+    ctx = default_context(diagram, parts)
     sim = Simulator(diagram, ctx)
     plant = parts["plant"]
     servo = parts["servo"]

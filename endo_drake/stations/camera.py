@@ -28,7 +28,7 @@ from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import CameraInfo, ImageLabel16I, ImageRgba8U
 
 __all__ = ["EndoscopeOptics", "ImageTime", "TrueTip", "TrueTips", "camera_info",
-           "render_cameras", "true_tip"]
+           "render_cameras", "true_tip", "visible_jaw_groups"]
 
 
 def camera_info(width: int, height: int, field_of_view_deg: float) -> CameraInfo:
@@ -118,6 +118,16 @@ class TrueTips(LeafSystem):
             true_tip(side, jaw, self.plant.CalcRelativeTransform(
                 self.context, self.camera, frame).translation(), self.info)
             for (side, jaw), frame in self.tips.items()])
+
+
+def visible_jaw_groups(true_tips, side: str, merge_px: float) -> list[list[TrueTip]]:
+    """The visible jaw tips of one tool as the localizer sees them: each group is one tip,
+    both jaws when they are closer than merge_px in the image (closed jaws), else one."""
+    jaws = [t for t in true_tips if t.side == side and t.visible]
+    if len(jaws) == 2 and np.hypot(jaws[0].pixel[0] - jaws[1].pixel[0],
+                                   jaws[0].pixel[1] - jaws[1].pixel[1]) < merge_px:
+        return [jaws]
+    return [[j] for j in jaws]
 
 
 def true_tip(side: str, jaw: str, p_C: np.ndarray, info: CameraInfo) -> TrueTip:

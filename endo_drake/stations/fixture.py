@@ -26,7 +26,7 @@ from pydrake.multibody.tree import Frame, JacobianWrtVariable, ModelInstanceInde
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 __all__ = ["FixtureController", "FixtureGains", "Mode", "TipReference", "critical_damping",
-           "roll_angle"]
+           "roll_angle", "task_inertia"]
 
 
 class Mode(enum.IntEnum):
@@ -63,7 +63,7 @@ class FixtureGains:
         self.Dq, self.Dcomanip = joint_damping, comanipulation_damping
 
 
-def _task_inertia(J: np.ndarray, M_inv: np.ndarray) -> np.ndarray:
+def task_inertia(J: np.ndarray, M_inv: np.ndarray) -> np.ndarray:
     """Lambda = (J M^-1 J^T)^-1 of a task Jacobian J (k x n), pseudo-inverse near singularity."""
     return np.linalg.pinv(J @ M_inv @ J.T, rcond=1e-9)
 
@@ -246,7 +246,7 @@ class FixtureController(LeafSystem):
             stiffness += [g.Kt, g.Kt, g.Kt, g.Kroll]
         J = np.vstack(rows)
         K = np.diag(stiffness)
-        Lam = _task_inertia(J, M_inv)
+        Lam = task_inertia(J, M_inv)
         D = critical_damping(Lam, K, g.zeta)
         e = np.concatenate(errors)
         e_dot = np.concatenate(rates) - J @ v

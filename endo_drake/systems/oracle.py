@@ -15,6 +15,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from endo_drake.measurement import DelayLine, StageTiming, TipMeasurements, tool_tip
+from endo_drake.stations.camera import visible_jaw_groups
 
 __all__ = ["OracleNoise", "OracleTips", "oracle_measurements"]
 
@@ -45,13 +46,11 @@ def oracle_measurements(true_tips, t: float, index: int, fx: float, baseline: fl
     rng = np.random.default_rng([seed, index])
     tools = []
     for side in ("left", "right"):
-        jaws = [tip for tip in true_tips if tip.side == side and tip.visible]
-        if not jaws or rng.random() < noise.dropout:
+        groups = visible_jaw_groups(true_tips, side, merge_px)
+        if not groups or rng.random() < noise.dropout:
             continue
-        xy = np.array([tip.pixel for tip in jaws], float)
-        d = np.array([fx * baseline / tip.p_C[2] for tip in jaws])
-        if len(jaws) == 2 and np.linalg.norm(xy[0] - xy[1]) < merge_px:
-            xy, d = xy.mean(axis=0, keepdims=True), d.mean(keepdims=True)
+        xy = np.array([np.mean([tip.pixel for tip in g], axis=0) for g in groups], float)
+        d = np.array([np.mean([fx * baseline / tip.p_C[2] for tip in g]) for g in groups])
         xy = xy + rng.normal(0.0, noise.pixel_px, xy.shape) if noise.pixel_px else xy
         d = d + rng.normal(0.0, noise.disparity_px, d.shape) if noise.disparity_px else d
         tools.append(tool_tip(side, xy, d))

@@ -13,6 +13,7 @@ from pydrake.systems.framework import LeafSystem
 
 from endo_drake.measurement import TipMeasurements
 from endo_drake.report import MeasurementRecord, RunLog, Sample
+from endo_drake.stations.camera import visible_jaw_groups
 from endo_drake.supervision import SupervisorConfig
 from endo_drake.systems.supervisor import initial_output
 
@@ -24,11 +25,9 @@ def visible_tips(true_tips, merge_px: float) -> list[tuple[str, tuple[float, flo
     tips of a tool closer than merge_px (closed jaws) count as one tip at their midpoint."""
     out = []
     for side in ("left", "right"):
-        jaws = [t.pixel for t in true_tips if t.side == side and t.visible]
-        if len(jaws) == 2 and np.hypot(jaws[0][0] - jaws[1][0],
-                                       jaws[0][1] - jaws[1][1]) < merge_px:
-            jaws = [((jaws[0][0] + jaws[1][0]) / 2, (jaws[0][1] + jaws[1][1]) / 2)]
-        out += [(side, (float(x), float(y))) for x, y in jaws]
+        for group in visible_jaw_groups(true_tips, side, merge_px):
+            x, y = np.mean([tip.pixel for tip in group], axis=0)
+            out.append((side, (float(x), float(y))))
     return out
 
 
