@@ -171,7 +171,7 @@ def _add_tip_markers(visualizer, loop, scenario: Scenario) -> None:
     animation = visualizer.get_mutable_recording()
     model = scenario.endoscope.model()
     X_WI = incision_frame(scenario).GetAsMatrix4()
-    fps = 64.0
+    fps = animation.frames_per_second()
     mc = loop.meshcat
     for side, color in (("left", Rgba(0.2, 0.4, 1.0, 0.9)), ("right", Rgba(0.1, 0.9, 0.2, 0.9))):
         mc.SetObject(f"estimates/{side}", Sphere(0.003), color)
