@@ -45,8 +45,8 @@ def _peak_rss_mb() -> float:
 
 def measure(fn: Callable[[], object], repeats: int, warmup: int = 3,
             threads: int | None = None) -> dict[str, float]:
-    """Median, p90 and max wall time of fn() over `repeats` runs, after `warmup` runs, with
-    OpenCV limited to `threads` threads if given."""
+    """Median, p90 and max wall time of fn() over `repeats` runs, after `warmup` runs,
+    with OpenCV limited to `threads` threads if given."""
     before = cv2.getNumThreads()
     if threads is not None:
         cv2.setNumThreads(threads)
@@ -136,11 +136,44 @@ def stages() -> dict[str, Callable[[], Callable[[], object]]]:
             return run
         return factory
 
+    def lcm_link(kind: str):
+        """One message over the robot link in-process (memq://): encode, publish, handle,
+        decode and check: the wall time the LCM path adds per message."""
+        def factory():
+            from pydrake.lcm import DrakeLcm
+
+            from endo_drake.stations import link
+            lcm = DrakeLcm("memq://")
+            got = []
+            lcm.Subscribe("BENCH", got.append)
+            status = link.RobotStatus(0.0, np.array([0.0, 0.0, 0.08]), np.eye(3), np.zeros(3),
+                                      np.zeros(3), np.zeros(6), np.zeros(6), np.zeros(6))
+            command = link.RobotCommand(0.0, np.array([0.0, 0.0, 0.08]), np.zeros(3),
+                                        np.zeros(3), 0.0, 300.0, 0)
+            rng = np.random.default_rng(0)
+            image = rng.integers(0, 255, (270, 480, 4), dtype=np.uint8)
+            encode, decode = {
+                "status": (lambda: link.encode_status(status),
+                           lambda b: link.decode_status(b, 0.3)),
+                "command": (lambda: link.encode_command(command),
+                            lambda b: link.decode_command(b, 0.3, 0.02, 2000.0)),
+                "images": (lambda: link.encode_images(image, image, 0.0), link.decode_images),
+            }[kind]
+
+            def run():
+                lcm.Publish("BENCH", encode().encode(), None)
+                lcm.HandleSubscriptions(0)
+                return decode(got.pop())
+            return run
+        return factory
+
     return {"segmentation_compact_256": segmentation("compact"),
             "segmentation_paper_256": segmentation("paper"),
             "mask_to_tips_256": mask_to_tips, "stereo_two_tips_1080p": stereo_two_tips_1080p,
             "preprocess_interleaved_1080p": preprocess_interleaved_1080p,
-            "ekf_step": ekf_step, "servo_step": servo_step}
+            "ekf_step": ekf_step, "servo_step": servo_step,
+            "lcm_status_message": lcm_link("status"), "lcm_command_message": lcm_link("command"),
+            "lcm_stereo_images_480x270": lcm_link("images")}
 
 
 def main(json_path: Path | None = None, repeats: int = 200) -> dict[str, dict[str, float]]:

@@ -347,6 +347,57 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _link_line(link: dict) -> str:
+    lat = link["status_latency"]
+    line = (f"robot link: {link['state']} ({link['reason']}); status {link['status_accepted']} "
+            f"accepted, rejected {link['status_rejected'] or 'none'}; clamped "
+            f"{link['commands_clamped'] or 'none'}")
+    if lat["n"]:
+        line += f"; status latency median {lat['median_ms']:.1f} ms, p99 {lat['p99_ms']:.1f} ms"
+    if "command_latency" in link and link["command_latency"]["n"]:
+        c = link["command_latency"]
+        line += f"; command latency median {c['median_ms']:.1f} ms, p99 {c['p99_ms']:.1f} ms"
+    return line
+
+
+def _cmd_hardware(args: argparse.Namespace) -> int:
+    from endo_drake.simulate import replay_session, simulate, summary
+    scenario = _scenario(args)
+    if args.replay:
+        report = replay_session(scenario, args.replay, method=args.method,
+                                duration=args.duration, out_dir=args.out,
+                                progress=not args.quiet)
+        print(f"replayed {report['session']} for {report['duration_s']:.1f} s through the "
+              f"hardware station and the {report['method']} controller: "
+              f"{report['commands_compared']} commands compared, reference velocity "
+              f"difference RMS {report['velocity_difference_rms_m_s'] or 0.0:.2e} m/s (max "
+              f"{report['velocity_difference_max_m_s'] or 0.0:.2e}; recorded speed RMS "
+              f"{report['recorded_speed_rms_m_s'] or 0.0:.2e} m/s)")
+        print(_link_line(report["link"]))
+        print(f"report: {Path(args.out) / 'replay_report.json'}")
+        return 0
+    if not args.sim_driver and scenario.hardware.lcm_url.startswith("memq://"):
+        raise ValueError("hardware.lcm_url is memq://, which reaches only this process: no "
+                         "robot driver can answer. Use --sim-driver, or --set "
+                         "hardware.lcm_url=udpm://239.255.76.67:7667?ttl=0 with the driver "
+                         "running on this machine")
+    oracle = None if args.oracle == "none" else args.oracle
+    if oracle is not None and not args.sim_driver:
+        raise ValueError("--oracle needs --sim-driver (its ground truth feeds the oracle)")
+    duration = args.duration if args.duration is not None else 60.0
+    report = simulate(scenario, duration, args.out, seed=args.seed, method=args.method,
+                      oracle=oracle,
+                      progress=not args.quiet, replay=args.sim_driver and not args.no_replay,
+                      hardware=True, sim_driver=args.sim_driver, record=args.record)
+    print(summary(report))
+    print(_link_line(report["link"]))
+    if args.record:
+        print(f"session recorded in {args.record} (replay: endo-drake hardware --replay "
+              f"{args.record})")
+    print(f"report: {Path(args.out) / 'report.json'}")
+    return 0
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from endo_drake import sweep
     seeds = [int(v) for v in args.seeds.split(",") if v.strip()]
@@ -611,6 +662,37 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(func=_cmd_simulate)
+
+    hw = sub.add_parser(
+        "hardware", help="the closed loop through the hardware station (LCM + camera)",
+        description="The unchanged controller on the hardware station: the robot's status "
+                    "and commands over LCM (scenario.hardware; stations.link documents the "
+                    "messages), the camera over LCM or from the framegrabber. --sim-driver "
+                    "runs the simulated robot driver on the same link in this process; "
+                    "without it the loop runs in real time against the robot's driver; "
+                    "--replay reruns a recorded session through the controller offline.")
+    _add_scenario_args(hw)
+    _add_out(hw, "hardware")
+    mode = hw.add_mutually_exclusive_group()
+    mode.add_argument("--sim-driver", action="store_true",
+                      help="run the simulated robot driver (the simulation station speaking "
+                           "only LCM) on the same link")
+    mode.add_argument("--replay", default=None, metavar="SESSION",
+                      help="rerun a recorded session (a folder written by --record)")
+    hw.add_argument("--record", default=None, metavar="DIR",
+                    help="record the session (LCM log of the robot channels + the video)")
+    hw.add_argument("--duration", type=_positive, default=None,
+                    help="s (default: 60, or the whole recorded session with --replay)")
+    hw.add_argument("--seed", type=int, default=0, help="the simulated surgeon's plan")
+    hw.add_argument("--method", choices=["ibvs", "ibvs_dc", "ibvs_3d", "pbvs", "hybrid"],
+                    default=None, help="servo law (default: the scenario's)")
+    hw.add_argument("--oracle", nargs="?", const="oracle-2d",
+                    choices=["none", "oracle-2d", "oracle-3d"], default="none",
+                    help="with --sim-driver: the simulated driver's truth instead of the "
+                         "vision stages (tests the link fast)")
+    hw.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay")
+    hw.add_argument("--quiet", action="store_true", help="no progress bar")
+    hw.set_defaults(func=_cmd_hardware)
 
     sw = sub.add_parser(
         "sweep", help="closed-loop runs over scenario fields (grid or random), local or Dask",

@@ -4,6 +4,9 @@
                                   -> tip EKFs -> supervisor -> servo, a Diagram whose ports
                                   match the station's (CONTROLLER_INPUTS / CONTROLLER_OUTPUTS)
     MakeClosedLoop(scenario)      station (sim) + controller + recorder (+ Meshcat)
+    MakeClosedLoop(scenario, hardware=True)
+                                  the hardware station (LCM + camera) + the same controller
+                                  (+ the simulated driver on the same LCM, by default)
 
 Oracle variants replace the vision stages by the simulator's truth: "oracle-2d" (projected tips
 with noise, dropout and the same delay) and "oracle-3d" (exact s^c, as (u, v, d), into the EKF).
@@ -77,6 +80,24 @@ class CameraModel:
             return None
         from endo_drake.vision.content import content_from_circle
         return content_from_circle((self.height, self.width), *self.content_circle)
+
+    @classmethod
+    def from_calibration(cls, calibration, scenario: Scenario) -> CameraModel:
+        """The rectified left view of a StereoCalibration (vision.preprocess); the content
+        disc is found in each frame."""
+        width, height = calibration.image_size
+        return cls(calibration.fx, calibration.fy, calibration.cx, calibration.cy, width,
+                   height, calibration.baseline, height / scenario.camera.height_px)
+
+    @classmethod
+    def for_hardware(cls, scenario: Scenario) -> CameraModel:
+        """The camera of the hardware station: the calibration file's, else (the simulated
+        driver's LCM images) the simulated one."""
+        path = scenario.hardware.calibration_file
+        if not path:
+            return cls.simulated(scenario)
+        from endo_drake.vision.preprocess import StereoCalibration
+        return cls.from_calibration(StereoCalibration.load(path), scenario)
 
     @classmethod
     def simulated(cls, scenario: Scenario) -> CameraModel:
@@ -201,6 +222,9 @@ class ClosedLoop:
     scenario: Scenario
     oracle: str | None
     meshcat: object | None = None
+    driver: Diagram | None = None  # the simulated robot driver (hardware loops)
+    lcm: object | None = None  # the DrakeLcm of the hardware link
+    session: object | None = None  # the SessionRecorder of a recorded hardware loop
 
     def supervisor(self) -> SupervisorSystem:
         return self.controller.GetSubsystemByName("supervisor")
@@ -211,20 +235,29 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
                    instructions: Sequence[TimedInstruction] = (),
                    segment: Callable[[np.ndarray], np.ndarray] | None = None,
                    oracle_noise: OracleNoise | None = None, seed: int = 0,
-                   log_rate_hz: float = 50.0, meshcat=None) -> ClosedLoop:
+                   log_rate_hz: float = 50.0, meshcat=None, sim_driver: bool = True,
+                   lcm=None, record=None) -> ClosedLoop:
     """Station + controller + recorder (+ a MeshcatVisualizer when `meshcat` is given).
 
     Args:
-        hardware: the hardware station (LCM + capture); not available yet.
+        hardware: the hardware station (stations.hardware: LCM link + camera) instead of the
+            simulated one; an oracle needs the simulated driver (the station has no truth).
+        sim_driver: with hardware, add the simulated robot driver (stations.sim_driver) to
+            the diagram, connected to the station only through LCM (the recorder gets its
+            ground truth); False: a real driver answers on scenario.hardware.lcm_url.
+        lcm: the hardware link's DrakeLcm (default: one on scenario.hardware.lcm_url).
+        record: with hardware, a folder to record the session in (stations.session: the
+            robot channels' LCM log + the camera video); call loop.session.close() at the end.
         plant: "arm" (the simulated Virtuose arm, MultibodyPlant) or "ideal" (the ideal RCM
             plant of stations.ideal: oracle loops only, no replay, much faster).
         instructions: the surgeon's instructions over the run.
         Others: as MakeController.
     """
-    if hardware:
-        raise NotImplementedError("MakeClosedLoop(hardware=True): the hardware station "
-                                  "(LCM driver and camera capture) is not built yet; use the "
-                                  "simulated station")
+    if hardware and plant != "arm":
+        raise ValueError("the hardware station drives one plant, the arm: plant='arm'")
+    if hardware and oracle is not None and not sim_driver:
+        raise ValueError("the hardware station has no ground truth for an oracle: use full "
+                         "vision, or the simulated driver (its truth feeds the oracle)")
     if plant not in PLANTS:
         raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {plant!r}")
     if plant == "ideal" and (oracle is None or meshcat is not None):
@@ -232,43 +265,86 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
                          "oracle and without Meshcat")
     scenario = closed_loop_scenario(scenario, oracle)
     builder = DiagramBuilder()
-    if plant == "ideal":
+    driver = None
+    camera = CameraModel.simulated(scenario)
+    if hardware:
+        from endo_drake.stations.hardware import MakeHardwareStation, make_lcm
+        lcm = lcm or make_lcm(scenario)
+        station = builder.AddNamedSystem("station", MakeHardwareStation(scenario, lcm))
+        camera = CameraModel.for_hardware(scenario)
+        if sim_driver:
+            from endo_drake.stations.sim_driver import MakeSimDriver
+            driver = builder.AddNamedSystem("sim_driver", MakeSimDriver(scenario, lcm))
+    elif plant == "ideal":
         from endo_drake.stations.ideal import MakeIdealStation
         station = builder.AddNamedSystem("station", MakeIdealStation(scenario))
     else:
         station = builder.AddNamedSystem("station", MakeSimStation(scenario))
     controller = builder.AddNamedSystem("controller", MakeController(
-        scenario, oracle, method, segment=segment, oracle_noise=oracle_noise, seed=seed))
+        scenario, oracle, method, camera=camera, segment=segment, oracle_noise=oracle_noise,
+        seed=seed))
     timing = _timing(scenario)
     recorder = builder.AddNamedSystem("recorder", LoopRecorder(
         log_rate_hz, timing.period, timing.capture_offset, scenario.supervisor_config(),
-        merge_px=MERGE_FRACTION * CameraModel.simulated(scenario).width))
+        merge_px=MERGE_FRACTION * camera.width))
 
     if oracle is None:
         for name in ("left_image", "right_image", "image_time"):
             builder.Connect(station.GetOutputPort(name), controller.GetInputPort(name))
-    else:
-        builder.Connect(station.GetOutputPort("true_tips"), controller.GetInputPort("true_tips"))
+    else:  # (a hardware loop's oracle reads the simulated driver's truth)
+        truth = driver if driver is not None else station
+        builder.Connect(truth.GetOutputPort("true_tips"), controller.GetInputPort("true_tips"))
     for name in ("endoscope_q", "camera_pose", "tip_pose", "camera_twist"):
         builder.Connect(station.GetOutputPort(name), controller.GetInputPort(name))
     for name in ("tip_velocity_command", "roll_rate_command", "mode_command"):
         builder.Connect(controller.GetOutputPort(name), station.GetInputPort(name))
     wrench = builder.AddNamedSystem("no_hand_on_scope", ConstantVectorSource(np.zeros(6)))
-    builder.Connect(wrench.get_output_port(0), station.GetInputPort("applied_wrench"))
-    builder.Connect(wrench.get_output_port(0), controller.GetInputPort("external_wrench"))
+    hand = driver if driver is not None else station
+    if hand.HasInputPort("applied_wrench"):
+        builder.Connect(wrench.get_output_port(0), hand.GetInputPort("applied_wrench"))
+    if station.HasOutputPort("external_wrench"):
+        builder.Connect(station.GetOutputPort("external_wrench"),
+                        controller.GetInputPort("external_wrench"))
+    else:
+        builder.Connect(wrench.get_output_port(0), controller.GetInputPort("external_wrench"))
+    if driver is not None:
+        clutch = builder.AddNamedSystem("no_clutch", ConstantVectorSource(np.zeros(1)))
+        builder.Connect(clutch.get_output_port(0), driver.GetInputPort("buttons"))
     script = builder.AddNamedSystem("instructions", ConstantValueSource(
         AbstractValue.Make(tuple(sorted(instructions, key=lambda i: i.time_s)))))
     builder.Connect(script.get_output_port(0), controller.GetInputPort("instructions"))
 
-    builder.Connect(station.GetOutputPort("true_tips"), recorder.GetInputPort("true_tips"))
+    truth = driver if driver is not None else station
+    if truth.HasOutputPort("true_tips"):
+        builder.Connect(truth.GetOutputPort("true_tips"), recorder.GetInputPort("true_tips"))
+    else:  # a real robot: nothing to score the localization against
+        none = builder.AddNamedSystem("no_ground_truth", ConstantValueSource(
+            AbstractValue.Make([])))
+        builder.Connect(none.get_output_port(0), recorder.GetInputPort("true_tips"))
     for name in ("endoscope_q", "tip_pose", "rcm_deviation"):
         builder.Connect(station.GetOutputPort(name), recorder.GetInputPort(name))
     for name in ("supervisor_output", "tip_velocity_command", "tip_estimates",
                  "tip_measurements"):
         builder.Connect(controller.GetOutputPort(name), recorder.GetInputPort(name))
+    session = None
+    if record is not None:
+        if not hardware:
+            raise ValueError("record: sessions are recorded from the hardware station")
+        from endo_drake.stations.session import SessionRecorder
+        hw = scenario.hardware
+        session = builder.AddNamedSystem("session_recorder", SessionRecorder(
+            lcm, [hw.status_channel, hw.command_channel], record, (camera.width, camera.height),
+            scenario.station.time_step_s, scenario.measurement.rate_hz, scenario.name))
+        for name in ("left_image", "right_image", "image_time"):
+            builder.Connect(station.GetOutputPort(name), session.GetInputPort(name))
     if meshcat is not None:
         from pydrake.geometry import MeshcatVisualizer
-        MeshcatVisualizer.AddToBuilder(builder, station.GetOutputPort("query_object"), meshcat)
+        geometry = driver if driver is not None else station
+        if not geometry.HasOutputPort("query_object"):
+            raise ValueError("Meshcat needs the simulator's geometry: a sim station or driver")
+        MeshcatVisualizer.AddToBuilder(builder, geometry.GetOutputPort("query_object"),
+                                       meshcat)
     diagram = builder.Build()
     diagram.set_name("closed_loop")
-    return ClosedLoop(diagram, station, controller, recorder, scenario, oracle, meshcat)
+    return ClosedLoop(diagram, station, controller, recorder, scenario, oracle, meshcat,
+                      driver, lcm, session)

@@ -303,6 +303,58 @@ class SurgeonConfig:
 
 
 @dataclasses.dataclass
+class HardwareConfig:
+    """The hardware station (stations.hardware) and its simulated driver: the LCM link to the
+    Virtuose driver, the camera, and the link's safety limits (stations.link documents the
+    messages)."""
+
+    # LCM URL. memq:// keeps the link inside one process (the simulated driver, tests); a
+    # driver in another process on this machine: udpm://239.255.76.67:7667?ttl=0.
+    lcm_url: str = "memq://"
+    status_channel: str = "VIRTUOSE_STATUS"
+    command_channel: str = "VIRTUOSE_COMMAND"
+    image_channel: str = "ENDOSCOPE_IMAGES"
+    # The driver publishes its status and the station its commands at these periods.
+    status_period_s: float = _field(0.002, gt=0.0, le=0.1)
+    command_period_s: float = _field(0.002, gt=0.0, le=0.1)
+    # Status older than this: hold (no motion); older than comanipulation_after_s: the
+    # comanipulation fallback, until the status is fresh again.
+    status_timeout_s: float = _field(0.05, gt=0.0, le=10.0)
+    comanipulation_after_s: float = _field(0.5, gt=0.0, le=60.0)
+    # The (simulated) driver's own watchdog: no fresh command for this long -> comanipulation.
+    driver_command_timeout_s: float = _field(0.1, gt=0.0, le=10.0)
+    # Camera: "lcm" (images on image_channel) or a capture source for the framegrabber:
+    # "device:N" (V4L2) or a video file; camera_layout of its frames; the stereo calibration
+    # (JSON of endo-drake calibrate) rectifies them ("" = already rectified).
+    camera: str = "lcm"
+    camera_layout: str = _field("interleaved", choices=("mono", "side-by-side", "interleaved"))
+    calibration_file: str = ""
+    image_jpeg_quality: int = _field(0, ge=0, le=100)
+    # Workspace of the reference tip in {i} (commands are clamped to it): inserted length
+    # (m) and tilt of the shaft from the incision normal (deg).
+    min_insertion_m: float = _field(0.02, gt=0.0)
+    max_insertion_m: float = _field(0.2, gt=0.0)
+    max_tilt_deg: float = _field(60.0, gt=0.0, lt=90.0)
+    # Largest virtual-fixture stiffness a command may carry, N/mm.
+    max_stiffness_n_per_mm: float = _field(2.0, gt=0.0)
+
+    def _check(self, path: str) -> None:
+        if not self.min_insertion_m < self.max_insertion_m:
+            raise ScenarioError(f"{path}.min_insertion_m: must be below "
+                                f"{path}.max_insertion_m")
+        if not self.status_timeout_s < self.comanipulation_after_s:
+            raise ScenarioError(f"{path}.status_timeout_s: must be shorter than "
+                                f"{path}.comanipulation_after_s")
+        for name in ("status_channel", "command_channel", "image_channel", "lcm_url"):
+            if not getattr(self, name):
+                raise ScenarioError(f"{path}.{name}: must not be empty")
+        url = self.lcm_url
+        if not (url.startswith("memq://") or (url.startswith("udpm://") and "ttl=0" in url)):
+            raise ScenarioError(f"{path}.lcm_url: {url!r}: use memq:// or a udpm:// URL with "
+                                f"ttl=0 (the link stays on this machine)")
+
+
+@dataclasses.dataclass
 class Scenario:
     """Everything one run needs; see the section classes for units."""
 
@@ -318,6 +370,7 @@ class Scenario:
     robot: RobotConfig = dataclasses.field(default_factory=RobotConfig)
     station: StationConfig = dataclasses.field(default_factory=StationConfig)
     surgeon: SurgeonConfig = dataclasses.field(default_factory=SurgeonConfig)
+    hardware: HardwareConfig = dataclasses.field(default_factory=HardwareConfig)
 
     def _check(self, path: str) -> None:
         if not self.name:

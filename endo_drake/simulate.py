@@ -29,7 +29,7 @@ from endo_drake.systems.supervisor import TimedInstruction
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PAPER", "RCM_BOUND_M", "simulate", "write_plots"]
+__all__ = ["PAPER", "RCM_BOUND_M", "replay_session", "simulate", "write_plots"]
 
 #: the maximum RCM deviation the simulated station guarantees (the scene's bound)
 RCM_BOUND_M = 0.001
@@ -64,7 +64,8 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
              seed: int = 0, oracle: str | None = None, method: str | None = None,
              instructions: Sequence[TimedInstruction] = (), progress: bool = True,
              replay: bool = True, plots: bool = True, segment=None,
-             plant: str = "arm", chunk_s: float = 0.5) -> dict:
+             plant: str = "arm", chunk_s: float = 0.5, hardware: bool = False,
+             sim_driver: bool = True, record: str | Path | None = None) -> dict:
     """Run the closed loop for `duration` s and return the report (also written to out_dir).
 
     Args:
@@ -76,6 +77,11 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
         segment: bgr -> mask, instead of the shipped segmenter.
         plant: "arm" (MultibodyPlant arm) or "ideal" (ideal RCM plant; oracle only, no
             replay).
+        hardware: run through the hardware station (scenario.hardware): with the simulated
+            robot driver on the same LCM (sim_driver=True; an oracle reads its truth), or in
+            real time against the robot's driver (sim_driver=False: full vision, and no
+            ground truth to score the localization against).
+        record: a folder to record the hardware session in (stations.session).
     Ctrl-C stops the run early; the report then covers what ran.
     """
     from pydrake.systems.analysis import Simulator
@@ -93,13 +99,16 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
         from pydrake.geometry import Meshcat, MeshcatParams
         meshcat = Meshcat(MeshcatParams(host="localhost"))
     loop = MakeClosedLoop(scenario, oracle=oracle, method=method, instructions=script,
-                          segment=segment, seed=seed, meshcat=meshcat, plant=plant)
+                          segment=segment, seed=seed, meshcat=meshcat, plant=plant,
+                          hardware=hardware, sim_driver=sim_driver, record=record)
     if meshcat is not None:
         from pydrake.geometry import MeshcatVisualizer
         visualizer = next(s for s in loop.diagram.GetSystems()
                           if isinstance(s, MeshcatVisualizer))
         visualizer.StartRecording(False)
     simulator = Simulator(loop.diagram)
+    if hardware and not sim_driver:
+        simulator.set_target_realtime_rate(1.0)  # the robot lives in real time
     simulator.Initialize()
     context = simulator.get_context()
     bar = _Progress(duration, progress)
@@ -140,13 +149,18 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
         "instructions_refused": [{"t": t_, "why": why} for t_, why in stage.refused],
         "degraded": counts,
         "loop": {"oracle": oracle or "vision", "method": method or scenario.servo.method,
-                 "plant": plant,
+                 "plant": plant, "station": "hardware+sim-driver" if hardware else "sim",
                  "measurement_rate_hz": scenario.measurement.rate_hz,
                  "delay_s": scenario.measurement.delay_s},
         "scenario": json.loads(json.dumps(dataclasses.asdict(scenario), default=str)),
         "seed": seed,
         "paper": PAPER,
     })
+    if hardware:
+        from endo_drake.stations.hardware import link_report
+        report["link"] = link_report(loop, context)
+    if loop.session is not None:
+        report["session"] = {"folder": str(record), **loop.session.close()}
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -158,6 +172,92 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
             _add_tip_markers(visualizer, loop, scenario)
             visualizer.PublishRecording()
             (out / "replay.html").write_text(meshcat.StaticHtml())
+    return report
+
+
+def replay_session(scenario: Scenario, session: str | Path, method: str | None = None,
+                   duration: float | None = None, out_dir: str | Path | None = None,
+                   segment=None, progress: bool = True) -> dict:
+    """Rerun a recorded hardware session (stations.session) through the hardware station and
+    a controller (the scenario's, or another servo `method`) offline: the recorded robot
+    status is played back on a memq:// link and the recorded video through the capture path.
+    The robot does not move: the controller's commands are compared with the recorded ones.
+
+    Returns (and writes to out_dir/replay_report.json) the commands' agreement: RMS and max
+    difference of the reference velocity (m/s) at the recorded commands' times, and the
+    link's counts.
+    """
+    from pydrake.lcm import DrakeLcm
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+
+    from endo_drake.stations.hardware import link_report
+    from endo_drake.stations.link import LcmLogReader, decode_command
+    from endo_drake.stations.session import (
+        LOG_NAME,
+        VIDEO_NAME,
+        LogPlayback,
+        SessionRecorder,
+        read_session,
+    )
+
+    folder = Path(session)
+    info = read_session(folder)
+    if not info.get("image_size"):
+        raise ValueError(f"{folder}: the session has no camera video to replay")
+    hw = dataclasses.replace(scenario.hardware, lcm_url="memq://",
+                             camera=str(folder / VIDEO_NAME), camera_layout="side-by-side",
+                             calibration_file="")
+    scenario = dataclasses.replace(scenario, hardware=hw)
+    lcm = DrakeLcm("memq://")
+    config = scenario.supervisor_config()
+    script = [TimedInstruction(0.0, TrackTool(config.target))]
+    loop = MakeClosedLoop(scenario, hardware=True, sim_driver=False, lcm=lcm, method=method,
+                          instructions=script, segment=segment)
+    builder = DiagramBuilder()
+    builder.AddNamedSystem("closed_loop", loop.diagram)
+    playback = builder.AddNamedSystem("playback", LogPlayback(
+        folder / LOG_NAME, [hw.status_channel], lcm, scenario.station.time_step_s))
+    rerun = Path(out_dir) / "rerun" if out_dir is not None else folder / "rerun"
+    recorder = builder.AddNamedSystem("rerun_recorder", SessionRecorder(
+        lcm, [hw.command_channel], rerun, period=scenario.station.time_step_s,
+        name=scenario.name))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    end = duration if duration is not None else playback.end_time
+    bar = _Progress(end, progress)
+    t = 0.0
+    while t < end - 1e-9:
+        t = min(end, t + 0.5)
+        simulator.AdvanceTo(t)
+        bar.show(t, loop.supervisor().stage(context).supervisor.mode.value)
+    bar.close()
+    recorder.close()
+
+    def commands(path: Path) -> dict[float, np.ndarray]:
+        got = {}
+        for _, channel, data in LcmLogReader(path):
+            if channel == hw.command_channel:
+                c = decode_command(data, 10.0, 10.0, 1e9)
+                got[round(c.time, 6)] = c.v_ref
+        return got
+
+    recorded, rerun_commands = commands(folder / LOG_NAME), commands(rerun / LOG_NAME)
+    common = sorted(set(recorded) & set(rerun_commands))
+    diff = np.array([np.linalg.norm(recorded[k] - rerun_commands[k]) for k in common])
+    speeds = np.array([np.linalg.norm(recorded[k]) for k in common])
+    report = {
+        "session": str(folder), "duration_s": end, "method": method or scenario.servo.method,
+        "commands_compared": len(common),
+        "velocity_difference_rms_m_s": float(np.sqrt(np.mean(diff ** 2))) if diff.size else None,
+        "velocity_difference_max_m_s": float(diff.max()) if diff.size else None,
+        "recorded_speed_rms_m_s": float(np.sqrt(np.mean(speeds ** 2))) if diff.size else None,
+        "link": link_report(loop, context),
+    }
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        (Path(out_dir) / "replay_report.json").write_text(json.dumps(report, indent=1) + "\n")
     return report
 
 

@@ -102,3 +102,22 @@ surgeon:                      # the simulated surgeon doing the LASTT exercise (
   fast_move_probability: 0.15 # per pin
   pause_s: 0.4
   dominant: right             # the paper's users: right-handed
+
+hardware:                     # the hardware station's link (stations.link has the messages)
+  lcm_url: "memq://"          # a driver in another process here: udpm://239.255.76.67:7667?ttl=0
+  status_channel: VIRTUOSE_STATUS
+  command_channel: VIRTUOSE_COMMAND
+  image_channel: ENDOSCOPE_IMAGES
+  status_period_s: 0.002      # driver -> station
+  command_period_s: 0.002     # station -> driver
+  status_timeout_s: 0.05      # older status: hold still
+  comanipulation_after_s: 0.5 # older still: the comanipulation fallback
+  driver_command_timeout_s: 0.1   # the driver's own watchdog
+  camera: lcm                 # lcm | device:N (framegrabber) | a video file
+  camera_layout: interleaved  # of captured frames: left on even rows (Epiphan DVI2PCIe)
+  calibration_file: ""        # stereo calibration JSON (endo-drake calibrate); "" = rectified
+  image_jpeg_quality: 0       # > 0: JPEG images on the LCM camera channel
+  min_insertion_m: 0.02       # workspace of the commanded tip
+  max_insertion_m: 0.2
+  max_tilt_deg: 60.0
+  max_stiffness_n_per_mm: 2.0

@@ -25,8 +25,8 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import Frame, JacobianWrtVariable, ModelInstanceIndex
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-__all__ = ["FixtureController", "FixtureGains", "Mode", "TipReference", "critical_damping",
-           "roll_angle", "task_inertia"]
+__all__ = ["FixtureController", "FixtureGains", "Mode", "TipReference", "Workspace",
+           "critical_damping", "roll_angle", "task_inertia"]
 
 
 class Mode(enum.IntEnum):
@@ -48,6 +48,40 @@ def roll_angle(R_IT: np.ndarray) -> float:
     y0 = np.cross(z, x0)
     x = R_IT[:, 0]
     return float(np.arctan2(x @ y0, x @ x0))
+
+
+class Workspace:
+    """Where the reference tip may go, in {i}: inserted length |p| in [min_insertion,
+    max_insertion] (m) and the shaft's tilt from the incision normal (z of {i}) at most
+    max_tilt (rad)."""
+
+    def __init__(self, min_insertion: float, max_insertion: float, max_tilt: float) -> None:
+        if not 0.0 < min_insertion < max_insertion or not 0.0 < max_tilt < np.pi / 2:
+            raise ValueError(f"Workspace: need 0 < min_insertion < max_insertion and "
+                             f"0 < max_tilt < pi/2, got {min_insertion}, {max_insertion}, "
+                             f"{max_tilt}")
+        self.min_insertion, self.max_insertion = float(min_insertion), float(max_insertion)
+        self.max_tilt = float(max_tilt)
+
+    @classmethod
+    def from_scenario(cls, scenario) -> Workspace:
+        hw = scenario.hardware
+        return cls(hw.min_insertion_m, hw.max_insertion_m, np.deg2rad(hw.max_tilt_deg))
+
+    def clamp(self, p_I: np.ndarray) -> np.ndarray:
+        """The point of the workspace nearest (in length and tilt) to p_I."""
+        p = np.asarray(p_I, float)
+        length = float(np.linalg.norm(p))
+        direction = p / length if length > 1e-12 else np.array([0.0, 0.0, 1.0])
+        tilt = float(np.arccos(np.clip(direction[2], -1.0, 1.0)))
+        if tilt > self.max_tilt:
+            across = np.hypot(direction[0], direction[1])
+            azimuth = direction[:2] / across if across > 1e-12 else np.array([1.0, 0.0])
+            direction = np.array([*(np.sin(self.max_tilt) * azimuth), np.cos(self.max_tilt)])
+        return direction * float(np.clip(length, self.min_insertion, self.max_insertion))
+
+    def contains(self, p_I: np.ndarray, tolerance: float = 1e-9) -> bool:
+        return bool(np.linalg.norm(self.clamp(p_I) - np.asarray(p_I, float)) <= tolerance)
 
 
 class FixtureGains:
@@ -112,15 +146,18 @@ class TipReference(LeafSystem):
     mode_command (1), tip_pose (abstract RigidTransform X_IT, the actual tip).
     Output: reference (11) = [p_ref_I (3), v_ref_I (3), a_ref_I (3), roll_ref, mode], from
     state. The velocity is limited to v_max and changes by at most a_max (m/s^2), so the soft
-    fixture can follow it without overshooting the speed limit.
+    fixture can follow it without overshooting the speed limit; with a `workspace` the
+    reference stops at its border.
     """
 
     SIZE = 11
 
     def __init__(self, period: float, v_max: float, a_max: float, home_tip_I: np.ndarray,
-                 home_roll: float, initial_tip_I: np.ndarray, initial_roll: float) -> None:
+                 home_roll: float, initial_tip_I: np.ndarray, initial_roll: float,
+                 workspace: Workspace | None = None) -> None:
         super().__init__()
         self.v_max, self.a_max = float(v_max), float(a_max)
+        self.workspace = workspace
         self.home, self.home_roll = np.asarray(home_tip_I, float), float(home_roll)
         self.DeclareVectorInputPort("tip_velocity_command", 3)
         self.DeclareVectorInputPort("roll_rate_command", 1)
@@ -172,7 +209,11 @@ class TipReference(LeafSystem):
                 self.bad_commands += 1  # hold on a bad command
                 v_t, w = np.zeros(3), 0.0
             v = self._limit(v_old, X_IT.rotation().matrix() @ v_t)
-            p = p + v * self.period
+            p_new = p + v * self.period
+            if self.workspace is not None and not self.workspace.contains(p_new):
+                p_new = self.workspace.clamp(p_new)
+                v = (p_new - p) / self.period
+            p = p_new
             roll += w * self.period
         a = (v - v_old) / self.period
         discrete_state.set_value(self._state, np.concatenate([p, v, a, [roll, float(mode)]]))
@@ -181,19 +222,25 @@ class TipReference(LeafSystem):
 class FixtureController(LeafSystem):
     """Joint torques of the arm from its state and the tip reference (module docstring).
 
-    Inputs: arm_state (2n), reference (11, TipReference). Outputs: arm_torque (n),
-    rcm_deviation (1, m: distance from the shaft line to the incision point).
+    Inputs: arm_state (2n), reference (11, TipReference) and, with `stiffness_input`,
+    tip_stiffness (1, N/m: the commanded stiffness of the tip spring instead of the gains').
+    Outputs: arm_torque (n), rcm_deviation (1, m: distance from the shaft line to the
+    incision point).
     """
 
     def __init__(self, plant: MultibodyPlant, arm: ModelInstanceIndex, tip: Frame,
-                 X_WI: RigidTransform, gains: FixtureGains, time_step: float) -> None:
+                 X_WI: RigidTransform, gains: FixtureGains, time_step: float,
+                 stiffness_input: bool = False) -> None:
         super().__init__()
+        self.stiffness_input = stiffness_input
         self.time_step = float(time_step)
         self.kin = _Kinematics(plant, arm, tip, X_WI)
         self.gains = gains
         self.n = plant.num_velocities(arm)
         self.DeclareVectorInputPort("arm_state", 2 * self.n)
         self.DeclareVectorInputPort("reference", TipReference.SIZE)
+        if stiffness_input:
+            self.DeclareVectorInputPort("tip_stiffness", 1)
         self.DeclareVectorOutputPort("arm_torque", self.n, self._torque)
         self.DeclareVectorOutputPort("rcm_deviation", 1, self._rcm_deviation)
 
@@ -243,7 +290,9 @@ class FixtureController(LeafSystem):
                        [np.arctan2(np.sin(ref[9] - roll), np.cos(ref[9] - roll))]]
             rates += [R_WI @ ref[3:6], [0.0]]
             accels += [R_WI @ ref[6:9], [0.0]]
-            stiffness += [g.Kt, g.Kt, g.Kt, g.Kroll]
+            Kt = (float(self.GetInputPort("tip_stiffness").Eval(context)[0])
+                  if self.stiffness_input else g.Kt)
+            stiffness += [Kt, Kt, Kt, g.Kroll]
         J = np.vstack(rows)
         K = np.diag(stiffness)
         Lam = task_inertia(J, M_inv)

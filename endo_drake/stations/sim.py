@@ -39,13 +39,19 @@ from endo_drake.stations.camera import (
     camera_info,
     render_cameras,
 )
-from endo_drake.stations.fixture import FixtureController, FixtureGains, TipReference, roll_angle
+from endo_drake.stations.fixture import (
+    FixtureController,
+    FixtureGains,
+    TipReference,
+    Workspace,
+    roll_angle,
+)
 from endo_drake.stations.surgeon import SimulatedSurgeon
 from endo_drake.surgeon import plan_lastt
 
 __all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "add_trainer_and_graspers",
            "body_labels", "fix_inputs",
-           "incision_frame", "rendered_camera_info", "solve_arm"]
+           "incision_frame", "rendered_camera_info", "solve_arm", "tip_reference"]
 
 
 def fix_inputs(station: Diagram, context, tip_velocity=(0.0, 0.0, 0.0), roll_rate: float = 0.0,
@@ -137,20 +143,29 @@ class EndoscopeState(LeafSystem):
 
 class ExternalWrench(LeafSystem):
     """applied_wrench (6) = [torque; force] in the world frame, N m and N, applied to the
-    endoscope at its holder (the model frame) -> the plant's applied spatial force port."""
+    endoscope at its holder (the model frame) -> the plant's applied spatial force port, and
+    external_wrench (6): the same wrench expressed in {i}, as the holder's sensor reports it."""
 
-    def __init__(self, body_index) -> None:
+    def __init__(self, body_index, R_WI: RotationMatrix) -> None:
         super().__init__()
         self.body_index = body_index
+        self.R_IW = R_WI.inverse().matrix()
         self.DeclareVectorInputPort("applied_wrench", 6)
         self.DeclareAbstractOutputPort(
             "spatial_forces", lambda: AbstractValue.Make([ExternallyAppliedSpatialForce()]),
             self._calc)
+        self.DeclareVectorOutputPort("external_wrench", 6, self._measured)
+
+    def _wrench(self, context) -> np.ndarray:
+        w = np.asarray(self.get_input_port(0).Eval(context), float)
+        return w if np.all(np.isfinite(w)) else np.zeros(6)
+
+    def _measured(self, context, output: BasicVector) -> None:
+        w = self._wrench(context)
+        output.SetFromVector(np.concatenate([self.R_IW @ w[:3], self.R_IW @ w[3:]]))
 
     def _calc(self, context, output) -> None:
-        w = np.asarray(self.get_input_port(0).Eval(context), float)
-        if not np.all(np.isfinite(w)):
-            w = np.zeros(6)
+        w = self._wrench(context)
         force = ExternallyAppliedSpatialForce()
         force.body_index = self.body_index
         force.p_BoBq_B = np.zeros(3)
@@ -245,6 +260,17 @@ def rendered_camera_info(scenario: Scenario) -> CameraInfo:
     return camera_info(width, height, scenario.endoscope.field_of_view_deg)
 
 
+def tip_reference(scenario: Scenario) -> TipReference:
+    """The reference trajectory of the tip (fixture.TipReference) from the scenario: its
+    speed and acceleration limits, the home and initial poses, the hardware workspace."""
+    st = scenario.station
+    model = scenario.endoscope.model()
+    home, q_init = np.asarray(st.home_q, float), np.asarray(st.initial_q, float)
+    return TipReference(st.time_step_s, scenario.servo.tip_speed_limit_m_per_s,
+                        st.tip_acceleration_limit_m_s2, model.tip_position(home), home[3],
+                        model.tip_position(q_init), q_init[3], Workspace.from_scenario(scenario))
+
+
 def body_labels(plant: MultibodyPlant) -> dict[int, str]:
     """Render label value -> "model/body" it shows (MultibodyPlant labels each visual geometry
     with its body's index), e.g. "left_grasper/jaw_a"."""
@@ -255,12 +281,18 @@ def body_labels(plant: MultibodyPlant) -> dict[int, str]:
     return labels
 
 
-def MakeSimStation(scenario: Scenario) -> Diagram:
+def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram:
     """The simulated station Diagram with the ports of DESIGN.md (see the module docstring).
 
     Inputs: tip_velocity_command (3), roll_rate_command (1), mode_command (1),
     applied_wrench (6). Outputs: endoscope_q (4), camera_pose (X_IC), tip_pose (X_IT),
-    camera_twist (6), rcm_deviation (1), arm_state (12), reference (11).
+    camera_twist (6), rcm_deviation (1), arm_state (12), reference (11), external_wrench (6,
+    in {i}); the simulator's truth: true_tips, query_object and, with cameras,
+    left/right_label_image and depth_image.
+
+    reference_input=True leaves the reference trajectory out (the robot's side of the link,
+    stations.sim_driver): inputs reference (11, fixture.TipReference's layout) and
+    tip_stiffness (1, N/m) instead of the three command inputs.
     """
     st = scenario.station
     builder = DiagramBuilder()
@@ -295,20 +327,18 @@ def MakeSimStation(scenario: Scenario) -> Diagram:
     plant.SetDefaultPositions(arm, q_arm)
 
     period = st.time_step_s
-    home = np.asarray(st.home_q, float)
-    reference = builder.AddNamedSystem("tip_reference", TipReference(
-        period, scenario.servo.tip_speed_limit_m_per_s, st.tip_acceleration_limit_m_s2,
-        model.tip_position(home), home[3], model.tip_position(q_init), q_init[3]))
+    if not reference_input:
+        reference = builder.AddNamedSystem("tip_reference", tip_reference(scenario))
     gains = FixtureGains(tip_stiffness=scenario.fixture.stiffness_n_per_mm * 1000.0,
                          rcm_stiffness=st.rcm_stiffness_n_per_mm * 1000.0,
                          damping_ratio=st.damping_ratio,
                          comanipulation_damping=st.comanipulation_damping)
-    controller = builder.AddNamedSystem("fixture", FixtureController(plant, arm, tip, X_WI,
-                                                                     gains, period))
+    controller = builder.AddNamedSystem("fixture", FixtureController(
+        plant, arm, tip, X_WI, gains, period, stiffness_input=reference_input))
     state = builder.AddNamedSystem("endoscope_state",
                                    EndoscopeState(plant, arm, tip, camera, X_WI))
     wrench = builder.AddNamedSystem("external_wrench", ExternalWrench(
-        plant.GetBodyByName("endoscope", scope).index()))
+        plant.GetBodyByName("endoscope", scope).index(), X_WI.rotation()))
 
     sur = scenario.surgeon
     if sur.enabled:
@@ -344,20 +374,23 @@ def MakeSimStation(scenario: Scenario) -> Diagram:
     arm_state = plant.get_state_output_port(arm)
     builder.Connect(arm_state, controller.get_input_port(0))
     builder.Connect(arm_state, state.get_input_port(0))
-    builder.Connect(reference.get_output_port(0), controller.get_input_port(1))
     builder.Connect(controller.get_output_port(0), plant.get_actuation_input_port(arm))
-    builder.Connect(state.GetOutputPort("tip_pose"), reference.GetInputPort("tip_pose"))
     builder.Connect(wrench.get_output_port(0), plant.get_applied_spatial_force_input_port())
-
-    builder.ExportInput(reference.GetInputPort("tip_velocity_command"), "tip_velocity_command")
-    builder.ExportInput(reference.GetInputPort("roll_rate_command"), "roll_rate_command")
-    builder.ExportInput(reference.GetInputPort("mode_command"), "mode_command")
+    if reference_input:
+        builder.ExportInput(controller.GetInputPort("reference"), "reference")
+        builder.ExportInput(controller.GetInputPort("tip_stiffness"), "tip_stiffness")
+    else:
+        builder.Connect(reference.get_output_port(0), controller.get_input_port(1))
+        builder.Connect(state.GetOutputPort("tip_pose"), reference.GetInputPort("tip_pose"))
+        for name in ("tip_velocity_command", "roll_rate_command", "mode_command"):
+            builder.ExportInput(reference.GetInputPort(name), name)
+        builder.ExportOutput(reference.get_output_port(0), "reference")
     builder.ExportInput(wrench.get_input_port(0), "applied_wrench")
     for name in ("endoscope_q", "camera_pose", "tip_pose", "camera_twist"):
         builder.ExportOutput(state.GetOutputPort(name), name)
     builder.ExportOutput(controller.GetOutputPort("rcm_deviation"), "rcm_deviation")
     builder.ExportOutput(arm_state, "arm_state")
-    builder.ExportOutput(reference.get_output_port(0), "reference")
+    builder.ExportOutput(wrench.GetOutputPort("external_wrench"), "external_wrench")
     builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
     diagram = builder.Build()
     diagram.set_name("sim_station")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import cv2
@@ -144,20 +145,31 @@ def _to_rgba(bgr: np.ndarray | None, out: ImageRgba8U) -> None:
 class FrameSource(LeafSystem):
     """A FrameReader played at `frame_rate` (Hz) from t = 0; at the end of the stream the last
     frame stays. Outputs left_image, right_image (ImageRgba8U; black for a mono source) and
-    image_time (1, the capture time of the frame on the ports). Reads its stream once: use one
-    FrameSource per simulation."""
+    image_time (1, the capture time of the frame on the ports). `rectify(left, right) ->
+    (left, right)` (e.g. StereoCalibration.rectify) is applied to each stereo pair. With
+    `times` (the recorded capture time of each frame) frame k appears at times[k] instead
+    (checked every check_period s). Reads its stream once: use one FrameSource per
+    simulation."""
 
-    def __init__(self, reader: FrameReader, frame_rate: float) -> None:
+    def __init__(self, reader: FrameReader, frame_rate: float,
+                 rectify: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+                 | None = None, times: Sequence[float] | None = None,
+                 check_period: float = 0.002) -> None:
         super().__init__()
         if not frame_rate > 0.0:
             raise ValueError(f"frame_rate must be > 0 Hz, got {frame_rate}")
-        self.reader, self.period = reader, 1.0 / frame_rate
-        h, w = reader.shape[:2]
+        self.reader, self.period, self.rectify = reader, 1.0 / frame_rate, rectify
+        self.times = None if times is None else [float(t) for t in times]
+        first = self._rectified(reader.first)
+        h, w = first[0].shape[:2]
         self.frames_read = 0
         self.finished = False
         self._frame = self.DeclareAbstractState(AbstractValue.Make(
-            StereoFrame(0, 0.0, *reader.first)))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self.period, self.period, self._next)
+            StereoFrame(0, 0.0 if self.times is None else -math.inf, *first)))
+        if self.times is None:
+            self.DeclarePeriodicUnrestrictedUpdateEvent(self.period, self.period, self._next)
+        else:  # recorded capture times (a recorded session's video)
+            self.DeclarePeriodicUnrestrictedUpdateEvent(check_period, 0.0, self._timed)
         for side in ("left", "right"):
             self.DeclareAbstractOutputPort(
                 f"{side}_image", lambda: AbstractValue.Make(ImageRgba8U(w, h)),
@@ -167,6 +179,11 @@ class FrameSource(LeafSystem):
                                      prerequisites_of_calc={
                                          self.abstract_state_ticket(self._frame)})
 
+    def _rectified(self, pair):
+        if self.rectify is None or pair[1] is None:
+            return pair
+        return self.rectify(*pair)
+
     def _next(self, context, state) -> None:
         if self.finished:
             return
@@ -174,10 +191,28 @@ class FrameSource(LeafSystem):
         if pair is None:
             self.finished = True
             return
+        pair = self._rectified(pair)
         old = context.get_abstract_state(self._frame).get_value()
         self.frames_read += 1
         state.get_mutable_abstract_state(self._frame).set_value(
             StereoFrame(old.index + 1, context.get_time(), *pair))
+
+    def _timed(self, context, state) -> None:
+        frame = context.get_abstract_state(self._frame).get_value()
+        index, t = frame.index, context.get_time() + 1e-9
+        if not math.isfinite(frame.time):
+            if t < self.times[0]:
+                return
+            frame = StereoFrame(0, self.times[0], frame.left, frame.right)
+        while index + 1 < len(self.times) and self.times[index + 1] <= t and not self.finished:
+            pair = self.reader.read()
+            if pair is None:
+                self.finished = True
+                break
+            index += 1
+            self.frames_read += 1
+            frame = StereoFrame(index, self.times[index], *self._rectified(pair))
+        state.get_mutable_abstract_state(self._frame).set_value(frame)
 
     def _image(self, context, output, side: str) -> None:
         frame = context.get_abstract_state(self._frame).get_value()

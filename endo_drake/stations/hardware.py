@@ -1,0 +1,575 @@
+"""The hardware station: `MakeHardwareStation(scenario)`, the same ports as the simulated one
+over the robot's LCM link (stations.link has the messages) and the endoscope's camera.
+
+    tip_velocity_command, roll_rate_command, mode_command
+        -> LinkGate (zero motion unless the robot's status is fresh)
+        -> TipReference (the same reference trajectory as the simulation: speed, acceleration
+           and workspace limits)
+        -> CommandSender (clamps again, holds or falls back to comanipulation on a stale
+           link) -> LcmPublisherSystem VIRTUOSE_COMMAND -> the Virtuose driver
+    the driver -> VIRTUOSE_STATUS -> StatusReceiver (checks and counts every message)
+        -> endoscope_q, tip_pose, camera_pose, camera_twist, rcm_deviation, arm_state,
+           external_wrench, link_status
+    camera: ENDOSCOPE_IMAGES (LcmSubscriberSystem -> ImageReceiver) or in-process capture
+        (framegrabber device or video; row-interleaved stereo split, rows upsampled,
+        rectified) -> left_image, right_image, image_time
+
+Ports: those of stations.sim.MakeSimStation minus SIM_ONLY_PORTS (the simulator's ground
+truth and the simulated hand), plus HARDWARE_ONLY_PORTS (the link's state).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import enum
+import logging
+
+import numpy as np
+from drake import lcmt_drake_signal, lcmt_image_array
+from pydrake.common.value import AbstractValue
+from pydrake.lcm import DrakeLcm
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.framework import (
+    BasicVector,
+    Diagram,
+    DiagramBuilder,
+    LeafSystem,
+    TriggerType,
+)
+from pydrake.systems.lcm import LcmInterfaceSystem, LcmPublisherSystem, LcmSubscriberSystem
+from pydrake.systems.sensors import ImageRgba8U
+
+from endo_drake.scenario import Scenario
+from endo_drake.stations.fixture import Mode, Workspace, roll_angle
+from endo_drake.stations.link import (
+    MessageError,
+    RobotCommand,
+    RobotStatus,
+    decode_images,
+    decode_status,
+    encode_command,
+)
+from endo_drake.stations.sim import rendered_camera_info, tip_reference
+
+__all__ = ["HARDWARE_ONLY_PORTS", "SIM_ONLY_PORTS", "CommandSender", "ImageReceiver",
+           "LinkGate", "LinkState", "LinkStatus", "MakeHardwareStation", "StatusReceiver",
+           "endoscope_outputs", "link_report", "make_lcm"]
+
+log = logging.getLogger(__name__)
+
+#: ports of MakeSimStation that the hardware station does not have: the simulator's truth and
+#: the simulated hand on the scope (inputs and outputs together)
+SIM_ONLY_PORTS = frozenset({"applied_wrench", "true_tips", "query_object", "left_label_image",
+                            "right_label_image", "depth_image"})
+#: ports only the hardware station has
+HARDWARE_ONLY_PORTS = frozenset({"link_status"})
+
+
+def make_lcm(scenario: Scenario) -> DrakeLcm:
+    """The DrakeLcm of scenario.hardware.lcm_url (memq:// or udpm://...ttl=0, checked by the
+    scenario)."""
+    return DrakeLcm(scenario.hardware.lcm_url)
+
+
+class LinkState(enum.Enum):
+    NEVER = "never"  # no valid status yet
+    SYNC = "sync"  # fresh again after a gap: the reference re-synchronises with the tip
+    OK = "ok"
+    STALE = "stale"  # older than status_timeout_s: hold still
+    LOST = "lost"  # older than comanipulation_after_s: comanipulation
+
+
+@dataclasses.dataclass(frozen=True)
+class LinkStatus:
+    """The robot link as the station sees it: state, why, the age of the newest valid status
+    (s, inf before the first), the clutch, and the message counts (accepted, rejected by
+    reason)."""
+
+    state: LinkState
+    reason: str
+    age_s: float
+    clutch: bool
+    accepted: int
+    rejected: dict
+
+    @property
+    def ok(self) -> bool:
+        return self.state is LinkState.OK
+
+    def __deepcopy__(self, memo) -> LinkStatus:
+        return self
+
+
+class _Queue:
+    """The raw messages of one LCM channel, in arrival order, until drained (the handler runs
+    inside DrakeLcm.HandleSubscriptions, which the diagram's LcmInterfaceSystem calls)."""
+
+    def __init__(self, lcm: DrakeLcm, channel: str) -> None:
+        self.items: collections.deque[bytes] = collections.deque()
+        lcm.Subscribe(channel, self.items.append)
+
+    def drain(self) -> list[bytes]:
+        items = list(self.items)
+        self.items.clear()
+        return items
+
+
+def endoscope_outputs(status: RobotStatus, X_TC: RigidTransform) -> dict:
+    """The station's robot ports from one status: tip_pose X_IT, camera_pose X_IC,
+    endoscope_q (theta1, theta2, l, roll), camera_twist ([v; w] of {c} in {c}) and
+    rcm_deviation (distance from the shaft line behind the tip to the incision, m)."""
+    X_IT = RigidTransform(RotationMatrix(status.R_IT), status.p_IT)
+    X_IC = X_IT @ X_TC
+    p = status.p_IT
+    l = float(np.linalg.norm(p))
+    q = [float(np.arctan2(p[0], p[2])), float(np.arctan2(-p[1], np.hypot(p[0], p[2]))), l,
+         roll_angle(status.R_IT)]
+    R_CI = X_IC.rotation().inverse().matrix()
+    p_TC_I = X_IC.translation() - p
+    v_C = status.v_IT + np.cross(status.w_IT, p_TC_I)
+    twist = np.concatenate([R_CI @ v_C, R_CI @ status.w_IT])
+    z = status.R_IT[:, 2]
+    s = min(float(-p @ z), 0.0)  # the shaft runs from the tip along -z of {t}
+    rcm = float(np.linalg.norm(p + s * z))
+    return {"tip_pose": X_IT, "camera_pose": X_IC, "endoscope_q": np.array(q),
+            "camera_twist": twist, "rcm_deviation": np.array([rcm])}
+
+
+@dataclasses.dataclass(frozen=True)
+class _Received:
+    status: RobotStatus | None
+    received_at: float  # station time of the newest valid status
+    accepted: int
+    rejected: tuple  # ((reason, count), ...)
+    last_error: str
+    last_raw: bytes = b""
+    duplicates: int = 0
+    up_since: float = np.inf  # station time of the first status after the latest gap
+
+    def __deepcopy__(self, memo) -> _Received:
+        return self
+
+
+class StatusReceiver(LeafSystem):
+    """VIRTUOSE_STATUS -> the robot's ports, every message checked (link.decode_status, and
+    driver time strictly increasing) before it is used; rejected ones are counted by reason
+    and never passed on. Before the first valid status the ports show `initial` (the
+    scenario's start pose) and link_status says "never"; after a gap (and at start-up) it
+    says "sync" for a few steps, while the reference takes the tip's pose, then "ok".
+
+    Outputs: tip_pose, camera_pose (abstract X_IT, X_IC), endoscope_q (4), camera_twist (6),
+    rcm_deviation (1), arm_state (12), external_wrench (6, [torque; force] in {i}),
+    link_status (abstract LinkStatus)."""
+
+    def __init__(self, lcm: DrakeLcm, channel: str, period: float, X_TC: RigidTransform,
+                 initial: RobotStatus, max_tip_distance: float, timeout_s: float,
+                 comanipulation_after_s: float) -> None:
+        super().__init__()
+        self.queue = _Queue(lcm, channel)
+        self.X_TC, self.initial, self.max_tip_distance = X_TC, initial, max_tip_distance
+        self.timeout_s, self.comanipulation_after_s = timeout_s, comanipulation_after_s
+        #: after a gap, the reference follows the tip for this long before tracking resumes
+        self.resync_s = 2.5 * period
+        #: (station time - driver time) of each accepted status, s
+        self.latencies: list[float] = []
+        self._state = self.DeclareAbstractState(AbstractValue.Make(
+            _Received(None, -np.inf, 0, (), "")))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._receive)
+        state = {self.abstract_state_ticket(self._state)}
+        for name, value in (("tip_pose", RigidTransform()), ("camera_pose", RigidTransform())):
+            self.DeclareAbstractOutputPort(
+                name, lambda value=value: AbstractValue.Make(value),
+                lambda context, output, name=name: output.set_value(self._outputs(context)[name]),
+                prerequisites_of_calc=state)
+        for name, size in (("endoscope_q", 4), ("camera_twist", 6), ("rcm_deviation", 1)):
+            self.DeclareVectorOutputPort(
+                name, size, lambda context, output, name=name: output.SetFromVector(
+                    self._outputs(context)[name]), prerequisites_of_calc=state)
+        self.DeclareVectorOutputPort("arm_state", 12, self._arm_state,
+                                     prerequisites_of_calc=state)
+        self.DeclareVectorOutputPort("external_wrench", 6, self._wrench,
+                                     prerequisites_of_calc=state)
+        self.DeclareAbstractOutputPort(
+            "link_status", lambda: AbstractValue.Make(self._link(None, 0.0)),
+            lambda context, output: output.set_value(self.link(context)),
+            prerequisites_of_calc={self.time_ticket(), *state})
+        self._last_state = LinkState.NEVER
+
+    def _status(self, context) -> RobotStatus:
+        received = context.get_abstract_state(self._state).get_value()
+        return received.status or self.initial
+
+    def _outputs(self, context) -> dict:
+        return endoscope_outputs(self._status(context), self.X_TC)
+
+    def _arm_state(self, context, output: BasicVector) -> None:
+        s = self._status(context)
+        output.SetFromVector(np.concatenate([s.q, s.v]))
+
+    def _wrench(self, context, output: BasicVector) -> None:
+        received = context.get_abstract_state(self._state).get_value()
+        # No wrench is reported until the link is up (the supervisor must not see a grab).
+        output.SetFromVector(received.status.wrench_I if received.status else np.zeros(6))
+
+    def _receive(self, context, state) -> None:
+        old = context.get_abstract_state(self._state).get_value()
+        status, received_at = old.status, old.received_at
+        accepted, rejected, last_error = old.accepted, dict(old.rejected), old.last_error
+        last_raw, duplicates, up_since = old.last_raw, old.duplicates, old.up_since
+        now = context.get_time()
+        for raw in self.queue.drain():
+            try:
+                new = decode_status(raw, self.max_tip_distance)
+                if status is not None and raw == last_raw:
+                    duplicates += 1  # the same message again (e.g. a publish at start-up)
+                    continue
+                if status is not None and new.time <= status.time:
+                    raise MessageError("out_of_order", f"status: driver time {new.time:.6f} s "
+                                                       f"not after {status.time:.6f} s")
+            except MessageError as error:
+                rejected[error.reason] = rejected.get(error.reason, 0) + 1
+                if error.reason != "out_of_order" or last_error != str(error):
+                    log.warning("rejected robot status at %.3f s: %s", now, error)
+                last_error = str(error)
+                continue
+            if status is None or now - received_at > self.timeout_s:
+                up_since = now  # the link comes (back) up
+            status, received_at, last_raw = new, now, raw
+            accepted += 1
+            self.latencies.append(now - new.time)
+        state.get_mutable_abstract_state(self._state).set_value(_Received(
+            status, received_at, accepted, tuple(sorted(rejected.items())), last_error,
+            last_raw, duplicates, up_since))
+
+    def _link(self, received: _Received | None, now: float) -> LinkStatus:
+        if received is None or received.status is None:
+            rejected = dict(received.rejected) if received else {}
+            why = "no valid robot status yet" + (f" (last rejected: {received.last_error})"
+                                                 if received and received.last_error else "")
+            return LinkStatus(LinkState.NEVER, why, np.inf, False,
+                              received.accepted if received else 0, rejected)
+        age = now - received.received_at
+        if age > self.comanipulation_after_s:
+            state, why = LinkState.LOST, (f"no valid robot status for {age * 1e3:.0f} ms (> "
+                                          f"{self.comanipulation_after_s * 1e3:.0f} ms): "
+                                          f"comanipulation")
+        elif age > self.timeout_s:
+            state, why = LinkState.STALE, (f"robot status {age * 1e3:.0f} ms old (> "
+                                           f"{self.timeout_s * 1e3:.0f} ms): holding")
+        elif now - received.up_since < self.resync_s:
+            state, why = LinkState.SYNC, ("robot status fresh again: the reference "
+                                          "re-synchronises with the tip (comanipulation)")
+        else:
+            state, why = LinkState.OK, "ok"
+        return LinkStatus(state, why, age, received.status.clutch, received.accepted,
+                          dict(received.rejected))
+
+    def link(self, context) -> LinkStatus:
+        """The link's state at the context's time (also logs each change of state)."""
+        status = self._link(context.get_abstract_state(self._state).get_value(),
+                            context.get_time())
+        if status.state is not self._last_state:
+            (log.info if status.ok else log.warning)("robot link at %.3f s: %s",
+                                                     context.get_time(), status.reason)
+            self._last_state = status.state
+        return status
+
+
+class LinkGate(LeafSystem):
+    """The controller's commands -> the reference trajectory, passed only while the link is
+    up: with a stale status the tip velocity and roll rate are zero; with the link lost (or
+    never up, or synchronising) or the Virtuose's clutch pressed the mode is comanipulation
+    (the reference then follows the measured tip).
+
+    Inputs: tip_velocity_command (3), roll_rate_command (1), mode_command (1), link_status.
+    Outputs: the same three, gated."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.DeclareVectorInputPort("tip_velocity_command", 3)
+        self.DeclareVectorInputPort("roll_rate_command", 1)
+        self.DeclareVectorInputPort("mode_command", 1)
+        self.DeclareAbstractInputPort("link_status", AbstractValue.Make(
+            LinkStatus(LinkState.NEVER, "", np.inf, False, 0, {})))
+        self.DeclareVectorOutputPort("tip_velocity_command", 3, self._velocity)
+        self.DeclareVectorOutputPort("roll_rate_command", 1, self._roll)
+        self.DeclareVectorOutputPort("mode_command", 1, self._mode)
+
+    def _link(self, context) -> LinkStatus:
+        return self.GetInputPort("link_status").Eval(context)
+
+    def _velocity(self, context, output: BasicVector) -> None:
+        ok = self._link(context).ok
+        output.SetFromVector(self.get_input_port(0).Eval(context) if ok else np.zeros(3))
+
+    def _roll(self, context, output: BasicVector) -> None:
+        ok = self._link(context).ok
+        output.SetFromVector(self.get_input_port(1).Eval(context) if ok else np.zeros(1))
+
+    def _mode(self, context, output: BasicVector) -> None:
+        link = self._link(context)
+        if link.state in (LinkState.NEVER, LinkState.SYNC, LinkState.LOST) or link.clutch:
+            output.SetAtIndex(0, float(Mode.COMANIPULATION))
+        else:
+            output.SetFromVector(self.get_input_port(2).Eval(context))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Sent:
+    command: RobotCommand
+    clamped: dict  # {"speed" | "acceleration" | "workspace": count}
+    held: RobotCommand | None  # the reference frozen when the link went stale
+
+    def __deepcopy__(self, memo) -> _Sent:
+        return self
+
+
+class CommandSender(LeafSystem):
+    """The reference (fixture.TipReference's 11-vector) -> the VIRTUOSE_COMMAND message, made
+    safe before it leaves the process: speed clamped to v_max, acceleration to a_max, the
+    position to the workspace (each clamp counted), the stiffness to (0, max]. A stale link
+    freezes the reference where it was (hold, zero velocity); a lost link, or none yet, sends
+    comanipulation.
+
+    Inputs: reference (11), link_status. Output: command (abstract lcmt_drake_signal), from
+    state, updated every `period`."""
+
+    def __init__(self, period: float, v_max: float, a_max: float, workspace: Workspace,
+                 stiffness: float, initial: RobotCommand) -> None:
+        super().__init__()
+        self.v_max, self.a_max, self.workspace = v_max, a_max, workspace
+        self.stiffness = float(stiffness)
+        self.DeclareVectorInputPort("reference", 11)
+        self.DeclareAbstractInputPort("link_status", AbstractValue.Make(
+            LinkStatus(LinkState.NEVER, "", np.inf, False, 0, {})))
+        self._state = self.DeclareAbstractState(AbstractValue.Make(_Sent(initial, {}, None)))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        self.DeclareAbstractOutputPort(
+            "command", lambda: AbstractValue.Make(lcmt_drake_signal()),
+            lambda context, output: output.set_value(encode_command(self.sent(context))),
+            prerequisites_of_calc={self.abstract_state_ticket(self._state)})
+
+    def sent(self, context) -> RobotCommand:
+        return context.get_abstract_state(self._state).get_value().command
+
+    def clamped(self, context) -> dict:
+        """How often each limit clamped a command: {"speed"|"acceleration"|"workspace": n}."""
+        return dict(context.get_abstract_state(self._state).get_value().clamped)
+
+    def _update(self, context, state) -> None:
+        old = context.get_abstract_state(self._state).get_value()
+        link: LinkStatus = self.GetInputPort("link_status").Eval(context)
+        ref = np.asarray(self.GetInputPort("reference").Eval(context), float)
+        t = context.get_time()
+        clamped, held = dict(old.clamped), None
+        if link.ok and np.all(np.isfinite(ref)):
+            p, v, a = ref[:3], ref[3:6], ref[6:9]
+            speed, accel = np.linalg.norm(v), np.linalg.norm(a)
+            slack = 1.0 + 1e-6  # the reference sits on its limits up to rounding
+            if speed > self.v_max * slack:
+                v, clamped["speed"] = v * (self.v_max / speed), clamped.get("speed", 0) + 1
+            if accel > self.a_max * slack:
+                a, clamped["acceleration"] = (a * (self.a_max / accel),
+                                              clamped.get("acceleration", 0) + 1)
+            if not self.workspace.contains(p, tolerance=1e-7):
+                p, v, a = self.workspace.clamp(p), np.zeros(3), np.zeros(3)
+                clamped["workspace"] = clamped.get("workspace", 0) + 1
+            mode = int(round(ref[10])) if round(ref[10]) in (0, 1, 2) else int(Mode.TRACK)
+            command = RobotCommand(t, p, v, a, float(ref[9]), self.stiffness, mode)
+        elif link.state is LinkState.STALE:
+            held = old.held or dataclasses.replace(old.command, v_ref=np.zeros(3),
+                                                   a_ref=np.zeros(3), hold=True)
+            command = dataclasses.replace(held, time=t)
+        else:  # never up, synchronising, lost, or a reference that is not finite
+            last = old.command
+            command = RobotCommand(t, last.p_ref, np.zeros(3), np.zeros(3), last.roll_ref,
+                                   self.stiffness, int(Mode.COMANIPULATION))
+        state.get_mutable_abstract_state(self._state).set_value(_Sent(command, clamped, held))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Frame:
+    time: float
+    left: ImageRgba8U
+    right: ImageRgba8U
+
+    def __deepcopy__(self, memo) -> _Frame:
+        return self  # never written to after it is made
+
+
+class ImageReceiver(LeafSystem):
+    """ENDOSCOPE_IMAGES (the LcmSubscriberSystem's latest lcmt_image_array) -> left_image,
+    right_image (ImageRgba8U, width x height) and image_time (the capture time). A message
+    that does not decode, or has another size, is counted and the last good frame stays."""
+
+    def __init__(self, width: int, height: int, period: float) -> None:
+        super().__init__()
+        self.width, self.height = width, height
+        self.rejected: dict[str, int] = {}
+        self.frames = 0
+        self.DeclareAbstractInputPort("lcmt_image_array",
+                                      AbstractValue.Make(lcmt_image_array()))
+        blank = ImageRgba8U(width, height)
+        self._state = self.DeclareAbstractState(AbstractValue.Make(_Frame(-np.inf, blank,
+                                                                          blank)))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        ticket = {self.abstract_state_ticket(self._state)}
+        for side in ("left", "right"):
+            self.DeclareAbstractOutputPort(
+                f"{side}_image", lambda: AbstractValue.Make(ImageRgba8U(width, height)),
+                lambda context, output, side=side: output.set_value(getattr(
+                    context.get_abstract_state(self._state).get_value(), side)),
+                prerequisites_of_calc=ticket)
+        self.DeclareVectorOutputPort(
+            "image_time", 1, lambda context, output: output.SetAtIndex(
+                0, context.get_abstract_state(self._state).get_value().time),
+            prerequisites_of_calc=ticket)
+
+    def _update(self, context, state) -> None:
+        msg = self.get_input_port(0).Eval(context)
+        t_old = context.get_abstract_state(self._state).get_value().time
+        if msg.num_images == 0 or msg.header.utime * 1e-6 <= t_old:
+            return  # nothing new
+        try:
+            t, left, right = decode_images(msg)
+            if left.shape[:2] != (self.height, self.width):
+                raise MessageError("layout", f"images: {left.shape[1]}x{left.shape[0]}, the "
+                                             f"station expects {self.width}x{self.height}")
+        except MessageError as error:
+            self.rejected[error.reason] = self.rejected.get(error.reason, 0) + 1
+            log.warning("rejected camera frame at %.3f s: %s", context.get_time(), error)
+            return
+        images = []
+        for bgr in (left, right):
+            image = ImageRgba8U(self.width, self.height)
+            image.mutable_data[..., :3] = bgr[..., ::-1]
+            image.mutable_data[..., 3] = 255
+            images.append(image)
+        self.frames += 1
+        state.get_mutable_abstract_state(self._state).set_value(_Frame(t, *images))
+
+
+def _stats_ms(values) -> dict:
+    x = np.asarray(values, float) * 1e3
+    if x.size == 0:
+        return {"median_ms": None, "p99_ms": None, "max_ms": None, "n": 0}
+    return {"median_ms": float(np.median(x)), "p99_ms": float(np.percentile(x, 99)),
+            "max_ms": float(x.max()), "n": int(x.size)}
+
+
+def link_report(loop, root_context) -> dict:
+    """The robot link of a hardware closed loop (diagram.ClosedLoop): message counts, the
+    link's state, commands clamped, and the latency the link adds in the loop's time (status:
+    station time of use - driver time of the sample; commands: driver time of use - station
+    time of sending; with the simulated driver)."""
+    station = loop.station
+    receiver = station.GetSubsystemByName("status_receiver")
+    sender = station.GetSubsystemByName("command_sender")
+    link = receiver.link(receiver.GetMyContextFromRoot(root_context))
+    report = {"state": link.state.value, "reason": link.reason,
+              "status_accepted": link.accepted, "status_rejected": link.rejected,
+              "commands_clamped": sender.clamped(sender.GetMyContextFromRoot(root_context)),
+              "status_latency": _stats_ms(receiver.latencies)}
+    if station.HasSubsystemNamed("image_receiver"):
+        images = station.GetSubsystemByName("image_receiver")
+        report.update(frames_received=images.frames, frames_rejected=dict(images.rejected))
+    if loop.driver is not None:
+        commands = loop.driver.GetSubsystemByName("command_receiver")
+        counts = commands.counts(commands.GetMyContextFromRoot(root_context))
+        report.update(commands_accepted=counts["accepted"],
+                      commands_rejected=counts["rejected"],
+                      command_latency=_stats_ms(commands.latencies))
+    return report
+
+
+def _initial_status(scenario: Scenario) -> RobotStatus:
+    """The scenario's start pose as a status (shown until the robot reports)."""
+    model = scenario.endoscope.model()
+    X = model.tip_pose(np.asarray(scenario.station.initial_q, float))
+    return RobotStatus(0.0, X[:3, 3].copy(), X[:3, :3].copy(), np.zeros(3), np.zeros(3),
+                       np.zeros(6), np.zeros(6), np.zeros(6), 0)
+
+
+def _camera_size(scenario: Scenario) -> tuple[int, int]:
+    hw = scenario.hardware
+    if hw.calibration_file:
+        from endo_drake.vision.preprocess import StereoCalibration
+        return StereoCalibration.load(hw.calibration_file).image_size
+    info = rendered_camera_info(scenario)
+    return info.width(), info.height()
+
+
+def _add_capture(builder: DiagramBuilder, scenario: Scenario):
+    """The framegrabber (or a video of its frames) in-process: split, rows upsampled,
+    rectified with the calibration file. A video with a `.times.csv` sidecar (a recorded
+    session) plays at its recorded capture times, otherwise at the camera's frame rate."""
+    from endo_drake.systems.camera_source import FrameSource, open_frames
+    hw = scenario.hardware
+    rectify = None
+    if hw.calibration_file:
+        from endo_drake.vision.preprocess import StereoCalibration
+        rectify = StereoCalibration.load(hw.calibration_file).rectify
+    from endo_drake.stations.session import read_frame_times
+    reader = open_frames(hw.camera, hw.camera_layout)
+    times = None if hw.camera.startswith("device:") else read_frame_times(hw.camera)
+    return builder.AddNamedSystem("camera_capture", FrameSource(
+        reader, scenario.camera.frame_rate_hz, rectify=rectify, times=times,
+        check_period=scenario.station.time_step_s))
+
+
+def MakeHardwareStation(scenario: Scenario, lcm: DrakeLcm | None = None) -> Diagram:
+    """The hardware station Diagram (module docstring) on `lcm` (default: a DrakeLcm of
+    scenario.hardware.lcm_url). Inputs: tip_velocity_command (3), roll_rate_command (1),
+    mode_command (1). Outputs: left_image, right_image, image_time, endoscope_q, camera_pose,
+    tip_pose, camera_twist, rcm_deviation, arm_state, reference, external_wrench,
+    link_status."""
+    hw, st = scenario.hardware, scenario.station
+    lcm = lcm or make_lcm(scenario)
+    model = scenario.endoscope.model()
+    X_TC = RigidTransform(model.X_TC)
+    builder = DiagramBuilder()
+    builder.AddNamedSystem("lcm", LcmInterfaceSystem(lcm))
+    period = st.time_step_s
+    initial = _initial_status(scenario)
+    receiver = builder.AddNamedSystem("status_receiver", StatusReceiver(
+        lcm, hw.status_channel, period, X_TC, initial, st.endoscope_length_m,
+        hw.status_timeout_s, hw.comanipulation_after_s))
+    gate = builder.AddNamedSystem("link_gate", LinkGate())
+    reference = builder.AddNamedSystem("tip_reference", tip_reference(scenario))
+    stiffness = min(scenario.fixture.stiffness_n_per_mm, hw.max_stiffness_n_per_mm) * 1000.0
+    sender = builder.AddNamedSystem("command_sender", CommandSender(
+        hw.command_period_s, scenario.servo.tip_speed_limit_m_per_s,
+        st.tip_acceleration_limit_m_s2, Workspace.from_scenario(scenario), stiffness,
+        RobotCommand(0.0, initial.p_IT, np.zeros(3), np.zeros(3),
+                     roll_angle(initial.R_IT), stiffness, int(Mode.COMANIPULATION))))
+    publisher = builder.AddNamedSystem("command_publisher", LcmPublisherSystem.Make(
+        channel=hw.command_channel, lcm_type=lcmt_drake_signal, lcm=lcm,
+        publish_period=hw.command_period_s, publish_triggers={TriggerType.kPeriodic}))
+
+    for name in ("tip_velocity_command", "roll_rate_command", "mode_command"):
+        builder.ExportInput(gate.GetInputPort(name), name)
+        builder.Connect(gate.GetOutputPort(name), reference.GetInputPort(name))
+    builder.Connect(receiver.GetOutputPort("link_status"), gate.GetInputPort("link_status"))
+    builder.Connect(receiver.GetOutputPort("link_status"), sender.GetInputPort("link_status"))
+    builder.Connect(receiver.GetOutputPort("tip_pose"), reference.GetInputPort("tip_pose"))
+    builder.Connect(reference.get_output_port(0), sender.GetInputPort("reference"))
+    builder.Connect(sender.GetOutputPort("command"), publisher.get_input_port(0))
+
+    if hw.camera == "lcm":
+        width, height = _camera_size(scenario)
+        subscriber = builder.AddNamedSystem("image_subscriber", LcmSubscriberSystem.Make(
+            channel=hw.image_channel, lcm_type=lcmt_image_array, lcm=lcm))
+        camera = builder.AddNamedSystem("image_receiver", ImageReceiver(width, height, period))
+        builder.Connect(subscriber.get_output_port(0), camera.get_input_port(0))
+    else:
+        camera = _add_capture(builder, scenario)
+    for name in ("left_image", "right_image", "image_time"):
+        builder.ExportOutput(camera.GetOutputPort(name), name)
+    for name in ("endoscope_q", "camera_pose", "tip_pose", "camera_twist", "rcm_deviation",
+                 "arm_state", "external_wrench", "link_status"):
+        builder.ExportOutput(receiver.GetOutputPort(name), name)
+    builder.ExportOutput(reference.get_output_port(0), "reference")
+    diagram = builder.Build()
+    diagram.set_name("hardware_station")
+    return diagram

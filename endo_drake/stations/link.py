@@ -1,0 +1,418 @@
+"""The robot link's messages: layouts, checks and conversions (no Drake systems here).
+
+Three LCM channels (names from scenario.hardware), Drake's lcmtypes:
+
+``VIRTUOSE_STATUS`` (driver -> station), ``lcmt_drake_signal``; ``timestamp`` = driver time,
+us; ``coord`` names the 32 values in this order (STATUS_FIELDS):
+
+    tip_x tip_y tip_z                 tip position p_IT in the incision frame {i}, m
+    tip_qw tip_qx tip_qy tip_qz       tip orientation R_IT, unit quaternion
+    tip_vx tip_vy tip_vz              tip velocity in {i}, m/s
+    tip_wx tip_wy tip_wz              tip angular velocity in {i}, rad/s
+    wrench_tx wrench_ty wrench_tz     the human's torque on the scope at the holder, {i}, N m
+    wrench_fx wrench_fy wrench_fz     the human's force on the scope at the holder, {i}, N
+    q1 .. q6                          arm joint angles, rad
+    v1 .. v6                          arm joint velocities, rad/s
+    buttons                           bit 0: the comanipulation clutch is pressed
+
+``VIRTUOSE_COMMAND`` (station -> driver), ``lcmt_drake_signal``; ``timestamp`` = station
+time, us; 13 values (COMMAND_FIELDS):
+
+    ref_x ref_y ref_z                 reference tip position in {i}, m
+    ref_vx ref_vy ref_vz              reference tip velocity in {i}, m/s (<= the speed limit)
+    ref_ax ref_ay ref_az              reference tip acceleration in {i}, m/s^2 (feed-forward)
+    ref_roll                          reference roll about the shaft, rad
+    stiffness                         virtual-fixture stiffness of the tip spring, N/m
+    mode                              0 track the reference, 1 comanipulation, 2 go home
+    hold                              1: the station holds (its status is stale): keep still
+
+The shaft's direction is not commanded: the remote centre of motion fixes it (the shaft passes
+through the incision point, the origin of {i}), so position + roll is the whole pose.
+
+``ENDOSCOPE_IMAGES`` (camera -> station), ``lcmt_image_array`` of two ``lcmt_image`` (left,
+right, rectified), ``header.utime`` = capture time, us; 8-bit RGB/RGBA/BGR, raw or zlib/JPEG/PNG.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import struct
+import zlib
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+from drake import lcmt_drake_signal, lcmt_header, lcmt_image, lcmt_image_array
+
+__all__ = [
+    "COMMAND_FIELDS",
+    "STATUS_FIELDS",
+    "LcmLogReader",
+    "LcmLogWriter",
+    "MessageError",
+    "RobotCommand",
+    "RobotStatus",
+    "decode_command",
+    "decode_images",
+    "decode_status",
+    "encode_command",
+    "encode_images",
+    "encode_status",
+    "quaternion_from_rotation",
+    "rotation_from_quaternion",
+    "utime",
+]
+
+STATUS_FIELDS: tuple[str, ...] = (
+    "tip_x", "tip_y", "tip_z", "tip_qw", "tip_qx", "tip_qy", "tip_qz",
+    "tip_vx", "tip_vy", "tip_vz", "tip_wx", "tip_wy", "tip_wz",
+    "wrench_tx", "wrench_ty", "wrench_tz", "wrench_fx", "wrench_fy", "wrench_fz",
+    *(f"q{i}" for i in range(1, 7)), *(f"v{i}" for i in range(1, 7)), "buttons")
+COMMAND_FIELDS: tuple[str, ...] = (
+    "ref_x", "ref_y", "ref_z", "ref_vx", "ref_vy", "ref_vz", "ref_ax", "ref_ay", "ref_az",
+    "ref_roll", "stiffness", "mode", "hold")
+
+
+class MessageError(ValueError):
+    """A message that is rejected; `reason` is one of "layout", "not_finite", "out_of_range",
+    "out_of_order", "undecodable"."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+def utime(t: float) -> int:
+    """Seconds -> LCM microseconds."""
+    return int(round(t * 1e6))
+
+
+def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
+    """3x3 rotation of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), w >= 0, of a 3x3 rotation."""
+    R = np.asarray(R, float)
+    t = np.trace(R)
+    if t > 0.0:
+        s = 2.0 * np.sqrt(t + 1.0)
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
+        q = [0.0] * 4
+        q[0] = (R[k, j] - R[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (R[j, i] + R[i, j]) / s
+        q[1 + k] = (R[k, i] + R[i, k]) / s
+    q = np.asarray(q)
+    return q if q[0] >= 0.0 else -q
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotStatus:
+    """One status of the arm (see the module docstring for frames and units)."""
+
+    time: float
+    p_IT: np.ndarray
+    R_IT: np.ndarray
+    v_IT: np.ndarray
+    w_IT: np.ndarray
+    wrench_I: np.ndarray  # [torque; force]
+    q: np.ndarray
+    v: np.ndarray
+    buttons: int = 0
+
+    @property
+    def clutch(self) -> bool:
+        return bool(self.buttons & 1)
+
+    def __deepcopy__(self, memo) -> RobotStatus:
+        return self  # never mutated
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotCommand:
+    """One command to the arm (module docstring)."""
+
+    time: float
+    p_ref: np.ndarray
+    v_ref: np.ndarray
+    a_ref: np.ndarray
+    roll_ref: float
+    stiffness: float
+    mode: int
+    hold: bool = False
+
+    def reference(self) -> np.ndarray:
+        """The 11-vector of stations.fixture.TipReference (p, v, a, roll, mode)."""
+        return np.concatenate([self.p_ref, self.v_ref, self.a_ref,
+                               [self.roll_ref, float(self.mode)]])
+
+    def __deepcopy__(self, memo) -> RobotCommand:
+        return self
+
+
+def _signal(fields: tuple[str, ...], values: np.ndarray, t: float) -> lcmt_drake_signal:
+    msg = lcmt_drake_signal()
+    msg.timestamp = utime(t)
+    msg.dim = len(fields)
+    msg.coord = list(fields)
+    msg.val = [float(x) for x in values]
+    return msg
+
+
+def _values(msg, fields: tuple[str, ...], what: str) -> tuple[float, np.ndarray]:
+    """(timestamp s, values) of an lcmt_drake_signal (or its bytes) with this layout."""
+    if isinstance(msg, (bytes, bytearray)):
+        try:
+            msg = lcmt_drake_signal.decode(bytes(msg))
+        except Exception as error:  # any decoding failure is a bad message
+            raise MessageError("undecodable",
+                               f"{what}: not an lcmt_drake_signal ({error})") from error
+    if msg.dim != len(fields) or len(msg.val) != len(fields) or len(msg.coord) != len(fields):
+        raise MessageError("layout", f"{what}: {msg.dim} values ({len(msg.val)} given), "
+                                     f"expected {len(fields)}")
+    if tuple(msg.coord) != fields:
+        wrong = next(i for i, (a, b) in enumerate(zip(msg.coord, fields, strict=True)) if a != b)
+        raise MessageError("layout", f"{what}: value {wrong} is {msg.coord[wrong]!r}, "
+                                     f"expected {fields[wrong]!r}")
+    x = np.asarray(msg.val, float)
+    if not np.all(np.isfinite(x)):
+        bad = [fields[i] for i in np.flatnonzero(~np.isfinite(x))]
+        raise MessageError("not_finite", f"{what}: {', '.join(bad)} not finite")
+    return msg.timestamp * 1e-6, x
+
+
+def encode_status(status: RobotStatus) -> lcmt_drake_signal:
+    values = np.concatenate([status.p_IT, quaternion_from_rotation(status.R_IT), status.v_IT,
+                             status.w_IT, status.wrench_I, status.q, status.v,
+                             [float(status.buttons)]])
+    return _signal(STATUS_FIELDS, values, status.time)
+
+
+def decode_status(msg, max_tip_distance: float, max_speed: float = 1.0,
+                  max_joint: float = 2.0 * np.pi) -> RobotStatus:
+    """The status in `msg` (an lcmt_drake_signal or its bytes), checked.
+
+    Raises:
+        MessageError: wrong layout, a NaN/inf, a non-unit quaternion, a tip farther than
+            `max_tip_distance` (m) from the incision, a tip speed above `max_speed` (m/s),
+            a joint beyond +-max_joint, or buttons that are not a small integer.
+    """
+    t, x = _values(msg, STATUS_FIELDS, "status")
+    p, quat = x[0:3], x[3:7]
+    norm = float(np.linalg.norm(quat))
+    if abs(norm - 1.0) > 1e-3:
+        raise MessageError("out_of_range", f"status: tip quaternion norm {norm:.4f}, not 1")
+    if np.linalg.norm(p) > max_tip_distance:
+        raise MessageError("out_of_range", f"status: tip {np.round(p, 4).tolist()} m is "
+                                           f"farther than {max_tip_distance} m from the "
+                                           f"incision")
+    if np.linalg.norm(x[7:10]) > max_speed:
+        raise MessageError("out_of_range", f"status: tip speed {np.linalg.norm(x[7:10]):.3f} "
+                                           f"m/s above {max_speed} m/s")
+    if np.any(np.abs(x[19:25]) > max_joint):
+        raise MessageError("out_of_range", f"status: joint angles {np.round(x[19:25], 3)} "
+                                           f"beyond +-{max_joint:.3f} rad")
+    if x[31] != round(x[31]) or not 0 <= x[31] < 256:
+        raise MessageError("out_of_range", f"status: buttons {x[31]} is not a bit mask")
+    return RobotStatus(t, p, rotation_from_quaternion(quat / norm), x[7:10], x[10:13],
+                       x[13:19], x[19:25], x[25:31], int(x[31]))
+
+
+def encode_command(command: RobotCommand) -> lcmt_drake_signal:
+    values = np.concatenate([command.p_ref, command.v_ref, command.a_ref,
+                             [command.roll_ref, command.stiffness, float(command.mode),
+                              float(command.hold)]])
+    return _signal(COMMAND_FIELDS, values, command.time)
+
+
+def decode_command(msg, max_tip_distance: float, max_speed: float,
+                   max_stiffness: float) -> RobotCommand:
+    """The command in `msg` (lcmt_drake_signal or bytes), checked.
+
+    Raises:
+        MessageError: wrong layout, NaN/inf, an unknown mode, a reference farther than
+            `max_tip_distance` (m), faster than `max_speed` (m/s, 1 % slack), or a stiffness
+            outside (0, max_stiffness] N/m.
+    """
+    t, x = _values(msg, COMMAND_FIELDS, "command")
+    if x[11] not in (0.0, 1.0, 2.0) or x[12] not in (0.0, 1.0):
+        raise MessageError("out_of_range", f"command: mode {x[11]} / hold {x[12]} unknown")
+    if np.linalg.norm(x[:3]) > max_tip_distance:
+        raise MessageError("out_of_range", f"command: reference {np.round(x[:3], 4).tolist()} "
+                                           f"m beyond {max_tip_distance} m")
+    if np.linalg.norm(x[3:6]) > 1.01 * max_speed:
+        raise MessageError("out_of_range", f"command: reference speed "
+                                           f"{np.linalg.norm(x[3:6]):.4f} m/s above "
+                                           f"{max_speed} m/s")
+    if not 0.0 < x[10] <= max_stiffness:
+        raise MessageError("out_of_range", f"command: stiffness {x[10]} N/m outside "
+                                           f"(0, {max_stiffness}]")
+    return RobotCommand(t, x[:3], x[3:6], x[6:9], float(x[9]), float(x[10]), int(x[11]),
+                        bool(x[12]))
+
+
+# -- images ---------------------------------------------------------------------------------
+
+_CHANNELS = {lcmt_image.PIXEL_FORMAT_RGB: 3, lcmt_image.PIXEL_FORMAT_BGR: 3,
+             lcmt_image.PIXEL_FORMAT_RGBA: 4, lcmt_image.PIXEL_FORMAT_GRAY: 1}
+
+
+def encode_images(left: np.ndarray, right: np.ndarray, t: float, jpeg_quality: int = 0
+                  ) -> lcmt_image_array:
+    """Two RGBA or RGB uint8 images (rows x cols x 3|4) captured at t (s) -> lcmt_image_array;
+    jpeg_quality > 0 compresses them (RGB)."""
+    array = lcmt_image_array()
+    array.header = lcmt_header()
+    array.header.utime = utime(t)
+    array.header.frame_name = "endoscope"
+    array.images = []
+    for name, image in (("left", left), ("right", right)):
+        image = np.ascontiguousarray(image, dtype=np.uint8)
+        msg = lcmt_image()
+        msg.header = lcmt_header()
+        msg.header.utime = array.header.utime
+        msg.header.frame_name = name
+        msg.height, msg.width = image.shape[:2]
+        msg.bigendian = False
+        msg.channel_type = lcmt_image.CHANNEL_TYPE_UINT8
+        if jpeg_quality > 0:
+            _, data = cv2.imencode(".jpg", cv2.cvtColor(image[..., :3], cv2.COLOR_RGB2BGR),
+                                    [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+            msg.pixel_format = lcmt_image.PIXEL_FORMAT_RGB
+            msg.compression_method = lcmt_image.COMPRESSION_METHOD_JPEG
+            msg.row_stride = 3 * msg.width
+            data = data.tobytes()
+        else:
+            channels = image.shape[2] if image.ndim == 3 else 1
+            msg.pixel_format = {4: lcmt_image.PIXEL_FORMAT_RGBA, 3: lcmt_image.PIXEL_FORMAT_RGB,
+                                1: lcmt_image.PIXEL_FORMAT_GRAY}[channels]
+            msg.compression_method = lcmt_image.COMPRESSION_METHOD_NOT_COMPRESSED
+            msg.row_stride = channels * msg.width
+            data = image.tobytes()
+        msg.size = len(data)
+        msg.data = data
+        array.images.append(msg)
+    array.num_images = len(array.images)
+    return array
+
+
+def _decode_image(msg: lcmt_image, where: str) -> np.ndarray:
+    if msg.channel_type != lcmt_image.CHANNEL_TYPE_UINT8 or msg.pixel_format not in _CHANNELS:
+        raise MessageError("layout", f"{where}: pixel format {msg.pixel_format} / channel type "
+                                     f"{msg.channel_type} is not 8-bit RGB, RGBA, BGR or gray")
+    method = msg.compression_method
+    data = bytes(msg.data[:msg.size])
+    if method in (lcmt_image.COMPRESSION_METHOD_JPEG, lcmt_image.COMPRESSION_METHOD_PNG):
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None or bgr.shape[:2] != (msg.height, msg.width):
+            raise MessageError("undecodable", f"{where}: compressed image does not decode to "
+                                              f"{msg.width}x{msg.height}")
+        return bgr
+    if method == lcmt_image.COMPRESSION_METHOD_ZLIB:
+        try:
+            data = zlib.decompress(data)
+        except zlib.error as error:
+            raise MessageError("undecodable", f"{where}: zlib: {error}") from error
+    elif method != lcmt_image.COMPRESSION_METHOD_NOT_COMPRESSED:
+        raise MessageError("layout", f"{where}: compression method {method} not supported")
+    channels = _CHANNELS[msg.pixel_format]
+    if msg.row_stride < channels * msg.width or len(data) < msg.row_stride * msg.height:
+        raise MessageError("layout", f"{where}: {len(data)} bytes, row stride {msg.row_stride}"
+                                     f" for {msg.width}x{msg.height}x{channels}")
+    rows = np.frombuffer(data, np.uint8)[:msg.row_stride * msg.height].reshape(
+        msg.height, msg.row_stride)
+    image = rows[:, :channels * msg.width].reshape(msg.height, msg.width, channels)
+    if msg.pixel_format == lcmt_image.PIXEL_FORMAT_BGR:
+        return image
+    if channels == 1:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    return cv2.cvtColor(image[..., :3], cv2.COLOR_RGB2BGR)
+
+
+def decode_images(msg) -> tuple[float, np.ndarray, np.ndarray]:
+    """(capture time s, left BGR, right BGR) of an lcmt_image_array (or its bytes).
+
+    Raises:
+        MessageError: not two images of one size, or an image that does not decode.
+    """
+    if isinstance(msg, (bytes, bytearray)):
+        try:
+            msg = lcmt_image_array.decode(bytes(msg))
+        except Exception as error:  # any decoding failure is a bad message
+            raise MessageError("undecodable",
+                               f"images: not an lcmt_image_array ({error})") from error
+    if msg.num_images != 2 or len(msg.images) != 2:
+        raise MessageError("layout", f"images: {msg.num_images} images, expected 2 (left, "
+                                     f"right)")
+    left, right = (_decode_image(m, f"images[{i}]") for i, m in enumerate(msg.images))
+    if left.shape != right.shape:
+        raise MessageError("layout", f"images: left {left.shape[1]}x{left.shape[0]} and "
+                                     f"right {right.shape[1]}x{right.shape[0]} differ")
+    return msg.header.utime * 1e-6, left, right
+
+
+# -- LCM log files (the format of lcm-logger / lcm-logplayer) ---------------------------------
+
+_SYNC = 0xEDA1DA01
+_HEADER = struct.Struct(">IqqII")
+
+
+class LcmLogWriter:
+    """Writes LCM events (channel, bytes, time) to a log file that lcm-logplayer reads."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = self.path.open("wb")
+        self.events = 0
+
+    def write(self, channel: str, data: bytes, t: float) -> None:
+        name = channel.encode()
+        self._file.write(_HEADER.pack(_SYNC, self.events, utime(t), len(name), len(data)))
+        self._file.write(name)
+        self._file.write(data)
+        self.events += 1
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class LcmLogReader:
+    """Iterates (time s, channel, bytes) over an LCM log file.
+
+    Raises:
+        ValueError: the file is not an LCM log, or an event is cut short (names the offset).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"{self.path}: no such LCM log")
+
+    def __iter__(self) -> Iterator[tuple[float, str, bytes]]:
+        with self.path.open("rb") as f:
+            while True:
+                offset = f.tell()
+                head = f.read(_HEADER.size)
+                if not head:
+                    return
+                if len(head) < _HEADER.size:
+                    raise ValueError(f"{self.path}: event at byte {offset} is cut short")
+                sync, _, t, n_channel, n_data = _HEADER.unpack(head)
+                if sync != _SYNC:
+                    raise ValueError(f"{self.path}: no LCM sync word at byte {offset}")
+                channel, data = f.read(n_channel), f.read(n_data)
+                if len(channel) < n_channel or len(data) < n_data:
+                    raise ValueError(f"{self.path}: event at byte {offset} is cut short")
+                yield t * 1e-6, channel.decode(), data

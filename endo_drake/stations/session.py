@@ -1,0 +1,163 @@
+"""Recorded sessions: the robot channels as an LCM log plus the camera as a lossless video,
+and their playback through the hardware station, so that a recorded surgery can be rerun
+through a new controller offline.
+
+A session folder holds:
+    session.lcmlog       every message of the status and command channels (LCM log format:
+                         lcm-logplayer and lcm-spy read it), stamped with the station's time
+    camera.mkv           the rectified left|right pairs side by side (FFV1, lossless)
+    camera.times.csv     frame,time_s: the capture time of each video frame
+    session.json         channels, counts, the scenario's name
+"""
+
+from __future__ import annotations
+
+import bisect
+import csv
+import itertools
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.lcm import DrakeLcm
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import ImageRgba8U
+
+from endo_drake.stations.link import LcmLogReader, LcmLogWriter
+
+__all__ = ["LOG_NAME", "VIDEO_NAME", "LogPlayback", "SessionRecorder", "read_frame_times",
+           "read_session"]
+
+LOG_NAME, VIDEO_NAME, TIMES_NAME = "session.lcmlog", "camera.mkv", "camera.times.csv"
+
+
+def read_frame_times(video: str | Path) -> list[float] | None:
+    """The capture times of a video's frames from its `.times.csv` sidecar (None: none)."""
+    path = Path(video).with_suffix(".times.csv")
+    if not path.is_file():
+        return None
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    try:
+        times = [float(row["time_s"]) for row in rows]
+    except (KeyError, ValueError) as error:
+        raise ValueError(f"{path}: expected columns frame,time_s ({error})") from error
+    if any(b <= a for a, b in itertools.pairwise(times)):
+        raise ValueError(f"{path}: frame times must increase")
+    return times
+
+
+class SessionRecorder(LeafSystem):
+    """Records a session into `folder` (module docstring): the LCM messages of `channels`
+    from `lcm` and, with a camera size (width, height), the station's camera (inputs
+    left_image, right_image, image_time). Call close() at the end (it writes session.json)."""
+
+    def __init__(self, lcm: DrakeLcm, channels: list[str], folder: str | Path,
+                 camera: tuple[int, int] | None = None, period: float = 0.002,
+                 frame_rate: float = 10.0, name: str = "") -> None:
+        super().__init__()
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.log = LcmLogWriter(self.folder / LOG_NAME)
+        self.channels, self.name = list(channels), name
+        self._queue: list[tuple[str, bytes]] = []
+        for channel in self.channels:
+            lcm.Subscribe(channel, lambda data, channel=channel: self._queue.append((channel,
+                                                                                     data)))
+        self.camera, self.frames, self._last_time = camera, 0, -np.inf
+        self._video = self._times = None
+        if camera is not None:
+            width, height = camera
+            self._video = cv2.VideoWriter(str(self.folder / VIDEO_NAME),
+                                          cv2.VideoWriter_fourcc(*"FFV1"), frame_rate,
+                                          (2 * width, height))
+            if not self._video.isOpened():
+                raise RuntimeError(f"{self.folder / VIDEO_NAME}: OpenCV cannot write FFV1 "
+                                   f"video")
+            self._times = (self.folder / TIMES_NAME).open("w")
+            self._times.write("frame,time_s\n")
+            for side in ("left", "right"):
+                self.DeclareAbstractInputPort(f"{side}_image",
+                                              AbstractValue.Make(ImageRgba8U(width, height)))
+            self.DeclareVectorInputPort("image_time", 1)
+        self.DeclarePeriodicPublishEvent(period, 0.0, self._record)
+
+    def _record(self, context) -> None:
+        t = context.get_time()
+        for channel, data in self._queue:
+            self.log.write(channel, data, t)
+        self._queue.clear()
+        if self.camera is None:
+            return
+        frame_time = float(self.GetInputPort("image_time").Eval(context)[0])
+        if np.isfinite(frame_time) and frame_time > self._last_time:
+            width, height = self.camera
+            left = np.asarray(self.GetInputPort("left_image").Eval(context).data)[..., :3]
+            right = np.asarray(self.GetInputPort("right_image").Eval(context).data)[..., :3]
+            if left.shape[:2] == (height, width) and right.shape == left.shape:
+                pair = np.concatenate([left, right], axis=1)[..., ::-1]  # RGB -> BGR
+                self._video.write(np.ascontiguousarray(pair))
+                self._times.write(f"{self.frames},{frame_time:.6f}\n")
+                self.frames += 1
+            self._last_time = frame_time
+
+    def close(self) -> dict:
+        """Finish the files; returns what session.json says."""
+        self.log.close()
+        files = [LOG_NAME]
+        if self._video is not None:
+            self._video.release()
+            self._times.close()
+            files += [VIDEO_NAME, TIMES_NAME]
+        info = {"scenario": self.name, "channels": self.channels, "events": self.log.events,
+                "frames": self.frames, "image_size": list(self.camera or []), "files": files}
+        (self.folder / "session.json").write_text(json.dumps(info, indent=1) + "\n")
+        return info
+
+
+def read_session(folder: str | Path) -> dict:
+    """session.json of a recorded session, with its files checked.
+
+    Raises:
+        FileNotFoundError: the folder or one of its files is missing (named).
+    """
+    folder = Path(folder)
+    info_path = folder / "session.json"
+    if not info_path.is_file():
+        raise FileNotFoundError(f"{folder}: not a recorded session (no session.json)")
+    info = json.loads(info_path.read_text())
+    for name in (LOG_NAME, VIDEO_NAME, TIMES_NAME):
+        if not (folder / name).is_file():
+            raise FileNotFoundError(f"{folder / name}: missing from the recorded session")
+    return info
+
+
+class LogPlayback(LeafSystem):
+    """Publishes the events of `channels` from an LCM log on `lcm` at their recorded times
+    (checked every `period`), as the robot's driver once did.
+
+    The recorder logs a message at the station step that took it, one step (`period`) after
+    the driver published it; playback publishes one step early, so that the station takes
+    each message at the step it took it in the recording."""
+
+    def __init__(self, log: str | Path, channels: list[str], lcm: DrakeLcm,
+                 period: float) -> None:
+        super().__init__()
+        self.lcm = lcm
+        self.events = [(t - period, c, d) for t, c, d in LcmLogReader(log)
+                       if c in set(channels)]
+        self._times = [t for t, _, _ in self.events]
+        self.published = 0
+        self.DeclarePeriodicPublishEvent(period, 0.0, self._publish)
+
+    @property
+    def end_time(self) -> float:
+        return self._times[-1] if self._times else 0.0
+
+    def _publish(self, context) -> None:
+        end = bisect.bisect_right(self._times, context.get_time() + 1e-9)
+        for _, channel, data in self.events[self.published:end]:
+            self.lcm.Publish(channel, data, None)
+        self.published = max(self.published, end)

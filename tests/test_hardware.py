@@ -1,0 +1,515 @@
+"""The hardware station: messages, port parity with the simulation, the loop over memq://
+against the simulated driver, the link's safety reactions, the capture path, record/replay."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from drake import lcmt_drake_signal
+from pydrake.lcm import DrakeLcm
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+
+from endo_drake.cli import main
+from endo_drake.diagram import MakeClosedLoop
+from endo_drake.report import compute_report
+from endo_drake.scenario import load_scenario
+from endo_drake.simulate import RCM_BOUND_M, replay_session
+from endo_drake.stations.fixture import Mode, Workspace
+from endo_drake.stations.hardware import (
+    HARDWARE_ONLY_PORTS,
+    SIM_ONLY_PORTS,
+    LinkState,
+    MakeHardwareStation,
+)
+from endo_drake.stations.link import (
+    COMMAND_FIELDS,
+    STATUS_FIELDS,
+    LcmLogReader,
+    LcmLogWriter,
+    MessageError,
+    RobotCommand,
+    RobotStatus,
+    decode_command,
+    decode_images,
+    decode_status,
+    encode_command,
+    encode_images,
+    encode_status,
+    utime,
+)
+from endo_drake.stations.session import read_session
+from endo_drake.stations.sim import MakeSimStation, fix_inputs
+from endo_drake.stations.sim_driver import MakeSimDriver
+from endo_drake.supervision import Target, TrackTool
+from endo_drake.systems.supervisor import TimedInstruction
+from endo_drake.vision.preprocess import StereoCalibration, split_interleaved
+
+NO_CAMERAS = {"station.render_cameras": False}
+#: the held right tool starts in zone C: the loop re-centres it at once (test_closed_loop)
+TOOL_IN_C = {"surgeon.enabled": False, "station.initial_q": [-0.45, 0.0, 0.08, 0.0]}
+TRACK_RIGHT = [TimedInstruction(0.0, TrackTool(Target.RIGHT))]
+
+
+def _ports(system):
+    ports = {}
+    for i in range(system.num_input_ports()):
+        p = system.get_input_port(i)
+        ports[("in", p.get_name())] = p.size() if p.get_data_type().name == "kVectorValued" \
+            else "abstract"
+    for i in range(system.num_output_ports()):
+        p = system.get_output_port(i)
+        ports[("out", p.get_name())] = p.size() if p.get_data_type().name == "kVectorValued" \
+            else "abstract"
+    return ports
+
+
+def _status(t=0.1, p=(0.0, 0.0, 0.08), **kw):
+    values = dict(time=t, p_IT=np.array(p, float), R_IT=np.eye(3), v_IT=np.zeros(3),
+                  w_IT=np.zeros(3), wrench_I=np.zeros(6), q=np.zeros(6), v=np.zeros(6))
+    values.update(kw)
+    return RobotStatus(**values)
+
+
+# -- messages ---------------------------------------------------------------------------------
+
+def test_status_and_command_round_trip_and_checks():
+    R = cv2.Rodrigues(np.array([0.1, -0.2, 0.3]))[0]
+    status = _status(1.25, (0.01, -0.02, 0.07), R_IT=R, v_IT=np.array([0.01, 0.0, 0.0]),
+                     q=np.arange(6) * 0.1, buttons=1)
+    back = decode_status(encode_status(status).encode(), 0.3)
+    assert back.time == pytest.approx(1.25) and back.clutch
+    np.testing.assert_allclose(back.R_IT, R, atol=1e-12)
+    np.testing.assert_allclose(back.q, status.q)
+    msg = encode_status(status)
+    assert tuple(msg.coord) == STATUS_FIELDS and msg.dim == 32
+
+    short = encode_status(status)
+    short.dim, short.val, short.coord = 31, short.val[:31], short.coord[:31]
+    with pytest.raises(MessageError, match="31 values") as e:
+        decode_status(short, 0.3)
+    assert e.value.reason == "layout"
+    renamed = encode_status(status)
+    renamed.coord = ["q9", *renamed.coord[1:]]
+    with pytest.raises(MessageError, match="value 0 is 'q9', expected 'tip_x'"):
+        decode_status(renamed, 0.3)
+    nan = encode_status(status)
+    nan.val = [np.nan, *nan.val[1:]]
+    with pytest.raises(MessageError, match="tip_x not finite"):
+        decode_status(nan, 0.3)
+    with pytest.raises(MessageError, match=r"farther than 0\.3 m") as e:
+        decode_status(encode_status(_status(p=(0.0, 0.0, 0.5))), 0.3)
+    assert e.value.reason == "out_of_range"
+    with pytest.raises(MessageError, match="quaternion norm"):
+        bad = encode_status(status)
+        bad.val = [*bad.val[:3], 2.0, *bad.val[4:]]
+        decode_status(bad, 0.3)
+    with pytest.raises(MessageError) as e:
+        decode_status(b"\x00\x01garbage", 0.3)
+    assert e.value.reason == "undecodable"
+
+    command = RobotCommand(2.0, np.array([0.0, 0.01, 0.08]), np.array([0.0, 0.0, 0.01]),
+                           np.zeros(3), 0.2, 300.0, int(Mode.TRACK), hold=True)
+    msg = encode_command(command)
+    assert tuple(msg.coord) == COMMAND_FIELDS
+    back = decode_command(msg.encode(), 0.3, 0.02, 2000.0)
+    assert back.hold and back.mode == 0 and back.stiffness == 300.0
+    np.testing.assert_allclose(back.reference()[:3], command.p_ref)
+    too_fast = encode_command(RobotCommand(2.0, command.p_ref, np.array([0.1, 0, 0]),
+                                           np.zeros(3), 0.0, 300.0, 0))
+    with pytest.raises(MessageError, match="speed"):
+        decode_command(too_fast, 0.3, 0.02, 2000.0)
+    with pytest.raises(MessageError, match="stiffness"):
+        decode_command(encode_command(RobotCommand(2.0, command.p_ref, np.zeros(3),
+                                                   np.zeros(3), 0.0, 1e6, 0)), 0.3, 0.02,
+                       2000.0)
+
+
+def test_images_round_trip_raw_and_jpeg():
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 255, (27, 48, 4), dtype=np.uint8)
+    right = rng.integers(0, 255, (27, 48, 4), dtype=np.uint8)
+    t, l_bgr, r_bgr = decode_images(encode_images(left, right, 0.5).encode())
+    assert t == 0.5
+    np.testing.assert_array_equal(l_bgr, left[..., 2::-1])
+    np.testing.assert_array_equal(r_bgr, right[..., 2::-1])
+    smooth = np.dstack([np.tile(np.linspace(0, 255, 48, dtype=np.uint8), (27, 1))] * 4)
+    _, l_jpg, _ = decode_images(encode_images(smooth, smooth, 0.5, jpeg_quality=95))
+    assert np.abs(l_jpg.astype(int) - smooth[..., :3].astype(int)).mean() < 3.0
+    one = encode_images(left, right, 0.5)
+    one.images, one.num_images = one.images[:1], 1
+    with pytest.raises(MessageError, match="1 images, expected 2"):
+        decode_images(one)
+
+
+def test_lcm_log_round_trip_and_truncation(tmp_path):
+    writer = LcmLogWriter(tmp_path / "a.lcmlog")
+    writer.write("A", b"hello", 0.5)
+    writer.write("BB", b"", 1.25)
+    writer.close()
+    assert list(LcmLogReader(tmp_path / "a.lcmlog")) == [(0.5, "A", b"hello"),
+                                                          (1.25, "BB", b"")]
+    data = (tmp_path / "a.lcmlog").read_bytes()
+    (tmp_path / "cut.lcmlog").write_bytes(data[:-3])
+    with pytest.raises(ValueError, match="cut short"):
+        list(LcmLogReader(tmp_path / "cut.lcmlog"))
+    (tmp_path / "bad.lcmlog").write_bytes(b"x" * 40)
+    with pytest.raises(ValueError, match="no LCM sync word at byte 0"):
+        list(LcmLogReader(tmp_path / "bad.lcmlog"))
+
+
+def test_workspace_clamps_length_and_tilt():
+    ws = Workspace(0.02, 0.2, np.deg2rad(60.0))
+    assert ws.contains([0.0, 0.0, 0.08])
+    np.testing.assert_allclose(ws.clamp([0.0, 0.0, 0.5]), [0.0, 0.0, 0.2])
+    np.testing.assert_allclose(ws.clamp([0.0, 0.0, 0.001]), [0.0, 0.0, 0.02])
+    p = ws.clamp([0.1, 0.0, 0.0])  # 90 deg tilt -> 60 deg, same length
+    assert np.linalg.norm(p) == pytest.approx(0.1)
+    assert np.degrees(np.arccos(p[2] / 0.1)) == pytest.approx(60.0)
+    with pytest.raises(ValueError, match="min_insertion"):
+        Workspace(0.2, 0.1, 0.5)
+
+
+# -- ports ------------------------------------------------------------------------------------
+
+def test_port_parity_with_the_sim_station():
+    scenario = load_scenario("default")
+    sim = _ports(MakeSimStation(scenario))
+    hardware = _ports(MakeHardwareStation(scenario, DrakeLcm("memq://")))
+    sim_names = {name for _, name in sim}
+    hw_names = {name for _, name in hardware}
+    assert SIM_ONLY_PORTS <= sim_names and not SIM_ONLY_PORTS & hw_names
+    assert HARDWARE_ONLY_PORTS <= hw_names and not HARDWARE_ONLY_PORTS & sim_names
+    shared_sim = {k: v for k, v in sim.items() if k[1] not in SIM_ONLY_PORTS}
+    shared_hw = {k: v for k, v in hardware.items() if k[1] not in HARDWARE_ONLY_PORTS}
+    assert shared_sim == shared_hw
+
+
+# -- the station over LCM ---------------------------------------------------------------------
+
+def _station_and_driver(scenario, velocity):
+    lcm = DrakeLcm("memq://")
+    builder = DiagramBuilder()
+    hw = builder.AddNamedSystem("hw", MakeHardwareStation(scenario, lcm))
+    driver = builder.AddNamedSystem("driver", MakeSimDriver(scenario, lcm))
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    hctx, dctx = hw.GetMyContextFromRoot(ctx), driver.GetMyContextFromRoot(ctx)
+    hw.GetInputPort("tip_velocity_command").FixValue(hctx, np.asarray(velocity, float))
+    hw.GetInputPort("roll_rate_command").FixValue(hctx, [0.0])
+    hw.GetInputPort("mode_command").FixValue(hctx, [0.0])
+    driver.GetInputPort("applied_wrench").FixValue(dctx, np.zeros(6))
+    driver.GetInputPort("buttons").FixValue(dctx, [0.0])
+    return sim, hw, hctx, driver, dctx
+
+
+def test_station_over_lcm_moves_the_tip_like_the_simulation():
+    scenario = load_scenario("default", overrides=NO_CAMERAS)
+    velocity = (0.01, 0.0, 0.005)
+    station = MakeSimStation(scenario)
+    sim = Simulator(station)
+    fix_inputs(station, sim.get_mutable_context(), tip_velocity=velocity)
+    lcm_sim, hw, hctx, driver, dctx = _station_and_driver(scenario, velocity)
+    times = np.arange(0.1, 1.0001, 0.1)
+    pure, linked, reported = [], [], []
+    for t in times:
+        sim.AdvanceTo(t)
+        lcm_sim.AdvanceTo(t)
+        pure.append(station.GetOutputPort("tip_pose").Eval(sim.get_context())
+                    .translation().copy())
+        linked.append(driver.GetOutputPort("tip_pose").Eval(dctx).translation().copy())
+        reported.append(hw.GetOutputPort("tip_pose").Eval(hctx).translation().copy())
+    pure, linked, reported = map(np.array, (pure, linked, reported))
+    assert np.linalg.norm(pure[-1] - pure[0]) > 0.008  # it moved ~1 cm
+    # The link adds a few ms of latency: within 0.2 mm of the simulation at 1.1 cm/s.
+    assert np.abs(pure - linked).max() < 2e-4
+    # ... and the station reports the driver's tip (2 ms old at most).
+    assert np.abs(reported - linked).max() < 1e-4
+    link = hw.GetOutputPort("link_status").Eval(hctx)
+    assert link.state is LinkState.OK and link.rejected == {}
+
+
+class _FakeDriver:
+    """Publishes hand-made status messages on the station's link and reads its commands."""
+
+    def __init__(self, scenario):
+        self.scenario = scenario
+        self.lcm = DrakeLcm("memq://")
+        self.station = MakeHardwareStation(scenario, self.lcm)
+        self.sim = Simulator(self.station)
+        self.ctx = self.sim.get_mutable_context()
+        self.commands = []
+        self.lcm.Subscribe(scenario.hardware.command_channel,
+                           lambda data: self.commands.append(lcmt_drake_signal.decode(data)))
+        fix_inputs_hw(self.station, self.ctx, (0.0, 0.0, 0.01))
+
+    def publish(self, msg):
+        self.lcm.Publish(self.scenario.hardware.status_channel, msg.encode(), None)
+
+    def run(self, until, status_every=None, p=(0.0, 0.0, 0.08)):
+        """Advance to `until`, publishing a fresh status every `status_every` s."""
+        t = self.ctx.get_time()
+        step = status_every or (until - t)
+        while t < until - 1e-9:
+            if status_every:
+                self.publish(encode_status(_status(t, p)))
+            t = min(until, t + step)
+            self.sim.AdvanceTo(t)
+
+    def link(self):
+        return self.station.GetOutputPort("link_status").Eval(self.ctx)
+
+    def last_command(self):
+        return decode_command(self.commands[-1], 1.0, 1.0, 1e9)
+
+
+def fix_inputs_hw(station, ctx, velocity):
+    station.GetInputPort("tip_velocity_command").FixValue(ctx, np.asarray(velocity, float))
+    station.GetInputPort("roll_rate_command").FixValue(ctx, [0.0])
+    station.GetInputPort("mode_command").FixValue(ctx, [0.0])
+
+
+def test_stale_and_lost_status_hold_then_comanipulation():
+    scenario = load_scenario("default", overrides=NO_CAMERAS)
+    fake = _FakeDriver(scenario)
+    fake.run(0.02)
+    assert fake.link().state is LinkState.NEVER
+    assert fake.last_command().mode == Mode.COMANIPULATION  # nothing moves before a status
+    fake.run(0.3, status_every=0.002)
+    assert fake.link().state is LinkState.OK
+    moving = fake.last_command()
+    assert moving.mode == Mode.TRACK and not moving.hold
+    assert np.linalg.norm(moving.v_ref) > 0.005  # the commanded 1 cm/s
+    # The driver stops publishing: hold after 50 ms ...
+    fake.run(0.36)
+    link = fake.link()
+    assert link.state is LinkState.STALE and "holding" in link.reason
+    held = [c for c in (decode_command(m, 1, 1, 1e9) for m in fake.commands)
+            if c.time > 0.351]
+    assert len(held) >= 3
+    assert all(c.hold and c.mode == Mode.TRACK and np.allclose(c.v_ref, 0.0) for c in held)
+    assert all(np.allclose(c.p_ref, held[0].p_ref) for c in held)  # frozen, no motion
+    # ... comanipulation after 500 ms, saying why.
+    fake.run(0.9)
+    link = fake.link()
+    assert link.state is LinkState.LOST and "comanipulation" in link.reason
+    assert fake.last_command().mode == Mode.COMANIPULATION
+    # A fresh status: tracking resumes.
+    fake.run(1.0, status_every=0.002)
+    assert fake.link().state is LinkState.OK
+    assert fake.last_command().mode == Mode.TRACK
+
+
+def test_malformed_and_out_of_order_status_are_rejected_and_counted():
+    scenario = load_scenario("default", overrides=NO_CAMERAS)
+    fake = _FakeDriver(scenario)
+    fake.run(0.1, status_every=0.002, p=(0.0, 0.0, 0.08))
+    good = fake.station.GetOutputPort("tip_pose").Eval(fake.ctx).translation().copy()
+    t = fake.ctx.get_time()
+    short = encode_status(_status(t + 0.001))
+    short.dim, short.val, short.coord = 3, short.val[:3], short.coord[:3]
+    nan = encode_status(_status(t + 0.001))
+    nan.val = [*nan.val[:2], float("nan"), *nan.val[3:]]
+    far = encode_status(_status(t + 0.001, p=(0.0, 0.0, 2.0)))
+    backwards = encode_status(_status(t - 0.05, p=(0.0, 0.01, 0.08)))
+    for msg in (short, nan, far, backwards):
+        fake.publish(msg)
+    fake.lcm.Publish(scenario.hardware.status_channel, b"not lcm", None)
+    fake.sim.AdvanceTo(t + 0.004)
+    link = fake.link()
+    assert link.rejected == {"layout": 1, "not_finite": 1, "out_of_range": 1,
+                             "out_of_order": 1, "undecodable": 1}
+    np.testing.assert_allclose(fake.station.GetOutputPort("tip_pose").Eval(fake.ctx)
+                               .translation(), good)  # none of them got through
+
+
+def test_commands_are_clamped_to_the_speed_limit_and_the_workspace():
+    scenario = load_scenario("default", overrides=NO_CAMERAS)
+    fake = _FakeDriver(scenario)
+    fix_inputs_hw(fake.station, fake.ctx, (0.0, 0.0, 1.0))  # 1 m/s inwards, 50x the limit
+    fake.run(2.0, status_every=0.002, p=(0.0, 0.0, 0.19))  # the tip near max insertion
+    commands = [decode_command(c, 1, 1, 1e9) for c in fake.commands]
+    v_max = scenario.servo.tip_speed_limit_m_per_s
+    assert max(np.linalg.norm(c.v_ref) for c in commands) <= v_max * (1 + 1e-6)
+    assert max(np.linalg.norm(c.p_ref) for c in commands) <= \
+        scenario.hardware.max_insertion_m + 1e-9
+    assert commands[-1].p_ref[2] == pytest.approx(scenario.hardware.max_insertion_m)
+
+
+def test_driver_watchdog_and_rejected_commands():
+    scenario = load_scenario("default", overrides=NO_CAMERAS)
+    lcm = DrakeLcm("memq://")
+    driver = MakeSimDriver(scenario, lcm)
+    sim = Simulator(driver)
+    ctx = sim.get_mutable_context()
+    driver.GetInputPort("applied_wrench").FixValue(ctx, np.zeros(6))
+    driver.GetInputPort("buttons").FixValue(ctx, [0.0])
+    receiver = driver.GetSubsystemByName("command_receiver")
+    rctx = receiver.GetMyContextFromRoot(ctx)
+    channel = scenario.hardware.command_channel
+    p = np.array([0.0, 0.0, 0.08])
+    for k in range(50):  # 0.1 s of good commands at 2 ms
+        t = 0.002 * k
+        lcm.Publish(channel, encode_command(RobotCommand(t, p, np.zeros(3), np.zeros(3), 0.0,
+                                                         300.0, 0)).encode(), None)
+        sim.AdvanceTo(t + 0.002)
+    assert receiver.GetOutputPort("reference").Eval(rctx)[10] == Mode.TRACK
+    bad = encode_command(RobotCommand(0.2, p, np.zeros(3), np.zeros(3), 0.0, 300.0, 0))
+    bad.val = [*bad.val[:11], 7.0, 0.0]  # mode 7
+    lcm.Publish(channel, bad.encode(), None)
+    lcm.Publish(channel, encode_command(RobotCommand(0.01, p, np.zeros(3), np.zeros(3), 0.0,
+                                                     300.0, 0)).encode(), None)  # old
+    sim.AdvanceTo(0.104)
+    assert receiver.counts(rctx)["rejected"] == {"out_of_range": 1, "out_of_order": 1}
+    sim.AdvanceTo(0.25)  # no command for > 100 ms: the watchdog
+    assert receiver.GetOutputPort("reference").Eval(rctx)[10] == Mode.COMANIPULATION
+
+
+# -- the closed loop over LCM, recording and replay -------------------------------------------
+
+def _loop(scenario, duration, **kw):
+    loop = MakeClosedLoop(scenario, instructions=TRACK_RIGHT, **kw)
+    sim = Simulator(loop.diagram)
+    sim.AdvanceTo(duration)
+    return loop, sim.get_context()
+
+
+def test_closed_loop_over_lcm_follows_the_simulated_path():
+    """The unchanged controller (oracle-3d: the simulated driver's truth) re-centres the tool
+    over LCM along the path it takes in the simulation."""
+    scenario = load_scenario("default", overrides=TOOL_IN_C)
+    paths = {}
+    for hardware in (False, True):
+        loop, ctx = _loop(scenario, 4.0, oracle="oracle-3d", hardware=hardware)
+        paths[hardware] = np.array([s.tip_I for s in loop.recorder.log.samples])
+    sim, lcm = paths[False], paths[True]
+    assert len(sim) == len(lcm)
+    assert np.linalg.norm(sim[-1] - sim[0]) > 0.01  # the scope moved > 1 cm
+    # The link adds ~6 ms of latency (status 2 ms, command 4 ms) at <= 2 cm/s.
+    assert np.linalg.norm(sim - lcm, axis=1).max() < 5e-4
+    link = loop.station.GetOutputPort("link_status").Eval(
+        loop.station.GetMyContextFromRoot(ctx))
+    assert link.ok and link.rejected == {}
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """5 s of the full-vision re-centring loop, simulated and over LCM (recorded)."""
+    scenario = load_scenario("default", overrides=TOOL_IN_C)
+    folder = tmp_path_factory.mktemp("session")
+    runs = {hardware: _loop(scenario, 5.0, hardware=hardware,
+                            record=folder if hardware else None)
+            for hardware in (False, True)}
+    runs[True][0].session.close()
+    return scenario, runs, folder
+
+
+def test_full_vision_loop_over_lcm_behaves_like_the_simulation(recorded):
+    """With vision the paths part (a few ms of lag can make the localizer pick the other jaw
+    in a frame), so compare behaviour: the same re-centring, in about the same time."""
+    scenario, runs, _ = recorded
+    config = scenario.supervisor_config()
+    reports = {hw: compute_report(loop.recorder.log, config, 0.02, RCM_BOUND_M)
+               for hw, (loop, _) in runs.items()}
+    sim, lcm = reports[False], reports[True]
+    assert len(sim["correction_times_s"]["image"]) == len(lcm["correction_times_s"]["image"]) == 1
+    assert abs(sim["correction_times_s"]["image"][0]
+               - lcm["correction_times_s"]["image"][0]) < 0.5
+    for loop, _ in runs.values():
+        assert loop.recorder.log.samples[-1].mode == "holding"
+    assert abs(sim["zone_presence"]["image"]["A"] - lcm["zone_presence"]["image"]["A"]) < 0.1
+    assert lcm["max_tip_speed_m_s"] <= 0.02 * 1.05 and lcm["safety_violations"] == 0
+    loop, ctx = runs[True]
+    link = loop.station.GetOutputPort("link_status").Eval(
+        loop.station.GetMyContextFromRoot(ctx))
+    assert link.ok and link.rejected == {}
+
+
+def test_recorded_session_replays_through_the_controller(recorded, tmp_path):
+    scenario, _, folder = recorded
+    info = read_session(folder)
+    assert info["frames"] >= 30 and info["events"] > 3000
+    report = replay_session(scenario, folder, out_dir=tmp_path, progress=False)
+    assert report["commands_compared"] > 1500
+    # The same controller on the recorded status and video sends the recorded commands.
+    assert report["velocity_difference_rms_m_s"] < 0.01 * report["recorded_speed_rms_m_s"]
+    assert json.loads((tmp_path / "replay_report.json").read_text())["commands_compared"]
+
+
+def test_replay_of_a_folder_that_is_not_a_session(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not a recorded session"):
+        replay_session(load_scenario("default"), tmp_path)
+
+
+# -- the capture path -------------------------------------------------------------------------
+
+def test_interleaved_video_through_the_capture_path(tmp_path):
+    """Rendered stereo pairs -> row-interleaved frames in a video file -> the hardware
+    station's framegrabber path (split, rows upsampled, rectified) -> the pairs again."""
+    scenario = load_scenario("default", overrides={"surgeon.enabled": False})
+    station = MakeSimStation(scenario)
+    sim = Simulator(station)
+    ctx = sim.get_mutable_context()
+    fix_inputs(station, ctx, tip_velocity=(0.0, 0.01, 0.0))
+    pairs = []
+    for k in range(3):
+        sim.AdvanceTo(0.1 * k + 0.002)
+        pairs.append([np.asarray(station.GetOutputPort(f"{side}_image").Eval(ctx).data)
+                      [..., 2::-1].copy() for side in ("left", "right")])
+    h, w = pairs[0][0].shape[:2]
+    video = tmp_path / "grab.mkv"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), 60.0, (w, h))
+    for left, right in pairs:
+        frame = np.empty_like(left)
+        frame[0::2], frame[1::2] = left[0::2], right[1::2]  # the framegrabber's rows
+        writer.write(frame)
+    writer.release()
+    # A calibration of the simulated camera (no distortion, the right camera 1.6 mm along x).
+    f = w / 2 / np.tan(np.deg2rad(scenario.endoscope.field_of_view_deg) / 2)
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    calibration = StereoCalibration((w, h), K, np.zeros(5), K, np.zeros(5), np.eye(3),
+                                    np.array([-0.0016, 0.0, 0.0]))
+    path = calibration.save(tmp_path / "calibration.json")
+    hw_scenario = load_scenario("default", overrides={
+        "hardware.camera": str(video), "hardware.camera_layout": "interleaved",
+        "hardware.calibration_file": str(path), "camera.frame_rate_hz": 10.0})
+    hardware = MakeHardwareStation(hw_scenario, DrakeLcm("memq://"))
+    hsim = Simulator(hardware)
+    hctx = hsim.get_mutable_context()
+    fix_inputs_hw(hardware, hctx, (0.0, 0.0, 0.0))
+    for k, (left, right) in enumerate(pairs):
+        hsim.AdvanceTo(0.1 * k + 0.001)
+        got = [np.asarray(hardware.GetOutputPort(f"{side}_image").Eval(hctx).data)[..., 2::-1]
+               for side in ("left", "right")]
+        expected = calibration.rectify(*split_interleaved(
+            np.where(np.arange(h)[:, None, None] % 2 == 0, left, right).astype(np.uint8)))
+        np.testing.assert_array_equal(got[0], expected[0])
+        np.testing.assert_array_equal(got[1], expected[1])
+        # ... and the views come back close to the rendered ones (the rows were halved).
+        for view, original in zip(got, (left, right), strict=True):
+            assert np.abs(view.astype(int) - original.astype(int)).mean() < 4.0
+        assert hardware.GetOutputPort("image_time").Eval(hctx)[0] == pytest.approx(0.1 * k)
+
+
+# -- the command line ---------------------------------------------------------------------------
+
+def test_cli_hardware_sim_driver_and_refusals(tmp_path, capsys):
+    out = tmp_path / "hw"
+    assert main(["hardware", "--sim-driver", "--duration", "1", "--quiet", "--no-replay",
+                 "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["loop"]["station"] == "hardware+sim-driver"
+    assert report["link"]["status_accepted"] > 400 and report["link"]["state"] == "ok"
+    assert "robot link: ok" in capsys.readouterr().out
+    assert main(["hardware", "--duration", "1"]) == 2
+    assert "memq://" in capsys.readouterr().err
+    assert main(["hardware", "--replay", str(tmp_path)]) == 2
+    assert "not a recorded session" in capsys.readouterr().err
+    assert main(["hardware", "--set", "hardware.lcm_url=udpm://239.255.76.67:7667"]) == 2
+    assert "ttl=0" in capsys.readouterr().err
+
+
+def test_utime():
+    assert utime(1.5) == 1_500_000
