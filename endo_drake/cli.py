@@ -347,6 +347,16 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_loop_args(parser: argparse.ArgumentParser, oracle_help: str) -> None:
+    """--seed, --method and --oracle of the closed-loop jobs."""
+    parser.add_argument("--seed", type=int, default=0, help="surgeon plan and oracle noise")
+    parser.add_argument("--method", choices=["ibvs", "ibvs_dc", "ibvs_3d", "pbvs", "hybrid"],
+                        default=None, help="servo law (default: the scenario's)")
+    parser.add_argument("--oracle", nargs="?", const="oracle-2d",
+                        choices=["none", "oracle-2d", "oracle-3d"], default="none",
+                        help=oracle_help)
+
+
 def _link_line(link: dict) -> str:
     lat = link["status_latency"]
     line = (f"robot link: {link['state']} ({link['reason']}); status {link['status_accepted']} "
@@ -646,13 +656,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_out(sim, "simulate")
     sim.add_argument("--duration", type=_positive, default=60.0,
                      help="simulated time, s (default: %(default)s)")
-    sim.add_argument("--seed", type=int, default=0, help="surgeon plan and oracle noise")
-    sim.add_argument("--method", choices=["ibvs", "ibvs_dc", "ibvs_3d", "pbvs", "hybrid"],
-                     default=None, help="servo law (default: the scenario's)")
-    sim.add_argument("--oracle", nargs="?", const="oracle-2d",
-                     choices=["none", "oracle-2d", "oracle-3d"], default="none",
-                     help="replace the vision stages by the simulator's truth (--oracle alone: "
-                          "oracle-2d, noisy projected tips; oracle-3d: exact s^c)")
+    _add_loop_args(sim, "replace the vision stages by the simulator's truth (--oracle alone: "
+                        "oracle-2d, noisy projected tips; oracle-3d: exact s^c)")
     sim.add_argument("--instruct", type=_instruction, action="append", default=[],
                      metavar="TIME:PHRASE", help="an instruction at a time, e.g. "
                      "'20:zoom in' (repeatable)")
@@ -683,13 +688,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="record the session (LCM log of the robot channels + the video)")
     hw.add_argument("--duration", type=_positive, default=None,
                     help="s (default: 60, or the whole recorded session with --replay)")
-    hw.add_argument("--seed", type=int, default=0, help="the simulated surgeon's plan")
-    hw.add_argument("--method", choices=["ibvs", "ibvs_dc", "ibvs_3d", "pbvs", "hybrid"],
-                    default=None, help="servo law (default: the scenario's)")
-    hw.add_argument("--oracle", nargs="?", const="oracle-2d",
-                    choices=["none", "oracle-2d", "oracle-3d"], default="none",
-                    help="with --sim-driver: the simulated driver's truth instead of the "
-                         "vision stages (tests the link fast)")
+    _add_loop_args(hw, "with --sim-driver: the simulated driver's truth instead of the vision "
+                       "stages (tests the link fast)")
     hw.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay")
     hw.add_argument("--quiet", action="store_true", help="no progress bar")
     hw.set_defaults(func=_cmd_hardware)

@@ -126,8 +126,9 @@ def endoscope_outputs(status: RobotStatus, X_TC: RigidTransform) -> dict:
     q = [float(np.arctan2(p[0], p[2])), float(np.arctan2(-p[1], np.hypot(p[0], p[2]))), l,
          roll_angle(status.R_IT)]
     R_CI = X_IC.rotation().inverse().matrix()
-    p_TC_I = X_IC.translation() - p
-    v_C = status.v_IT + np.cross(status.w_IT, p_TC_I)
+    w, r = status.w_IT, X_IC.translation() - p
+    v_C = status.v_IT + np.array([w[1] * r[2] - w[2] * r[1], w[2] * r[0] - w[0] * r[2],
+                                  w[0] * r[1] - w[1] * r[0]])
     twist = np.concatenate([R_CI @ v_C, R_CI @ status.w_IT])
     z = status.R_IT[:, 2]
     s = min(float(-p @ z), 0.0)  # the shaft runs from the tip along -z of {t}
@@ -146,6 +147,7 @@ class _Received:
     last_raw: bytes = b""
     duplicates: int = 0
     up_since: float = np.inf  # station time of the first status after the latest gap
+    outputs: dict | None = None  # endoscope_outputs of `status`
 
     def __deepcopy__(self, memo) -> _Received:
         return self
@@ -168,6 +170,7 @@ class StatusReceiver(LeafSystem):
         super().__init__()
         self.queue = _Queue(lcm, channel)
         self.X_TC, self.initial, self.max_tip_distance = X_TC, initial, max_tip_distance
+        self._initial_outputs = endoscope_outputs(initial, X_TC)
         self.timeout_s, self.comanipulation_after_s = timeout_s, comanipulation_after_s
         #: after a gap, the reference follows the tip for this long before tracking resumes
         self.resync_s = 2.5 * period
@@ -201,7 +204,8 @@ class StatusReceiver(LeafSystem):
         return received.status or self.initial
 
     def _outputs(self, context) -> dict:
-        return endoscope_outputs(self._status(context), self.X_TC)
+        received = context.get_abstract_state(self._state).get_value()
+        return received.outputs if received.outputs is not None else self._initial_outputs
 
     def _arm_state(self, context, output: BasicVector) -> None:
         s = self._status(context)
@@ -217,7 +221,7 @@ class StatusReceiver(LeafSystem):
         status, received_at = old.status, old.received_at
         accepted, rejected, last_error = old.accepted, dict(old.rejected), old.last_error
         last_raw, duplicates, up_since = old.last_raw, old.duplicates, old.up_since
-        now = context.get_time()
+        now, fresh = context.get_time(), False
         for raw in self.queue.drain():
             try:
                 new = decode_status(raw, self.max_tip_distance)
@@ -235,12 +239,13 @@ class StatusReceiver(LeafSystem):
                 continue
             if status is None or now - received_at > self.timeout_s:
                 up_since = now  # the link comes (back) up
-            status, received_at, last_raw = new, now, raw
+            status, received_at, last_raw, fresh = new, now, raw, True
             accepted += 1
             self.latencies.append(now - new.time)
         state.get_mutable_abstract_state(self._state).set_value(_Received(
             status, received_at, accepted, tuple(sorted(rejected.items())), last_error,
-            last_raw, duplicates, up_since))
+            last_raw, duplicates, up_since,
+            endoscope_outputs(status, self.X_TC) if fresh else old.outputs))
 
     def _link(self, received: _Received | None, now: float) -> LinkStatus:
         if received is None or received.status is None:
@@ -270,8 +275,9 @@ class StatusReceiver(LeafSystem):
         status = self._link(context.get_abstract_state(self._state).get_value(),
                             context.get_time())
         if status.state is not self._last_state:
-            (log.info if status.ok else log.warning)("robot link at %.3f s: %s",
-                                                     context.get_time(), status.reason)
+            quiet = status.state in (LinkState.OK, LinkState.SYNC)
+            (log.info if quiet else log.warning)("robot link at %.3f s: %s",
+                                                 context.get_time(), status.reason)
             self._last_state = status.state
         return status
 

@@ -170,14 +170,23 @@ def _signal(fields: tuple[str, ...], values: np.ndarray, t: float) -> lcmt_drake
     return msg
 
 
+def _decoded(msg, lcm_type, what: str):
+    """`msg` itself, or its bytes decoded as `lcm_type`.
+
+    Raises:
+        MessageError("undecodable"): the bytes are not such a message."""
+    if not isinstance(msg, (bytes, bytearray)):
+        return msg
+    try:
+        return lcm_type.decode(bytes(msg))
+    except Exception as error:  # any decoding failure is a bad message
+        raise MessageError("undecodable", f"{what}: not an {lcm_type.__name__} "
+                                          f"({error})") from error
+
+
 def _values(msg, fields: tuple[str, ...], what: str) -> tuple[float, np.ndarray]:
     """(timestamp s, values) of an lcmt_drake_signal (or its bytes) with this layout."""
-    if isinstance(msg, (bytes, bytearray)):
-        try:
-            msg = lcmt_drake_signal.decode(bytes(msg))
-        except Exception as error:  # any decoding failure is a bad message
-            raise MessageError("undecodable",
-                               f"{what}: not an lcmt_drake_signal ({error})") from error
+    msg = _decoded(msg, lcmt_drake_signal, what)
     if msg.dim != len(fields) or len(msg.val) != len(fields) or len(msg.coord) != len(fields):
         raise MessageError("layout", f"{what}: {msg.dim} values ({len(msg.val)} given), "
                                      f"expected {len(fields)}")
@@ -346,12 +355,7 @@ def decode_images(msg) -> tuple[float, np.ndarray, np.ndarray]:
     Raises:
         MessageError: not two images of one size, or an image that does not decode.
     """
-    if isinstance(msg, (bytes, bytearray)):
-        try:
-            msg = lcmt_image_array.decode(bytes(msg))
-        except Exception as error:  # any decoding failure is a bad message
-            raise MessageError("undecodable",
-                               f"images: not an lcmt_image_array ({error})") from error
+    msg = _decoded(msg, lcmt_image_array, "images")
     if msg.num_images != 2 or len(msg.images) != 2:
         raise MessageError("layout", f"images: {msg.num_images} images, expected 2 (left, "
                                      f"right)")

@@ -159,7 +159,10 @@ class StatusEncoder(LeafSystem):
         twist = self.GetInputPort("camera_twist").Eval(context)
         R_IC = X_IC.rotation().matrix()
         w_I = R_IC @ twist[3:]
-        v_I = R_IC @ twist[:3] - np.cross(w_I, X_IC.translation() - X_IT.translation())
+        r = X_IC.translation() - X_IT.translation()
+        v_I = R_IC @ twist[:3] - np.array([w_I[1] * r[2] - w_I[2] * r[1],
+                                           w_I[2] * r[0] - w_I[0] * r[2],
+                                           w_I[0] * r[1] - w_I[1] * r[0]])
         x = self.GetInputPort("arm_state").Eval(context)
         buttons = int(round(float(self.GetInputPort("buttons").Eval(context)[0])))
         return RobotStatus(context.get_time(), X_IT.translation(),
