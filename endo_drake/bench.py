@@ -79,7 +79,10 @@ def stages() -> dict[str, Callable[[], Callable[[], object]]]:
         rng = np.random.default_rng(0)
         scenes = [random_scene(rng, (256, 256), n_tools=2) for _ in range(16)]
         it = iter(range(10**9))
-        return lambda: localize(scenes[next(it) % 16].mask, scenes[0].content)
+        def run():
+            scene = scenes[next(it) % 16]
+            return localize(scene.mask, scene.content)
+        return run
 
     def stereo_two_tips_1080p():
         from endo_drake.vision.stereo import match_disparity

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from endo_drake.vision.content import content_from_circle, find_content_area
+from endo_drake.vision.content import border_distance, content_from_circle, find_content_area
 from endo_drake.vision.metrics import evaluate_frames, match_frame
 from endo_drake.vision.skeleton_graph import build_graph, skeletonize_mask
 from endo_drake.vision.synthetic import SyntheticTool, draw_tool, random_scene
@@ -244,3 +244,68 @@ def test_synthetic_tool_tips_are_at_the_jaw_ends():
     x, y = t.tips[0]
     assert abs(x - (100 + 30 + 0.8 * 6)) < 1e-9 and abs(y - 128) < 1e-9
     assert mask[128, int(x) - 2] and not mask[128, int(x) + 3]
+
+
+# -- real-mask shapes (found on the CholecSeg8k frames) ----------------------------------------
+
+def test_jaws_that_meet_at_the_front_give_both_tips():
+    """Open jaws whose tips touch in the mask (CholecSeg8k frames 0 and 7): a hole between
+    them and a leaf only on the jaw that reaches beyond; the other jaw's tip is where the
+    hole ends."""
+    mask, content = scene()
+    cv2.line(mask, (0, 128), (150, 128), 1, 14)  # the shaft, from the border
+    cv2.line(mask, (150, 119), (186, 104), 1, 4)  # upper jaw: it ends on the lower one
+    cv2.line(mask, (150, 137), (187, 105), 1, 4)  # lower jaw ...
+    cv2.line(mask, (187, 105), (212, 98), 1, 4)  # ... reaching beyond
+    _, holes = cv2.connectedComponents((1 - mask).astype(np.uint8), connectivity=4)
+    ys, xs = np.nonzero((holes != holes[0, 0]) & (mask == 0))
+    hole_end = (xs.max(), ys[xs == xs.max()].mean())  # where the jaws meet
+    inst = localize(mask & content, content)
+    assert len(inst) == 1 and len(inst[0].tips) == 2
+    near, far = sorted(inst[0].tips)
+    assert np.hypot(far[0] - 214, far[1] - 97) < 6.4  # the lower jaw's end
+    assert np.hypot(near[0] - hole_end[0], near[1] - hole_end[1]) < 6.4
+
+
+def test_a_window_in_a_closed_jaw_is_not_a_tip():
+    """A fenestrated grasper, closed: a slot in the jaw, the mask solid in front of it."""
+    mask, content = scene()
+    cv2.line(mask, (0, 128), (200, 128), 1, 14)
+    cv2.ellipse(mask, (170, 128), (14, 3), 0, 0, 360, 0, -1)  # the window
+    inst = localize(mask & content, content)
+    assert len(inst) == 1 and len(inst[0].tips) == 1
+    assert np.hypot(inst[0].tips[0][0] - 207, inst[0].tips[0][1] - 128) < 6.4
+
+
+def test_a_hooked_end_gives_its_extreme_point():
+    """A U-shaped end (a clip applier with one jaw lost by the segmenter): the tip is the
+    bend, the tool's extreme point, not where the skeleton stops after turning back."""
+    mask, content = scene()
+    cv2.line(mask, (0, 128), (150, 128), 1, 10)
+    pts = np.array([(150, 128), (190, 128), (196, 122), (191, 116), (178, 116)], np.int32)
+    cv2.polylines(mask, [pts], False, 1, 4)
+    inst = localize(mask & content, content)
+    assert len(inst) == 1
+    (x, y), = inst[0].tips
+    assert x > 194 and 115 < y < 129
+
+
+def test_a_tool_that_stops_just_short_of_the_border_is_kept():
+    mask, content = scene()
+    t = tool(mask, "left", (6, 128), (120, 118), opening=0.0)
+    near_border = border_distance(content) < 0.06 * 123  # the segmenter lost the rim pixels
+    mask[near_border] = 0
+    inst = localize(mask & content, content)
+    assert_found(inst, [t], mask.shape)
+
+
+def test_a_window_at_the_front_of_a_closed_jaw_gives_the_front():
+    """The window reaches almost to the front (CholecSeg8k frame 16): the skeleton ends in the
+    loop round it, whose far junction is refined outwards to the tool's end."""
+    mask, content = scene()
+    cv2.line(mask, (0, 128), (200, 128), 1, 14)
+    cv2.ellipse(mask, (186, 128), (12, 3), 0, 0, 360, 0, -1)
+    inst = localize(mask & content, content)
+    assert len(inst) == 1 and len(inst[0].tips) == 1
+    # at the mask's end (x = 207), not at the junction a few px behind it
+    assert np.hypot(inst[0].tips[0][0] - 207, inst[0].tips[0][1] - 128) < 2.0

@@ -111,11 +111,15 @@ def test_bench_writes_the_contract(tmp_path):
 def test_real_cholecseg_frames():
     summary, per_frame = localize_eval.real_eval()
     assert summary["frames"] == 20 and len(per_frame) == 20
-    iou = summary["iou"]
-    # Measured 1.00 / 0.89 / 0.94 (see the closing note); a floor against regressions.
-    assert iou["precision"] >= 0.95 and iou["recall"] >= 0.85
-    assert iou["frames_with_a_correct_tip"] >= 0.9
-    assert iou["side_accuracy"] == 1.0
+    iou, near = summary["iou"], summary["distance"]
+    # The targets, for the paper's boxes and within 2.5 % of the width ...
+    for s in (iou, near):
+        assert s["precision"] >= 0.95 and s["recall"] >= 0.9
+        assert s["frames_with_a_correct_tip"] >= 0.97 and s["side_accuracy"] == 1.0
+    # ... and what we measure: every annotated tip within 2.5 % of the width (27 in 18
+    # frames: jaws meeting in a loop, a window at a jaw's front, a hooked clip applier and a
+    # tool that stops short of the border among them).
+    assert (near["tp"], near["fp"], near["fn"]) == (27, 0, 0)
     names = {name for name, *_ in per_frame}
     assert {"video01_000003", "video01_000004"} <= names
     for name, _, result, tools in per_frame:

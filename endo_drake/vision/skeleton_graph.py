@@ -92,6 +92,22 @@ class SkeletonGraph:
         del self.adj[node]
         del self.pos[node]
 
+    def has_cycle(self) -> bool:
+        """Whether any edge closes a cycle (a self-loop, parallel edges, a ring)."""
+        root = {n: n for n in self.pos}
+
+        def find(n: int) -> int:
+            while root[n] != n:
+                root[n] = root[root[n]]
+                n = root[n]
+            return n
+        for e in self.edges.values():
+            a, b = find(e.u), find(e.v)
+            if a == b:
+                return True
+            root[a] = b
+        return False
+
     def reachable(self, starts: list[int] | set[int]) -> set[int]:
         """The nodes connected to any of `starts` (depth-first search)."""
         seen, stack = set(starts), list(starts)

@@ -82,7 +82,7 @@ def _tangent(path: np.ndarray, window: int) -> np.ndarray:
     return d / n if n > 0 else np.zeros(2)
 
 
-_BORDER_CACHE: dict[tuple, np.ndarray] = {}
+_BORDER_CACHE: dict[tuple, object] = {}  # border distances and their gradients
 
 
 def _border_distance_cached(content: np.ndarray) -> np.ndarray:
@@ -93,6 +93,17 @@ def _border_distance_cached(content: np.ndarray) -> np.ndarray:
             _BORDER_CACHE.pop(next(iter(_BORDER_CACHE)))
         _BORDER_CACHE[key] = border_distance(content)
         _BORDER_CACHE[key].setflags(write=False)
+    return _BORDER_CACHE[key]
+
+
+def _border_gradient_cached(content: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(d/dx, d/dy) of the content's border distance, remembered with it."""
+    key = ("gradient", content.shape, hash(np.packbits(content).tobytes()))
+    if key not in _BORDER_CACHE:
+        if len(_BORDER_CACHE) >= 16:
+            _BORDER_CACHE.pop(next(iter(_BORDER_CACHE)))
+        gy, gx = np.gradient(_border_distance_cached(content).astype(float))
+        _BORDER_CACHE[key] = (gx, gy)
     return _BORDER_CACHE[key]
 
 
@@ -127,12 +138,58 @@ class _Pipeline:
     # -- mask and entries ----------------------------------------------------------------------
 
     def clean_mask(self) -> None:
-        """Keep the mask's islands that touch the content border."""
+        """Keep the mask's islands that touch the content border. An island that stops just
+        short of it (within a tenth of the radius: the segmenter lost the tool's last pixels
+        at the dark rim, or tissue hides it there) and is not a speck is the end of a tool
+        too: a bridge as wide as the island joins it to the border."""
         ring = self.dist_border <= self.band
-        _, labels = cv2.connectedComponents(self.mask.astype(np.uint8), connectivity=8)
-        touching = np.unique(labels[self.mask & ring])
-        touching = touching[touching > 0]
-        self.mask = np.isin(labels, touching) & self.mask
+        mask8 = self.mask.astype(np.uint8)
+        n, labels = cv2.connectedComponents(mask8, connectivity=8)
+        touching = set(np.unique(labels[self.mask & ring]).tolist()) - {0}
+        keep = np.isin(labels, list(touching)) & self.mask
+        if n - 1 == len(touching):
+            self.mask = keep
+            return
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(mask8, connectivity=8)
+        near, min_area = 0.1 * self.radius, np.pi * (0.02 * self.radius) ** 2
+        for label in range(1, n):
+            if label in touching or stats[label, cv2.CC_STAT_AREA] < min_area:
+                continue
+            x0, y0, bw, bh = (int(v) for v in stats[label, :4])
+            box = (slice(y0, y0 + bh), slice(x0, x0 + bw))
+            island = labels[box] == label
+            ys, xs = np.nonzero(island)
+            d = self.dist_border[box][ys, xs]
+            k = int(np.argmin(d))
+            if d[k] > near:
+                continue
+            start = np.array([x0 + xs[k], y0 + ys[k]], float)
+            end = self._to_border(start, 2.0 * near)
+            inner = cv2.distanceTransform(np.pad(island, 1).astype(np.uint8), cv2.DIST_L2, 3)
+            width = max(1, int(round(float(inner.max()))))
+            bridge = np.zeros(keep.shape, np.uint8)
+            cv2.line(bridge, tuple(int(v) for v in np.round(start)),
+                     tuple(int(v) for v in np.round(end)), 1, width)
+            keep[box] |= island
+            keep |= bridge.astype(bool) & self.content
+        self.mask = keep
+
+    def _to_border(self, p: np.ndarray, max_length: float) -> np.ndarray:
+        """From p down the border distance's gradient to the content border (at most
+        max_length px)."""
+        gx, gy = _border_gradient_cached(self.content)
+        q = p.copy()
+        for _ in range(int(np.ceil(max_length))):
+            x = int(np.clip(round(q[0]), 0, self.w - 1))
+            y = int(np.clip(round(q[1]), 0, self.h - 1))
+            if self.dist_border[y, x] <= 0.5:
+                break
+            step = np.array([gx[y, x], gy[y, x]])
+            norm = np.linalg.norm(step)
+            if norm < 1e-9:
+                break
+            q = q - step / norm
+        return q
 
     def entry_zone(self) -> np.ndarray:
         """Mask pixels near the border, within the band plus 1.5 local half-widths."""
@@ -405,6 +462,110 @@ class _Pipeline:
         node = max(others, key=others.get)
         return node, others[node]
 
+    def loop_tips(self, g: SkeletonGraph, entry: int, labels: dict[int, set[int]],
+                  entries: set[int], tips: list[tuple[int, float]]) -> list[tuple[int, float]]:
+        """Jaws that meet at the front: the mask has a hole between them, so the skeleton
+        closes a cycle and one jaw's tip has no leaf. For each cycle of this entry's tool
+        (longer than twice the local half-width, no edge of another entry) the point half
+        way round it from its base is a tip candidate, unless an existing tip is within a
+        half-width of it. Returns new (node, path length) pairs (the nodes are added to g)."""
+        dist, parent = {entry: 0.0}, {entry: None}
+        heap = [(0.0, entry)]
+        while heap:
+            d, n = heapq.heappop(heap)
+            if d > dist.get(n, np.inf) or (n != entry and n in entries):
+                continue
+            for eid in g.adj[n]:
+                if labels.get(eid, {entry}) - {entry}:
+                    continue
+                m = g.edges[eid].other(n)
+                nd = d + g.edges[eid].length
+                if nd < dist.get(m, np.inf):
+                    dist[m], parent[m] = nd, eid
+                    heapq.heappush(heap, (nd, m))
+        tree = {eid for eid in parent.values() if eid is not None}
+        owner = self._nearest_entry(g, entries)
+        found: list[tuple[int, float]] = []
+        taken = [np.asarray(g.pos[n], float) for n, _ in tips]
+        for eid, e in list(g.edges.items()):
+            if eid in tree or e.u == e.v or e.u not in dist or e.v not in dist \
+                    or labels.get(eid, {entry}) - {entry}:
+                continue
+            base = self._common_ancestor(g, parent, e.u, e.v)
+            tree_edges = self._tree_path(g, parent, e.u, base) + self._tree_path(
+                g, parent, e.v, base)
+            nodes = {e.u, e.v, *(n for i in tree_edges for n in (g.edges[i].u, g.edges[i].v))}
+            if any(owner.get(n) != entry for n in nodes - {entry}) or nodes & self.split_nodes:
+                continue  # two tools that touch or cross enclose the hole: not a jaw
+            cycle = dist[e.u] + dist[e.v] + e.length - 2.0 * dist[base]
+            t = 0.5 * (dist[e.v] + e.length - dist[e.u])  # arc length from u to the antipode
+            path = e.path_from(e.u)
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0),
+                                                                  axis=1))])
+            k = int(np.clip(np.searchsorted(arc, t), 0, len(path) - 1))
+            point = np.asarray(path[k], float)
+            if cycle < 2.0 * self.hw(point):
+                continue
+            if any(np.linalg.norm(point - q) <= self.hw(point) for q in taken):
+                continue
+            # Open jaws: half way round, the mask is a jaw's thin tip. A window in a closed
+            # jaw (a fenestrated grasper): there it is the tool's solid front, wider than the
+            # frame around the hole.
+            ring = np.concatenate([path, *(g.edges[i].path for i in tree_edges)])
+            if self.hw(point) > np.median([self.hw(q) for q in ring]):
+                continue
+            node = g.add_node(point)
+            found.append((node, dist[e.u] + t))
+            taken.append(point)
+        return found
+
+    def mark_loop_end(self, g: SkeletonGraph, node: int) -> None:
+        """A tip at the far junction of a loop (all its edges go back to one node): it
+        is refined outwards, away from that node, like the far end of a self-loop."""
+        others = {g.edges[eid].other(node) for eid in g.adj[node]}
+        if g.degree(node) >= 2 and len(others) == 1 and node not in self.loop_direction:
+            d = g.pos[node] - g.pos[others.pop()]
+            self.loop_direction[node] = d / max(np.linalg.norm(d), 1e-9)
+
+    @staticmethod
+    def _nearest_entry(g: SkeletonGraph, entries: set[int]) -> dict[int, int]:
+        """Each node's nearest entry along the graph."""
+        dist = {e: 0.0 for e in entries}
+        owner = {e: e for e in entries}
+        heap = [(0.0, e, e) for e in entries]
+        heapq.heapify(heap)
+        while heap:
+            d, n, src = heapq.heappop(heap)
+            if d > dist.get(n, np.inf):
+                continue
+            for eid in g.adj[n]:
+                m = g.edges[eid].other(n)
+                nd = d + g.edges[eid].length
+                if nd < dist.get(m, np.inf):
+                    dist[m], owner[m] = nd, src
+                    heapq.heappush(heap, (nd, m, src))
+        return owner
+
+    @staticmethod
+    def _tree_path(g: SkeletonGraph, parent: dict, node: int, base: int) -> list[int]:
+        """Edge ids of the shortest-path tree from node up to its ancestor base."""
+        out = []
+        while node != base:
+            out.append(parent[node])
+            node = g.edges[parent[node]].other(node)
+        return out
+
+    @staticmethod
+    def _common_ancestor(g: SkeletonGraph, parent: dict, a: int, b: int) -> int:
+        def chain(n):
+            out = [n]
+            while parent[n] is not None:
+                n = g.edges[parent[n]].other(n)
+                out.append(n)
+            return out
+        seen = set(chain(a))
+        return next(n for n in chain(b) if n in seen)
+
     # -- tips ---------------------------------------------------------------------------------
 
     def refine_tip(self, g: SkeletonGraph, leaf: int) -> tuple[float, float]:
@@ -416,9 +577,15 @@ class _Pipeline:
         if leaf in self.loop_direction:
             direction = self.loop_direction[leaf]
         elif leaf not in self.split_nodes and g.degree(leaf) == 1:
-            # the tool's direction over a few widths: the last pixels of a skeleton often hook
-            window = max(self.window, int(round(3 * self.hw(p))))
-            direction = -_tangent(g.edges[g.adj[leaf][0]].path_from(leaf), window)
+            path = g.edges[g.adj[leaf][0]].path_from(leaf)
+            hooked = self._hook(path)
+            if hooked is not None:
+                p, direction = hooked
+            else:
+                # the tool's direction over a few widths: the last pixels of a skeleton often
+                # hook
+                window = max(self.window, int(round(3 * self.hw(p))))
+                direction = -_tangent(path, window)
         if direction is not None:
             reach = 2.0 * self.hw(p) + 2.0
             for step in np.arange(1.0, reach, 0.5):
@@ -432,6 +599,22 @@ class _Pipeline:
         x = float(np.clip(p[0], 0, self.w - 1))
         y = float(np.clip(p[1], 0, self.h - 1))
         return x, y
+
+    def _hook(self, path: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """A skeleton that bends back at the tool's end (a hook, a U-shaped clip applier):
+        the tool's extreme point along its last edge's chord (path runs from the leaf),
+        and that direction, when it lies more than half a half-width beyond the leaf; else
+        None."""
+        leaf = np.asarray(path[0], float)
+        if len(path) < 3 or np.linalg.norm(path[-1] - leaf) < 4.0 * self.hw(leaf):
+            return None
+        axis = leaf - np.asarray(path[-1], float)
+        axis /= np.linalg.norm(axis)
+        along = (np.asarray(path, float) - leaf) @ axis
+        k = int(np.argmax(along))
+        if along[k] <= 0.5 * self.hw(leaf):
+            return None
+        return np.asarray(path[k], float), axis
 
     def sides(self, entries: list[tuple[float, float]]) -> list[str]:
         """Left/right from the entry points (the paper's rule)."""
@@ -474,6 +657,7 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
             break
         matches, traversed, labels = pipe.match(g, entry_set)
 
+    has_cycle = g.has_cycle()
     found = []
     for entry in entries:
         tips = sorted(matches[entry], key=lambda t: -t[1])
@@ -487,6 +671,13 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
             # A node beyond every leaf: the far end of a loop (a hollow tool end, a hole in
             # the mask), where the skeleton has no leaf.
             tips = [far, *tips]
+        if far is not None and tips and tips[0][0] == far[0]:
+            pipe.mark_loop_end(g, far[0])
+        if 0 < len(tips) < max_tips and all(g.degree(n) == 1 for n, _ in tips) \
+                and has_cycle:
+            # a jaw without a leaf beside the found one: the other side of a loop
+            extra = pipe.loop_tips(g, entry, traversed, entry_set, tips)
+            tips = [*tips, *sorted(extra, key=lambda t: -t[1])]
         found.append((entry, tips))
     # An entry that is only another entry's far end (a tool touching the border twice): keep
     # the wider contact as the entry.
