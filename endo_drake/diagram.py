@@ -203,11 +203,11 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
 
 
 def closed_loop_scenario(scenario: Scenario, oracle: str | None) -> Scenario:
-    """The station settings the closed loop needs: the cameras render at the measurement rate
-    (each capture takes a fresh frame) and not at all with an oracle."""
+    """The station settings the closed loop needs: the cameras render colour only, at the
+    measurement rate (each capture takes a fresh frame), and not at all with an oracle."""
     station = dataclasses.replace(scenario.station,
                                   render_rate_hz=scenario.measurement.rate_hz,
-                                  render_cameras=oracle is None)
+                                  render_cameras=oracle is None, render_truth_images=False)
     return dataclasses.replace(scenario, station=station)
 
 

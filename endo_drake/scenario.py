@@ -269,6 +269,8 @@ class StationConfig:
     # Rendered images: the camera's resolution scaled by this (1920x1080 * 0.25 = 480x270).
     render_scale: float = _field(0.25, gt=0.0, le=1.0)
     render_cameras: bool = True
+    # Also render the label and depth images (ground truth; the closed loop needs neither).
+    render_truth_images: bool = True
     vignetting: float = _field(0.45, ge=0.0, le=1.0)
     # The spot light on the scope: intensity, cone (deg), quadratic attenuation (1/m^2).
     light_intensity: float = _field(1.6, gt=0.0)

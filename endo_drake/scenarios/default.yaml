@@ -84,6 +84,7 @@ station:                      # the simulated station (ours: geometry of the sce
   render_scale: 0.25                       # 1920x1080 -> 480x270 rendered
   render_rate_hz: 10.0
   render_cameras: true
+  render_truth_images: true                # label + depth images (the closed loop: off)
   vignetting: 0.45                         # brightness 1 - 0.45 r^2 in the content disc
   light_intensity: 1.6                     # the spot light on the scope
   light_cone_deg: 75.0

@@ -27,8 +27,8 @@ from pydrake.multibody.plant import (
 from pydrake.multibody.tree import BodyIndex, FixedOffsetFrame, Frame, PdControllerGains
 from pydrake.solvers import Solve
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import ConstantVectorSource
-from pydrake.systems.sensors import CameraInfo, RgbdSensor, RgbdSensorDiscrete
+from pydrake.systems.primitives import ConstantVectorSource, ZeroOrderHold
+from pydrake.systems.sensors import CameraInfo, ImageRgba8U, RgbdSensor, RgbdSensorDiscrete
 
 from endo_drake.paths import SDF_DIR, register_package
 from endo_drake.scenario import Scenario
@@ -219,18 +219,28 @@ def _add_cameras(builder: DiagramBuilder, plant: MultibodyPlant, scene_graph,
     X_BC = camera.GetFixedPoseInBodyFrame()
     baseline = scenario.endoscope.stereo_baseline_mm / 1000.0
     period = 1.0 / st.render_rate_hz
+    truth = st.render_truth_images
     for side, X in (("left", X_BC), ("right", X_BC @ RigidTransform([baseline, 0.0, 0.0]))):
-        sensor = RgbdSensorDiscrete(RgbdSensor(parent, X, color, depth), period, True)
-        sensor = builder.AddNamedSystem(f"{side}_camera", sensor)
-        builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
         optics = builder.AddNamedSystem(f"{side}_optics",
                                         EndoscopeOptics(width, height, st.vignetting))
-        builder.Connect(sensor.color_image_output_port(), optics.get_input_port(0))
-        builder.Connect(sensor.label_image_output_port(), optics.get_input_port(1))
+        if truth:
+            sensor = RgbdSensorDiscrete(RgbdSensor(parent, X, color, depth), period, True)
+            sensor = builder.AddNamedSystem(f"{side}_camera", sensor)
+            builder.Connect(sensor.color_image_output_port(), optics.get_input_port(0))
+            builder.Connect(sensor.label_image_output_port(), optics.get_input_port(1))
+            builder.ExportOutput(optics.GetOutputPort("label_image"), f"{side}_label_image")
+            if side == "left":
+                builder.ExportOutput(sensor.depth_image_32F_output_port(), "depth_image")
+        else:  # colour only: a hold samples the sensor's colour port; nothing asks for more
+            sensor = builder.AddNamedSystem(f"{side}_camera", RgbdSensor(parent, X, color,
+                                                                         depth))
+            hold = builder.AddNamedSystem(f"{side}_color_hold", ZeroOrderHold(
+                period, AbstractValue.Make(ImageRgba8U(width, height))))
+            builder.Connect(sensor.color_image_output_port(), hold.get_input_port(0))
+            builder.Connect(hold.get_output_port(0), optics.get_input_port(0))
+        builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
         builder.ExportOutput(optics.GetOutputPort("image"), f"{side}_image")
-        builder.ExportOutput(optics.GetOutputPort("label_image"), f"{side}_label_image")
         if side == "left":
-            builder.ExportOutput(sensor.depth_image_32F_output_port(), "depth_image")
             clock = builder.AddNamedSystem("image_time", ImageTime(period))
             builder.ExportOutput(clock.get_output_port(0), "image_time")
 
@@ -287,8 +297,9 @@ def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram
     Inputs: tip_velocity_command (3), roll_rate_command (1), mode_command (1),
     applied_wrench (6). Outputs: endoscope_q (4), camera_pose (X_IC), tip_pose (X_IT),
     camera_twist (6), rcm_deviation (1), arm_state (12), reference (11), external_wrench (6,
-    in {i}); the simulator's truth: true_tips, query_object and, with cameras,
-    left/right_label_image and depth_image.
+    in {i}); the simulator's truth: true_tips, query_object and, with cameras and
+    station.render_truth_images, left/right_label_image and depth_image (without it only the
+    colour images are rendered: the closed loop's setting).
 
     reference_input=True leaves the reference trajectory out (the robot's side of the link,
     stations.sim_driver): inputs reference (11, fixture.TipReference's layout) and
