@@ -48,6 +48,26 @@ def test_image_ports_and_sizes(station):
     assert len(station.GetOutputPort("true_tips").Eval(ctx)) == 4
 
 
+def test_colour_only_cameras_render_the_same_images(station):
+    """render_truth_images off (the closed loop's setting): no label or depth port, and the
+    colour images are the ones the full cameras give."""
+    light = MakeSimStation(load_scenario("default",
+                                         overrides={"station.render_truth_images": False}))
+    names = {light.get_output_port(i).get_name() for i in range(light.num_output_ports())}
+    assert {"left_image", "right_image", "image_time"} <= names
+    assert not names & {"left_label_image", "right_label_image", "depth_image"}
+    images = []
+    for s in (station, light):
+        ctx = context(s)
+        Simulator(s, ctx).AdvanceTo(0.15)
+        images.append([np.asarray(s.GetOutputPort(f"{side}_image").Eval(ctx).data).copy()
+                       for side in ("left", "right")])
+        assert s.GetOutputPort("image_time").Eval(ctx)[0] == pytest.approx(0.1)
+    for full, colour_only in zip(images[0], images[1], strict=True):
+        assert full[..., :3].max() > 50
+        np.testing.assert_array_equal(full, colour_only)
+
+
 def test_endoscopic_look_and_both_tools_in_view(station):
     ctx = context(station)
     img, label = render(station, ctx)
