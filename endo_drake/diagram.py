@@ -203,11 +203,15 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
 
 
 def closed_loop_scenario(scenario: Scenario, oracle: str | None) -> Scenario:
-    """The station settings the closed loop needs: the cameras render colour only, at the
-    measurement rate (each capture takes a fresh frame), and not at all with an oracle."""
-    station = dataclasses.replace(scenario.station,
-                                  render_rate_hz=scenario.measurement.rate_hz,
-                                  render_cameras=oracle is None, render_truth_images=False)
+    """The station settings the closed loop needs: the cameras render colour only, at
+    station.closed_loop_render_scale and the measurement rate (each capture takes a fresh
+    frame), and not at all with an oracle (whose pixels stay at station.render_scale)."""
+    st = scenario.station
+    vision = oracle is None
+    station = dataclasses.replace(
+        st, render_rate_hz=scenario.measurement.rate_hz, render_cameras=vision,
+        render_scale=st.closed_loop_render_scale if vision else st.render_scale,
+        render_truth_images=False)
     return dataclasses.replace(scenario, station=station)
 
 

@@ -271,6 +271,9 @@ class StationConfig:
     render_cameras: bool = True
     # Also render the label and depth images (ground truth; the closed loop needs neither).
     render_truth_images: bool = True
+    # The closed loop's cameras render at this scale instead (colour only): stereo needs the
+    # pixels (at 0.25 a tip 12 cm away has 1 px of disparity, at 0.5 it has 2).
+    closed_loop_render_scale: float = _field(0.5, gt=0.0, le=1.0)
     vignetting: float = _field(0.45, ge=0.0, le=1.0)
     # The spot light on the scope: intensity, cone (deg), quadratic attenuation (1/m^2).
     light_intensity: float = _field(1.6, gt=0.0)

@@ -85,6 +85,7 @@ station:                      # the simulated station (ours: geometry of the sce
   render_rate_hz: 10.0
   render_cameras: true
   render_truth_images: true                # label + depth images (the closed loop: off)
+  closed_loop_render_scale: 0.5            # the closed loop's cameras: 960x540 (stereo)
   vignetting: 0.45                         # brightness 1 - 0.45 r^2 in the content disc
   light_intensity: 1.6                     # the spot light on the scope
   light_cone_deg: 75.0
