@@ -154,7 +154,8 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
             timing, camera.width, camera.height))
         segmenter = builder.AddNamedSystem("segmenter", ToolSegmenter(segment, camera.height,
                                                                       camera.width))
-        window = max(16, 2 * round(32 * camera.height / 1080.0))
+        half = scenario.camera.stereo_window_px / 2.0
+        window = max(8, 2 * round(half * camera.height / 1080.0))
         localizer = builder.AddNamedSystem("localizer", TooltipLocalizer(
             scenario.camera.localization_size_px, window, camera.content()))
         builder.Connect(latency.GetOutputPort("frame"), segmenter.get_input_port(0))

@@ -88,6 +88,8 @@ class CameraConfig:
     content_crop_px: int = _field(495, gt=0)
     # Side of the image the segmenter and the localizer work on.
     localization_size_px: int = _field(256, gt=0)
+    # NCC stereo window side at 1920x1080 (scaled with the images; 64 in the paper).
+    stereo_window_px: int = _field(64, ge=8, le=512)
 
     def _check(self, path: str) -> None:
         if self.content_crop_px > min(self.width_px, self.height_px):

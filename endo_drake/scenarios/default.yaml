@@ -16,6 +16,7 @@ camera:                       # Image1 S D3-LINK -> Epiphan DVI2PCIe Duo framegr
   row_interleaved_stereo: true   # 1920x540 frames: left on even rows, right on odd rows
   content_crop_px: 495        # square crop of the circular content area
   localization_size_px: 256   # segmentation and localization image
+  stereo_window_px: 64        # NCC window at 1080p (scaled with the images)
 
 measurement:
   delay_s: 0.34               # 230 ms framegrabber + 110 ms pipeline (GTX Titan X)
