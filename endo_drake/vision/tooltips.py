@@ -436,11 +436,12 @@ class _Pipeline:
         rest = [e for e in incident[1:] if e != partner]
         return [[a, partner], rest]
 
-    def furthest(self, g: SkeletonGraph, entry: int, labels: dict[int, set[int]],
-                 entries: set[int]) -> tuple[int, float] | None:
-        """The node furthest (along the graph) from an entry, not crossing edges of other
-        entries; another entry only if nothing else is reachable."""
-        dist = {entry: 0.0}
+    @staticmethod
+    def _own_distances(g: SkeletonGraph, entry: int, labels: dict[int, set[int]],
+                       entries: set[int]) -> tuple[dict[int, float], dict[int, int | None]]:
+        """Shortest path lengths from an entry (and each node's edge towards it), not
+        crossing edges labelled with other entries nor passing through other entries."""
+        dist, parent = {entry: 0.0}, {entry: None}
         heap = [(0.0, entry)]
         while heap:
             d, n = heapq.heappop(heap)
@@ -452,8 +453,15 @@ class _Pipeline:
                 m = g.edges[eid].other(n)
                 nd = d + g.edges[eid].length
                 if nd < dist.get(m, np.inf):
-                    dist[m] = nd
+                    dist[m], parent[m] = nd, eid
                     heapq.heappush(heap, (nd, m))
+        return dist, parent
+
+    def furthest(self, g: SkeletonGraph, entry: int, labels: dict[int, set[int]],
+                 entries: set[int]) -> tuple[int, float] | None:
+        """The node furthest (along the graph) from an entry, not crossing edges of other
+        entries; another entry only if nothing else is reachable."""
+        dist, _ = self._own_distances(g, entry, labels, entries)
         others = {n: d for n, d in dist.items() if n != entry and n not in entries}
         if not others:
             others = {n: d for n, d in dist.items() if n != entry}
@@ -469,20 +477,7 @@ class _Pipeline:
         (longer than twice the local half-width, no edge of another entry) the point half
         way round it from its base is a tip candidate, unless an existing tip is within a
         half-width of it. Returns new (node, path length) pairs (the nodes are added to g)."""
-        dist, parent = {entry: 0.0}, {entry: None}
-        heap = [(0.0, entry)]
-        while heap:
-            d, n = heapq.heappop(heap)
-            if d > dist.get(n, np.inf) or (n != entry and n in entries):
-                continue
-            for eid in g.adj[n]:
-                if labels.get(eid, {entry}) - {entry}:
-                    continue
-                m = g.edges[eid].other(n)
-                nd = d + g.edges[eid].length
-                if nd < dist.get(m, np.inf):
-                    dist[m], parent[m] = nd, eid
-                    heapq.heappush(heap, (nd, m))
+        dist, parent = self._own_distances(g, entry, labels, entries)
         tree = {eid for eid in parent.values() if eid is not None}
         owner = self._nearest_entry(g, entries)
         found: list[tuple[int, float]] = []
