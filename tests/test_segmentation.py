@@ -114,6 +114,7 @@ def test_shipped_weights_segment_a_rendered_frame_of_the_default_scene():
     truth = np.isin(labels, [v for v, n in names.items() if "_grasper/" in n])
     pred = seg.predict(image)
     assert pred.shape == truth.shape and truth.sum() > 500
-    # 0.78 measured since the graspers' shafts are dark (0.8+ with the light metal ones the
-    # weights were trained on): the misses are the thin shafts' edges in the dark rim
+    # 0.79 measured with the shafts dark (0.78 for the earlier weights, trained on light
+    # metal shafts, which scored 0.8+ on those): the misses are the thin shafts' edges in the
+    # dark rim
     assert (pred & truth).sum() / (pred | truth).sum() >= 0.75

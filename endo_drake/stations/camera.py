@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import cv2
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import (
@@ -54,7 +55,9 @@ class EndoscopeOptics(LeafSystem):
         yy, xx = np.mgrid[0:height, 0:width]
         r = np.hypot(xx - (width - 1) / 2.0, yy - (height - 1) / 2.0) / (height / 2.0)
         self.inside = r <= 1.0
-        self.gain = np.where(self.inside, 1.0 - vignetting * r**2, 0.0)[..., None]
+        gain = np.where(self.inside, 1.0 - vignetting * r**2, 0.0)
+        # as 8-bit with an RGB channel each, for one saturating cv2.multiply per frame
+        self.gain = np.repeat(np.round(255.0 * gain).astype(np.uint8)[..., None], 3, axis=2)
         self.DeclareAbstractInputPort("color", AbstractValue.Make(ImageRgba8U(width, height)))
         self.DeclareAbstractInputPort("label", AbstractValue.Make(ImageLabel16I(width, height)))
         self.DeclareAbstractOutputPort("image", lambda: AbstractValue.Make(
@@ -65,8 +68,8 @@ class EndoscopeOptics(LeafSystem):
     def _color(self, context, output) -> None:
         src = self.get_input_port(0).Eval(context).data
         img = output.get_mutable_value()
-        rgb = src[..., :3].astype(np.float32) * self.gain
-        img.mutable_data[..., :3] = np.clip(rgb, 0, 255).astype(np.uint8)
+        rgb = np.ascontiguousarray(src[..., :3])
+        img.mutable_data[..., :3] = cv2.multiply(rgb, self.gain, scale=1.0 / 255.0)
         img.mutable_data[..., 3] = 255
 
     def _label(self, context, output) -> None:

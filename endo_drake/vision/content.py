@@ -42,11 +42,22 @@ class ContentArea:
         return float(np.sqrt(self.mask.sum() / np.pi))
 
 
+_DISCS: dict[tuple, np.ndarray] = {}
+
+
 def content_from_circle(shape: tuple[int, int], cx: float, cy: float, r: float) -> ContentArea:
-    """The content area of a disc (cx, cy, r) clipped to an image of `shape` (H, W)."""
-    h, w = shape
-    yy, xx = np.mgrid[0:h, 0:w]
-    mask = (xx - cx) ** 2 + (yy - cy) ** 2 <= r * r
+    """The content area of a disc (cx, cy, r) clipped to an image of `shape` (H, W). The mask
+    is read-only and shared by calls with the same disc (a video's frames have one)."""
+    h, w = int(shape[0]), int(shape[1])
+    key = (h, w, float(cx), float(cy), float(r))
+    mask = _DISCS.get(key)
+    if mask is None:
+        yy, xx = np.ogrid[0:h, 0:w]
+        mask = (xx - cx) ** 2 + (yy - cy) ** 2 <= r * r
+        mask.setflags(write=False)
+        if len(_DISCS) >= 16:
+            _DISCS.pop(next(iter(_DISCS)))
+        _DISCS[key] = mask
     cut = bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
     return ContentArea(mask, (float(cx), float(cy), float(r)), cut)
 
