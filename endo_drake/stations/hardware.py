@@ -49,6 +49,7 @@ from endo_drake.stations.link import (
     decode_images,
     decode_status,
     encode_command,
+    screen_messages,
 )
 from endo_drake.stations.sim import rendered_camera_info, tip_reference
 
@@ -145,7 +146,6 @@ class _Received:
     rejected: tuple  # ((reason, count), ...)
     last_error: str
     last_raw: bytes = b""
-    duplicates: int = 0
     up_since: float = np.inf  # station time of the first status after the latest gap
     outputs: dict | None = None  # endoscope_outputs of `status`
 
@@ -218,34 +218,28 @@ class StatusReceiver(LeafSystem):
 
     def _receive(self, context, state) -> None:
         old = context.get_abstract_state(self._state).get_value()
-        status, received_at = old.status, old.received_at
+        status, received_at, up_since = old.status, old.received_at, old.up_since
         accepted, rejected, last_error = old.accepted, dict(old.rejected), old.last_error
-        last_raw, duplicates, up_since = old.last_raw, old.duplicates, old.up_since
-        now, fresh = context.get_time(), False
-        for raw in self.queue.drain():
-            try:
-                new = decode_status(raw, self.max_tip_distance)
-                if status is not None and raw == last_raw:
-                    duplicates += 1  # the same message again (e.g. a publish at start-up)
-                    continue
-                if status is not None and new.time <= status.time:
-                    raise MessageError("out_of_order", f"status: driver time {new.time:.6f} s "
-                                                       f"not after {status.time:.6f} s")
-            except MessageError as error:
-                rejected[error.reason] = rejected.get(error.reason, 0) + 1
-                if error.reason != "out_of_order" or last_error != str(error):
-                    log.warning("rejected robot status at %.3f s: %s", now, error)
-                last_error = str(error)
-                continue
+        now = context.get_time()
+        good, errors = screen_messages(
+            self.queue.drain(), lambda raw: decode_status(raw, self.max_tip_distance),
+            status.time if status is not None else -np.inf, old.last_raw, "status")
+        for error in errors:
+            rejected[error.reason] = rejected.get(error.reason, 0) + 1
+            if error.reason != "out_of_order" or last_error != str(error):
+                log.warning("rejected robot status at %.3f s: %s", now, error)
+            last_error = str(error)
+        last_raw = old.last_raw
+        for raw, new in good:
             if status is None or now - received_at > self.timeout_s:
                 up_since = now  # the link comes (back) up
-            status, received_at, last_raw, fresh = new, now, raw, True
+            status, received_at, last_raw = new, now, raw
             accepted += 1
             self.latencies.append(now - new.time)
         state.get_mutable_abstract_state(self._state).set_value(_Received(
             status, received_at, accepted, tuple(sorted(rejected.items())), last_error,
-            last_raw, duplicates, up_since,
-            endoscope_outputs(status, self.X_TC) if fresh else old.outputs))
+            last_raw, up_since,
+            endoscope_outputs(status, self.X_TC) if good else old.outputs))
 
     def _link(self, received: _Received | None, now: float) -> LinkStatus:
         if received is None or received.status is None:

@@ -38,7 +38,7 @@ from __future__ import annotations
 import dataclasses
 import struct
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import cv2
@@ -269,6 +269,32 @@ def decode_command(msg, max_tip_distance: float, max_speed: float,
                                            f"(0, {max_stiffness}]")
     return RobotCommand(t, x[:3], x[3:6], x[6:9], float(x[9]), float(x[10]), int(x[11]),
                         bool(x[12]))
+
+
+def screen_messages(raws: list[bytes], decode: Callable[[bytes], object], last_time: float,
+                    last_raw: bytes, what: str
+                    ) -> tuple[list[tuple[bytes, object]], list[MessageError]]:
+    """The messages of one channel as they arrived, checked in order: each is decoded
+    (`decode` raises MessageError), a byte-for-byte repeat of the last accepted one is
+    dropped silently (a publisher's start-up publish), and one whose `.time` is not after the
+    last accepted one's is "out_of_order". Returns the accepted (raw, message) pairs and the
+    errors, in order; `last_time` (-inf: none yet) and `last_raw` are the last accepted
+    message's."""
+    accepted, errors = [], []
+    for raw in raws:
+        try:
+            message = decode(raw)
+            if raw == last_raw:
+                continue
+            if message.time <= last_time:
+                raise MessageError("out_of_order", f"{what}: time {message.time:.6f} s not "
+                                                   f"after {last_time:.6f} s")
+        except MessageError as error:
+            errors.append(error)
+            continue
+        accepted.append((raw, message))
+        last_time, last_raw = message.time, raw
+    return accepted, errors
 
 
 # -- images ---------------------------------------------------------------------------------

@@ -36,12 +36,12 @@ from endo_drake.scenario import Scenario
 from endo_drake.stations.fixture import Mode
 from endo_drake.stations.hardware import _Queue
 from endo_drake.stations.link import (
-    MessageError,
     RobotCommand,
     RobotStatus,
     decode_command,
     encode_images,
     encode_status,
+    screen_messages,
 )
 from endo_drake.stations.sim import MakeSimStation, rendered_camera_info
 
@@ -94,23 +94,16 @@ class CommandReceiver(LeafSystem):
     def _receive(self, context, state) -> None:
         old = context.get_abstract_state(self._state).get_value()
         command, received_at, accepted = old.command, old.received_at, old.accepted
-        rejected, last_raw = dict(old.rejected), old.last_raw
-        for raw in self.queue.drain():
-            try:
-                new = decode_command(raw, *self.limits)
-                if command is not None and raw == last_raw:
-                    continue  # the same message again (a publish at start-up)
-                if command is not None and new.time <= command.time:
-                    raise MessageError("out_of_order", f"command time {new.time:.6f} s not "
-                                                       f"after {command.time:.6f} s")
-            except MessageError as error:
-                rejected[error.reason] = rejected.get(error.reason, 0) + 1
-                log.warning("driver rejected a command at %.3f s: %s", context.get_time(),
-                            error)
-                continue
-            command, received_at, accepted = new, context.get_time(), accepted + 1
-            last_raw = raw
-            self.latencies.append(context.get_time() - new.time)
+        rejected, last_raw, now = dict(old.rejected), old.last_raw, context.get_time()
+        good, errors = screen_messages(
+            self.queue.drain(), lambda raw: decode_command(raw, *self.limits),
+            command.time if command is not None else -np.inf, last_raw, "command")
+        for error in errors:
+            rejected[error.reason] = rejected.get(error.reason, 0) + 1
+            log.warning("driver rejected a command at %.3f s: %s", now, error)
+        for raw, new in good:
+            command, received_at, accepted, last_raw = new, now, accepted + 1, raw
+            self.latencies.append(now - new.time)
         state.get_mutable_abstract_state(self._state).set_value(_Commanded(
             command, received_at, accepted, tuple(sorted(rejected.items())), last_raw))
 
