@@ -26,7 +26,7 @@ from pydrake.multibody.tree import Frame, JacobianWrtVariable, ModelInstanceInde
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 __all__ = ["FixtureController", "FixtureGains", "Mode", "TipReference", "Workspace",
-           "critical_damping", "roll_angle", "task_inertia"]
+           "critical_damping", "endoscope_q", "roll_angle", "shaft_offset", "task_inertia"]
 
 
 class Mode(enum.IntEnum):
@@ -48,6 +48,20 @@ def roll_angle(R_IT: np.ndarray) -> float:
     y0 = np.cross(z, x0)
     x = R_IT[:, 0]
     return float(np.arctan2(x @ y0, x @ x0))
+
+
+def endoscope_q(p_IT: np.ndarray, R_IT: np.ndarray) -> np.ndarray:
+    """(theta1, theta2, l, roll) of the paper's endoscope model from the tip pose in {i}."""
+    p = np.asarray(p_IT, float)
+    return np.array([float(np.arctan2(p[0], p[2])),
+                     float(np.arctan2(-p[1], np.hypot(p[0], p[2]))),
+                     float(np.linalg.norm(p)), roll_angle(R_IT)])
+
+
+def shaft_offset(p_T: np.ndarray, z_T: np.ndarray, p_incision: np.ndarray) -> float:
+    """Where on the shaft's line (the tip's z axis; the shaft runs along -z) the point closest
+    to the incision lies: its z coordinate in {t}, <= 0 (any common frame for the inputs)."""
+    return min(float((np.asarray(p_incision, float) - p_T) @ z_T), 0.0)
 
 
 class Workspace:
@@ -246,8 +260,7 @@ class FixtureController(LeafSystem):
 
     def _shaft_point(self, X_WT: RigidTransform) -> np.ndarray:
         """The shaft's point closest to the incision, in {t} (on its z axis)."""
-        p_TInc = X_WT.inverse() @ self.kin.p_WInc
-        s = min(float(p_TInc[2]), 0.0)  # the shaft runs from the tip backwards (-z of {t})
+        s = shaft_offset(X_WT.translation(), X_WT.rotation().matrix()[:, 2], self.kin.p_WInc)
         return np.array([0.0, 0.0, s])
 
     def _rcm_deviation(self, context, output: BasicVector) -> None:

@@ -41,11 +41,12 @@ from pydrake.systems.lcm import LcmInterfaceSystem, LcmPublisherSystem, LcmSubsc
 from pydrake.systems.sensors import ImageRgba8U
 
 from endo_drake.scenario import Scenario
-from endo_drake.stations.fixture import Mode, Workspace, roll_angle
+from endo_drake.stations.fixture import Mode, Workspace, endoscope_q, roll_angle, shaft_offset
 from endo_drake.stations.link import (
     MessageError,
     RobotCommand,
     RobotStatus,
+    camera_twist,
     decode_images,
     decode_status,
     encode_command,
@@ -122,20 +123,13 @@ def endoscope_outputs(status: RobotStatus, X_TC: RigidTransform) -> dict:
     rcm_deviation (distance from the shaft line behind the tip to the incision, m)."""
     X_IT = RigidTransform(RotationMatrix(status.R_IT), status.p_IT)
     X_IC = X_IT @ X_TC
-    p = status.p_IT
-    l = float(np.linalg.norm(p))
-    q = [float(np.arctan2(p[0], p[2])), float(np.arctan2(-p[1], np.hypot(p[0], p[2]))), l,
-         roll_angle(status.R_IT)]
-    R_CI = X_IC.rotation().inverse().matrix()
-    w, r = status.w_IT, X_IC.translation() - p
-    v_C = status.v_IT + np.array([w[1] * r[2] - w[2] * r[1], w[2] * r[0] - w[0] * r[2],
-                                  w[0] * r[1] - w[1] * r[0]])
-    twist = np.concatenate([R_CI @ v_C, R_CI @ status.w_IT])
-    z = status.R_IT[:, 2]
-    s = min(float(-p @ z), 0.0)  # the shaft runs from the tip along -z of {t}
-    rcm = float(np.linalg.norm(p + s * z))
-    return {"tip_pose": X_IT, "camera_pose": X_IC, "endoscope_q": np.array(q),
-            "camera_twist": twist, "rcm_deviation": np.array([rcm])}
+    p, z = status.p_IT, status.R_IT[:, 2]
+    twist = camera_twist(status.v_IT, status.w_IT, X_IC.rotation().matrix(),
+                         X_IC.translation() - p)
+    rcm = float(np.linalg.norm(p + shaft_offset(p, z, np.zeros(3)) * z))  # incision: origin
+    return {"tip_pose": X_IT, "camera_pose": X_IC,
+            "endoscope_q": endoscope_q(p, status.R_IT), "camera_twist": twist,
+            "rcm_deviation": np.array([rcm])}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -44,7 +44,7 @@ from endo_drake.stations.fixture import (
     FixtureGains,
     TipReference,
     Workspace,
-    roll_angle,
+    endoscope_q,
 )
 from endo_drake.stations.surgeon import SimulatedSurgeon
 from endo_drake.surgeon import plan_lastt
@@ -122,11 +122,7 @@ class EndoscopeState(LeafSystem):
     def _q(self, context, output: BasicVector) -> None:
         self._set(context)
         X_IT = self._X_I(self.tip)
-        p = X_IT.translation()
-        l = float(np.linalg.norm(p))
-        th1 = float(np.arctan2(p[0], p[2]))
-        th2 = float(np.arctan2(-p[1], np.hypot(p[0], p[2])))
-        output.SetFromVector([th1, th2, l, roll_angle(X_IT.rotation().matrix())])
+        output.SetFromVector(endoscope_q(X_IT.translation(), X_IT.rotation().matrix()))
 
     def _twist(self, context, output: BasicVector) -> None:
         self._set(context)

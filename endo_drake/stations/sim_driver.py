@@ -42,6 +42,7 @@ from endo_drake.stations.link import (
     encode_images,
     encode_status,
     screen_messages,
+    tip_twist,
 )
 from endo_drake.stations.sim import MakeSimStation, rendered_camera_info
 
@@ -150,12 +151,8 @@ class StatusEncoder(LeafSystem):
         X_IT = self.GetInputPort("tip_pose").Eval(context)
         X_IC = self.GetInputPort("camera_pose").Eval(context)
         twist = self.GetInputPort("camera_twist").Eval(context)
-        R_IC = X_IC.rotation().matrix()
-        w_I = R_IC @ twist[3:]
-        r = X_IC.translation() - X_IT.translation()
-        v_I = R_IC @ twist[:3] - np.array([w_I[1] * r[2] - w_I[2] * r[1],
-                                           w_I[2] * r[0] - w_I[0] * r[2],
-                                           w_I[0] * r[1] - w_I[1] * r[0]])
+        v_I, w_I = tip_twist(twist, X_IC.rotation().matrix(),
+                             X_IC.translation() - X_IT.translation())
         x = self.GetInputPort("arm_state").Eval(context)
         buttons = int(round(float(self.GetInputPort("buttons").Eval(context)[0])))
         return RobotStatus(context.get_time(), X_IT.translation(),
