@@ -348,13 +348,15 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _add_loop_args(parser: argparse.ArgumentParser, oracle_help: str) -> None:
-    """--seed, --method and --oracle of the closed-loop jobs."""
+    """--seed, --method, --oracle, --no-replay and --quiet of the closed-loop jobs."""
     parser.add_argument("--seed", type=int, default=0, help="surgeon plan and oracle noise")
     parser.add_argument("--method", choices=["ibvs", "ibvs_dc", "ibvs_3d", "pbvs", "hybrid"],
                         default=None, help="servo law (default: the scenario's)")
     parser.add_argument("--oracle", nargs="?", const="oracle-2d",
                         choices=["none", "oracle-2d", "oracle-3d"], default="none",
                         help=oracle_help)
+    parser.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _link_line(link: dict) -> str:
@@ -664,8 +666,6 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--plant", choices=["arm", "ideal"], default="arm",
                      help="arm: the Virtuose arm in MultibodyPlant; ideal: the ideal RCM plant "
                           "(oracle only, no replay, fast)")
-    sim.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay")
-    sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(func=_cmd_simulate)
 
     hw = sub.add_parser(
@@ -690,8 +690,6 @@ def build_parser() -> argparse.ArgumentParser:
                     help="s (default: 60, or the whole recorded session with --replay)")
     _add_loop_args(hw, "with --sim-driver: the simulated driver's truth instead of the vision "
                        "stages (tests the link fast)")
-    hw.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay")
-    hw.add_argument("--quiet", action="store_true", help="no progress bar")
     hw.set_defaults(func=_cmd_hardware)
 
     sw = sub.add_parser(

@@ -60,6 +60,29 @@ class _Progress:
             print(file=sys.stderr)
 
 
+def _advance(simulator, loop, duration: float, progress: bool, chunk_s: float = 0.5
+             ) -> tuple[float, bool]:
+    """Advance the loop's simulator (its context is the root) to `duration` in chunks, with
+    the progress bar (sim time, real-time factor, mode). Ctrl-C stops early. Returns the wall
+    time (s) and whether it was interrupted."""
+    context = simulator.get_context()
+    bar = _Progress(duration, progress)
+    wall = time.perf_counter()
+    interrupted = False
+    try:
+        t = context.get_time()
+        while t < duration - 1e-9:
+            t = min(duration, t + chunk_s)
+            simulator.AdvanceTo(t)
+            bar.show(t, loop.supervisor().stage(context).supervisor.mode.value)
+    except KeyboardInterrupt:
+        interrupted = True
+        log.warning("interrupted at %.2f s sim time: reporting what ran", context.get_time())
+    wall = time.perf_counter() - wall
+    bar.close()
+    return wall, interrupted
+
+
 def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = None,
              seed: int = 0, oracle: str | None = None, method: str | None = None,
              instructions: Sequence[TimedInstruction] = (), progress: bool = True,
@@ -111,21 +134,7 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
         simulator.set_target_realtime_rate(1.0)  # the robot lives in real time
     simulator.Initialize()
     context = simulator.get_context()
-    bar = _Progress(duration, progress)
-    wall = time.perf_counter()
-    interrupted = False
-    try:
-        t = 0.0
-        while t < duration - 1e-9:
-            t = min(duration, t + chunk_s)
-            simulator.AdvanceTo(t)
-            stage = loop.supervisor().stage(context)
-            bar.show(t, stage.supervisor.mode.value)
-    except KeyboardInterrupt:
-        interrupted = True
-        log.warning("interrupted at %.2f s sim time: reporting what ran", context.get_time())
-    wall = time.perf_counter() - wall
-    bar.close()
+    wall, interrupted = _advance(simulator, loop, duration, progress, chunk_s)
 
     sim_time = context.get_time()
     stage = loop.supervisor().stage(context)
@@ -226,13 +235,8 @@ def replay_session(scenario: Scenario, session: str | Path, method: str | None =
     simulator = Simulator(diagram)
     context = simulator.get_mutable_context()
     end = duration if duration is not None else playback.end_time
-    bar = _Progress(end, progress)
-    t = 0.0
-    while t < end - 1e-9:
-        t = min(end, t + 0.5)
-        simulator.AdvanceTo(t)
-        bar.show(t, loop.supervisor().stage(context).supervisor.mode.value)
-    bar.close()
+    _, interrupted = _advance(simulator, loop, end, progress)
+    end = context.get_time()
     recorder.close()
 
     def commands(path: Path) -> dict[float, np.ndarray]:
@@ -248,7 +252,8 @@ def replay_session(scenario: Scenario, session: str | Path, method: str | None =
     diff = np.array([np.linalg.norm(recorded[k] - rerun_commands[k]) for k in common])
     speeds = np.array([np.linalg.norm(recorded[k]) for k in common])
     report = {
-        "session": str(folder), "duration_s": end, "method": method or scenario.servo.method,
+        "session": str(folder), "duration_s": end, "interrupted": interrupted,
+        "method": method or scenario.servo.method,
         "commands_compared": len(common),
         "velocity_difference_rms_m_s": float(np.sqrt(np.mean(diff ** 2))) if diff.size else None,
         "velocity_difference_max_m_s": float(diff.max()) if diff.size else None,
