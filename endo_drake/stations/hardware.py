@@ -426,7 +426,7 @@ class ImageReceiver(LeafSystem):
         if msg.num_images == 0 or msg.header.utime * 1e-6 <= t_old:
             return  # nothing new
         try:
-            t, left, right = decode_images(msg)
+            t, left, right = decode_images(msg, rgb=True)
             if left.shape[:2] != (self.height, self.width):
                 raise MessageError("layout", f"images: {left.shape[1]}x{left.shape[0]}, the "
                                              f"station expects {self.width}x{self.height}")
@@ -435,9 +435,9 @@ class ImageReceiver(LeafSystem):
             log.warning("rejected camera frame at %.3f s: %s", context.get_time(), error)
             return
         images = []
-        for bgr in (left, right):
+        for rgb in (left, right):
             image = ImageRgba8U(self.width, self.height)
-            image.mutable_data[..., :3] = bgr[..., ::-1]
+            image.mutable_data[..., :3] = rgb
             image.mutable_data[..., 3] = 255
             images.append(image)
         self.frames += 1

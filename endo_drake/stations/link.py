@@ -350,7 +350,7 @@ def encode_images(left: np.ndarray, right: np.ndarray, t: float, jpeg_quality: i
     return array
 
 
-def _decode_image(msg: lcmt_image, where: str) -> np.ndarray:
+def _decode_image(msg: lcmt_image, where: str, rgb: bool = False) -> np.ndarray:
     if msg.channel_type != lcmt_image.CHANNEL_TYPE_UINT8 or msg.pixel_format not in _CHANNELS:
         raise MessageError("layout", f"{where}: pixel format {msg.pixel_format} / channel type "
                                      f"{msg.channel_type} is not 8-bit RGB, RGBA, BGR or gray")
@@ -361,7 +361,7 @@ def _decode_image(msg: lcmt_image, where: str) -> np.ndarray:
         if bgr is None or bgr.shape[:2] != (msg.height, msg.width):
             raise MessageError("undecodable", f"{where}: compressed image does not decode to "
                                               f"{msg.width}x{msg.height}")
-        return bgr
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if rgb else bgr
     if method == lcmt_image.COMPRESSION_METHOD_ZLIB:
         try:
             data = zlib.decompress(data)
@@ -376,15 +376,17 @@ def _decode_image(msg: lcmt_image, where: str) -> np.ndarray:
     rows = np.frombuffer(data, np.uint8)[:msg.row_stride * msg.height].reshape(
         msg.height, msg.row_stride)
     image = rows[:, :channels * msg.width].reshape(msg.height, msg.width, channels)
-    if msg.pixel_format == lcmt_image.PIXEL_FORMAT_BGR:
-        return image
     if channels == 1:
-        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-    return cv2.cvtColor(image[..., :3], cv2.COLOR_RGB2BGR)
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB if rgb else cv2.COLOR_GRAY2BGR)
+    stored_rgb = msg.pixel_format != lcmt_image.PIXEL_FORMAT_BGR
+    if stored_rgb == rgb:
+        return image[..., :3]  # a view into the message's bytes: copy before writing
+    return cv2.cvtColor(image[..., :3], cv2.COLOR_RGB2BGR)  # (the same swap either way)
 
 
-def decode_images(msg) -> tuple[float, np.ndarray, np.ndarray]:
-    """(capture time s, left BGR, right BGR) of an lcmt_image_array (or its bytes).
+def decode_images(msg, rgb: bool = False) -> tuple[float, np.ndarray, np.ndarray]:
+    """(capture time s, left, right) of an lcmt_image_array (or its bytes): BGR images (the
+    controller's order), RGB with `rgb`.
 
     Raises:
         MessageError: not two images of one size, or an image that does not decode.
@@ -393,7 +395,7 @@ def decode_images(msg) -> tuple[float, np.ndarray, np.ndarray]:
     if msg.num_images != 2 or len(msg.images) != 2:
         raise MessageError("layout", f"images: {msg.num_images} images, expected 2 (left, "
                                      f"right)")
-    left, right = (_decode_image(m, f"images[{i}]") for i, m in enumerate(msg.images))
+    left, right = (_decode_image(m, f"images[{i}]", rgb) for i, m in enumerate(msg.images))
     if left.shape != right.shape:
         raise MessageError("layout", f"images: left {left.shape[1]}x{left.shape[0]} and "
                                      f"right {right.shape[1]}x{right.shape[0]} differ")
