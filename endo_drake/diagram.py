@@ -30,6 +30,7 @@ from endo_drake.systems.camera_source import FrameLatency
 from endo_drake.systems.estimator import TipEstimator
 from endo_drake.systems.localizer import TooltipLocalizer
 from endo_drake.systems.oracle import OracleNoise, OracleTips
+from endo_drake.systems.prefetch import FramePrefetcher
 from endo_drake.systems.recorder import LoopRecorder
 from endo_drake.systems.segmenter import ToolSegmenter
 from endo_drake.systems.servo import ServoSystem
@@ -147,17 +148,35 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
     builder = DiagramBuilder()
 
     if oracle is None:
-        if segment is None:
-            from endo_drake.vision.segmentation import Segmenter
-            segment = Segmenter.load().predict
-        latency = builder.AddNamedSystem("frame_latency", FrameLatency(
-            timing, camera.width, camera.height))
-        segmenter = builder.AddNamedSystem("segmenter", ToolSegmenter(segment, camera.height,
-                                                                      camera.width))
         half = scenario.camera.stereo_window_px / 2.0
         window = max(8, 2 * round(half * camera.height / 1080.0))
+        size, content = scenario.camera.localization_size_px, camera.content()
+        pipeline = None
+        if segment is None:
+            from endo_drake.vision.segmentation import Segmenter
+            segmenter_model = Segmenter.load()
+            if content is not None:  # the fast path: masks stay at the localization size
+                from endo_drake.vision.frame_to_measurement import (
+                    FrameToMeasurement,
+                    StereoIntrinsics,
+                )
+                pipeline = FrameToMeasurement(
+                    segmenter_model, content, StereoIntrinsics(
+                        camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline),
+                    size=size, window=window)
+            segment = segmenter_model.predict
+        latency = builder.AddNamedSystem("frame_latency", FrameLatency(
+            timing, camera.width, camera.height))
+        segmenter = builder.AddNamedSystem("segmenter", ToolSegmenter(
+            pipeline or segment, camera.height, camera.width))
         localizer = builder.AddNamedSystem("localizer", TooltipLocalizer(
-            scenario.camera.localization_size_px, window, camera.content()))
+            size, window, content, pipeline))
+        if scenario.measurement.delay_s > 0.0:
+            # Each frame's vision starts at its capture, in a worker thread (prefetch.py).
+            prefetch = FramePrefetcher(
+                lambda frame: (lambda tm: (tm, localizer.compute(tm)))(segmenter.compute(frame)))
+            segmenter.prefetch = localizer.prefetch = prefetch
+            latency.on_capture = prefetch.submit
         builder.Connect(latency.GetOutputPort("frame"), segmenter.get_input_port(0))
         builder.Connect(segmenter.get_output_port(0), localizer.get_input_port(0))
         for name in ("left_image", "right_image", "image_time"):

@@ -83,10 +83,11 @@ def tip_inertia(scenario: Scenario) -> np.ndarray:
     station = MakeSimStation(dataclasses.replace(
         scenario, station=st, surgeon=dataclasses.replace(scenario.surgeon, enabled=False)))
     plant = station.GetSubsystemByName("plant")
-    kin = station.GetSubsystemByName("fixture").kin  # the holder controller's kinematics
-    kin.set(plant.GetPositionsAndVelocities(plant.CreateDefaultContext(), kin.arm))
+    kin = station.GetSubsystemByName("fixture").kin  # the holder controller's arm model
+    arm = plant.GetModelInstanceByName("virtuose6d")
+    kin.set(plant.GetPositionsAndVelocities(plant.CreateDefaultContext(), arm))
     J = kin.jacobian(np.zeros(3))[3:]  # the tip's translational rows, in W
-    M = plant.CalcMassMatrix(kin.context)[np.ix_(kin.columns, kin.columns)]
+    M = kin.plant.CalcMassMatrix(kin.context)[kin.block]
     Lam_W = task_inertia(J, np.linalg.inv(M))
     R_IW = incision_frame(scenario).rotation().matrix().T
     return R_IW @ Lam_W @ R_IW.T

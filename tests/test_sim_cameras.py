@@ -50,7 +50,8 @@ def test_image_ports_and_sizes(station):
 
 def test_colour_only_cameras_render_the_same_images(station):
     """render_truth_images off (the closed loop's setting): no label or depth port, and the
-    colour images are the ones the full cameras give."""
+    colour images are the ones the full cameras give (they render only the square around the
+    content disc: a few of its pixels on edges in the scene differ in their anti-aliasing)."""
     light = MakeSimStation(load_scenario("default",
                                          overrides={"station.render_truth_images": False}))
     names = {light.get_output_port(i).get_name() for i in range(light.num_output_ports())}
@@ -64,8 +65,11 @@ def test_colour_only_cameras_render_the_same_images(station):
                        for side in ("left", "right")])
         assert s.GetOutputPort("image_time").Eval(ctx)[0] == pytest.approx(0.1)
     for full, colour_only in zip(images[0], images[1], strict=True):
-        assert full[..., :3].max() > 50
-        np.testing.assert_array_equal(full, colour_only)
+        assert full[..., :3].max() > 50 and full.shape == colour_only.shape
+        differ = np.abs(full.astype(int) - colour_only).max(axis=2) > 0
+        assert differ.sum() <= 1e-3 * differ.size, differ.sum()
+        np.testing.assert_array_equal(colour_only[:, :105], 0 * colour_only[:, :105] + [0, 0, 0,
+                                                                                      255])
 
 
 def test_endoscopic_look_and_both_tools_in_view(station):

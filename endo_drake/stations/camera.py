@@ -48,17 +48,29 @@ def render_cameras(info: CameraInfo, renderer: str) -> tuple[ColorRenderCamera,
 class EndoscopeOptics(LeafSystem):
     """Colour image -> endoscopic image: black outside the inscribed disc, vignetting inside
     (brightness 1 - strength r^2, r the normalized radius). Label image -> the same with
-    RenderLabel.kEmpty outside the disc."""
+    RenderLabel.kEmpty outside the disc.
 
-    def __init__(self, width: int, height: int, vignetting: float = 0.45) -> None:
+    With `rendered_width` the colour input is only the columns [x0, x0 + rendered_width) of
+    the image, x0 = (width - rendered_width) // 2 (the camera renders the square around the
+    disc, nothing of the black outside it); the output has the full width."""
+
+    def __init__(self, width: int, height: int, vignetting: float = 0.45,
+                 rendered_width: int | None = None) -> None:
         super().__init__()
         yy, xx = np.mgrid[0:height, 0:width]
         r = np.hypot(xx - (width - 1) / 2.0, yy - (height - 1) / 2.0) / (height / 2.0)
         self.inside = r <= 1.0
         gain = np.where(self.inside, 1.0 - vignetting * r**2, 0.0)
+        self.rendered_width = int(rendered_width or width)
+        self.x0 = (width - self.rendered_width) // 2
         # as 8-bit with an RGB channel each, for one saturating cv2.multiply per frame
         self.gain = np.repeat(np.round(255.0 * gain).astype(np.uint8)[..., None], 3, axis=2)
-        self.DeclareAbstractInputPort("color", AbstractValue.Make(ImageRgba8U(width, height)))
+        # ... and on the rendered RGBA pixels, alpha x 255 / 255 (no RGB copy first)
+        gain4 = np.concatenate([self.gain, np.full((height, width, 1), 255, np.uint8)], axis=2)
+        self._gain_rendered = np.ascontiguousarray(gain4[:, self.x0:self.x0
+                                                          + self.rendered_width])
+        self.DeclareAbstractInputPort("color", AbstractValue.Make(
+            ImageRgba8U(self.rendered_width, height)))
         self.DeclareAbstractInputPort("label", AbstractValue.Make(ImageLabel16I(width, height)))
         self.DeclareAbstractOutputPort("image", lambda: AbstractValue.Make(
             ImageRgba8U(width, height)), self._color)
@@ -67,10 +79,15 @@ class EndoscopeOptics(LeafSystem):
 
     def _color(self, context, output) -> None:
         src = self.get_input_port(0).Eval(context).data
-        img = output.get_mutable_value()
-        rgb = np.ascontiguousarray(src[..., :3])
-        img.mutable_data[..., :3] = cv2.multiply(rgb, self.gain, scale=1.0 / 255.0)
-        img.mutable_data[..., 3] = 255
+        out = output.get_mutable_value().mutable_data
+        x0, x1 = self.x0, self.x0 + self.rendered_width
+        product = cv2.multiply(np.asarray(src), self._gain_rendered, scale=1.0 / 255.0)
+        if x0 == 0 and x1 == out.shape[1]:
+            out[:] = product
+            return
+        out[:, x0:x1] = product
+        out[:, :x0] = (0, 0, 0, 255)
+        out[:, x1:] = (0, 0, 0, 255)
 
     def _label(self, context, output) -> None:
         src = self.get_input_port(1).Eval(context).data

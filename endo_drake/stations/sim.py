@@ -24,7 +24,13 @@ from pydrake.multibody.plant import (
     ExternallyAppliedSpatialForce,
     MultibodyPlant,
 )
-from pydrake.multibody.tree import BodyIndex, FixedOffsetFrame, Frame, PdControllerGains
+from pydrake.multibody.tree import (
+    BodyIndex,
+    FixedOffsetFrame,
+    Frame,
+    ModelInstanceIndex,
+    PdControllerGains,
+)
 from pydrake.solvers import Solve
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource, ZeroOrderHold
@@ -147,10 +153,13 @@ class ExternalWrench(LeafSystem):
         self.body_index = body_index
         self.R_IW = R_WI.inverse().matrix()
         self.DeclareVectorInputPort("applied_wrench", 6)
+        # Both depend on the input only (not on time): computed again only when it changes.
+        inputs = {self.all_input_ports_ticket()}
         self.DeclareAbstractOutputPort(
             "spatial_forces", lambda: AbstractValue.Make([ExternallyAppliedSpatialForce()]),
-            self._calc)
-        self.DeclareVectorOutputPort("external_wrench", 6, self._measured)
+            self._calc, prerequisites_of_calc=inputs)
+        self.DeclareVectorOutputPort("external_wrench", 6, self._measured,
+                                     prerequisites_of_calc=inputs)
 
     def _wrench(self, context) -> np.ndarray:
         w = np.asarray(self.get_input_port(0).Eval(context), float)
@@ -216,9 +225,17 @@ def _add_cameras(builder: DiagramBuilder, plant: MultibodyPlant, scene_graph,
     baseline = scenario.endoscope.stereo_baseline_mm / 1000.0
     period = 1.0 / st.render_rate_hz
     truth = st.render_truth_images
+    # Colour only: the cameras render just the square around the content disc (the optics
+    # blacks out the rest anyway): 56 % of the pixels of a 16:9 image.
+    square = not truth and width > height
+    if square:
+        x0 = (width - height) // 2
+        color, _ = render_cameras(CameraInfo(height, height, info.focal_x(), info.focal_y(),
+                                             info.center_x() - x0, info.center_y()),
+                                  "endoscope")
     for side, X in (("left", X_BC), ("right", X_BC @ RigidTransform([baseline, 0.0, 0.0]))):
-        optics = builder.AddNamedSystem(f"{side}_optics",
-                                        EndoscopeOptics(width, height, st.vignetting))
+        optics = builder.AddNamedSystem(f"{side}_optics", EndoscopeOptics(
+            width, height, st.vignetting, rendered_width=height if square else None))
         if truth:
             sensor = RgbdSensorDiscrete(RgbdSensor(parent, X, color, depth), period, True)
             sensor = builder.AddNamedSystem(f"{side}_camera", sensor)
@@ -231,7 +248,7 @@ def _add_cameras(builder: DiagramBuilder, plant: MultibodyPlant, scene_graph,
             sensor = builder.AddNamedSystem(f"{side}_camera", RgbdSensor(parent, X, color,
                                                                          depth))
             hold = builder.AddNamedSystem(f"{side}_color_hold", ZeroOrderHold(
-                period, AbstractValue.Make(ImageRgba8U(width, height))))
+                period, AbstractValue.Make(ImageRgba8U(optics.rendered_width, height))))
             builder.Connect(sensor.color_image_output_port(), hold.get_input_port(0))
             builder.Connect(hold.get_output_port(0), optics.get_input_port(0))
         builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
@@ -239,6 +256,20 @@ def _add_cameras(builder: DiagramBuilder, plant: MultibodyPlant, scene_graph,
         if side == "left":
             clock = builder.AddNamedSystem("image_time", ImageTime(period))
             builder.ExportOutput(clock.get_output_port(0), "image_time")
+
+
+def _add_arm_and_scope(plant: MultibodyPlant, parser: Parser, scenario: Scenario
+                       ) -> tuple[ModelInstanceIndex, ModelInstanceIndex]:
+    """The Virtuose arm welded at its base and the endoscope welded to its flange."""
+    st = scenario.station
+    (arm,) = parser.AddModels(url="package://endo_drake/virtuose6d.sdf")
+    (scope,) = parser.AddModelsFromString(_endoscope_sdf(st.endoscope_length_m), "sdf")
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("base", arm),
+                     RigidTransform(np.asarray(st.arm_base_position_m, float)))
+    plant.WeldFrames(plant.GetFrameByName("flange", arm),
+                     plant.GetFrameByName("endoscope", scope))
+    # (The SDF's joint effort limits give each arm joint its actuator.)
+    return arm, scope
 
 
 def add_trainer_and_graspers(plant: MultibodyPlant, parser: Parser) -> dict:
@@ -307,13 +338,7 @@ def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram
     plant.set_name("plant")
     parser = Parser(plant)
     register_package(parser.package_map())
-    (arm,) = parser.AddModels(url="package://endo_drake/virtuose6d.sdf")
-    (scope,) = parser.AddModelsFromString(_endoscope_sdf(st.endoscope_length_m), "sdf")
-    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("base", arm),
-                     RigidTransform(np.asarray(st.arm_base_position_m, float)))
-    plant.WeldFrames(plant.GetFrameByName("flange", arm),
-                     plant.GetFrameByName("endoscope", scope))
-    # (The SDF's joint effort limits give each arm joint its actuator.)
+    arm, scope = _add_arm_and_scope(plant, parser, scenario)
     graspers = add_trainer_and_graspers(plant, parser)
     tip = plant.GetFrameByName("tip", scope)
     model = scenario.endoscope.model()
@@ -340,8 +365,16 @@ def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram
                          rcm_stiffness=st.rcm_stiffness_n_per_mm * 1000.0,
                          damping_ratio=st.damping_ratio,
                          comanipulation_damping=st.comanipulation_damping)
+    # The controller's model of the arm holds the arm and the scope only (6 joints, not the
+    # plant's 18 with the graspers'): its mass matrix, gravity and Jacobians are 3x cheaper.
+    control_plant = MultibodyPlant(0.0)
+    control_parser = Parser(control_plant)
+    register_package(control_parser.package_map())
+    control_arm, control_scope = _add_arm_and_scope(control_plant, control_parser, scenario)
+    control_plant.Finalize()
     controller = builder.AddNamedSystem("fixture", FixtureController(
-        plant, arm, tip, X_WI, gains, period, stiffness_input=reference_input))
+        control_plant, control_arm, control_plant.GetFrameByName("tip", control_scope), X_WI,
+        gains, period, stiffness_input=reference_input))
     state = builder.AddNamedSystem("endoscope_state",
                                    EndoscopeState(plant, arm, tip, camera, X_WI))
     wrench = builder.AddNamedSystem("external_wrench", ExternalWrench(

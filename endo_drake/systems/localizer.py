@@ -11,6 +11,7 @@ from pydrake.systems.framework import LeafSystem
 from endo_drake.measurement import TipMeasurements, tool_tip
 from endo_drake.systems.segmenter import ToolMask
 from endo_drake.vision.content import ContentArea
+from endo_drake.vision.frame_to_measurement import FrameToMeasurement, RectifiedPair
 from endo_drake.vision.pipeline import localize_frame
 
 log = logging.getLogger(__name__)
@@ -19,19 +20,25 @@ __all__ = ["TooltipLocalizer", "measure"]
 
 
 def measure(tool_mask: ToolMask, size: int | None = 256, window: int = 64,
-            content: ContentArea | None = None) -> TipMeasurements:
+            content: ContentArea | None = None, pipeline: FrameToMeasurement | None = None
+            ) -> TipMeasurements:
     """The TipMeasurements of a segmented frame (one ToolTip per instrument side, at the mean
-    of its jaw tips, with the mean of their disparities). Never raises: a localizer failure
-    is the status."""
+    of its jaw tips, with the mean of their disparities). A mask at the localization size
+    (`ToolMask.square`) goes through `pipeline`. Never raises: a localizer failure is the
+    status."""
     frame = tool_mask.frame
     if frame is None:
         return TipMeasurements(status=tool_mask.status)
     shape = frame.left.shape[:2]
-    if tool_mask.mask is None:
+    if tool_mask.mask is None and (tool_mask.square is None or pipeline is None):
         return TipMeasurements(frame.time, frame.index, (), tool_mask.status, shape)
     try:
-        result = localize_frame(frame.left, tool_mask.mask, size, right=frame.right,
-                                window=window, content=content)
+        if tool_mask.square is not None and pipeline is not None:
+            result = pipeline.localize(RectifiedPair(frame.left, frame.right),
+                                       tool_mask.square)
+        else:
+            result = localize_frame(frame.left, tool_mask.mask, size, right=frame.right,
+                                    window=window, content=content)
     except Exception as e:  # never stop the loop on one frame
         status = f"localizer failed: {type(e).__name__}: {e}"
         log.warning("frame %d: %s", frame.index, status)
@@ -55,12 +62,16 @@ class TooltipLocalizer(LeafSystem):
         size: side of the localization image (the content square resized), px.
         window: NCC window for the disparity, px of the frame (64 at 1080p in the paper).
         content: the endoscope's content area in the frames (None: found in each frame).
+        pipeline: localizes masks at the localization size (`ToolMask.square`).
     """
 
-    def __init__(self, size: int = 256, window: int = 64, content: ContentArea | None = None
-                 ) -> None:
+    def __init__(self, size: int = 256, window: int = 64, content: ContentArea | None = None,
+                 pipeline: FrameToMeasurement | None = None) -> None:
         super().__init__()
         self.size, self.window, self.content = size, window, content
+        self.pipeline = pipeline
+        #: a FramePrefetcher whose work gives (..., TipMeasurements) of a frame
+        self.prefetch = None
         self.counts = {"frames": 0, "no tips": 0, "localizer failed": 0}
         self._memo = None
         self.DeclareAbstractInputPort("mask", AbstractValue.Make(ToolMask(None, None,
@@ -69,12 +80,17 @@ class TooltipLocalizer(LeafSystem):
                                        lambda: AbstractValue.Make(TipMeasurements()),
                                        self._calc)
 
+    def compute(self, tool_mask: ToolMask) -> TipMeasurements:
+        """The TipMeasurements of a segmented frame (`measure` with this stage's settings)."""
+        return measure(tool_mask, self.size, self.window, self.content, self.pipeline)
+
     def _calc(self, context, output) -> None:
         tool_mask = self.get_input_port(0).Eval(context)
         frame = tool_mask.frame
         key = None if frame is None else (frame.index, frame.time)
         if key is None or self._memo is None or self._memo[0] != key:
-            result = measure(tool_mask, self.size, self.window, self.content)
+            result = (self.prefetch.get(frame)[1] if self.prefetch is not None and key
+                      else self.compute(tool_mask))
             if key is not None:
                 self.counts["frames"] += 1
                 if result.status == "no tips":

@@ -1,5 +1,9 @@
 """Segmenter stage: the released frame -> tool mask (torch U-Net, the shipped weights).
 
+With a `FrameToMeasurement` (the default loop, content disc known) the mask stays at the
+localization size (`ToolMask.square`); with a plain `segment(bgr) -> mask` callable it has the
+frame's size (`ToolMask.mask`).
+
 A frame that cannot be segmented (wrong size, all black, a segmenter exception) gives a mask of
 None with the reason in `status`; the loop goes on without a measurement and counts it.
 """
@@ -15,6 +19,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from endo_drake.systems.camera_source import StereoFrame
+from endo_drake.vision.frame_to_measurement import FrameToMeasurement, SquareMask
 
 log = logging.getLogger(__name__)
 
@@ -23,11 +28,13 @@ __all__ = ["ToolMask", "ToolSegmenter", "check_frame"]
 
 @dataclasses.dataclass(frozen=True)
 class ToolMask:
-    """The tool mask of one frame (bool, the frame's size) or None, and why."""
+    """The tool mask of one frame, and why there is none: `mask` (bool, the frame's size) or
+    `square` (the content square's probability at the localization size), or neither."""
 
     frame: StereoFrame | None
     mask: np.ndarray | None
     status: str
+    square: SquareMask | None = None
 
 
 def check_frame(frame: StereoFrame, height: int, width: int) -> str:
@@ -43,15 +50,19 @@ def check_frame(frame: StereoFrame, height: int, width: int) -> str:
 
 
 class ToolSegmenter(LeafSystem):
-    """frame (StereoFrame or None) -> mask (ToolMask). `segment(bgr) -> bool mask` is the
-    model (e.g. `Segmenter.load().predict`); each frame is segmented once (by its index)."""
+    """frame (StereoFrame or None) -> mask (ToolMask). The model is either `segment(bgr) ->
+    bool mask` (e.g. `Segmenter.load().predict`) or a `FrameToMeasurement` (its
+    `left_square` + `segment`); each frame is segmented once (by its index)."""
 
-    def __init__(self, segment: Callable[[np.ndarray], np.ndarray], height: int,
-                 width: int) -> None:
+    def __init__(self, segment: Callable[[np.ndarray], np.ndarray] | FrameToMeasurement,
+                 height: int, width: int) -> None:
         super().__init__()
         self.segment, self.height, self.width = segment, height, width
         self.counts = {"segmented": 0, "bad frame": 0, "segmenter failed": 0}
         self._memo: tuple[int, ToolMask] | None = None
+        #: a FramePrefetcher whose work gives (ToolMask, ...) of a frame: frames segmented
+        #: from their capture on, in its worker
+        self.prefetch = None
         self.DeclareAbstractInputPort("frame", AbstractValue.Make(None))
         self.DeclareAbstractOutputPort("mask", lambda: AbstractValue.Make(
             ToolMask(None, None, "no frame")), self._calc)
@@ -67,13 +78,24 @@ class ToolSegmenter(LeafSystem):
         key = (frame.index, frame.time)
         if self._memo is not None and self._memo[0] == key:
             return self._memo[1]
+        result = self.prefetch.get(frame)[0] if self.prefetch is not None else \
+            self.compute(frame)
+        self._memo = (key, result)
+        return result
+
+    def compute(self, frame: StereoFrame) -> ToolMask:
+        """The ToolMask of a frame, computed (counted in `counts`; never raises)."""
         status = check_frame(frame, self.height, self.width)
-        mask = None
+        mask = square = None
         if status == "ok":
             try:
-                mask = np.asarray(self.segment(frame.left), bool)
-                if mask.shape != frame.left.shape[:2]:
-                    raise ValueError(f"mask {mask.shape} for a frame {frame.left.shape[:2]}")
+                if isinstance(self.segment, FrameToMeasurement):
+                    square = self.segment.segment(self.segment.left_square(frame.left))
+                else:
+                    mask = np.asarray(self.segment(frame.left), bool)
+                    if mask.shape != frame.left.shape[:2]:
+                        raise ValueError(f"mask {mask.shape} for a frame "
+                                         f"{frame.left.shape[:2]}")
                 self.counts["segmented"] += 1
             except Exception as e:  # a model failure must not stop the loop
                 status = f"segmenter failed: {type(e).__name__}: {e}"
@@ -82,6 +104,4 @@ class ToolSegmenter(LeafSystem):
         else:
             log.warning("frame %d: %s", frame.index, status)
             self.counts["bad frame"] += 1
-        result = ToolMask(frame, mask, status)
-        self._memo = (key, result)
-        return result
+        return ToolMask(frame, mask, status, square)

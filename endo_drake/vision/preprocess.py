@@ -21,8 +21,8 @@ import numpy as np
 
 from endo_drake.vision.content import ContentArea
 
-__all__ = ["CalibrationError", "CropTransform", "StereoCalibration", "calibrate_stereo",
-           "content_crop", "find_corners", "split_interleaved"]
+__all__ = ["CalibrationError", "CropTransform", "InterleavedRectifier", "StereoCalibration",
+           "calibrate_stereo", "content_crop", "find_corners", "split_interleaved"]
 
 
 class CalibrationError(ValueError):
@@ -267,3 +267,85 @@ def content_crop(image: np.ndarray, content: ContentArea, out_size: int = 256,
     crop = src[y0 + pad: y0 + pad + side, x0 + pad: x0 + pad + side]
     small = cv2.resize(crop, (out_size, out_size), interpolation=interpolation)
     return small, CropTransform(float(x0), float(y0), float(side), out_size)
+
+
+class InterleavedRectifier:
+    """Rectified pixels of row-interleaved frames without the full-size intermediate images.
+
+    `split_interleaved` + `StereoCalibration.rectify` + `content_crop` make two upsampled and
+    two rectified full frames (1920x1080) per frame. This composes the three steps into one
+    lookup per output pixel, computed once: full-resolution rectified pixel (x, y) -> position
+    in the view's field (the frame's even or odd rows). It then makes only what the pipeline
+    needs: the left content square at the localization size (`content_square`), and small
+    rectified windows around the tips for stereo (`window`).
+
+    Args:
+        calibration: the stereo calibration at full resolution (None: the views are already
+            rectified, only interleaved).
+        full_size: (width, height) of each rectified view, px (the calibration's image size).
+        field_rows: rows of each view in a captured frame (270 for a 1920x540 grab).
+    """
+
+    def __init__(self, calibration: StereoCalibration | None, full_size: tuple[int, int],
+                 field_rows: int) -> None:
+        w, h = int(full_size[0]), int(full_size[1])
+        if calibration is not None and tuple(calibration.image_size) != (w, h):
+            raise CalibrationError(f"the calibration is for {calibration.image_size[0]}x"
+                                   f"{calibration.image_size[1]}, the views are {w}x{h}")
+        self.full_size, self.field_rows = (w, h), int(field_rows)
+        self._maps = []
+        for view in (0, 1):
+            if calibration is None:
+                mx, my = np.meshgrid(np.arange(w, dtype=np.float32),
+                                     np.arange(h, dtype=np.float32))
+            else:
+                K, D, R, P = ((calibration.K1, calibration.D1, calibration.R1, calibration.P1)
+                              if view == 0 else
+                              (calibration.K2, calibration.D2, calibration.R2, calibration.P2))
+                mx, my = cv2.initUndistortRectifyMap(K, D, R, P, (w, h), cv2.CV_32FC1)
+            # Row y of the upsampled view is row (y + 0.5) * field_rows / h - 0.5 of the field
+            # (cv2.resize's linear upsampling, which split_interleaved uses).
+            my = (my + 0.5) * (self.field_rows / h) - 0.5
+            self._maps.append((mx, my.astype(np.float32)))
+        self._squares: dict[tuple, tuple[np.ndarray, np.ndarray, int]] = {}
+
+    def _field(self, frame: np.ndarray, view: int) -> np.ndarray:
+        f = np.asarray(frame)
+        if f.ndim != 3 or f.shape[1] != self.full_size[0] or \
+                not (2 * self.field_rows - 1 <= f.shape[0] <= 2 * self.field_rows):
+            raise ValueError(f"expected an interleaved frame of {2 * self.field_rows} rows x "
+                             f"{self.full_size[0]} columns x 3, got shape {f.shape}")
+        return f[view::2]
+
+    def content_square(self, frame: np.ndarray, crop: CropTransform) -> np.ndarray:
+        """The left view's content square (`content_crop`'s crop) at crop.out_size, rectified,
+        from the interleaved frame. Columns are first averaged in blocks of the crop's scale
+        (as INTER_AREA does), then looked up bilinearly."""
+        key = (crop.x0, crop.y0, crop.side, crop.out_size)
+        entry = self._squares.get(key)
+        if entry is None:
+            n = crop.out_size
+            g = (np.arange(n, dtype=np.float32) + 0.5) / crop.scale - 0.5
+            mx, my = self._maps[0]
+            gx, gy = np.meshgrid(g + crop.x0, g + crop.y0)
+            sx = cv2.remap(mx, gx, gy, cv2.INTER_LINEAR, borderValue=-1e6)
+            sy = cv2.remap(my, gx, gy, cv2.INTER_LINEAR, borderValue=-1e6)
+            block = max(1, int(np.floor(1.0 / crop.scale)))
+            sx = (sx + 0.5) / block - 0.5  # in the column-averaged field
+            entry = (sx.astype(np.float32), sy.astype(np.float32), block)
+            if len(self._squares) >= 4:
+                self._squares.pop(next(iter(self._squares)))
+            self._squares[key] = entry
+        sx, sy, block = entry
+        field = self._field(frame, 0)
+        if block > 1:
+            field = cv2.resize(field, (self.full_size[0] // block, field.shape[0]),
+                               interpolation=cv2.INTER_AREA)
+        return cv2.remap(field, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    def window(self, frame: np.ndarray, view: int, x0: int, y0: int, x1: int, y1: int
+               ) -> np.ndarray:
+        """Full-resolution rectified pixels [y0:y1, x0:x1] of view 0 (left) or 1 (right)."""
+        mx, my = self._maps[view]
+        return cv2.remap(self._field(frame, view), mx[y0:y1, x0:x1], my[y0:y1, x0:x1],
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)

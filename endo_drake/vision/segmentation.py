@@ -87,10 +87,7 @@ class Segmenter:
         size = self.model.config.input_size
         content = segmentation_area(img[..., :3])
         small, crop = content_crop(img[..., :3], content, size)
-        x = torch.from_numpy(cv2.cvtColor(small, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0)
-        logits = self.model(x.permute(2, 0, 1)[None].contiguous(
-            memory_format=torch.channels_last))
-        p = torch.softmax(logits, dim=1)[0, 1].numpy()
+        p = self._forward(small)
         # Back to the frame: the crop square (x0, y0, side) resized to the frame's pixels.
         side = crop.side
         full = cv2.resize(p, (int(round(side)), int(round(side))), interpolation=cv2.INTER_LINEAR)
@@ -100,6 +97,26 @@ class Segmenter:
         xe, ye = min(w, x0 + full.shape[1]), min(h, y0 + full.shape[0])
         out[ys:ye, xs:xe] = full[ys - y0:ye - y0, xs - x0:xe - x0]
         return out * content.mask
+
+    @torch.inference_mode()
+    def probabilities_square(self, square_bgr: np.ndarray) -> np.ndarray:
+        """Tool probability (float32, input_size x input_size) of an image that already is
+        the content square at the model's input size (`preprocess.content_crop`): no content
+        search, no resizing back to the frame (`frame_to_measurement`)."""
+        img = np.asarray(square_bgr)
+        size = self.model.config.input_size
+        if img.ndim != 3 or img.shape[2] < 3:
+            raise ValueError(f"expected a BGR image (H, W, 3), got shape {img.shape}")
+        if img.shape[:2] != (size, size):
+            img = cv2.resize(img[..., :3], (size, size), interpolation=cv2.INTER_AREA)
+        return self._forward(img[..., :3])
+
+    def _forward(self, small_bgr: np.ndarray) -> np.ndarray:
+        """The model on a BGR image of its input size: tool probability (float32)."""
+        x = torch.from_numpy(cv2.cvtColor(small_bgr, cv2.COLOR_BGR2RGB)).float().div_(255.0)
+        logits = self.model(x.permute(2, 0, 1)[None].contiguous(
+            memory_format=torch.channels_last))
+        return torch.softmax(logits, dim=1)[0, 1].numpy()
 
     def predict(self, bgr: np.ndarray) -> np.ndarray:
         """Bool tool mask of the frame's height and width."""

@@ -1,0 +1,218 @@
+"""One stereo frame -> the 3D measurement of each instrument's tips, the fast way (seed: Fig. 3).
+
+The same steps as `pipeline.localize_frame` with a shipped `Segmenter`, but every image stays
+at the localization size until stereo needs full resolution, and only there:
+
+    left view's content square at 256x256  (one lookup from the raw frame, `InterleavedRectifier`,
+        |                                    or one INTER_AREA resize of a rectified view)
+    segmentation at 256x256 -> tool probability at 256x256 (never resized to the frame)
+    mask -> tips at 256x256 (tooltips.localize_detailed) -> tips mapped to full resolution
+    stereo: for each tip, only the template window and its search strip are made at full
+        resolution (rectified from the raw frame when interleaved), the tool mask there
+        interpolated from the 256x256 probability; the search spans the disparities of the
+        depth range, or the range the caller gives (the EKF's prediction)
+    triangulation -> (x, y, z) in the left camera frame {c}, m
+
+The content area (the endoscope's disc) is known: it comes from the calibration or the
+simulated optics; a frame never searches for it. Images are BGR uint8 (H, W, 3); points are
+(x, y) px of the full-resolution rectified left view. Pure numpy/OpenCV/torch, no Drake.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+
+import cv2
+import numpy as np
+
+from endo_drake.vision.content import ContentArea
+from endo_drake.vision.pipeline import FrameResult, TipMeasurement
+from endo_drake.vision.preprocess import CropTransform, InterleavedRectifier, content_crop
+from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
+from endo_drake.vision.tooltips import Instrument, localize_detailed
+
+__all__ = ["FrameToMeasurement", "InterleavedViews", "RectifiedPair", "SquareMask",
+           "StereoIntrinsics"]
+
+
+@dataclasses.dataclass(frozen=True)
+class StereoIntrinsics:
+    """The rectified left camera (px) and the stereo baseline (m)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    baseline: float
+
+    def disparity_at(self, depth_m: float) -> float:
+        """Disparity (px) of a point at depth_m (m) along the optical axis."""
+        return self.fx * self.baseline / depth_m
+
+
+@dataclasses.dataclass(frozen=True)
+class SquareMask:
+    """The segmentation of one frame at the localization size.
+
+    Attributes:
+        probability: tool probability (float32, out_size x out_size) of the content square,
+            0 outside the content.
+        crop: where the square lies in the full-resolution frame.
+    """
+
+    probability: np.ndarray
+    crop: CropTransform
+
+    @property
+    def mask(self) -> np.ndarray:
+        """Bool tool mask of the square."""
+        return self.probability > 0.5
+
+    def window(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """Bool tool mask of the full-resolution pixels [y0:y1, x0:x1] (bilinear in the
+        probability, then > 0.5)."""
+        s, c = self.crop.scale, self.crop
+        # full-resolution pixel (u + x0) -> square pixel (u + x0 - c.x0 + 0.5) * s - 0.5
+        M = np.float32([[s, 0, (x0 - c.x0 + 0.5) * s - 0.5], [0, s, (y0 - c.y0 + 0.5) * s - 0.5]])
+        p = cv2.warpAffine(self.probability, M, (x1 - x0, y1 - y0),
+                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                           borderMode=cv2.BORDER_CONSTANT)
+        return p > 0.5
+
+
+class RectifiedPair:
+    """Full-resolution windows of a rectified pair."""
+
+    def __init__(self, left: np.ndarray, right: np.ndarray | None) -> None:
+        self.views = (left, right)
+        self.shape = left.shape[:2]
+        self.has_right = right is not None
+
+    def window(self, view: int, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        return self.views[view][y0:y1, x0:x1]
+
+
+class InterleavedViews:
+    """Full-resolution rectified windows of a raw row-interleaved frame."""
+
+    def __init__(self, frame: np.ndarray, rectifier: InterleavedRectifier) -> None:
+        self.frame, self.rectifier = frame, rectifier
+        self.shape = (rectifier.full_size[1], rectifier.full_size[0])
+        self.has_right = True
+
+    def window(self, view: int, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        return self.rectifier.window(self.frame, view, x0, y0, x1, y1)
+
+
+class FrameToMeasurement:
+    """Frames -> `FrameResult`s (instruments, tips with disparity and 3D position).
+
+    Args:
+        segmenter: a `segmentation.Segmenter` (its `probabilities_square`).
+        content: the content area of the full-resolution rectified left view.
+        intrinsics: the rectified camera, for the search range and 3D positions (None: no 3D,
+            the whole row searched).
+        rectifier: for raw interleaved frames (`interleaved`); None: only rectified pairs.
+        size: side of the localization image, px (the segmenter's input size).
+        window: NCC window side at full resolution, px.
+        depth_range_m: (near, far) depths searched by stereo when no range is given.
+    """
+
+    def __init__(self, segmenter, content: ContentArea,
+                 intrinsics: StereoIntrinsics | None = None,
+                 rectifier: InterleavedRectifier | None = None, size: int = 256,
+                 window: int = 64, depth_range_m: tuple[float, float] = (0.01, 0.5),
+                 max_instruments: int = 2, max_tips: int = 2) -> None:
+        near, far = depth_range_m
+        if not 0.0 < near < far:
+            raise ValueError(f"depth_range_m must be 0 < near < far, got {depth_range_m}")
+        self.segmenter, self.content, self.intrinsics = segmenter, content, intrinsics
+        self.rectifier, self.size, self.window_px = rectifier, int(size), int(window)
+        self.depth_range_m = (float(near), float(far))
+        self.max_instruments, self.max_tips = max_instruments, max_tips
+        square, self.crop = content_crop(content.mask.astype(np.uint8) * 255, content, size,
+                                         cv2.INTER_AREA)
+        self.content_square = square > 127
+
+    # -- stages ----------------------------------------------------------------------------
+
+    def left_square(self, left: np.ndarray) -> np.ndarray:
+        """The rectified left view's content square at the localization size."""
+        return content_crop(left, self.content, self.size, cv2.INTER_AREA)[0]
+
+    def segment(self, square_bgr: np.ndarray) -> SquareMask:
+        """The content square's tool probability."""
+        p = self.segmenter.probabilities_square(square_bgr)
+        return SquareMask(np.where(self.content_square, p, 0.0).astype(np.float32), self.crop)
+
+    def localize(self, views, square: SquareMask,
+                 disparity_ranges: Mapping[str, tuple[float, float]] | None = None
+                 ) -> FrameResult:
+        """Tips from the square's mask, then stereo and 3D at full resolution."""
+        loc = localize_detailed(square.mask, self.content_square, self.max_instruments,
+                                self.max_tips)
+        to_full, scale = self.crop.to_full, self.crop.scale
+        instruments = [Instrument(i.side, to_full(i.entry), [to_full(t) for t in i.tips],
+                                  i.chain_length / scale) for i in loc.instruments]
+        tips = []
+        for inst in instruments:
+            d_range = (disparity_ranges or {}).get(inst.side)
+            for xy in inst.tips:
+                if not views.has_right:
+                    tips.append(TipMeasurement(inst.side, xy))
+                    continue
+                d = self.disparity(views, square, xy, d_range)
+                pos = None
+                if self.intrinsics is not None and d.ok:
+                    k = self.intrinsics
+                    p = triangulate(xy, d.value, k.fx, k.fy, k.cx, k.cy, k.baseline)
+                    pos = (float(p[0]), float(p[1]), float(p[2]))
+                tips.append(TipMeasurement(inst.side, xy, d, pos))
+        return FrameResult(instruments, tips, self.content, self.crop, loc)
+
+    def disparity(self, views, square: SquareMask, xy: tuple[float, float],
+                  d_range: tuple[float, float] | None = None) -> Disparity:
+        """NCC disparity of one tip on the window and search strip made for it."""
+        h, w = views.shape
+        if d_range is None:
+            if self.intrinsics is None:
+                d_range = (0.0, float(w))
+            else:
+                near, far = self.depth_range_m
+                d_range = (self.intrinsics.disparity_at(far), self.intrinsics.disparity_at(near))
+        d_min, d_max = max(0.0, float(d_range[0])), float(d_range[1])
+        if not (np.isfinite(xy[0]) and np.isfinite(xy[1])):
+            return Disparity(math.nan, math.nan, "outside the image")
+        xi, yi = int(round(xy[0])), int(round(xy[1]))
+        if not (0 <= xi < w and 0 <= yi < h):
+            return Disparity(math.nan, math.nan, "outside the image")
+        half = self.window_px // 2
+        y0, y1 = max(0, yi - half), min(h, yi + half)
+        x1 = min(w, xi + half)
+        x0 = max(0, int(math.floor(xi - half - d_max)) - 1)  # the strip searched
+        if y1 <= y0 or x1 <= x0:
+            return Disparity(math.nan, math.nan, "window cut too small")
+        left = views.window(0, x0, y0, x1, y1)
+        right = views.window(1, x0, y0, x1, y1)
+        return match_disparity(left, right, (xy[0] - x0, xy[1] - y0), self.window_px,
+                               max_disparity=d_max, min_disparity=d_min,
+                               mask=square.window(x0, y0, x1, y1))
+
+    # -- whole frames ----------------------------------------------------------------------
+
+    def pair(self, left: np.ndarray, right: np.ndarray | None,
+             disparity_ranges: Mapping[str, tuple[float, float]] | None = None) -> FrameResult:
+        """A rectified pair (right None: tips without stereo)."""
+        square = self.segment(self.left_square(left))
+        return self.localize(RectifiedPair(left, right), square, disparity_ranges)
+
+    def interleaved(self, frame: np.ndarray,
+                    disparity_ranges: Mapping[str, tuple[float, float]] | None = None
+                    ) -> FrameResult:
+        """A raw row-interleaved frame (left on even rows), through the rectifier."""
+        if self.rectifier is None:
+            raise ValueError("interleaved frames need the FrameToMeasurement's rectifier")
+        square = self.segment(self.rectifier.content_square(frame, self.crop))
+        return self.localize(InterleavedViews(frame, self.rectifier), square, disparity_ranges)
