@@ -1,31 +1,75 @@
-"""`endo-drake bench`: timings of the stages that exist, on this machine.
+"""`endo-drake bench`: timings and peak memory of every stage and of the whole loop.
 
-Each stage runs a warm-up, then `repeats` timed runs (a tenth for the paper's large U-Net),
-with OpenCV limited to one thread and torch at its default threads (channels_last); we report
-the median, p90 and max (seconds) and the process's peak resident memory after the stage (MB;
-it only grows). The JSON maps each stage name to {"median_s", "p90_s", "max_s",
-"peak_rss_mb"}.
+Each stage runs in a fresh process (so that its peak resident memory is its own): a warm-up,
+then timed runs; we report the median, p90 and max (seconds) and the process's peak RSS (MB,
+imports included). Vision stages run with OpenCV on one thread and torch at its default
+threads. Each stage also checks its output (tips found, finite 3D positions, ...): a stage
+whose output is wrong fails the bench.
+
+Stages (the JSON maps each name to {"median_s", "p90_s", "max_s", "peak_rss_mb"}):
+- preprocess_interleaved_1080p: a 1920x540 row-interleaved grab -> the rectified left
+  content square at 256x256 (`InterleavedRectifier`; the full-resolution pixels stereo needs
+  are made later, per tip).
+- segmentation_compact_256 / segmentation_paper_256: the shipped inference path.
+- mask_to_tips_256: tooltips.localize on synthetic masks; skeleton_graph_256: its graph step.
+- stereo_two_tips_1080p: NCC of two tips on rectified 1920x1080 views, the search bounded by
+  the depth range.
+- ekf_step, servo_step, fixture_damping (the holder controller's inertia and damping).
+- frame_to_measurement: a rendered 1920x540 interleaved frame of the default scene -> the
+  tips' 3D positions (`FrameToMeasurement.interleaved`).
+- closed_loop_vision / closed_loop_oracle_arm / closed_loop_oracle_ideal: `simulate` (the
+  `endo-drake simulate` code path; vision with its replay and plots); the unit is one
+  simulated second: median_s is the wall time per simulated second over 0.5 s chunks (the
+  first one left out), so the real-time factor is 1 / median_s; peak_rss_mb is the peak of
+  the whole run.
+- lcm_*: one message over the robot link in-process (memq://).
+- baseline_*: the naive versions the shipped ones are compared to (ratios in the table).
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import platform
 import resource
 import sys
+import tempfile
 import time
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-__all__ = ["machine", "main", "measure", "stages"]
+__all__ = ["BASELINES", "PAPER", "StageCheckError", "machine", "main", "measure", "stages"]
+
+#: baseline stage -> the shipped stage it is compared to
+BASELINES = {
+    "baseline_preprocess_full_frames": "preprocess_interleaved_1080p",
+    "baseline_segmentation_paper_eager_256": "segmentation_compact_256",
+    "baseline_graph_sknw_networkx": "skeleton_graph_256",
+    "baseline_stereo_unbounded_two_tips_1080p": "stereo_two_tips_1080p",
+    "baseline_fixture_damping_pinv_cholesky": "fixture_damping",
+    "baseline_frame_to_measurement_full_frames": "frame_to_measurement",
+}
+
+#: the paper's figures beside ours (seed: "Results"; DESIGN.md)
+PAPER = {
+    "frame_to_measurement": "110 ms (GTX Titan X, whole pipeline; 9 Hz)",
+    "segmentation_paper_256": "part of the 110 ms, GPU",
+    "closed_loop_vision": "the robot: real time, 9 Hz measurements, 340 ms delay",
+}
+
+
+class StageCheckError(RuntimeError):
+    """A stage ran but its output is wrong."""
 
 
 def machine() -> dict[str, str | int]:
-    """CPU model, cores and library threads."""
+    """CPU model, cores, library versions and threads."""
+    import torch  # (the stages run in their own processes: this one stays small)
     model = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -34,19 +78,27 @@ def machine() -> dict[str, str | int]:
                 break
     except OSError:
         pass
-    return {"cpu": model, "cores": os.cpu_count() or 1, "opencv_threads": cv2.getNumThreads(),
+    return {"cpu": model, "cores": os.cpu_count() or 1, "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(), "opencv": cv2.__version__,
             "python": platform.python_version()}
 
 
 def _peak_rss_mb() -> float:
-    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kB on Linux
-    return kb / 1024.0
+    """This process's peak resident memory, MB: VmHWM (of this program only; getrusage's
+    maxrss also keeps the parent's memory from before the stage process's exec)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
 
 
 def measure(fn: Callable[[], object], repeats: int, warmup: int = 3,
-            threads: int | None = None) -> dict[str, float]:
-    """Median, p90 and max wall time of fn() over `repeats` runs, after `warmup` runs,
-    with OpenCV limited to `threads` threads if given."""
+            threads: int | None = 1) -> dict[str, float]:
+    """Median, p90 and max wall time of fn() over `repeats` runs after `warmup` runs, with
+    OpenCV limited to `threads` threads (None: its default)."""
     before = cv2.getNumThreads()
     if threads is not None:
         cv2.setNumThreads(threads)
@@ -60,8 +112,15 @@ def measure(fn: Callable[[], object], repeats: int, warmup: int = 3,
             times.append(time.perf_counter() - t0)
     finally:
         cv2.setNumThreads(before)
+    return _summary(times)
+
+
+def _summary(times: list[float]) -> dict[str, float]:
     return {"median_s": float(np.median(times)), "p90_s": float(np.percentile(times, 90)),
             "max_s": float(np.max(times)), "peak_rss_mb": round(_peak_rss_mb(), 1)}
+
+
+# -- inputs ------------------------------------------------------------------------------------
 
 
 def _textured(h: int, w: int, seed: int = 0) -> np.ndarray:
@@ -71,42 +130,179 @@ def _textured(h: int, w: int, seed: int = 0) -> np.ndarray:
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
 
-def stages() -> dict[str, Callable[[], Callable[[], object]]]:
-    """Stage name -> a factory that prepares inputs and returns the function to time."""
-    def mask_to_tips():
+def render_frame(folder: Path) -> None:
+    """The default scene's stereo pair at 1920x1080 (left.png, right.png) and its row-
+    interleaved 1920x540 grab (interleaved.png: each view's 270 rows, left on even rows)."""
+    from pydrake.systems.analysis import Simulator
+
+    from endo_drake.scenario import load_scenario
+    from endo_drake.stations.sim import MakeSimStation, fix_inputs
+    scenario = load_scenario("default", overrides={
+        "surgeon.enabled": False, "station.render_scale": 1.0,
+        "station.render_truth_images": False})
+    station = MakeSimStation(scenario)
+    simulator = Simulator(station)
+    context = simulator.get_mutable_context()
+    fix_inputs(station, context)
+    simulator.AdvanceTo(0.0)
+    views = [cv2.cvtColor(station.GetOutputPort(f"{side}_image").Eval(context).data,
+                          cv2.COLOR_RGBA2BGR) for side in ("left", "right")]
+    grab = np.empty((540, 1920, 3), np.uint8)
+    for i, view in enumerate(views):
+        grab[i::2] = cv2.resize(view, (1920, 270), interpolation=cv2.INTER_AREA)
+    folder.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(folder / "left.png"), views[0])
+    cv2.imwrite(str(folder / "right.png"), views[1])
+    cv2.imwrite(str(folder / "interleaved.png"), grab)
+
+
+class _Camera:
+    """The rendered frame's camera: the simulated endoscope at 1920x1080 as a calibration."""
+
+    def __init__(self, folder: Path) -> None:
+        from endo_drake.scenario import load_scenario
+        from endo_drake.stations.camera import camera_info
+        from endo_drake.vision.content import content_from_circle
+        from endo_drake.vision.preprocess import StereoCalibration
+        sc = load_scenario("default")
+        info = camera_info(1920, 1080, sc.endoscope.field_of_view_deg)
+        K = np.array([[info.focal_x(), 0, info.center_x()], [0, info.focal_y(),
+                                                               info.center_y()], [0, 0, 1]])
+        self.calibration = StereoCalibration(
+            (1920, 1080), K, np.zeros(5), K, np.zeros(5), np.eye(3),
+            [-sc.endoscope.stereo_baseline_mm / 1000.0, 0.0, 0.0])
+        self.content = content_from_circle((1080, 1920), info.center_x(), info.center_y(), 540.0)
+        self.grab = cv2.imread(str(folder / "interleaved.png"))
+        self.left = cv2.imread(str(folder / "left.png"))
+        self.right = cv2.imread(str(folder / "right.png"))
+        if self.grab is None or self.left is None or self.right is None:
+            raise FileNotFoundError(f"{folder}: the rendered bench frame is missing")
+        c = self.calibration
+        self.intrinsics = (c.fx, c.fy, c.cx, c.cy, c.baseline)
+
+
+def _check(ok: bool, what: str) -> None:
+    if not ok:
+        raise StageCheckError(what)
+
+
+def _check_tips(result, n_min: int = 2) -> None:
+    good = [t for t in result.tips if t.position_m is not None
+            and np.all(np.isfinite(t.position_m)) and 0.02 < t.position_m[2] < 0.2]
+    _check(len(good) >= n_min, f"{len(good)} tips with a 3D position in front of the scope "
+                               f"(expected >= {n_min}): {result.tips}")
+
+
+# -- stages ------------------------------------------------------------------------------------
+
+
+def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[object], None]]]]:
+    """Stage name -> factory(ctx) returning (the function to time, a check of its output).
+    ctx has `frame_dir` (the rendered frame), `quick` and `device`."""
+
+    def preprocess(ctx):
+        from endo_drake.vision.preprocess import InterleavedRectifier, content_crop
+        cam = _Camera(ctx.frame_dir)
+        rect = InterleavedRectifier(cam.calibration, (1920, 1080), 270)
+        _, crop = content_crop(cam.content.mask.astype(np.uint8), cam.content, 256)
+        return (lambda: rect.content_square(cam.grab, crop),
+                lambda out: _check(out.shape == (256, 256, 3) and out.max() > 50,
+                                   f"content square {out.shape}, max {out.max()}"))
+
+    def preprocess_full(ctx):
+        from endo_drake.vision.preprocess import content_crop, split_interleaved
+        cam = _Camera(ctx.frame_dir)
+
+        def run():
+            left, right = split_interleaved(cam.grab, height=1080)
+            left, right = cam.calibration.rectify(left, right)
+            return content_crop(left, cam.content, 256)[0], right
+        return run, lambda out: _check(out[0].shape == (256, 256, 3), "content square")
+
+    def segmentation(config_name: str):
+        def factory(ctx):
+            import torch
+
+            from endo_drake.vision.segmentation import Segmenter
+            from endo_drake.vision.unet import CONFIGS, UNet
+            seg = Segmenter(UNet(CONFIGS[config_name]), device=ctx.device)
+            rng = np.random.default_rng(0)
+            squares = [rng.integers(0, 255, (256, 256, 3), dtype=np.uint8) for _ in range(2)]
+            sync = torch.cuda.synchronize if ctx.device == "cuda" else (lambda: None)
+            if ctx.device == "cuda":  # left and right as one batch
+                def run():
+                    p = seg.probabilities_squares(squares)
+                    sync()
+                    return p
+            else:
+                def run():
+                    return seg.probabilities_square(squares[0])
+            return run, lambda p: _check(p.shape[-2:] == (256, 256) and np.all(
+                (p >= 0) & (p <= 1)), f"probabilities {p.shape}")
+        return factory
+
+    def segmentation_eager(ctx):
+        """The paper's U-Net in plain eager PyTorch: NCHW, float conversion in numpy."""
+        import torch
+
+        from endo_drake.vision.unet import PAPER, UNet
+        model = UNet(PAPER).eval().to(ctx.device)
+        img = np.random.default_rng(0).integers(0, 255, (256, 256, 3), dtype=np.uint8)
+
+        def run():
+            x = torch.from_numpy(img[..., ::-1].astype(np.float32) / 255.0)
+            with torch.no_grad():
+                y = model(x.permute(2, 0, 1)[None].to(ctx.device))
+            return torch.softmax(y, dim=1)[0, 1].cpu().numpy()
+        return run, lambda p: _check(p.shape == (256, 256), f"probabilities {p.shape}")
+
+    def _scenes():
         from endo_drake.vision.synthetic import random_scene
-        from endo_drake.vision.tooltips import localize
         rng = np.random.default_rng(0)
-        scenes = [random_scene(rng, (256, 256), n_tools=2) for _ in range(16)]
-        it = iter(range(10**9))
+        return [random_scene(rng, (256, 256), n_tools=2) for _ in range(16)]
+
+    def mask_to_tips(ctx):
+        from endo_drake.vision.tooltips import localize
+        scenes, it = _scenes(), iter(range(10**9))
+
         def run():
             scene = scenes[next(it) % 16]
             return localize(scene.mask, scene.content)
-        return run
+        return run, lambda inst: _check(any(i.tips for i in inst), "no tips in a 2-tool mask")
 
-    def stereo_two_tips_1080p():
-        from endo_drake.vision.stereo import match_disparity
-        left = cv2.cvtColor(_textured(1080, 1920), cv2.COLOR_GRAY2BGR)
-        right = cv2.warpAffine(left, np.float32([[1, 0, -40], [0, 1, 0]]), (1920, 1080))
-        pts = np.array([[900.0, 500.0], [1200.0, 600.0]])
-        return lambda: match_disparity(left, right, pts)
+    def _skeletons():
+        from endo_drake.vision.skeleton_graph import skeletonize_mask
+        return [skeletonize_mask(s.mask) for s in _scenes()]
 
-    def preprocess_interleaved_1080p():
-        from endo_drake.vision.content import content_from_circle
-        from endo_drake.vision.preprocess import StereoCalibration, content_crop, split_interleaved
-        K = np.array([[1400.0, 0, 960], [0, 1400.0, 540], [0, 0, 1]])
-        calib = StereoCalibration((1920, 1080), K, np.zeros(5), K, np.zeros(5), np.eye(3),
-                                  [-0.0016, 0, 0])
-        frame = cv2.cvtColor(_textured(540, 1920), cv2.COLOR_GRAY2BGR)
-        content = content_from_circle((1080, 1920), 960, 540, 520)
+    def skeleton_graph(ctx):
+        from endo_drake.vision.skeleton_graph import build_graph
+        skeletons, it = _skeletons(), iter(range(10**9))
+        return (lambda: build_graph(skeletons[next(it) % 16]),
+                lambda g: _check(len(g.pos) >= 2, f"{len(g.pos)} graph nodes"))
 
-        def run():
-            left, right = split_interleaved(frame, height=1080)
-            left, right = calib.rectify(left, right)
-            return content_crop(left, content, 256)
-        return run
+    def graph_sknw(ctx):
+        import sknw
+        skeletons, it = _skeletons(), iter(range(10**9))
+        return (lambda: sknw.build_sknw(skeletons[next(it) % 16].astype(np.uint16)),
+                lambda g: _check(g.number_of_nodes() >= 2, "sknw graph nodes"))
 
-    def ekf_step():
+    def stereo(bounded: bool):
+        def factory(ctx):
+            from endo_drake.vision.stereo import match_disparity
+            left = cv2.cvtColor(_textured(1080, 1920), cv2.COLOR_GRAY2BGR)
+            right = cv2.warpAffine(left, np.float32([[1, 0, -8], [0, 1, 0]]), (1920, 1080))
+            pts = np.array([[900.0, 500.0], [1200.0, 600.0]])
+            # fx b / z for z in [1 cm, 50 cm] at the simulated endoscope's 1080p focal length
+            d_range = (311.8 * 0.0016 / 0.5, 311.8 * 0.0016 / 0.01) if bounded else (0.0, None)
+
+            def run():
+                return match_disparity(left, right, pts, max_disparity=d_range[1],
+                                       min_disparity=d_range[0])
+            return run, lambda ds: _check(all(d.ok and abs(d.value - 8) < 0.2 for d in ds),
+                                          f"disparities {ds}")
+        return factory
+
+    def ekf_step(ctx):
         from endo_drake.estimation import TipEKF, project
         ekf = TipEKF(1400, 1400, 960, 540, 0.0016, 1 / 9)
         z = project([0.01, 0.0, 0.08], 1400, 1400, 960, 540, 0.0016)
@@ -115,34 +311,89 @@ def stages() -> dict[str, Callable[[], Callable[[], object]]]:
 
         def run():
             ekf.predict(twist)
-            return ekf.update(z)
-        return run
+            ekf.update(z)
+            return ekf.x
+        return run, lambda x: _check(bool(np.all(np.isfinite(x))), "EKF state")
 
-    def servo_step():
+    def servo_step(ctx):
         from endo_drake.kinematics import EndoscopeModel
         from endo_drake.servo import tip_velocity
         model = EndoscopeModel()
         q, s, s_star = np.array([0.1, 0.05, 0.1]), np.array([0.03, 0.01, 0.07]), [0, 0, 0.08]
-        return lambda: tip_velocity("hybrid", s, s_star, q, model, 1.0)
+        return (lambda: tip_velocity("hybrid", s, s_star, q, model, 1.0),
+                lambda v: _check(bool(np.all(np.isfinite(np.asarray(v[0] if isinstance(
+                    v, tuple) else v, float)))), "servo velocity"))
 
-    def segmentation(config_name: str):
-        def factory():
-            import torch
+    def fixture_damping(two_step: bool):
+        def factory(ctx):
+            from endo_drake.stations.fixture import (
+                critical_damping,
+                damped_task_inertia,
+                task_inertia,
+            )
+            rng = np.random.default_rng(0)
+            A = rng.standard_normal((6, 6))
+            M_inv = np.linalg.inv(A @ A.T + 6 * np.eye(6))
+            J, K = rng.standard_normal((6, 6)), np.diag([5e3, 5e3, 300, 300, 300, 2.0])
+            if two_step:
+                def run():
+                    Lam = task_inertia(J, M_inv)
+                    return Lam, critical_damping(Lam, K, 1.0)
+            else:
+                def run():
+                    return damped_task_inertia(J, M_inv, K, 1.0)
+            return run, lambda r: _check(bool(np.all(np.isfinite(r[1]))), "damping")
+        return factory
 
-            from endo_drake.vision.unet import CONFIGS, UNet
-            model = UNet(CONFIGS[config_name]).eval().to(memory_format=torch.channels_last)
-            x = torch.rand(1, 3, 256, 256).to(memory_format=torch.channels_last)
+    def frame_to_measurement(ctx):
+        from endo_drake.vision.frame_to_measurement import FrameToMeasurement, StereoIntrinsics
+        from endo_drake.vision.preprocess import InterleavedRectifier
+        from endo_drake.vision.segmentation import Segmenter
+        cam = _Camera(ctx.frame_dir)
+        f2m = FrameToMeasurement(Segmenter.load(device=ctx.device), cam.content,
+                                 StereoIntrinsics(*cam.intrinsics),
+                                 InterleavedRectifier(cam.calibration, (1920, 1080), 270))
+        return lambda: f2m.interleaved(cam.grab), _check_tips
+
+    def frame_to_measurement_full(ctx):
+        """The same frame through full-resolution images: split + upsample + rectify both
+        views, segment the left (its content disc searched), resize the mask back, localize
+        on the full mask (pipeline.localize_frame)."""
+        from endo_drake.vision.pipeline import localize_frame
+        from endo_drake.vision.preprocess import split_interleaved
+        from endo_drake.vision.segmentation import Segmenter
+        cam = _Camera(ctx.frame_dir)
+        seg = Segmenter.load(device=ctx.device)
+
+        def run():
+            left, right = cam.calibration.rectify(*split_interleaved(cam.grab, height=1080))
+            return localize_frame(left, seg.predict(left), 256, right=right,
+                                  intrinsics=cam.intrinsics, content=cam.content)
+        return run, _check_tips
+
+    def closed_loop(oracle: str | None, plant: str, duration: float, quick_duration: float):
+        def factory(ctx):
+            from endo_drake.scenario import load_scenario
+            from endo_drake.simulate import simulate
+            d = quick_duration if ctx.quick else duration
+            out = Path(tempfile.mkdtemp(prefix="endo_drake_bench_"))
+            walls: list[float] = []
 
             def run():
-                with torch.inference_mode():
-                    return model(x)
-            return run
+                walls.clear()
+                report = simulate(load_scenario("default"), d, out, oracle=oracle,
+                                  plant=plant, progress=False, replay=oracle is None,
+                                  plots=oracle is None, chunk_walls=walls)
+                return report, walls
+            return run, lambda r: _check(r[0]["sim_time_s"] >= d - 1e-6 and len(r[1]) >= 2,
+                                         f"simulated {r[0]['sim_time_s']} s of {d}")
+        factory.closed_loop = True
         return factory
 
     def lcm_link(kind: str):
         """One message over the robot link in-process (memq://): encode, publish, handle,
         decode and check: the wall time the LCM path adds per message."""
-        def factory():
+        def factory(ctx):
             from pydrake.lcm import DrakeLcm
 
             from endo_drake.stations import link
@@ -167,35 +418,173 @@ def stages() -> dict[str, Callable[[], Callable[[], object]]]:
                 lcm.Publish("BENCH", encode().encode(), None)
                 lcm.HandleSubscriptions(0)
                 return decode(got.pop())
-            return run
+            return run, lambda r: _check(r is not None, "decoded message")
         return factory
 
-    return {"segmentation_compact_256": segmentation("compact"),
-            "segmentation_paper_256": segmentation("paper"),
-            "mask_to_tips_256": mask_to_tips, "stereo_two_tips_1080p": stereo_two_tips_1080p,
-            "preprocess_interleaved_1080p": preprocess_interleaved_1080p,
-            "ekf_step": ekf_step, "servo_step": servo_step,
-            "lcm_status_message": lcm_link("status"), "lcm_command_message": lcm_link("command"),
-            "lcm_stereo_images_480x270": lcm_link("images")}
+    return {
+        "preprocess_interleaved_1080p": preprocess,
+        "segmentation_compact_256": segmentation("compact"),
+        "segmentation_paper_256": segmentation("paper"),
+        "mask_to_tips_256": mask_to_tips,
+        "skeleton_graph_256": skeleton_graph,
+        "stereo_two_tips_1080p": stereo(True),
+        "ekf_step": ekf_step,
+        "servo_step": servo_step,
+        "fixture_damping": fixture_damping(False),
+        "frame_to_measurement": frame_to_measurement,
+        "closed_loop_vision": closed_loop(None, "arm", 60.0, 2.0),
+        "closed_loop_oracle_arm": closed_loop("oracle-3d", "arm", 20.0, 2.0),
+        "closed_loop_oracle_ideal": closed_loop("oracle-3d", "ideal", 60.0, 5.0),
+        "lcm_status_message": lcm_link("status"),
+        "lcm_command_message": lcm_link("command"),
+        "lcm_stereo_images_480x270": lcm_link("images"),
+        "baseline_preprocess_full_frames": preprocess_full,
+        "baseline_segmentation_paper_eager_256": segmentation_eager,
+        "baseline_graph_sknw_networkx": graph_sknw,
+        "baseline_stereo_unbounded_two_tips_1080p": stereo(False),
+        "baseline_fixture_damping_pinv_cholesky": fixture_damping(True),
+        "baseline_frame_to_measurement_full_frames": frame_to_measurement_full,
+    }
 
 
-def main(json_path: Path | None = None, repeats: int = 200) -> dict[str, dict[str, float]]:
-    """Time every stage, print a table, write the JSON if asked."""
-    info = machine()
-    print(f"machine: {info['cpu']}, {info['cores']} cores (stages timed with 1 OpenCV "
-          f"thread), Python {info['python']}")
-    results = {}
-    for name, factory in stages().items():
-        print(f"  {name} ...", file=sys.stderr, flush=True)
-        runs = repeats if not name.startswith("segmentation_paper") else max(3, repeats // 10)
-        results[name] = measure(factory(), runs, threads=1)
-    print("| stage | median (ms) | p90 (ms) | max (ms) | peak RSS (MB) |")
-    print("|---|---|---|---|---|")
+class _Context:
+    def __init__(self, frame_dir: Path, quick: bool, device: str) -> None:
+        self.frame_dir, self.quick, self.device = frame_dir, quick, device
+
+
+def _repeats(name: str, repeats: int) -> int:
+    slow = ("segmentation_paper", "baseline_segmentation_paper", "baseline_frame_to")
+    return max(3, repeats // 10) if name.startswith(slow) else repeats
+
+
+def _run_stage(name: str, repeats: int, frame_dir: str, quick: bool, device: str,
+               queue) -> None:
+    """In the stage's own process: build, time, check; put (name, result or error)."""
+    try:
+        factory = stages()[name]
+        ctx = _Context(Path(frame_dir), quick, device)
+        run, check = factory(ctx)
+        if getattr(factory, "closed_loop", False):
+            result = run()
+            check(result)
+            walls = result[1][1:] or result[1]  # the first chunk is the warm-up
+            timing = _summary([w / 0.5 for w in walls])
+        else:
+            check(run())
+            timing = measure(run, _repeats(name, repeats))
+        queue.put((name, timing, None))
+    except Exception as e:
+        queue.put((name, None, f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=3)}"))
+
+
+def _render_in_process(folder: Path) -> None:
+    proc = multiprocessing.get_context("spawn").Process(target=render_frame, args=(folder,))
+    proc.start()
+    proc.join()
+    if proc.exitcode != 0 or not (folder / "interleaved.png").is_file():
+        raise RuntimeError(f"rendering the bench frame failed (exit code {proc.exitcode})")
+
+
+def _in_process(name: str, repeats: int, frame_dir: Path, quick: bool, device: str,
+                timeout_s: float) -> tuple[dict | None, str | None]:
+    ctx = multiprocessing.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_run_stage, args=(name, repeats, str(frame_dir), quick, device,
+                                                queue))
+    proc.start()
+    try:
+        _, timing, error = queue.get(timeout=timeout_s)
+    except Exception:
+        proc.kill()
+        return None, f"no result within {timeout_s:.0f} s (or the process died: exit code " \
+                     f"{proc.exitcode})"
+    finally:
+        proc.join(timeout=30)
+    return timing, error
+
+
+def _fmt_ms(s: float) -> str:
+    return f"{1000 * s:.3f}" if s < 0.1 else f"{1000 * s:.1f}"
+
+
+def table(results: dict[str, dict[str, float]]) -> str:
+    """The Markdown table of the results, with the baselines' ratios and the paper's
+    figures."""
+    rows = ["| stage | median (ms) | p90 (ms) | max (ms) | peak RSS (MB) | paper |",
+            "|---|---|---|---|---|---|"]
     for name, r in results.items():
-        print(f"| {name} | {1000 * r['median_s']:.3f} | {1000 * r['p90_s']:.3f} | "
-              f"{1000 * r['max_s']:.3f} | {r['peak_rss_mb']:.0f} |")
+        if name.startswith("closed_loop"):
+            rows.append(f"| {name} (real-time factor {1 / r['median_s']:.2f}x) | "
+                        f"{_fmt_ms(r['median_s'])} per sim s | {_fmt_ms(r['p90_s'])} | "
+                        f"{_fmt_ms(r['max_s'])} | {r['peak_rss_mb']:.0f} | "
+                        f"{PAPER.get(name, '')} |")
+        else:
+            rows.append(f"| {name} | {_fmt_ms(r['median_s'])} | {_fmt_ms(r['p90_s'])} | "
+                        f"{_fmt_ms(r['max_s'])} | {r['peak_rss_mb']:.0f} | "
+                        f"{PAPER.get(name, '')} |")
+    ratios = [f"| {base} / {shipped} | "
+              f"{results[base]['median_s'] / results[shipped]['median_s']:.1f}x |"
+              for base, shipped in BASELINES.items() if base in results and shipped in results]
+    if ratios:
+        rows += ["", "| baseline / shipped (medians) | ratio |", "|---|---|", *ratios]
+    return "\n".join(rows)
+
+
+def main(json_path: Path | None = None, repeats: int = 200, quick: bool = False,
+         device: str = "cpu", only: list[str] | None = None, timeout_s: float = 900.0
+         ) -> dict[str, dict[str, float]]:
+    """Time every stage (or `only` those), each in its own process; print the machine and the
+    table; write the JSON (and the table as Markdown beside it) if asked.
+
+    Raises:
+        RuntimeError: a stage failed or its output was wrong (all stages still run).
+        ValueError: an unknown stage name.
+    """
+    names = list(stages())
+    if only:
+        unknown = sorted(set(only) - set(names))
+        if unknown:
+            raise ValueError(f"unknown stage(s) {', '.join(unknown)}; the stages: "
+                             f"{', '.join(names)}")
+        names = [n for n in names if n in only]
+    if device == "cuda":
+        import torch
+        if not torch.cuda.is_available():
+            raise RuntimeError("--device cuda: this torch has no CUDA device "
+                               "(torch.cuda.is_available() is False)")
+    if quick:
+        repeats = min(repeats, 5)
+    info = machine()
+    print(f"machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} "
+          f"({info['torch_threads']} threads), OpenCV {info['opencv']} (1 thread in the "
+          f"vision stages), Python {info['python']}, device {device}"
+          + (" (quick: timings are not figures)" if quick else ""))
+    results, errors = {}, {}
+    with tempfile.TemporaryDirectory(prefix="endo_drake_bench_frame_") as frame_dir:
+        print("  rendering the bench frame (1920x1080, default scene) ...", file=sys.stderr,
+              flush=True)
+        _render_in_process(Path(frame_dir))
+        for i, name in enumerate(names):
+            t0 = time.perf_counter()
+            print(f"  [{i + 1}/{len(names)}] {name} ...", end="", file=sys.stderr, flush=True)
+            timing, error = _in_process(name, repeats, Path(frame_dir), quick, device,
+                                        timeout_s)
+            print(f" {time.perf_counter() - t0:.1f} s" + (" FAILED" if error else ""),
+                  file=sys.stderr, flush=True)
+            if error:
+                errors[name] = error
+            else:
+                results[name] = timing
+    text = table(results)
+    print(text)
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(results, indent=2) + "\n")
-        print(f"json: {json_path}")
+        md = json_path.with_suffix(".md")
+        md.write_text(f"machine: {info}\n\n{text}\n")
+        print(f"json: {json_path}\ntable: {md}")
+    if errors:
+        for name, error in errors.items():
+            print(f"stage {name} failed: {error}", file=sys.stderr)
+        raise RuntimeError(f"{len(errors)} stage(s) failed: {', '.join(errors)}")
     return results

@@ -110,7 +110,12 @@ def _cmd_localize_eval(args: argparse.Namespace) -> int:
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     from endo_drake import bench
-    bench.main(Path(args.json) if args.json else None, repeats=args.repeats)
+    try:
+        bench.main(Path(args.json) if args.json else None, repeats=args.repeats,
+                   quick=args.quick, device=args.device, only=args.stage or None)
+    except (RuntimeError, ValueError) as e:
+        print(f"endo-drake bench: {e}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -551,12 +556,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     bn = sub.add_parser(
         "bench", help="time each stage (median, p90, max, peak memory)",
-        description="Benchmarks of the stages that exist: mask -> tips at 256x256, stereo of "
-                    "two tips at 1920x1080, interleaved-frame preprocessing, EKF step, servo "
-                    "step. Prints the machine and a table; --json writes "
-                    "{stage: {median_s, p90_s, max_s, peak_rss_mb}}.")
+        description="Benchmarks of every stage (preprocessing, segmentation, mask -> tips, "
+                    "stereo, EKF, servo, the whole frame -> 3D measurement path, the closed "
+                    "loop with vision and with oracles, the robot link) and of the naive "
+                    "baselines they are compared to, each stage in its own process. Prints "
+                    "the machine and a table; --json writes {stage: {median_s, p90_s, max_s, "
+                    "peak_rss_mb}} and the table beside it (.md). Exit code 1 when a stage "
+                    "fails or its output is wrong.")
     bn.add_argument("--json", help="write the results to this JSON file")
     bn.add_argument("--repeats", type=int, default=200, help="timed runs per stage")
+    bn.add_argument("--quick", action="store_true",
+                    help="few repetitions and short closed loops: checks that every stage "
+                         "runs (CI); the timings are not figures")
+    bn.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                    help="torch device of the segmentation stages (cuda: left and right as "
+                         "one batch)")
+    bn.add_argument("--stage", action="append", default=[],
+                    help="run only this stage (repeatable)")
     bn.set_defaults(func=_cmd_bench)
 
     instruct = sub.add_parser(

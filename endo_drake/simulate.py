@@ -60,11 +60,11 @@ class _Progress:
             print(file=sys.stderr)
 
 
-def _advance(simulator, loop, duration: float, progress: bool, chunk_s: float = 0.5
-             ) -> tuple[float, bool]:
+def _advance(simulator, loop, duration: float, progress: bool, chunk_s: float = 0.5,
+             chunk_walls: list[float] | None = None) -> tuple[float, bool]:
     """Advance the loop's simulator (its context is the root) to `duration` in chunks, with
     the progress bar (sim time, real-time factor, mode). Ctrl-C stops early. Returns the wall
-    time (s) and whether it was interrupted."""
+    time (s) and whether it was interrupted; appends each chunk's wall time to chunk_walls."""
     context = simulator.get_context()
     bar = _Progress(duration, progress)
     wall = time.perf_counter()
@@ -73,7 +73,10 @@ def _advance(simulator, loop, duration: float, progress: bool, chunk_s: float = 
         t = context.get_time()
         while t < duration - 1e-9:
             t = min(duration, t + chunk_s)
+            started = time.perf_counter()
             simulator.AdvanceTo(t)
+            if chunk_walls is not None:
+                chunk_walls.append(time.perf_counter() - started)
             bar.show(t, loop.supervisor().stage(context).supervisor.mode.value)
     except KeyboardInterrupt:
         interrupted = True
@@ -88,7 +91,8 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
              instructions: Sequence[TimedInstruction] = (), progress: bool = True,
              replay: bool = True, plots: bool = True, segment=None,
              plant: str = "arm", chunk_s: float = 0.5, hardware: bool = False,
-             sim_driver: bool = True, record: str | Path | None = None) -> dict:
+             sim_driver: bool = True, record: str | Path | None = None,
+             chunk_walls: list[float] | None = None) -> dict:
     """Run the closed loop for `duration` s and return the report (also written to out_dir).
 
     Args:
@@ -105,6 +109,7 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
             real time against the robot's driver (sim_driver=False: full vision, and no
             ground truth to score the localization against).
         record: a folder to record the hardware session in (stations.session).
+        chunk_walls: gets the wall time of each chunk_s of simulated time (the bench).
     Ctrl-C stops the run early; the report then covers what ran.
     """
     from pydrake.systems.analysis import Simulator
@@ -134,7 +139,7 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
         simulator.set_target_realtime_rate(1.0)  # the robot lives in real time
     simulator.Initialize()
     context = simulator.get_context()
-    wall, interrupted = _advance(simulator, loop, duration, progress, chunk_s)
+    wall, interrupted = _advance(simulator, loop, duration, progress, chunk_s, chunk_walls)
 
     sim_time = context.get_time()
     stage = loop.supervisor().stage(context)

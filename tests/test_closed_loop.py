@@ -157,6 +157,32 @@ def test_full_vision_loop_survives_failing_and_corrupt_frames():
     assert all(np.all(np.isfinite(s.command)) for s in loop.recorder.log.samples)
 
 
+def test_prefetched_vision_measures_what_the_stages_measure_in_line():
+    """The default vision loop (shipped segmenter, masks at the localization size) starts
+    each frame's vision at its capture in a worker thread: the same measurements as without
+    the prefetch, every frame done by its release."""
+    scenario = load_scenario("default")
+    runs = []
+    for prefetch in (True, False):
+        loop = MakeClosedLoop(scenario, instructions=TRACK_RIGHT)
+        seg = loop.controller.GetSubsystemByName("segmenter")
+        latency = loop.controller.GetSubsystemByName("frame_latency")
+        assert seg.prefetch is not None and latency.on_capture is not None
+        if not prefetch:
+            seg.prefetch = loop.controller.GetSubsystemByName("localizer").prefetch = None
+            latency.on_capture = None
+        Simulator(loop.diagram).AdvanceTo(1.5)
+        runs.append(loop.recorder.log.measurements)
+        if prefetch:
+            counts = seg.prefetch.counts
+            assert counts["computed in line"] == 0 and counts["submitted"] >= 10
+    with_prefetch, in_line = runs
+    assert len(with_prefetch) == len(in_line) >= 8
+    assert any(m.tips for m in in_line)
+    for a, b in zip(with_prefetch, in_line, strict=True):
+        assert (a.frame, a.status, a.tips) == (b.frame, b.status, b.tips)
+
+
 def test_simulate_job_writes_report_plots_and_replay(tmp_path):
     scenario = load_scenario("default", overrides=TOOL_IN_C)
     report = simulate(scenario, 3.0, tmp_path, oracle="oracle-2d", progress=False)

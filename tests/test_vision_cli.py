@@ -97,14 +97,32 @@ def test_calibrate_cli(tmp_path, capsys):
                  "--pattern", "nine"]) == 2
 
 
-def test_bench_writes_the_contract(tmp_path):
+def test_bench_quick_runs_every_stage_and_writes_the_contract(tmp_path):
+    """CI's bench: every stage runs in its own process and its output passes its check
+    (tips with 3D positions, finite states, the closed loops simulated to the end); the
+    timings are reported, not asserted."""
     out = tmp_path / "bench.json"
-    results = bench.main(out, repeats=3)
+    results = bench.main(out, quick=True)
     data = json.loads(out.read_text())
     assert set(data) == set(bench.stages()) == set(results)
+    assert {"frame_to_measurement", "closed_loop_vision", "closed_loop_oracle_ideal"} <= set(data)
+    assert set(bench.BASELINES) | set(bench.BASELINES.values()) <= set(data)
     for row in data.values():
         assert set(row) == {"median_s", "p90_s", "max_s", "peak_rss_mb"}
         assert 0 < row["median_s"] <= row["p90_s"] <= row["max_s"]
+        assert 30 < row["peak_rss_mb"] < 4000  # each stage's own process
+    table = out.with_suffix(".md").read_text()
+    assert "frame_to_measurement" in table and "real-time factor" in table and "ratio" in table
+
+
+def test_bench_stage_checks_and_errors(tmp_path):
+    from endo_drake.vision.pipeline import FrameResult, TipMeasurement
+    no_3d = FrameResult([], [TipMeasurement("left", (1.0, 2.0))], None, None, None)
+    with pytest.raises(bench.StageCheckError, match="0 tips with a 3D position"):
+        bench._check_tips(no_3d)
+    with pytest.raises(ValueError, match="unknown stage"):
+        bench.main(None, only=["no_such_stage"])
+    assert main(["bench", "--stage", "no_such_stage"]) == 1
 
 
 @pytest.mark.skipif(not REAL, reason="../shared/realdata/cholecseg8k-video01 is absent")

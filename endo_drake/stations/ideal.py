@@ -70,19 +70,31 @@ class IdealEndoscope(LeafSystem):
         self.model = model
         self.DeclareVectorInputPort("reference", TipReference.SIZE)
         self.DeclareVectorInputPort("roll_rate_command", 1)
-        self.DeclareVectorOutputPort("endoscope_q", 4, lambda c, o: o.SetFromVector(self._q(c)))
+        # The outputs are functions of the inputs alone: cached until those change (not
+        # recomputed at every event time of the loop's other systems).
+        ref = {self.input_port_ticket(self.get_input_port(0).get_index())}
+        self.DeclareVectorOutputPort("endoscope_q", 4, lambda c, o: o.SetFromVector(self._q(c)),
+                                     prerequisites_of_calc=ref)
         self.DeclareAbstractOutputPort(
             "tip_pose", lambda: AbstractValue.Make(RigidTransform()),
-            lambda c, o: o.set_value(RigidTransform(self.model.tip_pose(self._q(c)))))
+            lambda c, o: o.set_value(RigidTransform(self.model.tip_pose(self._q(c)))),
+            prerequisites_of_calc=ref)
         self.DeclareAbstractOutputPort(
             "camera_pose", lambda: AbstractValue.Make(RigidTransform()),
-            lambda c, o: o.set_value(RigidTransform(self.model.camera_pose(self._q(c)))))
-        self.DeclareVectorOutputPort("camera_twist", 6, self._twist)
-        self.DeclareVectorOutputPort("rcm_deviation", 1, lambda c, o: o.SetAtIndex(0, 0.0))
+            lambda c, o: o.set_value(RigidTransform(self.model.camera_pose(self._q(c)))),
+            prerequisites_of_calc=ref)
+        self.DeclareVectorOutputPort("camera_twist", 6, self._twist,
+                                     prerequisites_of_calc={self.all_input_ports_ticket()})
+        self.DeclareVectorOutputPort("rcm_deviation", 1, lambda c, o: o.SetAtIndex(0, 0.0),
+                                     prerequisites_of_calc={self.nothing_ticket()})
+        self._last: tuple[bytes, np.ndarray] | None = None
 
     def _q(self, context) -> np.ndarray:
         x = self.get_input_port(0).Eval(context)
-        return configuration(x[:3], x[9])
+        key = x[[0, 1, 2, 9]].tobytes()
+        if self._last is None or self._last[0] != key:  # three outputs share one q
+            self._last = (key, configuration(x[:3], x[9]))
+        return self._last[1].copy()
 
     def _twist(self, context, output) -> None:
         x = self.get_input_port(0).Eval(context)
@@ -105,7 +117,8 @@ class KinematicTrueTips(LeafSystem):
         for side in graspers:
             self.DeclareVectorInputPort(f"{side}_desired_state", 12)
         self.DeclareAbstractInputPort("camera_pose", AbstractValue.Make(RigidTransform()))
-        self.DeclareAbstractOutputPort("true_tips", lambda: AbstractValue.Make([]), self._calc)
+        self.DeclareAbstractOutputPort("true_tips", lambda: AbstractValue.Make([]), self._calc,
+                                       prerequisites_of_calc={self.all_input_ports_ticket()})
 
     def _calc(self, context, output) -> None:
         for i, g in enumerate(self.graspers.values()):

@@ -41,15 +41,20 @@ def save_weights(model: UNet, path: str | Path, extra: dict | None = None) -> Pa
 class Segmenter:
     """A trained U-Net ready to segment frames."""
 
-    def __init__(self, model: UNet, threads: int | None = None) -> None:
+    def __init__(self, model: UNet, threads: int | None = None, device: str = "cpu") -> None:
         # channels_last: 26 ms instead of 35 ms for the compact model on one core here.
-        self.model = model.eval().to(memory_format=torch.channels_last)
+        self.device = torch.device(device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError(f"device {device!r}: this torch has no CUDA device "
+                               f"(torch.cuda.is_available() is False)")
+        self.model = model.eval().to(self.device, memory_format=torch.channels_last)
         if threads is not None:
             torch.set_num_threads(threads)
 
     @classmethod
-    def load(cls, path: str | Path | None = None) -> Segmenter:
-        """Load a weights file (None: the shipped models/unet_compact.pt).
+    def load(cls, path: str | Path | None = None, device: str = "cpu") -> Segmenter:
+        """Load a weights file (None: the shipped models/unet_compact.pt) onto a torch device
+        ("cpu", "cuda").
 
         Raises:
             WeightsError: the file is missing, unreadable or truncated, or not a weights file
@@ -75,7 +80,7 @@ class Segmenter:
             model.load_state_dict(data["state_dict"])
         except (KeyError, TypeError, RuntimeError) as e:
             raise WeightsError(f"{path}: weights do not fit the model: {e}") from None
-        return cls(model)
+        return cls(model, device=device)
 
     @torch.inference_mode()
     def probabilities(self, bgr: np.ndarray) -> np.ndarray:
@@ -111,12 +116,26 @@ class Segmenter:
             img = cv2.resize(img[..., :3], (size, size), interpolation=cv2.INTER_AREA)
         return self._forward(img[..., :3])
 
-    def _forward(self, small_bgr: np.ndarray) -> np.ndarray:
-        """The model on a BGR image of its input size: tool probability (float32)."""
-        x = torch.from_numpy(cv2.cvtColor(small_bgr, cv2.COLOR_BGR2RGB)).float().div_(255.0)
-        logits = self.model(x.permute(2, 0, 1)[None].contiguous(
-            memory_format=torch.channels_last))
-        return torch.softmax(logits, dim=1)[0, 1].numpy()
+    @torch.inference_mode()
+    def probabilities_squares(self, squares_bgr: list[np.ndarray]) -> np.ndarray:
+        """probabilities_square of several squares (e.g. left and right) as one batch:
+        (N, input_size, input_size) float32."""
+        size = self.model.config.input_size
+        for i, img in enumerate(squares_bgr):
+            if np.shape(img) != (size, size, 3):
+                raise ValueError(f"square {i}: expected shape {(size, size, 3)}, got "
+                                 f"{np.shape(img)}")
+        return self._forward(np.stack(squares_bgr))
+
+    def _forward(self, bgr: np.ndarray) -> np.ndarray:
+        """The model on BGR image(s) of its input size, (H, W, 3) or (N, H, W, 3): tool
+        probability (float32, (H, W) or (N, H, W))."""
+        x = torch.from_numpy(np.ascontiguousarray(bgr[..., ::-1]))  # RGB
+        batch = x if x.ndim == 4 else x[None]
+        batch = batch.to(self.device).permute(0, 3, 1, 2).float().div_(255.0).contiguous(
+            memory_format=torch.channels_last)
+        p = torch.softmax(self.model(batch), dim=1)[:, 1].cpu().numpy()
+        return p if x.ndim == 4 else p[0]
 
     def predict(self, bgr: np.ndarray) -> np.ndarray:
         """Bool tool mask of the frame's height and width."""

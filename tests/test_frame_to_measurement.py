@@ -1,0 +1,207 @@
+"""The fast frame -> measurement path: the interleaved rectifier's lookups against the full-frame
+steps, tips and 3D positions of a synthetic stereo frame, the bounded stereo search, the
+prefetcher, and the fixture's one-decomposition damping."""
+
+import threading
+
+import cv2
+import numpy as np
+import pytest
+
+from endo_drake.stations.fixture import critical_damping, damped_task_inertia, task_inertia
+from endo_drake.systems.prefetch import FramePrefetcher
+from endo_drake.vision.content import content_from_circle
+from endo_drake.vision.frame_to_measurement import FrameToMeasurement, StereoIntrinsics
+from endo_drake.vision.preprocess import (
+    InterleavedRectifier,
+    StereoCalibration,
+    content_crop,
+    split_interleaved,
+)
+
+W, H, F, BASELINE, DISPARITY = 960, 540, 300.0, 0.0016, 8.0
+
+
+def textured(h, w, seed=0, cell=6):
+    rng = np.random.default_rng(seed)
+    small = rng.random((h // cell + 2, w // cell + 2)).astype(np.float32)
+    img = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)[:h, :w]
+    return cv2.cvtColor((np.clip(img, 0, 1) * 200 + 30).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+
+
+def calibration(tilt=0.0, k1=0.0):
+    K = np.array([[F, 0, (W - 1) / 2], [0, F, (H - 1) / 2], [0, 0, 1.0]])
+    R = cv2.Rodrigues(np.array([0.0, tilt, 0.0]))[0]
+    return StereoCalibration((W, H), K, [k1, 0, 0, 0, 0], K, [k1, 0, 0, 0, 0], R,
+                             [-BASELINE, 0, 0])
+
+
+def interleave(left, right):
+    grab = np.empty((H, W, 3), np.uint8)  # each view's H / 2 rows, left on even rows
+    grab[0::2] = cv2.resize(left, (W, H // 2), interpolation=cv2.INTER_AREA)
+    grab[1::2] = cv2.resize(right, (W, H // 2), interpolation=cv2.INTER_AREA)
+    return grab
+
+
+def test_content_square_and_windows_match_the_full_frame_steps():
+    calib = calibration(tilt=0.01, k1=-0.05)
+    grab = interleave(textured(H, W, 0, 24), textured(H, W, 1, 24))
+    left, right = calib.rectify(*split_interleaved(grab, height=H))
+    content = content_from_circle((H, W), (W - 1) / 2, (H - 1) / 2, H / 2)
+    slow, crop = content_crop(left, content, 256)
+    rect = InterleavedRectifier(calib, (W, H), H // 2)
+    fast = rect.content_square(grab, crop)
+    assert fast.shape == slow.shape == (256, 256, 3)
+    diff = np.abs(fast.astype(int) - slow)
+    assert diff.mean() < 1.0 and np.percentile(diff, 99) < 4  # (measured 0.3 and 1)
+    for view, full in ((0, left), (1, right)):
+        window = rect.window(grab, view, 400, 200, 464, 264)
+        assert window.shape == (64, 64, 3)
+        assert np.abs(window.astype(int) - full[200:264, 400:464]).mean() < 0.6
+    with pytest.raises(ValueError, match="interleaved frame"):
+        rect.content_square(grab[:100], crop)
+
+
+class MaskSegmenter:
+    """A segmenter that knows the tool mask of the frame's content square."""
+
+    def __init__(self, mask_square):
+        self.mask = mask_square.astype(np.float32)
+        self.calls = 0
+
+    def probabilities_square(self, square):
+        assert square.shape == (256, 256, 3)
+        self.calls += 1
+        return self.mask
+
+
+def tool_scene():
+    """Two straight tools entering the content disc from left and right; the right view sees
+    the whole scene shifted by DISPARITY px. Returns left, right, content, the tool mask at
+    full resolution and the two tip points."""
+    content = content_from_circle((H, W), (W - 1) / 2, (H - 1) / 2, H / 2)
+    mask = np.zeros((H, W), np.uint8)
+    tips = [(430.0, 300.0), (540.0, 290.0)]
+    cv2.line(mask, (260, 380), (int(tips[0][0]), int(tips[0][1])), 1, 24)
+    cv2.line(mask, (700, 370), (int(tips[1][0]), int(tips[1][1])), 1, 24)
+    mask &= content.mask.astype(np.uint8)
+    left = textured(H, W, 3, 6)
+    left[mask > 0] = textured(H, W, 4, 3)[mask > 0]
+    left[~content.mask] = 0
+    right = cv2.warpAffine(left, np.float32([[1, 0, -DISPARITY], [0, 1, 0]]), (W, H))
+    return left, right, content, mask, tips
+
+
+def pipeline(content, mask, rectifier=None):
+    square, _ = content_crop(mask * 255, content, 256, cv2.INTER_AREA)
+    seg = MaskSegmenter(square > 127)
+    return seg, FrameToMeasurement(seg, content, StereoIntrinsics(F, F, (W - 1) / 2,
+                                                                  (H - 1) / 2, BASELINE),
+                                   rectifier, window=32)
+
+
+def test_tips_disparity_and_3d_of_a_rectified_pair():
+    left, right, content, mask, tips = tool_scene()
+    seg, f2m = pipeline(content, mask)
+    result = f2m.pair(left, right)
+    assert seg.calls == 1 and {i.side for i in result.instruments} == {"left", "right"}
+    found = [t.xy for t in result.tips]
+    for truth in tips:
+        assert min(np.hypot(x - truth[0], y - truth[1]) for x, y in found) < 15
+    for t in result.tips:
+        assert t.disparity.ok and abs(t.disparity.value - DISPARITY) < 0.3, t.disparity
+        assert t.position_m[2] == pytest.approx(F * BASELINE / t.disparity.value)
+    # The search range is the caller's (the EKF's prediction): one without the disparity
+    # finds no match there.
+    far = f2m.pair(left, right, disparity_ranges={"left": (20.0, 30.0)})
+    assert all(not t.disparity.ok or abs(t.disparity.value - DISPARITY) > 5
+               for t in far.tips if t.side == "left")
+    assert all(t.disparity.ok for t in far.tips if t.side == "right")
+    # Without the right view: tips, no stereo.
+    mono = f2m.pair(left, None)
+    assert mono.tips and all(t.disparity is None for t in mono.tips)
+
+
+def test_interleaved_frame_gives_the_pairs_measurement():
+    left, right, content, mask, _ = tool_scene()
+    rect = InterleavedRectifier(None, (W, H), H // 2)
+    grab = interleave(left, right)
+    _, f2m = pipeline(content, mask, rect)
+    from_grab = f2m.interleaved(grab)
+    from_pair = f2m.pair(*split_interleaved(grab, height=H))
+    assert len(from_grab.tips) == len(from_pair.tips) >= 2
+    for a, b in zip(from_grab.tips, from_pair.tips, strict=True):
+        assert a.xy == b.xy  # the same mask: the same tips
+        assert a.disparity.ok and abs(a.disparity.value - b.disparity.value) < 0.1
+    _, no_rect = pipeline(content, mask)
+    with pytest.raises(ValueError, match="rectifier"):
+        no_rect.interleaved(grab)
+    with pytest.raises(ValueError, match="depth_range_m"):
+        FrameToMeasurement(None, content, depth_range_m=(0.1, 0.05))
+
+
+def test_segmenter_batch_equals_single_squares_and_cuda_is_checked():
+    import torch
+
+    from endo_drake.vision.segmentation import Segmenter
+    seg = Segmenter.load()
+    rng = np.random.default_rng(0)
+    squares = [rng.integers(0, 255, (256, 256, 3), dtype=np.uint8) for _ in range(2)]
+    batch = seg.probabilities_squares(squares)
+    assert batch.shape == (2, 256, 256)
+    for p, sq in zip(batch, squares, strict=True):
+        np.testing.assert_allclose(p, seg.probabilities_square(sq), atol=1e-5)
+    with pytest.raises(ValueError, match="square 1"):
+        seg.probabilities_squares([squares[0], squares[1][:100]])
+    if not torch.cuda.is_available():
+        with pytest.raises(RuntimeError, match="no CUDA device"):
+            Segmenter.load(device="cuda")
+
+
+class Frame:
+    def __init__(self, index):
+        self.index, self.time = index, index / 9.0
+
+
+def test_prefetcher_returns_the_works_results_once_per_frame():
+    release = threading.Event()
+    seen = []
+
+    def work(frame):
+        release.wait(5.0)
+        seen.append(frame.index)
+        return frame.index * 10
+
+    pre = FramePrefetcher(work, keep=4)
+    for i in range(3):
+        pre.submit(Frame(i))
+    pre.submit(Frame(0))  # again: not twice
+    release.set()
+    assert [pre.get(Frame(i)) for i in range(3)] == [0, 10, 20]
+    assert pre.get(Frame(1)) == 10  # asked again: the same result, counted once
+    assert pre.get(Frame(7)) == 70  # never submitted: computed here
+    assert sorted(seen) == [0, 1, 2, 7]
+    assert pre.counts["submitted"] == 3 and pre.counts["computed in line"] == 1
+    assert pre.counts["done in time"] + pre.counts["waited"] == 3
+    for i in range(10, 20):  # only the newest `keep` are kept
+        pre.submit(Frame(i))
+    assert pre.get(Frame(19)) == 190 and len(pre._futures) <= 4
+    pre.close()
+
+
+def test_damped_task_inertia_is_the_two_step_computation():
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((6, 6))
+    M_inv = np.linalg.inv(A @ A.T + 6 * np.eye(6))
+    for rows, K in ((6, np.diag([5e3, 5e3, 300, 300, 300, 2.0])), (2, np.diag([5e3, 5e3]))):
+        J = rng.standard_normal((rows, 6))
+        Lam, D = damped_task_inertia(J, M_inv, K, 0.8)
+        Lam2 = task_inertia(J, M_inv)
+        np.testing.assert_allclose(Lam, Lam2, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(D, critical_damping(Lam2, K, 0.8), rtol=1e-6, atol=1e-9)
+    # A task with a dependent row (rank 2 of 3): the pseudo-inverse's inertia, finite damping.
+    J = rng.standard_normal((2, 6))
+    J = np.vstack([J, J[0] + J[1]])
+    Lam, D = damped_task_inertia(J, M_inv, np.diag([1e3, 1e3, 1e3]), 1.0)
+    np.testing.assert_allclose(Lam, task_inertia(J, M_inv), rtol=1e-6, atol=1e-9)
+    assert np.all(np.isfinite(D)) and np.allclose(D, D.T)
