@@ -7,9 +7,9 @@ threads. Each stage also checks its output (tips found, finite 3D positions, ...
 whose output is wrong fails the bench.
 
 Stages (the JSON maps each name to {"median_s", "p90_s", "max_s", "peak_rss_mb"}):
-- preprocess_interleaved_1080p: a 1920x540 row-interleaved grab -> the rectified left
-  content square at 256x256 (`InterleavedRectifier`; the full-resolution pixels stereo needs
-  are made later, per tip).
+- preprocess_interleaved_1080p: a 1920x540 row-interleaved grab -> the segmentation area
+  found at 480 px -> the rectified left square at 256x256 (`InterleavedRectifier`; the
+  full-resolution pixels stereo needs are made later, per tip).
 - segmentation_compact_256 / segmentation_paper_256: the shipped inference path.
 - mask_to_tips_256: tooltips.localize on synthetic masks; skeleton_graph_256: its graph step.
 - stereo_two_tips_1080p: NCC of two tips on rectified 1920x1080 views, the search bounded by
@@ -201,11 +201,12 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
     ctx has `frame_dir` (the rendered frame), `quick` and `device`."""
 
     def preprocess(ctx):
-        from endo_drake.vision.preprocess import InterleavedRectifier, content_crop
+        from endo_drake.vision.frame_to_measurement import FrameToMeasurement
+        from endo_drake.vision.preprocess import InterleavedRectifier
         cam = _Camera(ctx.frame_dir)
-        rect = InterleavedRectifier(cam.calibration, (1920, 1080), 270)
-        _, crop = content_crop(cam.content.mask.astype(np.uint8), cam.content, 256)
-        return (lambda: rect.content_square(cam.grab, crop),
+        f2m = FrameToMeasurement(None, cam.content, rectifier=InterleavedRectifier(
+            cam.calibration, (1920, 1080), 270))
+        return (lambda: f2m.interleaved_square(cam.grab)[0],
                 lambda out: _check(out.shape == (256, 256, 3) and out.max() > 50,
                                    f"content square {out.shape}, max {out.max()}"))
 

@@ -366,8 +366,11 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
         geometry = driver if driver is not None else station
         if not geometry.HasOutputPort("query_object"):
             raise ValueError("Meshcat needs the simulator's geometry: a sim station or driver")
+        from pydrake.geometry import MeshcatVisualizerParams
+        # 30 frames per second of simulated time: a smooth replay at a third of the default
+        # 64 Hz's cost (the recording is part of every `simulate` step).
         MeshcatVisualizer.AddToBuilder(builder, geometry.GetOutputPort("query_object"),
-                                       meshcat)
+                                       meshcat, MeshcatVisualizerParams(publish_period=1 / 30))
     diagram = builder.Build()
     diagram.set_name("closed_loop")
     return ClosedLoop(diagram, station, controller, recorder, scenario, oracle, meshcat,

@@ -62,17 +62,16 @@ def test_content_square_and_windows_match_the_full_frame_steps():
         rect.content_square(grab[:100], crop)
 
 
-class MaskSegmenter:
-    """A segmenter that knows the tool mask of the frame's content square."""
+class RedlessSegmenter:
+    """A segmenter for the tool scene: the tools are the pixels without red."""
 
-    def __init__(self, mask_square):
-        self.mask = mask_square.astype(np.float32)
+    def __init__(self):
         self.calls = 0
 
     def probabilities_square(self, square):
         assert square.shape == (256, 256, 3)
         self.calls += 1
-        return self.mask
+        return (square[..., 2] < 15).astype(np.float32)
 
 
 def tool_scene():
@@ -87,22 +86,22 @@ def tool_scene():
     mask &= content.mask.astype(np.uint8)
     left = textured(H, W, 3, 6)
     left[mask > 0] = textured(H, W, 4, 3)[mask > 0]
+    left[mask > 0, 2] = 0  # no red in the tools (RedlessSegmenter)
     left[~content.mask] = 0
     right = cv2.warpAffine(left, np.float32([[1, 0, -DISPARITY], [0, 1, 0]]), (W, H))
     return left, right, content, mask, tips
 
 
-def pipeline(content, mask, rectifier=None):
-    square, _ = content_crop(mask * 255, content, 256, cv2.INTER_AREA)
-    seg = MaskSegmenter(square > 127)
+def pipeline(content, rectifier=None):
+    seg = RedlessSegmenter()
     return seg, FrameToMeasurement(seg, content, StereoIntrinsics(F, F, (W - 1) / 2,
                                                                   (H - 1) / 2, BASELINE),
                                    rectifier, window=32)
 
 
 def test_tips_disparity_and_3d_of_a_rectified_pair():
-    left, right, content, mask, tips = tool_scene()
-    seg, f2m = pipeline(content, mask)
+    left, right, content, _, tips = tool_scene()
+    seg, f2m = pipeline(content)
     result = f2m.pair(left, right)
     assert seg.calls == 1 and {i.side for i in result.instruments} == {"left", "right"}
     found = [t.xy for t in result.tips]
@@ -123,17 +122,18 @@ def test_tips_disparity_and_3d_of_a_rectified_pair():
 
 
 def test_interleaved_frame_gives_the_pairs_measurement():
-    left, right, content, mask, _ = tool_scene()
+    left, right, content, _, _ = tool_scene()
     rect = InterleavedRectifier(None, (W, H), H // 2)
     grab = interleave(left, right)
-    _, f2m = pipeline(content, mask, rect)
+    _, f2m = pipeline(content, rect)
     from_grab = f2m.interleaved(grab)
     from_pair = f2m.pair(*split_interleaved(grab, height=H))
     assert len(from_grab.tips) == len(from_pair.tips) >= 2
     for a, b in zip(from_grab.tips, from_pair.tips, strict=True):
-        assert a.xy == b.xy  # the same mask: the same tips
+        # the squares differ by the lookup's resampling only
+        assert np.hypot(a.xy[0] - b.xy[0], a.xy[1] - b.xy[1]) < 2.0
         assert a.disparity.ok and abs(a.disparity.value - b.disparity.value) < 0.1
-    _, no_rect = pipeline(content, mask)
+    _, no_rect = pipeline(content)
     with pytest.raises(ValueError, match="rectifier"):
         no_rect.interleaved(grab)
     with pytest.raises(ValueError, match="depth_range_m"):
@@ -205,3 +205,16 @@ def test_damped_task_inertia_is_the_two_step_computation():
     Lam, D = damped_task_inertia(J, M_inv, np.diag([1e3, 1e3, 1e3]), 1.0)
     np.testing.assert_allclose(Lam, task_inertia(J, M_inv), rtol=1e-6, atol=1e-9)
     assert np.all(np.isfinite(D)) and np.allclose(D, D.T)
+
+
+def test_the_segmenter_sees_the_square_it_was_trained_on():
+    """The fast path finds the segmentation area at 480 px wide, as the training renders are:
+    its square is the one Segmenter.probabilities takes at full resolution, within pixels."""
+    from endo_drake.vision.content import segmentation_area
+    left, _, content, _, _ = tool_scene()
+    left = (left * 0.8).astype(np.uint8)  # a dimmer rim than the known disc's
+    _, f2m = pipeline(content)
+    _, crop, disc = f2m.left_square(left)
+    _, full = content_crop(left, segmentation_area(left), 256)
+    assert disc and abs(crop.x0 - full.x0) <= 3 and abs(crop.y0 - full.y0) <= 3
+    assert abs(crop.side - full.side) <= 4

@@ -90,7 +90,7 @@ class ToolSegmenter(LeafSystem):
         if status == "ok":
             try:
                 if isinstance(self.segment, FrameToMeasurement):
-                    square = self.segment.segment(self.segment.left_square(frame.left))
+                    square = self.segment.segment(*self.segment.left_square(frame.left))
                 else:
                     mask = np.asarray(self.segment(frame.left), bool)
                     if mask.shape != frame.left.shape[:2]:

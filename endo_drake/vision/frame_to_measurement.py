@@ -3,9 +3,12 @@
 The same steps as `pipeline.localize_frame` with a shipped `Segmenter`, but every image stays
 at the localization size until stereo needs full resolution, and only there:
 
-    left view's content square at 256x256  (one lookup from the raw frame, `InterleavedRectifier`,
-        |                                    or one INTER_AREA resize of a rectified view)
-    segmentation at 256x256 -> tool probability at 256x256 (never resized to the frame)
+    the square the segmenter was trained on: around the frame's `segmentation_area`, found in
+        the frame at about 480 px wide (as the training renders) -> that square at 256x256
+        (one lookup from the raw frame, `InterleavedRectifier`, or one INTER_AREA resize of
+        a rectified view)
+    segmentation at 256x256 -> tool probability at 256x256, moved into the known content
+        disc's square by one 256x256 warp (never resized to the frame)
     mask -> tips at 256x256 (tooltips.localize_detailed) -> tips mapped to full resolution
     stereo: for each tip, only the template window and its search strip are made at full
         resolution (rectified from the raw frame when interleaved), the tool mask there
@@ -14,8 +17,11 @@ at the localization size until stereo needs full resolution, and only there:
     triangulation -> (x, y, z) in the left camera frame {c}, m
 
 The content area (the endoscope's disc) is known: it comes from the calibration or the
-simulated optics; a frame never searches for it. Images are BGR uint8 (H, W, 3); points are
-(x, y) px of the full-resolution rectified left view. Pure numpy/OpenCV/torch, no Drake.
+simulated optics, and the localization works in its square. (Segmenting in that square
+instead of the detected one costs precision: 0.52 instead of 0.56 over the frames of the
+default closed loop, the crops being tighter in training.) Images are BGR uint8 (H, W, 3);
+points are (x, y) px of the full-resolution rectified left view. Pure numpy/OpenCV/torch, no
+Drake.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from collections.abc import Mapping
 import cv2
 import numpy as np
 
-from endo_drake.vision.content import ContentArea
+from endo_drake.vision.content import ContentArea, segmentation_area
 from endo_drake.vision.pipeline import FrameResult, TipMeasurement
 from endo_drake.vision.preprocess import CropTransform, InterleavedRectifier, content_crop
 from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
@@ -106,6 +112,17 @@ class InterleavedViews:
         return self.rectifier.window(self.frame, view, x0, y0, x1, y1)
 
 
+_DISCS: dict[int, np.ndarray] = {}
+
+
+def _disc(n: int) -> np.ndarray:
+    """The disc inscribed in an n x n square (float32 0/1), cached."""
+    if n not in _DISCS:
+        yy, xx = np.mgrid[0:n, 0:n]
+        _DISCS[n] = (np.hypot(xx - (n - 1) / 2, yy - (n - 1) / 2) <= n / 2).astype(np.float32)
+    return _DISCS[n]
+
+
 class FrameToMeasurement:
     """Frames -> `FrameResult`s (instruments, tips with disparity and 3D position).
 
@@ -135,16 +152,80 @@ class FrameToMeasurement:
         square, self.crop = content_crop(content.mask.astype(np.uint8) * 255, content, size,
                                          cv2.INTER_AREA)
         self.content_square = square > 127
+        self._detected: tuple[int, CropTransform | None, bool] = (0, None, False)
 
     # -- stages ----------------------------------------------------------------------------
 
-    def left_square(self, left: np.ndarray) -> np.ndarray:
-        """The rectified left view's content square at the localization size."""
-        return content_crop(left, self.content, self.size, cv2.INTER_AREA)[0]
+    #: width (px) at which the segmentation area is found, as in the training renders
+    DETECTION_WIDTH = 480
+    #: the segmentation area is found again every this many frames (the endoscope's disc
+    #: stays put; 2.5 ms a search)
+    DETECTION_EVERY = 9
 
-    def segment(self, square_bgr: np.ndarray) -> SquareMask:
-        """The content square's tool probability."""
-        p = self.segmenter.probabilities_square(square_bgr)
+    def segmentation_crop(self, small: np.ndarray, scale: float) -> tuple[CropTransform,
+                                                                          bool]:
+        """The segmenter's square in full-resolution px, from the frame shrunk by `scale`
+        (`content.segmentation_area`), and whether it is a disc (else the whole frame)."""
+        area = segmentation_area(small)
+        if area.circle is None:
+            h, w = self.content.mask.shape
+            return CropTransform.around((w - 1) / 2, (h - 1) / 2, max(w, h) / 2,
+                                        self.size), False
+        cx, cy, r = area.circle
+        return CropTransform.around((cx + 0.5) * scale - 0.5, (cy + 0.5) * scale - 0.5,
+                                    r * scale, self.size), True
+
+    def _segmentation_crop_of(self, image: np.ndarray, rows: int) -> tuple[CropTransform,
+                                                                              bool]:
+        """segmentation_crop of a frame's left image (or field) of `rows` rows at full
+        resolution, found every DETECTION_EVERY frames and reused in between."""
+        count, crop, disc = self._detected
+        if crop is None or count % self.DETECTION_EVERY == 0:
+            crop, disc = self.segmentation_crop(*self._shrink(image, rows))
+        self._detected = (count + 1, crop, disc)
+        return crop, disc
+
+    def _shrink(self, image: np.ndarray, rows: int) -> tuple[np.ndarray, float]:
+        """image (of `rows` rows at full resolution) at about DETECTION_WIDTH px wide."""
+        h, w = self.content.mask.shape
+        scale = max(1.0, w / self.DETECTION_WIDTH)
+        size = (max(8, round(w / scale)), max(8, round(h / scale)))
+        small = cv2.resize(image, size, interpolation=cv2.INTER_AREA) if scale > 1 or \
+            image.shape[0] != rows else image
+        return small, scale
+
+    def left_square(self, left: np.ndarray) -> tuple[np.ndarray, CropTransform, bool]:
+        """The segmenter's square of a rectified left view at the model's size, its crop and
+        whether the segmentation area is a disc."""
+        crop, disc = self._segmentation_crop_of(left, left.shape[0])
+        return crop.of(left), crop, disc
+
+    def interleaved_square(self, frame: np.ndarray) -> tuple[np.ndarray, CropTransform, bool]:
+        """left_square of a raw interleaved frame (the preprocessing): the segmentation area
+        found in the left field shrunk, then its square looked up through the rectifier."""
+        if self.rectifier is None:
+            raise ValueError("interleaved frames need the FrameToMeasurement's rectifier")
+        crop, disc = self._segmentation_crop_of(self.rectifier.field(frame, 0),
+                                                self.rectifier.full_size[1])
+        return self.rectifier.content_square(frame, crop), crop, disc
+
+    def segment(self, square_bgr: np.ndarray, crop: CropTransform | None = None,
+                disc: bool = False) -> SquareMask:
+        """The tool probability of a segmentation square (`crop`: where it lies; None: the
+        content's square), in the content's square."""
+        p = self.segmenter.probabilities_square(square_bgr).astype(np.float32)
+        if disc:  # outside the segmentation area's disc: no tool (as Segmenter.probabilities)
+            p = p * _disc(self.size)
+        if crop is not None and crop != self.crop:
+            # content-square pixel u -> full x -> segmentation-square pixel
+            a = crop.scale / self.crop.scale
+            M = np.float32([[a, 0, ((0.5 / self.crop.scale - 0.5 + self.crop.x0 - crop.x0
+                                     + 0.5) * crop.scale - 0.5)],
+                            [0, a, ((0.5 / self.crop.scale - 0.5 + self.crop.y0 - crop.y0
+                                     + 0.5) * crop.scale - 0.5)]])
+            p = cv2.warpAffine(p, M, (self.size, self.size),
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_CONSTANT)
         return SquareMask(np.where(self.content_square, p, 0.0).astype(np.float32), self.crop)
 
     def localize(self, views, square: SquareMask,
@@ -205,14 +286,12 @@ class FrameToMeasurement:
     def pair(self, left: np.ndarray, right: np.ndarray | None,
              disparity_ranges: Mapping[str, tuple[float, float]] | None = None) -> FrameResult:
         """A rectified pair (right None: tips without stereo)."""
-        square = self.segment(self.left_square(left))
+        square = self.segment(*self.left_square(left))
         return self.localize(RectifiedPair(left, right), square, disparity_ranges)
 
     def interleaved(self, frame: np.ndarray,
                     disparity_ranges: Mapping[str, tuple[float, float]] | None = None
                     ) -> FrameResult:
         """A raw row-interleaved frame (left on even rows), through the rectifier."""
-        if self.rectifier is None:
-            raise ValueError("interleaved frames need the FrameToMeasurement's rectifier")
-        square = self.segment(self.rectifier.content_square(frame, self.crop))
+        square = self.segment(*self.interleaved_square(frame))
         return self.localize(InterleavedViews(frame, self.rectifier), square, disparity_ranges)

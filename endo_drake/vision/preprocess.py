@@ -235,6 +235,22 @@ class CropTransform:
         """Crop pixels per full-resolution pixel."""
         return self.out_size / self.side
 
+    @classmethod
+    def around(cls, cx: float, cy: float, r: float, out_size: int) -> CropTransform:
+        """The square (whole pixels) around the circle (cx, cy, r), px."""
+        return cls(float(round(cx - r)), float(round(cy - r)), float(max(1, round(2 * r))),
+                   int(out_size))
+
+    def of(self, image: np.ndarray, interpolation: int = cv2.INTER_AREA) -> np.ndarray:
+        """The square of the image (black where it leaves the frame) at out_size."""
+        h, w = image.shape[:2]
+        x0, y0, side = int(self.x0), int(self.y0), int(self.side)
+        pad = max(0, -x0, -y0, x0 + side - w, y0 + side - h)
+        src = cv2.copyMakeBorder(image, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0) \
+            if pad else image
+        crop = src[y0 + pad: y0 + pad + side, x0 + pad: x0 + pad + side]
+        return cv2.resize(crop, (self.out_size, self.out_size), interpolation=interpolation)
+
     def to_crop(self, xy: Sequence[float]) -> tuple[float, float]:
         """Full-resolution (x, y) -> crop pixels."""
         return ((xy[0] - self.x0 + 0.5) * self.scale - 0.5,
@@ -260,13 +276,8 @@ def content_crop(image: np.ndarray, content: ContentArea, out_size: int = 256,
         else:
             cx, cy = (xs.min() + xs.max() + 1) / 2, (ys.min() + ys.max() + 1) / 2
             r = max(xs.max() + 1 - xs.min(), ys.max() + 1 - ys.min()) / 2
-    x0, y0, side = int(round(cx - r)), int(round(cy - r)), max(1, int(round(2 * r)))
-    pad = max(0, -x0, -y0, x0 + side - w, y0 + side - h)
-    src = cv2.copyMakeBorder(image, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0) \
-        if pad else image
-    crop = src[y0 + pad: y0 + pad + side, x0 + pad: x0 + pad + side]
-    small = cv2.resize(crop, (out_size, out_size), interpolation=interpolation)
-    return small, CropTransform(float(x0), float(y0), float(side), out_size)
+    crop = CropTransform.around(cx, cy, r, out_size)
+    return crop.of(image, interpolation), crop
 
 
 class InterleavedRectifier:
@@ -308,6 +319,10 @@ class InterleavedRectifier:
             my = (my + 0.5) * (self.field_rows / h) - 0.5
             self._maps.append((mx, my.astype(np.float32)))
         self._squares: dict[tuple, tuple[np.ndarray, np.ndarray, int]] = {}
+
+    def field(self, frame: np.ndarray, view: int) -> np.ndarray:
+        """The raw rows of view 0 (left, even rows) or 1 of an interleaved frame."""
+        return self._field(frame, view)
 
     def _field(self, frame: np.ndarray, view: int) -> np.ndarray:
         f = np.asarray(frame)
