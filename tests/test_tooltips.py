@@ -309,3 +309,17 @@ def test_a_window_at_the_front_of_a_closed_jaw_gives_the_front():
     assert len(inst) == 1 and len(inst[0].tips) == 1
     # at the mask's end (x = 207), not at the junction a few px behind it
     assert np.hypot(inst[0].tips[0][0] - 207, inst[0].tips[0][1] - 128) < 2.0
+
+
+def test_skeleton_by_region_is_the_whole_masks_skeleton():
+    """skeletonize_mask thins each region in its bounding box: the same skeleton as Lee's
+    thinning of the whole mask, on tool masks and on random blobs."""
+    from skimage.morphology import skeletonize
+    rng = np.random.default_rng(5)
+    masks = [random_scene(rng, (256, 256)).mask for _ in range(40)]
+    masks += [cv2.resize((rng.random((16, 16)) > 0.6).astype(np.uint8), (128, 128),
+                         interpolation=cv2.INTER_NEAREST) > 0 for _ in range(40)]
+    for m in masks:
+        np.testing.assert_array_equal(skeletonize_mask(m),
+                                      skeletonize(m.astype(bool), method="lee").astype(bool))
+    assert not skeletonize_mask(np.zeros((8, 8), bool)).any()
