@@ -153,17 +153,18 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
         size, content = scenario.camera.localization_size_px, camera.content()
         pipeline = None
         if segment is None:
+            from endo_drake.vision.frame_to_measurement import (
+                FrameToMeasurement,
+                StereoIntrinsics,
+            )
             from endo_drake.vision.segmentation import Segmenter
             segmenter_model = Segmenter.load()
-            if content is not None:  # the fast path: masks stay at the localization size
-                from endo_drake.vision.frame_to_measurement import (
-                    FrameToMeasurement,
-                    StereoIntrinsics,
-                )
-                pipeline = FrameToMeasurement(
-                    segmenter_model, content, StereoIntrinsics(
-                        camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline),
-                    size=size, window=window)
+            # The fast path: masks stay at the localization size (the content disc found in
+            # the frames when the camera does not know it).
+            pipeline = FrameToMeasurement(
+                segmenter_model, content, StereoIntrinsics(
+                    camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline),
+                size=size, window=window)
             segment = segmenter_model.predict
         latency = builder.AddNamedSystem("frame_latency", FrameLatency(
             timing, camera.width, camera.height))

@@ -218,3 +218,19 @@ def test_the_segmenter_sees_the_square_it_was_trained_on():
     _, full = content_crop(left, segmentation_area(left), 256)
     assert disc and abs(crop.x0 - full.x0) <= 3 and abs(crop.y0 - full.y0) <= 3
     assert abs(crop.side - full.side) <= 4
+
+
+def test_an_unknown_content_disc_is_found_in_the_frames():
+    """content=None (an uncalibrated endoscope, the hardware station's calibration file):
+    the disc is found in the shrunk frame and the tips are those of the known disc."""
+    left, right, content, _, _ = tool_scene()
+    _, known = pipeline(content)
+    found = FrameToMeasurement(RedlessSegmenter(), None, StereoIntrinsics(
+        F, F, (W - 1) / 2, (H - 1) / 2, BASELINE), window=32)
+    a, b = known.pair(left, right), found.pair(left, right)
+    assert found.content.circle is not None
+    assert abs(found.content.circle[2] - content.circle[2]) < 4
+    assert len(a.tips) == len(b.tips) >= 2
+    for ta, tb in zip(a.tips, b.tips, strict=True):
+        assert np.hypot(ta.xy[0] - tb.xy[0], ta.xy[1] - tb.xy[1]) < 3
+        assert tb.disparity.ok and abs(tb.disparity.value - DISPARITY) < 0.3

@@ -33,7 +33,12 @@ from collections.abc import Mapping
 import cv2
 import numpy as np
 
-from endo_drake.vision.content import ContentArea, segmentation_area
+from endo_drake.vision.content import (
+    ContentArea,
+    content_from_circle,
+    find_content_area,
+    segmentation_area,
+)
 from endo_drake.vision.pipeline import FrameResult, TipMeasurement
 from endo_drake.vision.preprocess import CropTransform, InterleavedRectifier, content_crop
 from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
@@ -128,7 +133,8 @@ class FrameToMeasurement:
 
     Args:
         segmenter: a `segmentation.Segmenter` (its `probabilities_square`).
-        content: the content area of the full-resolution rectified left view.
+        content: the content area of the full-resolution rectified left view (None: found in
+            the frames, at the segmentation area's cadence; an uncalibrated endoscope).
         intrinsics: the rectified camera, for the search range and 3D positions (None: no 3D,
             the whole row searched).
         rectifier: for raw interleaved frames (`interleaved`); None: only rectified pairs.
@@ -137,7 +143,7 @@ class FrameToMeasurement:
         depth_range_m: (near, far) depths searched by stereo when no range is given.
     """
 
-    def __init__(self, segmenter, content: ContentArea,
+    def __init__(self, segmenter, content: ContentArea | None,
                  intrinsics: StereoIntrinsics | None = None,
                  rectifier: InterleavedRectifier | None = None, size: int = 256,
                  window: int = 64, depth_range_m: tuple[float, float] = (0.01, 0.5),
@@ -149,10 +155,18 @@ class FrameToMeasurement:
         self.rectifier, self.size, self.window_px = rectifier, int(size), int(window)
         self.depth_range_m = (float(near), float(far))
         self.max_instruments, self.max_tips = max_instruments, max_tips
-        square, self.crop = content_crop(content.mask.astype(np.uint8) * 255, content, size,
-                                         cv2.INTER_AREA)
-        self.content_square = square > 127
+        self.find_content = content is None
+        self._shape: tuple[int, int] | None = None
+        if content is not None:
+            self._set_content(content)
+            self._shape = content.mask.shape
         self._detected: tuple[int, CropTransform | None, bool] = (0, None, False)
+
+    def _set_content(self, content: ContentArea) -> None:
+        self.content = content
+        square, self.crop = content_crop(content.mask.astype(np.uint8) * 255, content,
+                                         self.size, cv2.INTER_AREA)
+        self.content_square = square > 127
 
     # -- stages ----------------------------------------------------------------------------
 
@@ -168,7 +182,7 @@ class FrameToMeasurement:
         (`content.segmentation_area`), and whether it is a disc (else the whole frame)."""
         area = segmentation_area(small)
         if area.circle is None:
-            h, w = self.content.mask.shape
+            h, w = self._shape
             return CropTransform.around((w - 1) / 2, (h - 1) / 2, max(w, h) / 2,
                                         self.size), False
         cx, cy, r = area.circle
@@ -181,13 +195,27 @@ class FrameToMeasurement:
         resolution, found every DETECTION_EVERY frames and reused in between."""
         count, crop, disc = self._detected
         if crop is None or count % self.DETECTION_EVERY == 0:
-            crop, disc = self.segmentation_crop(*self._shrink(image, rows))
+            small, scale = self._shrink(image, rows)
+            crop, disc = self.segmentation_crop(small, scale)
+            if self.find_content:
+                self._set_content(self._content_of(small, scale))
         self._detected = (count + 1, crop, disc)
         return crop, disc
 
+    def _content_of(self, small: np.ndarray, scale: float) -> ContentArea:
+        """find_content_area in the shrunk frame, at full resolution."""
+        h, w = self._shape
+        area = find_content_area(small)
+        if area.circle is not None:
+            cx, cy, r = area.circle
+            return content_from_circle((h, w), (cx + 0.5) * scale - 0.5,
+                                       (cy + 0.5) * scale - 0.5, r * scale)
+        mask = cv2.resize(area.mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+        return ContentArea(mask > 0, None, area.cut_by_frame)
+
     def _shrink(self, image: np.ndarray, rows: int) -> tuple[np.ndarray, float]:
         """image (of `rows` rows at full resolution) at about DETECTION_WIDTH px wide."""
-        h, w = self.content.mask.shape
+        h, w = self._shape
         scale = max(1.0, w / self.DETECTION_WIDTH)
         size = (max(8, round(w / scale)), max(8, round(h / scale)))
         small = cv2.resize(image, size, interpolation=cv2.INTER_AREA) if scale > 1 or \
@@ -197,6 +225,7 @@ class FrameToMeasurement:
     def left_square(self, left: np.ndarray) -> tuple[np.ndarray, CropTransform, bool]:
         """The segmenter's square of a rectified left view at the model's size, its crop and
         whether the segmentation area is a disc."""
+        self._shape = left.shape[:2]
         crop, disc = self._segmentation_crop_of(left, left.shape[0])
         return crop.of(left), crop, disc
 
@@ -205,6 +234,7 @@ class FrameToMeasurement:
         found in the left field shrunk, then its square looked up through the rectifier."""
         if self.rectifier is None:
             raise ValueError("interleaved frames need the FrameToMeasurement's rectifier")
+        self._shape = (self.rectifier.full_size[1], self.rectifier.full_size[0])
         crop, disc = self._segmentation_crop_of(self.rectifier.field(frame, 0),
                                                 self.rectifier.full_size[1])
         return self.rectifier.content_square(frame, crop), crop, disc
