@@ -131,8 +131,9 @@ def _textured(h: int, w: int, seed: int = 0) -> np.ndarray:
 
 
 def render_frame(folder: Path) -> None:
-    """The default scene's stereo pair at 1920x1080 (left.png, right.png) and its row-
-    interleaved 1920x540 grab (interleaved.png: each view's 270 rows, left on even rows)."""
+    """The default scene's stereo pair, rendered at 1920x1080, as the row-interleaved
+    1920x540 grab of the paper's framegrabber (interleaved.png: each view's 270 rows, left on
+    even rows)."""
     from pydrake.systems.analysis import Simulator
 
     from endo_drake.scenario import load_scenario
@@ -151,15 +152,14 @@ def render_frame(folder: Path) -> None:
     for i, view in enumerate(views):
         grab[i::2] = cv2.resize(view, (1920, 270), interpolation=cv2.INTER_AREA)
     folder.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(folder / "left.png"), views[0])
-    cv2.imwrite(str(folder / "right.png"), views[1])
     cv2.imwrite(str(folder / "interleaved.png"), grab)
 
 
 class _Camera:
-    """The rendered frame's camera: the simulated endoscope at 1920x1080 as a calibration."""
+    """The rendered frame's camera: the simulated endoscope at 1920x1080 as a calibration,
+    and the rendered grab (`grab`) when its folder is given."""
 
-    def __init__(self, folder: Path) -> None:
+    def __init__(self, folder: Path | None) -> None:
         from endo_drake.scenario import load_scenario
         from endo_drake.stations.camera import camera_info
         from endo_drake.vision.content import content_from_circle
@@ -172,13 +172,13 @@ class _Camera:
             (1920, 1080), K, np.zeros(5), K, np.zeros(5), np.eye(3),
             [-sc.endoscope.stereo_baseline_mm / 1000.0, 0.0, 0.0])
         self.content = content_from_circle((1080, 1920), info.center_x(), info.center_y(), 540.0)
-        self.grab = cv2.imread(str(folder / "interleaved.png"))
-        self.left = cv2.imread(str(folder / "left.png"))
-        self.right = cv2.imread(str(folder / "right.png"))
-        if self.grab is None or self.left is None or self.right is None:
-            raise FileNotFoundError(f"{folder}: the rendered bench frame is missing")
         c = self.calibration
         self.intrinsics = (c.fx, c.fy, c.cx, c.cy, c.baseline)
+        self.grab = None
+        if folder is not None:
+            self.grab = cv2.imread(str(folder / "interleaved.png"))
+            if self.grab is None:
+                raise FileNotFoundError(f"{folder}: the rendered bench frame is missing")
 
 
 def _check(ok: bool, what: str) -> None:
@@ -293,8 +293,10 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
             left = cv2.cvtColor(_textured(1080, 1920), cv2.COLOR_GRAY2BGR)
             right = cv2.warpAffine(left, np.float32([[1, 0, -8], [0, 1, 0]]), (1920, 1080))
             pts = np.array([[900.0, 500.0], [1200.0, 600.0]])
-            # fx b / z for z in [1 cm, 50 cm] at the simulated endoscope's 1080p focal length
-            d_range = (311.8 * 0.0016 / 0.5, 311.8 * 0.0016 / 0.01) if bounded else (0.0, None)
+            # the disparities of depths 1-50 cm for the simulated endoscope at 1080p
+            camera = _Camera(None)
+            fx, baseline = camera.intrinsics[0], camera.intrinsics[4]
+            d_range = (fx * baseline / 0.5, fx * baseline / 0.01) if bounded else (0.0, None)
 
             def run():
                 return match_disparity(left, right, pts, max_disparity=d_range[1],

@@ -158,14 +158,12 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
                 StereoIntrinsics,
             )
             from endo_drake.vision.segmentation import Segmenter
-            segmenter_model = Segmenter.load()
             # The fast path: masks stay at the localization size (the content disc found in
             # the frames when the camera does not know it).
             pipeline = FrameToMeasurement(
-                segmenter_model, content, StereoIntrinsics(
+                Segmenter.load(), content, StereoIntrinsics(
                     camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline),
                 size=size, window=window)
-            segment = segmenter_model.predict
         latency = builder.AddNamedSystem("frame_latency", FrameLatency(
             timing, camera.width, camera.height))
         segmenter = builder.AddNamedSystem("segmenter", ToolSegmenter(
@@ -174,8 +172,10 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
             size, window, content, pipeline))
         if scenario.measurement.delay_s > 0.0:
             # Each frame's vision starts at its capture, in a worker thread (prefetch.py).
-            prefetch = FramePrefetcher(
-                lambda frame: (lambda tm: (tm, localizer.compute(tm)))(segmenter.compute(frame)))
+            def vision(frame):
+                tool_mask = segmenter.compute(frame)
+                return tool_mask, localizer.compute(tool_mask)
+            prefetch = FramePrefetcher(vision)
             segmenter.prefetch = localizer.prefetch = prefetch
             latency.on_capture = prefetch.submit
         builder.Connect(latency.GetOutputPort("frame"), segmenter.get_input_port(0))
@@ -313,20 +313,22 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
         log_rate_hz, timing.period, timing.capture_offset, scenario.supervisor_config(),
         merge_px=MERGE_FRACTION * camera.width))
 
+    # The simulator's side: its ground truth and the hand on the scope (the simulated driver
+    # in a hardware loop, else the station).
+    simulated = driver if driver is not None else station
     if oracle is None:
         for name in ("left_image", "right_image", "image_time"):
             builder.Connect(station.GetOutputPort(name), controller.GetInputPort(name))
-    else:  # (a hardware loop's oracle reads the simulated driver's truth)
-        truth = driver if driver is not None else station
-        builder.Connect(truth.GetOutputPort("true_tips"), controller.GetInputPort("true_tips"))
+    else:
+        builder.Connect(simulated.GetOutputPort("true_tips"),
+                        controller.GetInputPort("true_tips"))
     for name in ("endoscope_q", "camera_pose", "tip_pose", "camera_twist"):
         builder.Connect(station.GetOutputPort(name), controller.GetInputPort(name))
     for name in ("tip_velocity_command", "roll_rate_command", "mode_command"):
         builder.Connect(controller.GetOutputPort(name), station.GetInputPort(name))
     wrench = builder.AddNamedSystem("no_hand_on_scope", ConstantVectorSource(np.zeros(6)))
-    hand = driver if driver is not None else station
-    if hand.HasInputPort("applied_wrench"):
-        builder.Connect(wrench.get_output_port(0), hand.GetInputPort("applied_wrench"))
+    if simulated.HasInputPort("applied_wrench"):
+        builder.Connect(wrench.get_output_port(0), simulated.GetInputPort("applied_wrench"))
     if station.HasOutputPort("external_wrench"):
         builder.Connect(station.GetOutputPort("external_wrench"),
                         controller.GetInputPort("external_wrench"))
@@ -339,9 +341,9 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
         AbstractValue.Make(tuple(sorted(instructions, key=lambda i: i.time_s)))))
     builder.Connect(script.get_output_port(0), controller.GetInputPort("instructions"))
 
-    truth = driver if driver is not None else station
-    if truth.HasOutputPort("true_tips"):
-        builder.Connect(truth.GetOutputPort("true_tips"), recorder.GetInputPort("true_tips"))
+    if simulated.HasOutputPort("true_tips"):
+        builder.Connect(simulated.GetOutputPort("true_tips"),
+                        recorder.GetInputPort("true_tips"))
     else:  # a real robot: nothing to score the localization against
         none = builder.AddNamedSystem("no_ground_truth", ConstantValueSource(
             AbstractValue.Make([])))

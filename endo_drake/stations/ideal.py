@@ -87,14 +87,10 @@ class IdealEndoscope(LeafSystem):
                                      prerequisites_of_calc={self.all_input_ports_ticket()})
         self.DeclareVectorOutputPort("rcm_deviation", 1, lambda c, o: o.SetAtIndex(0, 0.0),
                                      prerequisites_of_calc={self.nothing_ticket()})
-        self._last: tuple[bytes, np.ndarray] | None = None
 
     def _q(self, context) -> np.ndarray:
         x = self.get_input_port(0).Eval(context)
-        key = x[[0, 1, 2, 9]].tobytes()
-        if self._last is None or self._last[0] != key:  # three outputs share one q
-            self._last = (key, configuration(x[:3], x[9]))
-        return self._last[1].copy()
+        return configuration(x[:3], x[9])
 
     def _twist(self, context, output) -> None:
         x = self.get_input_port(0).Eval(context)

@@ -1,6 +1,6 @@
 """Segmenter stage: the released frame -> tool mask (torch U-Net, the shipped weights).
 
-With a `FrameToMeasurement` (the default loop, content disc known) the mask stays at the
+With a `FrameToMeasurement` (the default loop: the shipped segmenter) the mask stays at the
 localization size (`ToolMask.square`); with a plain `segment(bgr) -> mask` callable it has the
 frame's size (`ToolMask.mask`).
 
@@ -52,7 +52,7 @@ def check_frame(frame: StereoFrame, height: int, width: int) -> str:
 class ToolSegmenter(LeafSystem):
     """frame (StereoFrame or None) -> mask (ToolMask). The model is either `segment(bgr) ->
     bool mask` (e.g. `Segmenter.load().predict`) or a `FrameToMeasurement` (its
-    `left_square` + `segment`); each frame is segmented once (by its index)."""
+    `segment_left`); each frame is segmented once (by its index)."""
 
     def __init__(self, segment: Callable[[np.ndarray], np.ndarray] | FrameToMeasurement,
                  height: int, width: int) -> None:
@@ -90,7 +90,7 @@ class ToolSegmenter(LeafSystem):
         if status == "ok":
             try:
                 if isinstance(self.segment, FrameToMeasurement):
-                    square = self.segment.segment(*self.segment.left_square(frame.left))
+                    square = self.segment.segment_left(frame.left)
                 else:
                     mask = np.asarray(self.segment(frame.left), bool)
                     if mask.shape != frame.left.shape[:2]:

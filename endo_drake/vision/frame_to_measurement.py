@@ -84,10 +84,7 @@ class SquareMask:
     def window(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
         """Bool tool mask of the full-resolution pixels [y0:y1, x0:x1] (bilinear in the
         probability, then > 0.5)."""
-        s, c = self.crop.scale, self.crop
-        # full-resolution pixel (u + x0) -> square pixel (u + x0 - c.x0 + 0.5) * s - 0.5
-        M = np.float32([[s, 0, (x0 - c.x0 + 0.5) * s - 0.5], [0, s, (y0 - c.y0 + 0.5) * s - 0.5]])
-        p = cv2.warpAffine(self.probability, M, (x1 - x0, y1 - y0),
+        p = cv2.warpAffine(self.probability, self.crop.affine_from(x0, y0), (x1 - x0, y1 - y0),
                            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                            borderMode=cv2.BORDER_CONSTANT)
         return p > 0.5
@@ -117,15 +114,11 @@ class InterleavedViews:
         return self.rectifier.window(self.frame, view, x0, y0, x1, y1)
 
 
-_DISCS: dict[int, np.ndarray] = {}
-
-
-def _disc(n: int) -> np.ndarray:
-    """The disc inscribed in an n x n square (float32 0/1), cached."""
-    if n not in _DISCS:
-        yy, xx = np.mgrid[0:n, 0:n]
-        _DISCS[n] = (np.hypot(xx - (n - 1) / 2, yy - (n - 1) / 2) <= n / 2).astype(np.float32)
-    return _DISCS[n]
+def _full_circle(circle: tuple[float, float, float], scale: float
+                 ) -> tuple[float, float, float]:
+    """A circle (cx, cy, r) found in an image shrunk by `scale`, in full-resolution px."""
+    cx, cy, r = circle
+    return (cx + 0.5) * scale - 0.5, (cy + 0.5) * scale - 0.5, r * scale
 
 
 class FrameToMeasurement:
@@ -185,17 +178,14 @@ class FrameToMeasurement:
             h, w = self._shape
             return CropTransform.around((w - 1) / 2, (h - 1) / 2, max(w, h) / 2,
                                         self.size), False
-        cx, cy, r = area.circle
-        return CropTransform.around((cx + 0.5) * scale - 0.5, (cy + 0.5) * scale - 0.5,
-                                    r * scale, self.size), True
+        return CropTransform.around(*_full_circle(area.circle, scale), self.size), True
 
-    def _segmentation_crop_of(self, image: np.ndarray, rows: int) -> tuple[CropTransform,
-                                                                              bool]:
-        """segmentation_crop of a frame's left image (or field) of `rows` rows at full
-        resolution, found every DETECTION_EVERY frames and reused in between."""
+    def _segmentation_crop_of(self, image: np.ndarray) -> tuple[CropTransform, bool]:
+        """segmentation_crop of a frame's left image (or left field), found every
+        DETECTION_EVERY frames and reused in between."""
         count, crop, disc = self._detected
         if crop is None or count % self.DETECTION_EVERY == 0:
-            small, scale = self._shrink(image, rows)
+            small, scale = self._shrink(image)
             crop, disc = self.segmentation_crop(small, scale)
             if self.find_content:
                 self._set_content(self._content_of(small, scale))
@@ -207,27 +197,30 @@ class FrameToMeasurement:
         h, w = self._shape
         area = find_content_area(small)
         if area.circle is not None:
-            cx, cy, r = area.circle
-            return content_from_circle((h, w), (cx + 0.5) * scale - 0.5,
-                                       (cy + 0.5) * scale - 0.5, r * scale)
+            return content_from_circle((h, w), *_full_circle(area.circle, scale))
         mask = cv2.resize(area.mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
         return ContentArea(mask > 0, None, area.cut_by_frame)
 
-    def _shrink(self, image: np.ndarray, rows: int) -> tuple[np.ndarray, float]:
-        """image (of `rows` rows at full resolution) at about DETECTION_WIDTH px wide."""
+    def _shrink(self, image: np.ndarray) -> tuple[np.ndarray, float]:
+        """The frame's left view (or its interleaved field, half its rows) at about
+        DETECTION_WIDTH px wide, and the scale it was shrunk by."""
         h, w = self._shape
         scale = max(1.0, w / self.DETECTION_WIDTH)
         size = (max(8, round(w / scale)), max(8, round(h / scale)))
-        small = cv2.resize(image, size, interpolation=cv2.INTER_AREA) if scale > 1 or \
-            image.shape[0] != rows else image
-        return small, scale
+        if image.shape[:2] == (size[1], size[0]):
+            return image, scale
+        return cv2.resize(image, size, interpolation=cv2.INTER_AREA), scale
 
     def left_square(self, left: np.ndarray) -> tuple[np.ndarray, CropTransform, bool]:
         """The segmenter's square of a rectified left view at the model's size, its crop and
         whether the segmentation area is a disc."""
         self._shape = left.shape[:2]
-        crop, disc = self._segmentation_crop_of(left, left.shape[0])
+        crop, disc = self._segmentation_crop_of(left)
         return crop.of(left), crop, disc
+
+    def segment_left(self, left: np.ndarray) -> SquareMask:
+        """The tool probability of a rectified left view, in the content's square."""
+        return self.segment(*self.left_square(left))
 
     def interleaved_square(self, frame: np.ndarray) -> tuple[np.ndarray, CropTransform, bool]:
         """left_square of a raw interleaved frame (the preprocessing): the segmentation area
@@ -235,8 +228,7 @@ class FrameToMeasurement:
         if self.rectifier is None:
             raise ValueError("interleaved frames need the FrameToMeasurement's rectifier")
         self._shape = (self.rectifier.full_size[1], self.rectifier.full_size[0])
-        crop, disc = self._segmentation_crop_of(self.rectifier.field(frame, 0),
-                                                self.rectifier.full_size[1])
+        crop, disc = self._segmentation_crop_of(self.rectifier.field(frame, 0))
         return self.rectifier.content_square(frame, crop), crop, disc
 
     def segment(self, square_bgr: np.ndarray, crop: CropTransform | None = None,
@@ -245,14 +237,11 @@ class FrameToMeasurement:
         content's square), in the content's square."""
         p = self.segmenter.probabilities_square(square_bgr).astype(np.float32)
         if disc:  # outside the segmentation area's disc: no tool (as Segmenter.probabilities)
-            p = p * _disc(self.size)
+            n = self.size
+            p = p * content_from_circle((n, n), (n - 1) / 2, (n - 1) / 2, n / 2).mask
         if crop is not None and crop != self.crop:
-            # content-square pixel u -> full x -> segmentation-square pixel
-            a = crop.scale / self.crop.scale
-            M = np.float32([[a, 0, ((0.5 / self.crop.scale - 0.5 + self.crop.x0 - crop.x0
-                                     + 0.5) * crop.scale - 0.5)],
-                            [0, a, ((0.5 / self.crop.scale - 0.5 + self.crop.y0 - crop.y0
-                                     + 0.5) * crop.scale - 0.5)]])
+            # content-square pixel -> segmentation-square pixel
+            M = crop.affine_from(self.crop.x0, self.crop.y0, self.crop.scale)
             p = cv2.warpAffine(p, M, (self.size, self.size),
                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                borderMode=cv2.BORDER_CONSTANT)
@@ -316,8 +305,8 @@ class FrameToMeasurement:
     def pair(self, left: np.ndarray, right: np.ndarray | None,
              disparity_ranges: Mapping[str, tuple[float, float]] | None = None) -> FrameResult:
         """A rectified pair (right None: tips without stereo)."""
-        square = self.segment(*self.left_square(left))
-        return self.localize(RectifiedPair(left, right), square, disparity_ranges)
+        return self.localize(RectifiedPair(left, right), self.segment_left(left),
+                             disparity_ranges)
 
     def interleaved(self, frame: np.ndarray,
                     disparity_ranges: Mapping[str, tuple[float, float]] | None = None

@@ -251,6 +251,14 @@ class CropTransform:
         crop = src[y0 + pad: y0 + pad + side, x0 + pad: x0 + pad + side]
         return cv2.resize(crop, (self.out_size, self.out_size), interpolation=interpolation)
 
+    def affine_from(self, x0: float, y0: float, scale: float = 1.0) -> np.ndarray:
+        """The 2x3 map (cv2.warpAffine with WARP_INVERSE_MAP) from the pixels of a grid whose
+        pixel u lies at full-resolution (u + 0.5) / scale - 0.5 + (x0, y0) (a full-resolution
+        window at x0, y0 with scale 1, or another crop) to this crop's pixels."""
+        s = self.scale
+        return np.float32([[s / scale, 0, (0.5 / scale - 0.5 + x0 - self.x0 + 0.5) * s - 0.5],
+                           [0, s / scale, (0.5 / scale - 0.5 + y0 - self.y0 + 0.5) * s - 0.5]])
+
     def to_crop(self, xy: Sequence[float]) -> tuple[float, float]:
         """Full-resolution (x, y) -> crop pixels."""
         return ((xy[0] - self.x0 + 0.5) * self.scale - 0.5,
@@ -322,9 +330,6 @@ class InterleavedRectifier:
 
     def field(self, frame: np.ndarray, view: int) -> np.ndarray:
         """The raw rows of view 0 (left, even rows) or 1 of an interleaved frame."""
-        return self._field(frame, view)
-
-    def _field(self, frame: np.ndarray, view: int) -> np.ndarray:
         f = np.asarray(frame)
         if f.ndim != 3 or f.shape[1] != self.full_size[0] or \
                 not (2 * self.field_rows - 1 <= f.shape[0] <= 2 * self.field_rows):
@@ -352,7 +357,7 @@ class InterleavedRectifier:
                 self._squares.pop(next(iter(self._squares)))
             self._squares[key] = entry
         sx, sy, block = entry
-        field = self._field(frame, 0)
+        field = self.field(frame, 0)
         if block > 1:
             field = cv2.resize(field, (self.full_size[0] // block, field.shape[0]),
                                interpolation=cv2.INTER_AREA)
@@ -362,5 +367,5 @@ class InterleavedRectifier:
                ) -> np.ndarray:
         """Full-resolution rectified pixels [y0:y1, x0:x1] of view 0 (left) or 1 (right)."""
         mx, my = self._maps[view]
-        return cv2.remap(self._field(frame, view), mx[y0:y1, x0:x1], my[y0:y1, x0:x1],
+        return cv2.remap(self.field(frame, view), mx[y0:y1, x0:x1], my[y0:y1, x0:x1],
                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
