@@ -180,6 +180,15 @@ class TipEKF:
         self.counts = {"accepted": 0, "non-finite": 0, "non-positive disparity": 0, "gate": 0,
                        "maneuver": 0, "reinitialized": 0}
 
+    def __deepcopy__(self, memo) -> TipEKF:
+        # Drake copies abstract state at every update: copy the state, share the constants
+        # (noise model, R, Q blocks).
+        new = object.__new__(TipEKF)
+        new.__dict__.update(self.__dict__)
+        new.x, new.P, new.counts = self.x.copy(), self.P.copy(), dict(self.counts)
+        memo[id(self)] = new
+        return new
+
     @property
     def position(self) -> np.ndarray:
         """s^c, m (copy)."""

@@ -17,6 +17,7 @@ Pure numpy; no Drake.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -82,7 +83,7 @@ def as_finite_vector(name: str, value: ArrayLike, size: int | tuple[int, ...]) -
     sizes = (size,) if isinstance(size, int) else size
     if v.size not in sizes:
         raise ValueError(f"{name} must have {' or '.join(map(str, sizes))} entries, got {v.size}")
-    if not np.all(np.isfinite(v)):
+    if not np.isfinite(v).all():
         raise ValueError(f"{name} must be finite, got {v.tolist()}")
     return v
 
@@ -105,33 +106,45 @@ class EndoscopeModel:
             raise ValueError(f"oblique_angle must be finite, got {self.oblique_angle}")
         object.__setattr__(self, "oblique_angle", float(self.oblique_angle))
         object.__setattr__(self, "camera_offset", tuple(float(x) for x in offset))
+        object.__setattr__(self, "_X_TC", homogeneous(rot_x(self.oblique_angle), offset))
 
     @property
     def X_TC(self) -> np.ndarray:
         """The camera frame in the tip frame, 4x4."""
-        return homogeneous(rot_x(self.oblique_angle), self.camera_offset)
+        return self._X_TC.copy()
 
     @staticmethod
     def tip_rotation(q: ArrayLike) -> np.ndarray:
-        """R_IT(q), the tip frame's orientation in {i}."""
-        q = as_finite_vector("q", q, (3, 4))
-        R = rot_y(q[0]) @ rot_x(q[1])
-        return R @ rot_z(q[3]) if q.size == 4 else R
+        """R_IT(q) = R_y(theta1) R_x(theta2) R_z(roll), the tip frame's orientation in {i}."""
+        return EndoscopeModel.tip_pose_unchecked(as_finite_vector("q", q, (3, 4)))[:3, :3]
+
+    @staticmethod
+    def tip_pose_unchecked(q: np.ndarray) -> np.ndarray:
+        """tip_pose of a q already known to be a finite float array of size 3 or 4: the
+        product of the rotations written out (the loops' 100 Hz path)."""
+        c1, s1 = math.cos(q[0]), math.sin(q[0])
+        c2, s2 = math.cos(q[1]), math.sin(q[1])
+        c3, s3 = (math.cos(q[3]), math.sin(q[3])) if len(q) == 4 else (1.0, 0.0)
+        l = float(q[2])
+        return np.array([
+            [c1 * c3 + s1 * s2 * s3, s1 * s2 * c3 - c1 * s3, s1 * c2, l * (s1 * c2)],
+            [c2 * s3, c2 * c3, -s2, -l * s2],
+            [c1 * s2 * s3 - s1 * c3, s1 * s3 + c1 * s2 * c3, c1 * c2, l * (c1 * c2)],
+            [0.0, 0.0, 0.0, 1.0]])
 
     @staticmethod
     def tip_position(q: ArrayLike) -> np.ndarray:
         """p^i_t(q) = l (sin th1 cos th2, -sin th2, cos th1 cos th2), m."""
         q = as_finite_vector("q", q, (3, 4))
-        th1, th2, l = q[:3]
-        return l * np.array([np.sin(th1) * np.cos(th2), -np.sin(th2), np.cos(th1) * np.cos(th2)])
+        return EndoscopeModel.tip_pose_unchecked(q)[:3, 3].copy()
 
     def tip_pose(self, q: ArrayLike) -> np.ndarray:
         """X_IT(q), 4x4, for q = (theta1, theta2, l[, roll])."""
-        return homogeneous(self.tip_rotation(q), self.tip_position(q))
+        return self.tip_pose_unchecked(as_finite_vector("q", q, (3, 4)))
 
     def camera_pose(self, q: ArrayLike) -> np.ndarray:
         """X_IC(q) = X_IT(q) X_TC, 4x4."""
-        return self.tip_pose(q) @ self.X_TC
+        return self.tip_pose(q) @ self._X_TC
 
     def view_solutions(self, p_I: ArrayLike, s_star: ArrayLike, roll: float = 0.0) -> np.ndarray:
         """All real (theta1, theta2, l) with camera_pose(q) @ [s_star, 1] == [p_I, 1].

@@ -20,6 +20,7 @@ Modes (`Mode`) and what moves them:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import enum
 import logging
@@ -480,6 +481,16 @@ class Supervisor:
         self._grabbed = False
         #: tip estimates with a non-finite or malformed position, ignored
         self.bad_inputs = 0
+
+    def __deepcopy__(self, memo) -> Supervisor:
+        # Drake copies abstract state at every update: share the frozen config and
+        # transitions, copy what changes.
+        new = object.__new__(Supervisor)
+        new.__dict__.update(self.__dict__)
+        new.image, new.depth = copy.copy(self.image), copy.copy(self.depth)
+        new.transitions = list(self.transitions)
+        memo[id(self)] = new
+        return new
 
     # -- mode bookkeeping --------------------------------------------------------------------
 

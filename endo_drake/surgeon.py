@@ -46,6 +46,13 @@ def min_jerk(tau: float) -> tuple[float, float]:
     return 10 * t**3 - 15 * t**4 + 6 * t**5, 30 * t**2 - 60 * t**3 + 30 * t**4
 
 
+def _min_jerk_many(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """min_jerk of every element of tau (arrays)."""
+    t = np.clip(tau, 0.0, 1.0)
+    t2 = t * t
+    return t2 * t * (10.0 + t * (-15.0 + 6.0 * t)), t2 * (30.0 + t * (-60.0 + 30.0 * t))
+
+
 @dataclasses.dataclass(frozen=True)
 class Keyframe:
     """A hand at time t (s): tip position (m, world) and jaw opening (rad)."""
@@ -81,6 +88,25 @@ class SurgeonPlan:
         s, ds = min_jerk((t - a.t) / span)
         pa, pb = points[k - 1], points[k]
         return pa + s * (pb - pa), ds / span * (pb - pa), a.opening + s * (b.opening - a.opening)
+
+    def evaluate_many(self, hand: str, times: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """evaluate() at many times at once: positions (n, 3), velocities (n, 3) and
+        openings (n,), equal to evaluate()'s to rounding."""
+        times_k, points = self._times[hand], self._points[hand]
+        openings = np.array([f.opening for f in self.frames[hand]])
+        t = np.asarray(times, float).reshape(-1)
+        t = np.mod(t, self.duration) if self.duration > 0 else np.zeros_like(t)
+        k = np.searchsorted(times_k, t, side="right")
+        inside = (k > 0) & (k < len(times_k))
+        a = np.clip(k - 1, 0, len(times_k) - 1)
+        b = np.where(inside, k, a)
+        span = np.where(inside, times_k[b] - times_k[a], 1.0)
+        s, ds = _min_jerk_many((t - times_k[a]) / span)
+        s, ds = np.where(inside, s, 0.0), np.where(inside, ds, 0.0)
+        delta = points[b] - points[a]
+        return (points[a] + s[:, None] * delta, (ds / span)[:, None] * delta,
+                openings[a] + s * (openings[b] - openings[a]))
 
 
 def _clip(p: np.ndarray) -> np.ndarray:

@@ -212,3 +212,24 @@ def test_bad_parameters(kwargs, message):
         make(**kwargs)
     with pytest.raises(ValueError, match="pixel_px"):
         EKFNoise(pixel_px=0.0)
+
+
+def test_a_copy_filters_on_its_own():
+    """Drake deep-copies the filters (abstract state) at every update: a copy's predictions
+    and updates change nothing of the original, and give what the original would."""
+    import copy
+
+    ekf = make()
+    ekf.update(project(np.array([0.01, 0.0, 0.08]), FX, FY, CX, CY, B))
+    twin = copy.deepcopy(ekf)
+    x, P, counts = ekf.x.copy(), ekf.P.copy(), dict(ekf.counts)
+    z = project(np.array([0.0105, 0.0002, 0.079]), FX, FY, CX, CY, B)
+    twin.predict(np.array([0.001, 0.0, 0.0, 0.0, 0.02, 0.0]))
+    twin.update(z)
+    twin.x[0] += 1.0  # in place, too
+    np.testing.assert_array_equal(ekf.x, x)
+    np.testing.assert_array_equal(ekf.P, P)
+    assert ekf.counts == counts and twin.counts["accepted"] == counts["accepted"] + 1
+    ekf.predict(np.array([0.001, 0.0, 0.0, 0.0, 0.02, 0.0]))
+    ekf.update(z)
+    np.testing.assert_array_equal(ekf.P, twin.P)

@@ -406,3 +406,20 @@ def test_broken_tip_estimate_is_ignored_and_counted():
                     ).mode in (Mode.HOLDING, Mode.STALE)
     assert sup.bad_inputs == 2
     assert sup.step(0.3, right=tip(0.3)).mode is Mode.HOLDING
+
+
+def test_a_copy_steps_on_its_own():
+    """Drake deep-copies the supervisor (abstract state) at every update: the copy shares the
+    frozen config and changes nothing of the original."""
+    import copy
+
+    sup = Supervisor()
+    sup.step(0.0, right=tip(0.5))
+    twin = copy.deepcopy(sup)
+    assert twin.config is sup.config
+    out = twin.step(0.1, right=tip(0.8))
+    assert out.mode is Mode.TRACKING and twin.image.active
+    assert sup.mode is Mode.HOLDING and not sup.image.active and sup.transitions == []
+    again = sup.step(0.1, right=tip(0.8))
+    assert again.mode is out.mode and sup.transitions == twin.transitions
+    np.testing.assert_array_equal(again.s_star, out.s_star)

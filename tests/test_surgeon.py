@@ -77,3 +77,55 @@ def test_station_graspers_follow_the_surgeon():
             g = plant.GetModelInstanceByName(f"{side}_grasper")
             errors.append(np.abs(plant.GetPositions(pc, g)[:3] - surgeon.q(side, t)[:3]).max())
     assert max(errors) < 0.02  # rad / m: the PD joints track the plan closely
+
+
+def test_many_times_at_once_equal_one_at_a_time():
+    from endo_drake.stations.grasper import grasper_q, grasper_q_many
+
+    plan = plan_lastt(1)
+    ts = np.concatenate([[-0.5, 0.0], np.linspace(0.0, 2.5 * plan.duration, 3001)])
+    for hand in ("left", "right"):
+        p, v, opening = plan.evaluate_many(hand, ts)
+        one = [plan.evaluate(hand, t) for t in ts]
+        np.testing.assert_allclose(p, [o[0] for o in one], atol=1e-15)
+        np.testing.assert_allclose(v, [o[1] for o in one], atol=1e-14)
+        np.testing.assert_allclose(opening, [o[2] for o in one], atol=1e-14)
+        p_G = p * [1.0, 1.0, -1.0] + [0.0, 0.0, 0.25]  # a trocar 25 cm up, looking down
+        one_q = [grasper_q(pi, o) for pi, o in zip(p_G, opening, strict=True)]
+        np.testing.assert_allclose(grasper_q_many(p_G, opening), one_q, atol=1e-14)
+    with pytest.raises(ValueError, match=r"row 1\) is not reachable"):
+        grasper_q_many([[0.0, 0.0, 0.1], [0.0, 0.0, -0.1]], [0.0, 0.0])
+
+
+def test_the_surgeon_system_samples_its_plan():
+    """The station's surgeon: [q; v] at every sample time from blocks computed ahead, equal to
+    the plan through the grasper's inverse kinematics with a central difference."""
+    from pydrake.math import RigidTransform, RotationMatrix
+
+    from endo_drake.stations.grasper import grasper_q
+    from endo_drake.stations.surgeon import SimulatedSurgeon
+
+    plan = plan_lastt(2)
+    down = RotationMatrix.MakeXRotation(np.pi)  # trocars 25 cm up, looking down
+    X_WG = {"left": RigidTransform(down, [-0.1, 0.0, 0.25]),
+            "right": RigidTransform(down, [0.1, 0.0, 0.25])}
+    surgeon = SimulatedSurgeon(plan, X_WG, period=0.02)
+    context = surgeon.CreateDefaultContext()
+    simulator = Simulator(surgeon, context)
+    h = 1e-3
+
+    def expected(side, t):
+        def q(t):
+            p, _, opening = plan.evaluate(side, t)
+            return grasper_q(X_WG[side].inverse() @ p, opening=opening)
+        v = (q(t + h) - q(max(t - h, 0.0))) / (h + min(t, h))
+        return np.concatenate([q(t), v])
+
+    # 5.12 s: a new block. AdvanceTo(t) leaves the sample of the step before t.
+    for k in (1, 2, 255, 256, 257, 512, round(2.0 * plan.duration / 0.02)):
+        simulator.AdvanceTo(k * 0.02)
+        for side in ("left", "right"):
+            got = surgeon.GetOutputPort(f"{side}_desired_state").Eval(context)
+            np.testing.assert_allclose(got, expected(side, (k - 1) * 0.02), atol=1e-10)
+    np.testing.assert_allclose(surgeon.desired("left", 3.333), expected("left", 3.333),
+                               atol=1e-10)

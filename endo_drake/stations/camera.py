@@ -10,6 +10,7 @@ paper's simulation used 120 deg) spans that disc's diameter.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import cv2
 import numpy as np
@@ -28,8 +29,8 @@ from pydrake.multibody.tree import Frame
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import CameraInfo, ImageLabel16I, ImageRgba8U
 
-__all__ = ["EndoscopeOptics", "ImageTime", "TrueTip", "TrueTips", "camera_info",
-           "render_cameras", "true_tip", "visible_jaw_groups"]
+__all__ = ["EndoscopeOptics", "ImageTime", "TipProjector", "TrueTip", "TrueTips",
+           "camera_info", "render_cameras", "true_tip", "visible_jaw_groups"]
 
 
 def camera_info(width: int, height: int, field_of_view_deg: float) -> CameraInfo:
@@ -128,6 +129,7 @@ class TrueTips(LeafSystem):
                  info: CameraInfo) -> None:
         super().__init__()
         self.plant, self.camera, self.tips, self.info = plant, camera, tips, info
+        self.project = TipProjector(info)
         self.context = plant.CreateDefaultContext()
         self.DeclareVectorInputPort("plant_state", plant.num_multibody_states())
         self.DeclareAbstractOutputPort("true_tips", lambda: AbstractValue.Make([]), self._calc)
@@ -135,8 +137,8 @@ class TrueTips(LeafSystem):
     def _calc(self, context, output) -> None:
         self.plant.SetPositionsAndVelocities(self.context, self.get_input_port(0).Eval(context))
         output.set_value([
-            true_tip(side, jaw, self.plant.CalcRelativeTransform(
-                self.context, self.camera, frame).translation(), self.info)
+            self.project(side, jaw, self.plant.CalcRelativeTransform(
+                self.context, self.camera, frame).translation())
             for (side, jaw), frame in self.tips.items()])
 
 
@@ -150,16 +152,28 @@ def visible_jaw_groups(true_tips, side: str, merge_px: float) -> list[list[TrueT
     return [[j] for j in jaws]
 
 
+class TipProjector:
+    """TrueTips of points in {c} seen by a camera with intrinsics `info` (read once): visible
+    when in front and inside the content disc (radius height / 2)."""
+
+    def __init__(self, info: CameraInfo) -> None:
+        self.fx, self.fy = info.focal_x(), info.focal_y()
+        self.cx, self.cy = info.center_x(), info.center_y()
+        self.mid_x, self.mid_y = (info.width() - 1) / 2.0, (info.height() - 1) / 2.0
+        self.radius = info.height() / 2.0
+
+    def __call__(self, side: str, jaw: str, p_C) -> TrueTip:
+        x, y, z = (float(c) for c in p_C)
+        if z > 1e-6:
+            u, v = self.fx * x / z + self.cx, self.fy * y / z + self.cy
+            visible = math.hypot(u - self.mid_x, v - self.mid_y) <= self.radius
+        else:
+            u = v = float("nan")
+            visible = False
+        return TrueTip(side, jaw, (x, y, z), (u, v), visible)
+
+
 def true_tip(side: str, jaw: str, p_C: np.ndarray, info: CameraInfo) -> TrueTip:
-    """The TrueTip of a jaw tip at p_C (in {c}, m) seen by a camera with intrinsics `info`:
-    visible when in front and inside the content disc (radius height / 2)."""
-    p = np.asarray(p_C, float)
-    if p[2] > 1e-6:
-        u = info.focal_x() * p[0] / p[2] + info.center_x()
-        v = info.focal_y() * p[1] / p[2] + info.center_y()
-        r = np.hypot(u - (info.width() - 1) / 2.0, v - (info.height() - 1) / 2.0)
-        visible = bool(r <= info.height() / 2.0)
-    else:
-        u = v = float("nan")
-        visible = False
-    return TrueTip(side, jaw, tuple(float(c) for c in p), (float(u), float(v)), visible)
+    """The TrueTip of a jaw tip at p_C (in {c}, m) seen by a camera with intrinsics `info`
+    (TipProjector)."""
+    return TipProjector(info)(side, jaw, p_C)

@@ -223,20 +223,26 @@ class TipReference(LeafSystem):
         return _MODES[round(value)]
 
     def _limit(self, v_old: np.ndarray, v_new: np.ndarray) -> np.ndarray:
-        speed = math.sqrt(float(v_new @ v_new))
+        vx, vy, vz = (float(c) for c in v_new)
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         if speed > self.v_max:
-            v_new = v_new * (self.v_max / speed)
-        dv = v_new - v_old
+            k = self.v_max / speed
+            vx, vy, vz = vx * k, vy * k, vz * k
+        ox, oy, oz = (float(c) for c in v_old)
+        dx, dy, dz = vx - ox, vy - oy, vz - oz
         step = self.a_max * self.period
-        n = math.sqrt(float(dv @ dv))
-        return v_old + (dv * (step / n) if n > step else dv)
+        n = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if n > step:
+            k = step / n
+            dx, dy, dz = dx * k, dy * k, dz * k
+        return np.array([ox + dx, oy + dy, oz + dz])
 
     def _update(self, context, discrete_state) -> None:
         x = context.get_discrete_state(self._state).get_value()
-        X_IT: RigidTransform = self.get_input_port(3).Eval(context)
         mode = self._mode(context)
-        p, v_old, roll = x[:3].copy(), x[3:6].copy(), float(x[9])
+        p, v_old, roll = x[:3], x[3:6], float(x[9])
         if mode is Mode.COMANIPULATION:
+            X_IT: RigidTransform = self.get_input_port(3).Eval(context)
             p, v, roll = X_IT.translation(), np.zeros(3), roll_angle(X_IT.rotation().matrix())
             v_old = v
         elif mode is Mode.HOME:
@@ -248,12 +254,13 @@ class TipReference(LeafSystem):
             p = p + v * self.period
             roll += float(np.clip(self.home_roll - roll, -0.5 * self.period, 0.5 * self.period))
         else:
-            v_t = np.asarray(self.get_input_port(0).Eval(context), float)
+            v_t = self.get_input_port(0).Eval(context)
             w = float(self.get_input_port(1).Eval(context)[0])
-            if not (math.isfinite(float(v_t.sum())) and math.isfinite(w)):
+            if not (math.isfinite(float(v_t[0] + v_t[1] + v_t[2])) and math.isfinite(w)):
                 self.bad_commands += 1  # hold on a bad command
                 v_t, w = np.zeros(3), 0.0
-            v = self._limit(v_old, X_IT.rotation().matrix() @ v_t)
+            R_IT = self.get_input_port(3).Eval(context).rotation().matrix()
+            v = self._limit(v_old, R_IT @ v_t)
             p_new = p + v * self.period
             if self.workspace is not None and not self.workspace.contains(p_new):
                 p_new = self.workspace.clamp(p_new)

@@ -10,7 +10,7 @@ import numpy as np
 
 from endo_drake.kinematics import as_finite_vector
 
-__all__ = ["JAW_LENGTH_M", "grasper_q"]
+__all__ = ["JAW_LENGTH_M", "grasper_q", "grasper_q_many"]
 
 #: Jaw length of sdf/grasper.sdf, m.
 JAW_LENGTH_M = 0.015
@@ -32,3 +32,27 @@ def grasper_q(p_G_tip: np.ndarray, opening: float = 0.0, roll: float = 0.0) -> n
     a = float(np.arctan2(wrist[0], wrist[2]))
     b = float(np.arctan2(-wrist[1], np.hypot(wrist[0], wrist[2])))
     return np.array([a, b, d, roll, opening / 2.0, opening / 2.0])
+
+
+def grasper_q_many(P_G_tip: np.ndarray, opening: np.ndarray) -> np.ndarray:
+    """grasper_q (roll 0) of many tips at once: P_G_tip (n, 3) m in {g}, opening (n,) rad
+    -> (n, 6); equal to grasper_q's to rounding.
+
+    Raises:
+        ValueError: a tip is not finite, not in front of the trocar or too close to it.
+    """
+    P = np.asarray(P_G_tip, float).reshape(-1, 3)
+    opening = np.broadcast_to(np.asarray(opening, float), (len(P),))
+    norm = np.sqrt(np.einsum("ij,ij->i", P, P))
+    bad = ~(np.isfinite(norm) & (P[:, 2] > 0.0) & (norm > JAW_LENGTH_M + 0.01))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"grasper tip {P[i].tolist()} m (row {i}) is not reachable through "
+                         "the trocar")
+    wrist = P * (1.0 - JAW_LENGTH_M / norm)[:, None]
+    q = np.zeros((len(P), 6))
+    q[:, 0] = np.arctan2(wrist[:, 0], wrist[:, 2])
+    q[:, 1] = np.arctan2(-wrist[:, 1], np.hypot(wrist[:, 0], wrist[:, 2]))
+    q[:, 2] = norm - JAW_LENGTH_M
+    q[:, 4] = q[:, 5] = opening / 2.0
+    return q

@@ -10,6 +10,8 @@ human in this model).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
@@ -21,7 +23,7 @@ from pydrake.systems.primitives import ConstantVectorSource
 from endo_drake.kinematics import EndoscopeModel
 from endo_drake.paths import register_package
 from endo_drake.scenario import Scenario
-from endo_drake.stations.camera import true_tip
+from endo_drake.stations.camera import TipProjector
 from endo_drake.stations.fixture import TipReference
 from endo_drake.stations.sim import (
     add_trainer_and_graspers,
@@ -37,12 +39,13 @@ __all__ = ["IdealEndoscope", "KinematicTrueTips", "MakeIdealStation", "camera_tw
 
 def configuration(p_I: np.ndarray, roll: float) -> np.ndarray:
     """q = (theta1, theta2, l, roll) of the endoscope model whose tip is at p_I ({i}, m)."""
-    p = np.asarray(p_I, float)
-    length = float(np.linalg.norm(p))
-    if length <= 0.0:
-        raise ValueError("the tip cannot be at the incision point (l = 0)")
-    return np.array([np.arctan2(p[0], p[2]), np.arcsin(np.clip(-p[1] / length, -1.0, 1.0)),
-                     length, roll])
+    x, y, z = (float(c) for c in p_I)
+    length = math.sqrt(x * x + y * y + z * z)
+    if not length > 0.0:
+        raise ValueError(f"the tip cannot be at the incision point or undefined, got "
+                         f"{[x, y, z]} m")
+    return np.array([math.atan2(x, z), math.asin(min(1.0, max(-1.0, -y / length))), length,
+                     float(roll)])
 
 
 def _vee(W: np.ndarray) -> np.ndarray:
@@ -72,17 +75,19 @@ class IdealEndoscope(LeafSystem):
         self.DeclareVectorInputPort("roll_rate_command", 1)
         # The outputs are functions of the inputs alone: cached until those change (not
         # recomputed at every event time of the loop's other systems).
+        # q, then X_IT from the cached q, then X_IC from the cached X_IT.
         ref = {self.input_port_ticket(self.get_input_port(0).get_index())}
-        self.DeclareVectorOutputPort("endoscope_q", 4, lambda c, o: o.SetFromVector(self._q(c)),
-                                     prerequisites_of_calc=ref)
-        self.DeclareAbstractOutputPort(
+        X_TC = RigidTransform(model.X_TC)
+        q_port = self.DeclareVectorOutputPort(
+            "endoscope_q", 4, lambda c, o: o.SetFromVector(self._q(c)),
+            prerequisites_of_calc=ref)
+        tip_port = self.DeclareAbstractOutputPort(
             "tip_pose", lambda: AbstractValue.Make(RigidTransform()),
-            lambda c, o: o.set_value(RigidTransform(self.model.tip_pose(self._q(c)))),
+            lambda c, o: o.set_value(RigidTransform(self.model.tip_pose(q_port.Eval(c)))),
             prerequisites_of_calc=ref)
         self.DeclareAbstractOutputPort(
             "camera_pose", lambda: AbstractValue.Make(RigidTransform()),
-            lambda c, o: o.set_value(RigidTransform(self.model.camera_pose(self._q(c)))),
-            prerequisites_of_calc=ref)
+            lambda c, o: o.set_value(tip_port.Eval(c) @ X_TC), prerequisites_of_calc=ref)
         self.DeclareVectorOutputPort("camera_twist", 6, self._twist,
                                      prerequisites_of_calc={self.all_input_ports_ticket()})
         self.DeclareVectorOutputPort("rcm_deviation", 1, lambda c, o: o.SetAtIndex(0, 0.0),
@@ -107,6 +112,7 @@ class KinematicTrueTips(LeafSystem):
         super().__init__()
         self.plant, self.graspers, self.info = plant, graspers, info
         self.X_WI = X_WI
+        self.project = TipProjector(info)
         self.context = plant.CreateDefaultContext()
         self.tips = {(side, jaw): plant.GetFrameByName(f"tip_{jaw}", g)
                      for side, g in graspers.items() for jaw in ("a", "b")}
@@ -122,10 +128,11 @@ class KinematicTrueTips(LeafSystem):
                                     self.get_input_port(i).Eval(context)[:6])
         X_CW = (self.X_WI @ self.get_input_port(len(self.graspers)).Eval(context)).inverse()
         world = self.plant.world_frame()
-        output.set_value([
-            true_tip(side, jaw, X_CW @ self.plant.CalcRelativeTransform(
-                self.context, world, frame).translation(), self.info)
-            for (side, jaw), frame in self.tips.items()])
+        P_W = np.array([self.plant.CalcRelativeTransform(self.context, world, frame)
+                        .translation() for frame in self.tips.values()])
+        P_C = P_W @ X_CW.rotation().matrix().T + X_CW.translation()
+        output.set_value([self.project(side, jaw, p)
+                          for (side, jaw), p in zip(self.tips, P_C, strict=True)])
 
 
 def MakeIdealStation(scenario: Scenario, time_step: float = 0.01) -> Diagram:

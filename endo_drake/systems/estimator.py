@@ -9,6 +9,7 @@ space in front of the camera (z <= MIN_DEPTH_M) restarts from its next measureme
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -36,6 +37,10 @@ class EstimatorState:
     counts: dict[str, int] = dataclasses.field(default_factory=lambda: {
         "frames": 0, "measurements": 0, "accepted": 0, "rejected": 0, "no disparity": 0,
         "bad inputs": 0, "non-physical": 0})
+
+    def __deepcopy__(self, memo) -> EstimatorState:
+        return EstimatorState({side: copy.deepcopy(f, memo) for side, f in self.filters.items()},
+                              self.last_frame, dict(self.counts))
 
 
 def unpack_estimates(v: np.ndarray) -> dict[str, tuple[np.ndarray, float]]:

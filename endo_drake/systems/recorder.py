@@ -37,7 +37,7 @@ def true_tool_points(true_tips) -> dict[str, tuple[np.ndarray, bool]]:
     for side in ("left", "right"):
         jaws = [t for t in true_tips if t.side == side]
         if jaws:
-            out[side] = (np.mean([t.p_C for t in jaws], axis=0),
+            out[side] = (np.array([t.p_C for t in jaws]).sum(axis=0) / len(jaws),
                          any(t.visible for t in jaws))
     return out
 

@@ -8,6 +8,7 @@ that does not parse is logged and counted, never fatal.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 
@@ -48,6 +49,10 @@ class SupervisorStage:
     supervisor: Supervisor
     applied: int = 0
     refused: list[tuple[float, str]] = dataclasses.field(default_factory=list)
+
+    def __deepcopy__(self, memo) -> SupervisorStage:
+        return SupervisorStage(copy.deepcopy(self.supervisor, memo), self.applied,
+                               list(self.refused))
 
 
 def initial_output(config: SupervisorConfig) -> SupervisorOutput:
