@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from endo_drake.kinematics import as_finite_vector, skew
+from endo_drake.kinematics import as_finite_vector, cross3, skew
 
 ArrayLike = Sequence[float] | np.ndarray
 
@@ -215,7 +215,7 @@ class TipEKF:
         """g(x, t^c_c): the state after one step."""
         s, sdot = x[:3], x[3:]
         v, w = camera_twist[:3], camera_twist[3:]
-        s_next = s + self.dt * (R_ci @ sdot - v + np.cross(s, w))  # L_3D(s) t = -v + s x w
+        s_next = s + self.dt * (R_ci @ sdot - v + cross3(s, w))  # L_3D(s) t = -v + s x w
         return np.concatenate([s_next, self.decay * sdot])
 
     def transition_jacobian(self, camera_twist: np.ndarray, R_ci: np.ndarray) -> np.ndarray:
@@ -243,7 +243,7 @@ class TipEKF:
         """Q (6x6) for one step, with the current maneuver scale on the velocity part."""
         Q = np.zeros((6, 6))
         Q[:3, :3] = self._Q_s
-        Q[3:, 3:] = self.maneuver_scale * self._Q_v
+        Q[3:, 3:] = self._Q_v if self.maneuver_scale == 1.0 else self.maneuver_scale * self._Q_v
         return Q
 
     # -- filter ----------------------------------------------------------------------------------
@@ -254,7 +254,7 @@ class TipEKF:
         R_ci: R^c_i, {i} in {c} (identity when None). Before initialization only time moves."""
         twist = as_finite_vector("camera_twist", camera_twist, 6)
         R = np.eye(3) if R_ci is None else np.asarray(R_ci, dtype=float)
-        if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        if R.shape != (3, 3) or not np.isfinite(R).all():
             raise ValueError(f"R_ci must be a finite 3x3 rotation, got shape {R.shape}")
         self.time_since_update += self.dt
         if not self.initialized:

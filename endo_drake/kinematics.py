@@ -28,6 +28,7 @@ __all__ = [
     "EndoscopeModel",
     "ViewUnreachableError",
     "as_finite_vector",
+    "cross3",
     "homogeneous",
     "rot_x",
     "rot_y",
@@ -56,6 +57,12 @@ def rot_z(angle: float) -> np.ndarray:
     """Rotation matrix about z by `angle` (rad)."""
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def cross3(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """a x b of two 3-vectors (np.cross is slow for one pair)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
 
 
 def skew(p: ArrayLike) -> np.ndarray:

@@ -29,6 +29,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from endo_drake.kinematics import cross3
+
 log = logging.getLogger(__name__)
 
 ArrayLike = Sequence[float] | np.ndarray
@@ -330,7 +332,7 @@ def horizon_roll_rate(X_IT: np.ndarray, X_IC: np.ndarray, up_I: ArrayLike, gain:
         return 0.0
     axis = X_IT[:3, 2]
     a, b = R[:, 0] @ up, -(R[:, 1] @ up)
-    da, db = np.cross(axis, R[:, 0]) @ up, -(np.cross(axis, R[:, 1]) @ up)
+    da, db = cross3(axis, R[:, 0]) @ up, -(cross3(axis, R[:, 1]) @ up)
     dphi = (b * da - a * db) / (a * a + b * b)  # d(phi)/d(roll about the shaft)
     dphi = np.sign(dphi) * max(abs(dphi), 0.2) if dphi != 0.0 else 1.0
     return float(np.clip(-gain * phi / dphi, -max_rate, max_rate))
@@ -458,6 +460,16 @@ class SupervisorOutput:
     z_star_m: float
     source: str
     horizon_enabled: bool
+
+    def __deepcopy__(self, memo) -> SupervisorOutput:
+        # Drake copies abstract state at every update: copy the two arrays, share the rest.
+        new = object.__new__(SupervisorOutput)
+        new.__dict__.update(self.__dict__)
+        for name in ("s", "s_star"):
+            value = getattr(self, name)
+            object.__setattr__(new, name, None if value is None else value.copy())
+        memo[id(self)] = new
+        return new
 
 
 class Supervisor:

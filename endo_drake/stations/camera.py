@@ -77,9 +77,10 @@ class EndoscopeOptics(LeafSystem):
             ImageRgba8U(width, height)), self._color)
         self.DeclareAbstractOutputPort("label_image", lambda: AbstractValue.Make(
             ImageLabel16I(width, height)), self._label)
+        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _color(self, context, output) -> None:
-        src = self.get_input_port(0).Eval(context).data
+        src = self._inputs[0].Eval(context).data
         out = output.get_mutable_value().mutable_data
         x0, x1 = self.x0, self.x0 + self.rendered_width
         product = cv2.multiply(np.asarray(src), self._gain_rendered, scale=1.0 / 255.0)
@@ -91,7 +92,7 @@ class EndoscopeOptics(LeafSystem):
         out[:, x1:] = (0, 0, 0, 255)
 
     def _label(self, context, output) -> None:
-        src = self.get_input_port(1).Eval(context).data
+        src = self._inputs[1].Eval(context).data
         img = output.get_mutable_value()
         img.mutable_data[:] = np.where(self.inside[..., None], src, int(RenderLabel.kEmpty))
 
@@ -133,9 +134,10 @@ class TrueTips(LeafSystem):
         self.context = plant.CreateDefaultContext()
         self.DeclareVectorInputPort("plant_state", plant.num_multibody_states())
         self.DeclareAbstractOutputPort("true_tips", lambda: AbstractValue.Make([]), self._calc)
+        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _calc(self, context, output) -> None:
-        self.plant.SetPositionsAndVelocities(self.context, self.get_input_port(0).Eval(context))
+        self.plant.SetPositionsAndVelocities(self.context, self._inputs[0].Eval(context))
         output.set_value([
             self.project(side, jaw, self.plant.CalcRelativeTransform(
                 self.context, self.camera, frame).translation())

@@ -214,9 +214,10 @@ class TipReference(LeafSystem):
         self.DeclareStateOutputPort("reference", self._state)
         self.period = period
         self.bad_commands = 0
+        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _mode(self, context) -> Mode:
-        value = float(self.get_input_port(2).Eval(context)[0])
+        value = float(self._inputs[2].Eval(context)[0])
         if not math.isfinite(value) or round(value) not in (0, 1, 2):
             self.bad_commands += 1
             return Mode.TRACK
@@ -242,7 +243,7 @@ class TipReference(LeafSystem):
         mode = self._mode(context)
         p, v_old, roll = x[:3], x[3:6], float(x[9])
         if mode is Mode.COMANIPULATION:
-            X_IT: RigidTransform = self.get_input_port(3).Eval(context)
+            X_IT: RigidTransform = self._inputs[3].Eval(context)
             p, v, roll = X_IT.translation(), np.zeros(3), roll_angle(X_IT.rotation().matrix())
             v_old = v
         elif mode is Mode.HOME:
@@ -254,12 +255,12 @@ class TipReference(LeafSystem):
             p = p + v * self.period
             roll += float(np.clip(self.home_roll - roll, -0.5 * self.period, 0.5 * self.period))
         else:
-            v_t = self.get_input_port(0).Eval(context)
-            w = float(self.get_input_port(1).Eval(context)[0])
+            v_t = self._inputs[0].Eval(context)
+            w = float(self._inputs[1].Eval(context)[0])
             if not (math.isfinite(float(v_t[0] + v_t[1] + v_t[2])) and math.isfinite(w)):
                 self.bad_commands += 1  # hold on a bad command
                 v_t, w = np.zeros(3), 0.0
-            R_IT = self.get_input_port(3).Eval(context).rotation().matrix()
+            R_IT = self._inputs[3].Eval(context).rotation().matrix()
             v = self._limit(v_old, R_IT @ v_t)
             p_new = p + v * self.period
             if self.workspace is not None and not self.workspace.contains(p_new):
@@ -297,6 +298,7 @@ class FixtureController(LeafSystem):
             self.DeclareVectorInputPort("tip_stiffness", 1)
         self.DeclareVectorOutputPort("arm_torque", self.n, self._torque)
         self.DeclareVectorOutputPort("rcm_deviation", 1, self._rcm_deviation)
+        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _shaft_point(self, X_WT: RigidTransform) -> np.ndarray:
         """The shaft's point closest to the incision, in {t} (on its z axis)."""
@@ -304,7 +306,7 @@ class FixtureController(LeafSystem):
         return np.array([0.0, 0.0, s])
 
     def _rcm_deviation(self, context, output: BasicVector) -> None:
-        self.kin.set(self.get_input_port(0).Eval(context))
+        self.kin.set(self._inputs[0].Eval(context))
         X_WT = self.kin.tip_pose()
         p_TQ = self._shaft_point(X_WT)
         output.SetAtIndex(0, float(np.linalg.norm(X_WT @ p_TQ - self.kin.p_WInc)))
@@ -313,8 +315,8 @@ class FixtureController(LeafSystem):
         """Task-space impedance: tasks = tip position (3), shaft across the incision (2),
         roll (1); each a spring of the given stiffness, the damping modal-critical for the
         arm's inertia in those tasks, plus the force the reference's acceleration needs."""
-        x = self.get_input_port(0).Eval(context)
-        ref = self.get_input_port(1).Eval(context)
+        x = self._inputs[0].Eval(context)
+        ref = self._inputs[1].Eval(context)
         g, kin = self.gains, self.kin
         kin.set(x)
         v = x[self.n:]

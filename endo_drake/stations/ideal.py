@@ -92,14 +92,15 @@ class IdealEndoscope(LeafSystem):
                                      prerequisites_of_calc={self.all_input_ports_ticket()})
         self.DeclareVectorOutputPort("rcm_deviation", 1, lambda c, o: o.SetAtIndex(0, 0.0),
                                      prerequisites_of_calc={self.nothing_ticket()})
+        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _q(self, context) -> np.ndarray:
-        x = self.get_input_port(0).Eval(context)
+        x = self._inputs[0].Eval(context)
         return configuration(x[:3], x[9])
 
     def _twist(self, context, output) -> None:
-        x = self.get_input_port(0).Eval(context)
-        w = float(self.get_input_port(1).Eval(context)[0])
+        x = self._inputs[0].Eval(context)
+        w = float(self._inputs[1].Eval(context)[0])
         output.SetFromVector(camera_twist(self.model, x[:3], x[3:6], x[9], w))
 
 
@@ -121,12 +122,13 @@ class KinematicTrueTips(LeafSystem):
         self.DeclareAbstractInputPort("camera_pose", AbstractValue.Make(RigidTransform()))
         self.DeclareAbstractOutputPort("true_tips", lambda: AbstractValue.Make([]), self._calc,
                                        prerequisites_of_calc={self.all_input_ports_ticket()})
+        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _calc(self, context, output) -> None:
         for i, g in enumerate(self.graspers.values()):
             self.plant.SetPositions(self.context, g,
-                                    self.get_input_port(i).Eval(context)[:6])
-        X_CW = (self.X_WI @ self.get_input_port(len(self.graspers)).Eval(context)).inverse()
+                                    self._inputs[i].Eval(context)[:6])
+        X_CW = (self.X_WI @ self._inputs[len(self.graspers)].Eval(context)).inverse()
         world = self.plant.world_frame()
         P_W = np.array([self.plant.CalcRelativeTransform(self.context, world, frame)
                         .translation() for frame in self.tips.values()])

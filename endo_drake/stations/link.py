@@ -45,6 +45,8 @@ import cv2
 import numpy as np
 from drake import lcmt_drake_signal, lcmt_header, lcmt_image, lcmt_image_array
 
+from endo_drake.kinematics import cross3
+
 __all__ = ["COMMAND_FIELDS", "STATUS_FIELDS", "LcmLogReader", "LcmLogWriter", "MessageError",
            "RobotCommand", "RobotStatus", "camera_twist", "decode_command", "decode_images",
            "decode_status", "encode_command", "encode_images", "encode_status",
@@ -104,25 +106,19 @@ def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0.0 else -q
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b of two 3-vectors (np.cross is slow for one pair)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]])
-
-
 def camera_twist(v_IT: np.ndarray, w_IT: np.ndarray, R_IC: np.ndarray,
                  p_TC_I: np.ndarray) -> np.ndarray:
     """[v; w] of the camera {c} expressed in {c}, from the tip's velocity and angular velocity
     in {i} and the camera's offset from the tip, p_TC (in {i})."""
     R_CI = np.asarray(R_IC).T
-    return np.concatenate([R_CI @ (v_IT + _cross(w_IT, p_TC_I)), R_CI @ w_IT])
+    return np.concatenate([R_CI @ (v_IT + cross3(w_IT, p_TC_I)), R_CI @ w_IT])
 
 
 def tip_twist(twist_C: np.ndarray, R_IC: np.ndarray, p_TC_I: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray]:
     """(v_IT, w_IT) in {i} from the camera's [v; w] in {c}: camera_twist's inverse."""
     w_I = R_IC @ twist_C[3:]
-    return R_IC @ twist_C[:3] - _cross(w_I, p_TC_I), w_I
+    return R_IC @ twist_C[:3] - cross3(w_I, p_TC_I), w_I
 
 
 @dataclasses.dataclass(frozen=True)

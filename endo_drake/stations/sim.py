@@ -108,10 +108,11 @@ class EndoscopeState(LeafSystem):
                                        self._camera_pose)
         self.DeclareVectorOutputPort("endoscope_q", 4, self._q)
         self.DeclareVectorOutputPort("camera_twist", 6, self._twist)
+        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _set(self, context) -> None:
         self.plant.SetPositionsAndVelocities(self.context, self.arm,
-                                             self.get_input_port(0).Eval(context))
+                                             self._inputs[0].Eval(context))
 
     def _X_I(self, frame: Frame) -> RigidTransform:
         return self.X_WI.inverse() @ self.plant.CalcRelativeTransform(
@@ -160,9 +161,10 @@ class ExternalWrench(LeafSystem):
             self._calc, prerequisites_of_calc=inputs)
         self.DeclareVectorOutputPort("external_wrench", 6, self._measured,
                                      prerequisites_of_calc=inputs)
+        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _wrench(self, context) -> np.ndarray:
-        w = np.asarray(self.get_input_port(0).Eval(context), float)
+        w = np.asarray(self._inputs[0].Eval(context), float)
         return w if np.all(np.isfinite(w)) else np.zeros(6)
 
     def _measured(self, context, output: BasicVector) -> None:

@@ -28,6 +28,8 @@ from pydrake.autodiffutils import AutoDiffXd
 from pydrake.systems.framework import LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
+from endo_drake.kinematics import cross3
+
 __all__ = ["EstimatorGainEKF", "LiftedPlant", "Servo", "VectorFunction", "autodiff_apply",
            "numerical_jacobian"]
 
@@ -169,7 +171,7 @@ def EstimatorGainEKF_(T):
             cam = _vector(context, self.get_input_port(1))
             v, w, R_ci = cam[:3], cam[3:6], cam[6:].reshape(3, 3)
             s, sdot = x[:3], x[3:]
-            s_pred = s + self.period * (R_ci @ sdot - v + np.cross(s, w))
+            s_pred = s + self.period * (R_ci @ sdot - v + cross3(s, w))
             x_pred = np.concatenate([s_pred, self.decay * sdot])
             z = _vector(context, self.get_input_port(0))
             innovation = z - autodiff_apply(self.observe, x_pred[:3])

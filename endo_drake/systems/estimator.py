@@ -68,6 +68,7 @@ class TipEstimator(LeafSystem):
         self.DeclarePeriodicUnrestrictedUpdateEvent(timing.period, timing.estimator_offset,
                                                     self._step)
         self.DeclareStateOutputPort("tip_estimates", self._out)
+        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def estimator_state(self, root_context) -> EstimatorState:
         """The filters and counts in the diagram's context."""
@@ -77,14 +78,14 @@ class TipEstimator(LeafSystem):
     def _step(self, context, state) -> None:
         # `state` starts as a copy of the context's state: change its filters in place.
         est = state.get_mutable_abstract_state(self._filters).get_mutable_value()
-        twist = np.asarray(self.get_input_port(1).Eval(context), float)
-        R_ci = self.get_input_port(2).Eval(context).rotation().inverse().matrix()
+        twist = np.asarray(self._inputs[1].Eval(context), float)
+        R_ci = self._inputs[2].Eval(context).rotation().inverse().matrix()
         if not (np.all(np.isfinite(twist)) and np.all(np.isfinite(R_ci))):
             est.counts["bad inputs"] += 1
             twist, R_ci = np.zeros(6), None
         for ekf in est.filters.values():
             ekf.predict(twist, R_ci)
-        m = self.get_input_port(0).Eval(context)
+        m = self._inputs[0].Eval(context)
         if m.frame != est.last_frame and m.frame >= 0:
             est.last_frame = m.frame
             est.counts["frames"] += 1

@@ -49,8 +49,9 @@ def oracle_measurements(true_tips, t: float, index: int, fx: float, baseline: fl
         groups = visible_jaw_groups(true_tips, side, merge_px)
         if not groups or rng.random() < noise.dropout:
             continue
-        xy = np.array([np.mean([tip.pixel for tip in g], axis=0) for g in groups], float)
-        d = np.array([np.mean([fx * baseline / tip.p_C[2] for tip in g]) for g in groups])
+        xy = np.array([[sum(tip.pixel[0] for tip in g) / len(g),
+                        sum(tip.pixel[1] for tip in g) / len(g)] for g in groups], float)
+        d = np.array([sum(fx * baseline / tip.p_C[2] for tip in g) / len(g) for g in groups])
         xy = xy + rng.normal(0.0, noise.pixel_px, xy.shape) if noise.pixel_px else xy
         d = d + rng.normal(0.0, noise.disparity_px, d.shape) if noise.disparity_px else d
         tools.append(tool_tip(side, xy, d))
@@ -76,12 +77,13 @@ class OracleTips(LeafSystem):
             "tip_measurements", lambda: AbstractValue.Make(TipMeasurements()), self._release,
             prerequisites_of_calc={self.time_ticket(),
                                    self.abstract_state_ticket(self._line)})
+        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _capture(self, context, state) -> None:
         count, line = context.get_abstract_state(self._line).get_value()
         # The frame time is the cameras' sample time k T (the capture runs one step later).
         t = context.get_time() - self.timing.capture_offset
-        m = oracle_measurements(self.get_input_port(0).Eval(context), t, count, self.fx,
+        m = oracle_measurements(self._inputs[0].Eval(context), t, count, self.fx,
                                 self.baseline, self.image_size, self.noise, self.seed,
                                 self.merge_px)
         state.get_mutable_abstract_state(self._line).set_value((count + 1, line.pushed(t, m)))

@@ -26,7 +26,8 @@ def visible_tips(true_tips, merge_px: float) -> list[tuple[str, tuple[float, flo
     out = []
     for side in ("left", "right"):
         for group in visible_jaw_groups(true_tips, side, merge_px):
-            x, y = np.mean([tip.pixel for tip in group], axis=0)
+            x = sum(tip.pixel[0] for tip in group) / len(group)
+            y = sum(tip.pixel[1] for tip in group) / len(group)
             out.append((side, (float(x), float(y))))
     return out
 
@@ -37,7 +38,8 @@ def true_tool_points(true_tips) -> dict[str, tuple[np.ndarray, bool]]:
     for side in ("left", "right"):
         jaws = [t for t in true_tips if t.side == side]
         if jaws:
-            out[side] = (np.array([t.p_C for t in jaws]).sum(axis=0) / len(jaws),
+            n = len(jaws)
+            out[side] = (np.array([sum(t.p_C[i] for t in jaws) / n for i in range(3)]),
                          any(t.visible for t in jaws))
     return out
 
@@ -66,27 +68,28 @@ class LoopRecorder(LeafSystem):
         self.DeclarePeriodicPublishEvent(1.0 / rate_hz, 0.0, self._sample)
         self.DeclarePeriodicPublishEvent(capture_period, capture_offset, self._truth)
         self._last_frame = -1
+        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _truth(self, context) -> None:
         t = context.get_time() - self._capture_offset
         self.log.truth_at_capture[round(t, 6)] = visible_tips(
-            self.get_input_port(0).Eval(context), self.merge_px)
+            self._inputs[0].Eval(context), self.merge_px)
 
     def _sample(self, context) -> None:
         t = context.get_time()
-        out = self.get_input_port(4).Eval(context)
-        points = true_tool_points(self.get_input_port(0).Eval(context))
+        out = self._inputs[4].Eval(context)
+        points = true_tool_points(self._inputs[0].Eval(context))
         self.log.samples.append(Sample(
             t=t,
-            q=np.array(self.get_input_port(1).Eval(context), float),
-            tip_I=self.get_input_port(2).Eval(context).translation().copy(),
-            rcm_deviation=float(self.get_input_port(3).Eval(context)[0]),
+            q=np.array(self._inputs[1].Eval(context), float),
+            tip_I=self._inputs[2].Eval(context).translation().copy(),
+            rcm_deviation=float(self._inputs[3].Eval(context)[0]),
             truth=points,
             mode=out.mode.value, target=out.target, dominance=out.dominance,
             z_star=out.z_star_m,
-            command=np.array(self.get_input_port(5).Eval(context), float),
-            estimates=np.array(self.get_input_port(6).Eval(context), float)))
-        m = self.get_input_port(7).Eval(context)
+            command=np.array(self._inputs[5].Eval(context), float),
+            estimates=np.array(self._inputs[6].Eval(context), float)))
+        m = self._inputs[7].Eval(context)
         if m.frame >= 0 and m.frame != self._last_frame:
             self._last_frame = m.frame
             self.log.measurements.append(MeasurementRecord(

@@ -58,10 +58,11 @@ class ServoSystem(LeafSystem):
         self.DeclareStateOutputPort("roll_rate_command", self._roll)
         self.DeclareStateOutputPort("mode_command", self._mode)
         self.DeclareStateOutputPort("servo_status", self._status)
+        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _step(self, context, discrete_state) -> None:
-        out = self.get_input_port(0).Eval(context)
-        q = np.asarray(self.get_input_port(1).Eval(context), float)
+        out = self._inputs[0].Eval(context)
+        q = np.asarray(self._inputs[1].Eval(context), float)
         v, status = np.zeros(3), [0.0, 0.0, 0.0, 1.0]
         if out.move and out.s is not None and out.s_star is not None:
             try:
@@ -75,8 +76,8 @@ class ServoSystem(LeafSystem):
                 log.warning("t=%.2f s: servo command failed: %s", context.get_time(), e)
         roll = 0.0
         if out.mode in ROLLING:
-            X_IT = self.get_input_port(2).Eval(context).GetAsMatrix4()
-            X_IC = self.get_input_port(3).Eval(context).GetAsMatrix4()
+            X_IT = self._inputs[2].Eval(context).GetAsMatrix4()
+            X_IC = self._inputs[3].Eval(context).GetAsMatrix4()
             roll = self.horizon.roll_rate(X_IT, X_IC, out.horizon_enabled)
         if not (np.all(np.isfinite(v)) and np.isfinite(roll)):
             self.failures += 1

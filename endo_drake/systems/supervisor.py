@@ -83,6 +83,7 @@ class SupervisorSystem(LeafSystem):
         self.DeclarePeriodicUnrestrictedUpdateEvent(timing.period, timing.supervisor_offset,
                                                     self._step)
         self.DeclareStateOutputPort("supervisor_output", self._out)
+        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def stage(self, root_context) -> SupervisorStage:
         """The supervisor's state (transitions, counts, refusals) in the diagram's context."""
@@ -94,7 +95,7 @@ class SupervisorSystem(LeafSystem):
         # `state` starts as a copy of the context's state: change the supervisor in place.
         stage = state.get_mutable_abstract_state(self._stage).get_mutable_value()
         sup = stage.supervisor
-        pending = self.get_input_port(3).Eval(context) if self.get_input_port(3).HasValue(
+        pending = self._inputs[3].Eval(context) if self._inputs[3].HasValue(
             context) else ()
         while stage.applied < len(pending) and pending[stage.applied].time_s <= t + 1e-9:
             item = pending[stage.applied]
@@ -105,12 +106,12 @@ class SupervisorSystem(LeafSystem):
                 stage.refused.append((t, str(e)))
                 log.warning("t=%.2f s: instruction %r refused: %s", t, item.instruction, e)
         observations = {}
-        for side, (s, age) in unpack_estimates(self.get_input_port(0).Eval(context)).items():
+        for side, (s, age) in unpack_estimates(self._inputs[0].Eval(context)).items():
             if age < NEVER:
                 observations[side] = TipObservation(s, age)
-        wrench = np.asarray(self.get_input_port(1).Eval(context), float)
+        wrench = np.asarray(self._inputs[1].Eval(context), float)
         force = float(np.linalg.norm(wrench[3:])) if np.all(np.isfinite(wrench)) else 0.0
-        q = np.asarray(self.get_input_port(2).Eval(context), float)
+        q = np.asarray(self._inputs[2].Eval(context), float)
         home = bool(np.all(np.isfinite(q)) and np.linalg.norm(
             self.model.tip_position(q) - self.home_tip) < self.home_tolerance)
         out = sup.step(t, observations.get("left"), observations.get("right"), force,
