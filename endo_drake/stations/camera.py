@@ -165,7 +165,7 @@ class TipProjector:
         self.radius = info.height() / 2.0
 
     def __call__(self, side: str, jaw: str, p_C) -> TrueTip:
-        x, y, z = (float(c) for c in p_C)
+        x, y, z = (float(c) for c in (p_C.tolist() if isinstance(p_C, np.ndarray) else p_C))
         if z > 1e-6:
             u, v = self.fx * x / z + self.cx, self.fy * y / z + self.cy
             visible = math.hypot(u - self.mid_x, v - self.mid_y) <= self.radius

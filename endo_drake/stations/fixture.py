@@ -218,6 +218,9 @@ class TipReference(LeafSystem):
 
     def _mode(self, context) -> Mode:
         value = float(self._inputs[2].Eval(context)[0])
+        mode = _MODES.get(value)  # 0.0, 1.0 or 2.0 (hash(1.0) == hash(1))
+        if mode is not None:
+            return mode
         if not math.isfinite(value) or round(value) not in (0, 1, 2):
             self.bad_commands += 1
             return Mode.TRACK

@@ -83,7 +83,7 @@ class IdealEndoscope(LeafSystem):
             prerequisites_of_calc=ref)
         tip_port = self.DeclareAbstractOutputPort(
             "tip_pose", lambda: AbstractValue.Make(RigidTransform()),
-            lambda c, o: o.set_value(RigidTransform(self.model.tip_pose(q_port.Eval(c)))),
+            lambda c, o: o.set_value(RigidTransform(model.tip_pose_unchecked(q_port.Eval(c)))),
             prerequisites_of_calc=ref)
         self.DeclareAbstractOutputPort(
             "camera_pose", lambda: AbstractValue.Make(RigidTransform()),
@@ -134,7 +134,7 @@ class KinematicTrueTips(LeafSystem):
                         .translation() for frame in self.tips.values()])
         P_C = P_W @ X_CW.rotation().matrix().T + X_CW.translation()
         output.set_value([self.project(side, jaw, p)
-                          for (side, jaw), p in zip(self.tips, P_C, strict=True)])
+                          for (side, jaw), p in zip(self.tips, P_C.tolist(), strict=True)])
 
 
 def MakeIdealStation(scenario: Scenario, time_step: float = 0.01) -> Diagram:

@@ -43,11 +43,12 @@ def oracle_measurements(true_tips, t: float, index: int, fx: float, baseline: fl
     """TipMeasurements of the visible true jaw tips (stations.camera.TrueTip list) at time t,
     frame `index`; the noise is drawn from a generator seeded by (seed, index). Two jaw tips
     closer than merge_px (closed jaws) are one tip, as the localizer sees them."""
-    rng = np.random.default_rng([seed, index])
+    # The exact oracle draws nothing (a generator costs more than the rest of the frame).
+    rng = None if noise == EXACT else np.random.default_rng([seed, index])
     tools = []
     for side in ("left", "right"):
         groups = visible_jaw_groups(true_tips, side, merge_px)
-        if not groups or rng.random() < noise.dropout:
+        if not groups or (rng is not None and rng.random() < noise.dropout):
             continue
         xy = np.array([[sum(tip.pixel[0] for tip in g) / len(g),
                         sum(tip.pixel[1] for tip in g) / len(g)] for g in groups], float)
