@@ -25,6 +25,7 @@ from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import Frame, JacobianWrtVariable, ModelInstanceIndex
 from pydrake.systems.framework import BasicVector, LeafSystem
+from scipy.linalg import lapack
 
 __all__ = ["FixtureController", "FixtureGains", "Mode", "TipReference", "Workspace",
            "critical_damping", "damped_task_inertia", "endoscope_q", "roll_angle",
@@ -124,6 +125,15 @@ def task_inertia(J: np.ndarray, M_inv: np.ndarray) -> np.ndarray:
     return np.linalg.pinv(J @ M_inv @ J.T, rcond=1e-9)
 
 
+def _eigh(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (ascending) and eigenvectors of a symmetric matrix: LAPACK's dsyevd called
+    directly (half of np.linalg.eigh's time for 6 x 6, the fixture's every step)."""
+    w, V, info = lapack.dsyevd(A)
+    if info != 0:
+        return np.linalg.eigh(A)  # raises LinAlgError with numpy's message
+    return w, V
+
+
 def damped_task_inertia(J: np.ndarray, M_inv: np.ndarray, K: np.ndarray, zeta: float
                         ) -> tuple[np.ndarray, np.ndarray]:
     """task_inertia(J, M_inv) and its critical_damping(Lam, K, zeta) from one eigen-
@@ -133,12 +143,12 @@ def damped_task_inertia(J: np.ndarray, M_inv: np.ndarray, K: np.ndarray, zeta: f
     dropped, as the pseudo-inverse does) and its square-root factor L = U S^-1/2, for which
     the modal damping is the same as for the Cholesky factor."""
     A = J @ M_inv @ J.T
-    w, U = np.linalg.eigh(0.5 * (A + A.T))
+    w, U = _eigh(0.5 * (A + A.T))
     keep = w > 1e-9 * max(w[-1], 0.0)
     U, w = U[:, keep], w[keep]
     Lam = (U / w) @ U.T
     s = np.sqrt(w)
-    w2, V = np.linalg.eigh((U.T @ K @ U) * np.outer(s, s))
+    w2, V = _eigh((U.T @ K @ U) * np.outer(s, s))
     LV = (U / s) @ V
     return Lam, 2.0 * zeta * (LV * np.sqrt(np.clip(w2, 0.0, None))) @ LV.T
 
@@ -161,11 +171,14 @@ class _Kinematics:
         self.context = plant.CreateDefaultContext()
         self.X_WI = X_WI
         self.p_WInc = X_WI.translation()
+        self.R_WI = X_WI.rotation().matrix()
         self.world = plant.world_frame()
         joints = [plant.get_joint(j) for j in plant.GetJointIndices(arm)]
         self.columns = np.array([j.velocity_start() + k for j in joints
                                  for k in range(j.num_velocities())], dtype=int)
         self.block = np.ix_(self.columns, self.columns)  # the arm's block of the mass matrix
+        # a plant of the arm alone (the fixture's control plant): every velocity is the arm's
+        self.arm_only = np.array_equal(self.columns, np.arange(plant.num_velocities()))
 
     def set(self, x: np.ndarray) -> None:
         self.plant.SetPositionsAndVelocities(self.context, self.arm, x)
@@ -324,39 +337,39 @@ class FixtureController(LeafSystem):
         kin.set(x)
         v = x[self.n:]
         plant = kin.plant
-        tau = -plant.GetVelocitiesFromArray(kin.arm,
-                                            plant.CalcGravityGeneralizedForces(kin.context))
-        M = plant.CalcMassMatrix(kin.context)[kin.block]
+        tau = -plant.CalcGravityGeneralizedForces(kin.context)
+        M = plant.CalcMassMatrix(kin.context)
+        if not kin.arm_only:
+            tau, M = tau[kin.columns], M[kin.block]
         M_inv = np.linalg.inv(M)
         X_WT = kin.tip_pose()
-        R_WT = X_WT.rotation().matrix()
+        R_WT, p_WT = X_WT.rotation().matrix(), X_WT.translation()
         across = R_WT[:, :2].T  # two directions across the shaft (x, y of {t}), 2 x 3
         p_TQ = self._shaft_point(X_WT)
-        J_Q = kin.jacobian(p_TQ)[3:]
-        rows = [across @ J_Q]
-        errors = [across @ (kin.p_WInc - X_WT @ p_TQ)]
-        rates = [np.zeros(2)]
-        accels = [np.zeros(2)]
-        stiffness = [g.Kr, g.Kr]
-        mode = Mode(int(round(ref[10])))
-        if mode is not Mode.COMANIPULATION:
-            R_WI = kin.X_WI.rotation().matrix()
+        mode = _MODES.get(float(ref[10]))
+        mode = Mode(int(round(ref[10]))) if mode is None else mode
+        track = mode is not Mode.COMANIPULATION
+        k = 6 if track else 2  # tasks: across the shaft (2) [, tip position (3), roll (1)]
+        J = np.empty((k, self.n))
+        e, e_dot, a = np.zeros(k), np.zeros(k), np.zeros(k)
+        stiffness = np.full(k, g.Kr)
+        J[:2] = across @ kin.jacobian(p_TQ)[3:]
+        e[:2] = across @ (kin.p_WInc - (R_WT @ p_TQ + p_WT))
+        if track:
+            R_WI = kin.R_WI
             J_T = kin.jacobian(np.zeros(3))
             roll = roll_angle(R_WI.T @ R_WT)
-            rows += [J_T[3:], (R_WT[:, 2] @ J_T[:3])[None, :]]
-            errors += [kin.X_WI @ ref[:3] - X_WT.translation(),
-                       [np.arctan2(np.sin(ref[9] - roll), np.cos(ref[9] - roll))]]
-            rates += [R_WI @ ref[3:6], [0.0]]
-            accels += [R_WI @ ref[6:9], [0.0]]
-            Kt = (float(self.GetInputPort("tip_stiffness").Eval(context)[0])
-                  if self.stiffness_input else g.Kt)
-            stiffness += [Kt, Kt, Kt, g.Kroll]
-        J = np.vstack(rows)
+            J[2:5], J[5] = J_T[3:], R_WT[:, 2] @ J_T[:3]
+            e[2:5] = R_WI @ ref[:3] + kin.p_WInc - p_WT
+            e[5] = math.atan2(math.sin(ref[9] - roll), math.cos(ref[9] - roll))
+            e_dot[2:5], a[2:5] = R_WI @ ref[3:6], R_WI @ ref[6:9]
+            stiffness[2:5] = (float(self.GetInputPort("tip_stiffness").Eval(context)[0])
+                              if self.stiffness_input else g.Kt)
+            stiffness[5] = g.Kroll
         K = np.diag(stiffness)
         Lam, D = damped_task_inertia(J, M_inv, K, g.zeta)
-        e = np.concatenate(errors)
-        e_dot = np.concatenate(rates) - J @ v
-        F = K @ e + D @ e_dot + Lam @ np.concatenate(accels)
+        e_dot -= J @ v
+        F = K @ e + D @ e_dot + Lam @ a
         tau += J.T @ F
         # Joint damping, capped per joint so that the explicit damping of a light joint (the
         # wrist roll carries a few 1e-5 kg m^2) stays stable at the plant's time step.
