@@ -96,3 +96,22 @@ def test_roll_angle_and_critical_damping():
     Lam, K = np.diag([2.0, 0.5]), np.diag([300.0, 300.0])
     D = critical_damping(Lam, K, 1.0)
     np.testing.assert_allclose(D, np.diag(2 * np.sqrt([600.0, 150.0])), rtol=1e-9)
+
+
+def test_endoscope_outputs_equal_the_simulated_plants_frames(station):
+    """endoscope_state computes on the arm-and-scope control model: its poses and twist are
+    the simulated plant's own (tip and camera frames), during a move and on a changed state."""
+    _, _, _, ctx = run(station, 0.5, v=(0.02, -0.01, 0.0), roll_rate=0.2, samples=5)
+    plant = station.GetSubsystemByName("plant")
+    pc = plant.GetMyContextFromRoot(ctx)
+    X_IW = station.GetSubsystemByName("endoscope_state").X_IW
+    world = plant.world_frame()
+    for port, frame in (("tip_pose", "tip"), ("camera_pose", "camera")):
+        got = station.GetOutputPort(port).Eval(ctx).GetAsMatrix4()
+        want = (X_IW @ plant.CalcRelativeTransform(pc, world, plant.GetFrameByName(frame)))
+        np.testing.assert_allclose(got, want.GetAsMatrix4(), atol=1e-12)
+    camera = plant.GetFrameByName("camera")
+    V = camera.CalcSpatialVelocity(pc, world, camera)  # of {c} in W, expressed in {c}
+    np.testing.assert_allclose(station.GetOutputPort("camera_twist").Eval(ctx),
+                               np.concatenate([V.translational(), V.rotational()]), atol=1e-12)
+    assert np.linalg.norm(V.translational()) > 1e-3  # it moves

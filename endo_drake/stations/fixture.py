@@ -150,7 +150,7 @@ def damped_task_inertia(J: np.ndarray, M_inv: np.ndarray, K: np.ndarray, zeta: f
     s = np.sqrt(w)
     w2, V = _eigh((U.T @ K @ U) * np.outer(s, s))
     LV = (U / s) @ V
-    return Lam, 2.0 * zeta * (LV * np.sqrt(np.clip(w2, 0.0, None))) @ LV.T
+    return Lam, 2.0 * zeta * (LV * np.sqrt(np.maximum(w2, 0.0))) @ LV.T
 
 
 def critical_damping(Lam: np.ndarray, K: np.ndarray, zeta: float) -> np.ndarray:

@@ -98,7 +98,9 @@ class EndoscopeState(LeafSystem):
                  X_WI: RigidTransform) -> None:
         super().__init__()
         self.plant, self.arm, self.tip, self.camera, self.X_WI = plant, arm, tip, camera, X_WI
+        self.X_IW = X_WI.inverse()
         self.context = plant.CreateDefaultContext()
+        self._x = b""  # the arm state last set in self.context (its bytes)
         self.n = plant.num_velocities(arm)
         self.DeclareVectorInputPort("arm_state", 2 * self.n)
         self.DeclareAbstractOutputPort("tip_pose", lambda: AbstractValue.Make(RigidTransform()),
@@ -111,11 +113,16 @@ class EndoscopeState(LeafSystem):
         self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _set(self, context) -> None:
-        self.plant.SetPositionsAndVelocities(self.context, self.arm,
-                                             self._inputs[0].Eval(context))
+        x = self._inputs[0].Eval(context)
+        # Setting the state clears the plant's kinematics: only when it changed (the four
+        # outputs read the same state).
+        key = x.tobytes()
+        if key != self._x:
+            self.plant.SetPositionsAndVelocities(self.context, self.arm, x)
+            self._x = key
 
     def _X_I(self, frame: Frame) -> RigidTransform:
-        return self.X_WI.inverse() @ self.plant.CalcRelativeTransform(
+        return self.X_IW @ self.plant.CalcRelativeTransform(
             self.context, self.plant.world_frame(), frame)
 
     def _tip_pose(self, context, output) -> None:
@@ -373,12 +380,16 @@ def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram
     control_parser = Parser(control_plant)
     register_package(control_parser.package_map())
     control_arm, control_scope = _add_arm_and_scope(control_plant, control_parser, scenario)
+    control_tip = control_plant.GetFrameByName("tip", control_scope)
+    control_camera = control_plant.AddFrame(FixedOffsetFrame("camera", control_tip,
+                                                             RigidTransform(model.X_TC)))
     control_plant.Finalize()
     controller = builder.AddNamedSystem("fixture", FixtureController(
-        control_plant, control_arm, control_plant.GetFrameByName("tip", control_scope), X_WI,
-        gains, period, stiffness_input=reference_input))
-    state = builder.AddNamedSystem("endoscope_state",
-                                   EndoscopeState(plant, arm, tip, camera, X_WI))
+        control_plant, control_arm, control_tip, X_WI, gains, period,
+        stiffness_input=reference_input))
+    # The endoscope's poses and twist from the arm's state, on the same arm-and-scope model.
+    state = builder.AddNamedSystem("endoscope_state", EndoscopeState(
+        control_plant, control_arm, control_tip, control_camera, X_WI))
     wrench = builder.AddNamedSystem("external_wrench", ExternalWrench(
         plant.GetBodyByName("endoscope", scope).index(), X_WI.rotation()))
 
