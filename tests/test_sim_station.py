@@ -115,3 +115,47 @@ def test_endoscope_outputs_equal_the_simulated_plants_frames(station):
     np.testing.assert_allclose(station.GetOutputPort("camera_twist").Eval(ctx),
                                np.concatenate([V.translational(), V.rotational()]), atol=1e-12)
     assert np.linalg.norm(V.translational()) > 1e-3  # it moves
+
+
+def test_reference_limits_speed_and_acceleration_and_stops_at_the_workspace():
+    """TipReference in mode TRACK, step by step against the law written with numpy: the
+    command (in {t}) turned into {i}, its speed capped, its change per step capped, the
+    position integrated, and the workspace's border a wall; a NaN command holds."""
+    from pydrake.math import RigidTransform, RollPitchYaw
+
+    from endo_drake.stations.fixture import TipReference, Workspace
+
+    T, v_max, a_max = 0.002, 0.02, 0.5
+    start = np.array([0.0, 0.0, 0.08])
+    ref = TipReference(T, v_max, a_max, start, 0.0, start, 0.0,
+                       workspace=Workspace(0.03, 0.1, np.deg2rad(40.0)))
+    ctx = ref.CreateDefaultContext()
+    X_IT = RigidTransform(RollPitchYaw(0.2, -0.3, 0.5), start)
+    command = np.array([0.0, 0.0, 0.05])  # 5 cm/s along the shaft: capped at 2 cm/s
+    ref.GetInputPort("tip_velocity_command").FixValue(ctx, command)
+    ref.GetInputPort("roll_rate_command").FixValue(ctx, [0.1])
+    ref.GetInputPort("mode_command").FixValue(ctx, [0.0])
+    ref.GetInputPort("tip_pose").FixValue(ctx, X_IT)
+    sim = Simulator(ref, ctx)
+    p, v, roll = start.copy(), np.zeros(3), 0.0
+    want = X_IT.rotation().matrix() @ command
+    want *= v_max / np.linalg.norm(want)
+    for k in range(1, 2001):
+        sim.AdvanceTo((k - 1) * T + 1e-9)  # the k-th update is at (k - 1) T
+        dv = want - v
+        if np.linalg.norm(dv) > a_max * T:
+            dv *= a_max * T / np.linalg.norm(dv)
+        v_new = v + dv
+        p_new = p + v_new * T
+        if np.linalg.norm(p_new) > 0.1:  # the workspace's deepest insertion
+            p_new = p_new / np.linalg.norm(p_new) * 0.1
+            v_new = (p_new - p) / T
+        x = ctx.get_discrete_state_vector().value()
+        np.testing.assert_allclose(x[:3], p_new, atol=1e-12)
+        np.testing.assert_allclose(x[6:9], (v_new - v) / T, atol=1e-9)
+        p, v, roll = p_new, v_new, roll + 0.1 * T
+        assert abs(x[9] - roll) < 1e-12 and x[10] == 0.0
+    assert np.linalg.norm(p) == pytest.approx(0.1)  # reached the border and stays on it
+    ref.GetInputPort("tip_velocity_command").FixValue(ctx, [np.nan, 0.0, 0.0])
+    sim.AdvanceTo(sim.get_context().get_time() + 10 * T)
+    assert ref.bad_commands == 10

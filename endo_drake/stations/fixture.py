@@ -271,23 +271,45 @@ class TipReference(LeafSystem):
             p = p + v * self.period
             roll += float(np.clip(self.home_roll - roll, -0.5 * self.period, 0.5 * self.period))
         else:
-            v_t = self._inputs[0].Eval(context)
-            w = float(self._inputs[1].Eval(context)[0])
-            if not (math.isfinite(float(v_t[0] + v_t[1] + v_t[2])) and math.isfinite(w)):
-                self.bad_commands += 1  # hold on a bad command
-                v_t, w = np.zeros(3), 0.0
-            R_IT = self._inputs[3].Eval(context).rotation().matrix()
-            v = self._limit(v_old, R_IT @ v_t)
-            p_new = p + v * self.period
-            if self.workspace is not None and not self.workspace.contains(p_new):
-                p_new = self.workspace.clamp(p_new)
-                v = (p_new - p) / self.period
-            p = p_new
-            roll += w * self.period
+            discrete_state.set_value(self._state, self._track(context, x))
+            return
         x_new = np.empty(self.SIZE)
         x_new[:3], x_new[3:6], x_new[6:9] = p, v, (v - v_old) / self.period
         x_new[9], x_new[10] = roll, float(mode)
         discrete_state.set_value(self._state, x_new)
+
+    def _track(self, context, x: np.ndarray) -> list[float]:
+        """The next state in mode TRACK, in plain floats (the 500 Hz path: few numpy calls)."""
+        px, py, pz, ox, oy, oz = x[:6].tolist()
+        roll = float(x[9])
+        vx, vy, vz = self._inputs[0].Eval(context).tolist()
+        w = float(self._inputs[1].Eval(context)[0])
+        if not (math.isfinite(vx + vy + vz) and math.isfinite(w)):
+            self.bad_commands += 1  # hold on a bad command
+            vx = vy = vz = w = 0.0
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = \
+            self._inputs[3].Eval(context).rotation().matrix().tolist()
+        # the command in {i}, limited to v_max and to a_max from the last velocity
+        vx, vy, vz = (r00 * vx + r01 * vy + r02 * vz, r10 * vx + r11 * vy + r12 * vz,
+                      r20 * vx + r21 * vy + r22 * vz)
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        if speed > self.v_max:
+            k = self.v_max / speed
+            vx, vy, vz = vx * k, vy * k, vz * k
+        dx, dy, dz = vx - ox, vy - oy, vz - oz
+        step = self.a_max * self.period
+        n = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if n > step:
+            k = step / n
+            dx, dy, dz = dx * k, dy * k, dz * k
+        T = self.period
+        vx, vy, vz = ox + dx, oy + dy, oz + dz
+        qx, qy, qz = px + vx * T, py + vy * T, pz + vz * T
+        if self.workspace is not None and not self.workspace.contains((qx, qy, qz)):
+            qx, qy, qz = self.workspace.clamp(np.array([qx, qy, qz])).tolist()
+            vx, vy, vz = (qx - px) / T, (qy - py) / T, (qz - pz) / T
+        return [qx, qy, qz, vx, vy, vz, (vx - ox) / T, (vy - oy) / T, (vz - oz) / T,
+                roll + w * T, float(Mode.TRACK)]
 
 
 class FixtureController(LeafSystem):

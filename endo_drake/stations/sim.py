@@ -161,6 +161,7 @@ class ExternalWrench(LeafSystem):
         self.body_index = body_index
         self.R_IW = R_WI.inverse().matrix()
         self.DeclareVectorInputPort("applied_wrench", 6)
+        self._last: tuple[bytes, list] = (b"", [])  # (input bytes, its spatial forces)
         # Both depend on the input only (not on time): computed again only when it changes.
         inputs = {self.all_input_ports_ticket()}
         self.DeclareAbstractOutputPort(
@@ -179,12 +180,17 @@ class ExternalWrench(LeafSystem):
         output.SetFromVector(np.concatenate([self.R_IW @ w[:3], self.R_IW @ w[3:]]))
 
     def _calc(self, context, output) -> None:
-        w = self._wrench(context)
-        force = ExternallyAppliedSpatialForce()
-        force.body_index = self.body_index
-        force.p_BoBq_B = np.zeros(3)
-        force.F_Bq_W = SpatialForce(w[:3], w[3:])
-        output.set_value([force])
+        # A constant source's output is recomputed at every time step (it depends on time for
+        # Drake): the plant asks at every step, so the force of an unchanged wrench is reused.
+        key = self._inputs[0].Eval(context).tobytes()
+        if key != self._last[0]:
+            w = self._wrench(context)
+            force = ExternallyAppliedSpatialForce()
+            force.body_index = self.body_index
+            force.p_BoBq_B = np.zeros(3)
+            force.F_Bq_W = SpatialForce(w[:3], w[3:])
+            self._last = (key, [force])
+        output.set_value(self._last[1])
 
 
 def solve_arm(plant: MultibodyPlant, arm, tip: Frame, X_WT: RigidTransform,
