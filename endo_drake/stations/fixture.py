@@ -195,6 +195,7 @@ class _Kinematics:
 
 
 _MODES = {int(m): m for m in Mode}
+_ORIGIN = np.zeros(3)
 
 
 class TipReference(LeafSystem):
@@ -337,6 +338,8 @@ class FixtureController(LeafSystem):
         self.DeclareVectorOutputPort("arm_torque", self.n, self._torque)
         self.DeclareVectorOutputPort("rcm_deviation", 1, self._rcm_deviation)
         self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
+        self._stiffness_key: tuple | None = None
+        self._stiffness_value: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros((0, 0)))
 
     def _shaft_point(self, X_WT: RigidTransform) -> np.ndarray:
         """The shaft's point closest to the incision, in {t} (on its z axis)."""
@@ -348,6 +351,16 @@ class FixtureController(LeafSystem):
         X_WT = self.kin.tip_pose()
         p_TQ = self._shaft_point(X_WT)
         output.SetAtIndex(0, float(np.linalg.norm(X_WT @ p_TQ - self.kin.p_WInc)))
+
+    def _stiffness(self, track: bool, Kt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The tasks' stiffnesses (N/m, N m/rad) as a vector and a diagonal matrix (kept for
+        the last tip stiffness)."""
+        key = (track, Kt)
+        if key != self._stiffness_key:
+            g = self.gains
+            stiffness = np.array([g.Kr, g.Kr, Kt, Kt, Kt, g.Kroll] if track else [g.Kr, g.Kr])
+            self._stiffness_key, self._stiffness_value = key, (stiffness, np.diag(stiffness))
+        return self._stiffness_value
 
     def _torque(self, context, output: BasicVector) -> None:
         """Task-space impedance: tasks = tip position (3), shaft across the incision (2),
@@ -373,25 +386,24 @@ class FixtureController(LeafSystem):
         track = mode is not Mode.COMANIPULATION
         k = 6 if track else 2  # tasks: across the shaft (2) [, tip position (3), roll (1)]
         J = np.empty((k, self.n))
-        e, e_dot, a = np.zeros(k), np.zeros(k), np.zeros(k)
-        stiffness = np.full(k, g.Kr)
+        e, e_dot, a = np.zeros((3, k))  # task error, its rate and the reference's acceleration
+        Kt = g.Kt
         J[:2] = across @ kin.jacobian(p_TQ)[3:]
         e[:2] = across @ (kin.p_WInc - (R_WT @ p_TQ + p_WT))
         if track:
             R_WI = kin.R_WI
-            J_T = kin.jacobian(np.zeros(3))
+            J_T = kin.jacobian(_ORIGIN)
             roll = roll_angle(R_WI.T @ R_WT)
             J[2:5], J[5] = J_T[3:], R_WT[:, 2] @ J_T[:3]
             e[2:5] = R_WI @ ref[:3] + kin.p_WInc - p_WT
             e[5] = math.atan2(math.sin(ref[9] - roll), math.cos(ref[9] - roll))
             e_dot[2:5], a[2:5] = R_WI @ ref[3:6], R_WI @ ref[6:9]
-            stiffness[2:5] = (float(self.GetInputPort("tip_stiffness").Eval(context)[0])
-                              if self.stiffness_input else g.Kt)
-            stiffness[5] = g.Kroll
-        K = np.diag(stiffness)
+            if self.stiffness_input:
+                Kt = float(self._inputs[2].Eval(context)[0])
+        stiffness, K = self._stiffness(track, Kt)
         Lam, D = damped_task_inertia(J, M_inv, K, g.zeta)
         e_dot -= J @ v
-        F = K @ e + D @ e_dot + Lam @ a
+        F = stiffness * e + D @ e_dot + Lam @ a
         tau += J.T @ F
         # Joint damping, capped per joint so that the explicit damping of a light joint (the
         # wrist roll carries a few 1e-5 kg m^2) stays stable at the plant's time step.
