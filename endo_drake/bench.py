@@ -7,6 +7,9 @@ threads. Each stage also checks its output (tips found, finite 3D positions, ...
 whose output is wrong fails the bench.
 
 Stages (the JSON maps each name to {"median_s", "p90_s", "max_s", "peak_rss_mb"}):
+- machine_reference: a fixed workload of the loops' kind (small numpy products and Python
+  arithmetic) that no change of ours touches: it tells a slow machine from a slow change
+  between runs (this shared machine's speed varies by a third from one run to the next).
 - preprocess_interleaved_1080p: a 1920x540 row-interleaved grab -> the segmentation area
   found at 480 px -> the rectified left square at 256x256 (`InterleavedRectifier`; the
   full-resolution pixels stereo needs are made later, per tip).
@@ -29,6 +32,7 @@ Stages (the JSON maps each name to {"median_s", "p90_s", "max_s", "peak_rss_mb"}
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing
 import os
 import platform
@@ -199,6 +203,19 @@ def _check_tips(result, n_min: int = 2) -> None:
 def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[object], None]]]]:
     """Stage name -> factory(ctx) returning (the function to time, a check of its output).
     ctx has `frame_dir` (the rendered frame), `quick` and `device`."""
+
+    def machine_reference(ctx):
+        rng = np.random.default_rng(0)
+        A, v = rng.standard_normal((6, 6)), rng.standard_normal(6)
+
+        def run():
+            x, acc = v, 0.0
+            for _ in range(200):
+                x = A @ x
+                x = x / np.linalg.norm(x)
+                acc += float(x[0]) * 0.5 + math.sqrt(abs(float(x[1])))
+            return acc
+        return run, lambda acc: _check(math.isfinite(acc), "a finite sum")
 
     def preprocess(ctx):
         from endo_drake.vision.frame_to_measurement import FrameToMeasurement
@@ -425,6 +442,7 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
         return factory
 
     return {
+        "machine_reference": machine_reference,
         "preprocess_interleaved_1080p": preprocess,
         "segmentation_compact_256": segmentation("compact"),
         "segmentation_paper_256": segmentation("paper"),
