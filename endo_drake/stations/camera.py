@@ -30,7 +30,7 @@ from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import CameraInfo, ImageLabel16I, ImageRgba8U
 
 __all__ = ["EndoscopeOptics", "ImageTime", "TipProjector", "TrueTip", "TrueTips",
-           "camera_info", "render_cameras", "true_tip", "visible_jaw_groups"]
+           "camera_info", "group_pixel", "render_cameras", "true_tip", "visible_jaw_groups"]
 
 
 def camera_info(width: int, height: int, field_of_view_deg: float) -> CameraInfo:
@@ -142,6 +142,12 @@ class TrueTips(LeafSystem):
             self.project(side, jaw, self.plant.CalcRelativeTransform(
                 self.context, self.camera, frame).translation())
             for (side, jaw), frame in self.tips.items()])
+
+
+def group_pixel(group: list[TrueTip]) -> tuple[float, float]:
+    """The pixel (x, y) of one tip of visible_jaw_groups: the mean of its jaw tips'."""
+    return (sum(tip.pixel[0] for tip in group) / len(group),
+            sum(tip.pixel[1] for tip in group) / len(group))
 
 
 def visible_jaw_groups(true_tips, side: str, merge_px: float) -> list[list[TrueTip]]:

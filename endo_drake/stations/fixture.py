@@ -240,20 +240,24 @@ class TipReference(LeafSystem):
             return Mode.TRACK
         return _MODES[round(value)]
 
-    def _limit(self, v_old: np.ndarray, v_new: np.ndarray) -> np.ndarray:
-        vx, vy, vz = (float(c) for c in v_new)
+    def _limited(self, ox: float, oy: float, oz: float, vx: float, vy: float, vz: float
+                 ) -> tuple[float, float, float]:
+        """The velocity (vx, vy, vz) capped at v_max, then moved from the last one (ox, oy, oz)
+        by at most a_max per step (plain floats)."""
         speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         if speed > self.v_max:
             k = self.v_max / speed
             vx, vy, vz = vx * k, vy * k, vz * k
-        ox, oy, oz = (float(c) for c in v_old)
         dx, dy, dz = vx - ox, vy - oy, vz - oz
         step = self.a_max * self.period
         n = math.sqrt(dx * dx + dy * dy + dz * dz)
         if n > step:
             k = step / n
             dx, dy, dz = dx * k, dy * k, dz * k
-        return np.array([ox + dx, oy + dy, oz + dz])
+        return ox + dx, oy + dy, oz + dz
+
+    def _limit(self, v_old: np.ndarray, v_new: np.ndarray) -> np.ndarray:
+        return np.array(self._limited(*(float(c) for c in v_old), *(float(c) for c in v_new)))
 
     def _update(self, context, discrete_state) -> None:
         x = context.get_discrete_state(self._state).get_value()
@@ -291,20 +295,10 @@ class TipReference(LeafSystem):
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = \
             self._inputs[3].Eval(context).rotation().matrix().tolist()
         # the command in {i}, limited to v_max and to a_max from the last velocity
-        vx, vy, vz = (r00 * vx + r01 * vy + r02 * vz, r10 * vx + r11 * vy + r12 * vz,
-                      r20 * vx + r21 * vy + r22 * vz)
-        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-        if speed > self.v_max:
-            k = self.v_max / speed
-            vx, vy, vz = vx * k, vy * k, vz * k
-        dx, dy, dz = vx - ox, vy - oy, vz - oz
-        step = self.a_max * self.period
-        n = math.sqrt(dx * dx + dy * dy + dz * dz)
-        if n > step:
-            k = step / n
-            dx, dy, dz = dx * k, dy * k, dz * k
+        vx, vy, vz = self._limited(ox, oy, oz, r00 * vx + r01 * vy + r02 * vz,
+                                   r10 * vx + r11 * vy + r12 * vz,
+                                   r20 * vx + r21 * vy + r22 * vz)
         T = self.period
-        vx, vy, vz = ox + dx, oy + dy, oz + dz
         qx, qy, qz = px + vx * T, py + vy * T, pz + vz * T
         if self.workspace is not None and not self.workspace.contains((qx, qy, qz)):
             qx, qy, qz = self.workspace.clamp(np.array([qx, qy, qz])).tolist()

@@ -36,6 +36,7 @@ from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, Leaf
 from pydrake.systems.primitives import ConstantVectorSource, ZeroOrderHold
 from pydrake.systems.sensors import CameraInfo, ImageRgba8U, RgbdSensor, RgbdSensorDiscrete
 
+from endo_drake.kinematics import cross3
 from endo_drake.paths import SDF_DIR, register_package
 from endo_drake.scenario import Scenario
 from endo_drake.stations.camera import (
@@ -147,7 +148,7 @@ class EndoscopeState(LeafSystem):
         # Velocity of the camera's origin: the body's velocity shifted to that point.
         p_BoCo_W = X_WC.translation() - self.plant.EvalBodyPoseInWorld(
             self.context, self.camera.body()).translation()
-        v = V.translational() + np.cross(V.rotational(), p_BoCo_W)
+        v = V.translational() + cross3(V.rotational(), p_BoCo_W)
         output.SetFromVector(np.concatenate([R_CW @ v, R_CW @ V.rotational()]))
 
 

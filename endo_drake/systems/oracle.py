@@ -15,7 +15,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from endo_drake.measurement import DelayLine, StageTiming, TipMeasurements, tool_tip
-from endo_drake.stations.camera import visible_jaw_groups
+from endo_drake.stations.camera import group_pixel, visible_jaw_groups
 
 __all__ = ["OracleNoise", "OracleTips", "oracle_measurements"]
 
@@ -50,8 +50,7 @@ def oracle_measurements(true_tips, t: float, index: int, fx: float, baseline: fl
         groups = visible_jaw_groups(true_tips, side, merge_px)
         if not groups or (rng is not None and rng.random() < noise.dropout):
             continue
-        xy = np.array([[sum(tip.pixel[0] for tip in g) / len(g),
-                        sum(tip.pixel[1] for tip in g) / len(g)] for g in groups], float)
+        xy = np.array([group_pixel(g) for g in groups], float)
         d = np.array([sum(fx * baseline / tip.p_C[2] for tip in g) / len(g) for g in groups])
         xy = xy + rng.normal(0.0, noise.pixel_px, xy.shape) if noise.pixel_px else xy
         d = d + rng.normal(0.0, noise.disparity_px, d.shape) if noise.disparity_px else d

@@ -13,7 +13,7 @@ from pydrake.systems.framework import LeafSystem
 
 from endo_drake.measurement import TipMeasurements
 from endo_drake.report import MeasurementRecord, RunLog, Sample
-from endo_drake.stations.camera import visible_jaw_groups
+from endo_drake.stations.camera import group_pixel, visible_jaw_groups
 from endo_drake.supervision import SupervisorConfig
 from endo_drake.systems.supervisor import initial_output
 
@@ -26,8 +26,7 @@ def visible_tips(true_tips, merge_px: float) -> list[tuple[str, tuple[float, flo
     out = []
     for side in ("left", "right"):
         for group in visible_jaw_groups(true_tips, side, merge_px):
-            x = sum(tip.pixel[0] for tip in group) / len(group)
-            y = sum(tip.pixel[1] for tip in group) / len(group)
+            x, y = group_pixel(group)
             out.append((side, (float(x), float(y))))
     return out
 
