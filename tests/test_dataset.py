@@ -46,6 +46,41 @@ def test_generation_is_deterministic_for_a_seed(small_set, tmp_path):
                               cv2.imread(str(out / "images" / "000000.png")))
 
 
+def test_rendered_frames_are_lit_like_the_station_camera():
+    """Before augmentation a frame is the station's camera image: black outside the disc,
+    neither blank nor saturated inside (an 8-bit gain used as a factor once made it white)."""
+    from endo_drake.scenario import load_scenario
+    from endo_drake.stations.dataset import _station, render_frame
+
+    scenario = load_scenario("default", overrides={"surgeon.enabled": False,
+                                                   "station.render_cameras": True})
+    station = _station(scenario, np.random.default_rng(0))
+    context = station.CreateDefaultContext()
+    optics = station.GetSubsystemByName("left_optics")
+    tools = 0
+    for i in range(3):
+        image, mask = render_frame(station, context, np.random.default_rng([5, i]),
+                                   scenario.endoscope.model(), scenario)
+        inside = optics.inside
+        assert image.shape[:2] == mask.shape == inside.shape
+        assert image[~inside].max() == 0 and not mask[~inside].any()
+        saturated = (image[inside] >= 250).all(axis=1).mean()
+        assert saturated < 0.1 and 20 < image[inside].mean() < 180, (i, saturated)
+        tools += int(mask.any())
+    assert tools > 0
+
+
+def test_tissue_texture_is_a_bgr_image_in_range():
+    from endo_drake.stations.dataset import tissue_texture
+
+    a = tissue_texture((60, 100), np.random.default_rng(1))
+    b = tissue_texture((60, 100), np.random.default_rng(1))
+    assert a.shape == (60, 100, 3) and a.dtype == np.float32
+    assert 0.0 <= a.min() and a.max() <= 1.0 and a.std() > 0.01
+    np.testing.assert_array_equal(a, b)
+    assert (a[..., 2] >= a[..., 0]).mean() > 0.8  # reds and pinks: more red than blue
+
+
 def test_augment_keeps_the_surround_black_and_the_mask_binary():
     rng = np.random.default_rng(0)
     img = np.zeros((100, 160, 3), np.uint8)

@@ -79,6 +79,11 @@ class EndoscopeOptics(LeafSystem):
             ImageLabel16I(width, height)), self._label)
         self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
+    def shade(self, rgb: np.ndarray) -> np.ndarray:
+        """The optics on a full-width (height, width, 3) uint8 RGB image: a new image, black
+        outside the disc, vignetted inside (what the image port shows of that render)."""
+        return cv2.multiply(np.ascontiguousarray(rgb), self.gain, scale=1.0 / 255.0)
+
     def _color(self, context, output) -> None:
         src = self._inputs[0].Eval(context).data
         out = output.get_mutable_value().mutable_data

@@ -3,10 +3,12 @@
 Each frame: a random endoscope pose (arm by inverse kinematics), 0, 1 or 2 graspers in view
 (about 40 % of frames without tools, as the paper's data), random jaw openings; rendered left
 images and tool masks from the label image. Randomized: the light on the scope (intensity,
-cone, attenuation) per chunk of frames; in the image: instrument material (rendered metal,
-dull metal, black plastic), brightness, contrast, gamma, colour balance, tissue hue, specular
-glints, blur, noise, smoke-like haze and small occlusions (the mask loses the occluded tool
-pixels). The station's optics (content disc, vignetting) are applied as in the station.
+cone, attenuation) per chunk of frames; in the image: the background (the trainer with a
+tissue hue, or in half the frames a procedural tissue texture with fat-like bright regions and
+glints, lit by the render's smoothed light), instrument material (rendered metal, dull metal,
+grey steel, black plastic), brightness, contrast, gamma, colour balance, specular glints,
+blur, noise, smoke-like haze and small occlusions (the mask loses the occluded tool pixels).
+The station's optics (content disc, vignetting) are applied as in the station.
 Deterministic for a seed: frame i draws from default_rng([seed, i]) and its chunk's light from
 default_rng([seed, 10**6 + chunk]).
 """
@@ -25,7 +27,7 @@ import numpy as np
 from endo_drake.kinematics import EndoscopeModel
 from endo_drake.scenario import Scenario, load_scenario, scenario_to_yaml
 
-__all__ = ["augment", "generate", "render_frame"]
+__all__ = ["augment", "generate", "render_frame", "tissue_texture"]
 
 CHUNK = 25
 
@@ -74,15 +76,15 @@ def render_frame(station, context, rng: np.random.Generator, model: EndoscopeMod
         plant.SetPositions(pc, g, np.clip(q, [-1.2, -1.2, 0.011, -3.1, 0, 0],
                                           [1.2, 1.2, 0.3, 3.1, 0.8, 0.8]))
     cam = station.GetSubsystemByName("left_camera")
-    sensor = cam.sensor()
+    sensor = cam.sensor()  # the continuous sensor inside the discrete one: renders on Eval
     sensor_ctx = cam.GetSubsystemContext(sensor, cam.GetMyContextFromRoot(context))
     color = sensor.color_image_output_port().Eval(sensor_ctx).data[..., :3]
     label = sensor.label_image_output_port().Eval(sensor_ctx).data[..., 0]
     names = body_labels(plant)
     tool_labels = [v for v, n in names.items() if "_grasper/" in n]
-    optics = station.GetSubsystemByName("left_optics")  # content disc and vignetting
+    optics = station.GetSubsystemByName("left_optics")  # the station's disc and vignetting
     mask = (np.isin(label, tool_labels) & optics.inside).astype(np.uint8)
-    image = np.clip(color.astype(np.float32) * optics.gain, 0, 255).astype(np.uint8)
+    image = optics.shade(color)
     return cv2.cvtColor(image, cv2.COLOR_RGB2BGR), mask
 
 
@@ -114,17 +116,28 @@ def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator
     inside = img.max(axis=2) > 0.01
     h, w = mask.shape
     m = mask.copy()
-    # Tissue hue: tint the non-tool pixels towards reds and pinks (BGR).
-    tint = np.array([rng.uniform(0.7, 1.1), rng.uniform(0.7, 1.1), rng.uniform(0.9, 1.3)])
-    img[m == 0] *= tint
-    # Instrument material: bright metal as rendered, dull metal, or black plastic.
     tool = m > 0
+    if rng.random() < 0.5:  # tissue instead of the trainer, lit as the render is
+        # the light's fall-off, smoothed: tissue close to the scope is lit more evenly
+        shading = cv2.GaussianBlur(img.max(axis=2), (0, 0), w / 10.0)
+        shading /= max(float(np.percentile(shading[inside], 98)), 0.05)
+        shading = rng.uniform(0.3, 0.6) + 0.6 * np.clip(shading, 0.0, 1.0)
+        tissue = tissue_texture((h, w), rng) * shading[..., None]
+        img[~tool] = tissue[~tool]
+    else:  # the trainer: tint the non-tool pixels towards reds and pinks (BGR)
+        tint = np.array([rng.uniform(0.7, 1.1), rng.uniform(0.7, 1.1), rng.uniform(0.9, 1.3)])
+        img[~tool] *= tint
+    # Instrument material: bright metal as rendered, dull metal, grey metal, black plastic.
     if tool.any():
         kind = rng.random()
-        if kind < 0.35:
+        if kind < 0.25:
             img[tool] *= rng.uniform(0.12, 0.35)  # black plastic
-        elif kind < 0.7:
+        elif kind < 0.5:
             img[tool] = img[tool] * rng.uniform(0.45, 0.8) + rng.uniform(-0.05, 0.05, 3)
+        elif kind < 0.75:  # grey (steel) shafts: a grey level, the render's shading on it
+            lum = img[tool].mean(axis=1, keepdims=True)
+            grey = rng.uniform(0.3, 0.7) + 0.5 * (lum - lum.mean())
+            img[tool] = grey * rng.uniform(0.9, 1.1, 3)
     # Specular glints on the tools and the tissue.
     for _ in range(int(rng.integers(0, 6))):
         cx, cy = int(rng.integers(0, w)), int(rng.integers(0, h))
@@ -153,6 +166,31 @@ def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator
     img[~inside] = 0.0  # keep the black surround
     m[~inside] = 0
     return (np.clip(img, 0, 1) * 255).astype(np.uint8), m
+
+
+def tissue_texture(size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """A random tissue-like BGR float image in [0, 1]: smooth multi-scale noise between a
+    dark red (liver, muscle) and a pink, bright yellow-white blobs (fat, gallbladder) and
+    small specular glints."""
+    h, w = size
+
+    def noise(cells: int) -> np.ndarray:
+        small = rng.random((cells, max(2, cells * w // h))).astype(np.float32)
+        return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+
+    n = 0.6 * noise(int(rng.integers(3, 7))) + 0.4 * noise(int(rng.integers(10, 30)))
+    dark = rng.uniform([0.05, 0.05, 0.25], [0.2, 0.2, 0.55])  # BGR
+    pink = rng.uniform([0.35, 0.35, 0.6], [0.65, 0.6, 0.95])
+    t = np.clip((n - n.min()) / max(float(np.ptp(n)), 1e-6), 0, 1)[..., None]
+    img = dark + (pink - dark) * t ** rng.uniform(0.7, 2.0)
+    if rng.random() < 0.6:  # fat / gallbladder: bright yellowish regions
+        fat = noise(int(rng.integers(2, 5)))
+        blob = np.clip((fat - rng.uniform(0.55, 0.8)) * 8.0, 0, 1)[..., None]
+        colour = rng.uniform([0.55, 0.75, 0.8], [0.85, 0.95, 1.0])
+        img = img * (1 - blob) + colour * blob * (0.85 + 0.15 * noise(40)[..., None])
+    glints = (noise(int(rng.integers(30, 70))) > rng.uniform(0.975, 0.995)).astype(np.uint8)
+    img[glints > 0] = 1.0
+    return img.astype(np.float32)
 
 
 def _chunk(args) -> list[tuple[str, int]]:

@@ -79,7 +79,9 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
             raise ValueError(f"{init_weights}: weights of config {start_model.config.name!r}, "
                              f"not {model_config.name!r}")
         model.load_state_dict(start_model.state_dict())
-        model.to(memory_format=torch.contiguous_format)
+    # channels_last: a training step of the compact model at batch 4 takes 200 ms instead of
+    # 235 ms on this 2-core CPU
+    model.to(memory_format=torch.channels_last)
     if cfg.optimizer == "adam":
         optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     elif cfg.optimizer == "sgd":
@@ -109,6 +111,7 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
                 flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
                 x[flip] = x[flip].flip(-1)
                 y[flip] = y[flip].flip(-1)
+            x = x.contiguous(memory_format=torch.channels_last)
             optimizer.zero_grad()
             loss = soft_iou_loss(model(x), y)
             loss.backward()
