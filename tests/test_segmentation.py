@@ -8,7 +8,7 @@ import torch
 from endo_drake.vision.segmentation import Segmenter, WeightsError, save_weights
 from endo_drake.vision.synthetic import random_scene
 from endo_drake.vision.train import TrainConfig, tool_iou, train
-from endo_drake.vision.unet import COMPACT, PAPER, UNet, UNetConfig, soft_iou_loss
+from endo_drake.vision.unet import COMPACT, PAPER, UNet, UNetConfig, deepen, soft_iou_loss
 
 TINY = UNetConfig("tiny", 4, 3, input_size=64)
 
@@ -72,6 +72,31 @@ def test_tiny_model_overfits_a_few_frames(tmp_path):
               TrainConfig(epochs=1), progress=False, init_weights=tmp_path / "best.pt")
 
 
+def test_deepen_places_a_trained_model_in_one_with_more_levels(tmp_path):
+    deeper = UNetConfig("tiny", 4, 4, input_size=64)
+    torch.manual_seed(1)
+    source = UNet(TINY)
+    state = deepen(source.state_dict(), TINY, deeper)
+    model = UNet(deeper)
+    model.load_state_dict(state)
+    src = source.state_dict()
+    for key in ("down.0.0.weight", "down.2.3.bias", "down.1.2.running_var", "head.weight"):
+        assert torch.equal(state[key], src[key])
+    for key in ("weight", "bias"):  # the decoder shifts down by the new level
+        assert torch.equal(state[f"up.1.{key}"], src[f"up.0.{key}"])
+        assert torch.equal(state[f"merge.2.0.{key}"], src[f"merge.1.0.{key}"])
+    assert "down.3.0.weight" not in src and state["down.3.0.weight"].shape[0] == 32
+    assert model(torch.rand(1, 3, 64, 64)).shape == (1, 2, 64, 64)
+    with pytest.raises(ValueError, match="cannot deepen"):
+        deepen(src, TINY, UNetConfig("tiny", 8, 4, input_size=64))
+    # train() fine-tunes a deeper model of the same config from the shallower weights
+    X, Y = frames(4)
+    path = save_weights(source, tmp_path / "shallow.pt")
+    log = train(X, Y, tmp_path / "deep", deeper, TrainConfig(epochs=1), progress=False,
+                init_weights=path)
+    assert len(log) == 1 and Segmenter.load(tmp_path / "deep" / "best.pt").model.config == deeper
+
+
 def test_weights_round_trip_and_prediction_size(tmp_path):
     model = UNet(TINY)
     path = save_weights(model, tmp_path / "w.pt")
@@ -114,7 +139,7 @@ def test_shipped_weights_segment_a_rendered_frame_of_the_default_scene():
     truth = np.isin(labels, [v for v, n in names.items() if "_grasper/" in n])
     pred = seg.predict(image)
     assert pred.shape == truth.shape and truth.sum() > 500
-    # 0.79 measured with the shafts dark (0.78 for the earlier weights, trained on light
-    # metal shafts, which scored 0.8+ on those): the misses are the thin shafts' edges in the
-    # dark rim
-    assert (pred & truth).sum() / (pred | truth).sum() >= 0.75
+    # 0.82 measured for the 5-level compact model trained on the fixed renders (0.79 for the
+    # 4-level one): the misses are the thin shafts' edges in the dark rim
+    iou = (pred & truth).sum() / (pred | truth).sum()
+    assert iou >= 0.8

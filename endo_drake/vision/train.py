@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from endo_drake.vision.segmentation import save_weights
-from endo_drake.vision.unet import COMPACT, UNet, UNetConfig, soft_iou_loss
+from endo_drake.vision.unet import COMPACT, UNet, UNetConfig, deepen, soft_iou_loss
 
 __all__ = ["TrainConfig", "tool_iou", "train"]
 
@@ -75,10 +75,15 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
     if init_weights is not None:  # fine-tune: start from a weights file of the same config
         from endo_drake.vision.segmentation import Segmenter
         start_model = Segmenter.load(init_weights).model
-        if start_model.config != model_config:
-            raise ValueError(f"{init_weights}: weights of config {start_model.config.name!r}, "
-                             f"not {model_config.name!r}")
-        model.load_state_dict(start_model.state_dict())
+        source = start_model.config
+        if source == model_config:
+            model.load_state_dict(start_model.state_dict())
+        elif dataclasses.replace(source, levels=model_config.levels) == model_config:
+            # a shallower model of this config: its levels, and new ones below them
+            model.load_state_dict(deepen(start_model.state_dict(), source, model_config))
+        else:
+            raise ValueError(f"{init_weights}: weights of config {source}, not {model_config} "
+                             f"(or a shallower one of it)")
     # channels_last: a training step of the compact model at batch 4 takes 200 ms instead of
     # 235 ms on this 2-core CPU
     model.to(memory_format=torch.channels_last)

@@ -14,7 +14,7 @@ import dataclasses
 import torch
 from torch import nn
 
-__all__ = ["COMPACT", "CONFIGS", "PAPER", "UNet", "UNetConfig", "soft_iou_loss"]
+__all__ = ["COMPACT", "CONFIGS", "PAPER", "UNet", "UNetConfig", "deepen", "soft_iou_loss"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,7 +36,7 @@ class UNetConfig:
 
 
 PAPER = UNetConfig("paper", 32, 5)
-COMPACT = UNetConfig("compact", 8, 4)
+COMPACT = UNetConfig("compact", 8, 5)
 CONFIGS = {c.name: c for c in (PAPER, COMPACT)}
 
 
@@ -85,6 +85,27 @@ class UNet(nn.Module):
         for up, merge, skip in zip(self.up, self.merge, reversed(skips), strict=True):
             x = merge(torch.cat([up(x), skip], dim=1))
         return self.head(x)
+
+
+def deepen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
+    """Weights of a `source` U-Net placed in a deeper `target` one of the same first-layer
+    width (fine-tuning a trained model with a larger receptive field): the encoder levels,
+    the decoder levels above the new ones and the head are copied; the new levels keep the
+    target's initialization. Returns the target's state dict (a new one)."""
+    if target.base_channels != source.base_channels or target.levels < source.levels:
+        raise ValueError(f"cannot deepen {source} into {target}: same base channels and at "
+                         f"least as many levels needed")
+    extra = target.levels - source.levels
+    out = UNet(target).state_dict()
+    for key, value in state_dict.items():
+        group, index, rest = key.split(".", 2) if key.count(".") >= 2 else (key, "", "")
+        if group in ("up", "merge"):
+            key = f"{group}.{int(index) + extra}.{rest}"
+        if out[key].shape != value.shape:
+            raise ValueError(f"{key}: shape {tuple(value.shape)} does not fit "
+                             f"{tuple(out[key].shape)}")
+        out[key] = value.clone()
+    return out
 
 
 def soft_iou_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
