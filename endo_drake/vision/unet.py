@@ -36,7 +36,7 @@ class UNetConfig:
 
 
 PAPER = UNetConfig("paper", 32, 5)
-COMPACT = UNetConfig("compact", 8, 5)
+COMPACT = UNetConfig("compact", 8, 4)
 CONFIGS = {c.name: c for c in (PAPER, COMPACT)}
 
 
