@@ -56,12 +56,11 @@ def test_rendered_frames_are_lit_like_the_station_camera():
                                                    "station.render_cameras": True})
     station = _station(scenario, np.random.default_rng(0))
     context = station.CreateDefaultContext()
-    optics = station.GetSubsystemByName("left_optics")
+    inside = station.GetSubsystemByName("left_optics").inside
     tools = 0
     for i in range(3):
         image, mask = render_frame(station, context, np.random.default_rng([5, i]),
                                    scenario.endoscope.model(), scenario)
-        inside = optics.inside
         assert image.shape[:2] == mask.shape == inside.shape
         assert image[~inside].max() == 0 and not mask[~inside].any()
         saturated = (image[inside] >= 250).all(axis=1).mean()

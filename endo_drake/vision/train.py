@@ -72,7 +72,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
     rng = np.random.default_rng(cfg.seed)
     device = torch.device(cfg.device)
     model = UNet(model_config).to(device)
-    if init_weights is not None:  # fine-tune: start from a weights file of the same config
+    if init_weights is not None:  # fine-tune: start from a weights file of this config or
+        # of a shallower one of it
         from endo_drake.vision.segmentation import Segmenter
         start_model = Segmenter.load(init_weights).model
         source = start_model.config

@@ -98,8 +98,9 @@ def deepen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
     extra = target.levels - source.levels
     out = UNet(target).state_dict()
     for key, value in state_dict.items():
-        group, index, rest = key.split(".", 2) if key.count(".") >= 2 else (key, "", "")
-        if group in ("up", "merge"):
+        group, _, rest = key.partition(".")
+        if group in ("up", "merge"):  # decoder level i of the source is i + extra here
+            index, _, rest = rest.partition(".")
             key = f"{group}.{int(index) + extra}.{rest}"
         if out[key].shape != value.shape:
             raise ValueError(f"{key}: shape {tuple(value.shape)} does not fit "
