@@ -258,13 +258,19 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
 
 def _load_set(folder: str, size: int):
+    """(images (N, 3, size, size) uint8 RGB, masks (N, size, size) uint8 0/1, names): kept in
+    8 bits (6000 frames: 1.6 GB; as float32 images and int64 masks they took 8 GB, 17 GB at
+    the peak of training); train() scales each batch."""
     import numpy as np
 
     from endo_drake.vision.datasets import find_pairs, load_pair
     pairs = find_pairs(folder)
-    data = [load_pair(p, size) for p in pairs]
-    return (np.stack([d[0] for d in data]), np.stack([d[1] for d in data]),
-            [p.name for p in pairs])
+    images = np.empty((len(pairs), 3, size, size), np.uint8)
+    masks = np.empty((len(pairs), size, size), np.uint8)
+    for i, pair in enumerate(pairs):
+        image, masks[i] = load_pair(pair, size)
+        images[i] = np.rint(image * 255.0)  # exact: load_pair divided 8-bit values by 255
+    return images, masks, [p.name for p in pairs]
 
 
 def _cmd_train(args: argparse.Namespace) -> int:

@@ -57,7 +57,7 @@ def test_rendered_frames_are_lit_like_the_station_camera():
     station = _station(scenario, np.random.default_rng(0))
     context = station.CreateDefaultContext()
     inside = station.GetSubsystemByName("left_optics").inside
-    tools = 0
+    tools = jaws = 0
     for i in range(3):
         image, mask = render_frame(station, context, np.random.default_rng([5, i]),
                                    scenario.endoscope.model(), scenario)
@@ -65,8 +65,45 @@ def test_rendered_frames_are_lit_like_the_station_camera():
         assert image[~inside].max() == 0 and not mask[~inside].any()
         saturated = (image[inside] >= 250).all(axis=1).mean()
         assert saturated < 0.1 and 20 < image[inside].mean() < 180, (i, saturated)
+        assert set(np.unique(mask)) <= {0, 1, 2}  # background, shaft, jaws
         tools += int(mask.any())
-    assert tools > 0
+        jaws += int((mask == 2).any())
+    assert tools > 0 and jaws > 0
+
+
+def test_tool_tips_cover_the_whole_view_out_to_its_rim():
+    """Tips are drawn over the image's disc (zone C and the rim included), never behind it."""
+    from endo_drake.stations.dataset import _tip_in_view
+
+    half_fov = np.tan(np.deg2rad(120.0) / 2.0)
+    tips = np.array([_tip_in_view(np.random.default_rng([7, i]), half_fov)
+                     for i in range(2000)])
+    r = np.hypot(tips[:, 0], tips[:, 1]) / tips[:, 2] / half_fov  # fraction of the radius
+    assert (tips[:, 2] >= 0.03).all() and (tips[:, 2] <= 0.11).all()
+    assert r.max() <= 1.0 and r.max() > 0.97
+    assert 0.25 < (r > 0.6).mean() < 0.33  # zone C: outside 60 % of the radius
+    angles = np.arctan2(tips[:, 1], tips[:, 0])  # all around the centre
+    assert np.histogram(angles, bins=4, range=(-np.pi, np.pi))[0].min() > 400
+
+
+def test_augment_can_give_the_jaws_their_own_bright_metal():
+    """A mask with jaws (2) comes back binary; in some frames the jaws are brighter than
+    the dark shaft, as polished steel behind an insulated shaft."""
+    img = np.zeros((100, 160, 3), np.uint8)
+    cv2.circle(img, (80, 50), 48, (60, 70, 180), -1)
+    mask = np.zeros((100, 160), np.uint8)
+    cv2.line(mask, (30, 50), (70, 50), 1, 8)
+    cv2.line(mask, (70, 50), (85, 50), 2, 8)
+    img[mask > 0] = (40, 40, 40)
+    brighter = 0
+    for i in range(20):
+        out, m = augment(img, mask, np.random.default_rng(i))
+        assert set(np.unique(m)) <= {0, 1}
+        jaws = (mask == 2) & (m > 0)
+        shaft = (mask == 1) & (m > 0)
+        if jaws.any() and shaft.any():
+            brighter += int(out[jaws].mean() > out[shaft].mean() + 40)
+    assert 4 <= brighter <= 18
 
 
 def test_tissue_texture_is_a_bgr_image_in_range():

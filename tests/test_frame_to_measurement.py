@@ -149,8 +149,8 @@ def test_segmenter_batch_equals_single_squares_and_cuda_is_checked():
     squares = [rng.integers(0, 255, (256, 256, 3), dtype=np.uint8) for _ in range(2)]
     batch = seg.probabilities_squares(squares)
     assert batch.shape == (2, 256, 256)
-    for p, sq in zip(batch, squares, strict=True):
-        np.testing.assert_allclose(p, seg.probabilities_square(sq), atol=1e-5)
+    for p, sq in zip(batch, squares, strict=True):  # float32 sums in another order: ~1e-5
+        np.testing.assert_allclose(p, seg.probabilities_square(sq), atol=1e-4)
     with pytest.raises(ValueError, match="square 1"):
         seg.probabilities_squares([squares[0], squares[1][:100]])
     if not torch.cuda.is_available():

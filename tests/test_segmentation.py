@@ -72,6 +72,20 @@ def test_tiny_model_overfits_a_few_frames(tmp_path):
               TrainConfig(epochs=1), progress=False, init_weights=tmp_path / "best.pt")
 
 
+def test_training_on_8_bit_images_equals_training_on_floats(tmp_path):
+    """The CLI keeps data sets in uint8 (a quarter of the memory); each batch is scaled."""
+    X, Y = frames(4)
+    X8 = np.rint(X * 255.0).astype(np.uint8)
+    cfg = TrainConfig(epochs=2, lr=0.05)
+    floats = train(X8 / np.float32(255.0), Y, tmp_path / "f", TINY, cfg, val_images=X8 / 255.0,
+                   val_masks=Y, progress=False)
+    eight = train(X8, Y.astype(bool), tmp_path / "u8", TINY, cfg, val_images=X8, val_masks=Y,
+                  progress=False)
+    for a, b in zip(floats, eight, strict=True):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-5)
+        assert a["val_iou"] == pytest.approx(b["val_iou"], rel=1e-5)
+
+
 def test_deepen_places_a_trained_model_in_one_with_more_levels(tmp_path):
     deeper = UNetConfig("tiny", 4, 4, input_size=64)
     torch.manual_seed(1)

@@ -1,14 +1,16 @@
 """Synthetic segmentation data from the simulated station: `endo-drake dataset`.
 
 Each frame: a random endoscope pose (arm by inverse kinematics), 0, 1 or 2 graspers in view
-(about 40 % of frames without tools, as the paper's data), random jaw openings; rendered left
-images and tool masks from the label image. Randomized: the light on the scope (intensity,
-cone, attenuation) per chunk of frames; in the image: the background (the trainer with a
-tissue hue, or in half the frames a procedural tissue texture with fat-like bright regions and
-glints, lit by the render's smoothed light), instrument material (rendered metal, dull metal,
-grey steel, black plastic), brightness, contrast, gamma, colour balance, specular glints,
-blur, noise, smoke-like haze and small occlusions (the mask loses the occluded tool pixels).
-The station's optics (content disc, vignetting) are applied as in the station.
+(about 40 % of frames without tools, as the paper's data) with their jaw tips anywhere over
+the image's disc, the rim included, random jaw openings; rendered left images and tool masks
+from the label image. Randomized: the light on the scope (intensity, cone, attenuation) per
+chunk of frames; in the image: the background (the trainer with a tissue hue, or in half the
+frames a procedural tissue texture with fat-like bright regions and glints, lit by the
+render's smoothed light), the instrument material (rendered metal, dull metal, grey steel,
+black plastic), polished steel jaws with a specular streak (60 % of the frames with jaws),
+brightness, contrast, gamma, colour balance, specular glints, blur, noise, smoke-like haze and
+small occlusions (the mask loses the occluded tool pixels). The station's optics (content
+disc, vignetting) are applied as in the station.
 Deterministic for a seed: frame i draws from default_rng([seed, i]) and its chunk's light from
 default_rng([seed, 10**6 + chunk]).
 """
@@ -45,7 +47,8 @@ def _station(scenario: Scenario, light_rng: np.random.Generator):
 
 def render_frame(station, context, rng: np.random.Generator, model: EndoscopeModel,
                  scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """Pose the scene at random, render the left camera: (BGR image, 0/1 tool mask)."""
+    """Pose the scene at random, render the left camera: (BGR image, tool mask: 0 background,
+    1 shaft, 2 jaws)."""
     from endo_drake.stations.grasper import grasper_q
     from endo_drake.stations.sim import body_labels
 
@@ -58,6 +61,7 @@ def render_frame(station, context, rng: np.random.Generator, model: EndoscopeMod
     if q_arm is not None:
         plant.SetPositions(pc, arm, q_arm)
     camera = plant.GetFrameByName("camera")
+    half_fov = np.tan(np.deg2rad(scenario.endoscope.field_of_view_deg) / 2.0)
     n_tools = int(rng.choice([0, 1, 2], p=[0.4, 0.3, 0.3]))
     sides = ["left", "right"]
     rng.shuffle(sides)
@@ -65,8 +69,7 @@ def render_frame(station, context, rng: np.random.Generator, model: EndoscopeMod
         g = plant.GetModelInstanceByName(f"{side}_grasper")
         if side in sides[:n_tools]:
             X_GC = plant.CalcRelativeTransform(pc, plant.GetFrameByName("trocar", g), camera)
-            s = np.array([rng.uniform(-0.035, 0.035), rng.uniform(-0.03, 0.03),
-                          rng.uniform(0.04, 0.11)])
+            s = _tip_in_view(rng, half_fov)
             try:
                 q = grasper_q(X_GC @ s, opening=rng.uniform(0.0, 0.9), roll=rng.uniform(-1, 1))
             except ValueError:
@@ -82,10 +85,23 @@ def render_frame(station, context, rng: np.random.Generator, model: EndoscopeMod
     label = sensor.label_image_output_port().Eval(sensor_ctx).data[..., 0]
     names = body_labels(plant)
     tool_labels = [v for v, n in names.items() if "_grasper/" in n]
+    jaw_labels = [v for v, n in names.items() if "_grasper/jaw" in n]
     optics = station.GetSubsystemByName("left_optics")  # the station's disc and vignetting
     mask = (np.isin(label, tool_labels) & optics.inside).astype(np.uint8)
+    mask[(mask > 0) & np.isin(label, jaw_labels)] = 2
     image = optics.shade(color)
     return cv2.cvtColor(image, cv2.COLOR_RGB2BGR), mask
+
+
+def _tip_in_view(rng: np.random.Generator, half_fov: float) -> np.ndarray:
+    """A jaw tip position (m, camera frame {C}: z along the view) anywhere over the image's
+    disc, denser at the centre: the off-axis radius is u ** 1.5 of the disc's (u uniform), so
+    29 % of the tips lie in zone C, out to the rim where a tool enters the view; depth 3 to
+    11 cm. half_fov: tan of half the field of view."""
+    r = rng.uniform() ** 1.5 * half_fov  # tan of the angle off the axis
+    angle = rng.uniform(-np.pi, np.pi)
+    depth = rng.uniform(0.03, 0.11)
+    return depth * np.array([r * np.cos(angle), r * np.sin(angle), 1.0])
 
 
 _IK_CACHE: dict = {}  # the last arm solution of this process: a good guess for the next
@@ -111,11 +127,14 @@ def _arm_for(plant, q_scope, model, scenario):
 
 def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator
             ) -> tuple[np.ndarray, np.ndarray]:
-    """Image-space domain randomization (module docstring); returns (image, mask)."""
+    """Image-space domain randomization (module docstring) of a BGR image and its tool mask
+    (> 0 tool; 2 marks the jaws, which may get their own polished metal); returns (image, 0/1
+    mask)."""
     img = image.astype(np.float32) / 255.0
     inside = img.max(axis=2) > 0.01
     h, w = mask.shape
-    m = mask.copy()
+    jaws = mask == 2
+    m = (mask > 0).astype(np.uint8)
     tool = m > 0
     if rng.random() < 0.5:  # tissue instead of the trainer, lit as the render is
         # the light's fall-off, smoothed: tissue close to the scope is lit more evenly
@@ -138,6 +157,18 @@ def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator
             lum = img[tool].mean(axis=1, keepdims=True)
             grey = rng.uniform(0.3, 0.7) + 0.5 * (lum - lum.mean())
             img[tool] = grey * rng.uniform(0.9, 1.1, 3)
+    # Polished steel jaws, as on real graspers behind a dark shaft: bright grey with the
+    # render's shading, tinted by the tissue they reflect, a specular streak along them.
+    if jaws.any() and rng.random() < 0.6:
+        lum = img[jaws].mean(axis=1, keepdims=True)
+        grey = rng.uniform(0.5, 0.9) + 0.8 * (lum - lum.mean())
+        img[jaws] = grey * rng.uniform([0.8, 0.8, 0.95], [1.0, 1.0, 1.15])
+        ys, xs = np.nonzero(jaws)
+        streak = np.zeros((h, w), np.uint8)
+        i, j = rng.integers(0, len(ys), 2)
+        cv2.line(streak, (int(xs[i]), int(ys[i])), (int(xs[j]), int(ys[j])), 1,
+                 int(rng.integers(1, 3)))
+        img[(streak > 0) & jaws] = 1.0
     # Specular glints on the tools and the tissue.
     for _ in range(int(rng.integers(0, 6))):
         cx, cy = int(rng.integers(0, w)), int(rng.integers(0, h))

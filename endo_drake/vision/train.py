@@ -55,7 +55,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
           val_images: np.ndarray | None = None, val_masks: np.ndarray | None = None,
           resume: bool = False, progress: bool = True,
           init_weights: str | Path | None = None) -> list[dict]:
-    """Train on (N, 3, S, S) float images in [0, 1] and (N, S, S) 0/1 masks; returns the log.
+    """Train on (N, 3, S, S) RGB images (float in [0, 1], or uint8 0..255: a quarter of the
+    memory, each batch scaled) and (N, S, S) 0/1 masks; returns the log.
 
     Writes out_dir/last.pt (resumable), best.pt (weights, best validation IoU, or the last
     epoch without validation), log.csv, log.json and loss.png. init_weights: a weights file
@@ -105,14 +106,14 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         schedule.load_state_dict(state["schedule"])
         start, best, log = state["epoch"], state["best"], state["log"]
         rng = np.random.default_rng(cfg.seed + start)
-    X = torch.from_numpy(np.ascontiguousarray(images, dtype=np.float32))
-    Y = torch.from_numpy(np.ascontiguousarray(masks, dtype=np.int64))
+    X = _image_tensor(images)
+    Y = torch.from_numpy(np.ascontiguousarray(masks, dtype=np.uint8))
     for epoch in range(start, cfg.epochs):
         model.train()
         t0, losses = time.perf_counter(), []
         batches = list(_batches(len(X), cfg.batch, rng))
         for b, idx in enumerate(batches):
-            x, y = X[idx].to(device), Y[idx].to(device)
+            x, y = _scaled(X[idx]).to(device), Y[idx].to(device).long()
             if cfg.flips:
                 flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
                 x[flip] = x[flip].flip(-1)
@@ -150,16 +151,27 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
 @torch.inference_mode()
 def evaluate(model: UNet, images: np.ndarray, masks: np.ndarray,
              device: torch.device | str = "cpu", batch: int = 8) -> float:
-    """Tool IoU over a set (pixels pooled)."""
+    """Tool IoU over a set (pixels pooled); images as train() takes them."""
     model.eval()
     inter = union = 0
     for i in range(0, len(images), batch):
-        x = torch.from_numpy(np.ascontiguousarray(images[i:i + batch], dtype=np.float32))
+        x = _scaled(_image_tensor(images[i:i + batch]))
         pred = model(x.to(device)).argmax(dim=1).cpu().bool()
         t = torch.from_numpy(np.asarray(masks[i:i + batch]) > 0)
         inter += int((pred & t).sum())
         union += int((pred | t).sum())
     return 1.0 if union == 0 else inter / union
+
+
+def _image_tensor(images: np.ndarray) -> torch.Tensor:
+    """The images as a tensor without a copy: uint8 stays uint8, anything else float32."""
+    dtype = np.uint8 if images.dtype == np.uint8 else np.float32
+    return torch.from_numpy(np.ascontiguousarray(images, dtype=dtype))
+
+
+def _scaled(x: torch.Tensor) -> torch.Tensor:
+    """A batch as float32 in [0, 1]."""
+    return x.float().div_(255.0) if x.dtype == torch.uint8 else x
 
 
 def _write_log(log: list[dict], out: Path) -> None:
