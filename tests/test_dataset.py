@@ -106,6 +106,19 @@ def test_augment_can_give_the_jaws_their_own_bright_metal():
     assert 4 <= brighter <= 18
 
 
+def test_augment_leaves_some_frames_as_the_station_renders_them():
+    """RAW_SHARE of the frames keep the closed loop's own look (its renders, unaugmented)."""
+    from endo_drake.stations.dataset import RAW_SHARE
+
+    img = np.zeros((60, 100, 3), np.uint8)
+    cv2.circle(img, (50, 30), 28, (60, 70, 180), -1)
+    mask = np.zeros((60, 100), np.uint8)
+    cv2.line(mask, (20, 30), (50, 30), 2, 5)
+    raw = sum(np.array_equal(augment(img, mask, np.random.default_rng(i))[0], img)
+              for i in range(200))
+    assert abs(raw / 200 - RAW_SHARE) < 0.07
+
+
 def test_tissue_texture_is_a_bgr_image_in_range():
     from endo_drake.stations.dataset import tissue_texture
 

@@ -4,13 +4,14 @@ Each frame: a random endoscope pose (arm by inverse kinematics), 0, 1 or 2 grasp
 (about 40 % of frames without tools, as the paper's data) with their jaw tips anywhere over
 the image's disc, the rim included, random jaw openings; rendered left images and tool masks
 from the label image. Randomized: the light on the scope (intensity, cone, attenuation) per
-chunk of frames; in the image: the background (the trainer with a tissue hue, or in half the
-frames a procedural tissue texture with fat-like bright regions and glints, lit by the
-render's smoothed light), the instrument material (rendered metal, dull metal, grey steel,
-black plastic), polished steel jaws with a specular streak (60 % of the frames with jaws),
-brightness, contrast, gamma, colour balance, specular glints, blur, noise, smoke-like haze and
-small occlusions (the mask loses the occluded tool pixels). The station's optics (content
-disc, vignetting) are applied as in the station.
+chunk of frames; in the image (all but 15 % of the frames, which stay as the station renders
+them): the background (the trainer with a tissue hue, or in half the frames a procedural
+tissue texture with fat-like bright regions and glints, lit by the render's smoothed light),
+the instrument material (as rendered, black plastic, dull metal, grey to bright steel),
+polished steel jaws with a specular streak (60 % of the frames with jaws), brightness,
+contrast, gamma, colour balance, specular glints, blur, noise, smoke-like haze and small
+occlusions (the mask loses the occluded tool pixels). The station's optics (content disc,
+vignetting) are applied as in the station.
 Deterministic for a seed: frame i draws from default_rng([seed, i]) and its chunk's light from
 default_rng([seed, 10**6 + chunk]).
 """
@@ -32,6 +33,7 @@ from endo_drake.scenario import Scenario, load_scenario, scenario_to_yaml
 __all__ = ["augment", "generate", "render_frame", "tissue_texture"]
 
 CHUNK = 25
+RAW_SHARE = 0.15  # frames left as the station renders them (no image-space randomization)
 
 
 def _station(scenario: Scenario, light_rng: np.random.Generator):
@@ -135,6 +137,8 @@ def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator
     h, w = mask.shape
     jaws = mask == 2
     m = (mask > 0).astype(np.uint8)
+    if rng.random() < RAW_SHARE:  # the station's own look, as the closed loop sees it
+        return image.copy(), m
     tool = m > 0
     if rng.random() < 0.5:  # tissue instead of the trainer, lit as the render is
         # the light's fall-off, smoothed: tissue close to the scope is lit more evenly
@@ -146,17 +150,18 @@ def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator
     else:  # the trainer: tint the non-tool pixels towards reds and pinks (BGR)
         tint = np.array([rng.uniform(0.7, 1.1), rng.uniform(0.7, 1.1), rng.uniform(0.9, 1.3)])
         img[~tool] *= tint
-    # Instrument material: bright metal as rendered, dull metal, grey metal, black plastic.
+    # Instrument material: as rendered (black shaft, metal jaws), black plastic, dull metal,
+    # grey to bright steel (real shafts close to the scope are often light grey).
     if tool.any():
         kind = rng.random()
-        if kind < 0.25:
+        if kind < 0.2:
             img[tool] *= rng.uniform(0.12, 0.35)  # black plastic
-        elif kind < 0.5:
+        elif kind < 0.4:
             img[tool] = img[tool] * rng.uniform(0.45, 0.8) + rng.uniform(-0.05, 0.05, 3)
-        elif kind < 0.75:  # grey (steel) shafts: a grey level, the render's shading on it
+        elif kind < 0.75:  # steel shafts: a grey level, the render's shading on it
             lum = img[tool].mean(axis=1, keepdims=True)
-            grey = rng.uniform(0.3, 0.7) + 0.5 * (lum - lum.mean())
-            img[tool] = grey * rng.uniform(0.9, 1.1, 3)
+            grey = rng.uniform(0.3, 0.9) + 0.5 * (lum - lum.mean())
+            img[tool] = grey * rng.uniform([0.95, 0.9, 0.85], [1.15, 1.05, 1.0])
     # Polished steel jaws, as on real graspers behind a dark shaft: bright grey with the
     # render's shading, tinted by the tissue they reflect, a specular streak along them.
     if jaws.any() and rng.random() < 0.6:
