@@ -251,7 +251,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 def _cmd_dataset(args: argparse.Namespace) -> int:
     from endo_drake.stations.dataset import generate
-    m = generate(args.out, args.frames, seed=args.seed, workers=args.workers)
+    m = generate(args.out, args.frames, seed=args.seed, workers=args.workers,
+                 raw_share=args.raw_share)
     print(f"{m['frames']} frames ({m['with_tools']} with tools, {m['without_tools']} without) "
           f"in {args.out}")
     return 0
@@ -636,6 +637,9 @@ def build_parser() -> argparse.ArgumentParser:
     ds.add_argument("--frames", type=int, default=1000)
     ds.add_argument("--seed", type=int, default=0)
     ds.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    ds.add_argument("--raw-share", type=float, default=0.15,
+                    help="fraction of frames left as the station renders them, without "
+                         "image-space randomization (default 0.15; 1 for the closed loop's look)")
     ds.set_defaults(func=_cmd_dataset)
 
     tr = sub.add_parser(

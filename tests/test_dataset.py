@@ -22,7 +22,7 @@ def test_generation_writes_pairs_and_a_manifest(small_set):
     out, manifest = small_set
     assert manifest["frames"] == 6 and manifest["with_tools"] + manifest["without_tools"] == 6
     data = json.loads((out / "manifest.json").read_text())
-    assert data["seed"] == 3 and "station" in data["scenario"]
+    assert data["seed"] == 3 and data["raw_share"] == 0.15 and "station" in data["scenario"]
     pairs = find_pairs(out)
     assert len(pairs) == 6
     img = cv2.imread(str(pairs[0].image))
@@ -117,6 +117,11 @@ def test_augment_leaves_some_frames_as_the_station_renders_them():
     raw = sum(np.array_equal(augment(img, mask, np.random.default_rng(i))[0], img)
               for i in range(200))
     assert abs(raw / 200 - RAW_SHARE) < 0.07
+    out, m = augment(img, mask, np.random.default_rng(0), raw_share=1.0)
+    np.testing.assert_array_equal(out, img)
+    np.testing.assert_array_equal(m, (mask > 0).astype(np.uint8))
+    with pytest.raises(ValueError, match="raw_share"):
+        generate("unused", 1, raw_share=1.5)
 
 
 def test_tissue_texture_is_a_bgr_image_in_range():

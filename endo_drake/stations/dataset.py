@@ -127,8 +127,8 @@ def _arm_for(plant, q_scope, model, scenario):
     return q
 
 
-def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator
-            ) -> tuple[np.ndarray, np.ndarray]:
+def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
+            raw_share: float = RAW_SHARE) -> tuple[np.ndarray, np.ndarray]:
     """Image-space domain randomization (module docstring) of a BGR image and its tool mask
     (> 0 tool; 2 marks the jaws, which may get their own polished metal); returns (image, 0/1
     mask)."""
@@ -137,7 +137,7 @@ def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator
     h, w = mask.shape
     jaws = mask == 2
     m = (mask > 0).astype(np.uint8)
-    if rng.random() < RAW_SHARE:  # the station's own look, as the closed loop sees it
+    if rng.random() < raw_share:  # the station's own look, as the closed loop sees it
         return image.copy(), m
     tool = m > 0
     if rng.random() < 0.5:  # tissue instead of the trainer, lit as the render is
@@ -230,7 +230,7 @@ def tissue_texture(size: tuple[int, int], rng: np.random.Generator) -> np.ndarra
 
 
 def _chunk(args) -> list[tuple[str, int]]:
-    seed, chunk, first, count, out, scenario_yaml = args
+    seed, chunk, first, count, out, scenario_yaml, raw_share = args
     from pydrake.common.yaml import yaml_load_typed
 
     scenario = yaml_load_typed(schema=Scenario, data=scenario_yaml)
@@ -242,7 +242,7 @@ def _chunk(args) -> list[tuple[str, int]]:
     for i in range(first, first + count):
         rng = np.random.default_rng([seed, i])
         image, mask = render_frame(station, context, rng, model, scenario)
-        image, mask = augment(image, mask, rng)
+        image, mask = augment(image, mask, rng, raw_share)
         name = f"{i:06d}"
         cv2.imwrite(str(out / "images" / f"{name}.png"), image)
         cv2.imwrite(str(out / "masks" / f"{name}.png"), mask * 255)
@@ -251,8 +251,13 @@ def _chunk(args) -> list[tuple[str, int]]:
 
 
 def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
-             scenario: Scenario | None = None, progress: bool = True) -> dict:
-    """Render `frames` frames into out_dir/images and out_dir/masks; write manifest.json."""
+             scenario: Scenario | None = None, progress: bool = True,
+             raw_share: float = RAW_SHARE) -> dict:
+    """Render `frames` frames into out_dir/images and out_dir/masks; write manifest.json.
+    raw_share: the fraction of frames left as the station renders them (1.0: a set of the
+    closed loop's own look, e.g. to validate on)."""
+    if not 0.0 <= raw_share <= 1.0:
+        raise ValueError(f"raw_share must be in [0, 1], got {raw_share}")
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "masks").mkdir(parents=True, exist_ok=True)
@@ -261,7 +266,7 @@ def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
     scen = load_scenario("default", overrides=overrides) if scenario is None else base
     scen.surgeon.enabled = False
     text = scenario_to_yaml(scen)
-    jobs = [(seed, c, c * CHUNK, min(CHUNK, frames - c * CHUNK), out, text)
+    jobs = [(seed, c, c * CHUNK, min(CHUNK, frames - c * CHUNK), out, text, raw_share)
             for c in range((frames + CHUNK - 1) // CHUNK)]
     t0, done, results = time.perf_counter(), 0, []
     ctx = multiprocessing.get_context("spawn")
@@ -276,7 +281,8 @@ def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
                       flush=True)
     if progress:
         print(file=sys.stderr)
-    manifest = {"seed": seed, "frames": frames, "with_tools": sum(t for _, t in results),
+    manifest = {"seed": seed, "frames": frames, "raw_share": raw_share,
+                "with_tools": sum(t for _, t in results),
                 "without_tools": sum(1 - t for _, t in results), "scenario": text,
                 "generator": "endo_drake.stations.dataset"}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
