@@ -251,8 +251,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 def _cmd_dataset(args: argparse.Namespace) -> int:
     from endo_drake.stations.dataset import generate
-    m = generate(args.out, args.frames, seed=args.seed, workers=args.workers,
-                 raw_share=args.raw_share)
+    share = {} if args.raw_share is None else {"raw_share": args.raw_share}
+    m = generate(args.out, args.frames, seed=args.seed, workers=args.workers, **share)
     print(f"{m['frames']} frames ({m['with_tools']} with tools, {m['without_tools']} without) "
           f"in {args.out}")
     return 0
@@ -264,13 +264,12 @@ def _load_set(folder: str, size: int):
     the peak of training); train() scales each batch."""
     import numpy as np
 
-    from endo_drake.vision.datasets import find_pairs, load_pair
+    from endo_drake.vision.datasets import find_pairs, load_pair_8bit
     pairs = find_pairs(folder)
     images = np.empty((len(pairs), 3, size, size), np.uint8)
     masks = np.empty((len(pairs), size, size), np.uint8)
     for i, pair in enumerate(pairs):
-        image, masks[i] = load_pair(pair, size)
-        images[i] = np.rint(image * 255.0)  # exact: load_pair divided 8-bit values by 255
+        images[i], masks[i] = load_pair_8bit(pair, size)
     return images, masks, [p.name for p in pairs]
 
 
@@ -630,16 +629,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     ds = sub.add_parser(
         "dataset", help="render a synthetic segmentation set from the simulated station",
-        description="Random endoscope and instrument poses in the simulated trainer (about 40 %% "
+        description="Random endoscope and instrument poses in the simulated trainer (about 40 % "
                     "of frames without tools), domain randomization, images/ + masks/ PNG and a "
                     "manifest. Deterministic for a seed; parallel over processes.")
     ds.add_argument("--out", required=True, help="output folder")
     ds.add_argument("--frames", type=int, default=1000)
     ds.add_argument("--seed", type=int, default=0)
     ds.add_argument("--workers", type=int, default=2, help="processes (default 2)")
-    ds.add_argument("--raw-share", type=float, default=0.15,
+    ds.add_argument("--raw-share", type=float, default=None,
                     help="fraction of frames left as the station renders them, without "
-                         "image-space randomization (default 0.15; 1 for the closed loop's look)")
+                         "image-space randomization (default: dataset.RAW_SHARE, 0.15; 1 for "
+                         "the closed loop's look)")
     ds.set_defaults(func=_cmd_dataset)
 
     tr = sub.add_parser(

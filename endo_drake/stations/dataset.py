@@ -158,16 +158,13 @@ def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
             img[tool] *= rng.uniform(0.12, 0.35)  # black plastic
         elif kind < 0.4:
             img[tool] = img[tool] * rng.uniform(0.45, 0.8) + rng.uniform(-0.05, 0.05, 3)
-        elif kind < 0.75:  # steel shafts: a grey level, the render's shading on it
-            lum = img[tool].mean(axis=1, keepdims=True)
-            grey = rng.uniform(0.3, 0.9) + 0.5 * (lum - lum.mean())
-            img[tool] = grey * rng.uniform([0.95, 0.9, 0.85], [1.15, 1.05, 1.0])
-    # Polished steel jaws, as on real graspers behind a dark shaft: bright grey with the
-    # render's shading, tinted by the tissue they reflect, a specular streak along them.
+        elif kind < 0.75:  # steel shafts, slightly blue
+            img[tool] = _steel(img[tool], rng, (0.3, 0.9), 0.5, ([0.95, 0.9, 0.85],
+                                                                 [1.15, 1.05, 1.0]))
+    # Polished steel jaws, as on real graspers behind a dark shaft: bright, tinted by the
+    # tissue they reflect, a specular streak along them.
     if jaws.any() and rng.random() < 0.6:
-        lum = img[jaws].mean(axis=1, keepdims=True)
-        grey = rng.uniform(0.5, 0.9) + 0.8 * (lum - lum.mean())
-        img[jaws] = grey * rng.uniform([0.8, 0.8, 0.95], [1.0, 1.0, 1.15])
+        img[jaws] = _steel(img[jaws], rng, (0.5, 0.9), 0.8, ([0.8, 0.8, 0.95], [1.0, 1.0, 1.15]))
         ys, xs = np.nonzero(jaws)
         streak = np.zeros((h, w), np.uint8)
         i, j = rng.integers(0, len(ys), 2)
@@ -202,6 +199,16 @@ def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
     img[~inside] = 0.0  # keep the black surround
     m[~inside] = 0
     return (np.clip(img, 0, 1) * 255).astype(np.uint8), m
+
+
+def _steel(pixels: np.ndarray, rng: np.random.Generator, level: tuple[float, float],
+           contrast: float, tint: tuple[list[float], list[float]]) -> np.ndarray:
+    """(n, 3) BGR pixels in [0, 1] as steel: a random grey level (in `level`) with the
+    render's shading on it (its luminance's deviation times `contrast`), a random BGR tint
+    (between tint's bounds)."""
+    lum = pixels.mean(axis=1, keepdims=True)
+    grey = rng.uniform(*level) + contrast * (lum - lum.mean())
+    return grey * rng.uniform(*tint)
 
 
 def tissue_texture(size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:

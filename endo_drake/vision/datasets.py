@@ -13,7 +13,7 @@ import numpy as np
 from endo_drake.vision.content import segmentation_area
 from endo_drake.vision.preprocess import content_crop
 
-__all__ = ["DatasetError", "Pair", "find_pairs", "load_pair"]
+__all__ = ["DatasetError", "Pair", "find_pairs", "load_pair", "load_pair_8bit"]
 
 
 class DatasetError(ValueError):
@@ -54,9 +54,9 @@ def find_pairs(folder: str | Path) -> list[Pair]:
                        "masks/ with PNG files)")
 
 
-def load_pair(pair: Pair, size: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """(image float32 (3, size, size) in [0, 1] RGB, mask uint8 (size, size) 0/1), cropped to
-    the square around the image's `segmentation_area` (as `Segmenter` sees it).
+def load_pair_8bit(pair: Pair, size: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """(image uint8 (3, size, size) RGB, mask uint8 (size, size) 0/1), cropped to the square
+    around the image's `segmentation_area` (as `Segmenter` sees it); what training holds.
 
     Raises:
         DatasetError: unreadable files or image and mask of different sizes.
@@ -71,5 +71,15 @@ def load_pair(pair: Pair, size: int = 256) -> tuple[np.ndarray, np.ndarray]:
     small, _ = content_crop(image, content, size)
     small_mask, _ = content_crop((mask > 0).astype(np.uint8) * 255, content, size,
                                  cv2.INTER_NEAREST)
-    rgb = cv2.cvtColor(small, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+    rgb = cv2.cvtColor(small, cv2.COLOR_BGR2RGB)
     return rgb.transpose(2, 0, 1), (small_mask > 127).astype(np.uint8)
+
+
+def load_pair(pair: Pair, size: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """load_pair_8bit with the image as float32 in [0, 1].
+
+    Raises:
+        DatasetError: unreadable files or image and mask of different sizes.
+    """
+    image, mask = load_pair_8bit(pair, size)
+    return image.astype(np.float32) / 255.0, mask
