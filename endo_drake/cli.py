@@ -251,7 +251,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 def _cmd_dataset(args: argparse.Namespace) -> int:
     from endo_drake.stations.dataset import generate
-    share = {} if args.raw_share is None else {"raw_share": args.raw_share}
+    share = {k: v for k, v in (("raw_share", args.raw_share), ("task_share", args.task_share))
+             if v is not None}
     m = generate(args.out, args.frames, seed=args.seed, workers=args.workers, **share)
     print(f"{m['frames']} frames ({m['with_tools']} with tools, {m['without_tools']} without) "
           f"in {args.out}")
@@ -640,6 +641,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fraction of frames left as the station renders them, without "
                          "image-space randomization (default: dataset.RAW_SHARE, 0.15; 1 for "
                          "the closed loop's look)")
+    ds.add_argument("--task-share", type=float, default=None,
+                    help="fraction of frames with both tools where the closed loop's scene has "
+                         "them (the simulated surgeon's plan or the hold poses) and the scope "
+                         "tilted up to 0.55 rad (default: dataset.TASK_SHARE, 0.25)")
     ds.set_defaults(func=_cmd_dataset)
 
     tr = sub.add_parser(

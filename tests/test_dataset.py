@@ -22,7 +22,8 @@ def test_generation_writes_pairs_and_a_manifest(small_set):
     out, manifest = small_set
     assert manifest["frames"] == 6 and manifest["with_tools"] + manifest["without_tools"] == 6
     data = json.loads((out / "manifest.json").read_text())
-    assert data["seed"] == 3 and data["raw_share"] == 0.15 and "station" in data["scenario"]
+    assert data["seed"] == 3 and data["raw_share"] == 0.15 and data["task_share"] == 0.25
+    assert "station" in data["scenario"]
     pairs = find_pairs(out)
     assert len(pairs) == 6
     img = cv2.imread(str(pairs[0].image))
@@ -84,6 +85,45 @@ def test_tool_tips_cover_the_whole_view_out_to_its_rim():
     assert 0.25 < (r > 0.6).mean() < 0.33  # zone C: outside 60 % of the radius
     angles = np.arctan2(tips[:, 1], tips[:, 0])  # all around the centre
     assert np.histogram(angles, bins=4, range=(-np.pi, np.pi))[0].min() > 400
+
+
+def test_task_poses_put_the_tools_where_the_closed_loop_has_them():
+    """render_frame(task_pose=True): both graspers at the station's hold poses or on the
+    simulated surgeon's plan (jaw tips inside the trainer it is clipped to), with tool views in
+    zone C among the frames; generate() checks its shares."""
+    from endo_drake.scenario import load_scenario
+    from endo_drake.stations.dataset import _station, render_frame
+    from endo_drake.surgeon import TRAINER_INTERIOR
+
+    scenario = load_scenario("default", overrides={"surgeon.enabled": False,
+                                                   "station.render_cameras": True})
+    station = _station(scenario, np.random.default_rng(0))
+    context = station.CreateDefaultContext()
+    plant = station.GetSubsystemByName("plant")
+    pc = plant.GetMyContextFromRoot(context)
+    h, w = station.GetSubsystemByName("left_optics").inside.shape
+    yy, xx = np.mgrid[:h, :w]
+    zone_c = np.hypot(xx - w / 2, yy - h / 2) > 0.6 * h / 2
+    hold = surgeon = in_c = 0
+    lo, hi = np.array(TRAINER_INTERIOR).T
+    for i in range(9):
+        _, mask = render_frame(station, context, np.random.default_rng([11, i]),
+                               scenario.endoscope.model(), scenario, task_pose=True)
+        q = {side: plant.GetPositions(pc, plant.GetModelInstanceByName(f"{side}_grasper"))
+             for side in ("left", "right")}
+        if all(np.allclose(q[s], getattr(scenario.station, f"{s}_grasper_q")) for s in q):
+            hold += 1
+        else:
+            surgeon += 1
+            for side in q:
+                tip = plant.CalcPointsPositions(
+                    pc, plant.GetFrameByName("tip_a", plant.GetModelInstanceByName(
+                        f"{side}_grasper")), np.zeros(3), plant.world_frame()).ravel()
+                assert (tip > lo - 0.01).all() and (tip < hi + 0.01).all(), (i, side, tip)
+        in_c += int((mask > 0)[zone_c].any())
+    assert hold > 0 and surgeon > 0 and in_c > 0, (hold, surgeon, in_c)
+    with pytest.raises(ValueError, match="task_share"):
+        generate("unused", 1, task_share=1.5)
 
 
 def test_augment_can_give_the_jaws_their_own_bright_metal():

@@ -2,18 +2,21 @@
 
 Each frame: a random endoscope pose (arm by inverse kinematics), 0, 1 or 2 graspers in view
 (about 40 % of frames without tools, as the paper's data) with their jaw tips anywhere over
-the image's disc, the rim included, random jaw openings; rendered left images and tool masks
-from the label image. Randomized: the light on the scope (intensity, cone, attenuation) per
-chunk of frames; in the image (all but 15 % of the frames, which stay as the station renders
-them): the background (the trainer with a tissue hue, or in half the frames a procedural
-tissue texture with fat-like bright regions and glints, lit by the render's smoothed light),
-the instrument material (as rendered, black plastic, dull metal, grey to bright steel),
-polished steel jaws with a specular streak (60 % of the frames with jaws), brightness,
-contrast, gamma, colour balance, specular glints, blur, noise, smoke-like haze and small
-occlusions (the mask loses the occluded tool pixels). The station's optics (content disc,
-vignetting) are applied as in the station.
-Deterministic for a seed: frame i draws from default_rng([seed, i]) and its chunk's light from
-default_rng([seed, 10**6 + chunk]).
+the image's disc, the rim included, random jaw openings; or, in 25 % of the frames (task
+poses), both graspers where the closed loop's scene has them (the simulated surgeon's LASTT
+plan at a random time, or the station's hold poses) and the scope tilted up to 0.55 rad, so
+that the task's own tool views, in zone C and at the rim, are in the data; rendered left
+images and tool masks from the label image. Randomized: the light on the scope (intensity,
+cone, attenuation) per chunk of frames; in the image (all but 15 % of the frames, which stay
+as the station renders them): the background (the trainer with a tissue hue, or in half the
+frames a procedural tissue texture with fat-like bright regions and glints, lit by the
+render's smoothed light), the instrument material (as rendered, black plastic, dull metal,
+grey to bright steel), polished steel jaws with a specular streak (60 % of the frames with
+jaws), brightness, contrast, gamma, colour balance, specular glints, blur, noise, smoke-like
+haze and small occlusions (the mask loses the occluded tool pixels). The station's optics
+(content disc, vignetting) are applied as in the station.
+Deterministic for a seed: frame i draws from default_rng([seed, i]) (whether it has task poses
+from default_rng([seed, i, 1])) and its chunk's light from default_rng([seed, 10**6 + chunk]).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ __all__ = ["augment", "generate", "render_frame", "tissue_texture"]
 
 CHUNK = 25
 RAW_SHARE = 0.15  # frames left as the station renders them (no image-space randomization)
+TASK_SHARE = 0.25  # frames with the tools where the closed loop's scene has them (task poses)
 
 
 def _station(scenario: Scenario, light_rng: np.random.Generator):
@@ -48,20 +52,30 @@ def _station(scenario: Scenario, light_rng: np.random.Generator):
 
 
 def render_frame(station, context, rng: np.random.Generator, model: EndoscopeModel,
-                 scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+                 scenario: Scenario, task_pose: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Pose the scene at random, render the left camera: (BGR image, tool mask: 0 background,
-    1 shaft, 2 jaws)."""
+    1 shaft, 2 jaws). task_pose: both tools where the closed loop's scene has them (the
+    simulated surgeon's LASTT plan at a random time, or the station's hold poses) and the scope
+    tilted up to 0.55 rad, so that the tools also lie in zone C and at the rim; otherwise the jaw
+    tips are drawn over the view (_tip_in_view)."""
     from endo_drake.stations.grasper import grasper_q
-    from endo_drake.stations.sim import body_labels
 
     plant = station.GetSubsystemByName("plant")
     pc = plant.GetMyContextFromRoot(context)
     arm = plant.GetModelInstanceByName("virtuose6d")
-    q_scope = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(0.05, 0.11),
-                        rng.uniform(-0.3, 0.3)])
+    if task_pose:  # tilted up to 0.55 rad in any direction, uniform over that disc
+        tilt, direction = 0.55 * np.sqrt(rng.uniform()), rng.uniform(-np.pi, np.pi)
+        pitch_yaw = tilt * np.array([np.cos(direction), np.sin(direction)])
+    else:
+        pitch_yaw = rng.uniform(-0.3, 0.3, 2)
+    q_scope = np.array([*pitch_yaw, rng.uniform(0.05, 0.11), rng.uniform(-0.3, 0.3)])
     q_arm = _arm_for(plant, q_scope, model, scenario)
     if q_arm is not None:
         plant.SetPositions(pc, arm, q_arm)
+    if task_pose:
+        for side, q in _task_grasper_q(plant, pc, rng, scenario).items():
+            plant.SetPositions(pc, plant.GetModelInstanceByName(f"{side}_grasper"), q)
+        return _render(station, context, plant)
     camera = plant.GetFrameByName("camera")
     half_fov = np.tan(np.deg2rad(scenario.endoscope.field_of_view_deg) / 2.0)
     n_tools = int(rng.choice([0, 1, 2], p=[0.4, 0.3, 0.3]))
@@ -80,6 +94,37 @@ def render_frame(station, context, rng: np.random.Generator, model: EndoscopeMod
             q = np.array([0.0, 0.0, 0.011, 0.0, 0.0, 0.0])  # pulled back to its trocar
         plant.SetPositions(pc, g, np.clip(q, [-1.2, -1.2, 0.011, -3.1, 0, 0],
                                           [1.2, 1.2, 0.3, 3.1, 0.8, 0.8]))
+    return _render(station, context, plant)
+
+
+def _task_grasper_q(plant, pc, rng: np.random.Generator, scenario: Scenario
+                    ) -> dict[str, np.ndarray]:
+    """Both graspers' joints as in the closed loop's scene: in half the frames the station's
+    hold poses (the scene without surgeon), else the simulated surgeon's LASTT plan (a random
+    seed) at a random time of one pass."""
+    from endo_drake.stations.surgeon import SimulatedSurgeon
+    from endo_drake.surgeon import plan_lastt
+
+    st, sur = scenario.station, scenario.surgeon
+    if rng.random() < 0.5:
+        return {side: np.asarray(getattr(st, f"{side}_grasper_q"), float)
+                for side in ("left", "right")}
+    plan = plan_lastt(int(rng.integers(0, 2**31)), sur.pins, sur.speed_m_s, sur.pause_s,
+                      sur.fast_move_probability, sur.fast_speed_m_s, sur.dominant)
+    X_WG = {side: plant.CalcRelativeTransform(
+        pc, plant.world_frame(),
+        plant.GetFrameByName("trocar", plant.GetModelInstanceByName(f"{side}_grasper")))
+        for side in ("left", "right")}
+    surgeon = SimulatedSurgeon(plan, X_WG)
+    t = float(rng.uniform(0.0, plan.duration))
+    return {side: surgeon.q(side, t) for side in ("left", "right")}
+
+
+def _render(station, context, plant) -> tuple[np.ndarray, np.ndarray]:
+    """The left camera's BGR image through the station's optics and its tool mask (0, 1 shaft,
+    2 jaws), inside the optics' disc."""
+    from endo_drake.stations.sim import body_labels
+
     cam = station.GetSubsystemByName("left_camera")
     sensor = cam.sensor()  # the continuous sensor inside the discrete one: renders on Eval
     sensor_ctx = cam.GetSubsystemContext(sensor, cam.GetMyContextFromRoot(context))
@@ -237,7 +282,7 @@ def tissue_texture(size: tuple[int, int], rng: np.random.Generator) -> np.ndarra
 
 
 def _chunk(args) -> list[tuple[str, int]]:
-    seed, chunk, first, count, out, scenario_yaml, raw_share = args
+    seed, chunk, first, count, out, scenario_yaml, raw_share, task_share = args
     from pydrake.common.yaml import yaml_load_typed
 
     scenario = yaml_load_typed(schema=Scenario, data=scenario_yaml)
@@ -248,7 +293,8 @@ def _chunk(args) -> list[tuple[str, int]]:
     written = []
     for i in range(first, first + count):
         rng = np.random.default_rng([seed, i])
-        image, mask = render_frame(station, context, rng, model, scenario)
+        task_pose = bool(np.random.default_rng([seed, i, 1]).random() < task_share)
+        image, mask = render_frame(station, context, rng, model, scenario, task_pose)
         image, mask = augment(image, mask, rng, raw_share)
         name = f"{i:06d}"
         cv2.imwrite(str(out / "images" / f"{name}.png"), image)
@@ -259,12 +305,14 @@ def _chunk(args) -> list[tuple[str, int]]:
 
 def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
              scenario: Scenario | None = None, progress: bool = True,
-             raw_share: float = RAW_SHARE) -> dict:
+             raw_share: float = RAW_SHARE, task_share: float = TASK_SHARE) -> dict:
     """Render `frames` frames into out_dir/images and out_dir/masks; write manifest.json.
     raw_share: the fraction of frames left as the station renders them (1.0: a set of the
-    closed loop's own look, e.g. to validate on)."""
-    if not 0.0 <= raw_share <= 1.0:
-        raise ValueError(f"raw_share must be in [0, 1], got {raw_share}")
+    closed loop's own look, e.g. to validate on). task_share: the fraction of frames with the
+    tools where the closed loop's scene has them (render_frame's task_pose)."""
+    for name, share in (("raw_share", raw_share), ("task_share", task_share)):
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f"{name} must be in [0, 1], got {share}")
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "masks").mkdir(parents=True, exist_ok=True)
@@ -273,7 +321,8 @@ def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
     scen = load_scenario("default", overrides=overrides) if scenario is None else base
     scen.surgeon.enabled = False
     text = scenario_to_yaml(scen)
-    jobs = [(seed, c, c * CHUNK, min(CHUNK, frames - c * CHUNK), out, text, raw_share)
+    jobs = [(seed, c, c * CHUNK, min(CHUNK, frames - c * CHUNK), out, text, raw_share,
+             task_share)
             for c in range((frames + CHUNK - 1) // CHUNK)]
     t0, done, results = time.perf_counter(), 0, []
     ctx = multiprocessing.get_context("spawn")
@@ -289,6 +338,7 @@ def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
     if progress:
         print(file=sys.stderr)
     manifest = {"seed": seed, "frames": frames, "raw_share": raw_share,
+                "task_share": task_share,
                 "with_tools": sum(t for _, t in results),
                 "without_tools": sum(1 - t for _, t in results), "scenario": text,
                 "generator": "endo_drake.stations.dataset"}

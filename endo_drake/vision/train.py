@@ -112,6 +112,7 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         model.train()
         t0, losses = time.perf_counter(), []
         batches = list(_batches(len(X), cfg.batch, rng))
+        drawn = -1
         for b, idx in enumerate(batches):
             x, y = _scaled(X[idx]).to(device), Y[idx].to(device).long()
             if cfg.flips:
@@ -124,8 +125,9 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
             loss.backward()
             optimizer.step()
             losses.append(float(loss.detach()))
-            if progress:
-                done = int(30 * (b + 1) / len(batches))
+            done = int(30 * (b + 1) / len(batches))
+            if progress and done > drawn:  # redrawn 31 times an epoch, not after every batch
+                drawn = done
                 print(f"\repoch {epoch + 1}/{cfg.epochs} [{'#' * done}{'-' * (30 - done)}] "
                       f"loss {np.mean(losses):.4f}", end="", file=sys.stderr, flush=True)
         schedule.step()
