@@ -87,6 +87,22 @@ def test_endoscopic_look_and_both_tools_in_view(station):
     del rim
 
 
+def test_the_floor_shows_its_tissue_coloured_tiles(station):
+    """The floor is one textured mesh (sdf/trainer_floor.*): its pixels are reds and pinks
+    that vary from tile to tile (a texture that failed to load renders one flat colour)."""
+    ctx = context(station)
+    img, label = render(station, ctx)
+    names = body_labels(station.GetSubsystemByName("plant"))
+    trainer = [v for v, n in names.items() if n == "lastt_trainer/box"]
+    rgb = img[..., :3].astype(int)
+    floor = np.isin(label, trainer) & (rgb[..., 0] > rgb[..., 2] + 30)  # the red tiles
+    assert floor.sum() > 2000, floor.sum()
+    tiles = rgb[floor]
+    assert (tiles[:, 0] > tiles[:, 1]).mean() > 0.9  # red over green: tissue, not white or grey
+    hue = tiles[:, 2] / tiles[:, 0]  # blue against red differs from tile to tile
+    assert np.percentile(hue, 90) - np.percentile(hue, 10) > 0.1
+
+
 def test_true_tip_pixels_are_labelled_as_their_jaw(station):
     rng = np.random.default_rng(4)
     plant = station.GetSubsystemByName("plant")
