@@ -102,22 +102,20 @@ def _task_grasper_q(plant, pc, rng: np.random.Generator, scenario: Scenario
     """Both graspers' joints as in the closed loop's scene: in half the frames the station's
     hold poses (the scene without surgeon), else the simulated surgeon's LASTT plan (a random
     seed) at a random time of one pass."""
-    from endo_drake.stations.surgeon import SimulatedSurgeon
-    from endo_drake.surgeon import plan_lastt
+    from endo_drake.stations.sim import surgeon_plan
+    from endo_drake.stations.surgeon import plan_grasper_q
 
-    st, sur = scenario.station, scenario.surgeon
     if rng.random() < 0.5:
-        return {side: np.asarray(getattr(st, f"{side}_grasper_q"), float)
+        return {side: np.asarray(getattr(scenario.station, f"{side}_grasper_q"), float)
                 for side in ("left", "right")}
-    plan = plan_lastt(int(rng.integers(0, 2**31)), sur.pins, sur.speed_m_s, sur.pause_s,
-                      sur.fast_move_probability, sur.fast_speed_m_s, sur.dominant)
-    X_WG = {side: plant.CalcRelativeTransform(
-        pc, plant.world_frame(),
-        plant.GetFrameByName("trocar", plant.GetModelInstanceByName(f"{side}_grasper")))
-        for side in ("left", "right")}
-    surgeon = SimulatedSurgeon(plan, X_WG)
-    t = float(rng.uniform(0.0, plan.duration))
-    return {side: surgeon.q(side, t) for side in ("left", "right")}
+    plan = surgeon_plan(scenario, seed=int(rng.integers(0, 2**31)))
+    t = np.array([rng.uniform(0.0, plan.duration)])
+    q = {}
+    for side in ("left", "right"):
+        trocar = plant.GetFrameByName("trocar", plant.GetModelInstanceByName(f"{side}_grasper"))
+        X_GW = plant.CalcRelativeTransform(pc, trocar, plant.world_frame())
+        q[side] = plan_grasper_q(plan, side, X_GW, t)[0]
+    return q
 
 
 def _render(station, context, plant) -> tuple[np.ndarray, np.ndarray]:

@@ -54,11 +54,11 @@ from endo_drake.stations.fixture import (
     endoscope_q,
 )
 from endo_drake.stations.surgeon import SimulatedSurgeon
-from endo_drake.surgeon import plan_lastt
+from endo_drake.surgeon import SurgeonPlan, plan_lastt
 
 __all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "add_trainer_and_graspers",
            "body_labels", "fix_inputs",
-           "incision_frame", "rendered_camera_info", "solve_arm", "tip_reference"]
+           "incision_frame", "rendered_camera_info", "solve_arm", "surgeon_plan", "tip_reference"]
 
 
 def fix_inputs(station: Diagram, context, tip_velocity=(0.0, 0.0, 0.0), roll_rate: float = 0.0,
@@ -288,6 +288,13 @@ def _add_arm_and_scope(plant: MultibodyPlant, parser: Parser, scenario: Scenario
     return arm, scope
 
 
+def surgeon_plan(scenario: Scenario, seed: int | None = None) -> SurgeonPlan:
+    """The scenario's LASTT plan for the simulated surgeon (seed: instead of surgeon.seed)."""
+    sur = scenario.surgeon
+    return plan_lastt(sur.seed if seed is None else seed, sur.pins, sur.speed_m_s, sur.pause_s,
+                      sur.fast_move_probability, sur.fast_speed_m_s, sur.dominant)
+
+
 def add_trainer_and_graspers(plant: MultibodyPlant, parser: Parser) -> dict:
     """The LASTT trainer and the left and right graspers welded at their incisions; returns
     {side: model instance}."""
@@ -402,8 +409,7 @@ def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram
 
     sur = scenario.surgeon
     if sur.enabled:
-        plan = plan_lastt(sur.seed, sur.pins, sur.speed_m_s, sur.pause_s,
-                          sur.fast_move_probability, sur.fast_speed_m_s, sur.dominant)
+        plan = surgeon_plan(scenario)
         context = plant.CreateDefaultContext()
         X_WG = {side: plant.CalcRelativeTransform(context, plant.world_frame(),
                                                   plant.GetFrameByName("trocar", g))

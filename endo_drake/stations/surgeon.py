@@ -9,10 +9,19 @@ from pydrake.systems.framework import LeafSystem
 from endo_drake.stations.grasper import grasper_q_many
 from endo_drake.surgeon import SurgeonPlan
 
-__all__ = ["SimulatedSurgeon"]
+__all__ = ["SimulatedSurgeon", "plan_grasper_q"]
 
 #: Samples computed at once (vectorised) when the run reaches them.
 _BLOCK = 256
+
+
+def plan_grasper_q(plan: SurgeonPlan, side: str, X_GW: RigidTransform, times: np.ndarray
+                   ) -> np.ndarray:
+    """Grasper joint values (n, 6) of a hand of the plan at the times (n,), s; X_GW: the
+    world in the grasper's trocar frame."""
+    p_W, _, opening = plan.evaluate_many(side, times)
+    p_G = p_W @ X_GW.rotation().matrix().T + X_GW.translation()
+    return grasper_q_many(p_G, opening)
 
 
 class SimulatedSurgeon(LeafSystem):
@@ -39,10 +48,7 @@ class SimulatedSurgeon(LeafSystem):
 
     def q_many(self, side: str, times: np.ndarray) -> np.ndarray:
         """Grasper joint values (n, 6) at the times (n,), s."""
-        p_W, _, opening = self.plan.evaluate_many(side, times)
-        X = self.X_GW[side]
-        p_G = p_W @ X.rotation().matrix().T + X.translation()
-        return grasper_q_many(p_G, opening)
+        return plan_grasper_q(self.plan, side, self.X_GW[side], times)
 
     def desired_many(self, side: str, times: np.ndarray) -> np.ndarray:
         """[q; v] (n, 12) at the times, v by a central difference of q over 2 ms (forward
