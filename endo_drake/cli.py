@@ -285,7 +285,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     log = train(X, Y, args.out, model_config,
                 TrainConfig(epochs=args.epochs, lr=args.lr, halve_every=args.halve_every,
                             batch=args.batch, device=args.device, seed=args.seed,
-                            optimizer=args.optimizer),
+                            optimizer=args.optimizer, augment=args.augment),
                 val_images=val[0], val_masks=val[1], resume=args.resume,
                 init_weights=args.init)
     last = log[-1]
@@ -663,6 +663,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--device", default="cpu")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--resume", action="store_true", help="continue from --out/last.pt")
+    tr.add_argument("--augment", action="store_true",
+                    help="online augmentation of every batch: rotation about the disc's "
+                         "centre, zoom, brightness, contrast, gamma, saturation, hue")
     tr.add_argument("--init", default=None, metavar="WEIGHTS",
                     help="start from this weights file (fine-tuning)")
     _add_out(tr, "train")

@@ -281,6 +281,9 @@ class StationConfig:
     light_intensity: float = _field(1.6, gt=0.0)
     light_cone_deg: float = _field(75.0, gt=0.0, lt=180.0)
     light_attenuation_quadratic: float = _field(12.0, ge=0.0)
+    # Diffuse colour (RGB, 0..1) of the graspers' shafts: black plastic by default; a light
+    # grey renders steel instruments (the segmentation data set draws both).
+    grasper_shaft_rgb: list[float] = _field([0.07, 0.07, 0.08], ge=0.0, le=1.0, length=3)
     # Grasper joints (pivot_y, pivot_x, insertion m, roll, jaw_a, jaw_b) held until the
     # simulated surgeon drives them; the defaults put both tips in view.
     left_grasper_q: list[float] = _field([0.4967, 0.5953, 0.1928, 0.0, 0.3, 0.3], ge=-3.2, le=3.2,

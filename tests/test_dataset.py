@@ -23,6 +23,7 @@ def test_generation_writes_pairs_and_a_manifest(small_set):
     assert manifest["frames"] == 6 and manifest["with_tools"] + manifest["without_tools"] == 6
     data = json.loads((out / "manifest.json").read_text())
     assert data["seed"] == 3 and data["raw_share"] == 0.15 and data["task_share"] == 0.25
+    assert data["steel_shaft_share"] == 0.5 and data["near_share"] == 0.25
     assert "station" in data["scenario"]
     pairs = find_pairs(out)
     assert len(pairs) == 6
@@ -72,6 +73,36 @@ def test_rendered_frames_are_lit_like_the_station_camera():
     assert tools > 0 and jaws > 0
 
 
+def test_the_scenario_colours_the_shafts_and_the_data_set_draws_steel_ones():
+    """station.grasper_shaft_rgb is what the camera renders; half the chunks get light grey."""
+    from endo_drake.scenario import ScenarioError, load_scenario
+    from endo_drake.stations.dataset import _draw_chunk_look, render_frame
+    from endo_drake.stations.sim import MakeSimStation
+
+    shafts = {}
+    for rgb in ([0.07, 0.07, 0.08], [0.7, 0.7, 0.72]):
+        scenario = load_scenario("default", overrides={
+            "surgeon.enabled": False, "station.render_cameras": True,
+            "station.grasper_shaft_rgb": rgb})
+        station = MakeSimStation(scenario)
+        context = station.CreateDefaultContext()
+        pixels = []
+        for i in range(6):
+            image, mask = render_frame(station, context, np.random.default_rng([3, i]),
+                                       scenario.endoscope.model(), scenario)
+            pixels.append(image[mask == 1])
+        shafts[rgb[0]] = np.concatenate(pixels).mean()
+    assert shafts[0.7] > shafts[0.07] + 40, shafts
+    with pytest.raises(ScenarioError, match="grasper_shaft_rgb"):
+        load_scenario("default", overrides={"station.grasper_shaft_rgb": [1.5, 0, 0]})
+    station_config = load_scenario("default").station
+    steel = []
+    for chunk in range(40):
+        _draw_chunk_look(station_config, np.random.default_rng([9, chunk]))
+        steel.append(station_config.grasper_shaft_rgb[2] > 0.2)
+    assert 0.3 < np.mean(steel) < 0.7
+
+
 def test_tool_tips_cover_the_whole_view_out_to_its_rim():
     """Tips are drawn over the image's disc (zone C and the rim included), never behind it."""
     from endo_drake.stations.dataset import _tip_in_view
@@ -80,7 +111,8 @@ def test_tool_tips_cover_the_whole_view_out_to_its_rim():
     tips = np.array([_tip_in_view(np.random.default_rng([7, i]), half_fov)
                      for i in range(2000)])
     r = np.hypot(tips[:, 0], tips[:, 1]) / tips[:, 2] / half_fov  # fraction of the radius
-    assert (tips[:, 2] >= 0.03).all() and (tips[:, 2] <= 0.11).all()
+    assert (tips[:, 2] >= 0.018).all() and (tips[:, 2] <= 0.11).all()
+    assert 0.11 < (tips[:, 2] < 0.03).mean() < 0.16  # near: 0.25 * 12 / 22 below 3 cm
     assert r.max() <= 1.0 and r.max() > 0.97
     assert 0.25 < (r > 0.6).mean() < 0.33  # zone C: outside 60 % of the radius
     angles = np.arctan2(tips[:, 1], tips[:, 0])  # all around the centre

@@ -157,3 +157,41 @@ def test_shipped_weights_segment_a_rendered_frame_of_the_default_scene():
     # metal shafts, which scored 0.8+ on those): the misses are the thin shafts' edges in the
     # dark rim
     assert (pred & truth).sum() / (pred | truth).sum() >= 0.75
+
+
+def test_online_augmentation_moves_image_and_mask_together_and_keeps_the_disc():
+    from endo_drake.vision.augmentation import Augmentation, augment_batch
+    X, Y = frames(6)
+    yy, xx = np.mgrid[:64, :64]
+    disc = torch.from_numpy((xx - 31.5) ** 2 + (yy - 31.5) ** 2 <= 30.0 ** 2)
+    x = torch.from_numpy(X) * disc
+    y = torch.from_numpy(Y).long() * disc
+    geometric = Augmentation(brightness=(1, 1), contrast=(1, 1), gamma=(1, 1),
+                             saturation=(1, 1), grey_share=0.0, max_hue=0.0)
+    xa, ya = augment_batch(x, y, np.random.default_rng(3), geometric)
+    assert xa.shape == x.shape and ya.shape == y.shape and ya.dtype == y.dtype
+    assert not torch.equal(ya, y)  # the masks did move
+    # The tool pixels (bright grey) are where the moved mask says, the tissue (red) elsewhere.
+    grey = (xa.amax(dim=1) - xa.amin(dim=1)) < 0.5 * xa.amax(dim=1)
+    lit = xa.amax(dim=1) > 0.05
+    agree = ((grey & lit) == (ya > 0))[lit]
+    assert agree.float().mean() > 0.95
+    # Without zoom, a rotation about the centre keeps the black surround black.
+    xr, _ = augment_batch(x, y, np.random.default_rng(4), Augmentation(zoom_share=0.0))
+    outside = torch.from_numpy((xx - 31.5) ** 2 + (yy - 31.5) ** 2 > 31.5 ** 2)
+    assert xr[:, :, outside].max() == 0.0 and xr[:, :, ~disc].max() < xr.max()
+    # Deterministic for a generator's state; photometry alone leaves the masks alone.
+    again, _ = augment_batch(x, y, np.random.default_rng(3), geometric)
+    assert torch.equal(again, xa)
+    changed, same = augment_batch(x, y, np.random.default_rng(5),
+                                  Augmentation(max_rotation=0.0, zoom_share=0.0))
+    assert torch.equal(same, y) and (changed - x).abs().mean() > 0.01
+    with pytest.raises(ValueError, match="masks"):
+        augment_batch(x, y[:, :32], np.random.default_rng(0))
+
+
+def test_training_with_online_augmentation_learns(tmp_path):
+    X, Y = frames(8)
+    log = train(X, Y, tmp_path, TINY, TrainConfig(epochs=12, lr=0.05, augment=True),
+                val_images=X, val_masks=Y, progress=False)
+    assert log[-1]["loss"] < 0.8 * log[0]["loss"] and log[-1]["val_iou"] > 0.3

@@ -91,6 +91,7 @@ station:                      # the simulated station (ours: geometry of the sce
   light_intensity: 1.6                     # the spot light on the scope
   light_cone_deg: 75.0
   light_attenuation_quadratic: 12.0        # 1/m^2
+  grasper_shaft_rgb: [0.07, 0.07, 0.08]    # black plastic shafts (light grey: steel)
   # Grasper joints (pivot_y, pivot_x, insertion, roll, jaw_a, jaw_b) when the surgeon is off:
   # tips 18 mm left and right of the view's centre at 8 cm (stations.grasper.grasper_q).
   left_grasper_q: [0.4967, 0.5953, 0.1928, 0.0, 0.3, 0.3]

@@ -7,7 +7,9 @@ poses), both graspers where the closed loop's scene has them (the simulated surg
 plan at a random time, or the station's hold poses) and the scope tilted up to 0.55 rad, so
 that the task's own tool views, in zone C and at the rim, are in the data; rendered left
 images and tool masks from the label image. Randomized: the light on the scope (intensity,
-cone, attenuation) per chunk of frames; in the image (all but 15 % of the frames, which stay
+cone, attenuation) and the shafts' colour (black plastic, or in half the chunks light grey
+steel, shaded by the renderer) per chunk of frames; a quarter of the drawn tools close to the
+scope (jaw tips 1.8-4 cm away); in the image (all but 15 % of the frames, which stay
 as the station renders them): the background (the trainer with a tissue hue, or in half the
 frames a procedural tissue texture with fat-like bright regions and glints, lit by the
 render's smoothed light), the instrument material (as rendered, black plastic, dull metal,
@@ -38,17 +40,31 @@ __all__ = ["augment", "generate", "render_frame", "tissue_texture"]
 CHUNK = 25
 RAW_SHARE = 0.15  # frames left as the station renders them (no image-space randomization)
 TASK_SHARE = 0.25  # frames with the tools where the closed loop's scene has them (task poses)
+STEEL_SHAFT_SHARE = 0.5  # chunks rendered with light grey (steel) shafts instead of black
+NEAR_SHARE = 0.25  # tools with their jaw tips 1.8-4 cm from the lens (large in the view)
 
 
 def _station(scenario: Scenario, light_rng: np.random.Generator):
-    """A station without surgeon, with the chunk's random light on the scope."""
+    """A station without surgeon, with the chunk's random light and shafts (_draw_chunk_look)."""
     from endo_drake.stations.sim import MakeSimStation
 
-    st = scenario.station
+    _draw_chunk_look(scenario.station, light_rng)
+    return MakeSimStation(scenario)
+
+
+def _draw_chunk_look(st, light_rng: np.random.Generator) -> None:
+    """Set a chunk's random light on the scope (intensity, cone, attenuation) and the graspers'
+    shaft colour (black, or in STEEL_SHAFT_SHARE of the chunks light grey steel) in a
+    StationConfig."""
     st.light_intensity = float(light_rng.uniform(0.9, 2.4))
     st.light_cone_deg = float(light_rng.uniform(55.0, 85.0))
     st.light_attenuation_quadratic = float(light_rng.uniform(4.0, 20.0))
-    return MakeSimStation(scenario)
+    if light_rng.random() < STEEL_SHAFT_SHARE:  # steel instruments, shaded as rendered
+        grey = float(light_rng.uniform(0.25, 0.8))
+        st.grasper_shaft_rgb = [grey * float(light_rng.uniform(0.93, 1.0)),
+                                grey * float(light_rng.uniform(0.96, 1.0)), grey]
+    else:
+        st.grasper_shaft_rgb = [0.07, 0.07, 0.08]
 
 
 def render_frame(station, context, rng: np.random.Generator, model: EndoscopeModel,
@@ -142,10 +158,12 @@ def _tip_in_view(rng: np.random.Generator, half_fov: float) -> np.ndarray:
     """A jaw tip position (m, camera frame {C}: z along the view) anywhere over the image's
     disc, denser at the centre: the off-axis radius is u ** 1.5 of the disc's (u uniform), so
     29 % of the tips lie in zone C, out to the rim where a tool enters the view; depth 3 to
-    11 cm. half_fov: tan of half the field of view."""
+    11 cm, or 1.8 to 4 cm in NEAR_SHARE of the tools (close to the scope, large in the view,
+    as real instruments often are). half_fov: tan of half the field of view."""
     r = rng.uniform() ** 1.5 * half_fov  # tan of the angle off the axis
     angle = rng.uniform(-np.pi, np.pi)
-    depth = rng.uniform(0.03, 0.11)
+    near = rng.random() < NEAR_SHARE
+    depth = rng.uniform(0.018, 0.04) if near else rng.uniform(0.03, 0.11)
     return depth * np.array([r * np.cos(angle), r * np.sin(angle), 1.0])
 
 
@@ -336,7 +354,8 @@ def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
     if progress:
         print(file=sys.stderr)
     manifest = {"seed": seed, "frames": frames, "raw_share": raw_share,
-                "task_share": task_share,
+                "task_share": task_share, "steel_shaft_share": STEEL_SHAFT_SHARE,
+                "near_share": NEAR_SHARE,
                 "with_tools": sum(t for _, t in results),
                 "without_tools": sum(1 - t for _, t in results), "scenario": text,
                 "generator": "endo_drake.stations.dataset"}

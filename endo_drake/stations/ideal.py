@@ -147,7 +147,7 @@ def MakeIdealStation(scenario: Scenario, time_step: float = 0.01) -> Diagram:
     plant = MultibodyPlant(0.0)
     parser = Parser(plant)
     register_package(parser.package_map())
-    graspers = add_trainer_and_graspers(plant, parser)
+    graspers = add_trainer_and_graspers(plant, parser, scenario.station.grasper_shaft_rgb)
     plant.Finalize()
 
     q_init, home = np.asarray(st.initial_q, float), np.asarray(st.home_q, float)

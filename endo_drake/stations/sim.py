@@ -11,6 +11,7 @@ trainer.
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from collections.abc import Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -295,11 +296,12 @@ def surgeon_plan(scenario: Scenario, seed: int | None = None) -> SurgeonPlan:
                       sur.fast_move_probability, sur.fast_speed_m_s, sur.dominant)
 
 
-def add_trainer_and_graspers(plant: MultibodyPlant, parser: Parser) -> dict:
-    """The LASTT trainer and the left and right graspers welded at their incisions; returns
-    {side: model instance}."""
+def add_trainer_and_graspers(plant: MultibodyPlant, parser: Parser,
+                             shaft_rgb: Sequence[float] = (0.07, 0.07, 0.08)) -> dict:
+    """The LASTT trainer and the left and right graspers welded at their incisions, their
+    shafts of diffuse colour shaft_rgb (RGB, 0..1); returns {side: model instance}."""
     (trainer,) = parser.AddModels(url="package://endo_drake/lastt_trainer.sdf")
-    grasper_sdf = (SDF_DIR / "grasper.sdf").read_text()
+    grasper_sdf = _grasper_sdf(shaft_rgb)
     graspers = {}
     for side in ("left", "right"):
         (g,) = parser.AddModelsFromString(
@@ -309,6 +311,15 @@ def add_trainer_and_graspers(plant: MultibodyPlant, parser: Parser) -> dict:
                          plant.GetFrameByName("trocar", g))
         graspers[side] = g
     return graspers
+
+
+def _grasper_sdf(shaft_rgb: Sequence[float]) -> str:
+    """grasper.sdf with the shaft's diffuse colour set."""
+    root = ET.parse(SDF_DIR / "grasper.sdf").getroot()
+    (diffuse,) = [v.find("material/diffuse") for v in root.iter("visual")
+                  if v.get("name") == "shaft"]
+    diffuse.text = " ".join(f"{float(c):g}" for c in shaft_rgb) + " 1"
+    return ET.tostring(root, encoding="unicode")
 
 
 def rendered_camera_info(scenario: Scenario) -> CameraInfo:
@@ -362,7 +373,7 @@ def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram
     parser = Parser(plant)
     register_package(parser.package_map())
     arm, scope = _add_arm_and_scope(plant, parser, scenario)
-    graspers = add_trainer_and_graspers(plant, parser)
+    graspers = add_trainer_and_graspers(plant, parser, st.grasper_shaft_rgb)
     tip = plant.GetFrameByName("tip", scope)
     model = scenario.endoscope.model()
     camera = plant.AddFrame(FixedOffsetFrame("camera", tip, RigidTransform(model.X_TC)))

@@ -1,7 +1,8 @@
 """Training the U-Net (seed: "Instrument segmentation"): SGD with momentum 0.9 or Adam (the
 paper names no optimizer), LR halved every `halve_every` epochs, batch 4, left-right flips,
-soft IoU loss; validation tool IoU every epoch; checkpoints (last.pt to resume, best.pt = the
-weights file), a CSV/JSON log and a loss curve PNG."""
+optionally online augmentation (`vision.augmentation`: rotation, zoom, photometry), soft IoU
+loss; validation tool IoU every epoch; checkpoints (last.pt to resume, best.pt = the weights
+file), a CSV/JSON log and a loss curve PNG."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from endo_drake.vision.augmentation import augment_batch
 from endo_drake.vision.segmentation import save_weights
 from endo_drake.vision.unet import COMPACT, UNet, UNetConfig, deepen, soft_iou_loss
 
@@ -32,6 +34,7 @@ class TrainConfig:
     momentum: float = 0.9
     optimizer: str = "sgd"  # "sgd" (with momentum) or "adam"
     flips: bool = True
+    augment: bool = False  # online rotation, zoom and photometry (vision.augmentation)
     seed: int = 0
     device: str = "cpu"
 
@@ -119,6 +122,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
                 flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
                 x[flip] = x[flip].flip(-1)
                 y[flip] = y[flip].flip(-1)
+            if cfg.augment:
+                x, y = augment_batch(x, y, rng)
             x = x.contiguous(memory_format=torch.channels_last)
             optimizer.zero_grad()
             loss = soft_iou_loss(model(x), y)
