@@ -175,7 +175,12 @@ def summary_plots(rows: list[dict], out: str | Path) -> Path | None:
         return None
     fig, axes = plt.subplots(2, len(fields), figsize=(4 * len(fields), 6), squeeze=False)
     for j, field in enumerate(fields):
-        x = [float(r[field]) for r in good]
+        values = [r[field] for r in good]
+        try:
+            x, names = [float(v) for v in values], None
+        except (TypeError, ValueError):  # a field of names (servo.method=hybrid,pbvs): categories
+            names = sorted({str(v) for v in values})
+            x = [names.index(str(v)) for v in values]
         for i, (metric, label) in enumerate((("image_A", "image zone A presence"),
                                              ("median_correction_image_s",
                                               "median image correction (s)"))):
@@ -183,6 +188,8 @@ def summary_plots(rows: list[dict], out: str | Path) -> Path | None:
             axes[i, j].plot(x, y, "o")
             axes[i, j].set_xlabel(field[4:])
             axes[i, j].set_ylabel(label)
+            if names is not None:
+                axes[i, j].set_xticks(range(len(names)), names)
     fig.tight_layout()
     path = Path(out) / "sweep.png"
     fig.savefig(path, dpi=100)

@@ -71,3 +71,11 @@ def test_sweep_cli(tmp_path, capsys):
     assert (tmp_path / "sweep.png").is_file()
     assert main(["sweep", "--out", str(tmp_path)]) == 2
     assert main(["sweep", "--param", "servo.nope=1", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_summary_plot_of_a_field_of_names(tmp_path):
+    """A swept field of names (servo.method=hybrid,pbvs) is plotted as categories."""
+    rows = [{"set:servo.method": m, "image_A": a, "median_correction_image_s": c, "error": ""}
+            for m, a, c in (("hybrid", 0.8, 1.0), ("pbvs", 0.7, ""), ("hybrid", 0.9, 2.0))]
+    path = sweep.summary_plots(rows, tmp_path)
+    assert path == tmp_path / "sweep.png" and path.stat().st_size > 1000
