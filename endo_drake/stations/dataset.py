@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from endo_drake.kinematics import EndoscopeModel
-from endo_drake.scenario import Scenario, load_scenario, scenario_to_yaml
+from endo_drake.scenario import Scenario, StationConfig, load_scenario, scenario_to_yaml
 
 __all__ = ["augment", "generate", "render_frame", "tissue_texture"]
 
@@ -42,6 +42,7 @@ RAW_SHARE = 0.15  # frames left as the station renders them (no image-space rand
 TASK_SHARE = 0.25  # frames with the tools where the closed loop's scene has them (task poses)
 STEEL_SHAFT_SHARE = 0.5  # chunks rendered with light grey (steel) shafts instead of black
 NEAR_SHARE = 0.25  # tools with their jaw tips 1.8-4 cm from the lens (large in the view)
+_BLACK_SHAFT_RGB = tuple(StationConfig().grasper_shaft_rgb)  # the scene's own black plastic
 
 
 def _station(scenario: Scenario, light_rng: np.random.Generator):
@@ -64,7 +65,7 @@ def _draw_chunk_look(st, light_rng: np.random.Generator) -> None:
         st.grasper_shaft_rgb = [grey * float(light_rng.uniform(0.93, 1.0)),
                                 grey * float(light_rng.uniform(0.96, 1.0)), grey]
     else:
-        st.grasper_shaft_rgb = [0.07, 0.07, 0.08]
+        st.grasper_shaft_rgb = list(_BLACK_SHAFT_RGB)
 
 
 def render_frame(station, context, rng: np.random.Generator, model: EndoscopeModel,

@@ -297,9 +297,10 @@ def surgeon_plan(scenario: Scenario, seed: int | None = None) -> SurgeonPlan:
 
 
 def add_trainer_and_graspers(plant: MultibodyPlant, parser: Parser,
-                             shaft_rgb: Sequence[float] = (0.07, 0.07, 0.08)) -> dict:
+                             shaft_rgb: Sequence[float] | None = None) -> dict:
     """The LASTT trainer and the left and right graspers welded at their incisions, their
-    shafts of diffuse colour shaft_rgb (RGB, 0..1); returns {side: model instance}."""
+    shafts of diffuse colour shaft_rgb (RGB, 0..1; None: grasper.sdf's own); returns
+    {side: model instance}."""
     (trainer,) = parser.AddModels(url="package://endo_drake/lastt_trainer.sdf")
     grasper_sdf = _grasper_sdf(shaft_rgb)
     graspers = {}
@@ -313,8 +314,10 @@ def add_trainer_and_graspers(plant: MultibodyPlant, parser: Parser,
     return graspers
 
 
-def _grasper_sdf(shaft_rgb: Sequence[float]) -> str:
-    """grasper.sdf with the shaft's diffuse colour set."""
+def _grasper_sdf(shaft_rgb: Sequence[float] | None) -> str:
+    """grasper.sdf with the shaft's diffuse colour set (None: as the file has it)."""
+    if shaft_rgb is None:
+        return (SDF_DIR / "grasper.sdf").read_text()
     root = ET.parse(SDF_DIR / "grasper.sdf").getroot()
     (diffuse,) = [v.find("material/diffuse") for v in root.iter("visual")
                   if v.get("name") == "shaft"]
