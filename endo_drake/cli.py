@@ -251,8 +251,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 def _cmd_dataset(args: argparse.Namespace) -> int:
     from endo_drake.stations.dataset import generate
-    share = {k: v for k, v in (("raw_share", args.raw_share), ("task_share", args.task_share))
-             if v is not None}
+    share = {k: v for k, v in (("raw_share", args.raw_share), ("task_share", args.task_share),
+                               ("steel_share", args.steel_share),
+                               ("near_share", args.near_share)) if v is not None}
     m = generate(args.out, args.frames, seed=args.seed, workers=args.workers, **share)
     print(f"{m['frames']} frames ({m['with_tools']} with tools, {m['without_tools']} without) "
           f"in {args.out}")
@@ -274,10 +275,29 @@ def _load_set(folder: str, size: int):
     return images, masks, [p.name for p in pairs]
 
 
+def _bins(text: str) -> tuple[int, ...]:
+    """--context's value: 'none' or comma-separated cells per side (>= 1)."""
+    if text.strip().lower() == "none":
+        return ()
+    try:
+        bins = tuple(int(b) for b in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'none' or integers like 1,2,4, got "
+                                         f"{text!r}") from None
+    if not bins or min(bins) < 1:
+        raise argparse.ArgumentTypeError(f"cells per side must be >= 1, got {text!r}")
+    return bins
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from endo_drake.vision.train import TrainConfig, train
     from endo_drake.vision.unet import CONFIGS
     model_config = CONFIGS[args.config]
+    if args.levels is not None or args.context is not None:
+        import dataclasses
+        model_config = dataclasses.replace(
+            model_config, levels=args.levels or model_config.levels,
+            context_bins=model_config.context_bins if args.context is None else args.context)
     X, Y, _ = _load_set(args.data, model_config.input_size)
     val = _load_set(args.val, model_config.input_size)[:2] if args.val else (None, None)
     print(f"training {args.config} on {len(X)} frames"
@@ -285,7 +305,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     log = train(X, Y, args.out, model_config,
                 TrainConfig(epochs=args.epochs, lr=args.lr, halve_every=args.halve_every,
                             batch=args.batch, device=args.device, seed=args.seed,
-                            optimizer=args.optimizer, augment=args.augment),
+                            optimizer=args.optimizer, augment=args.augment,
+                            ema_decay=args.ema),
                 val_images=val[0], val_masks=val[1], resume=args.resume,
                 init_weights=args.init)
     last = log[-1]
@@ -645,6 +666,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fraction of frames with both tools where the closed loop's scene has "
                          "them (the simulated surgeon's plan or the hold poses) and the scope "
                          "tilted up to 0.55 rad (default: dataset.TASK_SHARE, 0.25)")
+    ds.add_argument("--steel-share", type=float, default=None,
+                    help="fraction of chunks (25 frames) with light grey steel shafts instead "
+                         "of black plastic (default: dataset.STEEL_SHAFT_SHARE, 0.5)")
+    ds.add_argument("--near-share", type=float, default=None,
+                    help="fraction of the randomly posed tools with their jaw tips 1.8-4 cm "
+                         "from the lens, large in the view (default: dataset.NEAR_SHARE, 0.25)")
     ds.set_defaults(func=_cmd_dataset)
 
     tr = sub.add_parser(
@@ -655,6 +682,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--data", required=True)
     tr.add_argument("--val", help="validation folder")
     tr.add_argument("--config", choices=["compact", "paper"], default="compact")
+    tr.add_argument("--levels", type=int, default=None,
+                    help="levels of the U-Net (default: the config's; compact 4, paper 5)")
+    tr.add_argument("--context", type=_bins, default=None, metavar="B,B,...",
+                    help="pyramid pooling at the bottleneck over b x b cells for each b "
+                         "(e.g. 1,2,4; 'none': without; default: the config's, none)")
     tr.add_argument("--epochs", type=int, default=100)
     tr.add_argument("--lr", type=float, default=1e-2)
     tr.add_argument("--halve-every", type=int, default=10)
@@ -666,6 +698,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--augment", action="store_true",
                     help="online augmentation of every batch: rotation about the disc's "
                          "centre, zoom, brightness, contrast, gamma, saturation, hue")
+    tr.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
+                    help="validate and save an exponential moving average of the weights, "
+                         "decay per step (e.g. 0.999; default 0: the weights themselves)")
     tr.add_argument("--init", default=None, metavar="WEIGHTS",
                     help="start from this weights file (fine-tuning)")
     _add_out(tr, "train")

@@ -9,6 +9,7 @@ import pytest
 from endo_drake.cli import main
 from endo_drake.stations.dataset import augment, generate
 from endo_drake.vision.datasets import DatasetError, find_pairs, load_pair
+from endo_drake.vision.segmentation import Segmenter
 
 
 @pytest.fixture(scope="module")
@@ -101,6 +102,9 @@ def test_the_scenario_colours_the_shafts_and_the_data_set_draws_steel_ones():
         _draw_chunk_look(station_config, np.random.default_rng([9, chunk]))
         steel.append(station_config.grasper_shaft_rgb[2] > 0.2)
     assert 0.3 < np.mean(steel) < 0.7
+    for share in (0.0, 1.0):  # generate(steel_share=...) sets every chunk's shafts
+        _draw_chunk_look(station_config, np.random.default_rng([9, 0]), share)
+        assert (station_config.grasper_shaft_rgb[2] > 0.2) == bool(share)
 
 
 def test_tool_tips_cover_the_whole_view_out_to_its_rim():
@@ -117,6 +121,9 @@ def test_tool_tips_cover_the_whole_view_out_to_its_rim():
     assert 0.25 < (r > 0.6).mean() < 0.33  # zone C: outside 60 % of the radius
     angles = np.arctan2(tips[:, 1], tips[:, 0])  # all around the centre
     assert np.histogram(angles, bins=4, range=(-np.pi, np.pi))[0].min() > 400
+    near = np.array([_tip_in_view(np.random.default_rng([7, i]), half_fov, near_share=1.0)
+                     for i in range(200)])
+    assert (near[:, 2] <= 0.04).all()  # generate(near_share=1): every tool close
 
 
 def test_task_poses_put_the_tools_where_the_closed_loop_has_them():
@@ -156,6 +163,9 @@ def test_task_poses_put_the_tools_where_the_closed_loop_has_them():
     assert hold > 0 and surgeon > 0 and in_c > 0, (hold, surgeon, in_c)
     with pytest.raises(ValueError, match="task_share"):
         generate("unused", 1, task_share=1.5)
+    for name in ("steel_share", "near_share"):
+        with pytest.raises(ValueError, match=name):
+            generate("unused", 1, **{name: -0.1})
 
 
 def test_augment_can_give_the_jaws_their_own_bright_metal():
@@ -244,3 +254,11 @@ def test_train_and_evaluate_cli(small_set, tmp_path, capsys):
     data = json.loads((tmp_path / "e.json").read_text())
     assert data["frames"] == 6 and len(data["per_frame"]) == 6
     assert "mean tool IoU" in capsys.readouterr().out
+    # --levels and --context change the config; a bad --context is refused by name
+    assert main(["train", "--data", str(out), "--epochs", "1", "--levels", "3", "--context",
+                 "1,2", "--out", str(tmp_path / "ctx")]) == 0
+    config = Segmenter.load(tmp_path / "ctx" / "best.pt").model.config
+    assert config.levels == 3 and config.context_bins == (1, 2)
+    with pytest.raises(SystemExit):
+        main(["train", "--data", str(out), "--context", "1,x", "--out", str(tmp_path / "b")])
+    assert "--context: expected 'none' or integers" in capsys.readouterr().err

@@ -1,5 +1,7 @@
 """U-Net, soft IoU loss, training, weights files and the Segmenter."""
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -109,6 +111,72 @@ def test_deepen_places_a_trained_model_in_one_with_more_levels(tmp_path):
     log = train(X, Y, tmp_path / "deep", deeper, TrainConfig(epochs=1), progress=False,
                 init_weights=path)
     assert len(log) == 1 and Segmenter.load(tmp_path / "deep" / "best.pt").model.config == deeper
+
+
+def test_bottleneck_context_starts_as_the_identity_and_sees_the_whole_image(tmp_path):
+    ctx = dataclasses.replace(TINY, context_bins=(1, 2))
+    torch.manual_seed(2)
+    source = UNet(TINY).eval()
+    model = UNet(ctx).eval()
+    model.load_state_dict(deepen(source.state_dict(), TINY, ctx))
+    x = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        assert torch.allclose(model(x), source(x), atol=1e-6)  # zero-initialized fuse
+        # Trained (non-zero fuse), a change in one corner of the bottleneck reaches the
+        # opposite one; the 3-level model without context sees about 40 pixels around a pixel.
+        torch.nn.init.normal_(model.context.fuse.weight)
+        f = torch.rand(1, 16, 16, 16)
+        g = f.clone()
+        g[..., :2, :2] += 1.0
+        assert (model.context(g) - model.context(f))[..., -2:, -2:].abs().amax(dim=1).min() > 1e-3
+        y = x.clone()
+        y[:, :, :8, :8] = 1.0 - y[:, :, :8, :8]
+        far = (slice(None), slice(None), slice(-4, None), slice(-4, None))
+        assert torch.equal(source(y)[far], source(x)[far])
+    # the config (with its bins) goes through a weights file; train() fine-tunes a model
+    # with context from weights without it
+    path = save_weights(model, tmp_path / "ctx.pt")
+    assert Segmenter.load(path).model.config == ctx
+    X, Y = frames(4)
+    log = train(X, Y, tmp_path / "tuned", ctx, TrainConfig(epochs=1), progress=False,
+                init_weights=save_weights(source, tmp_path / "plain.pt"))
+    assert len(log) == 1
+    with pytest.raises(ValueError, match="keeps its levels and bins"):
+        deepen(model.state_dict(), ctx, dataclasses.replace(ctx, context_bins=(1,)))
+    with pytest.raises(ValueError, match="context_bins"):
+        UNetConfig("bad", 4, 3, context_bins=(0, 2))
+
+
+def test_weight_average_is_kept_validated_saved_and_resumed(tmp_path):
+    from endo_drake.vision.train import _WeightAverage
+    torch.manual_seed(3)
+    a, b = UNet(TINY), UNet(TINY)
+    b.down[0][2].running_mean.fill_(2.0)
+    b.down[0][2].num_batches_tracked.fill_(7)
+    avg = _WeightAverage(a, 0.75)
+    avg.update(b)
+    got = avg.model.state_dict()
+    for key, va in a.state_dict().items():
+        vb = b.state_dict()[key]
+        want = 0.75 * va + 0.25 * vb if va.is_floating_point() else vb
+        assert torch.allclose(got[key], want), key
+    assert not next(avg.model.parameters()).requires_grad
+    X, Y = frames(6)
+    cfg = TrainConfig(epochs=1, lr=0.05, ema_decay=0.9)
+    log = train(X, Y, tmp_path, TINY, cfg, val_images=X, val_masks=Y, progress=False)
+    state = torch.load(tmp_path / "last.pt", weights_only=False)
+    saved = Segmenter.load(tmp_path / "best.pt").model.state_dict()
+    # best.pt (the first epoch's is always the best so far) is the average, not the weights
+    assert all(torch.equal(saved[k], v) for k, v in state["ema"].items())
+    assert not torch.equal(state["ema"]["head.weight"], state["model"]["head.weight"])
+    more = train(X, Y, tmp_path, TINY, dataclasses.replace(cfg, epochs=3), val_images=X,
+                 val_masks=Y, resume=True, progress=False)
+    assert [r["epoch"] for r in more] == [1, 2, 3] and more[:1] == log
+    resumed = torch.load(tmp_path / "last.pt", weights_only=False)["ema"]
+    assert not torch.equal(resumed["head.weight"], state["ema"]["head.weight"])
+    with pytest.raises(ValueError, match="ema_decay"):
+        train(X, Y, tmp_path / "bad", TINY, TrainConfig(epochs=1, ema_decay=1.0),
+              progress=False)
 
 
 def test_weights_round_trip_and_prediction_size(tmp_path):

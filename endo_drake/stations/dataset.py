@@ -45,22 +45,24 @@ NEAR_SHARE = 0.25  # tools with their jaw tips 1.8-4 cm from the lens (large in 
 _BLACK_SHAFT_RGB = tuple(StationConfig().grasper_shaft_rgb)  # the scene's own black plastic
 
 
-def _station(scenario: Scenario, light_rng: np.random.Generator):
+def _station(scenario: Scenario, light_rng: np.random.Generator,
+             steel_share: float = STEEL_SHAFT_SHARE):
     """A station without surgeon, with the chunk's random light and shafts (_draw_chunk_look)."""
     from endo_drake.stations.sim import MakeSimStation
 
-    _draw_chunk_look(scenario.station, light_rng)
+    _draw_chunk_look(scenario.station, light_rng, steel_share)
     return MakeSimStation(scenario)
 
 
-def _draw_chunk_look(st, light_rng: np.random.Generator) -> None:
+def _draw_chunk_look(st, light_rng: np.random.Generator,
+                     steel_share: float = STEEL_SHAFT_SHARE) -> None:
     """Set a chunk's random light on the scope (intensity, cone, attenuation) and the graspers'
-    shaft colour (black, or in STEEL_SHAFT_SHARE of the chunks light grey steel) in a
+    shaft colour (black, or in steel_share of the chunks light grey steel) in a
     StationConfig."""
     st.light_intensity = float(light_rng.uniform(0.9, 2.4))
     st.light_cone_deg = float(light_rng.uniform(55.0, 85.0))
     st.light_attenuation_quadratic = float(light_rng.uniform(4.0, 20.0))
-    if light_rng.random() < STEEL_SHAFT_SHARE:  # steel instruments, shaded as rendered
+    if light_rng.random() < steel_share:  # steel instruments, shaded as rendered
         grey = float(light_rng.uniform(0.25, 0.8))
         st.grasper_shaft_rgb = [grey * float(light_rng.uniform(0.93, 1.0)),
                                 grey * float(light_rng.uniform(0.96, 1.0)), grey]
@@ -69,12 +71,13 @@ def _draw_chunk_look(st, light_rng: np.random.Generator) -> None:
 
 
 def render_frame(station, context, rng: np.random.Generator, model: EndoscopeModel,
-                 scenario: Scenario, task_pose: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                 scenario: Scenario, task_pose: bool = False,
+                 near_share: float = NEAR_SHARE) -> tuple[np.ndarray, np.ndarray]:
     """Pose the scene at random, render the left camera: (BGR image, tool mask: 0 background,
     1 shaft, 2 jaws). task_pose: both tools where the closed loop's scene has them (the
     simulated surgeon's LASTT plan at a random time, or the station's hold poses) and the scope
     tilted up to 0.55 rad, so that the tools also lie in zone C and at the rim; otherwise the jaw
-    tips are drawn over the view (_tip_in_view)."""
+    tips are drawn over the view (_tip_in_view; near_share of them close to the lens)."""
     from endo_drake.stations.grasper import grasper_q
 
     plant = station.GetSubsystemByName("plant")
@@ -102,7 +105,7 @@ def render_frame(station, context, rng: np.random.Generator, model: EndoscopeMod
         g = plant.GetModelInstanceByName(f"{side}_grasper")
         if side in sides[:n_tools]:
             X_GC = plant.CalcRelativeTransform(pc, plant.GetFrameByName("trocar", g), camera)
-            s = _tip_in_view(rng, half_fov)
+            s = _tip_in_view(rng, half_fov, near_share)
             try:
                 q = grasper_q(X_GC @ s, opening=rng.uniform(0.0, 0.9), roll=rng.uniform(-1, 1))
             except ValueError:
@@ -155,15 +158,16 @@ def _render(station, context, plant) -> tuple[np.ndarray, np.ndarray]:
     return cv2.cvtColor(image, cv2.COLOR_RGB2BGR), mask
 
 
-def _tip_in_view(rng: np.random.Generator, half_fov: float) -> np.ndarray:
+def _tip_in_view(rng: np.random.Generator, half_fov: float,
+                 near_share: float = NEAR_SHARE) -> np.ndarray:
     """A jaw tip position (m, camera frame {C}: z along the view) anywhere over the image's
     disc, denser at the centre: the off-axis radius is u ** 1.5 of the disc's (u uniform), so
     29 % of the tips lie in zone C, out to the rim where a tool enters the view; depth 3 to
-    11 cm, or 1.8 to 4 cm in NEAR_SHARE of the tools (close to the scope, large in the view,
+    11 cm, or 1.8 to 4 cm in near_share of the tools (close to the scope, large in the view,
     as real instruments often are). half_fov: tan of half the field of view."""
     r = rng.uniform() ** 1.5 * half_fov  # tan of the angle off the axis
     angle = rng.uniform(-np.pi, np.pi)
-    near = rng.random() < NEAR_SHARE
+    near = rng.random() < near_share
     depth = rng.uniform(0.018, 0.04) if near else rng.uniform(0.03, 0.11)
     return depth * np.array([r * np.cos(angle), r * np.sin(angle), 1.0])
 
@@ -299,19 +303,21 @@ def tissue_texture(size: tuple[int, int], rng: np.random.Generator) -> np.ndarra
 
 
 def _chunk(args) -> list[tuple[str, int]]:
-    seed, chunk, first, count, out, scenario_yaml, raw_share, task_share = args
+    (seed, chunk, first, count, out, scenario_yaml, raw_share, task_share, steel_share,
+     near_share) = args
     from pydrake.common.yaml import yaml_load_typed
 
     scenario = yaml_load_typed(schema=Scenario, data=scenario_yaml)
     _IK_CACHE.clear()  # a chunk's frames must not depend on which process ran before
-    station = _station(scenario, np.random.default_rng([seed, 10**6 + chunk]))
+    station = _station(scenario, np.random.default_rng([seed, 10**6 + chunk]), steel_share)
     context = station.CreateDefaultContext()
     model = scenario.endoscope.model()
     written = []
     for i in range(first, first + count):
         rng = np.random.default_rng([seed, i])
         task_pose = bool(np.random.default_rng([seed, i, 1]).random() < task_share)
-        image, mask = render_frame(station, context, rng, model, scenario, task_pose)
+        image, mask = render_frame(station, context, rng, model, scenario, task_pose,
+                                   near_share)
         image, mask = augment(image, mask, rng, raw_share)
         name = f"{i:06d}"
         cv2.imwrite(str(out / "images" / f"{name}.png"), image)
@@ -322,12 +328,17 @@ def _chunk(args) -> list[tuple[str, int]]:
 
 def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
              scenario: Scenario | None = None, progress: bool = True,
-             raw_share: float = RAW_SHARE, task_share: float = TASK_SHARE) -> dict:
+             raw_share: float = RAW_SHARE, task_share: float = TASK_SHARE,
+             steel_share: float = STEEL_SHAFT_SHARE, near_share: float = NEAR_SHARE) -> dict:
     """Render `frames` frames into out_dir/images and out_dir/masks; write manifest.json.
     raw_share: the fraction of frames left as the station renders them (1.0: a set of the
     closed loop's own look, e.g. to validate on). task_share: the fraction of frames with the
-    tools where the closed loop's scene has them (render_frame's task_pose)."""
-    for name, share in (("raw_share", raw_share), ("task_share", task_share)):
+    tools where the closed loop's scene has them (render_frame's task_pose). steel_share: the
+    fraction of chunks of 25 frames with light grey steel shafts (else black plastic);
+    near_share: the fraction of the randomly posed tools with their jaw tips 1.8-4 cm from
+    the lens (e.g. higher to fine-tune on large tools)."""
+    for name, share in (("raw_share", raw_share), ("task_share", task_share),
+                        ("steel_share", steel_share), ("near_share", near_share)):
         if not 0.0 <= share <= 1.0:
             raise ValueError(f"{name} must be in [0, 1], got {share}")
     out = Path(out_dir)
@@ -339,7 +350,7 @@ def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
     scen.surgeon.enabled = False
     text = scenario_to_yaml(scen)
     jobs = [(seed, c, c * CHUNK, min(CHUNK, frames - c * CHUNK), out, text, raw_share,
-             task_share)
+             task_share, steel_share, near_share)
             for c in range((frames + CHUNK - 1) // CHUNK)]
     t0, done, results = time.perf_counter(), 0, []
     ctx = multiprocessing.get_context("spawn")
@@ -355,8 +366,8 @@ def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
     if progress:
         print(file=sys.stderr)
     manifest = {"seed": seed, "frames": frames, "raw_share": raw_share,
-                "task_share": task_share, "steel_shaft_share": STEEL_SHAFT_SHARE,
-                "near_share": NEAR_SHARE,
+                "task_share": task_share, "steel_shaft_share": steel_share,
+                "near_share": near_share,
                 "with_tools": sum(t for _, t in results),
                 "without_tools": sum(1 - t for _, t in results), "scenario": text,
                 "generator": "endo_drake.stations.dataset"}

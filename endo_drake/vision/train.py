@@ -1,11 +1,14 @@
 """Training the U-Net (seed: "Instrument segmentation"): SGD with momentum 0.9 or Adam (the
 paper names no optimizer), LR halved every `halve_every` epochs, batch 4, left-right flips,
 optionally online augmentation (`vision.augmentation`: rotation, zoom, photometry), soft IoU
-loss; validation tool IoU every epoch; checkpoints (last.pt to resume, best.pt = the weights
+loss, optionally an exponential moving average of the weights (what is then validated and
+saved: it smooths the epoch-to-epoch swing of what the last steps saw); validation tool IoU
+every epoch; checkpoints (last.pt to resume, best.pt = the weights
 file), a CSV/JSON log and a loss curve PNG."""
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import json
@@ -35,6 +38,9 @@ class TrainConfig:
     optimizer: str = "sgd"  # "sgd" (with momentum) or "adam"
     flips: bool = True
     augment: bool = False  # online rotation, zoom and photometry (vision.augmentation)
+    # > 0: validate and save an exponential moving average of the weights (and BN
+    # statistics), updated every step with this decay (0.999: a horizon of about 1000 steps)
+    ema_decay: float = 0.0
     seed: int = 0
     device: str = "cpu"
 
@@ -83,12 +89,14 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         source = start_model.config
         if source == model_config:
             model.load_state_dict(start_model.state_dict())
-        elif dataclasses.replace(source, levels=model_config.levels) == model_config:
-            # a shallower model of this config: its levels, and new ones below them
+        elif dataclasses.replace(source, levels=model_config.levels,
+                                 context_bins=model_config.context_bins) == model_config:
+            # a shallower model of this config or one without its context: its levels, and
+            # new ones below them / the context module starting as the identity
             model.load_state_dict(deepen(start_model.state_dict(), source, model_config))
         else:
             raise ValueError(f"{init_weights}: weights of config {source}, not {model_config} "
-                             f"(or a shallower one of it)")
+                             f"(or a shallower one of it, or one without its context)")
     # channels_last: a training step of the compact model at batch 4 takes 200 ms instead of
     # 235 ms on this 2-core CPU
     model.to(memory_format=torch.channels_last)
@@ -99,6 +107,9 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
     else:
         raise ValueError(f"optimizer must be 'sgd' or 'adam', got {cfg.optimizer!r}")
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, cfg.halve_every, gamma=0.5)
+    if not 0.0 <= cfg.ema_decay < 1.0:
+        raise ValueError(f"ema_decay must be in [0, 1), got {cfg.ema_decay}")
+    ema = _WeightAverage(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
     log: list[dict] = []
     start, best = 0, -1.0
     last = out / "last.pt"
@@ -109,6 +120,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         schedule.load_state_dict(state["schedule"])
         start, best, log = state["epoch"], state["best"], state["log"]
         rng = np.random.default_rng(cfg.seed + start)
+        if ema is not None:  # a checkpoint without an average starts it at its weights
+            ema = _WeightAverage(model, cfg.ema_decay, state.get("ema"))
     X = _image_tensor(images)
     Y = torch.from_numpy(np.ascontiguousarray(masks, dtype=np.uint8))
     for epoch in range(start, cfg.epochs):
@@ -129,6 +142,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
             loss = soft_iou_loss(model(x), y)
             loss.backward()
             optimizer.step()
+            if ema is not None:
+                ema.update(model)
             losses.append(float(loss.detach()))
             done = int(30 * (b + 1) / len(batches))
             if progress and done > drawn:  # redrawn 31 times an epoch, not after every batch
@@ -138,8 +153,9 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         schedule.step()
         row = {"epoch": epoch + 1, "loss": float(np.mean(losses)),
                "lr": optimizer.param_groups[0]["lr"], "seconds": time.perf_counter() - t0}
+        kept = model if ema is None else ema.model  # what is validated and saved
         if val_images is not None and val_masks is not None:
-            row["val_iou"] = evaluate(model, val_images, val_masks, device)
+            row["val_iou"] = evaluate(kept, val_images, val_masks, device)
         log.append(row)
         if progress:
             extra = f" val IoU {row['val_iou']:.3f}" if "val_iou" in row else ""
@@ -147,12 +163,35 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         score = row.get("val_iou", -row["loss"])
         if score > best:
             best = score
-            save_weights(model, out / "best.pt", {"epoch": epoch + 1, "log": log})
+            save_weights(kept, out / "best.pt", {"epoch": epoch + 1, "log": log})
         torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                     "schedule": schedule.state_dict(), "epoch": epoch + 1, "best": best,
-                    "log": log}, last)
+                    "log": log, **({} if ema is None else {"ema": ema.model.state_dict()})},
+                   last)
         _write_log(log, out)
     return log
+
+
+class _WeightAverage:
+    """Exponential moving average of a model's floating-point parameters and buffers (BN
+    running statistics): avg <- decay * avg + (1 - decay) * current, after every step."""
+
+    def __init__(self, model: UNet, decay: float, state: dict | None = None) -> None:
+        self.decay = decay
+        self.model = copy.deepcopy(model).eval()
+        if state is not None:
+            self.model.load_state_dict(state)
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: UNet) -> None:
+        current = model.state_dict()
+        for key, avg in self.model.state_dict().items():
+            if avg.is_floating_point():
+                avg.mul_(self.decay).add_(current[key].detach(), alpha=1.0 - self.decay)
+            else:
+                avg.copy_(current[key])
 
 
 @torch.inference_mode()

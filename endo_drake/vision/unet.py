@@ -5,6 +5,13 @@ Blocks are two Conv3x3 + ReLU + BatchNorm; the encoder halves the resolution and
 channels at each level, the decoder mirrors it with skip connections; layers with at least 512
 channels have dropout 0.5. Two output classes (background, tool). The paper's configuration
 has 32 channels in the first layer; the compact one, the CPU default, fewer. Same code.
+
+Optionally (`context_bins`, ours, not the paper's) the bottleneck gets the whole image's
+context by pyramid pooling: its features averaged over b x b cells for each b, each mapped by
+a 1x1 convolution, upsampled and added back through a zero-initialized 1x1 convolution, so a
+model given it starts as the same function and learns to use it. A 4-level compact U-Net sees
+about 100 pixels of its 256-pixel input around each pixel: the inside of a shaft close to the
+lens has no edge that near.
 """
 
 from __future__ import annotations
@@ -20,8 +27,9 @@ __all__ = ["COMPACT", "CONFIGS", "PAPER", "UNet", "UNetConfig", "deepen", "soft_
 @dataclasses.dataclass(frozen=True)
 class UNetConfig:
     """name, channels of the first layer, number of levels (the input side must be divisible
-    by 2 ** (levels - 1)), dropout probability in layers with >= dropout_from channels, and
-    the side of the square input the model works at."""
+    by 2 ** (levels - 1)), dropout probability in layers with >= dropout_from channels, the
+    side of the square input the model works at, and the cells per side of the bottleneck's
+    pyramid pooling (empty: none, the paper's U-Net)."""
 
     name: str
     base_channels: int
@@ -29,6 +37,12 @@ class UNetConfig:
     dropout: float = 0.5
     dropout_from: int = 512
     input_size: int = 256
+    context_bins: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "context_bins", tuple(int(b) for b in self.context_bins))
+        if any(b < 1 for b in self.context_bins):
+            raise ValueError(f"context_bins must be >= 1, got {self.context_bins}")
 
     def channels(self) -> list[int]:
         """Channels of each level."""
@@ -50,6 +64,28 @@ class _Block(nn.Sequential):
         super().__init__(*layers)
 
 
+class _Context(nn.Module):
+    """Pyramid pooling: x + fuse(concat(up(relu(conv(avgpool_b(x)))) for b in bins)), fuse
+    zero-initialized (identity at the start)."""
+
+    def __init__(self, channels: int, bins: tuple[int, ...]) -> None:
+        super().__init__()
+        self.bins = bins
+        branch = max(channels // 2, 1)
+        self.branches = nn.ModuleList(nn.Conv2d(channels, branch, 1) for _ in bins)
+        self.fuse = nn.Conv2d(branch * len(bins), channels, 1)
+        nn.init.zeros_(self.fuse.weight)
+        nn.init.zeros_(self.fuse.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        size = x.shape[-2:]
+        parts = [nn.functional.interpolate(
+            torch.relu(conv(nn.functional.adaptive_avg_pool2d(x, b))), size=size,
+            mode="bilinear", align_corners=False) for b, conv in zip(self.bins, self.branches,
+                                                                     strict=True)]
+        return x + self.fuse(torch.cat(parts, dim=1))
+
+
 class UNet(nn.Module):
     """U-Net: (N, 3, H, W) image in [0, 1] -> (N, 2, H, W) class logits."""
 
@@ -67,6 +103,7 @@ class UNet(nn.Module):
             self.down.append(_Block(cin, c, drop(c)))
             cin = c
         self.pool = nn.MaxPool2d(2)
+        self.context = _Context(cin, config.context_bins) if config.context_bins else None
         self.up = nn.ModuleList()
         self.merge = nn.ModuleList()
         for c in reversed(ch[:-1]):
@@ -82,6 +119,8 @@ class UNet(nn.Module):
             if i < len(self.down) - 1:
                 skips.append(x)
                 x = self.pool(x)
+        if self.context is not None:
+            x = self.context(x)
         for up, merge, skip in zip(self.up, self.merge, reversed(skips), strict=True):
             x = merge(torch.cat([up(x), skip], dim=1))
         return self.head(x)
@@ -89,12 +128,18 @@ class UNet(nn.Module):
 
 def deepen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
     """Weights of a `source` U-Net placed in a deeper `target` one of the same first-layer
-    width (fine-tuning a trained model with a larger receptive field): the encoder levels,
-    the decoder levels above the new ones and the head are copied; the new levels keep the
-    target's initialization. Returns the target's state dict (a new one)."""
+    width, or one with the bottleneck context the source lacks (fine-tuning a trained model
+    with a larger receptive field): the encoder levels, the decoder levels above the new ones
+    and the head are copied; the new levels and the new context module keep the target's
+    initialization (the context's is the identity). Returns the target's state dict (a new
+    one)."""
     if target.base_channels != source.base_channels or target.levels < source.levels:
         raise ValueError(f"cannot deepen {source} into {target}: same base channels and at "
                          f"least as many levels needed")
+    if source.context_bins and (source.context_bins != target.context_bins
+                                or source.levels != target.levels):
+        raise ValueError(f"cannot deepen {source} into {target}: a model with context keeps "
+                         f"its levels and bins")
     extra = target.levels - source.levels
     out = UNet(target).state_dict()
     for key, value in state_dict.items():
