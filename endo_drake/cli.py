@@ -253,7 +253,8 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     from endo_drake.stations.dataset import generate
     share = {k: v for k, v in (("raw_share", args.raw_share), ("task_share", args.task_share),
                                ("steel_share", args.steel_share),
-                               ("near_share", args.near_share)) if v is not None}
+                               ("near_share", args.near_share),
+                               ("defocus_share", args.defocus_share)) if v is not None}
     m = generate(args.out, args.frames, seed=args.seed, workers=args.workers, **share)
     print(f"{m['frames']} frames ({m['with_tools']} with tools, {m['without_tools']} without) "
           f"in {args.out}")
@@ -672,6 +673,9 @@ def build_parser() -> argparse.ArgumentParser:
     ds.add_argument("--near-share", type=float, default=None,
                     help="fraction of the randomly posed tools with their jaw tips 1.8-4 cm "
                          "from the lens, large in the view (default: dataset.NEAR_SHARE, 0.25)")
+    ds.add_argument("--defocus-share", type=float, default=None,
+                    help="fraction of frames with a depth of field: nearer than 5 cm blurred "
+                         "(default: dataset.DEFOCUS_SHARE, 0.3)")
     ds.set_defaults(func=_cmd_dataset)
 
     tr = sub.add_parser(

@@ -25,6 +25,7 @@ def test_generation_writes_pairs_and_a_manifest(small_set):
     data = json.loads((out / "manifest.json").read_text())
     assert data["seed"] == 3 and data["raw_share"] == 0.15 and data["task_share"] == 0.25
     assert data["steel_shaft_share"] == 0.5 and data["near_share"] == 0.25
+    assert data["defocus_share"] == 0.3
     assert "station" in data["scenario"]
     pairs = find_pairs(out)
     assert len(pairs) == 6
@@ -72,6 +73,20 @@ def test_rendered_frames_are_lit_like_the_station_camera():
         tools += int(mask.any())
         jaws += int((mask == 2).any())
     assert tools > 0 and jaws > 0
+    # With a depth of field (tools close to the lens), the same scene, blurred, still black
+    # outside the disc, the same mask.
+    for i in range(20):
+        sharp, mask = render_frame(station, context, np.random.default_rng([5, i]),
+                                   scenario.endoscope.model(), scenario, near_share=1.0)
+        if (mask > 0).mean() > 0.04:
+            break
+    blurred, same = render_frame(station, context, np.random.default_rng([5, i]),
+                                 scenario.endoscope.model(), scenario, near_share=1.0,
+                                 blur_px=1.5)
+    assert np.array_equal(same, mask) and blurred[~inside].max() == 0
+    edges = [cv2.Laplacian(cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), cv2.CV_32F)[mask > 0].var()
+             for im in (sharp, blurred)]
+    assert edges[1] < 0.7 * edges[0], edges
 
 
 def test_the_scenario_colours_the_shafts_and_the_data_set_draws_steel_ones():
@@ -105,6 +120,20 @@ def test_the_scenario_colours_the_shafts_and_the_data_set_draws_steel_ones():
     for share in (0.0, 1.0):  # generate(steel_share=...) sets every chunk's shafts
         _draw_chunk_look(station_config, np.random.default_rng([9, 0]), share)
         assert (station_config.grasper_shaft_rgb[2] > 0.2) == bool(share)
+
+
+def test_defocus_blurs_what_is_nearer_than_the_focus_and_keeps_the_rest():
+    from endo_drake.stations.dataset import defocus
+
+    img = (np.random.default_rng(0).random((60, 80, 3)) * 255).astype(np.uint8)
+    depth = np.full((60, 80), np.inf, np.float32)
+    assert np.array_equal(defocus(img, depth, 2.0), img)  # all far: sharp
+    depth[:, :40] = 0.025  # the left half at 2.5 cm: sigma 2 px * (5 / 2.5 - 1)
+    out = defocus(img, depth, 2.0)
+    assert np.abs(out[:, :35].astype(int) - cv2.GaussianBlur(img, (0, 0), 2.0)[:, :35]).max() <= 1
+    assert np.array_equal(out[:, 40:], img[:, 40:])
+    with pytest.raises(ValueError, match="differ"):
+        defocus(img, depth[:10], 2.0)
 
 
 def test_tool_tips_cover_the_whole_view_out_to_its_rim():
@@ -163,9 +192,28 @@ def test_task_poses_put_the_tools_where_the_closed_loop_has_them():
     assert hold > 0 and surgeon > 0 and in_c > 0, (hold, surgeon, in_c)
     with pytest.raises(ValueError, match="task_share"):
         generate("unused", 1, task_share=1.5)
-    for name in ("steel_share", "near_share"):
+    for name in ("steel_share", "near_share", "defocus_share"):
         with pytest.raises(ValueError, match=name):
             generate("unused", 1, **{name: -0.1})
+
+
+def test_augment_tints_some_tools_with_the_background_colour():
+    """Metal reflects the scene: on a red background a grey shaft comes out reddish in some
+    frames (its red over blue beyond what the photometry's channel gains alone give)."""
+    img = np.zeros((100, 160, 3), np.uint8)
+    cv2.circle(img, (80, 50), 48, (25, 25, 150), -1)  # BGR: red tissue
+    mask = np.zeros((100, 160), np.uint8)
+    cv2.line(mask, (20, 50), (90, 50), 1, 14)
+    img[mask > 0] = (128, 128, 128)
+    ratios = []
+    for i in range(60):
+        out, m = augment(img, mask, np.random.default_rng(i), raw_share=0.0)
+        tool = (m > 0) & (mask > 0)
+        if tool.sum() > 100:
+            b, _, r = out[tool].astype(float).mean(axis=0)
+            ratios.append(r / max(b, 1.0))
+    ratios = np.array(ratios)
+    assert len(ratios) > 40 and 0.2 < (ratios > 1.4).mean() < 0.7, np.round(ratios, 2)
 
 
 def test_augment_can_give_the_jaws_their_own_bright_metal():

@@ -13,12 +13,16 @@ scope (jaw tips 1.8-4 cm away); in the image (all but 15 % of the frames, which 
 as the station renders them): the background (the trainer with a tissue hue, or in half the
 frames a procedural tissue texture with fat-like bright regions and glints, lit by the
 render's smoothed light), the instrument material (as rendered, black plastic, dull metal,
-grey to bright steel), polished steel jaws with a specular streak (60 % of the frames with
-jaws), brightness, contrast, gamma, colour balance, specular glints, blur, noise, smoke-like
-haze and small occlusions (the mask loses the occluded tool pixels). The station's optics
-(content disc, vignetting) are applied as in the station.
+grey to bright steel), the tools tinted by the background's colour balance (reflections, half
+the frames), polished steel jaws with a specular streak (60 % of the frames with jaws),
+brightness, contrast, gamma, colour balance, specular glints, blur, noise, smoke-like haze
+and small occlusions (the mask loses the occluded tool pixels). The station's optics
+(content disc, vignetting) are applied as in the station. In DEFOCUS_SHARE of the frames the
+render gets a fixed-focus scope's depth of field (`defocus`): what is nearer than 5 cm is
+blurred the more the nearer it is, as real tools close to the lens are.
 Deterministic for a seed: frame i draws from default_rng([seed, i]) (whether it has task poses
-from default_rng([seed, i, 1])) and its chunk's light from default_rng([seed, 10**6 + chunk]).
+from default_rng([seed, i, 1]), its defocus from default_rng([seed, i, 2])) and its chunk's
+light from default_rng([seed, 10**6 + chunk]).
 """
 
 from __future__ import annotations
@@ -35,13 +39,15 @@ import numpy as np
 from endo_drake.kinematics import EndoscopeModel
 from endo_drake.scenario import Scenario, StationConfig, load_scenario, scenario_to_yaml
 
-__all__ = ["augment", "generate", "render_frame", "tissue_texture"]
+__all__ = ["augment", "defocus", "generate", "render_frame", "tissue_texture"]
 
 CHUNK = 25
 RAW_SHARE = 0.15  # frames left as the station renders them (no image-space randomization)
 TASK_SHARE = 0.25  # frames with the tools where the closed loop's scene has them (task poses)
 STEEL_SHAFT_SHARE = 0.5  # chunks rendered with light grey (steel) shafts instead of black
 NEAR_SHARE = 0.25  # tools with their jaw tips 1.8-4 cm from the lens (large in the view)
+DEFOCUS_SHARE = 0.3  # frames rendered with the depth of field of a scope focused beyond 5 cm
+FOCUS_NEAR_M = 0.05  # sharp from here on
 _BLACK_SHAFT_RGB = tuple(StationConfig().grasper_shaft_rgb)  # the scene's own black plastic
 
 
@@ -72,12 +78,14 @@ def _draw_chunk_look(st, light_rng: np.random.Generator,
 
 def render_frame(station, context, rng: np.random.Generator, model: EndoscopeModel,
                  scenario: Scenario, task_pose: bool = False,
-                 near_share: float = NEAR_SHARE) -> tuple[np.ndarray, np.ndarray]:
+                 near_share: float = NEAR_SHARE, blur_px: float = 0.0
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Pose the scene at random, render the left camera: (BGR image, tool mask: 0 background,
     1 shaft, 2 jaws). task_pose: both tools where the closed loop's scene has them (the
     simulated surgeon's LASTT plan at a random time, or the station's hold poses) and the scope
     tilted up to 0.55 rad, so that the tools also lie in zone C and at the rim; otherwise the jaw
-    tips are drawn over the view (_tip_in_view; near_share of them close to the lens)."""
+    tips are drawn over the view (_tip_in_view; near_share of them close to the lens).
+    blur_px > 0: with the depth of field of `defocus` (sigma per unit of nearness, pixels)."""
     from endo_drake.stations.grasper import grasper_q
 
     plant = station.GetSubsystemByName("plant")
@@ -95,7 +103,7 @@ def render_frame(station, context, rng: np.random.Generator, model: EndoscopeMod
     if task_pose:
         for side, q in _task_grasper_q(plant, pc, rng, scenario).items():
             plant.SetPositions(pc, plant.GetModelInstanceByName(f"{side}_grasper"), q)
-        return _render(station, context, plant)
+        return _render(station, context, plant, blur_px)
     camera = plant.GetFrameByName("camera")
     half_fov = np.tan(np.deg2rad(scenario.endoscope.field_of_view_deg) / 2.0)
     n_tools = int(rng.choice([0, 1, 2], p=[0.4, 0.3, 0.3]))
@@ -114,7 +122,7 @@ def render_frame(station, context, rng: np.random.Generator, model: EndoscopeMod
             q = np.array([0.0, 0.0, 0.011, 0.0, 0.0, 0.0])  # pulled back to its trocar
         plant.SetPositions(pc, g, np.clip(q, [-1.2, -1.2, 0.011, -3.1, 0, 0],
                                           [1.2, 1.2, 0.3, 3.1, 0.8, 0.8]))
-    return _render(station, context, plant)
+    return _render(station, context, plant, blur_px)
 
 
 def _task_grasper_q(plant, pc, rng: np.random.Generator, scenario: Scenario
@@ -138,9 +146,10 @@ def _task_grasper_q(plant, pc, rng: np.random.Generator, scenario: Scenario
     return q
 
 
-def _render(station, context, plant) -> tuple[np.ndarray, np.ndarray]:
+def _render(station, context, plant, blur_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """The left camera's BGR image through the station's optics and its tool mask (0, 1 shaft,
-    2 jaws), inside the optics' disc."""
+    2 jaws), inside the optics' disc; blur_px > 0: the render through `defocus` (by its depth
+    image) before the optics."""
     from endo_drake.stations.sim import body_labels
 
     cam = station.GetSubsystemByName("left_camera")
@@ -154,8 +163,35 @@ def _render(station, context, plant) -> tuple[np.ndarray, np.ndarray]:
     optics = station.GetSubsystemByName("left_optics")  # the station's disc and vignetting
     mask = (np.isin(label, tool_labels) & optics.inside).astype(np.uint8)
     mask[(mask > 0) & np.isin(label, jaw_labels)] = 2
+    if blur_px > 0:
+        depth = sensor.depth_image_32F_output_port().Eval(sensor_ctx).data[..., 0].copy()
+        depth[~np.isfinite(depth) | (depth <= 0)] = np.inf  # out of range: far
+        color = defocus(np.ascontiguousarray(color), depth, blur_px)
     image = optics.shade(color)
     return cv2.cvtColor(image, cv2.COLOR_RGB2BGR), mask
+
+
+def defocus(image: np.ndarray, depth: np.ndarray, blur_px: float,
+            focus_near_m: float = FOCUS_NEAR_M) -> np.ndarray:
+    """A fixed-focus scope's depth of field on an (H, W, C) uint8 image: each pixel blurred
+    with a Gaussian of sigma blur_px * (focus_near_m / depth - 1) pixels where nearer than
+    focus_near_m (sharp beyond; at most 4 blur_px), interpolated between a few blurred copies
+    of the image. depth: metres, the image's size (inf: far)."""
+    if depth.shape != image.shape[:2]:
+        raise ValueError(f"depth {depth.shape} and image {image.shape[:2]} differ")
+    sigma = blur_px * np.clip(focus_near_m / np.maximum(depth, 1e-6) - 1.0, 0.0, 4.0)
+    levels = [0.0, 0.5, 1.0, 2.0, 4.0]
+    copies = [image.astype(np.float32)] + [
+        cv2.GaussianBlur(image, (0, 0), blur_px * lv).astype(np.float32) for lv in levels[1:]]
+    scale = np.asarray(levels) * blur_px
+    k = np.clip(np.searchsorted(scale, sigma, side="right") - 1, 0, len(levels) - 2)
+    lo, hi = scale[k], scale[k + 1]
+    t = np.clip((sigma - lo) / (hi - lo), 0.0, 1.0)[..., None]
+    out = np.zeros_like(copies[0])
+    for i in range(len(levels) - 1):
+        sel = (k == i)[..., None]
+        out += np.where(sel, (1.0 - t) * copies[i] + t * copies[i + 1], 0.0)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
 def _tip_in_view(rng: np.random.Generator, half_fov: float,
@@ -227,6 +263,12 @@ def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
         elif kind < 0.75:  # steel shafts, slightly blue
             img[tool] = _steel(img[tool], rng, (0.3, 0.9), 0.5, ([0.95, 0.9, 0.85],
                                                                  [1.15, 1.05, 1.0]))
+    # Metal reflects the scene: in half the frames the tools take on the background's colour
+    # balance (real light shafts in the abdomen look reddish grey).
+    if tool.any() and (~tool & inside).any() and rng.random() < 0.5:
+        background = img[~tool & inside].mean(axis=0)
+        balance = background / max(float(background.mean()), 1e-3)
+        img[tool] *= (1.0 - (k := rng.uniform(0.2, 0.7))) + k * balance
     # Polished steel jaws, as on real graspers behind a dark shaft: bright, tinted by the
     # tissue they reflect, a specular streak along them.
     if jaws.any() and rng.random() < 0.6:
@@ -304,7 +346,7 @@ def tissue_texture(size: tuple[int, int], rng: np.random.Generator) -> np.ndarra
 
 def _chunk(args) -> list[tuple[str, int]]:
     (seed, chunk, first, count, out, scenario_yaml, raw_share, task_share, steel_share,
-     near_share) = args
+     near_share, defocus_share) = args
     from pydrake.common.yaml import yaml_load_typed
 
     scenario = yaml_load_typed(schema=Scenario, data=scenario_yaml)
@@ -316,8 +358,12 @@ def _chunk(args) -> list[tuple[str, int]]:
     for i in range(first, first + count):
         rng = np.random.default_rng([seed, i])
         task_pose = bool(np.random.default_rng([seed, i, 1]).random() < task_share)
+        focus_rng = np.random.default_rng([seed, i, 2])
+        blur_px = (float(focus_rng.uniform(0.6, 2.0)) * scenario.camera.width_px
+                   * scenario.station.render_scale / 480.0
+                   if focus_rng.random() < defocus_share else 0.0)
         image, mask = render_frame(station, context, rng, model, scenario, task_pose,
-                                   near_share)
+                                   near_share, blur_px)
         image, mask = augment(image, mask, rng, raw_share)
         name = f"{i:06d}"
         cv2.imwrite(str(out / "images" / f"{name}.png"), image)
@@ -329,16 +375,20 @@ def _chunk(args) -> list[tuple[str, int]]:
 def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
              scenario: Scenario | None = None, progress: bool = True,
              raw_share: float = RAW_SHARE, task_share: float = TASK_SHARE,
-             steel_share: float = STEEL_SHAFT_SHARE, near_share: float = NEAR_SHARE) -> dict:
+             steel_share: float = STEEL_SHAFT_SHARE, near_share: float = NEAR_SHARE,
+             defocus_share: float = DEFOCUS_SHARE) -> dict:
     """Render `frames` frames into out_dir/images and out_dir/masks; write manifest.json.
     raw_share: the fraction of frames left as the station renders them (1.0: a set of the
     closed loop's own look, e.g. to validate on). task_share: the fraction of frames with the
     tools where the closed loop's scene has them (render_frame's task_pose). steel_share: the
     fraction of chunks of 25 frames with light grey steel shafts (else black plastic);
     near_share: the fraction of the randomly posed tools with their jaw tips 1.8-4 cm from
-    the lens (e.g. higher to fine-tune on large tools)."""
+    the lens (e.g. higher to fine-tune on large tools); defocus_share: the fraction of frames
+    with the depth of field of a scope focused beyond 5 cm (`defocus`, 0.6-2 px of sigma per
+    unit of nearness at 480 px wide)."""
     for name, share in (("raw_share", raw_share), ("task_share", task_share),
-                        ("steel_share", steel_share), ("near_share", near_share)):
+                        ("steel_share", steel_share), ("near_share", near_share),
+                        ("defocus_share", defocus_share)):
         if not 0.0 <= share <= 1.0:
             raise ValueError(f"{name} must be in [0, 1], got {share}")
     out = Path(out_dir)
@@ -350,7 +400,7 @@ def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
     scen.surgeon.enabled = False
     text = scenario_to_yaml(scen)
     jobs = [(seed, c, c * CHUNK, min(CHUNK, frames - c * CHUNK), out, text, raw_share,
-             task_share, steel_share, near_share)
+             task_share, steel_share, near_share, defocus_share)
             for c in range((frames + CHUNK - 1) // CHUNK)]
     t0, done, results = time.perf_counter(), 0, []
     ctx = multiprocessing.get_context("spawn")
@@ -367,7 +417,7 @@ def generate(out_dir: str | Path, frames: int, seed: int = 0, workers: int = 1,
         print(file=sys.stderr)
     manifest = {"seed": seed, "frames": frames, "raw_share": raw_share,
                 "task_share": task_share, "steel_shaft_share": steel_share,
-                "near_share": near_share,
+                "near_share": near_share, "defocus_share": defocus_share,
                 "with_tools": sum(t for _, t in results),
                 "without_tools": sum(1 - t for _, t in results), "scenario": text,
                 "generator": "endo_drake.stations.dataset"}
