@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from endo_drake.paths import MODELS_DIR
 from endo_drake.vision.segmentation import Segmenter, WeightsError, save_weights
 from endo_drake.vision.synthetic import random_scene
 from endo_drake.vision.train import TrainConfig, tool_iou, train
@@ -209,6 +210,8 @@ def test_shipped_weights_segment_a_rendered_frame_of_the_default_scene():
     from endo_drake.scenario import load_scenario
     from endo_drake.stations.sim import MakeSimStation, body_labels, fix_inputs
     seg = Segmenter.load()  # models/unet_compact.pt, committed
+    candidate = Segmenter.load(MODELS_DIR / "unet_compact_context.pt")  # with context
+    assert candidate.model.config.context_bins and not seg.model.config.context_bins
     station = MakeSimStation(load_scenario("default", overrides={"surgeon.enabled": False}))
     sim = Simulator(station)
     ctx = sim.get_mutable_context()
@@ -224,6 +227,8 @@ def test_shipped_weights_segment_a_rendered_frame_of_the_default_scene():
     # 0.79 measured with the shafts dark (0.78 for the earlier weights, trained on light
     # metal shafts, which scored 0.8+ on those): the misses are the thin shafts' edges in the
     # dark rim
+    assert (pred & truth).sum() / (pred | truth).sum() >= 0.75
+    pred = candidate.predict(image)
     assert (pred & truth).sum() / (pred | truth).sum() >= 0.75
 
 
