@@ -3,8 +3,8 @@ paper names no optimizer), LR halved every `halve_every` epochs, batch 4, left-r
 optionally online augmentation (`vision.augmentation`: rotation, zoom, photometry), soft IoU
 loss, optionally an exponential moving average of the weights (what is then validated and
 saved: it smooths the epoch-to-epoch swing of what the last steps saw); validation tool IoU
-every epoch; checkpoints (last.pt to resume, best.pt = the weights
-file), a CSV/JSON log and a loss curve PNG."""
+every epoch; checkpoints (last.pt to resume, best.pt = the weights file), a CSV/JSON log and
+a loss curve PNG."""
 
 from __future__ import annotations
 
