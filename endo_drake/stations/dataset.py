@@ -181,16 +181,13 @@ def defocus(image: np.ndarray, depth: np.ndarray, blur_px: float,
         raise ValueError(f"depth {depth.shape} and image {image.shape[:2]} differ")
     sigma = blur_px * np.clip(focus_near_m / np.maximum(depth, 1e-6) - 1.0, 0.0, 4.0)
     levels = [0.0, 0.5, 1.0, 2.0, 4.0]
-    copies = [image.astype(np.float32)] + [
-        cv2.GaussianBlur(image, (0, 0), blur_px * lv).astype(np.float32) for lv in levels[1:]]
+    copies = np.stack([image.astype(np.float32)] + [
+        cv2.GaussianBlur(image, (0, 0), blur_px * lv).astype(np.float32) for lv in levels[1:]])
     scale = np.asarray(levels) * blur_px
     k = np.clip(np.searchsorted(scale, sigma, side="right") - 1, 0, len(levels) - 2)
-    lo, hi = scale[k], scale[k + 1]
-    t = np.clip((sigma - lo) / (hi - lo), 0.0, 1.0)[..., None]
-    out = np.zeros_like(copies[0])
-    for i in range(len(levels) - 1):
-        sel = (k == i)[..., None]
-        out += np.where(sel, (1.0 - t) * copies[i] + t * copies[i + 1], 0.0)
+    t = np.clip((sigma - scale[k]) / (scale[k + 1] - scale[k]), 0.0, 1.0)[..., None]
+    rows, cols = np.indices(k.shape)  # each pixel between its two bracketing copies
+    out = (1.0 - t) * copies[k, rows, cols] + t * copies[k + 1, rows, cols]
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
@@ -268,7 +265,8 @@ def augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
     if tool.any() and (~tool & inside).any() and rng.random() < 0.5:
         background = img[~tool & inside].mean(axis=0)
         balance = background / max(float(background.mean()), 1e-3)
-        img[tool] *= (1.0 - (k := rng.uniform(0.2, 0.7))) + k * balance
+        k = rng.uniform(0.2, 0.7)
+        img[tool] *= (1.0 - k) + k * balance
     # Polished steel jaws, as on real graspers behind a dark shaft: bright, tinted by the
     # tissue they reflect, a specular streak along them.
     if jaws.any() and rng.random() < 0.6:

@@ -109,9 +109,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, cfg.halve_every, gamma=0.5)
     if not 0.0 <= cfg.ema_decay < 1.0:
         raise ValueError(f"ema_decay must be in [0, 1), got {cfg.ema_decay}")
-    ema = _WeightAverage(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
     log: list[dict] = []
-    start, best = 0, -1.0
+    start, best, ema_state = 0, -1.0, None
     last = out / "last.pt"
     if resume and last.is_file():
         state = torch.load(last, map_location=device, weights_only=False)
@@ -120,8 +119,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         schedule.load_state_dict(state["schedule"])
         start, best, log = state["epoch"], state["best"], state["log"]
         rng = np.random.default_rng(cfg.seed + start)
-        if ema is not None:  # a checkpoint without an average starts it at its weights
-            ema = _WeightAverage(model, cfg.ema_decay, state.get("ema"))
+        ema_state = state.get("ema")  # None: a checkpoint without one starts at its weights
+    ema = _WeightAverage(model, cfg.ema_decay, ema_state) if cfg.ema_decay > 0 else None
     X = _image_tensor(images)
     Y = torch.from_numpy(np.ascontiguousarray(masks, dtype=np.uint8))
     for epoch in range(start, cfg.epochs):
