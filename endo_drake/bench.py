@@ -53,6 +53,7 @@ __all__ = ["BASELINES", "PAPER", "StageCheckError", "machine", "main", "measure"
 BASELINES = {
     "baseline_preprocess_full_frames": "preprocess_interleaved_1080p",
     "baseline_segmentation_paper_eager_256": "segmentation_compact_256",
+    "baseline_segmentation_compact_int8_256": "segmentation_compact_256",
     "baseline_graph_sknw_networkx": "skeleton_graph_256",
     "baseline_stereo_unbounded_two_tips_1080p": "stereo_two_tips_1080p",
     "baseline_fixture_damping_pinv_cholesky": "fixture_damping",
@@ -274,6 +275,35 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
             return torch.softmax(y, dim=1)[0, 1].cpu().numpy()
         return run, lambda p: _check(p.shape == (256, 256), f"probabilities {p.shape}")
 
+    def segmentation_int8(ctx):
+        """The compact U-Net quantized to int8 (FX graph mode, static, the x86 engine,
+        calibrated on 8 random squares): tried for speed on CPU, not used (slower)."""
+        import warnings
+
+        import torch
+        from torch.ao.quantization import get_default_qconfig_mapping
+        from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
+
+        from endo_drake.vision.unet import COMPACT, UNet
+        torch.backends.quantized.engine = "x86"
+        x = torch.rand(1, 3, 256, 256, generator=torch.Generator().manual_seed(0))
+        with warnings.catch_warnings():  # torch.ao.quantization's deprecation notices
+            warnings.simplefilter("ignore")
+            prepared = prepare_fx(UNet(COMPACT).eval(), get_default_qconfig_mapping("x86"),
+                                  example_inputs=(x,))
+            with torch.no_grad():
+                for _ in range(8):
+                    prepared(torch.rand_like(x))
+            model = convert_fx(prepared)
+        img = np.random.default_rng(0).integers(0, 255, (256, 256, 3), dtype=np.uint8)
+
+        def run():
+            t = torch.from_numpy(np.ascontiguousarray(img[..., ::-1]).astype(np.float32) / 255.0)
+            with torch.inference_mode():
+                y = model(t.permute(2, 0, 1)[None].contiguous(memory_format=torch.channels_last))
+            return torch.softmax(y, dim=1)[0, 1].numpy()
+        return run, lambda p: _check(p.shape == (256, 256), f"probabilities {p.shape}")
+
     def _scenes():
         from endo_drake.vision.synthetic import random_scene
         rng = np.random.default_rng(0)
@@ -461,6 +491,7 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
         "lcm_stereo_images_480x270": lcm_link("images"),
         "baseline_preprocess_full_frames": preprocess_full,
         "baseline_segmentation_paper_eager_256": segmentation_eager,
+        "baseline_segmentation_compact_int8_256": segmentation_int8,
         "baseline_graph_sknw_networkx": graph_sknw,
         "baseline_stereo_unbounded_two_tips_1080p": stereo(False),
         "baseline_fixture_damping_pinv_cholesky": fixture_damping(True),

@@ -142,8 +142,17 @@ def test_bottleneck_context_starts_as_the_identity_and_sees_the_whole_image(tmp_
     log = train(X, Y, tmp_path / "tuned", ctx, TrainConfig(epochs=1), progress=False,
                 init_weights=save_weights(source, tmp_path / "plain.pt"))
     assert len(log) == 1
-    with pytest.raises(ValueError, match="keeps its levels and bins"):
+    with pytest.raises(ValueError, match="keeps its bins"):
         deepen(model.state_dict(), ctx, dataclasses.replace(ctx, context_bins=(1,)))
+    # one level deeper, the context moves to the new bottleneck and starts as the identity
+    deeper = dataclasses.replace(ctx, levels=ctx.levels + 1)
+    state = deepen(model.state_dict(), ctx, deeper)
+    assert torch.equal(state["down.0.0.weight"], model.state_dict()["down.0.0.weight"])
+    assert state["context.fuse.weight"].shape[0] == 2 * model.context.fuse.weight.shape[0]
+    assert not state["context.fuse.weight"].any()
+    log = train(X, Y, tmp_path / "deeper", deeper, TrainConfig(epochs=1), progress=False,
+                init_weights=path)
+    assert len(log) == 1
     with pytest.raises(ValueError, match="context_bins"):
         UNetConfig("bad", 4, 3, context_bins=(0, 2))
 

@@ -92,7 +92,7 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         elif dataclasses.replace(source, levels=model_config.levels,
                                  context_bins=model_config.context_bins) == model_config:
             # a shallower model of this config or one without its context: its levels, and
-            # new ones below them / the context module starting as the identity
+            # new ones below them / the (new bottleneck's) context starting as the identity
             model.load_state_dict(deepen(start_model.state_dict(), source, model_config))
         else:
             raise ValueError(f"{init_weights}: weights of config {source}, not {model_config} "

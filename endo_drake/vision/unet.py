@@ -131,19 +131,22 @@ def deepen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
     width, or one with the bottleneck context the source lacks (fine-tuning a trained model
     with a larger receptive field): the encoder levels, the decoder levels above the new ones
     and the head are copied; the new levels and the new context module keep the target's
-    initialization (the context's is the identity). Returns the target's state dict (a new
-    one)."""
+    initialization (the context's is the identity). A source's context sits at its
+    bottleneck: a deeper target has a new bottleneck, so the source's context is dropped there
+    (the target's starts as the identity). Returns the target's state dict (a new one)."""
     if target.base_channels != source.base_channels or target.levels < source.levels:
         raise ValueError(f"cannot deepen {source} into {target}: same base channels and at "
                          f"least as many levels needed")
-    if source.context_bins and (source.context_bins != target.context_bins
-                                or source.levels != target.levels):
+    if (source.context_bins and source.levels == target.levels
+            and source.context_bins != target.context_bins):
         raise ValueError(f"cannot deepen {source} into {target}: a model with context keeps "
-                         f"its levels and bins")
+                         f"its bins at the same depth")
     extra = target.levels - source.levels
     out = UNet(target).state_dict()
     for key, value in state_dict.items():
         group, _, rest = key.partition(".")
+        if group == "context" and extra > 0:  # the old bottleneck's, not the new one's
+            continue
         if group in ("up", "merge"):  # decoder level i of the source is i + extra here
             index, _, rest = rest.partition(".")
             key = f"{group}.{int(index) + extra}.{rest}"
