@@ -238,13 +238,21 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
             return content_crop(left, cam.content, 256)[0], right
         return run, lambda out: _check(out[0].shape == (256, 256, 3), "content square")
 
-    def segmentation(config_name: str):
+    def segmentation(config_name: str, levels: int | None = None,
+                     context_bins: tuple[int, ...] = ()):
+        """A named config's U-Net (random weights: the time does not depend on them), with
+        `levels` and `context_bins` changed when given (the candidates in models/README.md)."""
         def factory(ctx):
+            import dataclasses
+
             import torch
 
             from endo_drake.vision.segmentation import Segmenter
             from endo_drake.vision.unet import CONFIGS, UNet
-            seg = Segmenter(UNet(CONFIGS[config_name]), device=ctx.device)
+            config = CONFIGS[config_name]
+            config = dataclasses.replace(config, levels=levels or config.levels,
+                                         context_bins=context_bins)
+            seg = Segmenter(UNet(config), device=ctx.device)
             rng = np.random.default_rng(0)
             squares = [rng.integers(0, 255, (256, 256, 3), dtype=np.uint8) for _ in range(2)]
             sync = torch.cuda.synchronize if ctx.device == "cuda" else (lambda: None)
@@ -476,6 +484,8 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
         "preprocess_interleaved_1080p": preprocess,
         "segmentation_compact_256": segmentation("compact"),
         "segmentation_paper_256": segmentation("paper"),
+        "segmentation_compact_context_256": segmentation("compact", context_bins=(1, 2, 4)),
+        "segmentation_compact5_context_256": segmentation("compact", 5, (1, 2, 4)),
         "mask_to_tips_256": mask_to_tips,
         "skeleton_graph_256": skeleton_graph,
         "stereo_two_tips_1080p": stereo(True),
