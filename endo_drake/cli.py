@@ -370,9 +370,14 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     oracle = None if args.oracle == "none" else args.oracle
     if args.plant == "ideal" and oracle is None:
         raise ValueError("--plant ideal has no cameras: use it with --oracle")
+    segment = None
+    if args.weights is not None:
+        from endo_drake.vision.segmentation import Segmenter
+        segment = Segmenter.load(args.weights)
     report = simulate(scenario, args.duration, args.out, seed=args.seed, oracle=oracle,
                       method=args.method, instructions=args.instruct,
-                      progress=not args.quiet, replay=not args.no_replay, plant=args.plant)
+                      progress=not args.quiet, replay=not args.no_replay, plant=args.plant,
+                      segment=segment)
     print(summary(report))
     out = Path(args.out)
     replay = out / "replay.html"
@@ -477,7 +482,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     rows = sweep.run_sweep(points, args.out, duration=args.duration, oracle=oracle,
                            plant=args.plant, method=args.method, scenario=args.scenario,
                            workers=args.workers, scheduler=args.scheduler,
-                           resume=not args.no_resume)
+                           resume=not args.no_resume, weights=args.weights)
     plot = sweep.summary_plots(rows, args.out)
     bad = sum(1 for r in rows if r.get("error"))
     print(f"{len(rows)} points ({bad} failed): {Path(args.out) / 'results.csv'}"
@@ -739,6 +744,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--plant", choices=["arm", "ideal"], default="arm",
                      help="arm: the Virtuose arm in MultibodyPlant; ideal: the ideal RCM plant "
                           "(oracle only, no replay, fast)")
+    sim.add_argument("--weights", default=None, metavar="FILE",
+                     help="the segmenter's weights (default: the shipped models/unet_compact.pt"
+                          "; e.g. a candidate of models/README.md)")
     sim.set_defaults(func=_cmd_simulate)
 
     hw = sub.add_parser(
@@ -787,6 +795,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
     sw.add_argument("--scheduler", default=None, help="a Dask scheduler, tcp://HOST:PORT")
     sw.add_argument("--no-resume", action="store_true", help="ignore an existing table")
+    sw.add_argument("--weights", default=None, metavar="FILE",
+                    help="the full-vision loop's segmenter weights (default: the shipped file)")
     _add_out(sw, "sweep")
     sw.set_defaults(func=_cmd_sweep)
 
@@ -812,6 +822,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"endo-drake: scenario error: {e}", file=sys.stderr)
         return 2
     except (ValueError, FileNotFoundError) as e:  # bad inputs: frames, calibrations
+        print(f"endo-drake {args.command}: {e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:  # a missing or corrupt weights file (without importing torch
+        # here: a WeightsError comes only from the module once it is loaded)
+        segmentation = sys.modules.get("endo_drake.vision.segmentation")
+        if segmentation is None or not isinstance(e, segmentation.WeightsError):
+            raise
         print(f"endo-drake {args.command}: {e}", file=sys.stderr)
         return 2
 

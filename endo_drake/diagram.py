@@ -134,7 +134,8 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
         oracle: None (full vision), "oracle-2d" or "oracle-3d".
         method: servo law (default: the scenario's servo.method).
         camera: the images' camera (default: the simulated station's).
-        segment: bgr -> bool mask (default: the shipped U-Net, Segmenter.load().predict).
+        segment: bgr -> bool mask, or a Segmenter (its U-Net on the fast path below;
+            default: the shipped one, Segmenter.load()).
         oracle_noise: oracle-2d's noise (default OracleNoise()); oracle-3d is exact.
         seed: oracle-2d's noise seed.
     """
@@ -152,16 +153,17 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
         window = max(8, 2 * round(half * camera.height / 1080.0))
         size, content = scenario.camera.localization_size_px, camera.content()
         pipeline = None
-        if segment is None:
+        from endo_drake.vision.segmentation import Segmenter
+        if segment is None or isinstance(segment, Segmenter):
             from endo_drake.vision.frame_to_measurement import (
                 FrameToMeasurement,
                 StereoIntrinsics,
             )
-            from endo_drake.vision.segmentation import Segmenter
             # The fast path: masks stay at the localization size (the content disc found in
             # the frames when the camera does not know it).
+            unet = segment if segment is not None else Segmenter.load()
             pipeline = FrameToMeasurement(
-                Segmenter.load(), content, StereoIntrinsics(
+                unet, content, StereoIntrinsics(
                     camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline),
                 size=size, window=window)
         latency = builder.AddNamedSystem("frame_latency", FrameLatency(

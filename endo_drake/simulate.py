@@ -101,7 +101,8 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
         method: servo law (default: the scenario's).
         instructions: more instructions (the first, at 0 s, tracks the scenario's target).
         replay: record the run in Meshcat and save replay.html.
-        segment: bgr -> mask, instead of the shipped segmenter.
+        segment: bgr -> mask, or a Segmenter (e.g. Segmenter.load(other weights)), instead
+            of the shipped segmenter.
         plant: "arm" (MultibodyPlant arm) or "ideal" (ideal RCM plant; oracle only, no
             replay).
         hardware: run through the hardware station (scenario.hardware): with the simulated

@@ -69,10 +69,14 @@ def run_point(point: dict, settings: dict) -> dict:
         from endo_drake.simulate import simulate
         scenario = load_scenario(settings.get("scenario", "default"),
                                  overrides=point["overrides"])
+        segment = None
+        if settings.get("weights"):
+            from endo_drake.vision.segmentation import Segmenter
+            segment = Segmenter.load(settings["weights"])
         report = simulate(scenario, settings["duration"], None, seed=point["seed"],
                           oracle=settings.get("oracle"), method=settings.get("method"),
                           progress=False, replay=False, plots=False,
-                          plant=settings.get("plant", "ideal"))
+                          plant=settings.get("plant", "ideal"), segment=segment)
         for group in ("image", "depth"):
             for zone in "ABC":
                 row[f"{group}_{zone}"] = report["zone_presence"][group][zone]
@@ -116,8 +120,9 @@ def run_sweep(points: list[dict], out: str | Path, duration: float = 30.0,
               oracle: str | None = "oracle-2d", plant: str = "ideal",
               method: str | None = None, scenario: str = "default", workers: int = 2,
               scheduler: str | None = None, resume: bool = True,
-              progress: bool = True) -> list[dict]:
-    """Run the points (module docstring); returns all rows of the table (results.csv)."""
+              progress: bool = True, weights: str | Path | None = None) -> list[dict]:
+    """Run the points (module docstring); returns all rows of the table (results.csv).
+    weights: the full-vision loop's segmenter weights (None: the shipped file)."""
     if not (math.isfinite(duration) and duration > 0):
         raise ValueError(f"duration must be > 0 s, got {duration}")
     out = Path(out)
@@ -125,6 +130,10 @@ def run_sweep(points: list[dict], out: str | Path, duration: float = 30.0,
     table = out / "results.csv"
     settings = {"duration": duration, "oracle": oracle, "plant": plant, "method": method,
                 "scenario": scenario}
+    if weights is not None:  # (only then: the points' ids of tables without it stay)
+        from endo_drake.vision.segmentation import Segmenter
+        Segmenter.load(weights)  # a missing or corrupt file fails here, once
+        settings["weights"] = str(Path(weights).resolve())
     done = {r["id"]: r for r in _read_table(table)} if resume else {}
     todo = [p for p in points if point_id(p, settings) not in done]
     rows = list(done.values())

@@ -218,6 +218,23 @@ def test_simulate_cli(tmp_path, capsys):
         main(["simulate", "--instruct", "soon:zoom in", "--out", str(tmp_path)])
 
 
+def test_simulate_runs_the_loop_with_other_weights(tmp_path, capsys):
+    """--weights / segment=Segmenter: that U-Net on the loop's fast path; a missing file is a
+    clear error, not a traceback."""
+    from endo_drake.paths import MODELS_DIR
+    from endo_drake.vision.segmentation import Segmenter
+    seg = Segmenter.load(MODELS_DIR / "unet_compact_context.pt")
+    controller = MakeController(load_scenario("default"), segment=seg)
+    assert controller.GetSubsystemByName("localizer").pipeline.segmenter is seg
+    missing = tmp_path / "none.pt"
+    assert main(["simulate", "--weights", str(missing), "--duration", "1", "--quiet",
+                 "--out", str(tmp_path)]) == 2
+    assert f"{missing}: no such weights file" in capsys.readouterr().err
+    assert main(["evaluate", "segmentation", "--data", str(tmp_path), "--weights",
+                 str(missing)]) == 2
+    assert "no such weights file" in capsys.readouterr().err
+
+
 def test_ctrl_c_stops_cleanly_and_still_reports(tmp_path):
     scenario = load_scenario("default", overrides=TOOL_IN_C)
     calls = {"n": 0}

@@ -71,6 +71,24 @@ def test_sweep_cli(tmp_path, capsys):
     assert (tmp_path / "sweep.png").is_file()
     assert main(["sweep", "--out", str(tmp_path)]) == 2
     assert main(["sweep", "--param", "servo.nope=1", "--out", str(tmp_path / "x")]) == 2
+    assert main(["sweep", "--param", "servo.gain_per_s=1", "--weights",
+                 str(tmp_path / "none.pt"), "--out", str(tmp_path / "y")]) == 2
+    assert "no such weights file" in capsys.readouterr().err
+
+
+def test_sweep_runs_the_vision_loop_with_other_weights(tmp_path):
+    """weights: the full-vision runs load that file; the points' ids tell the tables apart."""
+    from endo_drake.paths import MODELS_DIR
+    weights = MODELS_DIR / "unet_compact_context.pt"
+    points = [{"overrides": SHORT, "seed": 0}]
+    rows = sweep.run_sweep(points, tmp_path, duration=1.0, oracle=None, plant="arm",
+                           workers=1, progress=False, weights=weights)
+    assert len(rows) == 1 and not rows[0]["error"] and 0.0 <= rows[0]["image_A"] <= 1.0
+    settings = {"duration": 1.0, "oracle": None, "plant": "arm", "method": None,
+                "scenario": "default"}
+    assert rows[0]["id"] == sweep.point_id(points[0], {**settings,
+                                                       "weights": str(weights.resolve())})
+    assert rows[0]["id"] != sweep.point_id(points[0], settings)
 
 
 def test_summary_plot_of_a_field_of_names(tmp_path):
