@@ -14,6 +14,7 @@ import hashlib
 import itertools
 import json
 import math
+import multiprocessing
 import sys
 import time
 import traceback
@@ -159,7 +160,10 @@ def run_sweep(points: list[dict], out: str | Path, duration: float = 30.0,
         for p in todo:
             record(run_point(p, settings))
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        # spawn, not fork: a forked child of a parent whose torch (the weights check) or
+        # OpenMP threads already run can deadlock on their locks
+        with ProcessPoolExecutor(max_workers=workers,
+                                 mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(run_point, p, settings) for p in todo]
             for future in as_completed(futures):
                 record(future.result())

@@ -77,18 +77,22 @@ def test_sweep_cli(tmp_path, capsys):
 
 
 def test_sweep_runs_the_vision_loop_with_other_weights(tmp_path):
-    """weights: the full-vision runs load that file; the points' ids tell the tables apart."""
+    """weights: the full-vision runs load that file, also in a pool of processes started
+    after the parent loaded torch (forked ones deadlocked there); the points' ids tell the
+    tables apart."""
     from endo_drake.paths import MODELS_DIR
     weights = MODELS_DIR / "unet_compact_context.pt"
-    points = [{"overrides": SHORT, "seed": 0}]
+    points = [{"overrides": SHORT, "seed": s} for s in (0, 1)]
     rows = sweep.run_sweep(points, tmp_path, duration=1.0, oracle=None, plant="arm",
-                           workers=1, progress=False, weights=weights)
-    assert len(rows) == 1 and not rows[0]["error"] and 0.0 <= rows[0]["image_A"] <= 1.0
+                           workers=2, progress=False, weights=weights)
+    assert len(rows) == 2 and not any(r["error"] for r in rows)
+    assert all(0.0 <= r["image_A"] <= 1.0 for r in rows)
     settings = {"duration": 1.0, "oracle": None, "plant": "arm", "method": None,
                 "scenario": "default"}
-    assert rows[0]["id"] == sweep.point_id(points[0], {**settings,
-                                                       "weights": str(weights.resolve())})
-    assert rows[0]["id"] != sweep.point_id(points[0], settings)
+    ids = {r["id"] for r in rows}
+    assert ids == {sweep.point_id(p, {**settings, "weights": str(weights.resolve())})
+                   for p in points}
+    assert not ids & {sweep.point_id(p, settings) for p in points}
 
 
 def test_summary_plot_of_a_field_of_names(tmp_path):
