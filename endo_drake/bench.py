@@ -239,7 +239,7 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
         return run, lambda out: _check(out[0].shape == (256, 256, 3), "content square")
 
     def segmentation(config_name: str, levels: int | None = None,
-                     context_bins: tuple[int, ...] = ()):
+                     context_bins: tuple[int, ...] | None = None):
         """A named config's U-Net (random weights: the time does not depend on them), with
         `levels` and `context_bins` changed when given (the candidates in models/README.md)."""
         def factory(ctx):
@@ -250,8 +250,9 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
             from endo_drake.vision.segmentation import Segmenter
             from endo_drake.vision.unet import CONFIGS, UNet
             config = CONFIGS[config_name]
-            config = dataclasses.replace(config, levels=levels or config.levels,
-                                         context_bins=context_bins)
+            config = dataclasses.replace(
+                config, levels=config.levels if levels is None else levels,
+                context_bins=config.context_bins if context_bins is None else context_bins)
             seg = Segmenter(UNet(config), device=ctx.device)
             rng = np.random.default_rng(0)
             squares = [rng.integers(0, 255, (256, 256, 3), dtype=np.uint8) for _ in range(2)]
