@@ -8,7 +8,9 @@ import pytest
 
 from endo_drake.cli import main
 from endo_drake.stations.dataset import augment, generate
-from endo_drake.vision.datasets import DatasetError, find_pairs, load_pair
+from endo_drake.vision.content import segmentation_area
+from endo_drake.vision.datasets import DatasetError, find_pairs, load_pair, load_pair_8bit
+from endo_drake.vision.preprocess import content_crop
 from endo_drake.vision.segmentation import Segmenter
 
 
@@ -289,6 +291,36 @@ def test_loader_errors_name_the_problem(tmp_path):
     (pair,) = find_pairs(tmp_path)
     with pytest.raises(DatasetError, match="differ"):
         load_pair(pair)
+
+
+def test_training_masks_lie_on_the_image_they_label(tmp_path):
+    """The loader's 256 mask, mapped back to the frame, has the frame mask's centroid and
+    shape: sampling each crop pixel's corner (INTER_NEAREST) shifted the labels by 0.74 px."""
+    (tmp_path / "images").mkdir()
+    (tmp_path / "masks").mkdir()
+    img = np.zeros((270, 480, 3), np.uint8)
+    cv2.circle(img, (240, 135), 150, (60, 70, 180), -1)
+    mask = np.zeros((270, 480), np.uint8)
+    cv2.line(mask, (150, 60), (330, 200), 255, 9)
+    cv2.ellipse(mask, (260, 110), (30, 12), 20, 0, 360, 255, -1)
+    cv2.imwrite(str(tmp_path / "images" / "a.png"), img)
+    cv2.imwrite(str(tmp_path / "masks" / "a.png"), mask)
+    (pair,) = find_pairs(tmp_path)
+    _, small = load_pair_8bit(pair)
+    _, crop = content_crop(img, segmentation_area(img), 256)
+    ys, xs = np.nonzero(small)
+    cx, cy = crop.to_full((xs.mean(), ys.mean()))
+    Y, X = np.nonzero(mask)
+    assert abs(cx - X.mean()) < 0.15 and abs(cy - Y.mean()) < 0.15
+    # Back to the frame (as the segmenter resizes its output) it covers the same pixels.
+    side = int(crop.side)
+    back = cv2.resize(small.astype(np.float32), (side, side), interpolation=cv2.INTER_LINEAR)
+    frame = np.zeros(mask.shape, bool)
+    x0, y0 = int(crop.x0), int(crop.y0)
+    frame[max(0, y0):y0 + side, max(0, x0):x0 + side] = (back > 0.5)[max(0, -y0):270 - y0,
+                                                                   max(0, -x0):480 - x0]
+    truth = mask > 0
+    assert (frame & truth).sum() / (frame | truth).sum() > 0.95
 
 
 def test_train_and_evaluate_cli(small_set, tmp_path, capsys):

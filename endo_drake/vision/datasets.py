@@ -69,8 +69,11 @@ def load_pair_8bit(pair: Pair, size: int = 256) -> tuple[np.ndarray, np.ndarray]
         raise DatasetError(f"{pair.name}: image {image.shape[:2]} and mask {mask.shape} differ")
     content = segmentation_area(image)
     small, _ = content_crop(image, content, size)
+    # The mask is averaged over each crop pixel (INTER_AREA, centred as the image's resize)
+    # and a pixel is tool when at least half of it is: INTER_NEAREST would sample the top-left
+    # of each pixel's footprint, shifting the labels half a pixel up and left of the image.
     small_mask, _ = content_crop((mask > 0).astype(np.uint8) * 255, content, size,
-                                 cv2.INTER_NEAREST)
+                                 cv2.INTER_AREA)
     rgb = cv2.cvtColor(small, cv2.COLOR_BGR2RGB)
     return rgb.transpose(2, 0, 1), (small_mask > 127).astype(np.uint8)
 
