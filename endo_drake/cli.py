@@ -261,8 +261,9 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_set(folder: str, size: int):
-    """(images (N, 3, size, size) uint8 RGB, masks (N, size, size) uint8 0/1, names): kept in
+def _load_set(folder: str, size: int, coverage: bool = False):
+    """(images (N, 3, size, size) uint8 RGB, masks (N, size, size) uint8 0/1 (coverage:
+    each pixel's tool share 0..255), names): kept in
     8 bits (6000 frames: 1.6 GB; as float32 images and int64 masks they took 8 GB, 17 GB at
     the peak of training); train() scales each batch."""
     import numpy as np
@@ -272,7 +273,7 @@ def _load_set(folder: str, size: int):
     images = np.empty((len(pairs), 3, size, size), np.uint8)
     masks = np.empty((len(pairs), size, size), np.uint8)
     for i, pair in enumerate(pairs):
-        images[i], masks[i] = load_pair_8bit(pair, size)
+        images[i], masks[i] = load_pair_8bit(pair, size, coverage)
     return images, masks, [p.name for p in pairs]
 
 
@@ -299,7 +300,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         model_config = dataclasses.replace(
             model_config, levels=args.levels or model_config.levels,
             context_bins=model_config.context_bins if args.context is None else args.context)
-    X, Y, _ = _load_set(args.data, model_config.input_size)
+    X, Y, _ = _load_set(args.data, model_config.input_size, coverage=args.soft_masks)
     val = _load_set(args.val, model_config.input_size)[:2] if args.val else (None, None)
     print(f"training {args.config} on {len(X)} frames"
           + (f", validating on {len(val[0])}" if args.val else ""), file=sys.stderr)
@@ -307,7 +308,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 TrainConfig(epochs=args.epochs, lr=args.lr, halve_every=args.halve_every,
                             batch=args.batch, device=args.device, seed=args.seed,
                             optimizer=args.optimizer, augment=args.augment,
-                            ema_decay=args.ema),
+                            ema_decay=args.ema, soft_masks=args.soft_masks),
                 val_images=val[0], val_masks=val[1], resume=args.resume,
                 init_weights=args.init)
     last = log[-1]
@@ -710,6 +711,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
                     help="validate and save an exponential moving average of the weights, "
                          "decay per step (e.g. 0.999; default 0: the weights themselves)")
+    tr.add_argument("--soft-masks", action="store_true",
+                    help="train towards each pixel's tool coverage (masks averaged to the "
+                         "model's resolution) instead of the 0/1 mask")
     tr.add_argument("--init", default=None, metavar="WEIGHTS",
                     help="start from this weights file (fine-tuning)")
     _add_out(tr, "train")

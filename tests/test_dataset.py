@@ -321,6 +321,11 @@ def test_training_masks_lie_on_the_image_they_label(tmp_path):
                                                                    max(0, -x0):480 - x0]
     truth = mask > 0
     assert (frame & truth).sum() / (frame | truth).sum() > 0.95
+    # As coverage (soft training targets) the edges lie between 0 and 255, and the 0/1 mask
+    # is where at least half of a pixel is tool.
+    _, share = load_pair_8bit(pair, coverage=True)
+    assert ((share > 0) & (share < 255)).sum() > 100
+    np.testing.assert_array_equal(share >= 128, small.astype(bool))
 
 
 def test_train_and_evaluate_cli(small_set, tmp_path, capsys):

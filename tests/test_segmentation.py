@@ -89,6 +89,30 @@ def test_training_on_8_bit_images_equals_training_on_floats(tmp_path):
         assert a["val_iou"] == pytest.approx(b["val_iou"], rel=1e-5)
 
 
+def test_training_towards_coverage_masks(tmp_path):
+    """soft_masks: masks are each pixel's tool share 0..255. All-or-nothing coverage trains
+    exactly as the 0/1 masks do; blurred edges train too; coverage without the flag is an
+    error, not a mask of 255 classes."""
+    X, Y = frames(8)
+    cfg = TrainConfig(epochs=2, lr=0.05)
+    hard = train(X, Y, tmp_path / "h", TINY, cfg, val_images=X, val_masks=Y, progress=False)
+    full = train(X, (Y * 255).astype(np.uint8), tmp_path / "s", TINY,
+                 dataclasses.replace(cfg, soft_masks=True), val_images=X, val_masks=Y,
+                 progress=False)
+    for a, b in zip(hard, full, strict=True):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-5)
+        assert a["val_iou"] == pytest.approx(b["val_iou"], rel=1e-5)
+    edges = np.stack([cv2.blur((m * 255).astype(np.uint8), (3, 3)) for m in Y])
+    assert ((edges > 0) & (edges < 255)).any()
+    log = train(X, edges, tmp_path / "e", TINY, TrainConfig(epochs=12, lr=0.05, soft_masks=True),
+                val_images=X, val_masks=Y, progress=False)
+    assert log[-1]["loss"] < 0.6 * log[0]["loss"] and log[-1]["val_iou"] > 0.6
+    with pytest.raises(ValueError, match="soft_masks"):
+        train(X, edges, tmp_path / "x", TINY, cfg, progress=False)
+    with pytest.raises(ValueError, match="validation masks"):
+        train(X, Y, tmp_path / "v", TINY, cfg, val_images=X, val_masks=edges, progress=False)
+
+
 def test_deepen_places_a_trained_model_in_one_with_more_levels(tmp_path):
     deeper = UNetConfig("tiny", 4, 4, input_size=64)
     torch.manual_seed(1)

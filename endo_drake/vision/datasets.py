@@ -54,9 +54,12 @@ def find_pairs(folder: str | Path) -> list[Pair]:
                        "masks/ with PNG files)")
 
 
-def load_pair_8bit(pair: Pair, size: int = 256) -> tuple[np.ndarray, np.ndarray]:
+def load_pair_8bit(pair: Pair, size: int = 256,
+                   coverage: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(image uint8 (3, size, size) RGB, mask uint8 (size, size) 0/1), cropped to the square
     around the image's `segmentation_area` (as `Segmenter` sees it); what training holds.
+    coverage: the mask is instead the share of each pixel that is tool, 0..255 (soft targets,
+    `TrainConfig.soft_masks`); the 0/1 mask is where it is at least 128.
 
     Raises:
         DatasetError: unreadable files or image and mask of different sizes.
@@ -75,7 +78,9 @@ def load_pair_8bit(pair: Pair, size: int = 256) -> tuple[np.ndarray, np.ndarray]
     small_mask, _ = content_crop((mask > 0).astype(np.uint8) * 255, content, size,
                                  cv2.INTER_AREA)
     rgb = cv2.cvtColor(small, cv2.COLOR_BGR2RGB)
-    return rgb.transpose(2, 0, 1), (small_mask > 127).astype(np.uint8)
+    if coverage:
+        return rgb.transpose(2, 0, 1), small_mask
+    return rgb.transpose(2, 0, 1), (small_mask >= 128).astype(np.uint8)
 
 
 def load_pair(pair: Pair, size: int = 256) -> tuple[np.ndarray, np.ndarray]:

@@ -41,6 +41,10 @@ class TrainConfig:
     # > 0: validate and save an exponential moving average of the weights (and BN
     # statistics), updated every step with this decay (0.999: a horizon of about 1000 steps)
     ema_decay: float = 0.0
+    # the training masks are each pixel's tool coverage, 0..255 (`load_pair_8bit(coverage=
+    # True)`), and the loss's target is coverage / 255: an edge pixel half covered asks for
+    # p = 0.5 instead of a hard 0 or 1 (validation masks stay 0/1)
+    soft_masks: bool = False
     seed: int = 0
     device: str = "cpu"
 
@@ -65,7 +69,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
           resume: bool = False, progress: bool = True,
           init_weights: str | Path | None = None) -> list[dict]:
     """Train on (N, 3, S, S) RGB images (float in [0, 1], or uint8 0..255: a quarter of the
-    memory, each batch scaled) and (N, S, S) 0/1 masks; returns the log.
+    memory, each batch scaled) and (N, S, S) 0/1 masks (or coverage in 0..255 with
+    `soft_masks`); returns the log.
 
     Writes out_dir/last.pt (resumable), best.pt (weights, best validation IoU, or the last
     epoch without validation), log.csv, log.json and loss.png. init_weights: a weights file
@@ -78,6 +83,12 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
                                                                     *images.shape[2:]):
         raise ValueError(f"images must be (N, 3, S, S) and masks (N, S, S); got "
                          f"{images.shape} and {masks.shape}")
+    if not cfg.soft_masks and masks.size and masks.max() > 1:
+        raise ValueError(f"masks hold values up to {masks.max()}, expected 0/1 (coverage "
+                         f"masks in 0..255 need TrainConfig(soft_masks=True))")
+    if val_masks is not None and np.asarray(val_masks).size and np.asarray(val_masks).max() > 1:
+        raise ValueError(f"validation masks hold values up to {np.asarray(val_masks).max()}, "
+                         f"expected 0/1")
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     device = torch.device(cfg.device)
@@ -129,13 +140,14 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         batches = list(_batches(len(X), cfg.batch, rng))
         drawn = -1
         for b, idx in enumerate(batches):
-            x, y = _scaled(X[idx]).to(device), Y[idx].to(device).long()
+            x, y = _scaled(X[idx]).to(device), Y[idx].to(device)
             if cfg.flips:
                 flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
                 x[flip] = x[flip].flip(-1)
                 y[flip] = y[flip].flip(-1)
             if cfg.augment:
                 x, y = augment_batch(x, y, rng)
+            y = y.float().div_(255.0) if cfg.soft_masks else y.long()
             x = x.contiguous(memory_format=torch.channels_last)
             optimizer.zero_grad()
             loss = soft_iou_loss(model(x), y)
