@@ -265,7 +265,7 @@ def test_shipped_weights_segment_a_rendered_frame_of_the_default_scene():
     # metal shafts, which scored 0.8+ on those): the misses are the thin shafts' edges in the
     # dark rim
     assert (pred & truth).sum() / (pred | truth).sum() >= 0.75
-    for candidate in candidates:  # 0.859 and 0.853 measured
+    for candidate in candidates:  # 0.859 and 0.902 measured
         pred = candidate.predict(image)
         assert (pred & truth).sum() / (pred | truth).sum() >= 0.75
 
