@@ -313,12 +313,7 @@ def test_training_masks_lie_on_the_image_they_label(tmp_path):
     Y, X = np.nonzero(mask)
     assert abs(cx - X.mean()) < 0.15 and abs(cy - Y.mean()) < 0.15
     # Back to the frame (as the segmenter resizes its output) it covers the same pixels.
-    side = int(crop.side)
-    back = cv2.resize(small.astype(np.float32), (side, side), interpolation=cv2.INTER_LINEAR)
-    frame = np.zeros(mask.shape, bool)
-    x0, y0 = int(crop.x0), int(crop.y0)
-    frame[max(0, y0):y0 + side, max(0, x0):x0 + side] = (back > 0.5)[max(0, -y0):270 - y0,
-                                                                   max(0, -x0):480 - x0]
+    frame = crop.to_frame(small, mask.shape) > 0.5
     truth = mask > 0
     assert (frame & truth).sum() / (frame | truth).sum() > 0.95
     # As coverage (soft training targets) the edges lie between 0 and 255, and the 0/1 mask

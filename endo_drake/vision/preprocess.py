@@ -251,6 +251,21 @@ class CropTransform:
         crop = src[y0 + pad: y0 + pad + side, x0 + pad: x0 + pad + side]
         return cv2.resize(crop, (self.out_size, self.out_size), interpolation=interpolation)
 
+    def to_frame(self, square: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """A map of this crop (out_size x out_size, e.g. probabilities) resized bilinearly to
+        the crop's full-resolution square and placed in a frame of `shape` (h, w): float32,
+        0 outside the square (the inverse of `of`)."""
+        h, w = shape[:2]
+        side = int(round(self.side))
+        full = cv2.resize(np.asarray(square, np.float32), (side, side),
+                          interpolation=cv2.INTER_LINEAR)
+        out = np.zeros((h, w), np.float32)
+        x0, y0 = int(round(self.x0)), int(round(self.y0))
+        xs, ys = max(0, x0), max(0, y0)
+        xe, ye = min(w, x0 + side), min(h, y0 + side)
+        out[ys:ye, xs:xe] = full[ys - y0:ye - y0, xs - x0:xe - x0]
+        return out
+
     def affine_from(self, x0: float, y0: float, scale: float = 1.0) -> np.ndarray:
         """The 2x3 map (cv2.warpAffine with WARP_INVERSE_MAP) from the pixels of a grid whose
         pixel u lies at full-resolution (u + 0.5) / scale - 0.5 + (x0, y0) (a full-resolution

@@ -92,16 +92,8 @@ class Segmenter:
         size = self.model.config.input_size
         content = segmentation_area(img[..., :3])
         small, crop = content_crop(img[..., :3], content, size)
-        p = self._forward(small)
         # Back to the frame: the crop square (x0, y0, side) resized to the frame's pixels.
-        side = crop.side
-        full = cv2.resize(p, (int(round(side)), int(round(side))), interpolation=cv2.INTER_LINEAR)
-        out = np.zeros((h, w), np.float32)
-        x0, y0 = int(round(crop.x0)), int(round(crop.y0))
-        xs, ys = max(0, x0), max(0, y0)
-        xe, ye = min(w, x0 + full.shape[1]), min(h, y0 + full.shape[0])
-        out[ys:ye, xs:xe] = full[ys - y0:ye - y0, xs - x0:xe - x0]
-        return out * content.mask
+        return crop.to_frame(self._forward(small), (h, w)) * content.mask
 
     @torch.inference_mode()
     def probabilities_square(self, square_bgr: np.ndarray) -> np.ndarray:

@@ -86,8 +86,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
     if not cfg.soft_masks and masks.size and masks.max() > 1:
         raise ValueError(f"masks hold values up to {masks.max()}, expected 0/1 (coverage "
                          f"masks in 0..255 need TrainConfig(soft_masks=True))")
-    if val_masks is not None and np.asarray(val_masks).size and np.asarray(val_masks).max() > 1:
-        raise ValueError(f"validation masks hold values up to {np.asarray(val_masks).max()}, "
+    if val_masks is not None and np.size(val_masks) and np.max(val_masks) > 1:
+        raise ValueError(f"validation masks hold values up to {np.max(val_masks)}, "
                          f"expected 0/1")
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
