@@ -308,7 +308,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 TrainConfig(epochs=args.epochs, lr=args.lr, halve_every=args.halve_every,
                             batch=args.batch, device=args.device, seed=args.seed,
                             optimizer=args.optimizer, augment=args.augment,
-                            ema_decay=args.ema, soft_masks=args.soft_masks),
+                            ema_decay=args.ema, soft_masks=args.soft_masks,
+                            ce_weight=args.ce_weight),
                 val_images=val[0], val_masks=val[1], resume=args.resume,
                 init_weights=args.init)
     last = log[-1]
@@ -714,6 +715,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--soft-masks", action="store_true",
                     help="train towards each pixel's tool coverage (masks averaged to the "
                          "model's resolution) instead of the 0/1 mask")
+    tr.add_argument("--ce-weight", type=float, default=0.0, metavar="W",
+                    help="add W times the per-pixel cross-entropy to the soft IoU loss "
+                         "(default 0: the paper's loss alone)")
     tr.add_argument("--init", default=None, metavar="WEIGHTS",
                     help="start from this weights file (fine-tuning)")
     _add_out(tr, "train")

@@ -11,7 +11,15 @@ from endo_drake.paths import MODELS_DIR
 from endo_drake.vision.segmentation import Segmenter, WeightsError, save_weights
 from endo_drake.vision.synthetic import random_scene
 from endo_drake.vision.train import TrainConfig, tool_iou, train
-from endo_drake.vision.unet import COMPACT, PAPER, UNet, UNetConfig, deepen, soft_iou_loss
+from endo_drake.vision.unet import (
+    COMPACT,
+    PAPER,
+    UNet,
+    UNetConfig,
+    cross_entropy_loss,
+    deepen,
+    soft_iou_loss,
+)
 
 TINY = UNetConfig("tiny", 4, 3, input_size=64)
 
@@ -38,6 +46,36 @@ def test_soft_iou_loss_is_one_minus_iou_on_hard_masks_and_differentiable():
     assert x.grad is not None and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
     assert tool_iou(logits, t) == pytest.approx(
         (p & t).sum().item() / (p | t).sum().item())
+
+
+def test_cross_entropy_moves_the_pixels_the_soft_iou_loss_leaves_stuck():
+    """A tool pixel the model is sure is background (p = 1e-9): the soft IoU's gradient on its
+    logits is about p, the cross-entropy's about 1. Soft targets of 0 and 1 give the same loss
+    as integer labels."""
+    t = torch.zeros(1, 8, 8, dtype=torch.long)
+    t[0, 2:6, 2:6] = 1
+    logits = torch.stack([t == 0, t == 1], dim=1).float() * 10.0  # right, confident
+    logits[0, 0, 3, 3], logits[0, 1, 3, 3] = 10.0, -10.7  # a tool pixel, p_tool ~ 1e-9
+    grads = {}
+    for name, loss in (("iou", soft_iou_loss), ("ce", cross_entropy_loss)):
+        x = logits.clone().requires_grad_(True)
+        loss(x, t).backward()
+        grads[name] = x.grad[0, 1, 3, 3].item() * (64 if name == "ce" else 1)  # per pixel
+    assert abs(grads["iou"]) < 1e-7 and grads["ce"] == pytest.approx(-1.0, abs=1e-3)
+    expected = torch.nn.functional.cross_entropy(logits, t)
+    assert cross_entropy_loss(logits, t).item() == pytest.approx(expected.item(), rel=1e-6)
+    assert cross_entropy_loss(logits, t.float()).item() == pytest.approx(expected.item(),
+                                                                        rel=1e-5)
+
+
+def test_training_with_cross_entropy_added_learns(tmp_path):
+    X, Y = frames(8)
+    log = train(X, Y, tmp_path, TINY, TrainConfig(epochs=12, lr=0.05, ce_weight=1.0),
+                val_images=X, val_masks=Y, progress=False)
+    assert log[-1]["loss"] < 0.6 * log[0]["loss"] and log[-1]["val_iou"] > 0.6
+    with pytest.raises(ValueError, match="ce_weight"):
+        train(X, Y, tmp_path / "bad", TINY, TrainConfig(epochs=1, ce_weight=-1.0),
+              progress=False)
 
 
 def frames(n, size=64, seed=0):

@@ -1,10 +1,11 @@
 """Training the U-Net (seed: "Instrument segmentation"): SGD with momentum 0.9 or Adam (the
 paper names no optimizer), LR halved every `halve_every` epochs, batch 4, left-right flips,
 optionally online augmentation (`vision.augmentation`: rotation, zoom, photometry), soft IoU
-loss, optionally an exponential moving average of the weights (what is then validated and
-saved: it smooths the epoch-to-epoch swing of what the last steps saw); validation tool IoU
-every epoch; checkpoints (last.pt to resume, best.pt = the weights file), a CSV/JSON log and
-a loss curve PNG."""
+loss, optionally plus a per-pixel cross-entropy (`ce_weight`), optionally an exponential
+moving average of the weights (what is then validated and saved: it smooths the
+epoch-to-epoch swing of what the last steps saw); validation tool IoU every epoch;
+checkpoints (last.pt to resume, best.pt = the weights file), a CSV/JSON log and a loss curve
+PNG."""
 
 from __future__ import annotations
 
@@ -21,7 +22,14 @@ import torch
 
 from endo_drake.vision.augmentation import augment_batch
 from endo_drake.vision.segmentation import save_weights
-from endo_drake.vision.unet import COMPACT, UNet, UNetConfig, deepen, soft_iou_loss
+from endo_drake.vision.unet import (
+    COMPACT,
+    UNet,
+    UNetConfig,
+    cross_entropy_loss,
+    deepen,
+    soft_iou_loss,
+)
 
 __all__ = ["TrainConfig", "tool_iou", "train"]
 
@@ -45,6 +53,10 @@ class TrainConfig:
     # True)`), and the loss's target is coverage / 255: an edge pixel half covered asks for
     # p = 0.5 instead of a hard 0 or 1 (validation masks stay 0/1)
     soft_masks: bool = False
+    # > 0: the loss is the soft IoU plus ce_weight times the per-pixel cross-entropy
+    # (`unet.cross_entropy_loss`; ours, not the paper's): the soft IoU alone hardly moves
+    # pixels the model is confidently wrong about
+    ce_weight: float = 0.0
     seed: int = 0
     device: str = "cpu"
 
@@ -118,6 +130,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
     else:
         raise ValueError(f"optimizer must be 'sgd' or 'adam', got {cfg.optimizer!r}")
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, cfg.halve_every, gamma=0.5)
+    if not cfg.ce_weight >= 0.0:
+        raise ValueError(f"ce_weight must be >= 0, got {cfg.ce_weight}")
     if not 0.0 <= cfg.ema_decay < 1.0:
         raise ValueError(f"ema_decay must be in [0, 1), got {cfg.ema_decay}")
     log: list[dict] = []
@@ -150,7 +164,10 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
             y = y.float().div_(255.0) if cfg.soft_masks else y.long()
             x = x.contiguous(memory_format=torch.channels_last)
             optimizer.zero_grad()
-            loss = soft_iou_loss(model(x), y)
+            logits = model(x)
+            loss = soft_iou_loss(logits, y)
+            if cfg.ce_weight > 0:
+                loss = loss + cfg.ce_weight * cross_entropy_loss(logits, y)
             loss.backward()
             optimizer.step()
             if ema is not None:

@@ -21,7 +21,8 @@ import dataclasses
 import torch
 from torch import nn
 
-__all__ = ["COMPACT", "CONFIGS", "PAPER", "UNet", "UNetConfig", "deepen", "soft_iou_loss"]
+__all__ = ["COMPACT", "CONFIGS", "PAPER", "UNet", "UNetConfig", "cross_entropy_loss", "deepen",
+           "soft_iou_loss"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,3 +174,19 @@ def soft_iou_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1e-6)
         union = (p + y - p * y).sum()
         losses.append((inter + eps) / (union + eps))
     return 1.0 - torch.stack(losses).mean()
+
+
+def cross_entropy_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-pixel cross-entropy of the two classes, averaged over the batch's pixels (ours, not
+    the paper's: `TrainConfig.ce_weight` adds it to the soft IoU loss).
+
+    logits: (N, 2, H, W); target: (N, H, W), 0/1 integers, or floats in [0, 1] (each pixel's
+    tool share: the cross-entropy towards that probability). The soft IoU's gradient with
+    respect to a logit carries the softmax's p (1 - p), so a pixel the model is sure of and
+    wrong about (a whole missed shaft at p = 0.01) barely moves it; the cross-entropy's
+    gradient there is p - y, about -1.
+    """
+    if target.is_floating_point():
+        t = target.clamp(0.0, 1.0)
+        return nn.functional.cross_entropy(logits, torch.stack([1.0 - t, t], dim=1))
+    return nn.functional.cross_entropy(logits, target.long())
