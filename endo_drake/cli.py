@@ -295,10 +295,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from endo_drake.vision.train import TrainConfig, train
     from endo_drake.vision.unet import CONFIGS
     model_config = CONFIGS[args.config]
-    if args.levels is not None or args.context is not None:
+    if args.levels is not None or args.context is not None or args.channels is not None:
         import dataclasses
         model_config = dataclasses.replace(
             model_config, levels=args.levels or model_config.levels,
+            base_channels=args.channels or model_config.base_channels,
             context_bins=model_config.context_bins if args.context is None else args.context)
     X, Y, _ = _load_set(args.data, model_config.input_size, coverage=args.soft_masks)
     val = _load_set(args.val, model_config.input_size)[:2] if args.val else (None, None)
@@ -695,6 +696,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--config", choices=["compact", "paper"], default="compact")
     tr.add_argument("--levels", type=int, default=None,
                     help="levels of the U-Net (default: the config's; compact 4, paper 5)")
+    tr.add_argument("--channels", type=int, default=None,
+                    help="channels of the first layer (default: the config's; compact 8, "
+                         "paper 32); with --init from a narrower file of the same config, it "
+                         "is widened (unet.widen: the same function, new channels to learn)")
     tr.add_argument("--context", type=_bins, default=None, metavar="B,B,...",
                     help="pyramid pooling at the bottleneck over b x b cells for each b "
                          "(e.g. 1,2,4; 'none': without; default: the config's, none)")

@@ -19,6 +19,7 @@ from endo_drake.vision.unet import (
     cross_entropy_loss,
     deepen,
     soft_iou_loss,
+    widen,
 )
 
 TINY = UNetConfig("tiny", 4, 3, input_size=64)
@@ -174,6 +175,40 @@ def test_deepen_places_a_trained_model_in_one_with_more_levels(tmp_path):
     log = train(X, Y, tmp_path / "deep", deeper, TrainConfig(epochs=1), progress=False,
                 init_weights=path)
     assert len(log) == 1 and Segmenter.load(tmp_path / "deep" / "best.pt").model.config == deeper
+
+
+def test_widen_keeps_the_function_and_the_new_channels_learn(tmp_path):
+    """A trained model widened (more channels in every level, context included) computes the
+    same logits in eval and train mode; its new channels then change it by training."""
+    src_cfg = dataclasses.replace(TINY, context_bins=(1, 2))
+    wide_cfg = dataclasses.replace(src_cfg, base_channels=6)
+    torch.manual_seed(2)
+    source = UNet(src_cfg)
+    with torch.no_grad():  # trained-looking BN statistics and a context in use
+        for m in source.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.3, 0.3)
+        source.context.fuse.weight.normal_(0.0, 0.1)
+    wide = UNet(wide_cfg)
+    wide.load_state_dict(widen(source.state_dict(), src_cfg, wide_cfg))
+    x = torch.rand(2, 3, 64, 64)
+    for mode in (False, True):
+        source.train(mode)
+        wide.train(mode)
+        assert torch.allclose(source(x), wide(x), atol=1e-5)
+    assert wide.down[1][0].weight.shape == (12, 6, 3, 3)
+    with pytest.raises(ValueError, match="cannot widen"):
+        widen(source.state_dict(), src_cfg, dataclasses.replace(wide_cfg, levels=4))
+    X, Y = frames(4)
+    path = save_weights(source.eval(), tmp_path / "narrow.pt")
+    train(X, Y, tmp_path / "wide", wide_cfg, TrainConfig(epochs=2, lr=0.01, optimizer="adam"),
+          progress=False, init_weights=path)
+    tuned = Segmenter.load(tmp_path / "wide" / "best.pt").model
+    assert tuned.config == wide_cfg
+    assert tuned.head.weight[:, 4:].abs().sum() > 0  # the new channels are in use
 
 
 def test_bottleneck_context_starts_as_the_identity_and_sees_the_whole_image(tmp_path):

@@ -29,6 +29,7 @@ from endo_drake.vision.unet import (
     cross_entropy_loss,
     deepen,
     soft_iou_loss,
+    widen,
 )
 
 __all__ = ["TrainConfig", "tool_iou", "train"]
@@ -117,9 +118,14 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
             # a shallower model of this config or one without its context: its levels, and
             # new ones below them / the (new bottleneck's) context starting as the identity
             model.load_state_dict(deepen(start_model.state_dict(), source, model_config))
+        elif (dataclasses.replace(source, base_channels=model_config.base_channels)
+              == model_config and source.base_channels < model_config.base_channels):
+            # a narrower model of this config: the same function, with new channels to learn
+            model.load_state_dict(widen(start_model.state_dict(), source, model_config))
         else:
             raise ValueError(f"{init_weights}: weights of config {source}, not {model_config} "
-                             f"(or a shallower one of it, or one without its context)")
+                             f"(or a shallower or narrower one of it, or one without its "
+                             f"context)")
     # channels_last: a training step of the compact model at batch 4 takes 200 ms instead of
     # 235 ms on this 2-core CPU
     model.to(memory_format=torch.channels_last)

@@ -17,12 +17,13 @@ lens has no edge that near.
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import torch
 from torch import nn
 
 __all__ = ["COMPACT", "CONFIGS", "PAPER", "UNet", "UNetConfig", "cross_entropy_loss", "deepen",
-           "soft_iou_loss"]
+           "soft_iou_loss", "widen"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,6 +156,48 @@ def deepen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
             raise ValueError(f"{key}: shape {tuple(value.shape)} does not fit "
                              f"{tuple(out[key].shape)}")
         out[key] = value.clone()
+    return out
+
+
+def widen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
+    """Weights of a `source` U-Net placed in a wider `target` one (more channels in every
+    level, the same levels and context) that computes the same function: each layer's old
+    channels keep their weights, the new ones start from the target's initialization, and
+    every weight from a new channel into an old one is zero (so new features start unseen and
+    grow by training). To test whether capacity limits a trained model without losing what it
+    learned. Returns the target's state dict (a new one)."""
+    if (dataclasses.replace(source, base_channels=target.base_channels) != target
+            or target.base_channels < source.base_channels):
+        raise ValueError(f"cannot widen {source} into {target}: same config with at least as "
+                         f"many base channels needed")
+    out = UNet(target).state_dict()
+    for key, value in state_dict.items():
+        new = out[key]
+        if value.ndim == 0:  # num_batches_tracked
+            out[key] = value.clone()
+            continue
+        # concatenated inputs: a merge block's first conv takes [upsampled, skip]; the
+        # context's fuse takes its branches
+        parts = {1: 2 if re.fullmatch(r"merge\.\d+\.0\.weight", key) else
+                 len(source.context_bins) if key == "context.fuse.weight" else 1}
+        old = []
+        for d in range(value.ndim):
+            n_s, n_t, k = value.shape[d], new.shape[d], parts.get(d, 1)
+            if d >= 2 or n_s == n_t:
+                old.append(torch.arange(n_s))
+            else:
+                old.append(torch.cat([j * (n_t // k) + torch.arange(n_s // k)
+                                      for j in range(k)]))
+        if value.ndim >= 2:  # from new channels into old ones: zero
+            into, frm = (1, 0) if key.startswith("up.") else (0, 1)  # ConvTranspose: (in, out)
+            fresh = torch.ones(new.shape[frm], dtype=torch.bool)
+            fresh[old[frm]] = False
+            index = [slice(None)] * new.ndim
+            index[into], index[frm] = old[into][:, None], torch.nonzero(fresh)[:, 0][None]
+            new[tuple(index)] = 0.0
+        index = torch.meshgrid(*old, indexing="ij")
+        new[index] = value
+        out[key] = new
     return out
 
 
