@@ -295,12 +295,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from endo_drake.vision.train import TrainConfig, train
     from endo_drake.vision.unet import CONFIGS
     model_config = CONFIGS[args.config]
-    if args.levels is not None or args.context is not None or args.channels is not None:
+    if (args.levels is not None or args.context is not None or args.channels is not None
+            or args.bottleneck_blocks is not None):
         import dataclasses
         model_config = dataclasses.replace(
             model_config, levels=args.levels or model_config.levels,
             base_channels=args.channels or model_config.base_channels,
-            context_bins=model_config.context_bins if args.context is None else args.context)
+            context_bins=model_config.context_bins if args.context is None else args.context,
+            bottleneck_blocks=(model_config.bottleneck_blocks if args.bottleneck_blocks is None
+                               else args.bottleneck_blocks))
     X, Y, _ = _load_set(args.data, model_config.input_size, coverage=args.soft_masks)
     val = _load_set(args.val, model_config.input_size)[:2] if args.val else (None, None)
     print(f"training {args.config} on {len(X)} frames"
@@ -703,6 +706,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--context", type=_bins, default=None, metavar="B,B,...",
                     help="pyramid pooling at the bottleneck over b x b cells for each b "
                          "(e.g. 1,2,4; 'none': without; default: the config's, none)")
+    tr.add_argument("--bottleneck-blocks", type=int, default=None, metavar="N",
+                    help="N residual blocks (dilations 1, 2, 4, ...) at the bottleneck after "
+                         "the context (default: the config's, none); with --init from a file "
+                         "with fewer, the new ones start as the identity")
     tr.add_argument("--epochs", type=int, default=100)
     tr.add_argument("--lr", type=float, default=1e-2)
     tr.add_argument("--halve-every", type=int, default=10)

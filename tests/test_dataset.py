@@ -334,11 +334,12 @@ def test_train_and_evaluate_cli(small_set, tmp_path, capsys):
     data = json.loads((tmp_path / "e.json").read_text())
     assert data["frames"] == 6 and len(data["per_frame"]) == 6
     assert "mean tool IoU" in capsys.readouterr().out
-    # --levels and --context change the config; a bad --context is refused by name
+    # --levels, --context and --bottleneck-blocks change the config; a bad --context is
+    # refused by name
     assert main(["train", "--data", str(out), "--epochs", "1", "--levels", "3", "--context",
-                 "1,2", "--out", str(tmp_path / "ctx")]) == 0
+                 "1,2", "--bottleneck-blocks", "1", "--out", str(tmp_path / "ctx")]) == 0
     config = Segmenter.load(tmp_path / "ctx" / "best.pt").model.config
-    assert config.levels == 3 and config.context_bins == (1, 2)
+    assert config.levels == 3 and config.context_bins == (1, 2) and config.bottleneck_blocks == 1
     with pytest.raises(SystemExit):
         main(["train", "--data", str(out), "--context", "1,x", "--out", str(tmp_path / "b")])
     assert "--context: expected 'none' or integers" in capsys.readouterr().err

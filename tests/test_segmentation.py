@@ -211,6 +211,35 @@ def test_widen_keeps_the_function_and_the_new_channels_learn(tmp_path):
     assert tuned.head.weight[:, 4:].abs().sum() > 0  # the new channels are in use
 
 
+def test_bottleneck_blocks_start_as_the_identity_and_learn(tmp_path):
+    """Residual blocks added at the bottleneck of a trained model keep its logits (eval and
+    train mode); fine-tuning then uses them; fewer blocks than the source's is refused."""
+    src_cfg = dataclasses.replace(TINY, context_bins=(1, 2))
+    cfg = dataclasses.replace(src_cfg, bottleneck_blocks=2)
+    torch.manual_seed(3)
+    source = UNet(src_cfg)
+    with torch.no_grad():
+        source.context.fuse.weight.normal_(0.0, 0.1)
+    model = UNet(cfg)
+    model.load_state_dict(deepen(source.state_dict(), src_cfg, cfg))
+    assert [b.body[0].dilation for b in model.residual] == [(1, 1), (2, 2)]
+    x = torch.rand(2, 3, 64, 64)
+    for mode in (False, True):
+        source.train(mode)
+        model.train(mode)
+        assert torch.allclose(source(x), model(x), atol=1e-5)
+    with pytest.raises(ValueError, match="fewer residual blocks"):
+        deepen(model.state_dict(), cfg, src_cfg)
+    with pytest.raises(ValueError, match="bottleneck_blocks"):
+        UNetConfig("tiny", 4, 3, bottleneck_blocks=-1)
+    X, Y = frames(4)
+    train(X, Y, tmp_path / "blocks", cfg, TrainConfig(epochs=2, lr=0.01, optimizer="adam"),
+          progress=False, init_weights=save_weights(source.eval(), tmp_path / "plain.pt"))
+    tuned = Segmenter.load(tmp_path / "blocks" / "best.pt").model
+    assert tuned.config == cfg
+    assert all(b.body[3].weight.abs().sum() > 0 for b in tuned.residual)  # in use
+
+
 def test_bottleneck_context_starts_as_the_identity_and_sees_the_whole_image(tmp_path):
     ctx = dataclasses.replace(TINY, context_bins=(1, 2))
     torch.manual_seed(2)

@@ -114,9 +114,12 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         if source == model_config:
             model.load_state_dict(start_model.state_dict())
         elif dataclasses.replace(source, levels=model_config.levels,
-                                 context_bins=model_config.context_bins) == model_config:
-            # a shallower model of this config or one without its context: its levels, and
-            # new ones below them / the (new bottleneck's) context starting as the identity
+                                 context_bins=model_config.context_bins,
+                                 bottleneck_blocks=model_config.bottleneck_blocks
+                                 ) == model_config:
+            # a shallower model of this config or one without its context or residual
+            # blocks: its levels, and new ones below them / the (new bottleneck's) context and
+            # blocks starting as the identity
             model.load_state_dict(deepen(start_model.state_dict(), source, model_config))
         elif (dataclasses.replace(source, base_channels=model_config.base_channels)
               == model_config and source.base_channels < model_config.base_channels):
@@ -125,7 +128,7 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         else:
             raise ValueError(f"{init_weights}: weights of config {source}, not {model_config} "
                              f"(or a shallower or narrower one of it, or one without its "
-                             f"context)")
+                             f"context or with fewer residual blocks)")
     # channels_last: a training step of the compact model at batch 4 takes 200 ms instead of
     # 235 ms on this 2-core CPU
     model.to(memory_format=torch.channels_last)

@@ -12,6 +12,11 @@ a 1x1 convolution, upsampled and added back through a zero-initialized 1x1 convo
 model given it starts as the same function and learns to use it. A 4-level compact U-Net sees
 about 100 pixels of its 256-pixel input around each pixel: the inside of a shaft close to the
 lens has no edge that near.
+
+Optionally (`bottleneck_blocks`, ours) the bottleneck, after its context, gets residual blocks
+x + conv(BN(ReLU(conv_d(x)))) with dilations 1, 2, 4, 1, ... and the second convolution
+zero-initialized (the identity at the start): capacity where a feature sees the whole image,
+added to a trained model without changing what it computes.
 """
 
 from __future__ import annotations
@@ -31,7 +36,8 @@ class UNetConfig:
     """name, channels of the first layer, number of levels (the input side must be divisible
     by 2 ** (levels - 1)), dropout probability in layers with >= dropout_from channels, the
     side of the square input the model works at, and the cells per side of the bottleneck's
-    pyramid pooling (empty: none, the paper's U-Net)."""
+    pyramid pooling (empty: none, the paper's U-Net), and the residual blocks after it (0: none,
+    the paper's)."""
 
     name: str
     base_channels: int
@@ -40,11 +46,15 @@ class UNetConfig:
     dropout_from: int = 512
     input_size: int = 256
     context_bins: tuple[int, ...] = ()
+    bottleneck_blocks: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "context_bins", tuple(int(b) for b in self.context_bins))
         if any(b < 1 for b in self.context_bins):
             raise ValueError(f"context_bins must be >= 1, got {self.context_bins}")
+        if int(self.bottleneck_blocks) != self.bottleneck_blocks or self.bottleneck_blocks < 0:
+            raise ValueError(f"bottleneck_blocks must be an integer >= 0, got "
+                             f"{self.bottleneck_blocks}")
 
     def channels(self) -> list[int]:
         """Channels of each level."""
@@ -88,6 +98,23 @@ class _Context(nn.Module):
         return x + self.fuse(torch.cat(parts, dim=1))
 
 
+class _Residual(nn.Module):
+    """x + conv(BN(ReLU(conv_dilated(x)))), the last convolution zero-initialized (the
+    identity at the start)."""
+
+    def __init__(self, channels: int, dilation: int) -> None:
+        super().__init__()
+        self.body = nn.Sequential(
+            nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation),
+            nn.ReLU(inplace=True), nn.BatchNorm2d(channels),
+            nn.Conv2d(channels, channels, 3, padding=1))
+        nn.init.zeros_(self.body[3].weight)
+        nn.init.zeros_(self.body[3].bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.body(x)
+
+
 class UNet(nn.Module):
     """U-Net: (N, 3, H, W) image in [0, 1] -> (N, 2, H, W) class logits."""
 
@@ -106,6 +133,8 @@ class UNet(nn.Module):
             cin = c
         self.pool = nn.MaxPool2d(2)
         self.context = _Context(cin, config.context_bins) if config.context_bins else None
+        self.residual = nn.Sequential(*(_Residual(cin, (1, 2, 4)[i % 3])
+                                        for i in range(config.bottleneck_blocks)))
         self.up = nn.ModuleList()
         self.merge = nn.ModuleList()
         for c in reversed(ch[:-1]):
@@ -123,6 +152,7 @@ class UNet(nn.Module):
                 x = self.pool(x)
         if self.context is not None:
             x = self.context(x)
+        x = self.residual(x)
         for up, merge, skip in zip(self.up, self.merge, reversed(skips), strict=True):
             x = merge(torch.cat([up(x), skip], dim=1))
         return self.head(x)
@@ -130,12 +160,14 @@ class UNet(nn.Module):
 
 def deepen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
     """Weights of a `source` U-Net placed in a deeper `target` one of the same first-layer
-    width, or one with the bottleneck context the source lacks (fine-tuning a trained model
-    with a larger receptive field): the encoder levels, the decoder levels above the new ones
-    and the head are copied; the new levels and the new context module keep the target's
-    initialization (the context's is the identity). A source's context sits at its
-    bottleneck: a deeper target has a new bottleneck, so the source's context is dropped there
-    (the target's starts as the identity). Returns the target's state dict (a new one)."""
+    width, or one with the bottleneck context or more of the bottleneck's residual blocks than
+    the source has (fine-tuning a trained model with a larger receptive field): the encoder
+    levels, the decoder levels above the new ones, the head and the source's residual blocks
+    are copied; the new levels, the new context module and the new residual blocks keep the
+    target's initialization (the context's and the blocks' is the identity). A source's
+    context and residual blocks sit at its bottleneck: a deeper target has a new bottleneck,
+    so they are dropped there (the target's start as the identity). Returns the target's
+    state dict (a new one)."""
     if target.base_channels != source.base_channels or target.levels < source.levels:
         raise ValueError(f"cannot deepen {source} into {target}: same base channels and at "
                          f"least as many levels needed")
@@ -143,11 +175,14 @@ def deepen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
             and source.context_bins != target.context_bins):
         raise ValueError(f"cannot deepen {source} into {target}: a model with context keeps "
                          f"its bins at the same depth")
+    if source.levels == target.levels and target.bottleneck_blocks < source.bottleneck_blocks:
+        raise ValueError(f"cannot deepen {source} into {target}: fewer residual blocks at the "
+                         f"same depth")
     extra = target.levels - source.levels
     out = UNet(target).state_dict()
     for key, value in state_dict.items():
         group, _, rest = key.partition(".")
-        if group == "context" and extra > 0:  # the old bottleneck's, not the new one's
+        if group in ("context", "residual") and extra > 0:  # the old bottleneck's
             continue
         if group in ("up", "merge"):  # decoder level i of the source is i + extra here
             index, _, rest = rest.partition(".")
