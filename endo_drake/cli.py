@@ -313,7 +313,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                             batch=args.batch, device=args.device, seed=args.seed,
                             optimizer=args.optimizer, augment=args.augment,
                             ema_decay=args.ema, soft_masks=args.soft_masks,
-                            ce_weight=args.ce_weight),
+                            ce_weight=args.ce_weight, revive=args.revive),
                 val_images=val[0], val_masks=val[1], resume=args.resume,
                 init_weights=args.init)
     last = log[-1]
@@ -732,6 +732,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default 0: the paper's loss alone)")
     tr.add_argument("--init", default=None, metavar="WEIGHTS",
                     help="start from this weights file (fine-tuning)")
+    tr.add_argument("--revive", action="store_true",
+                    help="with --init: give the file's dead ReLU channels (BN variance ~0) "
+                         "new weights before training (unet.revive_dead_channels)")
     _add_out(tr, "train")
     tr.set_defaults(func=_cmd_train)
 

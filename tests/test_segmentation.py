@@ -17,7 +17,9 @@ from endo_drake.vision.unet import (
     UNet,
     UNetConfig,
     cross_entropy_loss,
+    dead_channels,
     deepen,
+    revive_dead_channels,
     soft_iou_loss,
     widen,
 )
@@ -238,6 +240,40 @@ def test_bottleneck_blocks_start_as_the_identity_and_learn(tmp_path):
     tuned = Segmenter.load(tmp_path / "blocks" / "best.pt").model
     assert tuned.config == cfg
     assert all(b.body[3].weight.abs().sum() > 0 for b in tuned.residual)  # in use
+
+
+def test_dead_channels_are_found_and_revived_keeping_the_function(tmp_path):
+    """A first-layer ReLU that never fires (BN variance ~0) is found; reviving it keeps the
+    logits away from the border, gives the channel a filter that fires on part of an image,
+    and training then uses it; revive without a model to start from is refused."""
+    torch.manual_seed(4)
+    model = UNet(TINY)
+    with torch.no_grad():
+        model.down[0][0].bias[1] = -100.0  # never fires on images in [0, 1]
+        bn = model.down[0][2]
+        bn.running_mean[1], bn.running_var[1], bn.bias[1] = 0.0, 1e-30, 0.7
+    model.eval()
+    assert dead_channels(model) == {"down.0.2": [1]}
+    dead = save_weights(model, tmp_path / "dead.pt")
+    x = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        before = model(x)
+        assert revive_dead_channels(model) == ["down.0.2:1"]
+        after = model(x)
+        inner = (slice(None), slice(None), slice(26, 38), slice(26, 38))
+        assert torch.allclose(before[inner], after[inner], atol=1e-5)
+        firing = (model.down[0][0](x)[:, 1] > 0).float().mean()
+    assert 0.1 < firing < 0.9
+    assert not model.down[0][3].weight[:, 1].any() and dead_channels(model) == {}
+    X, Y = frames(4)  # train() revives the file's dead channel, then trains
+    train(X, Y, tmp_path / "r", TINY, TrainConfig(epochs=2, lr=0.01, optimizer="adam",
+                                                  revive=True),
+          progress=False, init_weights=dead)
+    tuned = Segmenter.load(tmp_path / "r" / "best.pt").model
+    assert dead_channels(tuned) == {}  # without revive, channel 1 stays dead
+    assert tuned.down[0][3].weight[:, 1].abs().sum() > 0  # and it is in use
+    with pytest.raises(ValueError, match="revive needs init_weights"):
+        train(X, Y, tmp_path / "n", TINY, TrainConfig(epochs=1, revive=True), progress=False)
 
 
 def test_bottleneck_context_starts_as_the_identity_and_sees_the_whole_image(tmp_path):

@@ -28,6 +28,7 @@ from endo_drake.vision.unet import (
     UNetConfig,
     cross_entropy_loss,
     deepen,
+    revive_dead_channels,
     soft_iou_loss,
     widen,
 )
@@ -58,6 +59,9 @@ class TrainConfig:
     # (`unet.cross_entropy_loss`; ours, not the paper's): the soft IoU alone hardly moves
     # pixels the model is confidently wrong about
     ce_weight: float = 0.0
+    # revive the dead ReLU channels of the blocks' first convolutions of the --init model
+    # (`unet.revive_dead_channels`) before training
+    revive: bool = False
     seed: int = 0
     device: str = "cpu"
 
@@ -129,6 +133,13 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
             raise ValueError(f"{init_weights}: weights of config {source}, not {model_config} "
                              f"(or a shallower or narrower one of it, or one without its "
                              f"context or with fewer residual blocks)")
+    if cfg.revive and not resume:
+        if init_weights is None:
+            raise ValueError("revive needs init_weights (a trained model to revive)")
+        revived = revive_dead_channels(model)
+        if progress:
+            print(f"revived {len(revived)} dead channels: {', '.join(revived) or 'none'}",
+                  file=sys.stderr)
     # channels_last: a training step of the compact model at batch 4 takes 200 ms instead of
     # 235 ms on this 2-core CPU
     model.to(memory_format=torch.channels_last)

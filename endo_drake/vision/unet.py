@@ -27,8 +27,8 @@ import re
 import torch
 from torch import nn
 
-__all__ = ["COMPACT", "CONFIGS", "PAPER", "UNet", "UNetConfig", "cross_entropy_loss", "deepen",
-           "soft_iou_loss", "widen"]
+__all__ = ["COMPACT", "CONFIGS", "PAPER", "UNet", "UNetConfig", "cross_entropy_loss",
+           "dead_channels", "deepen", "revive_dead_channels", "soft_iou_loss", "widen"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -234,6 +234,56 @@ def widen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
         new[index] = value
         out[key] = new
     return out
+
+
+def dead_channels(model: UNet, tol: float = 1e-4) -> dict[str, list[int]]:
+    """Channels whose ReLU output never varies on the data the model was trained on: the
+    BatchNorm after the ReLU holds a running variance below `tol` (a dead ReLU gets no
+    gradient, so it stays dead). {BatchNorm module name: channel indices}, only the
+    non-empty ones. In eval mode such a channel is also an amplifier: a rare non-zero input
+    is scaled by gamma / sqrt(var + 1e-5), about 300."""
+    out = {}
+    for name, module in model.named_modules():
+        if isinstance(module, nn.BatchNorm2d) and module.running_var is not None:
+            idx = torch.nonzero(module.running_var < tol)[:, 0].tolist()
+            if idx:
+                out[name] = idx
+    return out
+
+
+@torch.no_grad()
+def revive_dead_channels(model: UNet, tol: float = 1e-4, seed: int = 0) -> list[str]:
+    """Give the dead channels at each block's first ReLU (`dead_channels`) new input weights
+    and keep the model's function: a dead channel's BatchNorm outputs a constant c, which the
+    block's second convolution sees as c times its weights; those weights go to zero and c
+    times their sum into its bias, and the channel gets a random zero-mean filter (colour and
+    edge contrasts: it fires on about half of the pixels of any image), a small positive bias
+    and fresh BatchNorm statistics; its output weights then grow by training. The function is
+    kept away from the image's 1-pixel border, where the zero padding made the constant a
+    border marker; through the bottleneck's pooling that ring's change reaches every pixel a
+    little (0.14 % of the 5-level candidate's predictions flip on test frames). Returns the
+    revived channels as "module:index". In place; the new channels' BN statistics are
+    placeholders until the model is trained."""
+    gen = torch.Generator().manual_seed(seed)
+    revived = []
+    blocks = [(f"down.{i}", b) for i, b in enumerate(model.down)]
+    blocks += [(f"merge.{i}", b) for i, b in enumerate(model.merge)]
+    for name, block in blocks:
+        conv, bn, nxt = block[0], block[2], block[3]
+        for c in torch.nonzero(bn.running_var < tol)[:, 0].tolist():
+            const = (bn.bias[c] - bn.weight[c] * bn.running_mean[c]
+                     / torch.sqrt(bn.running_var[c] + bn.eps))
+            nxt.bias += const * nxt.weight[:, c].sum(dim=(1, 2))
+            nxt.weight[:, c] = 0.0
+            w = torch.randn(conv.weight[c].shape, generator=gen)
+            w -= w.mean()
+            fan_in = w.numel()
+            conv.weight[c] = w * (2.0 / fan_in) ** 0.5
+            conv.bias[c] = 0.01
+            bn.running_mean[c], bn.running_var[c] = 0.0, 1.0
+            bn.weight[c], bn.bias[c] = 1.0, 0.0
+            revived.append(f"{name}.2:{c}")
+    return revived
 
 
 def soft_iou_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
