@@ -292,18 +292,17 @@ def _bins(text: str) -> tuple[int, ...]:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from endo_drake.vision.train import TrainConfig, train
     from endo_drake.vision.unet import CONFIGS
-    model_config = CONFIGS[args.config]
-    if (args.levels is not None or args.context is not None or args.channels is not None
-            or args.bottleneck_blocks is not None):
-        import dataclasses
-        model_config = dataclasses.replace(
-            model_config, levels=args.levels or model_config.levels,
-            base_channels=args.channels or model_config.base_channels,
-            context_bins=model_config.context_bins if args.context is None else args.context,
-            bottleneck_blocks=(model_config.bottleneck_blocks if args.bottleneck_blocks is None
-                               else args.bottleneck_blocks))
+    base = CONFIGS[args.config]  # each option left out keeps the config's value
+    model_config = dataclasses.replace(
+        base, levels=args.levels or base.levels,
+        base_channels=args.channels or base.base_channels,
+        context_bins=base.context_bins if args.context is None else args.context,
+        bottleneck_blocks=(base.bottleneck_blocks if args.bottleneck_blocks is None
+                           else args.bottleneck_blocks))
     X, Y, _ = _load_set(args.data, model_config.input_size, coverage=args.soft_masks)
     val = _load_set(args.val, model_config.input_size)[:2] if args.val else (None, None)
     print(f"training {args.config} on {len(X)} frames"

@@ -265,12 +265,13 @@ def revive_dead_channels(model: UNet, tol: float = 1e-4, seed: int = 0) -> list[
     revived channels as "module:index". In place; the new channels' BN statistics are
     placeholders until the model is trained."""
     gen = torch.Generator().manual_seed(seed)
+    dead = dead_channels(model, tol)
     revived = []
     blocks = [(f"down.{i}", b) for i, b in enumerate(model.down)]
     blocks += [(f"merge.{i}", b) for i, b in enumerate(model.merge)]
     for name, block in blocks:
         conv, bn, nxt = block[0], block[2], block[3]
-        for c in torch.nonzero(bn.running_var < tol)[:, 0].tolist():
+        for c in dead.get(f"{name}.2", []):
             const = (bn.bias[c] - bn.weight[c] * bn.running_mean[c]
                      / torch.sqrt(bn.running_var[c] + bn.eps))
             nxt.bias += const * nxt.weight[:, c].sum(dim=(1, 2))
