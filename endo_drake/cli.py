@@ -261,20 +261,15 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_set(folder: str, size: int, coverage: bool = False):
-    """(images (N, 3, size, size) uint8 RGB, masks (N, size, size) uint8 0/1 (coverage:
-    each pixel's tool share 0..255), names): kept in
-    8 bits (6000 frames: 1.6 GB; as float32 images and int64 masks they took 8 GB, 17 GB at
-    the peak of training); train() scales each batch."""
-    import numpy as np
-
-    from endo_drake.vision.datasets import find_pairs, load_pair_8bit
-    pairs = find_pairs(folder)
-    images = np.empty((len(pairs), 3, size, size), np.uint8)
-    masks = np.empty((len(pairs), size, size), np.uint8)
-    for i, pair in enumerate(pairs):
-        images[i], masks[i] = load_pair_8bit(pair, size, coverage)
-    return images, masks, [p.name for p in pairs]
+def _frames_record(pairs) -> list[dict]:
+    """Which frames of which sets: [{"source", "path", "frames": [names]}] (a checkpoint's
+    record of its data)."""
+    out: dict[str, dict] = {}
+    for p in pairs:
+        where = str(p.image if p.frame is not None else p.image.parent.parent)
+        out.setdefault(p.source, {"source": p.source, "path": where, "frames": []})
+        out[p.source]["frames"].append(p.name)
+    return list(out.values())
 
 
 def _bins(text: str) -> tuple[int, ...]:
@@ -294,19 +289,37 @@ def _bins(text: str) -> tuple[int, ...]:
 def _cmd_train(args: argparse.Namespace) -> int:
     import dataclasses
 
+    from endo_drake.vision.datasets import find_sets, load_set, split_sources
     from endo_drake.vision.train import TrainConfig, train
     from endo_drake.vision.unet import CONFIGS
-    base = CONFIGS[args.config]  # each option left out keeps the config's value
+    # each option left out keeps the --init file's value, or without one the config's
+    base = CONFIGS[args.config]
+    if args.init is not None:
+        from endo_drake.vision.segmentation import Segmenter
+        base = Segmenter.load(args.init).model.config
     model_config = dataclasses.replace(
         base, levels=args.levels or base.levels,
         base_channels=args.channels or base.base_channels,
         context_bins=base.context_bins if args.context is None else args.context,
         bottleneck_blocks=(base.bottleneck_blocks if args.bottleneck_blocks is None
-                           else args.bottleneck_blocks))
-    X, Y, _ = _load_set(args.data, model_config.input_size, coverage=args.soft_masks)
-    val = _load_set(args.val, model_config.input_size)[:2] if args.val else (None, None)
-    print(f"training {args.config} on {len(X)} frames"
-          + (f", validating on {len(val[0])}" if args.val else ""), file=sys.stderr)
+                           else args.bottleneck_blocks),
+        block=args.block or base.block)
+    pairs, held = split_sources(find_sets(args.data), args.hold_out or [])
+    if not pairs:
+        raise ValueError("--hold-out leaves no frames to train on")
+    val_pairs = find_sets(args.val) if args.val else []
+    val_pairs += held
+    size = model_config.input_size
+    X, Y = load_set(pairs, size, coverage=args.soft_masks, progress=True)
+    val = load_set(val_pairs, size, progress=True) if val_pairs else (None, None)
+    record = {"trained_on": _frames_record(pairs),
+              "validated_on": _frames_record(val_pairs),
+              "init": None if args.init is None else str(args.init)}
+    sets = ", ".join(f"{r['source']} ({len(r['frames'])})" for r in record["trained_on"])
+    print(f"training {args.config} on {len(X)} frames: {sets}"
+          + (f"; validating on {len(val_pairs)}: " + ", ".join(
+              f"{r['source']} ({len(r['frames'])})" for r in record["validated_on"])
+             if val_pairs else ""), file=sys.stderr)
     log = train(X, Y, args.out, model_config,
                 TrainConfig(epochs=args.epochs, lr=args.lr, halve_every=args.halve_every,
                             batch=args.batch, device=args.device, seed=args.seed,
@@ -314,7 +327,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                             ema_decay=args.ema, soft_masks=args.soft_masks,
                             ce_weight=args.ce_weight, revive=args.revive),
                 val_images=val[0], val_masks=val[1], resume=args.resume,
-                init_weights=args.init)
+                init_weights=args.init, record=record)
     last = log[-1]
     print(f"epoch {last['epoch']}: loss {last['loss']:.4f}"
           + (f", validation IoU {last['val_iou']:.3f}" if "val_iou" in last else "")
@@ -325,28 +338,29 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_evaluate_segmentation(args: argparse.Namespace) -> int:
     import json
 
-    import cv2
-    import numpy as np
-
-    from endo_drake.vision.datasets import find_pairs
+    from endo_drake.analysis.segmentation_eval import evaluate_folder, format_table
+    from endo_drake.vision.datasets import find_sets
     from endo_drake.vision.segmentation import Segmenter
+    if args.tips and len(args.data) != 1:
+        raise ValueError("--tips goes with one --data (each set of several has its own "
+                         "tips.json)")
     seg = Segmenter.load(args.weights)
-    rows, inter, union = [], 0, 0
-    for pair in find_pairs(args.data):
-        image = cv2.imread(str(pair.image))
-        truth = cv2.imread(str(pair.mask), cv2.IMREAD_GRAYSCALE) > 0
-        pred = seg.predict(image)
-        i, u = int((pred & truth).sum()), int((pred | truth).sum())
-        inter, union = inter + i, union + u
-        rows.append({"frame": pair.name, "iou": None if u == 0 else i / u,
-                     "tool_pixels": int(truth.sum())})
-    ious = [r["iou"] for r in rows if r["iou"] is not None]
-    summary = {"frames": len(rows), "mean_iou": float(np.mean(ious)) if ious else None,
-               "pooled_iou": inter / union if union else None, "per_frame": rows}
+    pairs = find_sets(args.data)
+    results = {}
+    for source in dict.fromkeys(p.source for p in pairs):
+        results[source] = evaluate_folder(
+            seg, [p for p in pairs if p.source == source],
+            tips=False if args.no_tips else (args.tips or True), progress=True)
+    summary = ({"weights": str(args.weights or "shipped"), "sets": results}
+               if len(results) > 1 else {"weights": str(args.weights or "shipped"),
+                                         **next(iter(results.values()))})
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=1) + "\n")
-    print(f"{len(rows)} frames: mean tool IoU {summary['mean_iou']:.3f} over {len(ious)} frames "
-          f"with tools or predictions, pooled {summary['pooled_iou']:.3f}")
+    print(format_table(results))
+    for name, r in results.items():
+        if r["mean_iou"] is not None:
+            print(f"{name}: {r['frames']} frames: mean tool IoU {r['mean_iou']:.3f}, pooled "
+                  f"{r['pooled_iou']:.3f}")
     return 0
 
 
@@ -689,13 +703,27 @@ def build_parser() -> argparse.ArgumentParser:
     ds.set_defaults(func=_cmd_dataset)
 
     tr = sub.add_parser(
-        "train", help="train the U-Net on image/mask folders",
+        "train", help="train the U-Net on image/mask folders or videos with masks",
         description="Train the segmenter (soft IoU loss, SGD, LR halved every N epochs, flips) "
-                    "on a folder of images/ + masks/ (or frames/ + masks/ as ../shared/realdata)"
-                    "; checkpoints, resume, validation IoU, log and loss curve in --out.")
-    tr.add_argument("--data", required=True)
-    tr.add_argument("--val", help="validation folder")
-    tr.add_argument("--config", choices=["compact", "paper"], default="compact")
+                    "on sets of image/mask pairs: folders of images/ + masks/ (or frames/ + "
+                    "masks/ as ../shared/realdata's CholecSeg8k), a video with masks/NNNN.png "
+                    "beside it (EndoVis'15; tool = label > 0), or a folder of such sets; "
+                    "checkpoints (recording which frames were trained and validated on), "
+                    "resume, validation IoU, log and loss curve in --out.")
+    tr.add_argument("--data", required=True, action="append",
+                    help="a training set (repeatable): folder, video with masks/ beside it, "
+                         "or a folder of sets")
+    tr.add_argument("--val", action="append", help="a validation set (repeatable)")
+    tr.add_argument("--hold-out", action="append", metavar="SET",
+                    help="validate on this set of the --data (a set's name: its folder, e.g. "
+                         "dataset2) instead of training on it (repeatable)")
+    tr.add_argument("--block", choices=["relu_bn", "bn_relu"], default=None,
+                    help="layer order in each block: relu_bn (Conv-ReLU-BN, the paper's) or "
+                         "bn_relu (Conv-BN-ReLU: no channel dies); default: the config's "
+                         "(relu_bn), or with --init the file's (as for every option left "
+                         "out)")
+    tr.add_argument("--config", choices=["compact", "paper"], default="compact",
+                    help="the architecture to start from (with --init: the file's)")
     tr.add_argument("--levels", type=int, default=None,
                     help="levels of the U-Net (default: the config's; compact 4, paper 5)")
     tr.add_argument("--channels", type=int, default=None,
@@ -740,10 +768,19 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="evaluate a stage on a labelled set",
                         description="Evaluations on labelled data.")
     ev_sub = ev.add_subparsers(dest="what", metavar="WHAT", required=True)
-    es = ev_sub.add_parser("segmentation", help="tool IoU of the segmenter on image/mask pairs",
-                           description="Mean and pooled tool IoU of a weights file on a folder "
-                                       "of image/mask pairs; --json writes per-frame IoU.")
-    es.add_argument("--data", required=True)
+    es = ev_sub.add_parser(
+        "segmentation", help="tool IoU of the segmenter (and the tips from its masks)",
+        description="Mean and pooled tool IoU of a weights file on sets of image/mask pairs "
+                    "(renders, CholecSeg8k folders, EndoVis videos with masks/, or folders of "
+                    "these), one line per set, and where a set has a tips.json (or --tips) "
+                    "the tips the localizer finds in the predicted and in the true masks "
+                    "(within 20 px at 720 px, closed jaws one tip); --json writes per frame.")
+    es.add_argument("--data", required=True, action="append",
+                    help="a set (repeatable): folder, video with masks/ beside it, or a "
+                         "folder of sets")
+    es.add_argument("--tips", default=None, metavar="FILE",
+                    help="tips file for the one --data (default: its tips.json, if any)")
+    es.add_argument("--no-tips", action="store_true", help="IoU only")
     es.add_argument("--weights", default=None, help="weights file (default: the shipped one)")
     es.add_argument("--json", default=None)
     es.set_defaults(func=_cmd_evaluate_segmentation)

@@ -9,6 +9,7 @@ blue, prediction green, both cyan), and the inference time of the compact and pa
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -18,42 +19,147 @@ import cv2
 import numpy as np
 
 from endo_drake.paths import REALDATA_DIR
-from endo_drake.vision.datasets import find_pairs
+from endo_drake.vision.datasets import Pair, find_pairs, iter_pairs
 from endo_drake.vision.segmentation import Segmenter
 
-__all__ = ["evaluate_folder", "inference_ms", "main", "overlay_sheet"]
+__all__ = ["TIP_TOLERANCE_PX_AT_720", "evaluate_folder", "format_table", "inference_ms", "main",
+           "merge_close_tips", "overlay_sheet", "read_tips", "tips_file_of"]
 
 REAL = REALDATA_DIR / "cholecseg8k-video01"
 
 
-def evaluate_folder(segmenter: Segmenter, folder: str | Path) -> dict:
-    """Mean and pooled tool IoU and per-frame IoU of a folder of image/mask pairs."""
+TIP_TOLERANCE_PX_AT_720 = 20.0  # a tip is correct within 20 px at a 720 px wide frame
+
+
+@dataclasses.dataclass(frozen=True)
+class _Tool:
+    side: str
+    tips: tuple[tuple[float, float], ...]
+
+
+def merge_close_tips(tips, radius: float) -> list[tuple[float, float]]:
+    """The tips of one instrument with those closer than `radius` to each other merged into
+    their mean (closed jaws are one tip), in order."""
+    out: list[list[tuple[float, float]]] = []
+    for t in tips:
+        t = (float(t[0]), float(t[1]))
+        for group in out:
+            cx, cy = np.mean(group, axis=0)
+            if np.hypot(t[0] - cx, t[1] - cy) < radius:
+                group.append(t)
+                break
+        else:
+            out.append([t])
+    return [tuple(float(v) for v in np.mean(g, axis=0)) for g in out]
+
+
+def read_tips(path: str | Path) -> dict[str, list[_Tool]]:
+    """A tips file: {"frames": {frame name: [{"side": ..., "tips": [[x, y], ...]}, ...]}}
+    (../shared/realdata's EndoVis tips.json, tests/data/cholecseg8k_video01_tips.json).
+
+    Raises:
+        ValueError: not such a file (names the file and what is wrong).
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+        return {str(name): [_Tool(str(t.get("side", "")),
+                                  tuple((float(x), float(y)) for x, y in t["tips"]))
+                            for t in tools] for name, tools in data["frames"].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"{path}: not a tips file ({{\"frames\": {{name: [{{\"side\", "
+                         f"\"tips\"}}]}}}}): {type(e).__name__}: {e}") from None
+
+
+def tips_file_of(pairs: list[Pair]) -> Path | None:
+    """The tips.json beside a set's masks/ folder, if there is one."""
+    if not pairs:
+        return None
+    candidate = pairs[0].mask.parent.parent / "tips.json"
+    return candidate if candidate.is_file() else None
+
+
+def evaluate_folder(segmenter: Segmenter, folder: str | Path | list[Pair],
+                    tips: str | Path | None | bool = True, size: int = 256,
+                    progress: bool = False) -> dict:
+    """Tool IoU (mean over frames, pooled over pixels, per frame) of a set (a folder or video
+    of any `datasets.find_pairs` layout, or its pairs) at full frame; and, where the set has
+    tips (`tips`: a tips file, True: the set's own tips.json if any, False: none), the tips the
+    localizer gets at `size` px from the predicted masks and from the true ones, scored within
+    20 px at 720 px of width (`TIP_TOLERANCE_PX_AT_720`, scaled with the width) with closed
+    jaws (tips closer than that) as one tip, on the frames the tips file names."""
+    from endo_drake.vision.metrics import evaluate_frames
+    from endo_drake.vision.pipeline import localize_frame
+    pairs = folder if isinstance(folder, list) else find_pairs(folder)
+    tips_path = tips_file_of(pairs) if tips is True else (tips or None)
+    truth_tips = read_tips(tips_path) if tips_path else None
     rows, inter, union = [], 0, 0
-    for pair in find_pairs(folder):
-        image = cv2.imread(str(pair.image), cv2.IMREAD_COLOR)
-        truth = cv2.imread(str(pair.mask), cv2.IMREAD_GRAYSCALE) > 0
+    scored: dict[str, list] = {"predicted_masks": [], "true_masks": []}
+    for k, (pair, image, mask) in enumerate(iter_pairs(pairs)):
+        truth = mask > 0
         pred = segmenter.predict(image)
         i, u = int((pred & truth).sum()), int((pred | truth).sum())
         inter, union = inter + i, union + u
-        rows.append({"frame": pair.name, "iou": None if u == 0 else i / u,
-                     "tool_pixels": int(truth.sum()), "predicted_pixels": int(pred.sum())})
+        row = {"frame": pair.label, "iou": None if u == 0 else i / u,
+               "tool_pixels": int(truth.sum()), "predicted_pixels": int(pred.sum())}
+        if truth_tips is not None and pair.name in truth_tips:
+            radius = TIP_TOLERANCE_PX_AT_720 * image.shape[1] / 720.0
+            true_tools = [_Tool(t.side, tuple(merge_close_tips(t.tips, radius)))
+                          for t in truth_tips[pair.name]]
+            for key, m in (("predicted_masks", pred), ("true_masks", truth)):
+                found = localize_frame(image, m, size=size).instruments
+                found = [_Tool(f.side, tuple(merge_close_tips(f.tips, radius))) for f in found]
+                scored[key].append((found, true_tools, image.shape[:2]))
+                if key == "predicted_masks":
+                    row["tips"] = [list(t) for f in found for t in f.tips]
+        rows.append(row)
+        if progress:
+            print(f"\r{pair.source or 'set'}: {k + 1}/{len(pairs)} frames", end="",
+                  file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
     ious = [r["iou"] for r in rows if r["iou"] is not None]
     with_tools = [r["iou"] for r in rows if r["tool_pixels"] > 0]
     empty = [r for r in rows if r["tool_pixels"] == 0]
-    return {"frames": len(rows), "mean_iou": float(np.mean(ious)) if ious else None,
-            "mean_iou_frames_with_tools": float(np.mean(with_tools)) if with_tools else None,
-            "pooled_iou": inter / union if union else None,
-            "empty_frames_with_false_positives": sum(r["predicted_pixels"] > 0 for r in empty),
-            "empty_frames": len(empty), "per_frame": rows}
+    result = {"frames": len(rows), "mean_iou": float(np.mean(ious)) if ious else None,
+              "mean_iou_frames_with_tools": float(np.mean(with_tools)) if with_tools else None,
+              "pooled_iou": inter / union if union else None,
+              "empty_frames_with_false_positives": sum(r["predicted_pixels"] > 0 for r in empty),
+              "empty_frames": len(empty)}
+    if truth_tips is not None:
+        fraction = TIP_TOLERANCE_PX_AT_720 / 720.0
+        result["tips_file"] = str(tips_path)
+        result["tips"] = {key: evaluate_frames(frames, "distance", fraction).summary()
+                          for key, frames in scored.items()}
+        result["tips"]["frames_scored"] = len(scored["predicted_masks"])
+    result["per_frame"] = rows
+    return result
+
+
+def format_table(results: dict[str, dict]) -> str:
+    """One line per set: frames, pooled and mean tool IoU, and tip precision / recall / frames
+    with a correct tip from the predicted (and the true) masks where the set has tips."""
+    lines = [f"{'set':<34} {'frames':>6} {'pooled IoU':>10} {'mean IoU':>9}   tips from "
+             "predicted masks P / R / frames (true masks)"]
+    for name, r in results.items():
+        pooled = "-" if r["pooled_iou"] is None else f"{r['pooled_iou']:.3f}"
+        mean = "-" if r["mean_iou"] is None else f"{r['mean_iou']:.3f}"
+        line = f"{name[-34:]:<34} {r['frames']:>6} {pooled:>10} {mean:>9}"
+        if "tips" in r:
+            p, t = r["tips"]["predicted_masks"], r["tips"]["true_masks"]
+            line += (f"   {p['precision']:.2f} / {p['recall']:.2f} / "
+                     f"{p['frames_with_a_correct_tip']:.2f} ({t['precision']:.2f} / "
+                     f"{t['recall']:.2f} / {t['frames_with_a_correct_tip']:.2f})")
+        lines.append(line)
+    return "\n".join(lines)
 
 
 def overlay_sheet(segmenter: Segmenter, folder: str | Path, columns: int = 4,
                   width: int = 320) -> np.ndarray:
     """Every frame of a folder with truth (blue), prediction (green) and both (cyan)."""
     tiles = []
-    for pair in find_pairs(folder):
-        image = cv2.imread(str(pair.image), cv2.IMREAD_COLOR)
-        truth = cv2.imread(str(pair.mask), cv2.IMREAD_GRAYSCALE) > 0
+    for pair, image, mask in iter_pairs(find_pairs(folder)):
+        truth = mask > 0
         pred = segmenter.predict(image)
         out = image.copy()
         colour = np.zeros_like(image)

@@ -84,14 +84,16 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
           model_config: UNetConfig = COMPACT, config: TrainConfig | None = None,
           val_images: np.ndarray | None = None, val_masks: np.ndarray | None = None,
           resume: bool = False, progress: bool = True,
-          init_weights: str | Path | None = None) -> list[dict]:
+          init_weights: str | Path | None = None, record: dict | None = None) -> list[dict]:
     """Train on (N, 3, S, S) RGB images (float in [0, 1], or uint8 0..255: a quarter of the
     memory, each batch scaled) and (N, S, S) 0/1 masks (or coverage in 0..255 with
     `soft_masks`); returns the log.
 
     Writes out_dir/last.pt (resumable), best.pt (weights, best validation IoU, or the last
     epoch without validation), log.csv, log.json and loss.png. init_weights: a weights file
-    to start from (fine-tuning) instead of a random initialization.
+    to start from (fine-tuning) instead of a random initialization. record: plain values kept
+    in best.pt and last.pt beside the weights (the CLI's: which frames of which sets were
+    trained and validated on, and the file started from).
     """
     cfg = config or TrainConfig()
     out = Path(out_dir)
@@ -211,10 +213,12 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         score = row.get("val_iou", -row["loss"])
         if score > best:
             best = score
-            save_weights(kept, out / "best.pt", {"epoch": epoch + 1, "log": log})
+            save_weights(kept, out / "best.pt", {"epoch": epoch + 1, "log": log,
+                                                 **(record or {})})
         torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                     "schedule": schedule.state_dict(), "epoch": epoch + 1, "best": best,
-                    "log": log, **({} if ema is None else {"ema": ema.model.state_dict()})},
+                    "log": log, **(record or {}),
+                    **({} if ema is None else {"ema": ema.model.state_dict()})},
                    last)
         _write_log(log, out)
     return log

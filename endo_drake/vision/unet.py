@@ -1,10 +1,16 @@
 """The paper's U-Net for tool-background segmentation and its soft IoU loss (seed: "Instrument
 segmentation").
 
-Blocks are two Conv3x3 + ReLU + BatchNorm; the encoder halves the resolution and doubles the
+Blocks are two Conv3x3 + ReLU + BatchNorm (`block="relu_bn"`, the paper's); the encoder halves the resolution and doubles the
 channels at each level, the decoder mirrors it with skip connections; layers with at least 512
 channels have dropout 0.5. Two output classes (background, tool). The paper's configuration
 has 32 channels in the first layer; the compact one, the CPU default, fewer. Same code.
+
+Optionally (`block="bn_relu"`, ours) the blocks are Conv3x3 + BatchNorm + ReLU: the
+normalization comes before the ReLU, so every channel's input to it has zero mean and unit
+variance over each batch and fires on part of every batch. With ReLU before BatchNorm a channel
+whose pre-activations all turn negative outputs zero, gets no gradient and stays dead: half of
+the first layer of every file trained that way died (`dead_relu_channels`).
 
 Optionally (`context_bins`, ours, not the paper's) the bottleneck gets the whole image's
 context by pyramid pooling: its features averaged over b x b cells for each b, each mapped by
@@ -27,8 +33,13 @@ import re
 import torch
 from torch import nn
 
-__all__ = ["COMPACT", "CONFIGS", "PAPER", "UNet", "UNetConfig", "cross_entropy_loss",
-           "dead_channels", "deepen", "revive_dead_channels", "soft_iou_loss", "widen"]
+__all__ = ["BLOCKS", "COMPACT", "CONFIGS", "PAPER", "UNet", "UNetConfig", "cross_entropy_loss",
+           "dead_channels", "dead_relu_channels", "deepen", "revive_dead_channels", "soft_iou_loss", "widen"]
+
+
+# each block's layer order: "relu_bn" Conv -> ReLU -> BatchNorm (the paper's), "bn_relu"
+# Conv -> BatchNorm -> ReLU (ours: a channel cannot die)
+BLOCKS = ("relu_bn", "bn_relu")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,8 +47,8 @@ class UNetConfig:
     """name, channels of the first layer, number of levels (the input side must be divisible
     by 2 ** (levels - 1)), dropout probability in layers with >= dropout_from channels, the
     side of the square input the model works at, and the cells per side of the bottleneck's
-    pyramid pooling (empty: none, the paper's U-Net), and the residual blocks after it (0: none,
-    the paper's)."""
+    pyramid pooling (empty: none, the paper's U-Net), the residual blocks after it (0: none,
+    the paper's), and the order in each block's layers (`BLOCKS`)."""
 
     name: str
     base_channels: int
@@ -47,8 +58,11 @@ class UNetConfig:
     input_size: int = 256
     context_bins: tuple[int, ...] = ()
     bottleneck_blocks: int = 0
+    block: str = "relu_bn"
 
     def __post_init__(self) -> None:
+        if self.block not in BLOCKS:
+            raise ValueError(f"block must be one of {', '.join(BLOCKS)}, got {self.block!r}")
         object.__setattr__(self, "context_bins", tuple(int(b) for b in self.context_bins))
         if any(b < 1 for b in self.context_bins):
             raise ValueError(f"context_bins must be >= 1, got {self.context_bins}")
@@ -67,10 +81,12 @@ CONFIGS = {c.name: c for c in (PAPER, COMPACT)}
 
 
 class _Block(nn.Sequential):
-    def __init__(self, cin: int, cout: int, dropout: float) -> None:
-        layers: list[nn.Module] = [nn.Conv2d(cin, cout, 3, padding=1), nn.ReLU(inplace=True),
-                                   nn.BatchNorm2d(cout), nn.Conv2d(cout, cout, 3, padding=1),
-                                   nn.ReLU(inplace=True), nn.BatchNorm2d(cout)]
+    def __init__(self, cin: int, cout: int, dropout: float, order: str = "relu_bn") -> None:
+        layers: list[nn.Module] = []
+        for c in (cin, cout):
+            act, norm = nn.ReLU(inplace=True), nn.BatchNorm2d(cout)
+            layers += [nn.Conv2d(c, cout, 3, padding=1),
+                       *((act, norm) if order == "relu_bn" else (norm, act))]
         if dropout > 0:
             layers.append(nn.Dropout2d(dropout))
         super().__init__(*layers)
@@ -129,7 +145,7 @@ class UNet(nn.Module):
         self.down = nn.ModuleList()
         cin = 3
         for c in ch:
-            self.down.append(_Block(cin, c, drop(c)))
+            self.down.append(_Block(cin, c, drop(c), config.block))
             cin = c
         self.pool = nn.MaxPool2d(2)
         self.context = _Context(cin, config.context_bins) if config.context_bins else None
@@ -139,7 +155,7 @@ class UNet(nn.Module):
         self.merge = nn.ModuleList()
         for c in reversed(ch[:-1]):
             self.up.append(nn.ConvTranspose2d(cin, c, 2, stride=2))
-            self.merge.append(_Block(2 * c, c, drop(c)))
+            self.merge.append(_Block(2 * c, c, drop(c), config.block))
             cin = c
         self.head = nn.Conv2d(cin, 2, 1)
 
@@ -236,6 +252,40 @@ def widen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
     return out
 
 
+@torch.no_grad()
+def dead_relu_channels(model: UNet, images: torch.Tensor, batch: int = 8
+                       ) -> dict[str, list[int]]:
+    """Channels of each ReLU that output zero at every pixel of every image given ((N, 3, H, W)
+    floats in [0, 1], or uint8): measured on data, for either block order (`dead_channels`
+    reads the BatchNorm statistics, which only the paper's order can). {ReLU module name:
+    channel indices}, only the non-empty ones. The model is run in eval mode."""
+    fired: dict[str, torch.Tensor] = {}
+    names = {m: n for n, m in model.named_modules() if isinstance(m, nn.ReLU)}
+
+    def hook(module: nn.Module, _inputs, output: torch.Tensor) -> None:
+        alive = (output > 0).any(dim=(0, 2, 3))
+        name = names[module]
+        fired[name] = fired[name] | alive if name in fired else alive
+
+    handles = [m.register_forward_hook(hook) for m in names]
+    was_training = model.training
+    model.eval()
+    try:
+        for i in range(0, len(images), batch):
+            x = images[i:i + batch]
+            model(x.float().div(255.0) if x.dtype == torch.uint8 else x.float())
+    finally:
+        for h in handles:
+            h.remove()
+        model.train(was_training)
+    out = {}
+    for name, alive in fired.items():
+        idx = torch.nonzero(~alive)[:, 0].tolist()
+        if idx:
+            out[name] = idx
+    return out
+
+
 def dead_channels(model: UNet, tol: float = 1e-4) -> dict[str, list[int]]:
     """Channels whose ReLU output never varies on the data the model was trained on: the
     BatchNorm after the ReLU holds a running variance below `tol` (a dead ReLU gets no
@@ -269,6 +319,9 @@ def revive_dead_channels(model: UNet, tol: float = 1e-4, seed: int = 0) -> list[
     revived = []
     blocks = [(f"down.{i}", b) for i, b in enumerate(model.down)]
     blocks += [(f"merge.{i}", b) for i, b in enumerate(model.merge)]
+    if model.config.block != "relu_bn":
+        raise ValueError(f"revive_dead_channels works on the paper's block order (relu_bn), "
+                         f"not {model.config.block!r} (whose channels do not die)")
     for name, block in blocks:
         conv, bn, nxt = block[0], block[2], block[3]
         for c in dead.get(f"{name}.2", []):

@@ -1,0 +1,200 @@
+"""Sets of real frames for training and evaluation: videos with per-frame masks (the EndoVis'15
+layout), folders of sets, held-out sets, the checkpoint's record of its frames, the tips from
+the masks, and the block order whose channels do not die."""
+
+import dataclasses
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from endo_drake.analysis.segmentation_eval import evaluate_folder, merge_close_tips
+from endo_drake.cli import main
+from endo_drake.paths import MODELS_DIR, REALDATA_DIR
+from endo_drake.vision.datasets import (
+    DatasetError,
+    find_pairs,
+    find_sets,
+    iter_pairs,
+    load_set,
+    split_sources,
+)
+from endo_drake.vision.segmentation import Segmenter
+from endo_drake.vision.train import TrainConfig, train
+from endo_drake.vision.unet import COMPACT, UNet, dead_relu_channels
+
+W, H = 96, 72  # a full-frame video (no content disc), as EndoVis
+
+
+def _frame(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frame k: a tissue-coloured field with a dark shaft from the left edge to a tip that
+    moves with k; the label image: 2 = shaft, 1 = jaws (tool = label > 0)."""
+    img = np.full((H, W, 3), (90, 110, 170), np.uint8)
+    img += (np.arange(W, dtype=np.uint8)[None, :, None] // 4)
+    tip = (40 + 4 * k, 30 + 2 * k)
+    cv2.line(img, (0, 20), tip, (40, 40, 40), 7)
+    label = np.zeros((H, W), np.uint8)
+    cv2.line(label, (0, 20), tip, 2, 7)
+    cv2.circle(label, tip, 4, 1, -1)
+    cv2.circle(img, tip, 4, (60, 60, 60), -1)
+    return img, label
+
+
+def _video_set(root, frames: int = 5, masks: int | None = None, name: str = "video.avi"):
+    root.mkdir(parents=True, exist_ok=True)
+    writer = cv2.VideoWriter(str(root / name), cv2.VideoWriter_fourcc(*"MJPG"), 25, (W, H))
+    assert writer.isOpened()
+    (root / "masks").mkdir(exist_ok=True)
+    tips = {}
+    for k in range(frames):
+        img, label = _frame(k)
+        writer.write(img)
+        if k < (frames if masks is None else masks):
+            cv2.imwrite(str(root / "masks" / f"{k:04d}.png"), label)
+            tip = (40 + 4 * k, 30 + 2 * k)
+            tips[f"{k:04d}"] = [{"instrument": 0, "side": "left",
+                                 "tips": [[tip[0] + 3, tip[1]], [tip[0] + 4, tip[1] + 1]]}]
+    writer.release()
+    (root / "tips.json").write_text(json.dumps({"image_size": [W, H], "frames": tips}))
+    return root
+
+
+def test_a_video_with_masks_is_a_set_of_pairs(tmp_path):
+    root = _video_set(tmp_path / "dataset1")
+    pairs = find_pairs(root)
+    assert [p.frame for p in pairs] == [0, 1, 2, 3, 4]
+    assert pairs[0].source == "dataset1" and pairs[2].label == "dataset1/0002"
+    assert find_pairs(root / "video.avi") == pairs  # the video names its folder's set
+    seen = list(iter_pairs(pairs[1:4:2]))  # frames 1 and 3: decoded forward, 2 skipped
+    for (pair, image, mask), k in zip(seen, (1, 3), strict=True):
+        assert pair.frame == k and image.shape == (H, W, 3) and mask.shape == (H, W)
+        ref, label = _frame(k)
+        np.testing.assert_array_equal(mask, label)
+        # the decoded frame is frame k (MJPG is lossy: compare with k's and its neighbours')
+        err = [np.abs(image.astype(int) - _frame(j)[0].astype(int)).mean() for j in range(5)]
+        assert int(np.argmin(err)) == k
+    X, Y = load_set(pairs, 64)
+    assert X.shape == (5, 3, 64, 64) and Y.shape == (5, 64, 64) and set(np.unique(Y)) == {0, 1}
+    # a step back in the order reopens the video
+    assert [p.frame for p, _, _ in iter_pairs([pairs[3], pairs[0]])] == [3, 0]
+
+
+def test_video_set_errors_name_the_file_and_frame(tmp_path):
+    root = _video_set(tmp_path / "d", frames=3)
+    cv2.imwrite(str(root / "masks" / "0007.png"), np.zeros((H, W), np.uint8))
+    with pytest.raises(DatasetError, match=r"0007.png: frame 7, but .*video.avi has 3 frames"):
+        find_pairs(root)
+    (root / "masks" / "0007.png").unlink()
+    cv2.imwrite(str(root / "masks" / "0001.png"), np.zeros((H + 1, W), np.uint8))
+    with pytest.raises(DatasetError, match=r"d/0001: image .* frame 1\) and mask"):
+        list(iter_pairs(find_pairs(root)))
+    (root / "masks" / "x.png").write_bytes(b"")
+    with pytest.raises(DatasetError, match="must be frame numbers"):
+        find_pairs(root)
+    with pytest.raises(DatasetError, match="no such folder or video"):
+        find_pairs(tmp_path / "nothing")
+
+
+def test_folders_of_sets_and_held_out_sets(tmp_path):
+    _video_set(tmp_path / "all" / "dataset1", frames=3)
+    _video_set(tmp_path / "all" / "dataset2", frames=2)
+    pairs = find_pairs(tmp_path / "all")
+    assert [p.label for p in pairs] == ["dataset1/0000", "dataset1/0001", "dataset1/0002",
+                                        "dataset2/0000", "dataset2/0001"]
+    kept, held = split_sources(pairs, ["dataset2"])
+    assert len(kept) == 3 and [p.source for p in held] == ["dataset2", "dataset2"]
+    with pytest.raises(DatasetError, match="no set named dataset9.*dataset1, dataset2"):
+        split_sources(pairs, ["dataset9"])
+    # the same set given twice keeps both, under different names
+    twice = find_sets([tmp_path / "all" / "dataset2", tmp_path / "all" / "dataset2"])
+    assert [p.source for p in twice] == ["dataset2"] * 2 + ["dataset2~2"] * 2
+
+
+def test_fine_tune_cli_records_its_frames_and_holds_out_a_video(tmp_path, capsys):
+    _video_set(tmp_path / "all" / "dataset1", frames=4)
+    _video_set(tmp_path / "all" / "dataset2", frames=3)
+    _video_set(tmp_path / "other", frames=2)
+    out = tmp_path / "run"
+    assert main(["train", "--data", str(tmp_path / "all"), "--data", str(tmp_path / "other"),
+                 "--hold-out", "dataset2", "--init", str(MODELS_DIR / "unet_compact.pt"),
+                 "--epochs", "1", "--optimizer", "adam", "--lr", "1e-4", "--out",
+                 str(out)]) == 0
+    data = torch.load(out / "best.pt", weights_only=True)
+    trained = {r["source"]: r["frames"] for r in data["trained_on"]}
+    assert trained == {"dataset1": ["0000", "0001", "0002", "0003"],
+                       "other": ["0000", "0001"]}
+    assert [(r["source"], r["frames"]) for r in data["validated_on"]] == [
+        ("dataset2", ["0000", "0001", "0002"])]
+    assert data["init"].endswith("unet_compact.pt") and "val_iou" in data["log"][-1]
+    # the file's config is kept (options left out take the --init file's values)
+    assert Segmenter.load(out / "best.pt").model.config == Segmenter.load().model.config
+    assert "on 6 frames: dataset1 (4), other (2); validating on 3: dataset2 (3)" in (
+        capsys.readouterr().err)
+    assert main(["train", "--data", str(tmp_path / "all"), "--hold-out", "dataset1",
+                 "--hold-out", "dataset2", "--out", str(tmp_path / "r2")]) == 2
+    assert "leaves no frames to train on" in capsys.readouterr().err
+
+
+def test_evaluate_scores_iou_and_the_tips_from_the_masks(tmp_path, capsys):
+    root = _video_set(tmp_path / "dataset1", frames=4)
+    seg = Segmenter.load()
+    r = evaluate_folder(seg, root)
+    assert r["frames"] == 4 and len(r["per_frame"]) == 4 and 0.0 <= r["pooled_iou"] <= 1.0
+    tips = r["tips"]
+    assert tips["frames_scored"] == 4
+    # on the true masks the localizer finds each frame's one tip (closed jaws: one)
+    assert tips["true_masks"]["recall"] == 1.0 and tips["true_masks"]["tp"] == 4
+    assert main(["evaluate", "segmentation", "--data", str(root), "--data", str(root),
+                 "--json", str(tmp_path / "e.json")]) == 0
+    text = capsys.readouterr().out
+    assert "dataset1~2" in text and "tips from predicted masks" in text
+    data = json.loads((tmp_path / "e.json").read_text())
+    assert set(data["sets"]) == {"dataset1", "dataset1~2"}
+    assert main(["evaluate", "segmentation", "--data", str(root), "--data", str(root),
+                 "--tips", str(root / "tips.json")]) == 2
+
+
+def test_closed_jaws_are_one_tip():
+    assert merge_close_tips([(10, 10), (14, 10), (60, 10)], 20) == [(12.0, 10.0), (60.0, 10.0)]
+    assert merge_close_tips([(10, 10), (40, 10)], 20) == [(10.0, 10.0), (40.0, 10.0)]
+
+
+def _stripes(n: int = 24, size: int = 64, seed: int = 0):
+    """Images with a dark bar on a bright varied background and its mask."""
+    rng = np.random.default_rng(seed)
+    X = np.empty((n, 3, size, size), np.uint8)
+    Y = np.zeros((n, size, size), np.uint8)
+    for i in range(n):
+        img = rng.integers(120, 255, (size, size, 3), dtype=np.uint8)
+        m = np.zeros((size, size), np.uint8)
+        y0 = int(rng.integers(5, size - 15))
+        cv2.line(m, (0, y0), (size - 1, int(rng.integers(5, size - 5))), 1, 6)
+        img[m > 0] = rng.integers(0, 60, 3)
+        X[i], Y[i] = img.transpose(2, 0, 1), m
+    return X, Y
+
+
+def test_the_bn_relu_recipe_keeps_every_channel_alive(tmp_path):
+    """Conv-BN-ReLU trained from scratch: no ReLU channel of the model is silent on its
+    training images. The paper's order, the shipped file: 3 of 8 first-layer channels never
+    fire on real frames (seen on data, as its BatchNorm statistics say)."""
+    X, Y = _stripes(48)  # 48 steps: the BatchNorm statistics have settled
+    config = dataclasses.replace(COMPACT, levels=3, block="bn_relu", input_size=64)
+    train(X, Y, tmp_path, config, TrainConfig(epochs=4, lr=1e-3, optimizer="adam"),
+          progress=False)
+    model = Segmenter.load(tmp_path / "best.pt").model
+    assert model.config.block == "bn_relu"
+    assert dead_relu_channels(model, torch.from_numpy(X)) == {}
+    shipped = Segmenter.load().model
+    if REALDATA_DIR.is_dir():
+        real = find_pairs(REALDATA_DIR / "cholecseg8k-video01")
+        images = torch.from_numpy(load_set(real[:8], 256)[0])
+    else:
+        images = torch.from_numpy(_stripes(8, 256)[0])
+    # channels 0, 4 and 7 never fire; 3 nearly never (BN variance 4e-6, see models/README.md)
+    assert {0, 4, 7} <= set(dead_relu_channels(shipped, images).get("down.0.1", []))
+    # and a new model of the paper's order is a different architecture than the recipe's
+    assert [type(m).__name__ for m in UNet(config).down[0]][:3] == ["Conv2d", "BatchNorm2d",
+                                                                     "ReLU"]
