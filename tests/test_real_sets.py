@@ -70,7 +70,7 @@ def test_a_video_with_masks_is_a_set_of_pairs(tmp_path):
     seen = list(iter_pairs(pairs[1:4:2]))  # frames 1 and 3: decoded forward, 2 skipped
     for (pair, image, mask), k in zip(seen, (1, 3), strict=True):
         assert pair.frame == k and image.shape == (H, W, 3) and mask.shape == (H, W)
-        ref, label = _frame(k)
+        _, label = _frame(k)
         np.testing.assert_array_equal(mask, label)
         # the decoded frame is frame k (MJPG is lossy: compare with k's and its neighbours')
         err = [np.abs(image.astype(int) - _frame(j)[0].astype(int)).mean() for j in range(5)]
@@ -105,7 +105,7 @@ def test_folders_of_sets_and_held_out_sets(tmp_path):
                                         "dataset2/0000", "dataset2/0001"]
     kept, held = split_sources(pairs, ["dataset2"])
     assert len(kept) == 3 and [p.source for p in held] == ["dataset2", "dataset2"]
-    with pytest.raises(DatasetError, match="no set named dataset9.*dataset1, dataset2"):
+    with pytest.raises(DatasetError, match=r"no set named dataset9.*dataset1, dataset2"):
         split_sources(pairs, ["dataset9"])
     # the same set given twice keeps both, under different names
     twice = find_sets([tmp_path / "all" / "dataset2", tmp_path / "all" / "dataset2"])

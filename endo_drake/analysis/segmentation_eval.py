@@ -80,7 +80,7 @@ def tips_file_of(pairs: list[Pair]) -> Path | None:
 
 
 def evaluate_folder(segmenter: Segmenter, folder: str | Path | list[Pair],
-                    tips: str | Path | None | bool = True, size: int = 256,
+                    tips: str | Path | bool | None = True, size: int = 256,
                     progress: bool = False) -> dict:
     """Tool IoU (mean over frames, pooled over pixels, per frame) of a set (a folder or video
     of any `datasets.find_pairs` layout, or its pairs) at full frame; and, where the set has

@@ -1,10 +1,11 @@
 """The paper's U-Net for tool-background segmentation and its soft IoU loss (seed: "Instrument
 segmentation").
 
-Blocks are two Conv3x3 + ReLU + BatchNorm (`block="relu_bn"`, the paper's); the encoder halves the resolution and doubles the
-channels at each level, the decoder mirrors it with skip connections; layers with at least 512
-channels have dropout 0.5. Two output classes (background, tool). The paper's configuration
-has 32 channels in the first layer; the compact one, the CPU default, fewer. Same code.
+Blocks are two Conv3x3 + ReLU + BatchNorm (`block="relu_bn"`, the paper's); the encoder
+halves the resolution and doubles the channels at each level, the decoder mirrors it with
+skip connections; layers with at least 512 channels have dropout 0.5. Two output classes
+(background, tool). The paper's configuration has 32 channels in the first layer; the compact
+one, the CPU default, fewer. Same code.
 
 Optionally (`block="bn_relu"`, ours) the blocks are Conv3x3 + BatchNorm + ReLU: the
 normalization comes before the ReLU, so every channel's input to it has zero mean and unit
@@ -34,7 +35,8 @@ import torch
 from torch import nn
 
 __all__ = ["BLOCKS", "COMPACT", "CONFIGS", "PAPER", "UNet", "UNetConfig", "cross_entropy_loss",
-           "dead_channels", "dead_relu_channels", "deepen", "revive_dead_channels", "soft_iou_loss", "widen"]
+           "dead_channels", "dead_relu_channels", "deepen", "revive_dead_channels",
+           "soft_iou_loss", "widen"]
 
 
 # each block's layer order: "relu_bn" Conv -> ReLU -> BatchNorm (the paper's), "bn_relu"
