@@ -198,3 +198,26 @@ def test_the_bn_relu_recipe_keeps_every_channel_alive(tmp_path):
     # and a new model of the paper's order is a different architecture than the recipe's
     assert [type(m).__name__ for m in UNet(config).down[0]][:3] == ["Conv2d", "BatchNorm2d",
                                                                      "ReLU"]
+
+
+def test_inference_folds_the_batchnorm_into_the_convolutions():
+    """A bn_relu model runs with BatchNorm folded (no BatchNorm left in the blocks) and
+    computes what the model does; a relu_bn one runs as it is."""
+    torch.manual_seed(0)
+    config = dataclasses.replace(COMPACT, levels=3, block="bn_relu", input_size=64)
+    model = UNet(config)
+    for m in model.modules():  # trained-like statistics, not the identity
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.2, 3.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.3, 0.3)
+    seg = Segmenter(model)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in seg._net.down.modules())
+    square = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+    x = torch.from_numpy(square[..., ::-1].copy()).permute(2, 0, 1)[None].float() / 255
+    with torch.no_grad():
+        want = torch.softmax(model.eval()(x), dim=1)[0, 1].numpy()
+    np.testing.assert_allclose(seg.probabilities_square(square), want, atol=1e-5)
+    shipped = Segmenter.load()
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in shipped._net.modules()) == 14

@@ -155,10 +155,14 @@ def format_table(results: dict[str, dict]) -> str:
 
 
 def overlay_sheet(segmenter: Segmenter, folder: str | Path, columns: int = 4,
-                  width: int = 320) -> np.ndarray:
-    """Every frame of a folder with truth (blue), prediction (green) and both (cyan)."""
+                  width: int = 320, frames: int | None = None) -> np.ndarray:
+    """The frames of a set (all, or `frames` of them evenly spaced) with truth (blue),
+    prediction (green) and both (cyan)."""
     tiles = []
-    for pair, image, mask in iter_pairs(find_pairs(folder)):
+    pairs = find_pairs(folder)
+    if frames is not None and frames < len(pairs):
+        pairs = [pairs[i] for i in np.linspace(0, len(pairs) - 1, frames).round().astype(int)]
+    for pair, image, mask in iter_pairs(pairs):
         truth = mask > 0
         pred = segmenter.predict(image)
         out = image.copy()
@@ -169,7 +173,7 @@ def overlay_sheet(segmenter: Segmenter, folder: str | Path, columns: int = 4,
         marked = truth | pred
         out[marked] = (0.45 * out[marked] + 0.55 * colour[marked]).astype(np.uint8)
         u = int((truth | pred).sum())
-        label = f"{pair.name} IoU {(truth & pred).sum() / u:.2f}" if u else f"{pair.name} empty"
+        label = f"{pair.label} IoU {(truth & pred).sum() / u:.2f}" if u else f"{pair.label} empty"
         h = int(round(image.shape[0] * width / image.shape[1]))
         out = cv2.resize(out, (width, h), interpolation=cv2.INTER_AREA)
         cv2.putText(out, label, (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1,

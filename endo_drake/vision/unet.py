@@ -28,6 +28,7 @@ added to a trained model without changing what it computes.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import re
 
@@ -35,8 +36,8 @@ import torch
 from torch import nn
 
 __all__ = ["BLOCKS", "COMPACT", "CONFIGS", "PAPER", "UNet", "UNetConfig", "cross_entropy_loss",
-           "dead_channels", "dead_relu_channels", "deepen", "revive_dead_channels",
-           "soft_iou_loss", "widen"]
+           "dead_channels", "dead_relu_channels", "deepen", "fused_for_inference",
+           "revive_dead_channels", "soft_iou_loss", "widen"]
 
 
 # each block's layer order: "relu_bn" Conv -> ReLU -> BatchNorm (the paper's), "bn_relu"
@@ -174,6 +175,22 @@ class UNet(nn.Module):
         for up, merge, skip in zip(self.up, self.merge, reversed(skips), strict=True):
             x = merge(torch.cat([up(x), skip], dim=1))
         return self.head(x)
+
+
+def fused_for_inference(model: UNet) -> UNet:
+    """A copy of a model in eval mode that computes the same with each block's BatchNorm
+    folded into the convolution before it (the `bn_relu` order: Conv -> BN is one affine map
+    in eval mode); a `relu_bn` model is copied unfused (its BatchNorm follows a ReLU). For
+    inference only: the copy has no BatchNorm to train."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+    out = copy.deepcopy(model).eval()
+    if model.config.block != "bn_relu":
+        return out
+    for block in [*out.down, *out.merge]:
+        for i in (0, 3):
+            block[i] = fuse_conv_bn_eval(block[i], block[i + 1])
+            block[i + 1] = nn.Identity()
+    return out
 
 
 def deepen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
