@@ -354,6 +354,20 @@ def _cmd_evaluate_segmentation(args: argparse.Namespace) -> int:
     summary = ({"weights": str(args.weights or "shipped"), "sets": results}
                if len(results) > 1 else {"weights": str(args.weights or "shipped"),
                                          **next(iter(results.values()))})
+    if args.dead_channels:
+        import torch
+
+        from endo_drake.vision.datasets import load_set
+        from endo_drake.vision.unet import dead_relu_channels
+        images = load_set(pairs, seg.model.config.input_size)[0]
+        dead = dead_relu_channels(seg.model, torch.from_numpy(images))
+        summary["dead_relu_channels"] = dead
+        # every ReLU module of the U-Net is paired with a BatchNorm of its channels
+        total = sum(m.num_features for m in seg.model.modules()
+                    if isinstance(m, torch.nn.BatchNorm2d))
+        print(f"ReLU channels that never fire on these {len(images)} frames: "
+              f"{sum(map(len, dead.values()))}"
+              + f" of {total}" + "".join(f"; {k}: {v}" for k, v in dead.items()))
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=1) + "\n")
     print(format_table(results))
@@ -781,6 +795,9 @@ def build_parser() -> argparse.ArgumentParser:
     es.add_argument("--tips", default=None, metavar="FILE",
                     help="tips file for the one --data (default: its tips.json, if any)")
     es.add_argument("--no-tips", action="store_true", help="IoU only")
+    es.add_argument("--dead-channels", action="store_true",
+                    help="also list the ReLU channels that never fire on these frames "
+                         "(unet.dead_relu_channels)")
     es.add_argument("--weights", default=None, help="weights file (default: the shipped one)")
     es.add_argument("--json", default=None)
     es.set_defaults(func=_cmd_evaluate_segmentation)

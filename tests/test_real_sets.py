@@ -135,6 +135,11 @@ def test_fine_tune_cli_records_its_frames_and_holds_out_a_video(tmp_path, capsys
     assert main(["train", "--data", str(tmp_path / "all"), "--hold-out", "dataset1",
                  "--hold-out", "dataset2", "--out", str(tmp_path / "r2")]) == 2
     assert "leaves no frames to train on" in capsys.readouterr().err
+    # from scratch with the block order that does not die
+    assert main(["train", "--data", str(tmp_path / "other"), "--block", "bn_relu", "--levels",
+                 "3", "--epochs", "1", "--out", str(tmp_path / "r3")]) == 0
+    config = Segmenter.load(tmp_path / "r3" / "best.pt").model.config
+    assert config.block == "bn_relu" and config.levels == 3
 
 
 def test_evaluate_scores_iou_and_the_tips_from_the_masks(tmp_path, capsys):
@@ -154,6 +159,11 @@ def test_evaluate_scores_iou_and_the_tips_from_the_masks(tmp_path, capsys):
     assert set(data["sets"]) == {"dataset1", "dataset1~2"}
     assert main(["evaluate", "segmentation", "--data", str(root), "--data", str(root),
                  "--tips", str(root / "tips.json")]) == 2
+    assert main(["evaluate", "segmentation", "--data", str(root), "--no-tips",
+                 "--dead-channels", "--json", str(tmp_path / "d.json")]) == 0
+    assert "ReLU channels that never fire on these 4 frames:" in capsys.readouterr().out
+    data = json.loads((tmp_path / "d.json").read_text())
+    assert "tips" not in data and set(data["dead_relu_channels"]) >= {"down.0.1"}
 
 
 def test_closed_jaws_are_one_tip():
