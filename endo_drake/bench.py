@@ -13,7 +13,9 @@ Stages (the JSON maps each name to {"median_s", "p90_s", "max_s", "peak_rss_mb"}
 - preprocess_interleaved_1080p: a 1920x540 row-interleaved grab -> the segmentation area
   found at 480 px -> the rectified left square at 256x256 (`InterleavedRectifier`; the
   full-resolution pixels stereo needs are made later, per tip).
-- segmentation_compact_256 / segmentation_paper_256: the shipped inference path.
+- segmentation_compact_256 / segmentation_paper_256: the shipped inference path;
+  segmentation_compact_bn_relu_256: the same compact U-Net with Conv-BN-ReLU blocks, the
+  BatchNorm folded (unet_endovis15.pt's architecture).
 - mask_to_tips_256: tooltips.localize on synthetic masks; skeleton_graph_256: its graph step.
 - stereo_two_tips_1080p: NCC of two tips on rectified 1920x1080 views, the search bounded by
   the depth range.
@@ -239,9 +241,10 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
         return run, lambda out: _check(out[0].shape == (256, 256, 3), "content square")
 
     def segmentation(config_name: str, levels: int | None = None,
-                     context_bins: tuple[int, ...] | None = None):
+                     context_bins: tuple[int, ...] | None = None, block: str | None = None):
         """A named config's U-Net (random weights: the time does not depend on them), with
-        `levels` and `context_bins` changed when given (the candidates in models/README.md)."""
+        `levels`, `context_bins` and `block` changed when given (the candidates and
+        unet_endovis15.pt's bn_relu order, run BatchNorm-folded, in models/README.md)."""
         def factory(ctx):
             import dataclasses
 
@@ -252,7 +255,8 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
             config = CONFIGS[config_name]
             config = dataclasses.replace(
                 config, levels=config.levels if levels is None else levels,
-                context_bins=config.context_bins if context_bins is None else context_bins)
+                context_bins=config.context_bins if context_bins is None else context_bins,
+                block=config.block if block is None else block)
             seg = Segmenter(UNet(config), device=ctx.device)
             rng = np.random.default_rng(0)
             squares = [rng.integers(0, 255, (256, 256, 3), dtype=np.uint8) for _ in range(2)]
@@ -487,6 +491,7 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
         "segmentation_paper_256": segmentation("paper"),
         "segmentation_compact_context_256": segmentation("compact", context_bins=(1, 2, 4)),
         "segmentation_compact5_context_256": segmentation("compact", 5, (1, 2, 4)),
+        "segmentation_compact_bn_relu_256": segmentation("compact", block="bn_relu"),
         "mask_to_tips_256": mask_to_tips,
         "skeleton_graph_256": skeleton_graph,
         "stereo_two_tips_1080p": stereo(True),

@@ -231,3 +231,24 @@ def test_inference_folds_the_batchnorm_into_the_convolutions():
     np.testing.assert_allclose(seg.probabilities_square(square), want, atol=1e-5)
     shipped = Segmenter.load()
     assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in shipped._net.modules()) == 14
+
+
+ENDOVIS = REALDATA_DIR / "endovis15-robotic"
+
+
+def test_the_shipped_endovis_file_loads_and_segments_its_videos():
+    """models/unet_endovis15.pt: the bn_relu compact U-Net, recording the frames it trained
+    on; on frames of both videos (which it trained on: a check that the file is the trained
+    one, the held-out figures are in models/README.md) tool IoU well above the default's."""
+    path = MODELS_DIR / "unet_endovis15.pt"
+    seg = Segmenter.load(path)
+    assert seg.model.config.block == "bn_relu"
+    data = torch.load(path, weights_only=True)
+    assert {r["source"]: len(r["frames"]) for r in data["trained_on"]} == {
+        "dataset1": 370, "dataset2": 375}
+    if not ENDOVIS.is_dir():
+        pytest.skip(f"{ENDOVIS} is absent")
+    pairs = find_pairs(ENDOVIS)
+    picks = [pairs[i] for i in np.linspace(0, len(pairs) - 1, 12).round().astype(int)]
+    result = evaluate_folder(seg, picks, tips=False)
+    assert result["pooled_iou"] > 0.8
