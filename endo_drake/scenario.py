@@ -312,6 +312,56 @@ class SurgeonConfig:
     dominant: str = _field("right", choices=("left", "right"))
 
 
+# The options of an LCM udpm:// URL (lcm-udpm's URL parser knows no others).
+_UDPM_OPTIONS = ("ttl", "recv_buf_size")
+
+
+def lcm_url_problem(url: str) -> str | None:
+    """What is wrong with an LCM URL for this project (None: nothing): it must be `memq://`
+    (this process) or `udpm://GROUP:PORT?ttl=0` with GROUP an IPv4 multicast address, PORT in
+    1..65535, ttl exactly 0 (the packets never leave this machine), each option once and only
+    LCM's own options (`ttl`, `recv_buf_size`). Parsed, not searched: `?ttl=05` is ttl 5."""
+    import ipaddress
+    import urllib.parse
+    if url == "memq://":
+        return None
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme == "memq":
+        return "memq:// takes nothing after the scheme"
+    if parts.scheme != "udpm":
+        return f"scheme {parts.scheme or '(none)'!r} is neither memq nor udpm"
+    if parts.path or parts.fragment:
+        return "a udpm URL is udpm://GROUP:PORT?OPTIONS, with no path or fragment"
+    host, _, port = parts.netloc.rpartition(":")
+    try:
+        group = ipaddress.IPv4Address(host)
+    except ValueError:
+        return f"{parts.netloc!r} is not GROUP:PORT with an IPv4 multicast group"
+    if not group.is_multicast:
+        return f"{host} is not a multicast group (224.0.0.0/4)"
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
+        return f"port {port or '(none)'!r} is not in 1..65535"
+    try:
+        pairs = urllib.parse.parse_qsl(parts.query, keep_blank_values=True,
+                                       strict_parsing=bool(parts.query))
+    except ValueError:
+        return f"options {parts.query!r} are not KEY=VALUE&..."
+    keys = [k for k, _ in pairs]
+    for key in keys:
+        if key not in _UDPM_OPTIONS:
+            return f"option {key!r} is not one of LCM's ({', '.join(_UDPM_OPTIONS)})"
+        if keys.count(key) > 1:
+            return f"option {key!r} is given {keys.count(key)} times"
+    options = dict(pairs)
+    if options.get("ttl") != "0":
+        return ("no ttl=0 (multicast with a ttl above 0 leaves the machine)" if "ttl" not in
+                options else f"ttl={options['ttl']} is not 0 (the packets would leave the "
+                             f"machine)")
+    if "recv_buf_size" in options and not options["recv_buf_size"].isdigit():
+        return f"recv_buf_size={options['recv_buf_size']} is not a whole number of bytes"
+    return None
+
+
 @dataclasses.dataclass
 class HardwareConfig:
     """The hardware station (stations.hardware) and its simulated driver: the LCM link to the
@@ -358,10 +408,10 @@ class HardwareConfig:
         for name in ("status_channel", "command_channel", "image_channel", "lcm_url"):
             if not getattr(self, name):
                 raise ScenarioError(f"{path}.{name}: must not be empty")
-        url = self.lcm_url
-        if not (url.startswith("memq://") or (url.startswith("udpm://") and "ttl=0" in url)):
-            raise ScenarioError(f"{path}.lcm_url: {url!r}: use memq:// or a udpm:// URL with "
-                                f"ttl=0 (the link stays on this machine)")
+        problem = lcm_url_problem(self.lcm_url)
+        if problem:
+            raise ScenarioError(f"{path}.lcm_url: {self.lcm_url!r}: {problem}; use memq:// or "
+                                f"udpm://GROUP:PORT?ttl=0 (the link stays on this machine)")
 
 
 @dataclasses.dataclass

@@ -143,3 +143,39 @@ def test_scenario_configures_the_supervisor_and_the_ekf():
 def test_cross_section_checks_name_the_field(overrides, field):
     with pytest.raises(ScenarioError, match=field.replace(".", r"\.")):
         load_scenario("default", overrides=overrides)
+
+
+@pytest.mark.parametrize("url", [
+    "udpm://239.255.76.67:7667?ttl=05",  # ttl 5: leaves the machine
+    "udpm://239.255.76.67:7667?ttl=1&x=ttl=0",  # ttl 1, "ttl=0" only inside another value
+    "udpm://239.255.76.67:7667?ttl=0&ttl=1",  # two ttls
+    "udpm://239.255.76.67:7667",  # no ttl: LCM's default is 0, but say it
+    "udpm://239.255.76.67:7667?ttl=0&colour=red",  # an option LCM does not have
+    "udpm://10.0.0.5:7667?ttl=0",  # not a multicast group
+    "udpm://239.255.76.67:99999?ttl=0",  # no such port
+    "udpm://239.255.76.67?ttl=0",  # no port
+    "udpmx://239.255.76.67:7667?ttl=0",
+    "memq://other",
+    "tcpq://127.0.0.1:7700",
+])
+def test_an_lcm_url_that_could_leave_the_machine_is_refused_when_loaded(url):
+    """The URL is parsed, not searched for "ttl=0": a bad one is an error of the scenario
+    (`endo-drake scenario show --set hardware.lcm_url=...`), before anything opens it."""
+    with pytest.raises(ScenarioError, match=r"hardware\.lcm_url"):
+        load_scenario("default", overrides={"hardware.lcm_url": url})
+
+
+@pytest.mark.parametrize("url", ["memq://", "udpm://239.255.76.67:7667?ttl=0",
+                                 "udpm://239.255.76.67:7667?ttl=0&recv_buf_size=2097152"])
+def test_lcm_urls_that_stay_on_the_machine_load(url):
+    assert load_scenario("default", overrides={"hardware.lcm_url": url}).hardware.lcm_url == url
+
+
+def test_a_scenario_built_in_code_cannot_open_a_bad_lcm_url():
+    from endo_drake.stations.hardware import make_lcm
+    s = Scenario()
+    s.hardware.lcm_url = "udpm://239.255.76.67:7667?ttl=05"
+    with pytest.raises(ValueError, match=r"ttl=05 is not 0"):
+        make_lcm(s)
+    s.hardware.lcm_url = "memq://"
+    assert make_lcm(s) is not None

@@ -40,7 +40,7 @@ from pydrake.systems.framework import (
 from pydrake.systems.lcm import LcmInterfaceSystem, LcmPublisherSystem, LcmSubscriberSystem
 from pydrake.systems.sensors import ImageRgba8U
 
-from endo_drake.scenario import Scenario
+from endo_drake.scenario import Scenario, lcm_url_problem
 from endo_drake.stations.fixture import Mode, Workspace, endoscope_q, roll_angle, shaft_offset
 from endo_drake.stations.link import (
     MessageError,
@@ -69,8 +69,15 @@ HARDWARE_ONLY_PORTS = frozenset({"link_status"})
 
 
 def make_lcm(scenario: Scenario) -> DrakeLcm:
-    """The DrakeLcm of scenario.hardware.lcm_url (memq:// or udpm://...ttl=0, checked by the
-    scenario)."""
+    """The DrakeLcm of scenario.hardware.lcm_url (memq:// or udpm://GROUP:PORT?ttl=0, checked
+    when the scenario is loaded, and here again for a scenario built in code).
+
+    Raises:
+        ValueError: a URL that `scenario.lcm_url_problem` refuses; nothing is opened.
+    """
+    problem = lcm_url_problem(scenario.hardware.lcm_url)
+    if problem:
+        raise ValueError(f"hardware.lcm_url {scenario.hardware.lcm_url!r}: {problem}")
     return DrakeLcm(scenario.hardware.lcm_url)
 
 
