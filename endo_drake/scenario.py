@@ -13,6 +13,7 @@ Later stages add their sections here.
 """
 
 
+import copy
 import dataclasses
 import math
 import typing
@@ -590,12 +591,31 @@ def _nest(overrides: Mapping[str, Any]) -> dict[str, Any]:
     return nested
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml.SafeLoader that refuses a mapping holding a key twice (PyYAML keeps the last one
+    silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            line = key_node.start_mark.line + 1
+            if key in seen:
+                raise ScenarioError(f"line {line}: key {key!r} is given twice (first on line "
+                                    f"{seen[key]})")
+            seen[key] = line
+        return super().construct_mapping(node, deep=deep)
+
+
 def _load(schema: type, text: str, defaults: Any, source: str) -> Any:
     try:
-        raw = yaml.safe_load(text)
+        raw = yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader
     except yaml.YAMLError as e:
         raise ScenarioError(f"{source}: not valid YAML: {e}") from e
-    raw = {} if raw is None else raw
+    except ScenarioError as e:
+        raise ScenarioError(f"{source}: {e}") from None
+    if raw is None:  # an empty or comment-only file: every field keeps its default
+        return copy.deepcopy(defaults)
     try:
         _check_raw(raw, schema, "")
     except ScenarioError as e:

@@ -179,3 +179,23 @@ def test_a_scenario_built_in_code_cannot_open_a_bad_lcm_url():
         make_lcm(s)
     s.hardware.lcm_url = "memq://"
     assert make_lcm(s) is not None
+
+
+@pytest.mark.parametrize("text", ["", "# all defaults\n", "\n\n# nothing\n"])
+def test_an_empty_or_comment_only_file_means_all_defaults(tmp_path, text):
+    path = tmp_path / "s.yaml"
+    path.write_text(text)
+    assert load_scenario(path) == Scenario()
+    assert load_scenario(path, {"servo.gain_per_s": 2.0}).servo.gain_per_s == 2.0
+
+
+@pytest.mark.parametrize("text, key, lines", [
+    ("servo:\n  gain_per_s: 1.0\n  gain_per_s: 3.0\n", "gain_per_s", (3, 2)),
+    ("name: a\nservo: {}\nname: b\n", "name", (3, 1)),
+])
+def test_a_key_given_twice_is_an_error_not_last_wins(tmp_path, text, key, lines):
+    path = tmp_path / "s.yaml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError, match=rf"s.yaml: line {lines[0]}: key '{key}' is given "
+                                            rf"twice \(first on line {lines[1]}\)"):
+        load_scenario(path)
