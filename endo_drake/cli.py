@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -31,6 +32,28 @@ def _add_scenario_args(parser: argparse.ArgumentParser) -> None:
 def _add_out(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--out", default=str(DEFAULT_OUT / name),
                         help="output folder (default: %(default)s)")
+    parser.set_defaults(out_is_folder=True)
+
+
+def check_output_folder(path: str | Path, flag: str = "--out") -> Path:
+    """Make sure a job can write its results to folder `path` before it starts (a run that
+    fails only at its end loses them): it must be a folder or creatable as one, and a file
+    must be writable in it. Creates it.
+
+    Raises:
+        ValueError: says which flag, which path and why.
+    """
+    folder = Path(path)
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"{flag} {folder}: exists and is not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".endo_drake_write_check_{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"{flag} {folder}: cannot write there ({e.strerror or e})") from None
+    return folder
 
 
 def _scenario(args: argparse.Namespace):
@@ -694,6 +717,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "of frames without tools), domain randomization, images/ + masks/ PNG and a "
                     "manifest. Deterministic for a seed; parallel over processes.")
     ds.add_argument("--out", required=True, help="output folder")
+    ds.set_defaults(out_is_folder=True)
     ds.add_argument("--frames", type=int, default=1000)
     ds.add_argument("--seed", type=int, default=0)
     ds.add_argument("--workers", type=int, default=2, help="processes (default 2)")
@@ -893,6 +917,11 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the `endo-drake` console script."""
     args = build_parser().parse_args(argv)
     try:
+        # output folders are checked before the job runs, not when it writes at its end
+        if getattr(args, "out_is_folder", False):
+            check_output_folder(args.out, "--out")
+        if getattr(args, "record", None) is not None:
+            check_output_folder(args.record, "--record")
         return args.func(args)
     except ScenarioError as e:
         print(f"endo-drake: scenario error: {e}", file=sys.stderr)

@@ -79,3 +79,22 @@ def test_analyze_ekf_writes_tables(tmp_path, capsys):
     data = json.loads((out / "ekf_accuracy.json").read_text())
     assert len(data["motions"]) == 6 and len(data["gaps"]) == 3
     assert (out / "ekf_accuracy.png").stat().st_size > 10_000
+
+
+def test_output_folders_are_checked_before_the_job_runs(tmp_path, capsys):
+    """`--out FILE` or a folder that cannot be written is refused at once (exit 2, the flag
+    and path named), not after a whole run whose results are then lost."""
+    import time
+
+    a_file = tmp_path / "report.json"
+    a_file.write_text("{}")
+    t0 = time.perf_counter()
+    assert main(["simulate", "--duration", "60", "--out", str(a_file)]) == 2
+    assert time.perf_counter() - t0 < 5.0  # nothing was simulated
+    assert f"--out {a_file}: exists and is not a folder" in capsys.readouterr().err
+    assert main(["hardware", "--sim-driver", "--record", str(a_file / "session"),
+                     "--out", str(tmp_path / "hw")]) == 2
+    assert f"--record {a_file / 'session'}: cannot write there" in capsys.readouterr().err
+    assert main(["dataset", "--out", str(a_file), "--frames", "1"]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
+    assert a_file.read_text() == "{}"
