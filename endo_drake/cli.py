@@ -359,6 +359,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate_segmentation(args: argparse.Namespace) -> int:
+    import contextlib
     import json
 
     from endo_drake.analysis.segmentation_eval import evaluate_folder, format_table
@@ -367,28 +368,29 @@ def _cmd_evaluate_segmentation(args: argparse.Namespace) -> int:
     if args.tips and len(args.data) != 1:
         raise ValueError("--tips goes with one --data (each set of several has its own "
                          "tips.json)")
+    from endo_drake.vision.unet import ReluActivity
     seg = Segmenter.load(args.weights)
     pairs = find_sets(args.data)
     results = {}
-    for source in dict.fromkeys(p.source for p in pairs):
-        results[source] = evaluate_folder(
-            seg, [p for p in pairs if p.source == source],
-            tips=False if args.no_tips else (args.tips or True), progress=True)
+    # --dead-channels: the ReLUs of the network the segmenter runs, watched while it
+    # segments the frames
+    activity = ReluActivity(seg.network) if args.dead_channels else contextlib.nullcontext()
+    with activity:
+        for source in dict.fromkeys(p.source for p in pairs):
+            results[source] = evaluate_folder(
+                seg, [p for p in pairs if p.source == source],
+                tips=False if args.no_tips else (args.tips or True), progress=True)
     summary = ({"weights": str(args.weights or "shipped"), "sets": results}
                if len(results) > 1 else {"weights": str(args.weights or "shipped"),
                                          **next(iter(results.values()))})
     if args.dead_channels:
         import torch
-
-        from endo_drake.vision.datasets import load_set
-        from endo_drake.vision.unet import dead_relu_channels
-        images = load_set(pairs, seg.model.config.input_size)[0]
-        dead = dead_relu_channels(seg.model, torch.from_numpy(images))
+        dead = activity.dead()
         summary["dead_relu_channels"] = dead
         # every ReLU module of the U-Net is paired with a BatchNorm of its channels
         total = sum(m.num_features for m in seg.model.modules()
                     if isinstance(m, torch.nn.BatchNorm2d))
-        print(f"ReLU channels that never fire on these {len(images)} frames: "
+        print(f"ReLU channels that never fire on these {len(pairs)} frames: "
               f"{sum(map(len, dead.values()))}"
               + f" of {total}" + "".join(f"; {k}: {v}" for k, v in dead.items()))
     if args.json:

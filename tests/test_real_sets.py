@@ -223,14 +223,14 @@ def test_inference_folds_the_batchnorm_into_the_convolutions():
             m.weight.data.uniform_(0.5, 1.5)
             m.bias.data.uniform_(-0.3, 0.3)
     seg = Segmenter(model)
-    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in seg._net.down.modules())
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in seg.network.down.modules())
     square = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
     x = torch.from_numpy(square[..., ::-1].copy()).permute(2, 0, 1)[None].float() / 255
     with torch.no_grad():
         want = torch.softmax(model.eval()(x), dim=1)[0, 1].numpy()
     np.testing.assert_allclose(seg.probabilities_square(square), want, atol=1e-5)
     shipped = Segmenter.load()
-    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in shipped._net.modules()) == 14
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in shipped.network.modules()) == 14
 
 
 ENDOVIS = REALDATA_DIR / "endovis15-robotic"

@@ -50,7 +50,7 @@ class Segmenter:
         self.model = model.eval().to(self.device, memory_format=torch.channels_last)
         # what runs: the same function with BatchNorm folded into the convolutions where the
         # block order allows (bn_relu); `model` stays the trainable one (fine-tuning, files)
-        self._net = fused_for_inference(self.model).to(memory_format=torch.channels_last)
+        self.network = fused_for_inference(self.model).to(memory_format=torch.channels_last)
         if threads is not None:
             torch.set_num_threads(threads)
 
@@ -129,7 +129,7 @@ class Segmenter:
         batch = x if x.ndim == 4 else x[None]
         batch = batch.to(self.device).permute(0, 3, 1, 2).float().div_(255.0).contiguous(
             memory_format=torch.channels_last)
-        p = torch.softmax(self._net(batch), dim=1)[:, 1].cpu().numpy()
+        p = torch.softmax(self.network(batch), dim=1)[:, 1].cpu().numpy()
         return p if x.ndim == 4 else p[0]
 
     def predict(self, bgr: np.ndarray) -> np.ndarray:

@@ -35,9 +35,9 @@ import re
 import torch
 from torch import nn
 
-__all__ = ["BLOCKS", "COMPACT", "CONFIGS", "PAPER", "UNet", "UNetConfig", "cross_entropy_loss",
-           "dead_channels", "dead_relu_channels", "deepen", "fused_for_inference",
-           "revive_dead_channels", "soft_iou_loss", "widen"]
+__all__ = ["BLOCKS", "COMPACT", "CONFIGS", "PAPER", "ReluActivity", "UNet", "UNetConfig",
+           "cross_entropy_loss", "dead_channels", "dead_relu_channels", "deepen",
+           "fused_for_inference", "revive_dead_channels", "soft_iou_loss", "widen"]
 
 
 # each block's layer order: "relu_bn" Conv -> ReLU -> BatchNorm (the paper's), "bn_relu"
@@ -271,6 +271,41 @@ def widen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
     return out
 
 
+class ReluActivity:
+    """Which channels of each ReLU of a module fire (output > 0) at some pixel, over every
+    forward pass run inside `with ReluActivity(module) as activity:`; `activity.dead()` then
+    gives the channels that never did. Works on a model and on its `fused_for_inference` copy
+    (the same ReLU modules and names)."""
+
+    def __init__(self, module: nn.Module) -> None:
+        self._names = {m: n for n, m in module.named_modules() if isinstance(m, nn.ReLU)}
+        self._fired: dict[str, torch.Tensor] = {}
+        self._handles: list = []
+
+    def _hook(self, module: nn.Module, _inputs, output: torch.Tensor) -> None:
+        alive = (output > 0).any(dim=(0, 2, 3))
+        name = self._names[module]
+        self._fired[name] = self._fired[name] | alive if name in self._fired else alive
+
+    def __enter__(self) -> ReluActivity:
+        self._handles = [m.register_forward_hook(self._hook) for m in self._names]
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for h in self._handles:
+            h.remove()
+        self._handles = []
+
+    def dead(self) -> dict[str, list[int]]:
+        """{ReLU module name: channel indices that never fired}, only the non-empty ones."""
+        out = {}
+        for name, alive in self._fired.items():
+            idx = torch.nonzero(~alive)[:, 0].tolist()
+            if idx:
+                out[name] = idx
+        return out
+
+
 @torch.no_grad()
 def dead_relu_channels(model: UNet, images: torch.Tensor, batch: int = 8
                        ) -> dict[str, list[int]]:
@@ -278,31 +313,16 @@ def dead_relu_channels(model: UNet, images: torch.Tensor, batch: int = 8
     floats in [0, 1], or uint8): measured on data, for either block order (`dead_channels`
     reads the BatchNorm statistics, which only the paper's order can). {ReLU module name:
     channel indices}, only the non-empty ones. The model is run in eval mode."""
-    fired: dict[str, torch.Tensor] = {}
-    names = {m: n for n, m in model.named_modules() if isinstance(m, nn.ReLU)}
-
-    def hook(module: nn.Module, _inputs, output: torch.Tensor) -> None:
-        alive = (output > 0).any(dim=(0, 2, 3))
-        name = names[module]
-        fired[name] = fired[name] | alive if name in fired else alive
-
-    handles = [m.register_forward_hook(hook) for m in names]
     was_training = model.training
     model.eval()
     try:
-        for i in range(0, len(images), batch):
-            x = images[i:i + batch]
-            model(x.float().div(255.0) if x.dtype == torch.uint8 else x.float())
+        with ReluActivity(model) as activity:
+            for i in range(0, len(images), batch):
+                x = images[i:i + batch]
+                model(x.float().div(255.0) if x.dtype == torch.uint8 else x.float())
     finally:
-        for h in handles:
-            h.remove()
         model.train(was_training)
-    out = {}
-    for name, alive in fired.items():
-        idx = torch.nonzero(~alive)[:, 0].tolist()
-        if idx:
-            out[name] = idx
-    return out
+    return activity.dead()
 
 
 def dead_channels(model: UNet, tol: float = 1e-4) -> dict[str, list[int]]:
