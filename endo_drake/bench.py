@@ -22,6 +22,9 @@ Stages (the JSON maps each name to {"median_s", "p90_s", "max_s", "peak_rss_mb"}
 - ekf_step, servo_step, fixture_damping (the holder controller's inertia and damping).
 - frame_to_measurement: a rendered 1920x540 interleaved frame of the default scene -> the
   tips' 3D positions (`FrameToMeasurement.interleaved`).
+- track_720x576: `endo-drake track` per frame of a 720x576 MJPG video (the rendered frame's
+  left view) without overlays: decoding, segmentation area, U-Net, localization at 256 and
+  the tip EKF (`vision.track.Tracker.step`); the issue's target is 25 frames/s (40 ms).
 - closed_loop_vision / closed_loop_oracle_arm / closed_loop_oracle_ideal: `simulate` (the
   `endo-drake simulate` code path; vision with its replay and plots); the unit is one
   simulated second: median_s is the wall time per simulated second over 0.5 s chunks (the
@@ -418,6 +421,34 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
                                  InterleavedRectifier(cam.calibration, (1920, 1080), 270))
         return lambda: f2m.interleaved(cam.grab), _check_tips
 
+    def track_720x576(ctx):
+        """`endo-drake track` on a 720x576 video without overlays, per frame: decode the next
+        frame (an MJPG video of the rendered frame's left view), then vision.track.Tracker
+        (segmentation area, U-Net at 256, localization at 256, tip EKF)."""
+        from endo_drake.vision import track
+        from endo_drake.vision.segmentation import Segmenter
+        cam = _Camera(ctx.frame_dir)
+        view = cv2.resize(cam.grab[0::2], (1920, 1080), interpolation=cv2.INTER_LINEAR)
+        left = cv2.resize(view[:, 285:1635], (720, 576), interpolation=cv2.INTER_AREA)  # 5:4
+        video = Path(tempfile.mkdtemp(prefix="endo_drake_bench_")) / "track.avi"
+        writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 25, (720, 576))
+        for k in range(16):
+            writer.write(np.roll(left, k, axis=1))
+        writer.release()
+        tracker = track.Tracker(Segmenter.load(device=ctx.device), fps=25.0)
+        state = {"frames": iter(()), "index": 0}
+
+        def run():
+            frame = next(state["frames"], None)
+            if frame is None:
+                state["frames"] = iter(track.open_frames(str(video)))
+                frame = next(state["frames"])
+            frame.index = state["index"]
+            state["index"] += 1
+            return tracker.step(frame)
+        return run, lambda r: _check(r.status == "ok" and bool(r.instruments),
+                                     f"tracked frame status {r.status!r}")
+
     def frame_to_measurement_full(ctx):
         """The same frame through full-resolution images: split + upsample + rectify both
         views, segment the left (its content disc searched), resize the mask back, localize
@@ -499,6 +530,7 @@ def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[ob
         "servo_step": servo_step,
         "fixture_damping": fixture_damping(False),
         "frame_to_measurement": frame_to_measurement,
+        "track_720x576": track_720x576,
         "closed_loop_vision": closed_loop(None, "arm", 60.0, 2.0),
         "closed_loop_oracle_arm": closed_loop("oracle-3d", "arm", 20.0, 2.0),
         "closed_loop_oracle_ideal": closed_loop("oracle-3d", "ideal", 60.0, 5.0),

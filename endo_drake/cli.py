@@ -188,21 +188,25 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     from endo_drake.vision.pipeline import localize_frame
     from endo_drake.vision.preprocess import StereoCalibration
 
-    if args.mask is None:
-        print("endo-drake localize: --mask is required (the segmenter is not part of the "
-              "project yet)", file=sys.stderr)
-        return 2
+    segmenter = None
+    if args.mask is None:  # the masks come from the segmenter
+        from endo_drake.vision.segmentation import Segmenter, WeightsError
+        try:
+            segmenter = Segmenter.load(args.weights)
+        except WeightsError as e:
+            print(f"endo-drake localize: {e}", file=sys.stderr)
+            return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     calib = StereoCalibration.load(args.calibration) if args.calibration else None
     intrinsics = (calib.fx, calib.fy, calib.cx, calib.cy, calib.baseline) if calib else None
-    masks = read_frames(args.mask, cv2.IMREAD_GRAYSCALE)
+    masks = read_frames(args.mask, cv2.IMREAD_GRAYSCALE) if args.mask else None
     rights = read_frames(args.stereo) if args.stereo else None
     progress = _Progress(count_frames(args.input), "localize")
     frames = []
     for index, (name, image) in enumerate(read_frames(args.input)):
         try:
-            _, mask = next(masks)
+            _, mask = next(masks) if masks is not None else ("", None)
         except StopIteration:
             progress.close()
             print(f"endo-drake localize: {args.mask} has fewer frames than {args.input} "
@@ -219,6 +223,8 @@ def _cmd_localize(args: argparse.Namespace) -> int:
                 return 2
             if calib is not None:
                 image, right = calib.rectify(image, right)
+        if segmenter is not None:
+            mask = segmenter.predict(image)
         result = localize_frame(image, mask, size=args.size or None, right=right,
                                 intrinsics=intrinsics, max_instruments=args.max_instruments,
                                 max_tips=args.max_tips)
@@ -233,6 +239,66 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     with_tips = sum(1 for f in frames if any(i["tips"] for i in f["instruments"]))
     print(f"{len(frames)} frames, {with_tips} with tips; tips: {path}"
           + (f"; overlays: {out}" if args.overlays else ""))
+    return 0
+
+
+def _cmd_track(args: argparse.Namespace) -> int:
+    from endo_drake.vision import track
+    from endo_drake.vision.frame_to_measurement import StereoIntrinsics
+    from endo_drake.vision.frames import FrameSourceError
+    from endo_drake.vision.preprocess import CalibrationError, StereoCalibration
+    from endo_drake.vision.segmentation import Segmenter, WeightsError
+
+    def fail(message: str) -> int:
+        print(f"endo-drake track: {message}", file=sys.stderr)
+        return 2
+
+    if args.rectified and args.calibration:
+        return fail("give --rectified or --calibration, not both")
+    if args.every < 1:
+        return fail(f"--every must be >= 1, got {args.every}")
+    try:
+        source = track.open_frames(args.left, args.right, args.interleaved)
+        calib = StereoCalibration.load(args.calibration) if args.calibration else None
+        intrinsics = track.parse_rectified(args.rectified) if args.rectified else None
+        if calib is not None:
+            intrinsics = StereoIntrinsics(calib.fx, calib.fy, calib.cx, calib.cy,
+                                          calib.baseline)
+        rectifier = None
+        first = track.first_frame(source)
+        if args.interleaved:
+            rectifier = track.interleaved_rectifier(first.shape, calib)
+        elif calib is not None and tuple(calib.image_size) != (first.shape[1], first.shape[0]):
+            raise track.TrackError(f"{args.calibration}: the calibration is for "
+                                   f"{calib.image_size[0]}x{calib.image_size[1]} frames, "
+                                   f"{args.left} has {first.shape[1]}x{first.shape[0]}")
+        fps = args.fps or source.fps or 25.0
+        segmenter = Segmenter.load(args.weights)
+        tracker = track.Tracker(segmenter, intrinsics, rectifier,
+                                None if args.interleaved else calib, fps)
+    except (track.TrackError, FrameSourceError, CalibrationError, WeightsError) as e:
+        return fail(str(e))
+    progress = _Progress(None if source.count is None else -(-source.count // args.every),
+                         "track")
+
+    def step(done, total, record):
+        found = sum(len(i["tips"]) for i in record.instruments)
+        progress.step(f"{record.source}: {record.status}, {found} tips")
+
+    inputs = {"left": args.left, "right": args.right, "interleaved": args.interleaved,
+              "weights": args.weights or "models/unet_compact.pt",
+              "rectified": args.rectified, "calibration": args.calibration}
+    try:
+        summary = track.run_track(source, tracker, args.out, overlay=args.overlay,
+                                  every=args.every, progress=step, inputs=inputs)
+    except (track.TrackError, FrameSourceError) as e:
+        progress.close()
+        return fail(str(e))
+    progress.close()
+    out = Path(args.out)
+    print((out / "summary.txt").read_text(), end="")
+    print(f"tips: {out / 'tips.json'}" + (f"; overlay: {summary['overlay']}"
+                                          if summary["overlay"] else ""))
     return 0
 
 
@@ -681,7 +747,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "stereo from the right views. Writes tips.json and overlay images.")
     loc.add_argument("input", metavar="IMAGE_OR_VIDEO", help="left frames")
     loc.add_argument("--mask", help="tool masks matching the frames (image, folder, glob or "
-                                    "video; nonzero = tool); required until the segmenter lands")
+                                    "video; nonzero = tool); default: the segmenter's")
+    loc.add_argument("--weights", help="segmenter weights when no --mask is given (default: "
+                                       "models/unet_compact.pt)")
     loc.add_argument("--stereo", metavar="RIGHT", help="right frames, for disparities")
     loc.add_argument("--calibration", help="stereo calibration JSON (endo-drake calibrate): "
                                            "rectify the pairs and give 3D positions")
@@ -695,6 +763,35 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--overlay-every", type=int, default=1, metavar="N",
                      help="write the overlay of every N-th frame (default 1)")
     loc.set_defaults(func=_cmd_localize)
+
+    trk = sub.add_parser(
+        "track", help="the perception chain on a video: segmenter, tips, stereo 3D, tip EKF",
+        description="Run the loop's perception (segmentation area, U-Net, skeleton-graph "
+                    "localizer, side identification, NCC stereo, tip EKF) on a recorded video "
+                    "or image sequence. Writes DIR/tips.json (every frame's instruments, tips, "
+                    "3D tips and the EKF's estimates), DIR/overlay.mp4 (or .avi) and "
+                    "DIR/summary.txt (detections, stage timings).")
+    trk.add_argument("left", metavar="LEFT",
+                     help="left frames: a video, a folder or a quoted glob of images (sorted "
+                          "by name); with --interleaved, one video of row-interleaved grabs")
+    trk.add_argument("--right", metavar="RIGHT", help="right frames, in the same order")
+    trk.add_argument("--interleaved", action="store_true",
+                     help="LEFT holds row-interleaved stereo grabs (left view on even rows)")
+    trk.add_argument("--rectified", metavar="FX,FY,CX,CY,BASELINE_M",
+                     help="the views are rectified: the left camera (px) and baseline (m), "
+                          "for 3D tips and the EKF")
+    trk.add_argument("--calibration", help="stereo calibration JSON (endo-drake calibrate): "
+                                           "rectify the views and give 3D tips")
+    trk.add_argument("--weights", help="segmenter weights (default: models/unet_compact.pt; "
+                                       "models/unet_endovis15.pt for da Vinci instruments)")
+    trk.add_argument("--fps", type=_positive, default=None,
+                     help="frame rate (default: the video's, else 25)")
+    trk.add_argument("--every", type=int, default=1, metavar="N",
+                     help="track every N-th frame (default 1)")
+    trk.add_argument("--no-overlay", dest="overlay", action="store_false",
+                     help="do not write the overlay video")
+    trk.add_argument("--out", required=True, help="output folder")
+    trk.set_defaults(func=_cmd_track, out_is_folder=True)
 
     cal = sub.add_parser(
         "calibrate", help="stereo calibration from chessboard images",

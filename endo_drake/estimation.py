@@ -15,8 +15,9 @@ Pure numpy; no Drake.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -29,7 +30,9 @@ CHI2_3DOF_999 = 16.266
 
 __all__ = [
     "CHI2_3DOF_999",
+    "MIN_DEPTH_M",
     "EKFNoise",
+    "EstimatorState",
     "TipEKF",
     "UpdateResult",
     "project",
@@ -335,3 +338,68 @@ class TipEKF:
         self.rejected_in_a_row = 0
         self.counts["accepted"] += 1
         return UpdateResult(True, "updated", m2)
+
+
+#: an estimate closer to the camera than this (m) is not a tip: the filter restarts
+MIN_DEPTH_M = 0.005
+
+
+@dataclasses.dataclass
+class EstimatorState:
+    """One TipEKF per instrument side, the last frame used and what happened to the
+    measurements: the tip estimator of the loop (systems.estimator) and of `endo-drake track`.
+
+    Attributes:
+        filters: side ("left", "right") -> its filter.
+        last_frame: index of the last frame whose measurements were used (-1: none).
+        counts: frames, measurements, accepted, rejected, no disparity, bad inputs (a
+            non-finite camera motion), non-physical (an estimate at or behind the camera).
+    """
+
+    filters: dict[str, TipEKF]
+    last_frame: int = -1
+    counts: dict[str, int] = dataclasses.field(default_factory=lambda: {
+        "frames": 0, "measurements": 0, "accepted": 0, "rejected": 0, "no disparity": 0,
+        "bad inputs": 0, "non-physical": 0})
+
+    def __deepcopy__(self, memo) -> EstimatorState:
+        return EstimatorState({side: copy.deepcopy(f, memo) for side, f in self.filters.items()},
+                              self.last_frame, dict(self.counts))
+
+    def step(self, camera_twist: ArrayLike, R_ci: np.ndarray | None, frame: int,
+             measurements: Mapping[str, np.ndarray | None]) -> None:
+        """One filter step: predict every side with the camera's twist ([v; w] of {c} in {c})
+        and R^c_i (None: the incision frame is the camera's); then, if `frame` is new (>= 0
+        and not the last one used), correct each side named in `measurements` with its
+        [u, v, d] (None: a tip without disparity, counted). A non-finite twist or rotation
+        predicts with no camera motion and is counted; an estimate that ends at or behind the
+        camera (z <= MIN_DEPTH_M) restarts its filter. Never raises on the values."""
+        twist = np.asarray(camera_twist, float).reshape(-1)
+        if twist.size != 6 or not np.all(np.isfinite(twist)) or (
+                R_ci is not None and not np.all(np.isfinite(R_ci))):
+            self.counts["bad inputs"] += 1
+            twist, R_ci = np.zeros(6), None
+        for ekf in self.filters.values():
+            ekf.predict(twist, R_ci)
+        if frame != self.last_frame and frame >= 0:
+            self.last_frame = frame
+            self.counts["frames"] += 1
+            for side, z in measurements.items():
+                if side not in self.filters:
+                    continue
+                self.counts["measurements"] += 1
+                if z is None:
+                    self.counts["no disparity"] += 1
+                    continue
+                ok = self.filters[side].update(z).accepted
+                self.counts["accepted" if ok else "rejected"] += 1
+        for ekf in self.filters.values():
+            if ekf.initialized and not (np.all(np.isfinite(ekf.x)) and ekf.x[2] > MIN_DEPTH_M):
+                ekf.reset()  # behind (or at) the camera: not a tip; wait for a measurement
+                self.counts["non-physical"] += 1
+
+    def estimates(self) -> dict[str, tuple[np.ndarray, float] | None]:
+        """side -> (s^c (m), seconds since its last accepted measurement), None before the
+        side's first measurement."""
+        return {side: (ekf.position.copy(), float(ekf.time_since_update))
+                if ekf.initialized else None for side, ekf in self.filters.items()}

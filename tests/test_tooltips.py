@@ -1,6 +1,8 @@
 """Tooltip localization on synthetic masks with known tips: the cases of the paper's Fig. 5,
 edge cases, resolutions, and a property test on random masks."""
 
+import math
+
 import cv2
 import numpy as np
 import pytest
@@ -323,3 +325,66 @@ def test_skeleton_by_region_is_the_whole_masks_skeleton():
         np.testing.assert_array_equal(skeletonize_mask(m),
                                       skeletonize(m.astype(bool), method="lee").astype(bool))
     assert not skeletonize_mask(np.zeros((8, 8), bool)).any()
+
+
+# -- real masks: frames that the image fills, masks that stop short ---------------------------
+
+def _filled_frame(h=288, w=360, seed=0):
+    """A frame the image fills (no black surround), textured tissue, with a dark region (a
+    shadow, dark tissue, level ~35) in its top-left, as EndoVis and dVRK frames."""
+    rng = np.random.default_rng(seed)
+    img = cv2.resize(rng.integers(120, 200, (36, 45, 3), dtype=np.uint8), (w, h))
+    cv2.ellipse(img, (110, 40), (110, 70), 0, 0, 360, (30, 25, 35), -1)
+    return img
+
+
+def test_a_frame_the_image_fills_is_all_content_and_bars_are_cut():
+    from endo_drake.vision.content import visible_area
+    img = _filled_frame()
+    assert not find_content_area(img).mask[40, 110]  # the dark region is cut out of the "disc"
+    area = visible_area(img)
+    assert area.circle is None and area.mask.all()
+    barred = img.copy()
+    barred[:, :6] = 2  # a capture card's black margins
+    barred[:, -4:] = 0
+    area = visible_area(barred)
+    assert not area.mask[:, :6].any() and not area.mask[:, -4:].any()
+    assert area.mask[:, 6:-4].all()
+    # a disc on black keeps its disc
+    disc = np.zeros_like(img)
+    cv2.circle(disc, (180, 144), 130, (150, 120, 160), -1)
+    assert visible_area(disc).circle is not None
+
+
+def test_a_tip_pointing_into_dark_tissue_is_found():
+    """The jaw points into the dark region: with that region taken as outside the content
+    (find_content_area) the tip lies on the "border" and the whole tool is an entry."""
+    from endo_drake.vision.pipeline import localize_frame
+    img = _filled_frame()
+    mask = np.zeros(img.shape[:2], np.uint8)
+    t = draw_tool(mask, "left", (0, 200), (95, 90), 26, 36, 10, 0.0)
+    assert t.tips[0][1] < 90
+    img[mask > 0] = (170, 170, 175)
+    old = localize_frame(img, mask, size=256, content=find_content_area(img))
+    new = localize_frame(img, mask, size=256)
+    assert_found(new.instruments, [t], mask.shape)
+    assert not old.instruments or math.dist(old.instruments[0].tips[0], t.tips[0]) > 0.025 * 360
+
+
+def test_a_shaft_that_stops_short_of_the_frame_edge_is_bridged_along_its_axis():
+    """A bright scene: the segmenter loses the shaft's last pixels at the frame's edge (dVRK
+    frame 01), further than the rim rule's tenth of the radius; the shaft's axis reaches the
+    edge within half its length."""
+    mask, content = scene(circle=False)
+    t = tool(mask, "right", (200, -20), (120, 150), opening=0.0)
+    mask[:30] = 0  # 30 px = 0.21 of the radius of the 256 x 256 frame
+    inst = localize(mask, content)
+    assert_found(inst, [t], mask.shape)
+
+
+def test_a_shaft_cut_by_a_highlight_is_joined():
+    mask, content = scene(circle=False)
+    t = tool(mask, "left", (-10, 60), (170, 170), opening=0.0)
+    cv2.line(mask, (40, 150), (110, 40), 0, 14)  # a gap across the shaft
+    inst = localize(mask, content)
+    assert_found(inst, [t], mask.shape)

@@ -64,10 +64,20 @@ def test_localize_with_a_video_and_stereo(tmp_path):
     assert not list(out.glob("*.png"))
 
 
+def test_localize_without_masks_runs_the_segmenter(tmp_path, capsys):
+    write_frames(tmp_path, n=2)
+    out = tmp_path / "out"
+    assert main(["localize", str(tmp_path / "frames"), "--out", str(out),
+                 "--no-overlays"]) == 0
+    data = json.loads((out / "tips.json").read_text())
+    assert len(data["frames"]) == 2 and data["mask"] is None
+    assert "2 frames" in capsys.readouterr().out
+
+
 def test_localize_errors(tmp_path, capsys):
     write_frames(tmp_path, n=2)
-    assert main(["localize", str(tmp_path / "frames")]) == 2
-    assert "--mask is required" in capsys.readouterr().err
+    assert main(["localize", str(tmp_path / "frames"), "--weights", str(tmp_path / "w.pt")]) == 2
+    assert "no such weights file" in capsys.readouterr().err
     assert main(["localize", str(tmp_path / "nope"), "--mask", str(tmp_path / "masks")]) == 2
     assert "no such file" in capsys.readouterr().err
     (tmp_path / "few").mkdir()

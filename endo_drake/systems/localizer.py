@@ -8,10 +8,14 @@ import logging
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
-from endo_drake.measurement import TipMeasurements, tool_tip
+from endo_drake.measurement import TipMeasurements
 from endo_drake.systems.segmenter import ToolMask
 from endo_drake.vision.content import ContentArea
-from endo_drake.vision.frame_to_measurement import FrameToMeasurement, RectifiedPair
+from endo_drake.vision.frame_to_measurement import (
+    FrameToMeasurement,
+    RectifiedPair,
+    tip_measurements,
+)
 from endo_drake.vision.pipeline import localize_frame
 
 log = logging.getLogger(__name__)
@@ -43,16 +47,7 @@ def measure(tool_mask: ToolMask, size: int | None = 256, window: int = 64,
         status = f"localizer failed: {type(e).__name__}: {e}"
         log.warning("frame %d: %s", frame.index, status)
         return TipMeasurements(frame.time, frame.index, (), status, shape)
-    tools = []
-    for inst in result.instruments:
-        if not inst.tips or any(t.side == inst.side for t in tools):
-            continue
-        tips = [t for t in result.tips if t.side == inst.side and t.xy in inst.tips]
-        disparities = [t.disparity.value if t.disparity is not None and t.disparity.ok
-                       else float("nan") for t in tips]
-        tools.append(tool_tip(inst.side, [t.xy for t in tips], disparities))
-    return TipMeasurements(frame.time, frame.index, tuple(tools),
-                           "ok" if tools else "no tips", shape)
+    return tip_measurements(result, frame.time, frame.index, shape)
 
 
 class TooltipLocalizer(LeafSystem):

@@ -16,8 +16,8 @@ import dataclasses
 import cv2
 import numpy as np
 
-__all__ = ["ContentArea", "border_distance", "content_from_circle", "find_content_area",
-           "segmentation_area"]
+__all__ = ["BLACK_LEVEL", "ContentArea", "border_distance", "content_from_circle",
+           "find_content_area", "segmentation_area", "visible_area"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,6 +152,51 @@ def segmentation_area(image: np.ndarray) -> ContentArea:
         return content
     h, w = np.asarray(image).shape[:2]
     return ContentArea(np.ones((h, w), bool), None, True)
+
+
+#: a frame's edge pixels darker than this (of 255) are the optics' black surround
+BLACK_LEVEL = 20
+
+
+def visible_area(image: np.ndarray) -> ContentArea:
+    """The area the localizer sees, where instruments can enter: `find_content_area` when the
+    frame has a black surround, else the whole frame less its black bars.
+
+    The optics' black surround reaches into the frame from its edge (the corners of a cut
+    disc). Bars (edge rows or columns dark throughout, as a letterbox or a capture card's
+    margins) are cut off first; a frame whose remaining edge, a hundredth of its size inside,
+    is hardly ever black (under 5 % below BLACK_LEVEL) is an image that fills the frame, as
+    dVRK and da Vinci recordings: its border is the frame's. There the bright region
+    `find_content_area` finds (or a circle fitted to its outline) is the scene's dark parts
+    (tissue, shadow, a dark shaft) cutting into it, and a tip pointing into one would lie "on
+    the border" and the tool end there."""
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = np.maximum.reduce([img[..., i] for i in range(img.shape[2])]) \
+            if img.shape[2] > 1 else img[..., 0]
+    h, w = img.shape[:2]
+    if img.dtype != np.uint8:
+        top = float(np.nanmax(img)) if img.size else 0.0
+        img = np.clip(np.nan_to_num(img) * (255.0 / top if top > 0 else 1.0), 0, 255)
+    if h < 8 or w < 8:
+        return ContentArea(np.ones((h, w), bool), None, True)
+    rows = np.percentile(img, 99, axis=1) >= BLACK_LEVEL
+    cols = np.percentile(img, 99, axis=0) >= BLACK_LEVEL
+    if not rows.any() or not cols.any():
+        return find_content_area(image)
+    y0, y1 = int(np.argmax(rows)), h - int(np.argmax(rows[::-1]))
+    x0, x1 = int(np.argmax(cols)), w - int(np.argmax(cols[::-1]))
+    d = max(1, round(0.01 * min(h, w)))
+    inner = img[y0:y1, x0:x1]
+    if min(inner.shape) <= 2 * d + 2:
+        return find_content_area(image)
+    ring = np.concatenate([inner[d, d:-d], inner[-1 - d, d:-d], inner[d:-d, d],
+                           inner[d:-d, -1 - d]])
+    if np.mean(ring < BLACK_LEVEL) >= 0.05:
+        return find_content_area(image)
+    mask = np.zeros((h, w), bool)
+    mask[y0:y1, x0:x1] = True
+    return ContentArea(mask, None, True)
 
 
 def border_distance(content: np.ndarray) -> np.ndarray:

@@ -33,11 +33,12 @@ from collections.abc import Mapping
 import cv2
 import numpy as np
 
+from endo_drake.measurement import TipMeasurements, tool_tip
 from endo_drake.vision.content import (
     ContentArea,
     content_from_circle,
-    find_content_area,
     segmentation_area,
+    visible_area,
 )
 from endo_drake.vision.pipeline import FrameResult, TipMeasurement
 from endo_drake.vision.preprocess import CropTransform, InterleavedRectifier, content_crop
@@ -45,7 +46,7 @@ from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
 from endo_drake.vision.tooltips import Instrument, localize_detailed
 
 __all__ = ["FrameToMeasurement", "InterleavedViews", "RectifiedPair", "SquareMask",
-           "StereoIntrinsics"]
+           "StereoIntrinsics", "tip_measurements"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,9 +194,9 @@ class FrameToMeasurement:
         return crop, disc
 
     def _content_of(self, small: np.ndarray, scale: float) -> ContentArea:
-        """find_content_area in the shrunk frame, at full resolution."""
+        """visible_area of the shrunk frame, at full resolution."""
         h, w = self._shape
-        area = find_content_area(small)
+        area = visible_area(small)
         if area.circle is not None:
             return content_from_circle((h, w), *_full_circle(area.circle, scale))
         mask = cv2.resize(area.mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
@@ -314,3 +315,19 @@ class FrameToMeasurement:
         """A raw row-interleaved frame (left on even rows), through the rectifier."""
         square = self.segment(*self.interleaved_square(frame))
         return self.localize(InterleavedViews(frame, self.rectifier), square, disparity_ranges)
+
+
+def tip_measurements(result: FrameResult, time: float, frame: int,
+                     shape: tuple[int, int]) -> TipMeasurements:
+    """What the tip EKF gets from one frame's localization: one ToolTip per instrument side
+    (the first instrument of a side), at the mean of its jaw tips with the mean of their
+    finite disparities; status "ok", or "no tips" when no instrument has one."""
+    tools = []
+    for inst in result.instruments:
+        if not inst.tips or any(t.side == inst.side for t in tools):
+            continue
+        tips = [t for t in result.tips if t.side == inst.side and t.xy in inst.tips]
+        disparities = [t.disparity.value if t.disparity is not None and t.disparity.ok
+                       else float("nan") for t in tips]
+        tools.append(tool_tip(inst.side, [t.xy for t in tips], disparities))
+    return TipMeasurements(time, frame, tuple(tools), "ok" if tools else "no tips", shape)

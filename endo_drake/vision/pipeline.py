@@ -11,7 +11,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-from endo_drake.vision.content import ContentArea, find_content_area
+from endo_drake.vision.content import ContentArea, visible_area
 from endo_drake.vision.overlay import draw_localization
 from endo_drake.vision.preprocess import CropTransform, content_crop
 from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
@@ -91,7 +91,7 @@ def localize_frame(image: np.ndarray, mask: np.ndarray, size: int | None = 256,
         m = cv2.resize((m > 0).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
     m = (m > 0).astype(np.uint8)
     if content is None:
-        content = find_content_area(image)
+        content = visible_area(image)
     if size:
         small_mask, crop = content_crop(m * 255, content, size, cv2.INTER_AREA)
         small_content, _ = content_crop(content.mask.astype(np.uint8) * 255, content, size,

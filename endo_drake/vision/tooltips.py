@@ -120,14 +120,17 @@ class _Pipeline:
         self.window = max(3, int(round(0.04 * self.radius)))
         self.dist_border = _border_distance_cached(content)
         self.mask = mask & content
-        # Distance to the tool's sides, the content's exterior counting as tool (the tool goes
-        # on outside the view): about the half-width anywhere along the tool.
-        ext = np.pad((self.mask | ~content).astype(np.uint8), 1, constant_values=1)
-        self.half_width = np.minimum(cv2.distanceTransform(ext, cv2.DIST_L2, 3)[1:-1, 1:-1],
-                                     self.radius)
+        self._measure_widths()
         self.hidden: list[tuple[float, float]] = []
         self.split_nodes: set[int] = set()  # copies made by splitting: tips where they are
         self.loop_direction: dict[int, np.ndarray] = {}  # far end of a loop -> outward
+
+    def _measure_widths(self) -> None:
+        """Distance to the tool's sides, the content's exterior counting as tool (the tool
+        goes on outside the view): about the half-width anywhere along the tool."""
+        ext = np.pad((self.mask | ~self.content).astype(np.uint8), 1, constant_values=1)
+        self.half_width = np.minimum(cv2.distanceTransform(ext, cv2.DIST_L2, 3)[1:-1, 1:-1],
+                                     self.radius)
 
     def hw(self, p: np.ndarray) -> float:
         """Local tool half-width at a point, px."""
@@ -138,41 +141,89 @@ class _Pipeline:
     # -- mask and entries ----------------------------------------------------------------------
 
     def clean_mask(self) -> None:
-        """Keep the mask's islands that touch the content border. An island that stops just
-        short of it (within a tenth of the radius: the segmenter lost the tool's last pixels
-        at the dark rim, or tissue hides it there) and is not a speck is the end of a tool
-        too: a bridge as wide as the island joins it to the border."""
+        """Keep the mask's islands that touch the content border, and the pieces of a tool
+        whose mask the segmenter broke or ended short of the border:
+        - an island that stops just short of the border (within a tenth of the radius: the
+          segmenter lost the tool's last pixels at the dark rim, or tissue hides it there)
+          and is not a speck: a bridge as wide as the island joins it to the border;
+        - an elongated island (a shaft: at least three times as long as wide) whose axis,
+          continued from one end, reaches the border or a kept island within half the
+          island's length: the bridge follows the axis (a shaft cut by a highlight, or ending
+          short of the frame's edge in a bright scene)."""
         ring = self.dist_border <= self.band
         mask8 = self.mask.astype(np.uint8)
-        n, labels = cv2.connectedComponents(mask8, connectivity=8)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask8, connectivity=8)
         touching = set(np.unique(labels[self.mask & ring]).tolist()) - {0}
         keep = np.isin(labels, list(touching)) & self.mask
         if n - 1 == len(touching):
             self.mask = keep
             return
-        _, labels, stats, _ = cv2.connectedComponentsWithStats(mask8, connectivity=8)
         near, min_area = 0.1 * self.radius, np.pi * (0.02 * self.radius) ** 2
-        for label in range(1, n):
-            if label in touching or stats[label, cv2.CC_STAT_AREA] < min_area:
-                continue
-            x0, y0, bw, bh = (int(v) for v in stats[label, :4])
-            box = (slice(y0, y0 + bh), slice(x0, x0 + bw))
-            island = labels[box] == label
-            ys, xs = np.nonzero(island)
-            d = self.dist_border[box][ys, xs]
-            k = int(np.argmin(d))
-            if d[k] > near:
-                continue
-            start = np.array([x0 + xs[k], y0 + ys[k]], float)
-            end = self._to_border(start, 2.0 * near)
-            inner = cv2.distanceTransform(np.pad(island, 1).astype(np.uint8), cv2.DIST_L2, 3)
-            width = max(1, int(round(float(inner.max()))))
-            bridge = np.zeros(keep.shape, np.uint8)
-            cv2.line(bridge, tuple(int(v) for v in np.round(start)),
-                     tuple(int(v) for v in np.round(end)), 1, width)
-            keep[box] |= island
-            keep |= bridge.astype(bool) & self.content
+        # the largest islands first: a shaft joined to the border can anchor a piece beyond
+        order = sorted((lab for lab in range(1, n) if lab not in touching
+                        and stats[lab, cv2.CC_STAT_AREA] >= min_area),
+                       key=lambda lab: -stats[lab, cv2.CC_STAT_AREA])
+        for _ in range(2):  # a second pass joins pieces to islands joined in the first
+            left = []
+            for label in order:
+                x0, y0, bw, bh = (int(v) for v in stats[label, :4])
+                box = (slice(y0, y0 + bh), slice(x0, x0 + bw))
+                island = labels[box] == label
+                inner = cv2.distanceTransform(np.pad(island, 1).astype(np.uint8),
+                                              cv2.DIST_L2, 3)
+                width = max(1, int(round(float(inner.max()))))
+                ys, xs = np.nonzero(island)
+                d = self.dist_border[box][ys, xs]
+                k = int(np.argmin(d))
+                if d[k] <= near:
+                    start = np.array([x0 + xs[k], y0 + ys[k]], float)
+                    bridge, thickness = (start, self._to_border(start, 2.0 * near)), width
+                else:  # the shaft goes on as wide as it is
+                    bridge = self._axis_bridge(np.column_stack([xs + x0, ys + y0]), width,
+                                               keep)
+                    thickness = 2 * width
+                if bridge is None:
+                    left.append(label)
+                    continue
+                line = np.zeros(keep.shape, np.uint8)
+                cv2.line(line, tuple(int(v) for v in np.round(bridge[0])),
+                         tuple(int(v) for v in np.round(bridge[1])), 1, thickness)
+                keep[box] |= island
+                keep |= line.astype(bool) & self.content
+            if len(left) == len(order):
+                break
+            order = left
+        bridged = bool((keep & ~self.mask).any())
         self.mask = keep
+        if bridged:
+            self._measure_widths()
+
+    def _axis_bridge(self, points: np.ndarray, width: int, keep: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(start, end) of the bridge along an elongated island's axis (points (N, 2) x, y)
+        from its end to the content border or a kept pixel, when that is within half the
+        island's length; else None."""
+        c = points.mean(axis=0)
+        cov = np.cov((points - c).T) if len(points) > 2 else np.eye(2)
+        axis = np.linalg.eigh(cov)[1][:, 1]  # the direction of largest spread
+        along = (points - c) @ axis
+        length = float(along.max() - along.min())
+        if length < 3.0 * 2 * width:  # width is the half-width
+            return None
+        best = None
+        for sign, t in ((1.0, along.max()), (-1.0, along.min())):
+            start = c + t * axis
+            direction = sign * axis
+            for step in np.arange(1.0, 0.5 * length, 1.0):
+                q = start + step * direction
+                x, y = int(round(q[0])), int(round(q[1]))
+                if (0 <= x < self.w and 0 <= y < self.h and self.dist_border[y, x] > self.band
+                        and not keep[y, x]):
+                    continue  # neither the border nor a kept island yet
+                if best is None or step < best[0]:
+                    best = (step, start, q)
+                break
+        return None if best is None else (best[1], best[2])
 
     def _to_border(self, p: np.ndarray, max_length: float) -> np.ndarray:
         """From p down the border distance's gradient to the content border (at most
