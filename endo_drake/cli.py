@@ -469,6 +469,43 @@ def _cmd_evaluate_segmentation(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_evaluate_track(args: argparse.Namespace) -> int:
+    import json
+
+    from endo_drake.analysis import track_eval
+    if args.tips and len(args.data) != 1:
+        raise ValueError("--tips goes with one --data (each video has its own tips.json)")
+    out = check_output_folder(args.out)
+    rows = {}
+    for data in args.data:
+        path = Path(data)
+        name = path.name if path.is_dir() else f"{path.parent.name}_{path.stem}"
+        folder = out / name if len(args.data) > 1 else out
+        if (path / "annotations.json").is_file():
+            r = track_eval.evaluate_dvrk(path, args.weights, folder, overlay=args.overlay)
+            print(f"{path}: {r['correct']}/{r['pairs']} left tips within "
+                  f"{r['correct_within_px']:.1f} px (median error {r['median_error_px']:.1f} "
+                  f"px); 3D RMS after a rigid fit to the robot: "
+                  + (f"{r['rms_mm']:.2f} mm over {r['correct_with_3d']} tips"
+                     if r["rms_mm"] is not None else "too few tips")
+                  + f" (hand clicks: {r['hand_clicks_rms_mm']:.2f} mm)")
+        else:
+            video = path / "video.avi" if path.is_dir() else path
+            r = track_eval.evaluate_video(video, args.weights, folder, tips=args.tips,
+                                          overlay=args.overlay)
+            t = r["tips"]
+            print(f"{video}: {r['frames']} frames: tips precision {t['precision']:.3f}, "
+                  f"recall {t['recall']:.3f}, frames with a correct tip "
+                  f"{t['frames_with_a_correct_tip']:.3f}, sides {t['side_accuracy']:.3f} "
+                  f"(within {t['tolerance_px']:.0f} px); {r['timings_ms']['total']['median']}"
+                  f" ms a frame (median)")
+        rows[str(path)] = r
+    if args.json:
+        Path(args.json).write_text(json.dumps({"weights": str(args.weights or "shipped"),
+                                               "sets": rows}, indent=1) + "\n")
+    return 0
+
+
 def _instruction(text: str):
     """'12.5:stop tracking' -> TimedInstruction(12.5, 'stop tracking') (checked phrase)."""
     from endo_drake.supervision import parse_instruction
@@ -924,6 +961,24 @@ def build_parser() -> argparse.ArgumentParser:
     es.add_argument("--weights", default=None, help="weights file (default: the shipped one)")
     es.add_argument("--json", default=None)
     es.set_defaults(func=_cmd_evaluate_segmentation)
+    et = ev_sub.add_parser(
+        "track", help="`endo-drake track` against clicked tips (EndoVis'15, dVRK pairs)",
+        description="Run `endo-drake track` on a video with clicked tips (its tips.json "
+                    "beside it: precision, recall, frames with a correct tip within 20 px at "
+                    "720 px, closed jaws one tip) or on the dVRK stereo pairs (a folder with "
+                    "annotations.json: left tips within 20 px at 720 px, their 3D positions' "
+                    "RMS after a rigid fit to the robot's tip positions).")
+    et.add_argument("--data", required=True, action="append",
+                    help="a video (or its folder) with tips.json beside it, or the dVRK "
+                         "folder (repeatable)")
+    et.add_argument("--tips", default=None, metavar="FILE",
+                    help="tips file for the one --data (default: its tips.json)")
+    et.add_argument("--weights", default=None, help="weights file (default: the shipped one)")
+    et.add_argument("--no-overlay", dest="overlay", action="store_false",
+                    help="do not write overlay videos")
+    _add_out(et, "evaluate_track")
+    et.add_argument("--json", default=None, help="write the scores and per-pair rows here")
+    et.set_defaults(func=_cmd_evaluate_track)
 
     sim = sub.add_parser(
         "simulate", help="the closed loop in the simulated trainer: report, plots, replay",

@@ -388,3 +388,65 @@ def test_a_shaft_cut_by_a_highlight_is_joined():
     cv2.line(mask, (40, 150), (110, 40), 0, 14)  # a gap across the shaft
     inst = localize(mask, content)
     assert_found(inst, [t], mask.shape)
+
+# The end of a segmenter's mask at 256 px with the jaws opened a little (EndoVis'15 dataset2,
+# frame 63, as a segmenter trained on dataset1 saw it): the upper jaw is a few pixels long,
+# too short for the skeleton to branch into it.
+NOTCHED_END = """
+................................###############
+...............................################
+.............................##################
+..........#####################################
+.........######################################
+........#######################################
+.......########################################
+.......########################################
+.......########################################
+........#######################################
+.........######################################
+...........####################################
+............###################################
+.............##################################
+.............##################################
+.............##################################
+............###################################
+..........#####################################
+........#######################################
+.......########################################
+......#####################.......#############
+.....#################.............############
+.....##############.................###########
+.....###########......................#########
+.....########...........................#######
+"""
+
+
+def _notched_tool():
+    rows = NOTCHED_END.split()
+    mask = np.zeros((256, 256), np.uint8)
+    for i, row in enumerate(rows):
+        mask[135 + i, 118:118 + len(row)] = [c == "#" for c in row]
+        if row[-1] == "#":
+            mask[135 + i, 118 + len(row):] = 1  # the shaft goes on to the frame's edge
+    return mask
+
+
+def test_jaws_too_short_for_the_skeleton_are_the_notched_ends_prongs():
+    mask = _notched_tool()
+    content = np.ones_like(mask, bool)
+    (inst,) = localize(mask, content)
+    tips = sorted(inst.tips, key=lambda t: t[1])
+    assert len(tips) == 2
+    assert math.dist(tips[0], (125, 142)) < 3 and math.dist(tips[1], (123, 157)) < 3
+
+
+def test_a_notch_where_another_tool_meets_is_not_split():
+    """Two closed tools whose ends meet (a synthetic scene of the evaluation): the notch
+    between them is not a jaw, and neither tool gets a second tip."""
+    mask, content = scene()
+    left = draw_tool(mask, "left", (21.2, 136.8), (138.0, 114.6), 21.2, 25.7, 9.9, 0.0)
+    right = draw_tool(mask, "right", (239.1, 74.7), (151.0, 98.4), 14.4, 23.1, 5.4, 0.0)
+    found = localize(mask & content, content)
+    assert all(len(i.tips) == 1 for i in found), [i.tips for i in found]
+    assert len(match_frame([t for i in found for t in i.tips], [*left.tips, *right.tips],
+                           mask.shape, "distance")) >= 1

@@ -40,6 +40,7 @@ from endo_drake.vision.content import (
     segmentation_area,
     visible_area,
 )
+from endo_drake.vision.jaws import extend_tip, half_width_near, window_around
 from endo_drake.vision.pipeline import FrameResult, TipMeasurement
 from endo_drake.vision.preprocess import CropTransform, InterleavedRectifier, content_crop
 from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
@@ -135,13 +136,16 @@ class FrameToMeasurement:
         size: side of the localization image, px (the segmenter's input size).
         window: NCC window side at full resolution, px.
         depth_range_m: (near, far) depths searched by stereo when no range is given.
+        extend_jaws: look beyond each tip for jaws the segmenter lost (vision.jaws) in the
+            full-resolution left view.
     """
 
     def __init__(self, segmenter, content: ContentArea | None,
                  intrinsics: StereoIntrinsics | None = None,
                  rectifier: InterleavedRectifier | None = None, size: int = 256,
                  window: int = 64, depth_range_m: tuple[float, float] = (0.01, 0.5),
-                 max_instruments: int = 2, max_tips: int = 2) -> None:
+                 max_instruments: int = 2, max_tips: int = 2, extend_jaws: bool = True
+                 ) -> None:
         near, far = depth_range_m
         if not 0.0 < near < far:
             raise ValueError(f"depth_range_m must be 0 < near < far, got {depth_range_m}")
@@ -149,6 +153,7 @@ class FrameToMeasurement:
         self.rectifier, self.size, self.window_px = rectifier, int(size), int(window)
         self.depth_range_m = (float(near), float(far))
         self.max_instruments, self.max_tips = max_instruments, max_tips
+        self.extend_jaws = extend_jaws
         self.find_content = content is None
         self._shape: tuple[int, int] | None = None
         if content is not None:
@@ -255,8 +260,14 @@ class FrameToMeasurement:
         loc = localize_detailed(square.mask, self.content_square, self.max_instruments,
                                 self.max_tips)
         to_full, scale = self.crop.to_full, self.crop.scale
-        instruments = [Instrument(i.side, to_full(i.entry), [to_full(t) for t in i.tips],
-                                  i.chain_length / scale) for i in loc.instruments]
+        instruments = []
+        for i in loc.instruments:
+            tips = [to_full(t) for t in i.tips]
+            if self.extend_jaws:
+                tips = [self.lost_jaws(views, square, loc.mask, i.entry, t, xy)
+                        for t, xy in zip(i.tips, tips, strict=True)]
+            instruments.append(Instrument(i.side, to_full(i.entry), tips,
+                                          i.chain_length / scale))
         tips = []
         for inst in instruments:
             d_range = (disparity_ranges or {}).get(inst.side)
@@ -272,6 +283,25 @@ class FrameToMeasurement:
                     pos = (float(p[0]), float(p[1]), float(p[2]))
                 tips.append(TipMeasurement(inst.side, xy, d, pos))
         return FrameResult(instruments, tips, self.content, self.crop, loc)
+
+    def lost_jaws(self, views, square: SquareMask, mask: np.ndarray,
+                  entry: tuple[float, float], tip: tuple[float, float],
+                  xy: tuple[float, float]) -> tuple[float, float]:
+        """A tip (`tip` in the square's pixels, `xy` at full resolution) moved to the end of
+        the jaws beyond it that the segmenter lost (jaws.extend_tip on the full-resolution
+        left view), or left where it is."""
+        hw = half_width_near(mask, tip, entry)
+        if hw is None:
+            return xy
+        hw /= self.crop.scale
+        h, w = views.shape
+        axis = (tip[0] - entry[0], tip[1] - entry[1])
+        x0, y0, x1, y1 = window_around(xy, hw, (h, w), axis)
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return xy
+        new = extend_tip(views.window(0, x0, y0, x1, y1), square.window(x0, y0, x1, y1),
+                         (xy[0] - x0, xy[1] - y0), axis, hw)
+        return xy if new is None else (new[0] + x0, new[1] + y0)
 
     def disparity(self, views, square: SquareMask, xy: tuple[float, float],
                   d_range: tuple[float, float] | None = None) -> Disparity:

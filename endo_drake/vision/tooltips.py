@@ -646,6 +646,81 @@ class _Pipeline:
         y = float(np.clip(p[1], 0, self.h - 1))
         return x, y
 
+    def split_notched_end(self, g: SkeletonGraph, leaf: int, tip: tuple[float, float],
+                          others: np.ndarray) -> list[tuple[float, float]] | None:
+        """Open jaws too short for the skeleton to branch (a few pixels at the localization
+        size): the tool's end is one prong with a notch in it. The mask near the tip (within
+        three widths of the tool there) is searched for a convexity defect that opens
+        forward, deeper than half the local half-width; the two sides' furthest points along
+        the tool are the jaws' tips, when they lie between one and two and a half half-widths
+        apart (further apart is another tool touching this one's end). None when there is
+        no such notch, or when `others` (skeleton points (N, 2) of the other instruments)
+        come near: the notch is where two tools meet."""
+        if leaf in self.split_nodes or g.degree(leaf) != 1:
+            return None
+        path = g.edges[g.adj[leaf][0]].path_from(leaf)
+        if len(path) < 4:
+            return None
+        p = np.asarray(tip, float)
+        width = max(self.hw(q) for q in path[: max(2, int(round(6 * self.hw(path[0]))))])
+        # the tool's axis, from the skeleton well behind the end (near the end it bends into
+        # the prong it reached)
+        back = path[min(len(path) - 1, max(3, int(round(8 * width))))]
+        direction = p - np.asarray(back, float)
+        norm = np.linalg.norm(direction)
+        if norm < 1e-6:
+            return None
+        direction /= norm
+        r = 2.0 * width
+        if len(others) and float(np.min(np.hypot(*(others - p).T))) <= r + width:
+            return None
+        x0, y0 = int(max(0, np.floor(p[0] - r))), int(max(0, np.floor(p[1] - r)))
+        x1, y1 = int(min(self.w, np.ceil(p[0] + r) + 1)), int(min(self.h, np.ceil(p[1] + r) + 1))
+        local = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        yy, xx = np.ogrid[y0:y1, x0:x1]
+        local[((xx - p[0]) ** 2 + (yy - p[1]) ** 2 <= r * r) & self.mask[y0:y1, x0:x1]] = 1
+        contours, _ = cv2.findContours(local, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        if not contours:
+            return None
+        contour = max(contours, key=cv2.contourArea)
+        if len(contour) < 8:
+            return None
+        hull = cv2.convexHull(contour, returnPoints=False)
+        try:
+            defects = cv2.convexityDefects(contour, hull)
+        except cv2.error:  # a self-intersecting outline
+            return None
+        if defects is None:
+            return None
+        pts = contour.reshape(-1, 2).astype(float) + [x0, y0]
+        along = (pts - p) @ direction
+        best = None
+        for start, end, far, depth in defects.reshape(-1, 4):
+            depth = depth / 256.0
+            if depth < max(1.5, 0.5 * width):
+                continue
+            # the notch opens forward: both its mouth's corners lie ahead of its bottom
+            if min(along[start], along[end]) < along[far] + 0.5 * depth:
+                continue
+            if best is None or depth > best[3]:
+                best = (int(start), int(end), int(far), depth)
+        if best is None:
+            return None
+        start, end, far, depth = best
+        n = len(pts)  # the outline runs start -> far -> end
+        side_a = [(start + k) % n for k in range(((far - start) % n) + 1)]
+        side_b = [(far + k) % n for k in range(((end - far) % n) + 1)]
+        tips = []
+        for side in (side_a, side_b):  # each prong's furthest point along the tool
+            k = max(side, key=lambda i: along[i])
+            tips.append((float(pts[k][0]), float(pts[k][1])))
+        # short jaws are as far apart as the tool is wide, give or take: wider is another
+        # tool touching this one's end
+        if not width <= np.hypot(tips[0][0] - tips[1][0], tips[0][1] - tips[1][1]) \
+                <= 2.5 * width:
+            return None
+        return tips
+
     def _hook(self, path: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """A skeleton that bends back at the tool's end (a hook, a U-shaped clip applier):
         the tool's extreme point along its last edge's chord (path runs from the leaf),
@@ -742,8 +817,13 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
     points = [(float(g.pos[e][0]), float(g.pos[e][1])) for e, _ in kept]
     sides = pipe.sides(points)
     instruments = []
-    for (_, tips), side, point in zip(kept, sides, points, strict=True):
+    for (entry, tips), side, point in zip(kept, sides, points, strict=True):
         tip_xy = [pipe.refine_tip(g, leaf) for leaf, _ in tips]
+        if len(tip_xy) == 1 and max_tips >= 2:
+            others = [g.edges[eid].path for eid, owners in traversed.items()
+                      if eid in g.edges and owners - {entry}]
+            others = np.concatenate(others) if others else np.zeros((0, 2))
+            tip_xy = pipe.split_notched_end(g, tips[0][0], tip_xy[0], others) or tip_xy
         instruments.append(Instrument(side, point, tip_xy, float(tips[0][1])))
     instruments.sort(key=lambda i: i.side)
     return Localization(instruments, pipe.mask, skeleton, g, [e for e, _ in kept], zone,

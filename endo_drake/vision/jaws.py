@@ -1,0 +1,165 @@
+"""Jaws the segmenter lost: the tool goes on beyond its mask where the image says so.
+
+A segmenter trained on silver instruments misses dark or red jaws, and one trained on a black
+shaft misses a metal wrist (the dVRK pairs: the mask stops at the shaft's end, 30 px short of
+the clicked tip). Beyond the tip the localizer found, along the tool's axis, the pixels that
+are unlike the tissue around the tool and connected to the mask's end are the rest of the
+tool; the tip moves to the furthest of them along the axis.
+
+The tissue model is robust and local: the median and the median absolute deviation of each
+CIELAB channel over the pixels round the tip that are neither tool nor in front of it. A pixel
+is unlike the tissue when some channel lies further than `threshold` deviations from its
+median. Lengths scale with the tool's half-width; nothing depends on the image size.
+
+Images are BGR uint8 (H, W, 3), points (x, y) px of the window given. Pure numpy/OpenCV.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+__all__ = ["REACH_HALF_WIDTHS", "extend_tip", "half_width_near", "window_around"]
+
+#: how far beyond a tip the tool may go on, in the shaft's half-widths: an EndoWrist's wrist
+#: and jaws together are about two and a half shaft diameters long
+REACH_HALF_WIDTHS = 6.0
+#: windows of wider tools are shrunk until the half-width is this many px
+WORK_HALF_WIDTH = 8.0
+
+
+#: jaws beyond a tip are narrower than this many half-widths, at every step along the tool
+MAX_WIDTH_HALF_WIDTHS = 3.0
+#: the tissue round the tip is sampled out to this many half-widths
+TISSUE_HALF_WIDTHS = 4.0
+
+
+def window_around(tip: tuple[float, float], half_width: float, shape: tuple[int, int],
+                  axis: tuple[float, float], reach: float = REACH_HALF_WIDTHS,
+                  cone_deg: float = 35.0) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) of the window extend_tip needs round a tip, clipped to `shape`: the
+    tissue disc round the tip and the cone searched along `axis`."""
+    a = np.asarray(axis, float)
+    a = a / max(float(np.hypot(*a)), 1e-9)
+    t = np.asarray(tip, float)
+    end = t + reach * half_width * a
+    side = (reach * math.tan(math.radians(cone_deg)) + 1.0) * half_width
+    r = TISSUE_HALF_WIDTHS * half_width
+    lo = np.minimum(t - r, end - side) - 2
+    hi = np.maximum(t + r, end + side) + 3
+    h, w = shape
+    return (int(max(0, math.floor(lo[0]))), int(max(0, math.floor(lo[1]))),
+            int(min(w, math.ceil(hi[0]))), int(min(h, math.ceil(hi[1]))))
+
+
+def half_width_near(mask: np.ndarray, tip: tuple[float, float], entry: tuple[float, float]
+                    ) -> float | None:
+    """The tool's half-width (px of `mask`) behind a tip: the median of the mask's distance
+    to its outside at the mask's points on the line from the tip half way to the entry
+    (None when none of them is tool)."""
+    m = np.asarray(mask, bool)
+    dt = cv2.distanceTransform(np.pad(m, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    t, e = np.asarray(tip, float), np.asarray(entry, float)
+    values = []
+    for s in np.linspace(0.05, 0.5, 20):
+        x, y = (int(round(v)) for v in t + s * (e - t))
+        if 0 <= x < m.shape[1] and 0 <= y < m.shape[0] and m[y, x]:
+            values.append(float(dt[y, x]))
+    return float(np.median(values)) if values else None
+
+
+def extend_tip(image: np.ndarray, tool: np.ndarray, tip: tuple[float, float],
+               axis: tuple[float, float], half_width: float,
+               reach: float = REACH_HALF_WIDTHS,
+               cone_deg: float = 35.0, threshold: float = 5.0
+               ) -> tuple[float, float] | None:
+    """The tool's end beyond a tip where the mask stops short of it, or None.
+
+    Args:
+        image: BGR window round the tip.
+        tool: bool tool mask of the same window.
+        tip: the tip the localizer found, px of the window.
+        axis: the tool's direction at the tip (towards the tip), any length.
+        half_width: the tool's half-width near the tip, px.
+        reach: how far beyond the tip to look, in half-widths (REACH_HALF_WIDTHS).
+        cone_deg: half-angle of the cone round the axis that is searched.
+        threshold: deviations from the tissue's median that make a pixel unlike it.
+
+    Returns the new tip when the tool goes on at least half a half-width beyond `tip`.
+    """
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[2] < 3 or img.shape[:2] != np.shape(tool) or \
+            not half_width > 0:
+        return None
+    a = np.asarray(axis, float)
+    n = float(np.hypot(*a))
+    if not n > 0:
+        return None
+    a /= n
+    scale = min(1.0, WORK_HALF_WIDTH / half_width)
+    if scale < 1.0:  # the same test on fewer pixels: the window at WORK_HALF_WIDTH
+        size = (max(8, round(img.shape[1] * scale)), max(8, round(img.shape[0] * scale)))
+        img = cv2.resize(img[..., :3], size, interpolation=cv2.INTER_AREA)
+        tool = cv2.resize(np.asarray(tool, np.uint8), size, interpolation=cv2.INTER_NEAREST)
+        fx, fy = size[0] / np.shape(image)[1], size[1] / np.shape(image)[0]
+        found = extend_tip(img, tool > 0, ((tip[0] + 0.5) * fx - 0.5, (tip[1] + 0.5) * fy - 0.5),
+                           axis, half_width * scale, reach, cone_deg, threshold)
+        return None if found is None else ((found[0] + 0.5) / fx - 0.5,
+                                           (found[1] + 0.5) / fy - 0.5)
+    h, w = img.shape[:2]
+    lab = cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_BGR2LAB).astype(np.float32)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    dx, dy = xx - float(tip[0]), yy - float(tip[1])
+    dist = np.hypot(dx, dy)
+    along = dx * a[0] + dy * a[1]
+    # the cone's apex a half-width behind the tip: at the tip it is as wide as the tool
+    ax, ay = dx + half_width * a[0], dy + half_width * a[1]
+    cos = (ax * a[0] + ay * a[1]) / np.maximum(np.hypot(ax, ay), 1e-6)
+    tool = np.asarray(tool, bool)
+    near_tool = cv2.dilate(tool.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    ahead = cos >= math.cos(math.radians(cone_deg + 25.0))
+    ring = (dist >= 1.5 * half_width) & (dist <= TISSUE_HALF_WIDTHS * half_width)
+    tissue = ring & ~near_tool & ~ahead
+    if tissue.sum() < 30:
+        return None
+    samples = lab[tissue]
+    median = np.median(samples, axis=0)
+    spread = 1.4826 * np.median(np.abs(samples - median), axis=0) + 1.0
+    unlike = (np.abs(lab - median) / spread).max(axis=2) > threshold
+    cone = (cos >= math.cos(math.radians(cone_deg))) & (dist <= reach * half_width)
+    candidate = unlike & cone & ~tool
+    if not candidate.any():
+        return None
+    # the part connected to the mask's end (within a half-width of the tip)
+    seed = tool & (dist <= half_width)
+    seed[int(np.clip(round(tip[1]), 0, h - 1)), int(np.clip(round(tip[0]), 0, w - 1))] = True
+    grown = (candidate | seed).astype(np.uint8)
+    _, labels = cv2.connectedComponents(grown, connectivity=8)
+    keep = set(np.unique(labels[seed]).tolist()) - {0}
+    part = np.isin(labels, list(keep)) & candidate
+    if not part.any():
+        return None
+    # Jaws are no wider than the tool: walking out along the axis, the part's cross-section
+    # must stay under MAX_WIDTH_HALF_WIDTHS half-widths; where it is wider, something else
+    # (a structure of another colour behind the tool) begins, and the tool ends before it.
+    across = dx * -a[1] + dy * a[0]
+    ys, xs = np.nonzero(part)
+    steps = np.floor(along[ys, xs]).astype(int)
+    end = None
+    for step in range(0, int(np.ceil(reach * half_width)) + 1):
+        at = steps == step
+        if not at.any():
+            if end is not None and step - end > 2:
+                break  # a gap: the part ended
+            continue
+        c = across[ys[at], xs[at]]
+        if c.max() - c.min() + 1 > MAX_WIDTH_HALF_WIDTHS * half_width:
+            break
+        end = step
+    if end is None or end < 0.5 * half_width:
+        return None
+    at = steps == end
+    k = int(np.argmin(np.abs(across[ys[at], xs[at]])))  # the middle of the last section
+    return float(xs[at][k]), float(ys[at][k])
