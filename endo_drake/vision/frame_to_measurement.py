@@ -40,7 +40,13 @@ from endo_drake.vision.content import (
     segmentation_area,
     visible_area,
 )
-from endo_drake.vision.jaws import extend_tip, half_width_near, window_around
+from endo_drake.vision.jaws import (
+    WORK_HALF_WIDTH,
+    extend_tip,
+    half_width_near,
+    mask_distance,
+    window_around,
+)
 from endo_drake.vision.pipeline import FrameResult, TipMeasurement
 from endo_drake.vision.preprocess import CropTransform, InterleavedRectifier, content_crop
 from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
@@ -83,13 +89,26 @@ class SquareMask:
         """Bool tool mask of the square."""
         return self.probability > 0.5
 
-    def window(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
-        """Bool tool mask of the full-resolution pixels [y0:y1, x0:x1] (bilinear in the
+    def window(self, x0: int, y0: int, x1: int, y1: int, step: int = 1) -> np.ndarray:
+        """Bool tool mask of the full-resolution pixels [y0:y1:step, x0:x1:step], each
+        sampled at the centre of its step x step block (`_strided`) (bilinear in the
         probability, then > 0.5)."""
-        p = cv2.warpAffine(self.probability, self.crop.affine_from(x0, y0), (x1 - x0, y1 - y0),
+        off = (step - 1) / 2.0
+        M = self.crop.affine_from(x0, y0)
+        M[:, :2] *= step
+        M[:, 2] += self.crop.scale * off
+        size = (len(range(x0, x1, step)), len(range(y0, y1, step)))
+        p = cv2.warpAffine(self.probability, M, size,
                            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                            borderMode=cv2.BORDER_CONSTANT)
         return p > 0.5
+
+
+def _strided(x0: int, y0: int, x1: int, y1: int, step: int) -> tuple[slice, slice]:
+    """(rows, columns) slices of every step-th pixel of [y0:y1, x0:x1], the middle of each
+    block (its pixel (u, v) lies at x0 + (step - 1) / 2 + u * step, rounded down)."""
+    off = (step - 1) // 2
+    return slice(y0 + off, y1, step), slice(x0 + off, x1, step)
 
 
 class RectifiedPair:
@@ -100,8 +119,12 @@ class RectifiedPair:
         self.shape = left.shape[:2]
         self.has_right = right is not None
 
-    def window(self, view: int, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
-        return self.views[view][y0:y1, x0:x1]
+    def window(self, view: int, x0: int, y0: int, x1: int, y1: int, step: int = 1
+               ) -> np.ndarray:
+        if step == 1:
+            return self.views[view][y0:y1, x0:x1]
+        rows, cols = _strided(x0, y0, x1, y1, step)
+        return self.views[view][rows, cols]
 
 
 class InterleavedViews:
@@ -112,8 +135,14 @@ class InterleavedViews:
         self.shape = (rectifier.full_size[1], rectifier.full_size[0])
         self.has_right = True
 
-    def window(self, view: int, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
-        return self.rectifier.window(self.frame, view, x0, y0, x1, y1)
+    def window(self, view: int, x0: int, y0: int, x1: int, y1: int, step: int = 1
+               ) -> np.ndarray:
+        if step == 1:
+            return self.rectifier.window(self.frame, view, x0, y0, x1, y1)
+        rows, cols = _strided(x0, y0, x1, y1, step)
+        mx, my = self.rectifier._maps[view]
+        return cv2.remap(self.rectifier.field(self.frame, view), mx[rows, cols],
+                         my[rows, cols], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 
 def _full_circle(circle: tuple[float, float, float], scale: float
@@ -261,11 +290,18 @@ class FrameToMeasurement:
                                 self.max_tips)
         to_full, scale = self.crop.to_full, self.crop.scale
         instruments = []
+        # a tip moved on to jaws the mask lost keeps where the mask ended: its disparity is
+        # measured at both (the NCC window is masked to the tool, which there leaves out the
+        # jaws; they lie at about the wrist's depth) and the clearer match is used
+        anchors: dict[tuple[float, float], tuple[float, float]] = {}
+        distance = mask_distance(loc.mask) if self.extend_jaws and loc.instruments else None
         for i in loc.instruments:
             tips = [to_full(t) for t in i.tips]
             if self.extend_jaws:
-                tips = [self.lost_jaws(views, square, loc.mask, i.entry, t, xy)
-                        for t, xy in zip(i.tips, tips, strict=True)]
+                moved = [self.lost_jaws(views, square, loc.mask, i.entry, t, xy, distance)
+                         for t, xy in zip(i.tips, tips, strict=True)]
+                anchors.update(zip(moved, tips, strict=True))
+                tips = moved
             instruments.append(Instrument(i.side, to_full(i.entry), tips,
                                           i.chain_length / scale))
         tips = []
@@ -276,6 +312,11 @@ class FrameToMeasurement:
                     tips.append(TipMeasurement(inst.side, xy))
                     continue
                 d = self.disparity(views, square, xy, d_range)
+                anchor = anchors.get(xy, xy)
+                if anchor != xy:
+                    d_anchor = self.disparity(views, square, anchor, d_range)
+                    if d_anchor.ok and not (d.ok and d.score >= d_anchor.score):
+                        d = d_anchor
                 pos = None
                 if self.intrinsics is not None and d.ok:
                     k = self.intrinsics
@@ -286,22 +327,29 @@ class FrameToMeasurement:
 
     def lost_jaws(self, views, square: SquareMask, mask: np.ndarray,
                   entry: tuple[float, float], tip: tuple[float, float],
-                  xy: tuple[float, float]) -> tuple[float, float]:
+                  xy: tuple[float, float], distance: np.ndarray | None = None
+                  ) -> tuple[float, float]:
         """A tip (`tip` in the square's pixels, `xy` at full resolution) moved to the end of
-        the jaws beyond it that the segmenter lost (jaws.extend_tip on the full-resolution
-        left view), or left where it is."""
-        hw = half_width_near(mask, tip, entry)
+        the jaws beyond it that the segmenter lost (jaws.extend_tip on the left view, at
+        every step-th full-resolution pixel), or left where it is. `distance`: the mask's
+        distance to its outside (jaws.mask_distance), made once a frame."""
+        hw = half_width_near(mask, tip, entry, distance)
         if hw is None:
             return xy
         hw /= self.crop.scale
         h, w = views.shape
         axis = (tip[0] - entry[0], tip[1] - entry[1])
         x0, y0, x1, y1 = window_around(xy, hw, (h, w), axis)
-        if x1 - x0 < 8 or y1 - y0 < 8:
+        # every step-th pixel: the test needs WORK_HALF_WIDTH px across the half-width
+        step = max(1, int(math.ceil(hw / WORK_HALF_WIDTH)))
+        if (x1 - x0) < 8 * step or (y1 - y0) < 8 * step:
             return xy
-        new = extend_tip(views.window(0, x0, y0, x1, y1), square.window(x0, y0, x1, y1),
-                         (xy[0] - x0, xy[1] - y0), axis, hw)
-        return xy if new is None else (new[0] + x0, new[1] + y0)
+        off = (step - 1) // 2
+        new = extend_tip(views.window(0, x0, y0, x1, y1, step),
+                         square.window(x0, y0, x1, y1, step),
+                         ((xy[0] - x0 - off) / step, (xy[1] - y0 - off) / step), axis,
+                         hw / step)
+        return xy if new is None else (x0 + off + new[0] * step, y0 + off + new[1] * step)
 
     def disparity(self, views, square: SquareMask, xy: tuple[float, float],
                   d_range: tuple[float, float] | None = None) -> Disparity:

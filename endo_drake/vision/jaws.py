@@ -21,7 +21,8 @@ import math
 import cv2
 import numpy as np
 
-__all__ = ["REACH_HALF_WIDTHS", "extend_tip", "half_width_near", "window_around"]
+__all__ = ["REACH_HALF_WIDTHS", "WORK_HALF_WIDTH", "extend_tip", "half_width_near",
+           "mask_distance", "window_around"]
 
 #: how far beyond a tip the tool may go on, in the shaft's half-widths: an EndoWrist's wrist
 #: and jaws together are about two and a half shaft diameters long
@@ -54,13 +55,19 @@ def window_around(tip: tuple[float, float], half_width: float, shape: tuple[int,
             int(min(w, math.ceil(hi[0]))), int(min(h, math.ceil(hi[1]))))
 
 
-def half_width_near(mask: np.ndarray, tip: tuple[float, float], entry: tuple[float, float]
-                    ) -> float | None:
-    """The tool's half-width (px of `mask`) behind a tip: the median of the mask's distance
-    to its outside at the mask's points on the line from the tip half way to the entry
-    (None when none of them is tool)."""
+def mask_distance(mask: np.ndarray) -> np.ndarray:
+    """Each tool pixel's distance to the mask's outside (px, float32; 0 outside)."""
     m = np.asarray(mask, bool)
-    dt = cv2.distanceTransform(np.pad(m, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    return cv2.distanceTransform(np.pad(m, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+
+
+def half_width_near(mask: np.ndarray, tip: tuple[float, float], entry: tuple[float, float],
+                    distance: np.ndarray | None = None) -> float | None:
+    """The tool's half-width (px of `mask`) behind a tip: the median of the mask's distance
+    to its outside (`distance`, mask_distance(mask) when None) at the mask's points on the
+    line from the tip half way to the entry (None when none of them is tool)."""
+    m = np.asarray(mask, bool)
+    dt = mask_distance(m) if distance is None else distance
     t, e = np.asarray(tip, float), np.asarray(entry, float)
     values = []
     for s in np.linspace(0.05, 0.5, 20):
@@ -144,22 +151,29 @@ def extend_tip(image: np.ndarray, tool: np.ndarray, tip: tuple[float, float],
     # Jaws are no wider than the tool: walking out along the axis, the part's cross-section
     # must stay under MAX_WIDTH_HALF_WIDTHS half-widths; where it is wider, something else
     # (a structure of another colour behind the tool) begins, and the tool ends before it.
-    across = dx * -a[1] + dy * a[0]
     ys, xs = np.nonzero(part)
     steps = np.floor(along[ys, xs]).astype(int)
+    ok = steps >= 0
+    ys, xs, steps = ys[ok], xs[ok], steps[ok]
+    if not steps.size:
+        return None
+    across = (dx * -a[1] + dy * a[0])[ys, xs]
+    n = int(steps.max()) + 1
+    lo, hi = np.full(n, np.inf), np.full(n, -np.inf)
+    np.minimum.at(lo, steps, across)
+    np.maximum.at(hi, steps, across)
+    widths = (hi - lo + 1.0).tolist()
     end = None
-    for step in range(0, int(np.ceil(reach * half_width)) + 1):
-        at = steps == step
-        if not at.any():
+    for step, width in enumerate(widths):
+        if not np.isfinite(width):
             if end is not None and step - end > 2:
                 break  # a gap: the part ended
             continue
-        c = across[ys[at], xs[at]]
-        if c.max() - c.min() + 1 > MAX_WIDTH_HALF_WIDTHS * half_width:
+        if width > MAX_WIDTH_HALF_WIDTHS * half_width:
             break
         end = step
     if end is None or end < 0.5 * half_width:
         return None
     at = steps == end
-    k = int(np.argmin(np.abs(across[ys[at], xs[at]])))  # the middle of the last section
+    k = int(np.argmin(np.abs(across[at])))  # the middle of the last section
     return float(xs[at][k]), float(ys[at][k])

@@ -134,8 +134,8 @@ class _Pipeline:
 
     def hw(self, p: np.ndarray) -> float:
         """Local tool half-width at a point, px."""
-        x = int(np.clip(round(p[0]), 0, self.w - 1))
-        y = int(np.clip(round(p[1]), 0, self.h - 1))
+        x = min(max(int(round(float(p[0]))), 0), self.w - 1)  # (np.clip is slow on scalars)
+        y = min(max(int(round(float(p[1]))), 0), self.h - 1)
         return max(float(self.half_width[y, x]), 1.0)
 
     # -- mask and entries ----------------------------------------------------------------------
@@ -147,17 +147,18 @@ class _Pipeline:
           segmenter lost the tool's last pixels at the dark rim, or tissue hides it there)
           and is not a speck: a bridge as wide as the island joins it to the border;
         - an elongated island (a shaft: at least three times as long as wide) whose axis,
-          continued from one end, reaches the border or a kept island within half the
-          island's length: the bridge follows the axis (a shaft cut by a highlight, or ending
+          continued from one end, reaches the border or a kept island within the island's
+          length: the bridge follows the axis (a shaft cut by a highlight, or ending
           short of the frame's edge in a bright scene)."""
         ring = self.dist_border <= self.band
         mask8 = self.mask.astype(np.uint8)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask8, connectivity=8)
+        n, labels = cv2.connectedComponents(mask8, connectivity=8)
         touching = set(np.unique(labels[self.mask & ring]).tolist()) - {0}
         keep = np.isin(labels, list(touching)) & self.mask
         if n - 1 == len(touching):
             self.mask = keep
             return
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(mask8, connectivity=8)
         near, min_area = 0.1 * self.radius, np.pi * (0.02 * self.radius) ** 2
         # the largest islands first: a shaft joined to the border can anchor a piece beyond
         order = sorted((lab for lab in range(1, n) if lab not in touching
@@ -201,10 +202,12 @@ class _Pipeline:
     def _axis_bridge(self, points: np.ndarray, width: int, keep: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray] | None:
         """(start, end) of the bridge along an elongated island's axis (points (N, 2) x, y)
-        from its end to the content border or a kept pixel, when that is within half the
-        island's length; else None."""
+        from its end to the content border or a kept pixel, when that is within the island's
+        length; else None."""
+        if len(points) < 3:
+            return None
         c = points.mean(axis=0)
-        cov = np.cov((points - c).T) if len(points) > 2 else np.eye(2)
+        cov = np.cov((points - c).T)
         axis = np.linalg.eigh(cov)[1][:, 1]  # the direction of largest spread
         along = (points - c) @ axis
         length = float(along.max() - along.min())
@@ -214,7 +217,7 @@ class _Pipeline:
         for sign, t in ((1.0, along.max()), (-1.0, along.min())):
             start = c + t * axis
             direction = sign * axis
-            for step in np.arange(1.0, 0.5 * length, 1.0):
+            for step in np.arange(1.0, length, 1.0):
                 q = start + step * direction
                 x, y = int(round(q[0])), int(round(q[1]))
                 if (0 <= x < self.w and 0 <= y < self.h and self.dist_border[y, x] > self.band
@@ -662,7 +665,9 @@ class _Pipeline:
         if len(path) < 4:
             return None
         p = np.asarray(tip, float)
-        width = max(self.hw(q) for q in path[: max(2, int(round(6 * self.hw(path[0]))))])
+        near = np.round(path[: max(2, int(round(6 * self.hw(path[0]))))]).astype(int)
+        width = max(1.0, float(self.half_width[np.clip(near[:, 1], 0, self.h - 1),
+                                                np.clip(near[:, 0], 0, self.w - 1)].max()))
         # the tool's axis, from the skeleton well behind the end (near the end it bends into
         # the prong it reached)
         back = path[min(len(path) - 1, max(3, int(round(8 * width))))]
