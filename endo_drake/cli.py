@@ -35,6 +35,16 @@ def _add_out(parser: argparse.ArgumentParser, name: str) -> None:
     parser.set_defaults(out_is_folder=True)
 
 
+def _add_evaluation_data(parser: argparse.ArgumentParser, data_help: str, tips_default: str
+                         ) -> None:
+    """--data (repeatable), --tips and --weights of an `evaluate` job."""
+    parser.add_argument("--data", required=True, action="append", help=data_help)
+    parser.add_argument("--tips", default=None, metavar="FILE",
+                        help=f"tips file for the one --data {tips_default}")
+    parser.add_argument("--weights", default=None,
+                        help="weights file (default: the shipped one)")
+
+
 def check_output_folder(path: str | Path, flag: str = "--out") -> Path:
     """Make sure a job can write its results to folder `path` before it starts (a run that
     fails only at its end loses them): it must be a folder or creatable as one, and a file
@@ -949,16 +959,12 @@ def build_parser() -> argparse.ArgumentParser:
                     "these), one line per set, and where a set has a tips.json (or --tips) "
                     "the tips the localizer finds in the predicted and in the true masks "
                     "(within 20 px at 720 px, closed jaws one tip); --json writes per frame.")
-    es.add_argument("--data", required=True, action="append",
-                    help="a set (repeatable): folder, video with masks/ beside it, or a "
-                         "folder of sets")
-    es.add_argument("--tips", default=None, metavar="FILE",
-                    help="tips file for the one --data (default: its tips.json, if any)")
+    _add_evaluation_data(es, "a set (repeatable): folder, video with masks/ beside it, or a "
+                             "folder of sets", "(default: its tips.json, if any)")
     es.add_argument("--no-tips", action="store_true", help="IoU only")
     es.add_argument("--dead-channels", action="store_true",
                     help="also list the ReLU channels that never fire on these frames "
                          "(unet.dead_relu_channels)")
-    es.add_argument("--weights", default=None, help="weights file (default: the shipped one)")
     es.add_argument("--json", default=None)
     es.set_defaults(func=_cmd_evaluate_segmentation)
     et = ev_sub.add_parser(
@@ -968,12 +974,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "720 px, closed jaws one tip) or on the dVRK stereo pairs (a folder with "
                     "annotations.json: left tips within 20 px at 720 px, their 3D positions' "
                     "RMS after a rigid fit to the robot's tip positions).")
-    et.add_argument("--data", required=True, action="append",
-                    help="a video (or its folder) with tips.json beside it, or the dVRK "
-                         "folder (repeatable)")
-    et.add_argument("--tips", default=None, metavar="FILE",
-                    help="tips file for the one --data (default: its tips.json)")
-    et.add_argument("--weights", default=None, help="weights file (default: the shipped one)")
+    _add_evaluation_data(et, "a video (or its folder) with tips.json beside it, or the dVRK "
+                             "folder (repeatable)", "(default: its tips.json)")
     et.add_argument("--no-overlay", dest="overlay", action="store_false",
                     help="do not write overlay videos")
     _add_out(et, "evaluate_track")

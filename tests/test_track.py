@@ -248,3 +248,36 @@ def test_track_cli_on_cholecseg8k_frames(tmp_path):
                  "--fps", "25"]) == 0
     data = json.loads((out / "tips.json").read_text())
     assert data["frames"] and all(f["status"] in ("ok", "no tips") for f in data["frames"])
+
+
+@pytest.mark.skipif(not (ENDOVIS / "dataset2" / "video.avi").is_file(),
+                    reason="../shared/realdata/endovis15-robotic is not here")
+def test_evaluate_track_cli_scores_a_video_against_its_clicks(tmp_path, capsys):
+    """Six frames of dataset2 with their clicks, as a lab's own video would be laid out."""
+    cap = cv2.VideoCapture(str(ENDOVIS / "dataset2" / "video.avi"))
+    writer = cv2.VideoWriter(str(tmp_path / "video.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 25,
+                             (720, 576))
+    for _ in range(6):
+        writer.write(cap.read()[1])
+    writer.release()
+    clicks = json.loads((ENDOVIS / "dataset2" / "tips.json").read_text())
+    (tmp_path / "tips.json").write_text(json.dumps(
+        {"frames": {f"{k:04d}": clicks["frames"][f"{k:04d}"] for k in range(6)}}))
+    out, report = tmp_path / "out", tmp_path / "score.json"
+    assert main(["evaluate", "track", "--data", str(tmp_path / "video.avi"), "--weights",
+                 "models/unet_endovis15.pt", "--out", str(out), "--json", str(report),
+                 "--no-overlay"]) == 0
+    (row,) = json.loads(report.read_text())["sets"].values()
+    assert row["frames"] == 6 and row["tips"]["frames_scored"] == 6
+    assert row["tips"]["frames_with_a_correct_tip"] >= 5 / 6
+    assert "tips precision" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(not (DVRK / "annotations.json").is_file(),
+                    reason="../shared/realdata/dvrk-stereo-tips is not here")
+def test_evaluate_track_on_the_dvrk_pairs_meets_the_issue(tmp_path):
+    """Fully automatic: >= 45 of 50 left tips within 20 px at 720 px and 3D within 4 mm RMS
+    of the robot after a rigid fit (the issue's figures; the hand clicks give 3.34 mm)."""
+    r = track_eval.evaluate_dvrk(DVRK, None, tmp_path / "out", overlay=False, progress=False)
+    assert r["pairs"] == 50 and r["correct"] >= 45
+    assert r["rms_mm"] is not None and r["rms_mm"] <= 4.0 and r["correct_with_3d"] >= 40

@@ -28,13 +28,39 @@ __all__ = ["REACH_HALF_WIDTHS", "WORK_HALF_WIDTH", "extend_tip", "half_width_nea
 #: and jaws together are about two and a half shaft diameters long
 REACH_HALF_WIDTHS = 6.0
 #: windows of wider tools are shrunk until the half-width is this many px
-WORK_HALF_WIDTH = 8.0
+WORK_HALF_WIDTH = 16.0
 
 
 #: jaws beyond a tip are narrower than this many half-widths, at every step along the tool
 MAX_WIDTH_HALF_WIDTHS = 3.0
 #: the tissue round the tip is sampled out to this many half-widths
 TISSUE_HALF_WIDTHS = 4.0
+
+
+_SHIFT = 4  # cv2 drawing with sub-pixel coordinates (1/16 px)
+
+
+def _disc(shape: tuple[int, int], centre: tuple[float, float], radius: float) -> np.ndarray:
+    """Bool mask of the disc (centre, radius) in an image of `shape`."""
+    out = np.zeros(shape, np.uint8)
+    f = 1 << _SHIFT
+    cv2.circle(out, (round(centre[0] * f), round(centre[1] * f)), max(1, round(radius * f)),
+               1, -1, cv2.LINE_8, _SHIFT)
+    return out.astype(bool)
+
+
+def _sector(shape: tuple[int, int], apex: tuple[float, float], axis: np.ndarray,
+            half_angle_deg: float, radius: float) -> np.ndarray:
+    """Bool mask of the circular sector at `apex` round the unit `axis` (+- half_angle_deg,
+    out to `radius`)."""
+    base = math.atan2(axis[1], axis[0])
+    angles = np.radians(np.linspace(-half_angle_deg, half_angle_deg, 13)) + base
+    pts = [apex] + [(apex[0] + radius * math.cos(t), apex[1] + radius * math.sin(t))
+                    for t in angles]
+    out = np.zeros(shape, np.uint8)
+    cv2.fillPoly(out, [np.round(np.array(pts) * (1 << _SHIFT)).astype(np.int32)], 1,
+                 cv2.LINE_8, _SHIFT)
+    return out.astype(bool)
 
 
 def window_around(tip: tuple[float, float], half_width: float, shape: tuple[int, int],
@@ -117,30 +143,31 @@ def extend_tip(image: np.ndarray, tool: np.ndarray, tip: tuple[float, float],
                                            (found[1] + 0.5) / fy - 0.5)
     h, w = img.shape[:2]
     lab = cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_BGR2LAB).astype(np.float32)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    dx, dy = xx - float(tip[0]), yy - float(tip[1])
-    dist = np.hypot(dx, dy)
-    along = dx * a[0] + dy * a[1]
+    tip_xy = (float(tip[0]), float(tip[1]))
     # the cone's apex a half-width behind the tip: at the tip it is as wide as the tool
-    ax, ay = dx + half_width * a[0], dy + half_width * a[1]
-    cos = (ax * a[0] + ay * a[1]) / np.maximum(np.hypot(ax, ay), 1e-6)
+    apex = (tip_xy[0] - half_width * a[0], tip_xy[1] - half_width * a[1])
+    cone = _sector((h, w), apex, a, cone_deg, (reach + 1.0) * half_width) & \
+        _disc((h, w), tip_xy, reach * half_width)
+    ahead = _sector((h, w), apex, a, cone_deg + 25.0, 2.0 * (h + w))
+    ring = _disc((h, w), tip_xy, TISSUE_HALF_WIDTHS * half_width) & \
+        ~_disc((h, w), tip_xy, 1.5 * half_width)
     tool = np.asarray(tool, bool)
     near_tool = cv2.dilate(tool.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-    ahead = cos >= math.cos(math.radians(cone_deg + 25.0))
-    ring = (dist >= 1.5 * half_width) & (dist <= TISSUE_HALF_WIDTHS * half_width)
     tissue = ring & ~near_tool & ~ahead
-    if tissue.sum() < 30:
+    n_tissue = int(np.count_nonzero(tissue))
+    if n_tissue < 30:
         return None
-    samples = lab[tissue]
+    samples = lab[tissue][:: max(1, n_tissue // 2000)]  # enough for a median
     median = np.median(samples, axis=0)
     spread = 1.4826 * np.median(np.abs(samples - median), axis=0) + 1.0
-    unlike = (np.abs(lab - median) / spread).max(axis=2) > threshold
-    cone = (cos >= math.cos(math.radians(cone_deg))) & (dist <= reach * half_width)
-    candidate = unlike & cone & ~tool
+    cy, cx = np.nonzero(cone & ~tool)
+    unlike = (np.abs(lab[cy, cx] - median) / spread).max(axis=1) > threshold
+    candidate = np.zeros((h, w), bool)
+    candidate[cy[unlike], cx[unlike]] = True
     if not candidate.any():
         return None
     # the part connected to the mask's end (within a half-width of the tip)
-    seed = tool & (dist <= half_width)
+    seed = tool & _disc((h, w), tip_xy, half_width)
     seed[int(np.clip(round(tip[1]), 0, h - 1)), int(np.clip(round(tip[0]), 0, w - 1))] = True
     grown = (candidate | seed).astype(np.uint8)
     _, labels = cv2.connectedComponents(grown, connectivity=8)
@@ -152,17 +179,22 @@ def extend_tip(image: np.ndarray, tool: np.ndarray, tip: tuple[float, float],
     # must stay under MAX_WIDTH_HALF_WIDTHS half-widths; where it is wider, something else
     # (a structure of another colour behind the tool) begins, and the tool ends before it.
     ys, xs = np.nonzero(part)
-    steps = np.floor(along[ys, xs]).astype(int)
+    dx, dy = xs - tip_xy[0], ys - tip_xy[1]
+    steps = np.floor(dx * a[0] + dy * a[1]).astype(int)
     ok = steps >= 0
     ys, xs, steps = ys[ok], xs[ok], steps[ok]
     if not steps.size:
         return None
-    across = (dx * -a[1] + dy * a[0])[ys, xs]
+    across = (dx * -a[1] + dy * a[0])[ok]
     n = int(steps.max()) + 1
-    lo, hi = np.full(n, np.inf), np.full(n, -np.inf)
-    np.minimum.at(lo, steps, across)
-    np.maximum.at(hi, steps, across)
-    widths = (hi - lo + 1.0).tolist()
+    order = np.argsort(steps, kind="stable")
+    sorted_steps, sorted_across = steps[order], across[order]
+    starts = np.flatnonzero(np.r_[True, np.diff(sorted_steps) > 0])
+    widths = [math.inf] * n  # the cross-section's width at each step (inf: none there)
+    for step, lo, hi in zip(sorted_steps[starts].tolist(),
+                            np.minimum.reduceat(sorted_across, starts).tolist(),
+                            np.maximum.reduceat(sorted_across, starts).tolist(), strict=True):
+        widths[step] = hi - lo + 1.0
     end = None
     for step, width in enumerate(widths):
         if not np.isfinite(width):
