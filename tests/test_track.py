@@ -281,3 +281,29 @@ def test_evaluate_track_on_the_dvrk_pairs_meets_the_issue(tmp_path):
     r = track_eval.evaluate_dvrk(DVRK, None, tmp_path / "out", overlay=False, progress=False)
     assert r["pairs"] == 50 and r["correct"] >= 45
     assert r["rms_mm"] is not None and r["rms_mm"] <= 4.0 and r["correct_with_3d"] >= 40
+
+
+def test_a_calibration_rectifies_the_views_and_gives_3d(tmp_path):
+    """--calibration: separate views rectified by the file (an ideal parallel rig here, so
+    rectifying changes nothing) and its rectified camera for the 3D tips."""
+    from endo_drake.vision.preprocess import StereoCalibration
+    write_pairs(tmp_path, n=2)
+    Kmat = np.array([[K.fx, 0, K.cx], [0, K.fy, K.cy], [0, 0, 1]])
+    calib = StereoCalibration((640, 480), Kmat, np.zeros(5), Kmat, np.zeros(5), np.eye(3),
+                              [-K.baseline, 0.0, 0.0])
+    calib.save(tmp_path / "calib.json")
+    out = tmp_path / "out"
+    assert main(["track", str(tmp_path / "left"), "--right", str(tmp_path / "right"),
+                 "--calibration", str(tmp_path / "calib.json"), "--out", str(out),
+                 "--no-overlay", "--weights", "models/unet_compact.pt"]) == 0
+    data = json.loads((out / "tips.json").read_text())
+    assert data["inputs"]["calibration"] == str(tmp_path / "calib.json")
+    assert len(data["frames"]) == 2
+    tracker = track.Tracker(ColourSegmenter(), StereoIntrinsics(
+        calib.fx, calib.fy, calib.cx, calib.cy, calib.baseline), calibration=calib)
+    track.run_track(track.open_frames(str(tmp_path / "left"), str(tmp_path / "right")),
+                    tracker, tmp_path / "out2", overlay=False)
+    frames = json.loads((tmp_path / "out2" / "tips.json").read_text())["frames"]
+    z = [xyz[2] for f in frames for i in f["instruments"] for xyz in i["tips_xyz_m"]]
+    z_true = calib.fx * calib.baseline / DISPARITY
+    assert z and all(abs(v - z_true) < 0.05 * z_true for v in z)
