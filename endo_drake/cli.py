@@ -86,6 +86,28 @@ def _speed_limit(text: str) -> float | str | None:
     return value
 
 
+def _count(low: int, high: int):
+    """An argparse type: an integer in [low, high]."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be in {low}..{high}, got {value}")
+        return value
+    return parse
+
+
+def _localization_size(text: str) -> int:
+    """--size of localize: 0 (the full frame) or 32..4096 px (a larger square does not fit
+    in memory; a smaller one has no tool left to skeletonize)."""
+    value = _count(0, 4096)(text)
+    if 0 < value < 32:
+        raise argparse.ArgumentTypeError(f"must be 0 (the full frame) or 32..4096, got {value}")
+    return value
+
+
 def _positive(text: str) -> float:
     try:
         value = float(text)
@@ -265,8 +287,6 @@ def _cmd_track(args: argparse.Namespace) -> int:
 
     if args.rectified and args.calibration:
         return fail("give --rectified or --calibration, not both")
-    if args.every < 1:
-        return fail(f"--every must be >= 1, got {args.every}")
     try:
         source = track.open_frames(args.left, args.right, args.interleaved)
         calib = StereoCalibration.load(args.calibration) if args.calibration else None
@@ -801,13 +821,14 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--calibration", help="stereo calibration JSON (endo-drake calibrate): "
                                            "rectify the pairs and give 3D positions")
     _add_out(loc, "localize")
-    loc.add_argument("--size", type=int, default=256,
-                     help="side of the localization image; 0 for the full frame (default 256)")
-    loc.add_argument("--max-instruments", type=int, default=2)
-    loc.add_argument("--max-tips", type=int, default=2)
+    loc.add_argument("--size", type=_localization_size, default=256,
+                     help="side of the localization image, 32-4096 px; 0 for the full frame "
+                          "(default 256)")
+    loc.add_argument("--max-instruments", type=_count(1, 8), default=2)
+    loc.add_argument("--max-tips", type=_count(1, 8), default=2)
     loc.add_argument("--no-overlays", dest="overlays", action="store_false",
                      help="do not write overlay images")
-    loc.add_argument("--overlay-every", type=int, default=1, metavar="N",
+    loc.add_argument("--overlay-every", type=_count(1, 10**9), default=1, metavar="N",
                      help="write the overlay of every N-th frame (default 1)")
     loc.set_defaults(func=_cmd_localize)
 
@@ -833,7 +854,7 @@ def build_parser() -> argparse.ArgumentParser:
                                        "models/unet_endovis15.pt for da Vinci instruments)")
     trk.add_argument("--fps", type=_positive, default=None,
                      help="frame rate (default: the video's, else 25)")
-    trk.add_argument("--every", type=int, default=1, metavar="N",
+    trk.add_argument("--every", type=_count(1, 10**9), default=1, metavar="N",
                      help="track every N-th frame (default 1)")
     trk.add_argument("--no-overlay", dest="overlay", action="store_false",
                      help="do not write the overlay video")

@@ -375,6 +375,38 @@ def test_missing_truncated_and_foreign_weights_are_clear_errors(tmp_path):
         Segmenter.load(tmp_path / "other.pt")
 
 
+def test_diverged_or_impossible_weights_are_refused(tmp_path):
+    """Issue 29, item 6: a file with NaN weights or an input size of 0 loaded, and the loop
+    then ran blind with exit code 0."""
+    model = UNet(TINY)
+    with torch.no_grad():
+        next(model.parameters()).fill_(float("nan"))
+    save_weights(model, tmp_path / "nan.pt")
+    with pytest.raises(WeightsError, match="non-finite values"):
+        Segmenter.load(tmp_path / "nan.pt")
+    path = save_weights(UNet(TINY), tmp_path / "zero.pt")
+    data = torch.load(path, weights_only=True)
+    data["config"]["input_size"] = 0
+    torch.save(data, path)
+    with pytest.raises(WeightsError, match="input_size must be a multiple"):
+        Segmenter.load(path)
+
+
+def test_frames_that_are_not_8_bit_bgr_are_refused(tmp_path):
+    """Issue 29, item 6: float and 16-bit frames gave a silently wrong mask, int8 and bool
+    a raw cv2.error."""
+    seg = Segmenter.load(save_weights(UNet(TINY), tmp_path / "w.pt"))
+    for frame in (np.zeros((60, 80, 3), np.float32), np.zeros((60, 80, 3), np.uint16),
+                  np.zeros((60, 80, 3), np.int8), np.zeros((60, 80, 3), bool)):
+        with pytest.raises(ValueError, match=f"expected 8-bit BGR \\(uint8\\), got {frame.dtype}"):
+            seg.predict(frame)
+    with pytest.raises(ValueError, match="expected a BGR image"):
+        seg.predict(np.zeros((60, 80), np.uint8))
+    size = seg.model.config.input_size
+    with pytest.raises(ValueError, match="got float64"):
+        seg.probabilities_square(np.zeros((size, size, 3)))
+
+
 def test_shipped_weights_segment_a_rendered_frame_of_the_default_scene():
     from pydrake.systems.analysis import Simulator
 

@@ -113,3 +113,13 @@ def test_tool_mask_keeps_the_background_out_of_the_window():
     assert not plain.ok or abs(plain.value - 6.0) > 1.0  # the background wins
     with pytest.raises(ValueError, match="mask"):
         match_disparity(left, right, (98, 40), mask=np.zeros((3, 3), bool))
+
+
+def test_images_of_other_channel_counts_are_clear_errors():
+    """Issue 29, item 6: 1- or 2-channel input gave a raw OpenCV error."""
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (60, 80), dtype=np.uint8)
+    assert match_disparity(img[..., None], img[..., None], (40, 30), window=16).ok
+    two = np.stack([img, img], axis=2)
+    with pytest.raises(ValueError, match="left image: expected gray"):
+        match_disparity(two, two, (40, 30), window=16)

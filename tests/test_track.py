@@ -132,11 +132,13 @@ def test_track_errors_name_the_file_and_frame(tmp_path, capsys):
         (["--rectified", "500,500,320"], "FX,FY,CX,CY,BASELINE_M"),
         (["--right", str(tmp_path / "right"), "--calibration", str(calib)],
          "the calibration is for 320x240 frames"),
-        (["--every", "0"], "--every must be >= 1"),
     ]
     for extra, message in cases:
         assert main(["track", str(tmp_path / "left"), *extra, "--out", out]) == 2, extra
         assert message in capsys.readouterr().err, extra
+    with pytest.raises(SystemExit) as exit_:
+        main(["track", str(tmp_path / "left"), "--every", "0", "--out", out])
+    assert exit_.value.code == 2 and "--every: must be in 1.." in capsys.readouterr().err
     assert main(["track", str(tmp_path / "empty"), "--out", out]) == 2
     assert "no images" in capsys.readouterr().err
     assert main(["track", str(tmp_path / "nothing.avi"), "--out", out]) == 2

@@ -74,6 +74,21 @@ def test_localize_without_masks_runs_the_segmenter(tmp_path, capsys):
     assert "2 frames" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("args, message", [
+    (["--size", "100000"], "--size: must be in 0..4096"),
+    (["--size", "-5"], "--size: must be in 0..4096"),
+    (["--size", "10"], "must be 0 (the full frame) or 32..4096"),
+    (["--overlay-every", "0"], "--overlay-every: must be in 1.."),
+    (["--max-tips", "0"], "--max-tips: must be in 1..8"),
+])
+def test_localize_bounds_its_sizes(tmp_path, capsys, args, message):
+    """Issue 29, item 6: --size 100000 exhausted the memory, --size -5 and --overlay-every 0
+    gave tracebacks."""
+    with pytest.raises(SystemExit) as exit_:
+        main(["localize", str(tmp_path), *args])
+    assert exit_.value.code == 2 and message in capsys.readouterr().err
+
+
 def test_localize_errors(tmp_path, capsys):
     write_frames(tmp_path, n=2)
     assert main(["localize", str(tmp_path / "frames"), "--weights", str(tmp_path / "w.pt")]) == 2

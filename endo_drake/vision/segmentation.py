@@ -38,6 +38,24 @@ def save_weights(model: UNet, path: str | Path, extra: dict | None = None) -> Pa
     return path
 
 
+def _bgr_uint8(image: np.ndarray, what: str = "the frame") -> np.ndarray:
+    """`image` as an array, checked to be what the U-Net was trained on: 8-bit BGR (H, W, 3
+    or more channels). A float or 16-bit frame would be scaled wrongly and segment nothing,
+    silently.
+
+    Raises:
+        ValueError: another dtype or shape (says which).
+    """
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[2] < 3 or min(img.shape[:2]) < 1:
+        raise ValueError(f"{what}: expected a BGR image (H, W, 3), got shape {img.shape}")
+    if img.dtype != np.uint8:
+        raise ValueError(f"{what}: expected 8-bit BGR (uint8), got {img.dtype}; convert it "
+                         "(e.g. cv2.convertScaleAbs, or (image * 255).astype(np.uint8) for "
+                         "floats in [0, 1])")
+    return img
+
+
 class Segmenter:
     """A trained U-Net ready to segment frames."""
 
@@ -81,16 +99,20 @@ class Segmenter:
         try:
             model = UNet(UNetConfig(**data["config"]))
             model.load_state_dict(data["state_dict"])
-        except (KeyError, TypeError, RuntimeError) as e:
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
             raise WeightsError(f"{path}: weights do not fit the model: {e}") from None
+        bad = [name for name, t in data["state_dict"].items()
+               if torch.is_tensor(t) and t.is_floating_point() and not torch.isfinite(t).all()]
+        if bad:
+            raise WeightsError(f"{path}: non-finite values (NaN or inf) in {len(bad)} tensor(s), "
+                               f"first {bad[0]!r}: the training diverged; use another "
+                               "checkpoint")
         return cls(model, device=device)
 
     @torch.inference_mode()
     def probabilities(self, bgr: np.ndarray) -> np.ndarray:
         """Tool probability (float32, the frame's size)."""
-        img = np.asarray(bgr)
-        if img.ndim != 3 or img.shape[2] < 3:
-            raise ValueError(f"expected a BGR image (H, W, 3), got shape {img.shape}")
+        img = _bgr_uint8(bgr)
         h, w = img.shape[:2]
         size = self.model.config.input_size
         content = segmentation_area(img[..., :3])
@@ -103,10 +125,8 @@ class Segmenter:
         """Tool probability (float32, input_size x input_size) of an image that already is
         the content square at the model's input size (`preprocess.content_crop`): no content
         search, no resizing back to the frame (`frame_to_measurement`)."""
-        img = np.asarray(square_bgr)
+        img = _bgr_uint8(square_bgr)
         size = self.model.config.input_size
-        if img.ndim != 3 or img.shape[2] < 3:
-            raise ValueError(f"expected a BGR image (H, W, 3), got shape {img.shape}")
         if img.shape[:2] != (size, size):
             img = cv2.resize(img[..., :3], (size, size), interpolation=cv2.INTER_AREA)
         return self._forward(img[..., :3])
@@ -117,6 +137,7 @@ class Segmenter:
         (N, input_size, input_size) float32."""
         size = self.model.config.input_size
         for i, img in enumerate(squares_bgr):
+            _bgr_uint8(img, f"square {i}")
             if np.shape(img) != (size, size, 3):
                 raise ValueError(f"square {i}: expected shape {(size, size, 3)}, got "
                                  f"{np.shape(img)}")

@@ -127,7 +127,13 @@ def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | n
     Returns a Disparity for one point, a list for several.
     """
     L, R = np.asarray(left), np.asarray(right)
-    if L.shape[:2] != R.shape[:2] or L.ndim not in (2, 3):
+    for name, img in (("left", L), ("right", R)):
+        if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (1, 3, 4))):
+            raise ValueError(f"{name} image: expected gray (H, W) or colour (H, W, 3), got "
+                             f"shape {img.shape}")
+    L = L[..., 0] if L.ndim == 3 and L.shape[2] == 1 else L
+    R = R[..., 0] if R.ndim == 3 and R.shape[2] == 1 else R
+    if L.shape[:2] != R.shape[:2]:
         raise ValueError(f"left {L.shape} and right {R.shape} images differ in size")
     if window < 4:
         raise ValueError(f"window must be >= 4 px, got {window}")

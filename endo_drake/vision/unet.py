@@ -72,6 +72,14 @@ class UNetConfig:
         if int(self.bottleneck_blocks) != self.bottleneck_blocks or self.bottleneck_blocks < 0:
             raise ValueError(f"bottleneck_blocks must be an integer >= 0, got "
                              f"{self.bottleneck_blocks}")
+        if int(self.levels) != self.levels or self.levels < 1 or self.base_channels < 1:
+            raise ValueError(f"levels and base_channels must be >= 1, got {self.levels}, "
+                             f"{self.base_channels}")
+        step = 2 ** (self.levels - 1)  # every level halves the image
+        if int(self.input_size) != self.input_size or self.input_size < 2 * step or \
+                self.input_size % step:
+            raise ValueError(f"input_size must be a multiple of {step} (2^(levels - 1)) and "
+                             f">= {2 * step}, got {self.input_size}")
 
     def channels(self) -> list[int]:
         """Channels of each level."""
