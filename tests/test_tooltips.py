@@ -450,3 +450,25 @@ def test_a_notch_where_another_tool_meets_is_not_split():
     assert all(len(i.tips) == 1 for i in found), [i.tips for i in found]
     assert len(match_frame([t for i in found for t in i.tips], [*left.tips, *right.tips],
                            mask.shape, "distance")) >= 1
+
+
+def test_a_mask_of_noise_gives_no_tips_and_fast():
+    """Issue 29, item 3: noise masks took 13 s (256 px) to over a minute (1080p) and gave
+    tips. A mask with more regions and holes than a tenth of the content's area in specks is
+    refused at once, at any size; a tool with a few dozen specks round it is not."""
+    import time
+    rng = np.random.default_rng(0)
+    for size in (256, 1080):
+        for density in (0.02, 0.5, 0.9, 0.99):
+            t0 = time.perf_counter()
+            loc = localize_detailed(rng.random((size, size)) < density)
+            assert loc.instruments == [] and loc.rejected.startswith("noise")
+            assert time.perf_counter() - t0 < 2.0  # (it took seconds to minutes)
+    mask, content = scene()
+    t = tool(mask, "left", (6, 128), (120, 118), opening=0.0)
+    for _ in range(40):  # the specks of a poor segmenter
+        x, y = (int(v) for v in rng.integers(20, 236, 2))
+        cv2.circle(mask, (x, y), 1, 1, -1)
+    loc = localize_detailed(mask & content, content)
+    assert loc.rejected == ""
+    assert_found(loc.instruments, [t], mask.shape)

@@ -309,3 +309,24 @@ def test_a_calibration_rectifies_the_views_and_gives_3d(tmp_path):
     z = [xyz[2] for f in frames for i in f["instruments"] for xyz in i["tips_xyz_m"]]
     z_true = calib.fx * calib.baseline / DISPARITY
     assert z and all(abs(v - z_true) < 0.05 * z_true for v in z)
+
+
+def test_a_frame_whose_mask_is_noise_is_reported_as_such(tmp_path):
+    left, right, _ = stereo_frame()
+    rng = np.random.default_rng(1)
+    noisy = left.copy()
+    speckle = rng.random(left.shape[:2]) < 0.3
+    noisy[speckle] = (230, 40, 40)  # blue specks everywhere: the segmenter's mask is noise
+    (tmp_path / "left").mkdir()
+    (tmp_path / "right").mkdir()
+    for name, image in (("0.png", left), ("1.png", noisy)):
+        cv2.imwrite(str(tmp_path / "left" / name), image)
+        cv2.imwrite(str(tmp_path / "right" / name), right)
+    source = track.open_frames(str(tmp_path / "left"), str(tmp_path / "right"))
+    summary = track.run_track(source, track.Tracker(ColourSegmenter(), K), tmp_path / "out",
+                              overlay=False)
+    data = json.loads((tmp_path / "out" / "tips.json").read_text())
+    assert [f["status"] for f in data["frames"]] == ["ok", "mask is noise"]
+    assert data["frames"][1]["instruments"] == []
+    assert summary["status"] == {"ok": 1, "mask is noise": 1}
+    assert "1 with a mask of noise" in (tmp_path / "out" / "summary.txt").read_text()

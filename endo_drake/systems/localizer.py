@@ -12,6 +12,7 @@ from endo_drake.measurement import TipMeasurements
 from endo_drake.systems.segmenter import ToolMask
 from endo_drake.vision.content import ContentArea
 from endo_drake.vision.frame_to_measurement import (
+    NOISE_STATUS,
     FrameToMeasurement,
     RectifiedPair,
     tip_measurements,
@@ -67,7 +68,7 @@ class TooltipLocalizer(LeafSystem):
         self.pipeline = pipeline
         #: a FramePrefetcher whose work gives (..., TipMeasurements) of a frame
         self.prefetch = None
-        self.counts = {"frames": 0, "no tips": 0, "localizer failed": 0}
+        self.counts = {"frames": 0, "no tips": 0, "mask is noise": 0, "localizer failed": 0}
         self._memo = None
         self.DeclareAbstractInputPort("mask", AbstractValue.Make(ToolMask(None, None,
                                                                           "no frame")))
@@ -88,8 +89,8 @@ class TooltipLocalizer(LeafSystem):
                       else self.compute(tool_mask))
             if key is not None:
                 self.counts["frames"] += 1
-                if result.status == "no tips":
-                    self.counts["no tips"] += 1
+                if result.status in ("no tips", NOISE_STATUS):
+                    self.counts[result.status] += 1
                 elif result.status.startswith("localizer failed"):
                     self.counts["localizer failed"] += 1
             self._memo = (key, result)

@@ -52,7 +52,10 @@ from endo_drake.vision.preprocess import CropTransform, InterleavedRectifier, co
 from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
 from endo_drake.vision.tooltips import Instrument, localize_detailed
 
-__all__ = ["FrameToMeasurement", "InterleavedViews", "RectifiedPair", "SquareMask",
+#: the status of a frame whose mask the localizer refused as noise
+NOISE_STATUS = "mask is noise"
+
+__all__ = ["NOISE_STATUS", "FrameToMeasurement", "InterleavedViews", "RectifiedPair", "SquareMask",
            "StereoIntrinsics", "tip_measurements"]
 
 
@@ -399,7 +402,8 @@ def tip_measurements(result: FrameResult, time: float, frame: int,
                      shape: tuple[int, int]) -> TipMeasurements:
     """What the tip EKF gets from one frame's localization: one ToolTip per instrument side
     (the first instrument of a side), at the mean of its jaw tips with the mean of their
-    finite disparities; status "ok", or "no tips" when no instrument has one."""
+    finite disparities; status "ok", NOISE_STATUS when the localizer refused the mask as
+    noise, or "no tips" when no instrument has one."""
     tools = []
     for inst in result.instruments:
         if not inst.tips or any(t.side == inst.side for t in tools):
@@ -408,4 +412,5 @@ def tip_measurements(result: FrameResult, time: float, frame: int,
         disparities = [t.disparity.value if t.disparity is not None and t.disparity.ok
                        else float("nan") for t in tips]
         tools.append(tool_tip(inst.side, [t.xy for t in tips], disparities))
-    return TipMeasurements(time, frame, tuple(tools), "ok" if tools else "no tips", shape)
+    status = "ok" if tools else NOISE_STATUS if result.localization.rejected else "no tips"
+    return TipMeasurements(time, frame, tuple(tools), status, shape)

@@ -46,6 +46,7 @@ class Localization:
         entry_nodes: graph node ids of the entries.
         entry_zone: bool mask of the entry regions along the content border.
         hidden_leaves: positions of the nodes split as hidden leaves or overlaps.
+        rejected: why the mask was not localized ("" when it was): a mask of noise.
     """
 
     instruments: list[Instrument]
@@ -55,6 +56,21 @@ class Localization:
     entry_nodes: list[int]
     entry_zone: np.ndarray
     hidden_leaves: list[tuple[float, float]]
+    rejected: str = ""
+
+
+#: a mask with more regions and holes than this fraction of the content's area in specks
+#: (discs of 2 % of its radius, the smallest island kept) is noise: real masks have at most a
+#: few dozen at any size (the segmenters on EndoVis'15: 34), noise thousands
+NOISE_PARTS_PER_SPECK = 0.1
+
+
+def _mask_parts(mask: np.ndarray) -> int:
+    """Regions (8-connected) and holes (4-connected background parts) of a bool mask."""
+    m8 = mask.astype(np.uint8)
+    regions, _ = cv2.connectedComponents(m8, connectivity=8)
+    holes, _ = cv2.connectedComponents(1 - m8, connectivity=4)
+    return regions - 1 + holes - 1
 
 
 def localize(mask: np.ndarray, content: np.ndarray | None = None, max_instruments: int = 2,
@@ -767,6 +783,15 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
         raise ValueError(f"content shape {c.shape} differs from mask shape {m.shape}")
     if max_instruments < 1 or max_tips < 1:
         raise ValueError("max_instruments and max_tips must be >= 1")
+    parts = _mask_parts(m & c)
+    limit = NOISE_PARTS_PER_SPECK * max(1.0, float(c.sum()) / (np.pi * (0.02 * max(
+        float(np.sqrt(c.sum() / np.pi)), 1.0)) ** 2))
+    if parts > limit:
+        # Noise, not tools: a segmenter's mask has a few regions and holes, at any size;
+        # a noise mask has thousands, and its skeleton graph takes seconds to traverse.
+        empty = np.zeros_like(m)
+        return Localization([], m & c, empty, build_graph(empty), [], empty, [],
+                            f"noise: {parts} regions and holes (more than {limit:.0f})")
     pipe = _Pipeline(m, c, max_instruments, max_tips)
     pipe.clean_mask()
     skeleton = skeletonize_mask(pipe.mask) if pipe.mask.any() else np.zeros_like(m)

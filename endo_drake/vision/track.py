@@ -28,6 +28,7 @@ import numpy as np
 
 from endo_drake.estimation import EstimatorState, TipEKF
 from endo_drake.vision.frame_to_measurement import (
+    NOISE_STATUS,
     FrameToMeasurement,
     InterleavedViews,
     RectifiedPair,
@@ -466,7 +467,7 @@ def summarize(records: list[FrameRecord], wall_s: float) -> dict:
     """Frames, statuses, detections per side and stage timings (ms, median and p90)."""
     statuses: dict[str, int] = {}
     for r in records:
-        key = r.status if r.status in ("ok", "no tips") else "failed"
+        key = r.status if r.status in ("ok", "no tips", NOISE_STATUS) else "failed"
         statuses[key] = statuses.get(key, 0) + 1
     per_side = {s: sum(any(i["side"] == s for i in r.instruments) for r in records)
                 for s in SIDES}
@@ -477,7 +478,7 @@ def summarize(records: list[FrameRecord], wall_s: float) -> dict:
     totals = [sum(r.timings_ms.values()) for r in records if r.timings_ms]
     timing["total"] = _stats(totals)
     failed = [{"index": r.index, "source": r.source, "status": r.status} for r in records
-              if r.status not in ("ok", "no tips")]
+              if r.status not in ("ok", "no tips", NOISE_STATUS)]
     return {"frames": len(records), "status": statuses,
             "frames_with_tips": statuses.get("ok", 0), "detections": per_side,
             "frames_with_3d": with_3d, "timings_ms": timing,
@@ -494,6 +495,7 @@ def summary_text(summary: dict, inputs: dict) -> str:
              f"weights: {inputs['weights']}",
              f"frames: {summary['frames']} ({summary['frames_with_tips']} with tips, "
              f"{summary['status'].get('no tips', 0)} without, "
+             f"{summary['status'].get(NOISE_STATUS, 0)} with a mask of noise, "
              f"{summary['status'].get('failed', 0)} failed)",
              f"detections: left {summary['detections']['left']}, "
              f"right {summary['detections']['right']}; frames with 3D tips: "
