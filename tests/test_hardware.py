@@ -325,6 +325,60 @@ def test_malformed_and_out_of_order_status_are_rejected_and_counted():
                                .translation(), good)  # none of them got through
 
 
+def _run_with_clock(fake, until, clock, every=0.002):
+    """fake.run, the statuses stamped by `clock(station time)` (a driver's own clock)."""
+    t = fake.ctx.get_time()
+    while t < until - 1e-9:
+        fake.publish(encode_status(_status(clock(t))))
+        t = min(until, t + every)
+        fake.sim.AdvanceTo(t)
+
+
+@pytest.mark.parametrize("fault", ["one status from the future", "driver restart"])
+def test_a_clock_that_goes_back_is_followed_not_locked_out(fault, caplog):
+    """Issue 29, item 2: one status stamped far in the future, or a driver whose clock starts
+    again, made every later genuine status "out_of_order" for good (comanipulation until a
+    restart, 500 warnings a second). The link follows the new clock after RESYNC_AFTER
+    consistent statuses, and logs a reason at most once a second."""
+    from endo_drake.stations.link import RESYNC_AFTER
+    scenario = load_scenario("default", overrides=NO_CAMERAS)
+    fake = _FakeDriver(scenario)
+    fake.run(0.2, status_every=0.002)
+    assert fake.link().state is LinkState.OK
+    if fault == "one status from the future":
+        fake.publish(encode_status(_status(fake.ctx.get_time() + 1000.0)))
+        clock = lambda t: t  # noqa: E731  (the genuine statuses go on)
+    else:
+        clock = lambda t: t - 0.2  # noqa: E731  (the driver restarted at 0.2 s)
+    with caplog.at_level("WARNING", logger="endo_drake.stations.hardware"):
+        _run_with_clock(fake, 1.2, clock)
+    link = fake.link()
+    assert link.state is LinkState.OK, link.reason
+    assert 1 <= link.rejected["out_of_order"] <= RESYNC_AFTER
+    order = [r for r in caplog.records if "out_of_order" in r.getMessage()]
+    assert len(order) <= 2  # not one a message
+    assert any("clock went back" in r.getMessage() for r in caplog.records)
+    assert fake.last_command().mode == Mode.TRACK
+
+
+def test_out_of_order_messages_that_are_not_one_clock_are_never_accepted():
+    """Resynchronizing needs RESYNC_AFTER messages in a row whose times increase: a stale
+    stream replayed out of order, or a single old message now and then, stays refused."""
+    from endo_drake.stations.link import RESYNC_AFTER, screen_messages
+    raws = [encode_status(_status(t)).encode() for t in (0.5, *(0.1, 0.3, 0.2, 0.4) * 5)]
+    decode = lambda raw: decode_status(raw, 0.3)  # noqa: E731
+    good, errors, pending = screen_messages(raws, decode, -np.inf, b"", "status")
+    assert [m.time for _, m in good] == [0.5]
+    assert len(errors) == len(raws) - 1 and len(pending) < RESYNC_AFTER
+    run = [encode_status(_status(0.01 * k)).encode() for k in range(1, RESYNC_AFTER + 1)]
+    good, errors, pending = screen_messages(run[:4], decode, 0.5, raws[0], "status")
+    assert good == [] and len(pending) == 4
+    good, errors, pending = screen_messages(run[4:], decode, 0.5, raws[0], "status", pending)
+    assert [m.time for _, m in good] == pytest.approx([0.01 * k for k in
+                                                       range(1, RESYNC_AFTER + 1)])
+    assert pending == () and len(errors) == RESYNC_AFTER - 4
+
+
 def test_commands_are_clamped_to_the_speed_limit_and_the_workspace():
     scenario = load_scenario("default", overrides=NO_CAMERAS)
     fake = _FakeDriver(scenario)

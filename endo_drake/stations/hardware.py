@@ -149,6 +149,8 @@ class _Received:
     last_raw: bytes = b""
     up_since: float = np.inf  # station time of the first status after the latest gap
     outputs: dict | None = None  # endoscope_outputs of `status`
+    pending: tuple = ()  # out-of-order statuses of a clock that may have restarted
+    resyncs: int = 0  # times the driver's clock was followed back (link.screen_messages)
 
     def __deepcopy__(self, memo) -> _Received:
         return self
@@ -199,6 +201,7 @@ class StatusReceiver(LeafSystem):
             lambda context, output: output.set_value(self.link(context)),
             prerequisites_of_calc={self.time_ticket(), *state})
         self._last_state = LinkState.NEVER
+        self._logged: dict[str, float] = {}  # reason -> station time it was last logged
 
     def _status(self, context) -> RobotStatus:
         received = context.get_abstract_state(self._state).get_value()
@@ -222,14 +225,24 @@ class StatusReceiver(LeafSystem):
         status, received_at, up_since = old.status, old.received_at, old.up_since
         accepted, rejected, last_error = old.accepted, dict(old.rejected), old.last_error
         now = context.get_time()
-        good, errors = screen_messages(
+        good, errors, pending = screen_messages(
             self.queue.drain(), lambda raw: decode_status(raw, self.max_tip_distance),
-            status.time if status is not None else -np.inf, old.last_raw, "status")
+            status.time if status is not None else -np.inf, old.last_raw, "status",
+            old.pending)
         for error in errors:
             rejected[error.reason] = rejected.get(error.reason, 0) + 1
-            if error.reason != "out_of_order" or last_error != str(error):
-                log.warning("rejected robot status at %.3f s: %s", now, error)
+            # at most one line a second per reason (a flood must not slow the station)
+            if now - self._logged.get(error.reason, -np.inf) >= 1.0:
+                self._logged[error.reason] = now
+                log.warning("rejected robot status at %.3f s: %s (%d %s so far)", now, error,
+                            rejected[error.reason], error.reason)
             last_error = str(error)
+        resyncs = old.resyncs
+        if good and status is not None and good[0][1].time <= status.time:
+            resyncs += 1
+            log.warning("robot status at %.3f s: the driver's clock went back from %.6f to "
+                        "%.6f s (a restart?); following it", now, status.time,
+                        good[0][1].time)
         last_raw = old.last_raw
         for raw, new in good:
             if status is None or now - received_at > self.timeout_s:
@@ -240,7 +253,7 @@ class StatusReceiver(LeafSystem):
         state.get_mutable_abstract_state(self._state).set_value(_Received(
             status, received_at, accepted, tuple(sorted(rejected.items())), last_error,
             last_raw, up_since,
-            endoscope_outputs(status, self.X_TC) if good else old.outputs))
+            endoscope_outputs(status, self.X_TC) if good else old.outputs, pending, resyncs))
 
     def _link(self, received: _Received | None, now: float) -> LinkStatus:
         if received is None or received.status is None:

@@ -47,11 +47,11 @@ from drake import lcmt_drake_signal, lcmt_header, lcmt_image, lcmt_image_array
 
 from endo_drake.kinematics import cross3
 
-__all__ = ["COMMAND_FIELDS", "STATUS_FIELDS", "LcmLogReader", "LcmLogWriter", "MessageError",
-           "RobotCommand", "RobotStatus", "camera_twist", "decode_command", "decode_images",
-           "decode_status", "encode_command", "encode_images", "encode_status",
-           "quaternion_from_rotation", "rotation_from_quaternion", "screen_messages",
-           "tip_twist", "utime"]
+__all__ = ["COMMAND_FIELDS", "RESYNC_AFTER", "STATUS_FIELDS", "LcmLogReader", "LcmLogWriter",
+           "MessageError", "RobotCommand", "RobotStatus", "camera_twist", "decode_command",
+           "decode_images", "decode_status", "encode_command", "encode_images", "encode_status",
+           "quaternion_from_rotation", "rotation_from_quaternion", "screen_messages", "tip_twist",
+           "utime"]
 
 STATUS_FIELDS: tuple[str, ...] = (
     "tip_x", "tip_y", "tip_z", "tip_qw", "tip_qx", "tip_qy", "tip_qz",
@@ -275,30 +275,54 @@ def decode_command(msg, max_tip_distance: float, max_speed: float,
                         bool(x[12]))
 
 
+#: consecutive messages, each earlier than the last accepted one but later than the one
+#: before it, after which the sender's clock is taken as restarted (a driver restart, or a
+#: message stamped far in the future before them) and they are accepted: 20 ms of 500 Hz
+#: status
+RESYNC_AFTER = 10
+
+
 def screen_messages(raws: list[bytes], decode: Callable[[bytes], object], last_time: float,
-                    last_raw: bytes, what: str
-                    ) -> tuple[list[tuple[bytes, object]], list[MessageError]]:
+                    last_raw: bytes, what: str, pending: tuple = (),
+                    resync_after: int = RESYNC_AFTER
+                    ) -> tuple[list[tuple[bytes, object]], list[MessageError], tuple]:
     """The messages of one channel as they arrived, checked in order: each is decoded
     (`decode` raises MessageError), a byte-for-byte repeat of the last accepted one is
     dropped silently (a publisher's start-up publish), and one whose `.time` is not after the
-    last accepted one's is "out_of_order". Returns the accepted (raw, message) pairs and the
-    errors, in order; `last_time` (-inf: none yet) and `last_raw` are the last accepted
-    message's."""
-    accepted, errors = [], []
+    last accepted one's is "out_of_order".
+
+    A clock that went back is followed, not refused for good: out-of-order messages whose
+    times increase among themselves are kept as `pending` (carried from call to call), and
+    when there are `resync_after` of them the sender's clock is taken as restarted: they are
+    accepted, in order, and the channel goes on from the newest (each was still counted as
+    out of order when it came).
+
+    Returns the accepted (raw, message) pairs, the errors in order, and the new `pending`;
+    `last_time` (-inf: none yet) and `last_raw` are the last accepted message's."""
+    accepted, errors, run = [], [], list(pending)
     for raw in raws:
         try:
             message = decode(raw)
             if raw == last_raw:
                 continue
             if message.time <= last_time:
-                raise MessageError("out_of_order", f"{what}: time {message.time:.6f} s not "
-                                                   f"after {last_time:.6f} s")
+                error = MessageError("out_of_order", f"{what}: time {message.time:.6f} s "
+                                                     f"not after {last_time:.6f} s")
+                if run and message.time <= run[-1][1].time:
+                    run = []  # not one clock going on: start again from this one
+                run.append((raw, message))
+                if len(run) >= resync_after:  # the sender's clock restarted: follow it
+                    accepted.extend(run)
+                    last_time, last_raw = run[-1][1].time, run[-1][0]
+                    run = []
+                raise error
         except MessageError as error:
             errors.append(error)
             continue
+        run = []
         accepted.append((raw, message))
         last_time, last_raw = message.time, raw
-    return accepted, errors
+    return accepted, errors, tuple(run)
 
 
 # -- images ---------------------------------------------------------------------------------

@@ -58,6 +58,7 @@ class _Commanded:
     accepted: int
     rejected: tuple
     last_raw: bytes = b""
+    pending: tuple = ()  # out-of-order commands of a clock that may have restarted
 
     def __deepcopy__(self, memo) -> _Commanded:
         return self
@@ -96,9 +97,10 @@ class CommandReceiver(LeafSystem):
         old = context.get_abstract_state(self._state).get_value()
         command, received_at, accepted = old.command, old.received_at, old.accepted
         rejected, last_raw, now = dict(old.rejected), old.last_raw, context.get_time()
-        good, errors = screen_messages(
+        good, errors, pending = screen_messages(
             self.queue.drain(), lambda raw: decode_command(raw, *self.limits),
-            command.time if command is not None else -np.inf, last_raw, "command")
+            command.time if command is not None else -np.inf, last_raw, "command",
+            old.pending)
         for error in errors:
             rejected[error.reason] = rejected.get(error.reason, 0) + 1
             log.warning("driver rejected a command at %.3f s: %s", now, error)
@@ -106,7 +108,8 @@ class CommandReceiver(LeafSystem):
             command, received_at, accepted, last_raw = new, now, accepted + 1, raw
             self.latencies.append(now - new.time)
         state.get_mutable_abstract_state(self._state).set_value(_Commanded(
-            command, received_at, accepted, tuple(sorted(rejected.items())), last_raw))
+            command, received_at, accepted, tuple(sorted(rejected.items())), last_raw,
+            pending))
 
     def _current(self, context) -> RobotCommand | None:
         got = context.get_abstract_state(self._state).get_value()
