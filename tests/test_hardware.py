@@ -76,8 +76,8 @@ def _status(t=0.1, p=(0.0, 0.0, 0.08), **kw):
 
 def test_status_and_command_round_trip_and_checks():
     R = cv2.Rodrigues(np.array([0.1, -0.2, 0.3]))[0]
-    status = _status(1.25, (0.01, -0.02, 0.07), R_IT=R, v_IT=np.array([0.01, 0.0, 0.0]),
-                     q=np.arange(6) * 0.1, buttons=1)
+    status = _status(1.25, 0.07 * R[:, 2], R_IT=R, v_IT=np.array([0.01, 0.0, 0.0]),
+                     q=np.arange(6) * 0.1, buttons=1)  # the tip on the shaft line
     back = decode_status(encode_status(status).encode(), 0.3)
     assert back.time == pytest.approx(1.25) and back.clutch
     np.testing.assert_allclose(back.R_IT, R, atol=1e-12)
@@ -377,6 +377,43 @@ def test_out_of_order_messages_that_are_not_one_clock_are_never_accepted():
     assert [m.time for _, m in good] == pytest.approx([0.01 * k for k in
                                                        range(1, RESYNC_AFTER + 1)])
     assert pending == () and len(errors) == RESYNC_AFTER - 4
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(w_IT=np.array([0.0, 50.0, 0.0])), "tip angular speed 50 rad/s above 10"),
+    (dict(wrench_I=np.array([0, 0, 0, 0, 0, 1e9])), "hand force 1e\\+09 N above 200"),
+    (dict(wrench_I=np.array([30.0, 0, 0, 0, 0, 0])), "hand torque 30 N m above 20"),
+    (dict(v=np.array([0, 0, 40.0, 0, 0, 0])), "joint speeds"),
+    (dict(p_IT=np.array([0.0, 0.0, -0.05])), "behind the incision"),
+    (dict(R_IT=cv2.Rodrigues(np.array([0.5, 0.0, 0.0]))[0]), "misses the incision by 38"),
+])
+def test_physically_impossible_status_is_refused(change, message):
+    """Issue 29, item 7: 50 rad/s, a 1e9 N wrench, the tip behind the incision, an
+    orientation off the shaft line were accepted."""
+    with pytest.raises(MessageError, match=message) as e:
+        decode_status(encode_status(_status(**change)), 0.3)
+    assert e.value.reason == "out_of_range"
+
+
+def test_a_tip_that_jumps_is_refused_and_the_link_goes_on():
+    """Issue 29, item 7: a 10 cm jump in 2 ms was accepted. It is refused (the arm cannot
+    move so), and the genuine statuses after it still are the arm's."""
+    from endo_drake.stations.link import status_follows
+    with pytest.raises(MessageError, match=r"jumped 100\.0 mm in 2\.0 ms"):
+        status_follows(_status(0.100), _status(0.102, p=(0.0, 0.0, 0.18)))
+    status_follows(_status(0.1), _status(0.2, p=(0.0, 0.0, 0.09)))  # 1 cm in 100 ms: fine
+    scenario = load_scenario("default", overrides=NO_CAMERAS)
+    fake = _FakeDriver(scenario)
+    fake.run(0.1, status_every=0.002)
+    good = fake.station.GetOutputPort("tip_pose").Eval(fake.ctx).translation().copy()
+    t = fake.ctx.get_time()
+    fake.publish(encode_status(_status(t + 0.001, p=(0.0, 0.0, 0.18))))
+    fake.sim.AdvanceTo(t + 0.004)
+    assert fake.link().rejected == {"out_of_range": 1}
+    np.testing.assert_allclose(fake.station.GetOutputPort("tip_pose").Eval(fake.ctx)
+                               .translation(), good)
+    fake.run(0.2, status_every=0.002)
+    assert fake.link().state is LinkState.OK and fake.link().rejected == {"out_of_range": 1}
 
 
 def test_commands_are_clamped_to_the_speed_limit_and_the_workspace():

@@ -51,6 +51,7 @@ from endo_drake.stations.link import (
     decode_status,
     encode_command,
     screen_messages,
+    status_follows,
 )
 from endo_drake.stations.sim import rendered_camera_info, tip_reference
 
@@ -228,7 +229,7 @@ class StatusReceiver(LeafSystem):
         good, errors, pending = screen_messages(
             self.queue.drain(), lambda raw: decode_status(raw, self.max_tip_distance),
             status.time if status is not None else -np.inf, old.last_raw, "status",
-            old.pending)
+            old.pending, last=status, follows=status_follows)
         for error in errors:
             rejected[error.reason] = rejected.get(error.reason, 0) + 1
             # at most one line a second per reason (a flood must not slow the station)

@@ -50,8 +50,8 @@ from endo_drake.kinematics import cross3
 __all__ = ["COMMAND_FIELDS", "RESYNC_AFTER", "STATUS_FIELDS", "LcmLogReader", "LcmLogWriter",
            "MessageError", "RobotCommand", "RobotStatus", "camera_twist", "decode_command",
            "decode_images", "decode_status", "encode_command", "encode_images", "encode_status",
-           "quaternion_from_rotation", "rotation_from_quaternion", "screen_messages", "tip_twist",
-           "utime"]
+           "quaternion_from_rotation", "rotation_from_quaternion", "screen_messages",
+           "status_follows", "tip_twist", "utime"]
 
 STATUS_FIELDS: tuple[str, ...] = (
     "tip_x", "tip_y", "tip_z", "tip_qw", "tip_qx", "tip_qy", "tip_qz",
@@ -212,6 +212,18 @@ def encode_status(status: RobotStatus) -> lcmt_drake_signal:
     return _signal(STATUS_FIELDS, values, status.time)
 
 
+#: what a status may say and still be the arm holding a scope through an incision: rad/s of
+#: the tip and of a joint, N and N m of the hand on the scope, m of the shaft line from the
+#: incision (the fixture's compliance gives millimetres)
+MAX_ANGULAR_SPEED = 10.0
+MAX_JOINT_SPEED = 10.0
+MAX_FORCE_N = 200.0
+MAX_TORQUE_NM = 20.0
+MAX_RCM_DEVIATION_M = 0.01
+#: a tip may move between two statuses at most max_speed * dt plus this much (m)
+JUMP_SLACK_M = 0.002
+
+
 def decode_status(msg, max_tip_distance: float, max_speed: float = 1.0,
                   max_joint: float = 2.0 * np.pi) -> RobotStatus:
     """The status in `msg` (an lcmt_drake_signal or its bytes), checked.
@@ -219,7 +231,11 @@ def decode_status(msg, max_tip_distance: float, max_speed: float = 1.0,
     Raises:
         MessageError: wrong layout, a NaN/inf, a non-unit quaternion, a tip farther than
             `max_tip_distance` (m) from the incision, a tip speed above `max_speed` (m/s),
-            a joint beyond +-max_joint, or buttons that are not a small integer.
+            a joint beyond +-max_joint, buttons that are not a small integer, or what an arm
+            holding a scope through the incision cannot report: the tip behind the incision,
+            a shaft line that misses it by more than MAX_RCM_DEVIATION_M, an angular or joint
+            speed above MAX_ANGULAR_SPEED / MAX_JOINT_SPEED, a hand's force or torque above
+            MAX_FORCE_N / MAX_TORQUE_NM.
     """
     t, x = _values(msg, STATUS_FIELDS, "status")
     p, quat = x[0:3], x[3:7]
@@ -236,10 +252,30 @@ def decode_status(msg, max_tip_distance: float, max_speed: float = 1.0,
     if np.any(np.abs(x[19:25]) > max_joint):
         raise MessageError("out_of_range", f"status: joint angles {np.round(x[19:25], 3)} "
                                            f"beyond +-{max_joint:.3f} rad")
+    R = rotation_from_quaternion(quat / norm)
+    shaft = R[:, 2]  # the tip frame's z: along the shaft, into the body
+    insertion = float(p @ shaft)
+    if insertion <= 0.0:
+        raise MessageError("out_of_range", f"status: the tip is behind the incision (at "
+                                           f"{insertion * 1e3:.1f} mm along the shaft)")
+    miss = float(np.linalg.norm(p - insertion * shaft))
+    if miss > MAX_RCM_DEVIATION_M:
+        raise MessageError("out_of_range", f"status: the shaft line misses the incision by "
+                                           f"{miss * 1e3:.1f} mm (> "
+                                           f"{MAX_RCM_DEVIATION_M * 1e3:.0f} mm)")
+    for what, values, limit, unit in (
+            ("tip angular speed", x[10:13], MAX_ANGULAR_SPEED, "rad/s"),
+            ("hand torque", x[13:16], MAX_TORQUE_NM, "N m"),
+            ("hand force", x[16:19], MAX_FORCE_N, "N")):
+        if np.linalg.norm(values) > limit:
+            raise MessageError("out_of_range", f"status: {what} {np.linalg.norm(values):.3g} "
+                                               f"{unit} above {limit} {unit}")
+    if np.any(np.abs(x[25:31]) > MAX_JOINT_SPEED):
+        raise MessageError("out_of_range", f"status: joint speeds {np.round(x[25:31], 2)} "
+                                           f"beyond +-{MAX_JOINT_SPEED} rad/s")
     if x[31] != round(x[31]) or not 0 <= x[31] < 256:
         raise MessageError("out_of_range", f"status: buttons {x[31]} is not a bit mask")
-    return RobotStatus(t, p, rotation_from_quaternion(quat / norm), x[7:10], x[10:13],
-                       x[13:19], x[19:25], x[25:31], int(x[31]))
+    return RobotStatus(t, p, R, x[7:10], x[10:13], x[13:19], x[19:25], x[25:31], int(x[31]))
 
 
 def encode_command(command: RobotCommand) -> lcmt_drake_signal:
@@ -282,9 +318,24 @@ def decode_command(msg, max_tip_distance: float, max_speed: float,
 RESYNC_AFTER = 10
 
 
+def status_follows(previous: RobotStatus, new: RobotStatus, max_speed: float = 1.0) -> None:
+    """Check that a status can follow the previous one: the tip moved at most
+    `max_speed` * dt + JUMP_SLACK_M (a 10 cm jump in 2 ms is not the arm).
+
+    Raises:
+        MessageError: "out_of_range", saying how far and how fast.
+    """
+    dt = max(0.0, new.time - previous.time)
+    jump = float(np.linalg.norm(new.p_IT - previous.p_IT))
+    if jump > max_speed * dt + JUMP_SLACK_M:
+        raise MessageError("out_of_range", f"status: the tip jumped {jump * 1e3:.1f} mm in "
+                                           f"{dt * 1e3:.1f} ms (more than {max_speed} m/s)")
+
+
 def screen_messages(raws: list[bytes], decode: Callable[[bytes], object], last_time: float,
                     last_raw: bytes, what: str, pending: tuple = (),
-                    resync_after: int = RESYNC_AFTER
+                    resync_after: int = RESYNC_AFTER, last: object | None = None,
+                    follows: Callable[[object, object], None] | None = None
                     ) -> tuple[list[tuple[bytes, object]], list[MessageError], tuple]:
     """The messages of one channel as they arrived, checked in order: each is decoded
     (`decode` raises MessageError), a byte-for-byte repeat of the last accepted one is
@@ -296,6 +347,9 @@ def screen_messages(raws: list[bytes], decode: Callable[[bytes], object], last_t
     when there are `resync_after` of them the sender's clock is taken as restarted: they are
     accepted, in order, and the channel goes on from the newest (each was still counted as
     out of order when it came).
+
+    `follows(previous, new)` (raising MessageError) checks each in-order message against the
+    last accepted one (`last`: that message, None: none yet), e.g. status_follows.
 
     Returns the accepted (raw, message) pairs, the errors in order, and the new `pending`;
     `last_time` (-inf: none yet) and `last_raw` are the last accepted message's."""
@@ -313,15 +367,17 @@ def screen_messages(raws: list[bytes], decode: Callable[[bytes], object], last_t
                 run.append((raw, message))
                 if len(run) >= resync_after:  # the sender's clock restarted: follow it
                     accepted.extend(run)
-                    last_time, last_raw = run[-1][1].time, run[-1][0]
+                    last_time, last_raw, last = run[-1][1].time, run[-1][0], run[-1][1]
                     run = []
                 raise error
+            if follows is not None and last is not None:
+                follows(last, message)
         except MessageError as error:
             errors.append(error)
             continue
         run = []
         accepted.append((raw, message))
-        last_time, last_raw = message.time, raw
+        last_time, last_raw, last = message.time, raw, message
     return accepted, errors, tuple(run)
 
 
