@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -1093,6 +1094,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `endo-drake` console script."""
     args = build_parser().parse_args(argv)
+    previous = _stop_on_sigterm()
     try:
         # output folders are checked before the job runs, not when it writes at its end
         if getattr(args, "out_is_folder", False):
@@ -1113,6 +1115,21 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"endo-drake {args.command}: {e}", file=sys.stderr)
         return 2
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _stop_on_sigterm():
+    """SIGTERM (what `timeout`, `kill` and service managers send) stops a job as Ctrl-C
+    does: a running loop reports what ran and closes its recording. Returns the previous
+    handler (None when this is not the main thread, where Python cannot set one)."""
+    def stop(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+    try:
+        return signal.signal(signal.SIGTERM, stop)
+    except ValueError:  # not the main thread
+        return None
 
 
 if __name__ == "__main__":

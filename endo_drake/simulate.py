@@ -210,10 +210,10 @@ def replay_session(scenario: Scenario, session: str | Path, method: str | None =
     from endo_drake.stations.link import LcmLogReader, decode_command
     from endo_drake.stations.session import (
         LOG_NAME,
-        VIDEO_NAME,
         LogPlayback,
         SessionRecorder,
         read_session,
+        session_video,
     )
 
     folder = Path(session)
@@ -221,7 +221,7 @@ def replay_session(scenario: Scenario, session: str | Path, method: str | None =
     if not info.get("image_size"):
         raise ValueError(f"{folder}: the session has no camera video to replay")
     hw = dataclasses.replace(scenario.hardware, lcm_url="memq://",
-                             camera=str(folder / VIDEO_NAME), camera_layout="side-by-side",
+                             camera=str(session_video(folder)), camera_layout="side-by-side",
                              calibration_file="")
     scenario = dataclasses.replace(scenario, hardware=hw)
     lcm = DrakeLcm("memq://")

@@ -2,6 +2,7 @@
 against the simulated driver, the link's safety reactions, the capture path, record/replay."""
 
 import json
+import sys
 
 import cv2
 import numpy as np
@@ -151,9 +152,16 @@ def test_lcm_log_round_trip_and_truncation(tmp_path):
     assert list(LcmLogReader(tmp_path / "a.lcmlog")) == [(0.5, "A", b"hello"),
                                                           (1.25, "BB", b"")]
     data = (tmp_path / "a.lcmlog").read_bytes()
-    (tmp_path / "cut.lcmlog").write_bytes(data[:-3])
-    with pytest.raises(ValueError, match="cut short"):
-        list(LcmLogReader(tmp_path / "cut.lcmlog"))
+    from endo_drake.stations.link import _HEADER
+    second = len(data) - (_HEADER.size + len(b"BB"))  # where the last event starts
+    for end in (len(data) - 1, second + 5):  # inside its channel name, inside its header
+        (tmp_path / "cut.lcmlog").write_bytes(data[:end])
+        reader = LcmLogReader(tmp_path / "cut.lcmlog")
+        assert list(reader) == [(0.5, "A", b"hello")]  # a killed writer's complete events
+        assert reader.truncated_at == second
+    (tmp_path / "cut.lcmlog").write_bytes(data[:10])
+    reader = LcmLogReader(tmp_path / "cut.lcmlog")
+    assert list(reader) == [] and reader.truncated_at == 0
     (tmp_path / "bad.lcmlog").write_bytes(b"x" * 40)
     with pytest.raises(ValueError, match="no LCM sync word at byte 0"):
         list(LcmLogReader(tmp_path / "bad.lcmlog"))
@@ -527,6 +535,60 @@ def test_recorded_session_replays_through_the_controller(recorded, tmp_path):
     # The same controller on the recorded status and video sends the recorded commands.
     assert report["velocity_difference_rms_m_s"] < 0.01 * report["recorded_speed_rms_m_s"]
     assert json.loads((tmp_path / "replay_report.json").read_text())["commands_compared"]
+
+
+def test_a_session_that_was_never_closed_replays_up_to_its_last_message(tmp_path):
+    """Issue 29, item 1: a recording killed (SIGKILL) after 8 s had no session.json, an empty
+    video and times file, and a log whose last event was cut short, on which the reader
+    raised: --replay refused it. Here the recorder is never closed (as in a kill) and the
+    log's last event is cut: everything up to there replays."""
+    scenario = load_scenario("default", overrides=TOOL_IN_C)
+    folder = tmp_path / "session"
+    loop, _ = _loop(scenario, 2.0, hardware=True, record=folder)
+    info = json.loads((folder / "session.json").read_text())
+    assert info["complete"] is False and len(info["image_size"]) == 2
+    frames = sorted((folder / "camera").glob("*.png"))
+    times = (folder / "camera.times.csv").read_text().splitlines()
+    assert len(frames) >= 15 and len(times) - 1 == len(frames)  # every frame with its time
+    log = folder / "session.lcmlog"
+    log.write_bytes(log.read_bytes()[:-7])  # the kill cut the last event short
+    (folder / "camera.times.csv").write_text("\n".join(times) + "\n" + "99,")  # and a row
+    report = replay_session(scenario, folder, out_dir=tmp_path / "rerun", progress=False)
+    assert report["commands_compared"] > 500
+    assert report["velocity_difference_rms_m_s"] < 0.01 * report["recorded_speed_rms_m_s"]
+    assert "not closed" in read_session(folder)["note"]
+    loop.session.close()
+    assert json.loads((folder / "session.json").read_text())["complete"] is True
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_sigterm_stops_a_hardware_run_as_ctrl_c_does(tmp_path):
+    """Issue 29, item 1: SIGTERM (what `timeout` and service managers send) was not handled:
+    the run died without its report or a closed recording."""
+    import os
+    import signal
+    import subprocess
+    import time
+    record, out = tmp_path / "session", tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "endo_drake.cli", "hardware", "--sim-driver", "--oracle",
+         "oracle-3d", "--duration", "120", "--quiet", "--no-replay", "--record", str(record),
+         "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        log = record / "session.lcmlog"
+        while time.monotonic() < deadline and not (log.is_file() and log.stat().st_size
+                                                   > 100_000):
+            assert proc.poll() is None, proc.stdout.read()
+            time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        output, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 0, output
+    assert json.loads((record / "session.json").read_text())["complete"] is True
+    assert json.loads((out / "report.json").read_text())["sim_time_s"] < 120
 
 
 def test_replay_of_a_folder_that_is_not_a_session(tmp_path):

@@ -500,21 +500,28 @@ class LcmLogWriter:
         self._file.write(data)
         self.events += 1
 
+    def flush(self) -> None:
+        """Hand what was written to the operating system (it survives the process)."""
+        self._file.flush()
+
     def close(self) -> None:
         self._file.close()
 
 
 class LcmLogReader:
-    """Iterates (time s, channel, bytes) over an LCM log file.
+    """Iterates (time s, channel, bytes) over an LCM log file. A last event cut short (the
+    writer was killed while writing it) ends the events; `truncated_at` is then its byte
+    offset (None: the file ended cleanly).
 
     Raises:
-        ValueError: the file is not an LCM log, or an event is cut short (names the offset).
+        ValueError: the file is not an LCM log (names the offset of the first bad event).
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"{self.path}: no such LCM log")
+        self.truncated_at: int | None = None
 
     def __iter__(self) -> Iterator[tuple[float, str, bytes]]:
         with self.path.open("rb") as f:
@@ -524,11 +531,13 @@ class LcmLogReader:
                 if not head:
                     return
                 if len(head) < _HEADER.size:
-                    raise ValueError(f"{self.path}: event at byte {offset} is cut short")
+                    self.truncated_at = offset  # the file ends inside this event
+                    return
                 sync, _, t, n_channel, n_data = _HEADER.unpack(head)
                 if sync != _SYNC:
                     raise ValueError(f"{self.path}: no LCM sync word at byte {offset}")
                 channel, data = f.read(n_channel), f.read(n_data)
                 if len(channel) < n_channel or len(data) < n_data:
-                    raise ValueError(f"{self.path}: event at byte {offset} is cut short")
+                    self.truncated_at = offset
+                    return
                 yield t * 1e-6, channel.decode(), data

@@ -1,13 +1,20 @@
-"""Recorded sessions: the robot channels as an LCM log plus the camera as a lossless video,
+"""Recorded sessions: the robot channels as an LCM log plus the camera as lossless images,
 and their playback through the hardware station, so that a recorded surgery can be rerun
 through a new controller offline.
 
 A session folder holds:
+    session.json         channels, the scenario's name, the image size; written when the
+                         recording starts ("complete": false) and again with the counts
+                         when it is closed ("complete": true)
     session.lcmlog       every message of the status and command channels (LCM log format:
                          lcm-logplayer and lcm-spy read it), stamped with the station's time
-    camera.mkv           the rectified left|right pairs side by side (FFV1, lossless)
-    camera.times.csv     frame,time_s: the capture time of each video frame
-    session.json         channels, counts, the scenario's name
+    camera/NNNNNN.png    the rectified left|right pairs side by side, one PNG a frame
+    camera.times.csv     frame,time_s: the capture time of each frame
+
+Every file is usable up to its last complete entry after any kill (SIGKILL included): the log
+is flushed at every recording step and a cut-short last event is left out when it is read, a
+frame's PNG is written whole (to a temporary name, then renamed) before its time row, and
+the time rows are written line by line. A session that was not closed replays up to there.
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ import bisect
 import csv
 import itertools
 import json
+import os
 from pathlib import Path
 
 import cv2
@@ -28,21 +36,28 @@ from pydrake.systems.sensors import ImageRgba8U
 from endo_drake.stations.link import LcmLogReader, LcmLogWriter
 
 __all__ = ["LOG_NAME", "VIDEO_NAME", "LogPlayback", "SessionRecorder", "read_frame_times",
-           "read_session"]
+           "read_session", "session_video"]
 
-LOG_NAME, VIDEO_NAME, TIMES_NAME = "session.lcmlog", "camera.mkv", "camera.times.csv"
+LOG_NAME, VIDEO_NAME, TIMES_NAME = "session.lcmlog", "camera", "camera.times.csv"
+#: the camera of sessions recorded before 2026-12-18 (FFV1 video, lost when killed)
+LEGACY_VIDEO_NAME = "camera.mkv"
 
 
 def read_frame_times(video: str | Path) -> list[float] | None:
-    """The capture times of a video's frames from its `.times.csv` sidecar (None: none)."""
+    """The capture times of a video's (or a frame folder's) frames from its `.times.csv`
+    sidecar (None: none). A last row cut short by a kill is left out."""
     path = Path(video).with_suffix(".times.csv")
     if not path.is_file():
         return None
     with path.open() as f:
-        rows = list(csv.DictReader(f))
+        text = f.read()
+    lines = text.splitlines()
+    if lines and not text.endswith("\n"):
+        lines = lines[:-1]  # the row being written when the recording stopped
+    rows = list(csv.DictReader(lines))
     try:
         times = [float(row["time_s"]) for row in rows]
-    except (KeyError, ValueError) as error:
+    except (KeyError, TypeError, ValueError) as error:
         raise ValueError(f"{path}: expected columns frame,time_s ({error})") from error
     if any(b <= a for a, b in itertools.pairwise(times)):
         raise ValueError(f"{path}: frame times must increase")
@@ -67,27 +82,40 @@ class SessionRecorder(LeafSystem):
             lcm.Subscribe(channel, lambda data, channel=channel: self._queue.append((channel,
                                                                                      data)))
         self.camera, self.frames, self._last_time = camera, 0, -np.inf
-        self._video = self._times = None
+        self._times = None
         if camera is not None:
             width, height = camera
-            self._video = cv2.VideoWriter(str(self.folder / VIDEO_NAME),
-                                          cv2.VideoWriter_fourcc(*"FFV1"), frame_rate,
-                                          (2 * width, height))
-            if not self._video.isOpened():
-                raise RuntimeError(f"{self.folder / VIDEO_NAME}: OpenCV cannot write FFV1 "
-                                   f"video")
-            self._times = (self.folder / TIMES_NAME).open("w")
+            (self.folder / VIDEO_NAME).mkdir(exist_ok=True)
+            self._times = (self.folder / TIMES_NAME).open("w", buffering=1)  # line by line
             self._times.write("frame,time_s\n")
             for side in ("left", "right"):
                 self.DeclareAbstractInputPort(f"{side}_image",
                                               AbstractValue.Make(ImageRgba8U(width, height)))
             self.DeclareVectorInputPort("image_time", 1)
+        self.closed = False
+        self._write_info(complete=False)
         self.DeclarePeriodicPublishEvent(period, 0.0, self._record)
 
+    def _files(self) -> list[str]:
+        return [LOG_NAME] + ([VIDEO_NAME, TIMES_NAME] if self.camera is not None else [])
+
+    def _write_info(self, complete: bool) -> dict:
+        info = {"scenario": self.name, "channels": self.channels, "events": self.log.events,
+                "frames": self.frames, "image_size": list(self.camera or []),
+                "files": self._files(), "complete": complete}
+        tmp = self.folder / "session.json.tmp"
+        tmp.write_text(json.dumps(info, indent=1) + "\n")
+        os.replace(tmp, self.folder / "session.json")
+        return info
+
     def _record(self, context) -> None:
+        if self.closed:
+            return
         t = context.get_time()
         for channel, data in self._queue:
             self.log.write(channel, data, t)
+        if self._queue:
+            self.log.flush()
         self._queue.clear()
         if self.camera is None:
             return
@@ -98,23 +126,32 @@ class SessionRecorder(LeafSystem):
             right = np.asarray(self.GetInputPort("right_image").Eval(context).data)[..., :3]
             if left.shape[:2] == (height, width) and right.shape == left.shape:
                 pair = np.concatenate([left, right], axis=1)[..., ::-1]  # RGB -> BGR
-                self._video.write(np.ascontiguousarray(pair))
+                path = self.folder / VIDEO_NAME / f"{self.frames:06d}.png"
+                tmp = path.with_suffix(".tmp.png")
+                cv2.imwrite(str(tmp), np.ascontiguousarray(pair),
+                            [cv2.IMWRITE_PNG_COMPRESSION, 1])  # fast, still lossless
+                os.replace(tmp, path)  # whole, or not there
                 self._times.write(f"{self.frames},{frame_time:.6f}\n")
                 self.frames += 1
             self._last_time = frame_time
 
     def close(self) -> dict:
-        """Finish the files; returns what session.json says."""
+        """Finish the files; returns what session.json says (again: nothing more)."""
+        if self.closed:
+            return json.loads((self.folder / "session.json").read_text())
+        self.closed = True
         self.log.close()
-        files = [LOG_NAME]
-        if self._video is not None:
-            self._video.release()
+        if self._times is not None:
             self._times.close()
-            files += [VIDEO_NAME, TIMES_NAME]
-        info = {"scenario": self.name, "channels": self.channels, "events": self.log.events,
-                "frames": self.frames, "image_size": list(self.camera or []), "files": files}
-        (self.folder / "session.json").write_text(json.dumps(info, indent=1) + "\n")
-        return info
+        return self._write_info(complete=True)
+
+
+def session_video(folder: str | Path) -> Path:
+    """The camera of a recorded session: its frame folder (or a legacy video file)."""
+    folder = Path(folder)
+    legacy = folder / LEGACY_VIDEO_NAME
+    return legacy if legacy.is_file() and not (folder / VIDEO_NAME).is_dir() \
+        else folder / VIDEO_NAME
 
 
 def read_session(folder: str | Path) -> dict:
@@ -128,9 +165,12 @@ def read_session(folder: str | Path) -> dict:
     if not info_path.is_file():
         raise FileNotFoundError(f"{folder}: not a recorded session (no session.json)")
     info = json.loads(info_path.read_text())
-    for name in (LOG_NAME, VIDEO_NAME, TIMES_NAME):
-        if not (folder / name).is_file():
-            raise FileNotFoundError(f"{folder / name}: missing from the recorded session")
+    for path in (folder / LOG_NAME, session_video(folder), folder / TIMES_NAME):
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: missing from the recorded session")
+    if not info.get("complete", True):
+        info["note"] = ("the recording was not closed (the process was killed): it replays "
+                        "up to its last complete message and frame")
     return info
 
 
