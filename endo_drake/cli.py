@@ -651,7 +651,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             key, sep, values = text.partition("=")
             if not sep or not values:
                 raise ValueError(f"--param {text!r}: expected KEY=V1,V2,...")
-            grid[key.strip()] = sweep.parse_values(values)
+            try:
+                grid[key.strip()] = sweep.parse_values(values)
+            except ValueError as e:
+                raise ValueError(f"--param {key.strip()}: {e}") from None
         points += sweep.grid_points(grid, seeds)
     if args.range:
         if not args.random:
@@ -1105,7 +1108,7 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as e:
         print(f"endo-drake: scenario error: {e}", file=sys.stderr)
         return 2
-    except (ValueError, FileNotFoundError) as e:  # bad inputs: frames, calibrations
+    except (ValueError, FileNotFoundError, ConnectionError) as e:  # bad inputs, a scheduler
         print(f"endo-drake {args.command}: {e}", file=sys.stderr)
         return 2
     except RuntimeError as e:  # a missing or corrupt weights file (without importing torch

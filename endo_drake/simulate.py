@@ -181,12 +181,16 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
         (out / "summary.txt").write_text(summary(report) + "\n")
-        if plots:
-            write_plots(loop.recorder.log, config, scenario, report, out)
-        if visualizer is not None:
-            _add_tip_markers(visualizer, loop, scenario)
-            visualizer.PublishRecording()
-            (out / "replay.html").write_text(meshcat.StaticHtml())
+        try:  # the report is written: a second Ctrl-C skips only the pictures
+            if plots:
+                write_plots(loop.recorder.log, config, scenario, report, out)
+            if visualizer is not None:
+                _add_tip_markers(visualizer, loop, scenario)
+                visualizer.PublishRecording()
+                (out / "replay.html").write_text(meshcat.StaticHtml())
+        except KeyboardInterrupt:
+            log.warning("interrupted again: plots and replay skipped; the report is in %s",
+                        out)
     return report
 
 

@@ -37,8 +37,33 @@ TIMING = ("real_time_factor", "wall_s")
 
 
 def parse_values(text: str) -> list:
-    """'0.5,1,2' -> [0.5, 1, 2] (each read as YAML)."""
-    return [yaml.safe_load(v) for v in text.split(",") if v.strip()]
+    """'0.5,1,2' -> [0.5, 1, 2], each read as YAML; commas inside brackets belong to the
+    value ('[0,0,0.08,0],[0.1,0,0.08,0]' is two lists).
+
+    Raises:
+        ValueError: a value that is not YAML, or unbalanced brackets (says which).
+    """
+    values, depth, start = [], 0, 0
+    for i, ch in enumerate(text + ","):
+        if ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+            if depth < 0:
+                raise ValueError(f"{text!r}: a closing bracket without its opening one")
+        elif ch == "," and depth == 0:
+            piece = text[start:i]
+            start = i + 1
+            if not piece.strip():
+                continue
+            try:
+                values.append(yaml.safe_load(piece))
+            except yaml.YAMLError as e:
+                raise ValueError(f"{piece.strip()!r} is not a YAML value: "
+                                 f"{str(e).splitlines()[0]}") from None
+    if depth != 0:
+        raise ValueError(f"{text!r}: unbalanced brackets")
+    return values
 
 
 def grid_points(params: dict[str, Sequence], seeds: Iterable[int] = (0,)) -> list[dict]:
@@ -135,7 +160,8 @@ def run_sweep(points: list[dict], out: str | Path, duration: float = 30.0,
         from endo_drake.vision.segmentation import Segmenter
         Segmenter.load(weights)  # a missing or corrupt file fails here, once
         settings["weights"] = str(Path(weights).resolve())
-    done = {r["id"]: r for r in _read_table(table)} if resume else {}
+    # a resumed sweep keeps the points that ran and runs the failed ones again
+    done = {r["id"]: r for r in _read_table(table) if not r.get("error")} if resume else {}
     todo = [p for p in points if point_id(p, settings) not in done]
     rows = list(done.values())
     t0 = time.perf_counter()
@@ -152,7 +178,12 @@ def run_sweep(points: list[dict], out: str | Path, duration: float = 30.0,
     if scheduler:
         from distributed import Client
         from distributed import as_completed as dask_completed
-        with Client(scheduler) as client:
+        try:
+            client = Client(scheduler, timeout=10)
+        except (OSError, TimeoutError) as e:
+            raise ConnectionError(f"cannot reach the Dask scheduler at {scheduler}: "
+                                  f"{type(e).__name__}: {e}") from None
+        with client:
             futures = client.map(run_point, todo, settings=settings, pure=False)
             for future in dask_completed(futures):
                 record(future.result())

@@ -248,3 +248,17 @@ def test_ctrl_c_stops_cleanly_and_still_reports(tmp_path):
                       replay=False, plots=False)
     assert report["interrupted"] and 0.3 < report["sim_time_s"] < 1.5
     assert json.loads((tmp_path / "report.json").read_text())["interrupted"] is True
+
+
+def test_a_second_ctrl_c_while_plotting_keeps_the_report(tmp_path, monkeypatch):
+    """Issue 29, item 8: a second Ctrl-C while the plots were drawn gave a traceback; the
+    report is written before the pictures, and the interrupt skips only them."""
+    from endo_drake import simulate as sim_module
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(sim_module, "write_plots", interrupted)
+    report = sim_module.simulate(load_scenario("default"), 0.5, tmp_path, oracle="oracle-3d",
+                                 plant="ideal", progress=False, replay=False, plots=True)
+    assert report["sim_time_s"] == pytest.approx(0.5)
+    assert json.loads((tmp_path / "report.json").read_text())["sim_time_s"] == pytest.approx(0.5)

@@ -101,3 +101,39 @@ def test_summary_plot_of_a_field_of_names(tmp_path):
             for m, a, c in (("hybrid", 0.8, 1.0), ("pbvs", 0.7, ""), ("hybrid", 0.9, 2.0))]
     path = sweep.summary_plots(rows, tmp_path)
     assert path == tmp_path / "sweep.png" and path.stat().st_size > 1000
+
+
+def test_list_values_and_bad_yaml(capsys):
+    """Issue 29, item 8: list values could not be given (the commas split them), bad YAML
+    gave a traceback."""
+    assert sweep.parse_values("[-0.45,0,0.08,0],[0.1,0,0.08,0]") == [[-0.45, 0, 0.08, 0],
+                                                                     [0.1, 0, 0.08, 0]]
+    with pytest.raises(ValueError, match="unbalanced brackets"):
+        sweep.parse_values("[1,2")
+    with pytest.raises(ValueError, match="is not a YAML value"):
+        sweep.parse_values("a: b: c")
+    assert main(["sweep", "--param", "servo.gain_per_s=[1", "--out", "/tmp/never"]) == 2
+    assert "--param servo.gain_per_s: '[1': unbalanced brackets" in capsys.readouterr().err
+
+
+def test_resume_runs_the_failed_points_again(tmp_path):
+    """Issue 29, item 8: error rows were never retried on resume."""
+    points = [{"overrides": {**SHORT, "servo.gain_per_s": g}, "seed": 0} for g in (0.5, 1.0)]
+    sweep.run_sweep(points, tmp_path, duration=1.0, workers=1, progress=False)
+    table = tmp_path / "results.csv"
+    rows = list(_rows(table).values())
+    rows[0]["error"] = "RuntimeError: a worker died"  # as a crashed point leaves it
+    with open(table, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    again = sweep.run_sweep(points, tmp_path, duration=1.0, workers=1, progress=False)
+    assert len(again) == 2 and not any(r["error"] for r in again)
+    assert not any(r["error"] for r in _rows(table).values())
+
+
+def test_an_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
+    pytest.importorskip("distributed")
+    assert main(["sweep", "--param", "servo.gain_per_s=1", "--duration", "1",
+                 "--scheduler", "tcp://127.0.0.1:9", "--out", str(tmp_path)]) == 2
+    assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in capsys.readouterr().err
