@@ -252,6 +252,7 @@ class ClosedLoop:
     driver: Diagram | None = None  # the simulated robot driver (hardware loops)
     lcm: object | None = None  # the DrakeLcm of the hardware link
     session: object | None = None  # the SessionRecorder of a recorded hardware loop
+    camera: CameraModel | None = None  # the rectified left camera of the controller's images
 
     def supervisor(self) -> SupervisorSystem:
         return self.controller.GetSubsystemByName("supervisor")
@@ -379,4 +380,4 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
     diagram = builder.Build()
     diagram.set_name("closed_loop")
     return ClosedLoop(diagram, station, controller, recorder, scenario, oracle, meshcat,
-                      driver, lcm, session)
+                      driver, lcm, session, camera)

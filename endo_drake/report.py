@@ -25,8 +25,11 @@ from endo_drake.supervision import (
 )
 from endo_drake.vision.metrics import DetectionCounts, count_tips
 
-__all__ = ["MeasurementRecord", "RunLog", "Sample", "compute_report", "corrections",
-           "zone_presence"]
+__all__ = ["MeasurementRecord", "RunLog", "Sample", "belief_report", "compute_report",
+           "corrections", "false_corrections", "zone_presence"]
+
+#: an estimate with an age at or above this (s) was never measured (systems.estimator.NEVER)
+_NEVER_S = 1.0e8
 
 
 @dataclasses.dataclass
@@ -127,6 +130,90 @@ def localization_counts(log: RunLog) -> DetectionCounts:
             continue
         count_tips(counts, [xy for _, xy in m.tips], [xy for _, xy in truth], m.image_size)
     return counts
+
+
+def false_corrections(times: np.ndarray, image: list[Zone | None], depth: list[Zone | None],
+                      transitions: list[tuple[float, str]], window_s: float = 0.5
+                      ) -> dict[str, int]:
+    """Corrections the supervisor started ("... zone C entered" transitions at time t) that
+    the truth does not confirm: the true tracked point was not in that group's zone C at any
+    sample within window_s of t. {"image": n, "depth": n}."""
+    out = {"image": 0, "depth": 0}
+    for t, cause in transitions:
+        if "zone C entered" not in cause:
+            continue
+        near = np.flatnonzero(np.abs(times - t) <= window_s)
+        for group, zones_ in (("image", image), ("depth", depth)):
+            if group in cause and not any(zones_[k] is Zone.C for k in near):
+                out[group] += 1
+    return out
+
+
+def _estimated_tracked(sample: Sample) -> np.ndarray | None:
+    """The tracked point of the EKF's estimates in {c} (None: not estimated)."""
+    e = np.asarray(sample.estimates, float)
+    left = e[0:3] if e[3] < _NEVER_S else None
+    right = e[4:7] if e[7] < _NEVER_S else None
+    s, _ = tracked_point(sample.target, left, right, sample.dominance)
+    return s
+
+
+def belief_report(log: RunLog, config: SupervisorConfig,
+                  transitions: list[tuple[float, str]] = (),
+                  intrinsics: tuple[float, float, float, float] | None = None,
+                  outlier_px: float = 10.0, moving_m_s: float = 0.001) -> dict:
+    """What the loop believed against the truth (issue 28):
+    - false_corrections: corrections whose zone-C trigger the truth does not confirm;
+    - estimate_error: the EKF's tracked point against the true one while the tool is in
+      view, px in the image (with `intrinsics` fx, fy, cx, cy) and mm in depth, median/p95;
+    - scope_path_m / scope_motion_s: the scope tip's path length and the time it moved faster
+      than moving_m_s;
+    - measurement_outliers: the share of measured tips farther than outlier_px from every
+      true tip of their side at capture."""
+    samples = log.samples
+    t = np.array([s.t for s in samples])
+    image, depth = zones(samples, config)
+    px, mm = [], []
+    for sample in samples:
+        truth, est = tracked_truth(sample), _estimated_tracked(sample)
+        if truth is None or est is None or truth[2] <= 0.0 or est[2] <= 0.0:
+            continue
+        mm.append(1e3 * abs(est[2] - truth[2]))
+        if intrinsics is not None:
+            fx, fy, cx, cy = intrinsics
+            a = np.array([fx * truth[0] / truth[2] + cx, fy * truth[1] / truth[2] + cy])
+            b = np.array([fx * est[0] / est[2] + cx, fy * est[1] / est[2] + cy])
+            px.append(float(np.linalg.norm(a - b)))
+
+    def stats(x):
+        return (float(np.median(x)), float(np.percentile(x, 95))) if x else (None, None)
+
+    p = np.array([s.tip_I for s in samples])
+    step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    dt = np.diff(t)
+    moving = step > moving_m_s * np.maximum(dt, 1e-12)
+    measured = outliers = 0
+    for m in log.measurements:
+        truth = log.truth_at_capture.get(round(m.capture_time, 6))
+        if truth is None:
+            continue
+        for side, xy in m.tips:
+            measured += 1
+            same = [q for s_, q in truth if s_ == side]
+            if not same or min(np.hypot(xy[0] - q[0], xy[1] - q[1]) for q in same) > \
+                    outlier_px:
+                outliers += 1
+    (px_med, px_p95), (mm_med, mm_p95) = stats(px), stats(mm)
+    return {
+        "false_corrections": false_corrections(t, image, depth, list(transitions)),
+        "estimate_error": {"image_px_median": px_med, "image_px_p95": px_p95,
+                           "depth_mm_median": mm_med, "depth_mm_p95": mm_p95,
+                           "samples": len(mm)},
+        "scope_path_m": float(np.sum(step)),
+        "scope_motion_s": float(np.sum(dt[moving])),
+        "measurement_outliers": {"share": outliers / measured if measured else 0.0,
+                                 "tips": measured, "within_px": outlier_px},
+    }
 
 
 def compute_report(log: RunLog, config: SupervisorConfig, speed_limit: float,

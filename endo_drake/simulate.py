@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from endo_drake.diagram import ORACLES, MakeClosedLoop
-from endo_drake.report import compute_report, tracked_truth
+from endo_drake.report import belief_report, compute_report, tracked_truth
 from endo_drake.scenario import Scenario
 from endo_drake.supervision import Target, TrackTool
 from endo_drake.systems.supervisor import TimedInstruction
@@ -154,6 +154,11 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
                 counts[name] = dict(sub.estimator_state(context).counts)
             else:
                 counts[name] = dict(sub.counts)
+    camera = loop.camera
+    report.update(belief_report(
+        loop.recorder.log, config,
+        [(tr.time, tr.cause) for tr in stage.supervisor.transitions],
+        None if camera is None else (camera.fx, camera.fy, camera.cx, camera.cy)))
     report.update({
         "real_time_factor": sim_time / wall if wall > 0 else float("inf"),
         "wall_time_s": wall,
@@ -335,6 +340,7 @@ def summary(report: dict) -> str:
         f"tracked tip out of view: {report['time_lost_s']:.1f} s",
         f"localization: precision {loc['precision']:.3f}, recall {loc['recall']:.3f} over "
         f"{report['measurements']['frames']} measurements {report['measurements']['status']}",
+        *_belief_lines(report),
         f"max tip speed {1000 * report['max_tip_speed_m_s']:.1f} mm/s, max RCM deviation "
         f"{1000 * report['max_rcm_deviation_m']:.3f} mm, safety violations "
         f"{report['safety_violations']}",
@@ -343,6 +349,24 @@ def summary(report: dict) -> str:
     for m in report["mode_changes"][:40]:
         lines.append(f"  {m['t']:7.2f} s  {m['from']:>14} -> {m['to']:<14} {m['cause']}")
     return "\n".join(lines)
+
+
+def _belief_lines(report: dict) -> list[str]:
+    """The summary's lines of what the loop believed against the truth (belief_report)."""
+    if "false_corrections" not in report:
+        return []
+    fc, ee = report["false_corrections"], report["estimate_error"]
+
+    def mm(v):
+        return "n/a" if v is None else f"{v:.1f}"
+    return [f"corrections the truth does not confirm: image {fc['image']}, depth "
+            f"{fc['depth']}; estimate error: depth {mm(ee['depth_mm_median'])} mm median, "
+            f"{mm(ee['depth_mm_p95'])} p95; image {mm(ee['image_px_median'])} px median, "
+            f"{mm(ee['image_px_p95'])} p95",
+            f"scope path {1000 * report['scope_path_m']:.0f} mm, moving "
+            f"{report['scope_motion_s']:.1f} s; measured tips more than "
+            f"{report['measurement_outliers']['within_px']:.0f} px from the truth: "
+            f"{100 * report['measurement_outliers']['share']:.0f} %"]
 
 
 def write_plots(run_log, config, scenario: Scenario, report: dict, out: Path) -> None:

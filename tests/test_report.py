@@ -90,3 +90,32 @@ def test_localization_against_the_truth_at_capture():
 def test_report_needs_samples():
     with pytest.raises(ValueError, match="fewer than two samples"):
         compute_report(RunLog(samples=[sample(0.0, point(0.1))]), CONFIG, 0.02, 0.001)
+
+
+def test_belief_against_truth_counts_unconfirmed_corrections_and_estimate_errors():
+    """Issue 28: a correction the truth does not call for (the estimate left zone C while
+    the tracked tip stayed in A) counts as false; one the truth confirms does not; the
+    estimate's error, the scope's path and the measured outliers are measured."""
+    from endo_drake.report import belief_report
+    fr = [0.1] * 5 + [0.8, 0.9, 0.3, 0.1, 0.1]  # truth: A for 5 s, then C at t = 5-6
+    samples = []
+    for i, f in enumerate(fr):
+        s = sample(float(i), point(f), tip_x=0.002 * i if i < 4 else 0.006)
+        est = point(f, depth_error=0.004)  # the EKF 4 mm deeper than the truth
+        s.estimates = np.array([0.0, 0.0, 0.0, 1e9, *est, 0.1])
+        samples.append(s)
+    log = RunLog(samples=samples, measurements=[
+        MeasurementRecord(1.0, 0.9, 1, "ok", [("right", (100.0, 100.0))], (480, 640)),
+        MeasurementRecord(2.0, 1.9, 2, "ok", [("right", (150.0, 100.0))], (480, 640))],
+        truth_at_capture={0.9: [("right", (104.0, 100.0))], 1.9: [("right", (104.0, 100.0))]})
+    transitions = [(2.0, "image zone C entered"), (5.2, "image zone C entered"),
+                   (3.0, "depth zone C entered"), (8.0, "zone A reached")]
+    b = belief_report(log, CONFIG, transitions, intrinsics=(500.0, 500.0, 320.0, 240.0))
+    assert b["false_corrections"] == {"image": 1, "depth": 1}
+    assert b["estimate_error"]["depth_mm_median"] == pytest.approx(4.0)
+    assert b["estimate_error"]["samples"] == 10
+    # the same image direction 4 mm deeper: the projection moves by at most a pixel or so
+    assert b["estimate_error"]["image_px_median"] < 5.0
+    assert b["scope_path_m"] == pytest.approx(0.006)
+    assert b["scope_motion_s"] == pytest.approx(3.0)  # moving 2 mm/s for 3 s, then still
+    assert b["measurement_outliers"]["share"] == pytest.approx(0.5)  # 46 px off, 4 px off
