@@ -31,6 +31,7 @@ CHI2_3DOF_999 = 16.266
 __all__ = [
     "CHI2_3DOF_999",
     "MIN_DEPTH_M",
+    "SIDES",
     "EKFNoise",
     "EstimatorState",
     "TipEKF",
@@ -342,6 +343,8 @@ class TipEKF:
 
 #: an estimate closer to the camera than this (m) is not a tip: the filter restarts
 MIN_DEPTH_M = 0.005
+#: the instruments' sides, one filter each
+SIDES = ("left", "right")
 
 
 @dataclasses.dataclass

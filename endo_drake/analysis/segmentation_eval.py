@@ -20,6 +20,7 @@ import numpy as np
 
 from endo_drake.paths import REALDATA_DIR
 from endo_drake.vision.datasets import Pair, find_pairs, iter_pairs
+from endo_drake.vision.metrics import merge_close_tips
 from endo_drake.vision.segmentation import Segmenter
 
 __all__ = ["TIP_TOLERANCE_PX_AT_720", "evaluate_folder", "format_table", "inference_ms", "main",
@@ -35,22 +36,6 @@ TIP_TOLERANCE_PX_AT_720 = 20.0  # a tip is correct within 20 px at a 720 px wide
 class _Tool:
     side: str
     tips: tuple[tuple[float, float], ...]
-
-
-def merge_close_tips(tips, radius: float) -> list[tuple[float, float]]:
-    """The tips of one instrument with those closer than `radius` to each other merged into
-    their mean (closed jaws are one tip), in order."""
-    out: list[list[tuple[float, float]]] = []
-    for t in tips:
-        t = (float(t[0]), float(t[1]))
-        for group in out:
-            cx, cy = np.mean(group, axis=0)
-            if np.hypot(t[0] - cx, t[1] - cy) < radius:
-                group.append(t)
-                break
-        else:
-            out.append([t])
-    return [tuple(float(v) for v in np.mean(g, axis=0)) for g in out]
 
 
 def read_tips(path: str | Path) -> dict[str, list[_Tool]]:

@@ -14,13 +14,12 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
-from endo_drake.estimation import MIN_DEPTH_M, EstimatorState
+from endo_drake.estimation import MIN_DEPTH_M, SIDES, EstimatorState
 from endo_drake.measurement import StageTiming, TipMeasurements
 
 __all__ = ["MIN_DEPTH_M", "NEVER", "SIDES", "EstimatorState", "TipEstimator", "unpack_estimates"]
 
 NEVER = 1.0e9
-SIDES = ("left", "right")
 
 
 def unpack_estimates(v: np.ndarray) -> dict[str, tuple[np.ndarray, float]]:
@@ -62,8 +61,8 @@ class TipEstimator(LeafSystem):
         R_ci = self._inputs[2].Eval(context).rotation().inverse().matrix()
         m = self._inputs[0].Eval(context)
         est.step(twist, R_ci, m.frame, {tool.side: tool.measurement for tool in m.tools})
-        out = []
+        out, estimates = [], est.estimates()
         for side in SIDES:
-            e = est.estimates()[side]
+            e = estimates[side]
             out += [0.0, 0.0, 0.0, NEVER] if e is None else [*e[0], min(e[1], NEVER)]
         state.get_mutable_discrete_state(self._out).SetFromVector(out)

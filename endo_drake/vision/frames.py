@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["IMAGE_SUFFIXES", "FrameSourceError", "count_frames", "read_frames"]
+__all__ = ["IMAGE_SUFFIXES", "FrameSourceError", "count_frames", "image_paths", "read_frames"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -18,7 +18,9 @@ class FrameSourceError(ValueError):
     """A path that is not an image, a folder of images, a glob or a readable video."""
 
 
-def _image_paths(spec: str) -> list[Path] | None:
+def image_paths(spec: str) -> list[Path] | None:
+    """The images `spec` names, sorted by name: a folder's, one image's, a glob's (None: it
+    names none of these, e.g. a video)."""
     p = Path(spec)
     if p.is_dir():
         return sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
@@ -31,7 +33,7 @@ def _image_paths(spec: str) -> list[Path] | None:
 
 def count_frames(spec: str) -> int | None:
     """How many frames `spec` has (None when a video does not say)."""
-    paths = _image_paths(spec)
+    paths = image_paths(spec)
     if paths is not None:
         return len(paths)
     cap = cv2.VideoCapture(spec)
@@ -46,7 +48,7 @@ def read_frames(spec: str, flags: int = cv2.IMREAD_COLOR) -> Iterator[tuple[str,
     Raises:
         FrameSourceError: nothing readable at `spec` (says which), or an unreadable image file.
     """
-    paths = _image_paths(spec)
+    paths = image_paths(spec)
     if paths is not None:
         if not paths:
             raise FrameSourceError(f"{spec}: no images ({', '.join(IMAGE_SUFFIXES)}) found")

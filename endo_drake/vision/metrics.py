@@ -16,7 +16,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 __all__ = ["DetectionCounts", "box_iou", "box_side", "count_tips", "evaluate_frames",
-           "match_frame"]
+           "match_frame", "merge_close_tips"]
 
 Point = tuple[float, float]
 
@@ -157,3 +157,19 @@ def _sides_right(pred, truth) -> bool:
                       if p.tips and t.tips else 1e9 for t in truth] for p in pred])
     rows, cols = linear_sum_assignment(cost)
     return all(pred[r].side == truth[c].side for r, c in zip(rows, cols, strict=True))
+
+
+def merge_close_tips(tips, radius: float) -> list[tuple[float, float]]:
+    """The tips of one instrument with those closer than `radius` to each other merged into
+    their mean (closed jaws are one tip), in order."""
+    out: list[list[tuple[float, float]]] = []
+    for t in tips:
+        t = (float(t[0]), float(t[1]))
+        for group in out:
+            cx, cy = np.mean(group, axis=0)
+            if np.hypot(t[0] - cx, t[1] - cy) < radius:
+                group.append(t)
+                break
+        else:
+            out.append([t])
+    return [tuple(float(v) for v in np.mean(g, axis=0)) for g in out]

@@ -16,7 +16,6 @@ down, z forward), metres. Pure numpy/OpenCV/torch; no Drake.
 from __future__ import annotations
 
 import dataclasses
-import glob
 import json
 import math
 import time
@@ -26,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from endo_drake.estimation import EstimatorState, TipEKF
+from endo_drake.estimation import SIDES, EstimatorState, TipEKF
 from endo_drake.vision.frame_to_measurement import (
     NOISE_STATUS,
     FrameToMeasurement,
@@ -35,7 +34,8 @@ from endo_drake.vision.frame_to_measurement import (
     StereoIntrinsics,
     tip_measurements,
 )
-from endo_drake.vision.frames import IMAGE_SUFFIXES, FrameSourceError
+from endo_drake.vision.frames import IMAGE_SUFFIXES, FrameSourceError, image_paths
+from endo_drake.vision.metrics import merge_close_tips
 from endo_drake.vision.overlay import SIDE_COLORS
 from endo_drake.vision.preprocess import InterleavedRectifier, StereoCalibration
 
@@ -55,7 +55,6 @@ __all__ = [
 #: jaw tips of one instrument closer than this fraction of the frame width are one tip
 #: (closed jaws; the loop's MERGE_FRACTION)
 CLOSED_JAWS_FRACTION = 0.025
-SIDES = ("left", "right")
 
 
 class TrackError(ValueError):
@@ -78,14 +77,7 @@ class _FrameReader:
     def __init__(self, spec: str) -> None:
         self.spec = str(spec)
         p = Path(self.spec)
-        self.paths: list[Path] | None = None
-        if p.is_dir():
-            self.paths = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
-        elif p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES:
-            self.paths = [p]
-        elif any(ch in self.spec for ch in "*?["):
-            self.paths = sorted(Path(q) for q in glob.glob(self.spec)
-                                if Path(q).suffix.lower() in IMAGE_SUFFIXES)
+        self.paths = image_paths(self.spec)
         if self.paths is not None:
             if not self.paths:
                 raise FrameSourceError(f"{self.spec}: no images ({', '.join(IMAGE_SUFFIXES)}) "
@@ -264,21 +256,6 @@ def _r(v: float, n: int = 2) -> float:
     return round(float(v), n)
 
 
-def merge_jaws(tips: list[tuple[float, float]], radius: float) -> list[tuple[float, float]]:
-    """Jaw tips closer than `radius` px merged into their mean (closed jaws are one tip)."""
-    out: list[list[tuple[float, float]]] = []
-    for t in tips:
-        for group in out:
-            c = np.mean(group, axis=0)
-            if math.hypot(t[0] - c[0], t[1] - c[1]) < radius:
-                group.append(t)
-                break
-        else:
-            out.append([t])
-    return [(float(np.mean([g[0] for g in grp])), float(np.mean([g[1] for g in grp])))
-            for grp in out]
-
-
 class Tracker:
     """Frames -> FrameRecords, the loop's perception path.
 
@@ -314,10 +291,11 @@ class Tracker:
         self._shape: tuple[int, int] | None = None
 
     def _views(self, frame: StereoFrame):
-        """(views, left square inputs) of a frame, checking its size against the first."""
+        """(views, left square inputs, the rectified left view or None for interleaved grabs)
+        of a frame, checking its right view and calibration."""
         if self.rectifier is not None:
             return InterleavedViews(frame.left, self.rectifier), \
-                self.f2m.interleaved_square(frame.left)
+                self.f2m.interleaved_square(frame.left), None
         left, right = frame.left, frame.right
         if right is not None and right.shape != left.shape:
             raise TrackError(f"right view {right.shape[1]}x{right.shape[0]} differs from the "
@@ -329,16 +307,14 @@ class Tracker:
                                  f"{left.shape[1]}x{left.shape[0]}")
             if right is not None:
                 left, right = self.calibration.rectify(left, right)
-        self._left_view = left
-        return RectifiedPair(left, right), self.f2m.left_square(left)
+        return RectifiedPair(left, right), self.f2m.left_square(left), left
 
     def step(self, frame: StereoFrame) -> FrameRecord:
         """Track one frame. Never raises on the frame's content: a frame that cannot be
         processed gets a status saying why, and the EKF only predicts over it."""
         t = frame.index / self.fps
         timings: dict[str, float] = {}
-        instruments, status, square, shape = [], "ok", None, None
-        self._left_view = None
+        instruments, status, square, shape, view = [], "ok", None, None, None
         measurements: dict[str, np.ndarray | None] = {}
         try:
             if frame.error:
@@ -352,7 +328,7 @@ class Tracker:
                 raise TrackError(f"frame is {img.shape[1]}x{img.shape[0]}, the video's first "
                                  f"was {self._shape[1]}x{self._shape[0]}")
             t0 = time.perf_counter()
-            views, (sq_img, crop, disc) = self._views(frame)
+            views, (sq_img, crop, disc), view = self._views(frame)
             square = self.f2m.segment(sq_img, crop, disc)
             t1 = time.perf_counter()
             result = self.f2m.localize(views, square)
@@ -363,7 +339,7 @@ class Tracker:
             for inst in result.instruments:
                 tips = [m for m in result.tips if m.side == inst.side and m.xy in inst.tips]
                 xyz = [m.position_m for m in tips]
-                groups = merge_jaws([m.xy for m in tips], radius)
+                groups = merge_close_tips([m.xy for m in tips], radius)
                 xyz_out = None
                 if tips and all(p is not None for p in xyz):
                     xyz_out = []
@@ -391,7 +367,7 @@ class Tracker:
                     estimates[side] = [_r(v, 5) for v in e[0]]
         return FrameRecord(frame.index, frame.source, t, status, instruments, estimates,
                            timings, None if square is None else square.probability,
-                           None if square is None else square.crop, self._left_view)
+                           None if square is None else square.crop, view)
 
 
 # -- overlay ---------------------------------------------------------------------------------
@@ -456,6 +432,10 @@ def _video_writer(folder: Path, size: tuple[int, int], fps: float
 
 # -- the whole run ---------------------------------------------------------------------------
 
+#: the statuses of frames that were tracked (with or without tips); others failed
+_NOT_FAILED = ("ok", "no tips", NOISE_STATUS)
+
+
 def _stats(values: list[float]) -> dict[str, float | None]:
     if not values:
         return {"median": None, "p90": None}
@@ -467,7 +447,7 @@ def summarize(records: list[FrameRecord], wall_s: float) -> dict:
     """Frames, statuses, detections per side and stage timings (ms, median and p90)."""
     statuses: dict[str, int] = {}
     for r in records:
-        key = r.status if r.status in ("ok", "no tips", NOISE_STATUS) else "failed"
+        key = r.status if r.status in _NOT_FAILED else "failed"
         statuses[key] = statuses.get(key, 0) + 1
     per_side = {s: sum(any(i["side"] == s for i in r.instruments) for r in records)
                 for s in SIDES}
@@ -478,7 +458,7 @@ def summarize(records: list[FrameRecord], wall_s: float) -> dict:
     totals = [sum(r.timings_ms.values()) for r in records if r.timings_ms]
     timing["total"] = _stats(totals)
     failed = [{"index": r.index, "source": r.source, "status": r.status} for r in records
-              if r.status not in ("ok", "no tips", NOISE_STATUS)]
+              if r.status not in _NOT_FAILED]
     return {"frames": len(records), "status": statuses,
             "frames_with_tips": statuses.get("ok", 0), "detections": per_side,
             "frames_with_3d": with_3d, "timings_ms": timing,
