@@ -205,6 +205,8 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
     builder.Connect(measurements, estimator.GetInputPort("tip_measurements"))
     builder.Connect(estimator.GetOutputPort("tip_estimates"),
                     supervisor.GetInputPort("tip_estimates"))
+    builder.Connect(estimator.GetOutputPort("tip_uncertainty"),
+                    supervisor.GetInputPort("tip_uncertainty"))
     builder.Connect(supervisor.GetOutputPort("supervisor_output"),
                     servo.GetInputPort("supervisor_output"))
     builder.ExportInput(estimator.GetInputPort("camera_twist"), "camera_twist")

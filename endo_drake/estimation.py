@@ -181,6 +181,9 @@ class TipEKF:
         self.rejected_in_a_row = 0
         self.nis = 3.0
         self.maneuver_scale = 1.0
+        #: measurements accepted since the filter last (re)started: a young track may be a
+        #: wrong tip taken at face value (the supervisor waits for a few before acting)
+        self.accepted_since_start = 0
         self.counts = {"accepted": 0, "non-finite": 0, "non-positive disparity": 0, "gate": 0,
                        "maneuver": 0, "reinitialized": 0}
 
@@ -284,6 +287,7 @@ class TipEKF:
         self.initialized = True
         self.time_since_update = 0.0
         self.rejected_in_a_row = 0
+        self.accepted_since_start = 1
 
     def update(self, z: ArrayLike) -> UpdateResult:
         """Correct with a measurement z = [u, v, d] (px). Never raises on bad data: a
@@ -337,6 +341,7 @@ class TipEKF:
         self.P = I_KH @ self.P @ I_KH.T + K @ self.R @ K.T  # Joseph form: stays symmetric PSD
         self.time_since_update = 0.0
         self.rejected_in_a_row = 0
+        self.accepted_since_start += 1
         self.counts["accepted"] += 1
         return UpdateResult(True, "updated", m2)
 
@@ -400,6 +405,12 @@ class EstimatorState:
             if ekf.initialized and not (np.all(np.isfinite(ekf.x)) and ekf.x[2] > MIN_DEPTH_M):
                 ekf.reset()  # behind (or at) the camera: not a tip; wait for a measurement
                 self.counts["non-physical"] += 1
+
+    def uncertainties(self) -> dict[str, tuple[np.ndarray, int] | None]:
+        """side -> (the covariance of s^c, 3x3 m^2; measurements accepted since its filter
+        last started), None before the side's first measurement."""
+        return {side: (ekf.P[:3, :3].copy(), int(ekf.accepted_since_start))
+                if ekf.initialized else None for side, ekf in self.filters.items()}
 
     def estimates(self) -> dict[str, tuple[np.ndarray, float] | None]:
         """side -> (s^c (m), seconds since its last accepted measurement), None before the

@@ -54,7 +54,8 @@ class Sample:
 @dataclasses.dataclass
 class MeasurementRecord:
     """A measurement as the EKF received it: when it arrived and was captured (s), its frame,
-    status, the detected jaw tips [(side, (x, y))] and the image size (h, w)."""
+    status, the detected jaw tips [(side, (x, y))], the image size (h, w) and each side's
+    measurement [(side, (u, v, d))] (px; d NaN without stereo)."""
 
     t: float
     capture_time: float
@@ -62,16 +63,21 @@ class MeasurementRecord:
     status: str
     tips: list[tuple[str, tuple[float, float]]]
     image_size: tuple[int, int]
+    points: list[tuple[str, tuple[float, float, float]]] = dataclasses.field(
+        default_factory=list)
 
 
 @dataclasses.dataclass
 class RunLog:
     """Everything a run recorded; truth_at_capture maps a capture time (rounded to 1 us) to
-    the visible true jaw tips [(side, (x, y))] in the left image."""
+    the visible true jaw tips [(side, (x, y))] in the left image, points_at_capture to the
+    true tool points {side: p in {c} (m), the mean of its jaw tips} of the sides in view."""
 
     samples: list[Sample] = dataclasses.field(default_factory=list)
     measurements: list[MeasurementRecord] = dataclasses.field(default_factory=list)
     truth_at_capture: dict[float, list] = dataclasses.field(default_factory=dict)
+    points_at_capture: dict[float, dict[str, np.ndarray]] = dataclasses.field(
+        default_factory=dict)
 
 
 def tracked_truth(sample: Sample) -> np.ndarray | None:
@@ -161,7 +167,8 @@ def _estimated_tracked(sample: Sample) -> np.ndarray | None:
 def belief_report(log: RunLog, config: SupervisorConfig,
                   transitions: list[tuple[float, str]] = (),
                   intrinsics: tuple[float, float, float, float] | None = None,
-                  outlier_px: float = 10.0, moving_m_s: float = 0.001) -> dict:
+                  outlier_px: float = 10.0, moving_m_s: float = 0.001,
+                  baseline_m: float | None = None, outlier_mm: float = 5.0) -> dict:
     """What the loop believed against the truth (issue 28):
     - false_corrections: corrections whose zone-C trigger the truth does not confirm;
     - estimate_error: the EKF's tracked point against the true one while the tool is in
@@ -169,7 +176,10 @@ def belief_report(log: RunLog, config: SupervisorConfig,
     - scope_path_m / scope_motion_s: the scope tip's path length and the time it moved faster
       than moving_m_s;
     - measurement_outliers: the share of measured tips farther than outlier_px from every
-      true tip of their side at capture."""
+      true tip of their side at capture; with `intrinsics` and `baseline_m`, also the share
+      of the sides' stereo measurements [u, v, d] whose triangulated point lies farther than
+      outlier_mm from the side's true tool point at capture ("share_3d"), and the median
+      and p95 of their depth error (mm)."""
     samples = log.samples
     t = np.array([s.t for s in samples])
     image, depth = zones(samples, config)
@@ -203,7 +213,20 @@ def belief_report(log: RunLog, config: SupervisorConfig,
             if not same or min(np.hypot(xy[0] - q[0], xy[1] - q[1]) for q in same) > \
                     outlier_px:
                 outliers += 1
+    errors_3d, depth_errors = [], []
+    if intrinsics is not None and baseline_m is not None:
+        fx, fy, cx, cy = intrinsics
+        for m in log.measurements:
+            truth3 = log.points_at_capture.get(round(m.capture_time, 6), {})
+            for side, (u, v, d) in m.points:
+                if side not in truth3 or not (np.isfinite(d) and d > 0.0):
+                    continue
+                z = baseline_m * fx / d
+                p3 = np.array([(u - cx) * z / fx, (v - cy) * z / fy, z])
+                errors_3d.append(float(np.linalg.norm(p3 - truth3[side])))
+                depth_errors.append(abs(z - float(truth3[side][2])))
     (px_med, px_p95), (mm_med, mm_p95) = stats(px), stats(mm)
+    (d_med, d_p95) = stats([1e3 * e for e in depth_errors])
     return {
         "false_corrections": false_corrections(t, image, depth, list(transitions)),
         "estimate_error": {"image_px_median": px_med, "image_px_p95": px_p95,
@@ -211,9 +234,38 @@ def belief_report(log: RunLog, config: SupervisorConfig,
                            "samples": len(mm)},
         "scope_path_m": float(np.sum(step)),
         "scope_motion_s": float(np.sum(dt[moving])),
-        "measurement_outliers": {"share": outliers / measured if measured else 0.0,
-                                 "tips": measured, "within_px": outlier_px},
+        "measurement_outliers": {
+            "share": outliers / measured if measured else 0.0, "tips": measured,
+            "within_px": outlier_px,
+            "share_3d": (sum(e > 1e-3 * outlier_mm for e in errors_3d) / len(errors_3d)
+                         if errors_3d else None),
+            "stereo_measurements": len(errors_3d), "within_mm": outlier_mm,
+            "depth_mm_median": d_med, "depth_mm_p95": d_p95},
     }
+
+
+#: the columns of measurement_rows (simulate's measurements.csv)
+MEASUREMENT_COLUMNS = ("t_s", "capture_time_s", "frame", "status", "side", "u_px", "v_px",
+                       "d_px", "true_u_px", "true_v_px", "true_d_px", "true_depth_m")
+
+
+def measurement_rows(log: RunLog, fx: float, fy: float, cx: float, cy: float,
+                     baseline_m: float) -> list[tuple]:
+    """One row (MEASUREMENT_COLUMNS) per side measured in each frame: the measurement
+    [u, v, d] (px) beside the side's true tool point at capture projected the same way
+    (NaN where that side was out of view)."""
+    rows = []
+    for m in log.measurements:
+        truth = log.points_at_capture.get(round(m.capture_time, 6), {})
+        for side, (u, v, d) in m.points:
+            p = truth.get(side)
+            if p is None or p[2] <= 0.0:
+                true = (math.nan,) * 4
+            else:
+                true = (fx * p[0] / p[2] + cx, fy * p[1] / p[2] + cy,
+                        baseline_m * fx / p[2], float(p[2]))
+            rows.append((m.t, m.capture_time, m.frame, m.status, side, u, v, d, *true))
+    return rows
 
 
 def compute_report(log: RunLog, config: SupervisorConfig, speed_limit: float,

@@ -154,6 +154,11 @@ class HysteresisConfig:
     # Depth: A is z* +- 3 cm, C starts 5 cm away from z*.
     depth_target_m: float = _field(0.03, gt=0.0, le=1.0)
     depth_violation_m: float = _field(0.05, gt=0.0, le=1.0)
+    # A correction starts on a zone C the tip estimate is sure of: beyond C's border by this
+    # many of its standard deviations (the EKF's covariance), on a track that has accepted
+    # this many measurements since it (re)started (ours: issue 28).
+    zone_c_sigma: float = _field(2.0, ge=0.0)
+    zone_c_confirmations: int = _field(3, ge=0)
 
     def _check(self, path: str) -> None:
         if self.image_target_fraction + self.image_transition_fraction > 1.0:
@@ -466,7 +471,8 @@ class Scenario:
             lost_timeout_s=sup.instruments_lost_timeout_s, grab_force_n=sup.grab_force_n,
             release_force_n=sup.release_force_n, release_time_s=sup.release_time_s,
             target=Target(sup.initial_target), dominance=sup.dominance,
-            horizon_enabled=sup.horizon_enabled)
+            horizon_enabled=sup.horizon_enabled, zone_c_sigma=h.zone_c_sigma,
+            zone_c_confirmations=h.zone_c_confirmations)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -22,7 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from endo_drake.diagram import ORACLES, MakeClosedLoop
-from endo_drake.report import belief_report, compute_report, tracked_truth
+from endo_drake.report import (
+    MEASUREMENT_COLUMNS,
+    belief_report,
+    compute_report,
+    measurement_rows,
+    tracked_truth,
+)
 from endo_drake.scenario import Scenario
 from endo_drake.supervision import Target, TrackTool
 from endo_drake.systems.supervisor import TimedInstruction
@@ -158,7 +164,8 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
     report.update(belief_report(
         loop.recorder.log, config,
         [(tr.time, tr.cause) for tr in stage.supervisor.transitions],
-        None if camera is None else (camera.fx, camera.fy, camera.cx, camera.cy)))
+        None if camera is None else (camera.fx, camera.fy, camera.cx, camera.cy),
+        baseline_m=None if camera is None else camera.baseline))
     report.update({
         "real_time_factor": sim_time / wall if wall > 0 else float("inf"),
         "wall_time_s": wall,
@@ -167,6 +174,7 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
         "mode_changes": [{"t": tr.time, "from": tr.previous.value, "to": tr.mode.value,
                           "cause": tr.cause} for tr in stage.supervisor.transitions],
         "instructions_refused": [{"t": t_, "why": why} for t_, why in stage.refused],
+        "zone_c_held_back": dict(stage.supervisor.zone_c_held_back),
         "degraded": counts,
         "loop": {"oracle": oracle or "vision", "method": method or scenario.servo.method,
                  "plant": plant, "station": "hardware+sim-driver" if hardware else "sim",
@@ -186,6 +194,8 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
         (out / "summary.txt").write_text(summary(report) + "\n")
+        if camera is not None:
+            _write_measurements(out / "measurements.csv", loop.recorder.log, camera)
         try:  # the report is written: a second Ctrl-C skips only the pictures
             if plots:
                 write_plots(loop.recorder.log, config, scenario, report, out)
@@ -351,6 +361,17 @@ def summary(report: dict) -> str:
     return "\n".join(lines)
 
 
+def _write_measurements(path: Path, run_log, camera) -> None:
+    """measurements.csv: each side's measurement beside the truth (report.measurement_rows)."""
+    import csv
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(MEASUREMENT_COLUMNS)
+        for row in measurement_rows(run_log, camera.fx, camera.fy, camera.cx, camera.cy,
+                                    camera.baseline):
+            w.writerow([f"{x:.4f}" if isinstance(x, float) else x for x in row])
+
+
 def _belief_lines(report: dict) -> list[str]:
     """The summary's lines of what the loop believed against the truth (belief_report)."""
     if "false_corrections" not in report:
@@ -366,7 +387,17 @@ def _belief_lines(report: dict) -> list[str]:
             f"scope path {1000 * report['scope_path_m']:.0f} mm, moving "
             f"{report['scope_motion_s']:.1f} s; measured tips more than "
             f"{report['measurement_outliers']['within_px']:.0f} px from the truth: "
-            f"{100 * report['measurement_outliers']['share']:.0f} %"]
+            f"{100 * report['measurement_outliers']['share']:.0f} %" + _outliers_3d(
+                report['measurement_outliers'])]
+
+
+def _outliers_3d(o: dict) -> str:
+    """The summary's words on the stereo measurements against the truth (or nothing)."""
+    if o.get("share_3d") is None:
+        return ""
+    return (f"; stereo measurements more than {o['within_mm']:g} mm off: "
+            f"{100 * o['share_3d']:.0f} % of {o['stereo_measurements']} (depth error "
+            f"{o['depth_mm_median']:.1f} mm median, {o['depth_mm_p95']:.1f} p95)")
 
 
 def write_plots(run_log, config, scenario: Scenario, report: dict, out: Path) -> None:

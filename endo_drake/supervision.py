@@ -62,9 +62,11 @@ __all__ = [
     "horizon_angle",
     "horizon_roll_rate",
     "image_radius_fraction",
+    "image_radius_fraction_std",
     "image_zone",
     "parse_instruction",
     "tracked_point",
+    "zone_seen",
 ]
 
 
@@ -104,6 +106,33 @@ def depth_zone(depth_error: float, target: float = 0.03, violation: float = 0.05
     if e <= target:
         return Zone.A
     return Zone.B if e <= violation else Zone.C
+
+
+def image_radius_fraction_std(s: ArrayLike, covariance: np.ndarray, image_radius: float
+                              ) -> float:
+    """The standard deviation of image_radius_fraction(s) for a covariance of s (3x3, m^2),
+    to first order (at the image centre: along the most uncertain image direction)."""
+    x, y, z = np.asarray(s, dtype=float)
+    covariance = np.asarray(covariance, float)
+    if not (z > 0.0 and np.all(np.isfinite(covariance))):
+        return float("inf")
+    J = np.array([[1.0 / z, 0.0, -x / z**2], [0.0, 1.0 / z, -y / z**2]])  # d(x/z, y/z)/ds
+    C = J @ covariance @ J.T
+    q = np.array([x / z, y / z])
+    r = float(np.hypot(*q))
+    var = float(q @ C @ q) / r**2 if r > 1e-9 else float(np.linalg.eigvalsh(C)[-1])
+    return float(np.sqrt(max(var, 0.0)) / image_radius)
+
+
+def zone_seen(zone: Zone | None, excess_sigma: float, sigma: float, confirmed: bool = True
+              ) -> Zone | None:
+    """The zone the hysteresis acts on: C only when the point lies beyond C's border by at
+    least `sigma` of its standard deviations (`excess_sigma`: its distance past the border in
+    standard deviations) and its track is confirmed; an uncertain C counts as B (it neither
+    starts nor ends a correction)."""
+    if zone is Zone.C and not (confirmed and excess_sigma >= sigma):
+        return Zone.B
+    return zone
 
 
 class Hysteresis:
@@ -305,6 +334,13 @@ def tracked_point(target: Target, s_left: np.ndarray | None, s_right: np.ndarray
     return None, "both missing"
 
 
+def _excess(distance: float, std: float) -> float:
+    """A distance past a zone's border in standard deviations (inf for a certain point)."""
+    if not np.isfinite(std):
+        return -np.inf
+    return distance / std if std > 0.0 else (np.inf if distance >= 0.0 else -np.inf)
+
+
 # ---------------------------------------------------------------------------------------------
 # Horizon
 
@@ -379,7 +415,13 @@ class Mode(enum.Enum):
 
 @dataclasses.dataclass(frozen=True)
 class SupervisorConfig:
-    """Zones, timeouts and instruction limits (scenario: hysteresis, supervision, servo)."""
+    """Zones, timeouts and instruction limits (scenario: hysteresis, supervision, servo).
+
+    zone_c_sigma: a correction starts only on a zone C the estimate is sure of, beyond C's
+    border by this many standard deviations of the estimate (its covariance, where the
+    estimator gives one); zone_c_confirmations: and only on tracks that have accepted this
+    many measurements since they (re)started. Below either, C counts as B.
+    """
 
     image_radius: float = float(np.tan(np.deg2rad(60.0)))  # tan(FoV / 2), normalized units
     image_target_fraction: float = 0.4
@@ -398,8 +440,16 @@ class SupervisorConfig:
     target: Target = Target.RIGHT
     dominance: float = 0.5
     horizon_enabled: bool = True
+    zone_c_sigma: float = 2.0
+    zone_c_confirmations: int = 3
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.zone_c_sigma) and self.zone_c_sigma >= 0.0):
+            raise ValueError(f"SupervisorConfig.zone_c_sigma must be >= 0, got "
+                             f"{self.zone_c_sigma}")
+        if self.zone_c_confirmations < 0:
+            raise ValueError(f"SupervisorConfig.zone_c_confirmations must be >= 0, got "
+                             f"{self.zone_c_confirmations}")
         if not 0.0 < self.zoom_min_m <= self.z_star_m <= self.zoom_max_m:
             raise ValueError(f"SupervisorConfig: need 0 < zoom_min_m <= z_star_m <= zoom_max_m, "
                              f"got {self.zoom_min_m}, {self.z_star_m}, {self.zoom_max_m}")
@@ -413,10 +463,14 @@ class SupervisorConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TipObservation:
-    """A tip estimate: position s^c (m) and the time since it was last measured (s)."""
+    """A tip estimate: position s^c (m), the time since it was last measured (s), and, where
+    the estimator gives them, the covariance of s^c (3x3, m^2) and how many measurements its
+    track has accepted since it last started (None: unknown, taken as certain)."""
 
     position: np.ndarray
     age_s: float = 0.0
+    covariance: np.ndarray | None = None
+    accepted: int | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -493,6 +547,9 @@ class Supervisor:
         self._grabbed = False
         #: tip estimates with a non-finite or malformed position, ignored
         self.bad_inputs = 0
+        #: steps whose estimate was in a group's zone C but not surely (zone_seen): no
+        #: correction started
+        self.zone_c_held_back = {"image": 0, "depth": 0}
 
     def __deepcopy__(self, memo) -> Supervisor:
         # Drake copies abstract state at every update: share the frozen config and
@@ -501,6 +558,7 @@ class Supervisor:
         new.__dict__.update(self.__dict__)
         new.image, new.depth = copy.copy(self.image), copy.copy(self.depth)
         new.transitions = list(self.transitions)
+        new.zone_c_held_back = dict(self.zone_c_held_back)
         memo[id(self)] = new
         return new
 
@@ -616,21 +674,39 @@ class Supervisor:
             if p.size != 3 or not np.all(np.isfinite(p)) or not np.isfinite(o.age_s):
                 self.bad_inputs += 1  # a broken estimate counts as no estimate
                 continue
-            valid[side] = TipObservation(p, float(o.age_s))
+            P = None if o.covariance is None else np.asarray(o.covariance, dtype=float)
+            if P is not None and (P.shape != (3, 3) or not np.all(np.isfinite(P))):
+                self.bad_inputs += 1
+                P = np.full((3, 3), np.inf)  # a broken covariance: as uncertain as can be
+            valid[side] = TipObservation(p, float(o.age_s), P, o.accepted)
             if self.target is Target.BETWEEN or self.target.value == side:
                 self._last_measured_t = max(self._last_measured_t, t - o.age_s)
         fresh = {k: o.position for k, o in valid.items() if o.age_s <= c.max_gap_s}
         s, source = tracked_point(self.target, fresh.get("left"), fresh.get("right"),
                                   self.dominance)
+        weights = self._weights(fresh)
         if self._last_measured_t == -np.inf:
             self._last_measured_t = t  # nothing measured yet: the lost clock starts now
         lost_for = t - self._last_measured_t
 
-        image_z = depth_z = None
+        image_z = depth_z = image_seen = depth_seen = None
         if s is not None:
-            image_z = image_zone(image_radius_fraction(s, c.image_radius),
-                                 c.image_target_fraction, c.image_transition_fraction)
+            r = image_radius_fraction(s, c.image_radius)
+            image_z = image_zone(r, c.image_target_fraction, c.image_transition_fraction)
             depth_z = depth_zone(s[2] - self.z_star, c.depth_target_m, c.depth_violation_m)
+            # A correction starts on a zone C the estimate is sure of: beyond the border by
+            # zone_c_sigma of its standard deviations, on a track past its first few
+            # measurements (a re-acquired tip is not taken at face value).
+            P, confirmed = self._tracked_uncertainty(valid, weights)
+            image_seen = zone_seen(image_z, _excess(
+                r - c.image_target_fraction - c.image_transition_fraction,
+                image_radius_fraction_std(s, P, c.image_radius)), c.zone_c_sigma, confirmed)
+            depth_seen = zone_seen(depth_z, _excess(
+                abs(s[2] - self.z_star) - c.depth_violation_m, float(np.sqrt(P[2, 2]))),
+                c.zone_c_sigma, confirmed)
+            for group, nominal, seen in (("image", image_z, image_seen),
+                                         ("depth", depth_z, depth_seen)):
+                self.zone_c_held_back[group] += int(nominal is Zone.C and seen is not Zone.C)
 
         if self.mode in (Mode.HOLDING, Mode.TRACKING, Mode.STALE):
             if s is None and lost_for > c.lost_timeout_s:
@@ -640,8 +716,8 @@ class Supervisor:
                 self._set_mode(t, Mode.STALE, f"no estimate of the {self.target.value} target "
                                               f"measured within {c.max_gap_s:g} s ({source})")
             else:
-                image_on = self.image.step(image_z)
-                depth_on = self.depth.step(depth_z)
+                image_on = self.image.step(image_seen)
+                depth_on = self.depth.step(depth_seen)
                 which = " and ".join(n for n, on in (("image", image_on), ("depth", depth_on))
                                      if on)
                 if self.mode is Mode.STALE:
@@ -657,6 +733,29 @@ class Supervisor:
             image_active=self.image.active, depth_active=self.depth.active, target=self.target,
             dominance=self.dominance, z_star_m=self.z_star, source=source,
             horizon_enabled=self.horizon_enabled)
+
+    def _weights(self, fresh: dict[str, np.ndarray]) -> dict[str, float]:
+        """The sides that make the tracked point and their weights (as tracked_point)."""
+        if self.target is not Target.BETWEEN:
+            side = self.target.value
+            return {side: 1.0} if side in fresh else {}
+        if "left" in fresh and "right" in fresh:
+            return {"left": 1.0 - self.dominance, "right": self.dominance}
+        return {side: 1.0 for side in fresh}
+
+    def _tracked_uncertainty(self, valid: dict[str, TipObservation],
+                             weights: dict[str, float]) -> tuple[np.ndarray, bool]:
+        """The covariance of the tracked point (3x3, m^2; the sides' as independent, zero
+        where the estimator gives none) and whether every track it uses is confirmed
+        (zone_c_confirmations measurements accepted since it started)."""
+        P, confirmed = np.zeros((3, 3)), True
+        for side, w in weights.items():
+            o = valid[side]
+            if o.covariance is not None:
+                P = P + w * w * o.covariance
+            if o.accepted is not None:
+                confirmed &= o.accepted >= self.config.zone_c_confirmations
+        return P, confirmed
 
     def _goal(self, s: np.ndarray | None, move: bool) -> np.ndarray | None:
         if s is None:

@@ -113,6 +113,13 @@ def run_point(point: dict, settings: dict) -> dict:
             row[key] = report[key]
         row["precision"] = report["localization"]["precision"]
         row["recall"] = report["localization"]["recall"]
+        # what the loop believed against the truth (report.belief_report)
+        for group in ("image", "depth"):
+            row[f"false_corrections_{group}"] = report["false_corrections"][group]
+        err = report["estimate_error"]
+        row["depth_error_mm_median"] = err["depth_mm_median"]
+        row["depth_error_mm_p95"] = err["depth_mm_p95"]
+        row["scope_path_m"] = report["scope_path_m"]
         row["error"] = ""
     except Exception as e:  # a failed point is a row, not the end of the sweep
         row["error"] = f"{type(e).__name__}: {e}"

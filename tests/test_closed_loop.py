@@ -204,6 +204,18 @@ def test_simulate_job_writes_report_plots_and_replay(tmp_path):
         assert (tmp_path / name).stat().st_size > 1000, name
     html = (tmp_path / "replay.html").read_text()
     assert html.lstrip().startswith("<") and "meshcat" in html.lower()
+    # each measurement beside the truth at its capture (the oracle's: a pixel or so off)
+    import csv
+
+    from endo_drake.report import MEASUREMENT_COLUMNS
+    rows = list(csv.DictReader((tmp_path / "measurements.csv").open()))
+    assert rows and tuple(rows[0]) == MEASUREMENT_COLUMNS
+    scored = [r for r in rows if r["true_d_px"] != "nan" and r["d_px"] != "nan"]
+    assert len(scored) >= len(rows) // 2
+    for r in scored:
+        assert abs(float(r["u_px"]) - float(r["true_u_px"])) < 10.0
+        assert abs(float(r["d_px"]) - float(r["true_d_px"])) < 3.0
+    assert data["measurement_outliers"]["stereo_measurements"] == len(scored)
 
 
 def test_simulate_cli(tmp_path, capsys):

@@ -191,6 +191,26 @@ def test_gate_rejects_an_outlier_and_a_persistent_jump_reinitializes():
     assert third.accepted and third.reason == "reinitialized"
     np.testing.assert_allclose(ekf.position, s + np.array([0.03, 0.0, 0.0]), atol=1e-9)
     assert ekf.counts["gate"] == 3 and ekf.counts["reinitialized"] == 1
+    assert ekf.accepted_since_start == 1  # a restarted track is young again
+
+
+def test_a_track_counts_its_measurements_since_it_started():
+    s = np.array([0.0, 0.0, 0.08])
+    ekf = make()
+    assert ekf.accepted_since_start == 0
+    z = project(s, FX, FY, CX, CY, B)
+    ekf.update(z)
+    assert ekf.accepted_since_start == 1
+    for _ in range(4):
+        ekf.predict()
+        ekf.update(z)
+    assert ekf.accepted_since_start == 5
+    ekf.predict()
+    assert not ekf.update(project(s + [0.03, 0, 0], FX, FY, CX, CY, B)).accepted
+    assert ekf.accepted_since_start == 5  # a rejected measurement does not count
+    for _ in range(12):  # a gap past max_gap: the next measurement restarts the track
+        ekf.predict()
+    assert ekf.update(z).reason == "reinitialized" and ekf.accepted_since_start == 1
 
 
 def test_abrupt_start_is_a_maneuver_not_an_outlier():

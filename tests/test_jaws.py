@@ -64,6 +64,32 @@ def test_the_reach_is_a_few_half_widths_not_the_frame():
     assert extend_tip(img, mask, (150.0, 120.0), (-1.0, 0.0), 9.5) is None
 
 
+def test_no_extension_where_a_broad_structure_begins_at_the_tip():
+    """A light shaft whose (correct) mask ends where a white board begins: the board is
+    unlike the tissue round the tip, but it is as unlike beside the tip as ahead of it, so it
+    is not jaws (the simulated trainer's light tools over the LASTT board)."""
+    img = tissue()
+    img[:, :150] = (235, 235, 235)  # the board: everything left of the tip
+    mask = np.zeros(img.shape[:2], bool)
+    mask[111:130, 150:] = True
+    img[mask] = (200, 200, 205)
+    hw = half_width_near(mask, (150, 120), (319, 120))
+    assert extend_tip(img, mask, (150.0, 120.0), (-1.0, 0.0), hw) is None
+    # the same jaws as in the first test, on the tissue, still extend
+    img, mask, end = tool_frame()
+    new = extend_tip(img, mask, (150.0, 120.0), (-1.0, 0.0), hw)
+    assert new is not None and math.dist(new, end) < 3.0
+
+
+def test_jaws_lying_on_a_board_edge_still_extend():
+    """Jaws over tissue with a board on one flank only: still jaws."""
+    img, mask, end = tool_frame()
+    img[:95, :150] = (235, 235, 235)  # the board above the jaws' flank
+    hw = half_width_near(mask, (150, 120), (319, 120))
+    new = extend_tip(img, mask, (150.0, 120.0), (-1.0, 0.0), hw)
+    assert new is not None and math.dist(new, end) < 3.0
+
+
 class DarkSegmenter:
     """Tool = dark pixels (the shaft, not the red jaws)."""
 

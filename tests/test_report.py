@@ -119,3 +119,33 @@ def test_belief_against_truth_counts_unconfirmed_corrections_and_estimate_errors
     assert b["scope_path_m"] == pytest.approx(0.006)
     assert b["scope_motion_s"] == pytest.approx(3.0)  # moving 2 mm/s for 3 s, then still
     assert b["measurement_outliers"]["share"] == pytest.approx(0.5)  # 46 px off, 4 px off
+
+
+def test_stereo_measurements_against_the_truth_in_3d():
+    """measurement_outliers.share_3d: a measurement [u, v, d] triangulated more than 5 mm
+    from the side's true tool point at capture is an outlier; measurement_rows puts each
+    beside the truth projected the same way."""
+    from endo_drake.report import MEASUREMENT_COLUMNS, belief_report, measurement_rows
+    fx, fy, cx, cy, b = 500.0, 500.0, 320.0, 240.0, 0.004
+    p = np.array([0.01, 0.0, 0.08])
+    u, v, d = fx * p[0] / p[2] + cx, cy, b * fx / p[2]  # 25 px of disparity
+    log = RunLog(samples=[sample(0.0, p), sample(1.0, p)], measurements=[
+        MeasurementRecord(0.5, 0.1, 0, "ok", [("right", (u, v))], (480, 640),
+                          [("right", (u, v, d))]),                  # exact
+        MeasurementRecord(0.6, 0.2, 1, "ok", [("right", (u, v))], (480, 640),
+                          [("right", (u, v, 20.0))]),                # 2 cm too deep
+        MeasurementRecord(0.7, 0.3, 2, "ok", [("right", (u, v))], (480, 640),
+                          [("right", (u, v, float("nan")))]),        # no stereo: not scored
+        MeasurementRecord(0.8, 0.4, 3, "ok", [("left", (u, v))], (480, 640),
+                          [("left", (u, v, d))])],                   # left out of view
+        points_at_capture={0.1: {"right": p}, 0.2: {"right": p}, 0.3: {"right": p},
+                           0.4: {}})
+    o = belief_report(log, CONFIG, (), (fx, fy, cx, cy), baseline_m=b)["measurement_outliers"]
+    assert o["stereo_measurements"] == 2 and o["share_3d"] == pytest.approx(0.5)
+    assert o["depth_mm_median"] == pytest.approx(10.0)  # 0 and 20 mm
+    assert belief_report(log, CONFIG, (), (fx, fy, cx, cy))["measurement_outliers"][
+        "share_3d"] is None  # no baseline: no 3D
+    rows = measurement_rows(log, fx, fy, cx, cy, b)
+    assert len(rows) == 4 and len(rows[0]) == len(MEASUREMENT_COLUMNS)
+    assert rows[0][8:11] == pytest.approx((u, v, d)) and rows[1][7] == 20.0
+    assert np.isnan(rows[3][8])  # the left tool was not in view

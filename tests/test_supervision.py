@@ -28,9 +28,11 @@ from endo_drake.supervision import (
     horizon_angle,
     horizon_roll_rate,
     image_radius_fraction,
+    image_radius_fraction_std,
     image_zone,
     parse_instruction,
     tracked_point,
+    zone_seen,
 )
 
 RADIUS = np.tan(np.deg2rad(60.0))  # the default image radius, normalized units
@@ -217,6 +219,92 @@ def test_groups_act_separately_and_set_the_goal():
     sup2.step(0.0, right=tip(0.5, z=0.09))
     out = sup2.step(0.1, right=tip(0.9, z=0.09))     # image only: keep the depth
     np.testing.assert_allclose(out.s_star, [0.0, 0.0, 0.09])
+
+
+def _uncertain(o: TipObservation, depth_std_m: float = 0.0, lateral_std_m: float = 0.0,
+               accepted: int | None = 10) -> TipObservation:
+    P = np.diag([lateral_std_m**2, lateral_std_m**2, depth_std_m**2])
+    return TipObservation(o.position, o.age_s, P, accepted)
+
+
+def test_zone_seen_takes_an_uncertain_or_young_c_for_b():
+    assert zone_seen(Zone.C, 2.5, 2.0) is Zone.C
+    assert zone_seen(Zone.C, 1.5, 2.0) is Zone.B
+    assert zone_seen(Zone.C, 2.5, 2.0, confirmed=False) is Zone.B
+    assert zone_seen(Zone.A, -9.0, 2.0) is Zone.A and zone_seen(Zone.B, -1.0, 2.0) is Zone.B
+    assert zone_seen(None, 0.0, 2.0) is None
+
+
+def test_image_radius_fraction_std_is_the_first_order_spread():
+    rng = np.random.default_rng(3)
+    s = tip(0.55, z=0.07, angle=0.7).position
+    P = np.diag([2e-6, 1e-6, 4e-5])
+    samples = rng.multivariate_normal(s, P, 20000)
+    spread = np.std([image_radius_fraction(x, RADIUS) for x in samples])
+    assert image_radius_fraction_std(s, P, RADIUS) == pytest.approx(spread, rel=0.05)
+    assert image_radius_fraction_std(s, np.zeros((3, 3)), RADIUS) == 0.0
+    centre = np.array([0.0, 0.0, 0.08])  # at the centre: the most uncertain direction
+    assert image_radius_fraction_std(centre, np.diag([1e-6, 4e-6, 0.0]), RADIUS) == \
+        pytest.approx(2e-3 / 0.08 / RADIUS)
+
+
+def test_an_uncertain_estimate_in_zone_c_does_not_move_the_scope():
+    # The estimate leaves depth zone C's border (z* + 5 cm) by 1 cm, with a depth standard
+    # deviation of 2 cm (a far tip of a few pixels of disparity): not sure enough to move.
+    sup = Supervisor()
+    sup.step(0.0, right=_uncertain(tip(0.1, z=0.09), 0.005))
+    out = sup.step(0.1, right=_uncertain(tip(0.1, z=0.14), 0.02))
+    assert out.depth_zone is Zone.C and not out.depth_active and out.mode is Mode.HOLDING
+    assert sup.zone_c_held_back == {"image": 0, "depth": 1}
+    # ... and once the estimate has converged (4 mm), the correction starts
+    out = sup.step(0.2, right=_uncertain(tip(0.1, z=0.14), 0.004))
+    assert out.depth_active and out.mode is Mode.TRACKING
+    assert sup.transitions[-1].cause == "depth zone C entered"
+
+
+def test_an_uncertain_image_c_is_held_back_and_a_sure_one_is_not():
+    sup = Supervisor()
+    sup.step(0.0, right=_uncertain(tip(0.5), 0.001, 0.001))
+    # 0.65 of the radius, 5 % past C's border; a lateral spread of 1 cm at 8 cm is 0.07
+    out = sup.step(0.1, right=_uncertain(tip(0.65), 0.001, 0.01))
+    assert out.image_zone is Zone.C and out.mode is Mode.HOLDING
+    out = sup.step(0.2, right=_uncertain(tip(0.65), 0.001, 0.0005))
+    assert out.image_active and out.mode is Mode.TRACKING
+
+
+def test_a_young_track_does_not_start_a_correction():
+    # A tip re-acquired far from where the last one was (its track restarted): its first
+    # measurements are not taken at face value.
+    sup = Supervisor(SupervisorConfig(zone_c_confirmations=3))
+    sup.step(0.0, right=_uncertain(tip(0.5), accepted=8))
+    for k, accepted in enumerate((1, 2)):
+        out = sup.step(0.1 * (k + 1), right=_uncertain(tip(0.9), accepted=accepted))
+        assert out.image_zone is Zone.C and out.mode is Mode.HOLDING
+    out = sup.step(0.3, right=_uncertain(tip(0.9), accepted=3))
+    assert out.mode is Mode.TRACKING
+    assert sup.zone_c_held_back["image"] == 2
+
+
+def test_between_combines_the_sides_uncertainty():
+    sup = Supervisor(SupervisorConfig(target=Target.BETWEEN))
+    left, right = tip(0.1, z=0.09), tip(0.1, z=0.09)
+    sup.step(0.0, left=_uncertain(left, 0.001), right=_uncertain(right, 0.001))
+    far = tip(0.1, z=0.14)
+    # the right track is young: the between point is not sure either
+    out = sup.step(0.1, left=_uncertain(far, 0.001), right=_uncertain(far, 0.001, accepted=1))
+    assert out.depth_zone is Zone.C and out.mode is Mode.HOLDING
+    out = sup.step(0.2, left=_uncertain(far, 0.001), right=_uncertain(far, 0.001))
+    assert out.mode is Mode.TRACKING
+
+
+def test_a_broken_covariance_counts_and_holds_back():
+    sup = Supervisor()
+    sup.step(0.0, right=tip(0.5))
+    o = tip(0.9)
+    out = sup.step(0.1, right=TipObservation(o.position, 0.0, np.full((3, 3), np.nan), 5))
+    assert out.mode is Mode.HOLDING and sup.bad_inputs == 1
+    bad_shape = TipObservation(o.position, 0.0, np.zeros(3), 5)
+    assert sup.step(0.2, right=bad_shape).mode is Mode.HOLDING and sup.bad_inputs == 2
 
 
 def test_a_track_instruction_recentres_a_tool_outside_a():

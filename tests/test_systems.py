@@ -194,3 +194,34 @@ def test_estimator_restarts_a_filter_behind_the_camera():
     (s, age) = unpack_estimates(est.GetOutputPort("tip_estimates").Eval(ctx))["right"]
     assert est.estimator_state(sim.get_context()).counts["non-physical"] >= 1
     assert age >= 1e9 and np.allclose(s, 0.0)  # no estimate rather than one behind the camera
+
+
+def test_tip_estimator_gives_each_sides_covariance_and_track_age():
+    from pydrake.common.value import AbstractValue
+    from pydrake.math import RigidTransform
+    from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
+
+    from endo_drake.estimation import TipEKF
+    from endo_drake.systems.estimator import TipEstimator, unpack_uncertainty
+    timing = StageTiming(10.0, 0.0, 0.001)
+    builder = DiagramBuilder()
+    est = builder.AddSystem(TipEstimator(timing, lambda: TipEKF(78, 78, 240, 135, 0.0016,
+                                                                0.1)))
+    m = [TipMeasurements(0.0, k, (tool_tip("right", [(240.0, 135.0)], [78 * 0.0016 / 0.08]),),
+                         "ok", (270, 480)) for k in range(2)]
+    source = builder.AddSystem(ConstantValueSource(AbstractValue.Make(m[0])))
+    builder.Connect(source.get_output_port(0), est.GetInputPort("tip_measurements"))
+    builder.Connect(builder.AddSystem(ConstantVectorSource(np.zeros(6))).get_output_port(0),
+                    est.GetInputPort("camera_twist"))
+    builder.Connect(builder.AddSystem(ConstantValueSource(AbstractValue.Make(RigidTransform())))
+                    .get_output_port(0), est.GetInputPort("camera_pose"))
+    sim = Simulator(builder.Build())
+    sim.AdvanceTo(0.05)
+    ctx = est.GetMyContextFromRoot(sim.get_context())
+    u = unpack_uncertainty(est.GetOutputPort("tip_uncertainty").Eval(ctx))
+    P, accepted = u["right"]
+    assert accepted == 1 and np.allclose(P, P.T) and np.all(np.linalg.eigvalsh(P) > 0)
+    # one measurement, 1.56 px of disparity with 2 px of noise: depth is the uncertain
+    # direction
+    assert np.sqrt(P[2, 2]) > 10 * np.sqrt(P[0, 0])
+    assert u["left"][1] == 0 and np.allclose(u["left"][0], 0.0)

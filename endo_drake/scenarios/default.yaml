@@ -38,6 +38,8 @@ hysteresis:
   image_transition_fraction: 0.2  # zone B: the next 20 %; zone C: the rest
   depth_target_m: 0.03            # zone A along the view: z* +- 3 cm
   depth_violation_m: 0.05         # zone C beyond 5 cm from z*
+  zone_c_sigma: 2.0               # a correction starts on a C the estimate is sure of (ours)
+  zone_c_confirmations: 3         # ... on a track with 3 measurements since it (re)started
 
 estimation:                   # tip EKF; noise defaults explained in estimation.EKFNoise
   max_gap_s: 1.0              # the EKF bridges measurement gaps up to 1 s

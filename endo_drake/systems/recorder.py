@@ -71,8 +71,10 @@ class LoopRecorder(LeafSystem):
 
     def _truth(self, context) -> None:
         t = context.get_time() - self._capture_offset
-        self.log.truth_at_capture[round(t, 6)] = visible_tips(
-            self._inputs[0].Eval(context), self.merge_px)
+        true_tips = self._inputs[0].Eval(context)
+        self.log.truth_at_capture[round(t, 6)] = visible_tips(true_tips, self.merge_px)
+        self.log.points_at_capture[round(t, 6)] = {
+            side: p for side, (p, visible) in true_tool_points(true_tips).items() if visible}
 
     def _sample(self, context) -> None:
         t = context.get_time()
@@ -93,4 +95,5 @@ class LoopRecorder(LeafSystem):
             self._last_frame = m.frame
             self.log.measurements.append(MeasurementRecord(
                 t, m.capture_time, m.frame, m.status,
-                [(tool.side, xy) for tool in m.tools for xy in tool.tips], m.image_size))
+                [(tool.side, xy) for tool in m.tools for xy in tool.tips], m.image_size,
+                [(tool.side, (*tool.xy, tool.disparity)) for tool in m.tools]))

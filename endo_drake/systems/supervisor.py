@@ -27,7 +27,12 @@ from endo_drake.supervision import (
     SupervisorOutput,
     TipObservation,
 )
-from endo_drake.systems.estimator import NEVER, unpack_estimates
+from endo_drake.systems.estimator import (
+    NEVER,
+    UNCERTAINTY_SIZE,
+    unpack_estimates,
+    unpack_uncertainty,
+)
 
 log = logging.getLogger(__name__)
 
@@ -64,8 +69,10 @@ def initial_output(config: SupervisorConfig) -> SupervisorOutput:
 
 class SupervisorSystem(LeafSystem):
     """tip_estimates (8), external_wrench (6, [torque; force], N m and N), endoscope_q (4),
-    instructions (tuple of TimedInstruction) -> supervisor_output (SupervisorOutput, from
-    state). Home is reached when the tip is within `home_tolerance_m` of home_q's tip."""
+    instructions (tuple of TimedInstruction), tip_uncertainty (20, optional: the estimator's
+    covariances and track ages; unconnected, the estimates are taken as certain) ->
+    supervisor_output (SupervisorOutput, from state). Home is reached when the tip is within
+    `home_tolerance_m` of home_q's tip."""
 
     def __init__(self, timing: StageTiming, config: SupervisorConfig, model: EndoscopeModel,
                  home_q: np.ndarray, home_tolerance_m: float = 0.002) -> None:
@@ -77,6 +84,7 @@ class SupervisorSystem(LeafSystem):
         self.DeclareVectorInputPort("external_wrench", 6)
         self.DeclareVectorInputPort("endoscope_q", 4)
         self.DeclareAbstractInputPort("instructions", AbstractValue.Make(()))
+        self._uncertainty = self.DeclareVectorInputPort("tip_uncertainty", UNCERTAINTY_SIZE)
         self._stage = self.DeclareAbstractState(AbstractValue.Make(SupervisorStage(
             Supervisor(config))))
         self._out = self.DeclareAbstractState(AbstractValue.Make(initial_output(config)))
@@ -106,9 +114,12 @@ class SupervisorSystem(LeafSystem):
                 stage.refused.append((t, str(e)))
                 log.warning("t=%.2f s: instruction %r refused: %s", t, item.instruction, e)
         observations = {}
+        uncertainty = (unpack_uncertainty(self._uncertainty.Eval(context))
+                       if self._uncertainty.HasValue(context) else {})
         for side, (s, age) in unpack_estimates(self._inputs[0].Eval(context)).items():
             if age < NEVER:
-                observations[side] = TipObservation(s, age)
+                P, accepted = uncertainty.get(side, (None, None))
+                observations[side] = TipObservation(s, age, P, accepted)
         wrench = np.asarray(self._inputs[1].Eval(context), float)
         force = float(np.linalg.norm(wrench[3:])) if np.all(np.isfinite(wrench)) else 0.0
         q = np.asarray(self._inputs[2].Eval(context), float)

@@ -4,7 +4,9 @@ A segmenter trained on silver instruments misses dark or red jaws, and one train
 shaft misses a metal wrist (the dVRK pairs: the mask stops at the shaft's end, 30 px short of
 the clicked tip). Beyond the tip the localizer found, along the tool's axis, the pixels that
 are unlike the tissue around the tool and connected to the mask's end are the rest of the
-tool; the tip moves to the furthest of them along the axis.
+tool; the tip moves to the furthest of them along the axis, unless the flanks beside them are
+unlike the tissue too (the mask ends where a broad structure of another colour begins, e.g. a
+light shaft's tip at the edge of a white board: no jaws there).
 
 The tissue model is robust and local: the median and the median absolute deviation of each
 CIELAB channel over the pixels round the tip that are neither tool nor in front of it. A pixel
@@ -35,6 +37,11 @@ WORK_HALF_WIDTH = 16.0
 MAX_WIDTH_HALF_WIDTHS = 3.0
 #: the tissue round the tip is sampled out to this many half-widths
 TISSUE_HALF_WIDTHS = 4.0
+#: the flanks beside the searched cone: this many degrees wider on each side
+FLANK_DEG = 30.0
+#: jaws have tissue beside them: when more than this share of the flanks beside the found
+#: part is unlike the tissue as well, the part is a broad structure behind the tool
+MAX_FLANK_SHARE = 0.5
 
 
 _SHIFT = 4  # cv2 drawing with sub-pixel coordinates (1/16 px)
@@ -206,6 +213,19 @@ def extend_tip(image: np.ndarray, tool: np.ndarray, tip: tuple[float, float],
         end = step
     if end is None or end < 0.5 * half_width:
         return None
+    # Jaws are a narrow thing with tissue on either side. Where the flanks beside the cone,
+    # over the same stretch along the axis, are unlike the tissue as much as the cone is
+    # (a bright board or another organ right behind the tip), the tool ends at its mask.
+    flank = _sector((h, w), apex, a, cone_deg + FLANK_DEG, (reach + 1.0) * half_width) & \
+        _disc((h, w), tip_xy, reach * half_width) & ~cone & ~near_tool
+    fy, fx = np.nonzero(flank)
+    along = (fx - tip_xy[0]) * a[0] + (fy - tip_xy[1]) * a[1]
+    beside = (along >= 0) & (along <= end)
+    if np.count_nonzero(beside) >= 8:
+        flank_unlike = (np.abs(lab[fy[beside], fx[beside]] - median) / spread).max(axis=1) > \
+            threshold
+        if float(np.mean(flank_unlike)) > MAX_FLANK_SHARE:
+            return None
     at = steps == end
     k = int(np.argmin(np.abs(across[at])))  # the middle of the last section
     return float(xs[at][k]), float(ys[at][k])
