@@ -28,7 +28,7 @@ from endo_drake.scenario import Scenario
 from endo_drake.stations.sim import MakeSimStation, rendered_camera_info
 from endo_drake.systems.camera_source import FrameLatency
 from endo_drake.systems.estimator import TipEstimator
-from endo_drake.systems.localizer import TooltipLocalizer
+from endo_drake.systems.localizer import TooltipLocalizer, dropped_frame
 from endo_drake.systems.oracle import OracleNoise, OracleTips
 from endo_drake.systems.prefetch import FramePrefetcher
 from endo_drake.systems.recorder import LoopRecorder
@@ -177,7 +177,8 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
             def vision(frame):
                 tool_mask = segmenter.compute(frame)
                 return tool_mask, localizer.compute(tool_mask)
-            prefetch = FramePrefetcher(vision)
+            prefetch = FramePrefetcher(vision, budget_s=scenario.measurement.vision_budget_s,
+                                       overrun=dropped_frame)
             segmenter.prefetch = localizer.prefetch = prefetch
             latency.on_capture = prefetch.submit
         builder.Connect(latency.GetOutputPort("frame"), segmenter.get_input_port(0))

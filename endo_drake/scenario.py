@@ -105,6 +105,9 @@ class MeasurementConfig:
     # Frame to measurement: 230 ms framegrabber + 110 ms pipeline in the paper.
     delay_s: float = _field(0.34, ge=0.0, le=10.0)
     rate_hz: float = _field(9.0, gt=0.0, le=1000.0)
+    # Wall-clock seconds a frame's vision may take from its capture (when it runs in the
+    # worker, delay_s > 0); a frame that takes longer is dropped and counted (ours).
+    vision_budget_s: float = _field(2.0, gt=0.0, le=600.0)
 
 
 @dataclasses.dataclass

@@ -160,6 +160,8 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
                 counts[name] = dict(sub.estimator_state(context).counts)
             else:
                 counts[name] = dict(sub.counts)
+            if name == "segmenter" and sub.prefetch is not None:
+                counts["vision_worker"] = dict(sub.prefetch.counts)
     camera = loop.camera
     report.update(belief_report(
         loop.recorder.log, config,

@@ -157,6 +157,29 @@ def test_full_vision_loop_survives_failing_and_corrupt_frames():
     assert all(np.all(np.isfinite(s.command)) for s in loop.recorder.log.samples)
 
 
+def test_a_frame_whose_vision_overruns_its_budget_is_dropped_and_the_loop_goes_on():
+    """Issue 29: one frame's segmentation takes 1.5 s of wall clock against a budget of
+    0.5 s: that frame gives no tips ("vision over budget"), counted, and the loop measures
+    on."""
+    import time
+    scenario = load_scenario("default", overrides={**TOOL_IN_C,
+                                                   "measurement.vision_budget_s": 0.5})
+    calls = {"n": 0}
+
+    def slow_once(bgr):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            time.sleep(1.5)
+        hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+        return (hsv[..., 1] < 40) & (hsv[..., 2] > 60)
+    loop, _ = _run(scenario, 1.6, segment=slow_once, instructions=TRACK_RIGHT)
+    statuses = [m.status.split(":")[0] for m in loop.recorder.log.measurements]
+    assert statuses.count("vision over budget") >= 1
+    assert statuses[-1] != "vision over budget" and len(statuses) >= 8
+    assert loop.controller.GetSubsystemByName("localizer").counts["over budget"] >= 1
+    assert all(np.all(np.isfinite(s.command)) for s in loop.recorder.log.samples)
+
+
 def test_prefetched_vision_measures_what_the_stages_measure_in_line():
     """The default vision loop (shipped segmenter, masks at the localization size) starts
     each frame's vision at its capture in a worker thread: the same measurements as without

@@ -189,6 +189,41 @@ def test_prefetcher_returns_the_works_results_once_per_frame():
     pre.close()
 
 
+def test_prefetcher_drops_a_frame_over_its_budget_for_every_stage():
+    """Issue 29: a frame whose vision overruns its wall-clock budget is dropped and counted,
+    the same way for every stage that asks (even once the worker has finished it); the
+    frames after it are served as usual."""
+    slow = threading.Event()
+
+    def work(frame):
+        if frame.index == 1:
+            slow.wait(5.0)  # a pathological frame
+        return frame.index * 10
+
+    dropped = []
+
+    def overrun(frame, waited_s):
+        dropped.append((frame.index, waited_s))
+        return -1
+
+    pre = FramePrefetcher(work, budget_s=0.2, overrun=overrun)
+    for i in range(2):
+        pre.submit(Frame(i))
+    assert pre.get(Frame(0)) == 0
+    assert pre.get(Frame(1)) == -1
+    slow.set()  # the worker finishes it after all ...
+    assert pre.get(Frame(1)) == -1  # ... still dropped: the localizer agrees with the segmenter
+    pre.submit(Frame(2))
+    assert pre.get(Frame(2)) == 20
+    assert pre.counts["over budget"] == 1 and len(dropped) == 1
+    assert 0.15 < dropped[0][1] < 2.0
+    pre.close()
+    with pytest.raises(ValueError, match="budget_s"):
+        FramePrefetcher(work, budget_s=0.0, overrun=overrun)
+    with pytest.raises(ValueError, match="overrun"):
+        FramePrefetcher(work, budget_s=1.0)
+
+
 def test_damped_task_inertia_is_the_two_step_computation():
     rng = np.random.default_rng(3)
     A = rng.standard_normal((6, 6))

@@ -21,6 +21,7 @@ camera:                       # Image1 S D3-LINK -> Epiphan DVI2PCIe Duo framegr
 measurement:
   delay_s: 0.34               # 230 ms framegrabber + 110 ms pipeline (GTX Titan X)
   rate_hz: 9.0
+  vision_budget_s: 2.0        # wall clock from capture; a frame's vision that takes longer is dropped
 
 servo:
   method: hybrid              # ibvs | ibvs_dc | ibvs_3d | pbvs | hybrid

@@ -21,7 +21,19 @@ from endo_drake.vision.pipeline import localize_frame
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TooltipLocalizer", "measure"]
+__all__ = ["OVER_BUDGET_STATUS", "TooltipLocalizer", "dropped_frame", "measure"]
+
+#: the status of a frame whose vision overran its wall-clock budget (systems.prefetch)
+OVER_BUDGET_STATUS = "vision over budget"
+
+
+def dropped_frame(frame, waited_s: float) -> tuple[ToolMask, TipMeasurements]:
+    """What the segmenter and the localizer give for a frame dropped because its vision took
+    longer than its budget (`waited_s` since capture): no mask, no tips, and why."""
+    status = f"{OVER_BUDGET_STATUS}: {waited_s:.2f} s since capture"
+    log.warning("frame %d: %s", frame.index, status)
+    return (ToolMask(frame, None, status),
+            TipMeasurements(frame.time, frame.index, (), status, frame.left.shape[:2]))
 
 
 def measure(tool_mask: ToolMask, size: int | None = 256, window: int = 64,
@@ -68,7 +80,8 @@ class TooltipLocalizer(LeafSystem):
         self.pipeline = pipeline
         #: a FramePrefetcher whose work gives (..., TipMeasurements) of a frame
         self.prefetch = None
-        self.counts = {"frames": 0, "no tips": 0, "mask is noise": 0, "localizer failed": 0}
+        self.counts = {"frames": 0, "no tips": 0, "mask is noise": 0, "localizer failed": 0,
+                       "over budget": 0}
         self._memo = None
         self.DeclareAbstractInputPort("mask", AbstractValue.Make(ToolMask(None, None,
                                                                           "no frame")))
@@ -93,5 +106,7 @@ class TooltipLocalizer(LeafSystem):
                     self.counts[result.status] += 1
                 elif result.status.startswith("localizer failed"):
                     self.counts["localizer failed"] += 1
+                elif result.status.startswith(OVER_BUDGET_STATUS):
+                    self.counts["over budget"] += 1
             self._memo = (key, result)
         output.set_value(self._memo[1])

@@ -7,12 +7,18 @@ frame to `FramePrefetcher.submit`, and the segmenter and localizer take the resu
 when the frame reaches them, waiting only if it is not done yet. The work is the stages' own
 pure functions of the frame: results are the same as computed in line, only earlier. torch
 and OpenCV release the GIL, so on two cores the U-Net runs beside the plant and the renderer.
+
+A frame's work has a wall-clock budget from its submission: a frame not done by then is
+dropped (its `overrun` result, e.g. "no tips: over budget"), counted, and stays dropped for
+every stage that asks; the worker finishes it in the background (a thread cannot be killed)
+and the frames queued behind it are judged by the same clock.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable
 from typing import Generic, TypeVar
@@ -30,16 +36,29 @@ class FramePrefetcher(Generic[T]):
             failures into statuses).
         workers: worker threads (1: frames are done in capture order).
         keep: results kept (the frames between capture and release, and a few more).
+        budget_s: wall-clock seconds from submit within which a frame's result must be
+            ready when asked for (None: no bound).
+        overrun: `overrun(frame, waited_s) -> T`, the result of a frame dropped for its
+            budget (required with budget_s).
     """
 
-    def __init__(self, work: Callable[[object], T], workers: int = 1, keep: int = 16) -> None:
+    def __init__(self, work: Callable[[object], T], workers: int = 1, keep: int = 16,
+                 budget_s: float | None = None,
+                 overrun: Callable[[object, float], T] | None = None) -> None:
+        if budget_s is not None and not (budget_s > 0.0 and overrun is not None):
+            raise ValueError(f"FramePrefetcher: budget_s must be > 0 s with an overrun "
+                             f"result, got {budget_s} s and {overrun!r}")
         self.work, self.keep = work, int(keep)
+        self.budget_s, self.overrun = budget_s, overrun
         self._pool = concurrent.futures.ThreadPoolExecutor(
             max_workers=workers, thread_name_prefix="vision")
-        self._futures: OrderedDict[tuple, concurrent.futures.Future] = OrderedDict()
+        self._futures: OrderedDict[tuple, tuple[concurrent.futures.Future, float]] = \
+            OrderedDict()
         self._fetched: OrderedDict[tuple, None] = OrderedDict()  # counted once per frame
+        self._dropped: OrderedDict[tuple, T] = OrderedDict()
         self._lock = threading.Lock()
-        self.counts = {"submitted": 0, "done in time": 0, "waited": 0, "computed in line": 0}
+        self.counts = {"submitted": 0, "done in time": 0, "waited": 0, "computed in line": 0,
+                       "over budget": 0}
 
     @staticmethod
     def key(frame) -> tuple:
@@ -51,7 +70,7 @@ class FramePrefetcher(Generic[T]):
         with self._lock:
             if key in self._futures:
                 return
-            self._futures[key] = self._pool.submit(self.work, frame)
+            self._futures[key] = (self._pool.submit(self.work, frame), time.monotonic())
             self.counts["submitted"] += 1
             while len(self._futures) > self.keep:
                 self._futures.popitem(last=False)
@@ -61,7 +80,9 @@ class FramePrefetcher(Generic[T]):
         here."""
         key = self.key(frame)
         with self._lock:
-            future = self._futures.get(key)
+            if key in self._dropped:
+                return self._dropped[key]
+            future, started = self._futures.get(key, (None, 0.0))
             first = key not in self._fetched
             if first:
                 self._fetched[key] = None
@@ -73,7 +94,18 @@ class FramePrefetcher(Generic[T]):
             return self.work(frame)
         if first:
             self.counts["done in time" if future.done() else "waited"] += 1
-        return future.result()
+        if self.budget_s is None:
+            return future.result()
+        try:
+            return future.result(timeout=max(0.0, started + self.budget_s - time.monotonic()))
+        except concurrent.futures.TimeoutError:
+            result = self.overrun(frame, time.monotonic() - started)
+            with self._lock:
+                self.counts["over budget"] += 1
+                self._dropped[key] = result
+                while len(self._dropped) > self.keep:
+                    self._dropped.popitem(last=False)
+            return result
 
     def close(self) -> None:
         """Stop the worker (pending work is dropped)."""
