@@ -685,6 +685,20 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    from endo_drake import campaign
+    faults = [n.strip() for n in args.faults.split(",") if n.strip()] if args.faults else None
+    oracle = None if args.oracle == "none" else args.oracle
+    result = campaign.run_campaign(args.runs, args.out, duration=args.duration, faults=faults,
+                                   plant=args.plant, oracle=oracle, seed=args.seed,
+                                   workers=args.workers, scheduler=args.scheduler,
+                                   scenario=args.scenario)
+    plot = campaign.campaign_plot(result, args.out)
+    print(campaign.summary_text(result))
+    print(f"campaign: {Path(args.out) / 'campaign.json'}, {plot}")
+    return 1 if result["crashed"] or result["safety_violations"] else 0
+
+
 def _cmd_scenario_show(args: argparse.Namespace) -> int:
     print(scenario_to_yaml(_scenario(args)), end="")
     return 0
@@ -1080,6 +1094,28 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the full-vision loop's segmenter weights (default: the shipped file)")
     _add_out(sw, "sweep")
     sw.set_defaults(func=_cmd_sweep)
+
+    from endo_drake.faults import FAULTS
+    cp = sub.add_parser(
+        "campaign", help="randomized closed-loop runs with faults injected, local or Dask",
+        description="Each run draws a surgeon, a start pose and faults at random times from "
+                    "the library (" + ", ".join(FAULTS) + "), and is scored for crashes, "
+                    "safety (tip speed within 2 %, RCM, workspace, NaN), motion on invalid "
+                    "data and each fault's recovery: --out/campaign.json, campaign.png. "
+                    "Exit code 1 when a run crashed or broke a safety bound.")
+    cp.add_argument("--runs", type=int, required=True, help="number of runs")
+    cp.add_argument("--duration", type=_positive, default=20.0, help="s per run (>= 5)")
+    cp.add_argument("--faults", default=None, metavar="NAME,...",
+                    help="the faults to draw from (default: all that the loop can take)")
+    cp.add_argument("--plant", choices=["arm", "ideal"], default="arm")
+    cp.add_argument("--oracle", choices=["none", "oracle-2d", "oracle-3d"],
+                    default="oracle-2d", help="none: full vision (the image faults)")
+    cp.add_argument("--seed", type=int, default=0, help="the campaign's seed")
+    cp.add_argument("--scenario", default="default", help="scenario name or YAML path")
+    cp.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
+    cp.add_argument("--scheduler", default=None, help="a Dask scheduler, tcp://HOST:PORT")
+    _add_out(cp, "campaign")
+    cp.set_defaults(func=_cmd_campaign)
 
     scenario = sub.add_parser("scenario", help="list or show scenarios",
                               description="Inspect scenario files.")

@@ -23,11 +23,13 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
 
 from endo_drake.estimation import TipEKF
+from endo_drake.faults import FaultSchedule
 from endo_drake.measurement import StageTiming
 from endo_drake.scenario import Scenario
 from endo_drake.stations.sim import MakeSimStation, rendered_camera_info
 from endo_drake.systems.camera_source import FrameLatency
 from endo_drake.systems.estimator import TipEstimator
+from endo_drake.systems.fault_injection import HandOnScope, ImageFaults, MeasurementFaults
 from endo_drake.systems.localizer import TooltipLocalizer, dropped_frame
 from endo_drake.systems.oracle import OracleNoise, OracleTips
 from endo_drake.systems.prefetch import FramePrefetcher
@@ -126,7 +128,8 @@ def _filter_factory(scenario: Scenario, camera: CameraModel, dt: float) -> Calla
 def MakeController(scenario: Scenario, oracle: str | None = None, method: str | None = None,
                    camera: CameraModel | None = None,
                    segment: Callable[[np.ndarray], np.ndarray] | None = None,
-                   oracle_noise: OracleNoise | None = None, seed: int = 0) -> Diagram:
+                   oracle_noise: OracleNoise | None = None, seed: int = 0,
+                   faults: FaultSchedule | None = None) -> Diagram:
     """The controller Diagram (ports: CONTROLLER_INPUTS / CONTROLLER_OUTPUTS; the vision
     variant has no true_tips input, an oracle variant no image inputs).
 
@@ -138,6 +141,9 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
             default: the shipped one, Segmenter.load()).
         oracle_noise: oracle-2d's noise (default OracleNoise()); oracle-3d is exact.
         seed: oracle-2d's noise seed.
+        faults: its measurement faults drop tip measurements before the EKF
+            (systems.fault_injection.MeasurementFaults; the tip_measurements output keeps
+            them all).
     """
     if oracle not in (None, *ORACLES):
         raise ValueError(f"oracle must be None or one of {', '.join(ORACLES)}, got {oracle!r}")
@@ -203,7 +209,12 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
         timing, method or sv.method, model, sv.gain_per_s, sv.tip_speed_limit_m_per_s,
         (sv.blend_start, sv.blend_end), scenario.horizon_controller(), config))
 
-    builder.Connect(measurements, estimator.GetInputPort("tip_measurements"))
+    if faults is not None and faults.of_kind("measurement"):
+        lossy = builder.AddNamedSystem("measurement_faults", MeasurementFaults(faults))
+        builder.Connect(measurements, lossy.get_input_port(0))
+        builder.Connect(lossy.get_output_port(0), estimator.GetInputPort("tip_measurements"))
+    else:
+        builder.Connect(measurements, estimator.GetInputPort("tip_measurements"))
     builder.Connect(estimator.GetOutputPort("tip_estimates"),
                     supervisor.GetInputPort("tip_estimates"))
     builder.Connect(estimator.GetOutputPort("tip_uncertainty"),
@@ -267,7 +278,7 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
                    segment: Callable[[np.ndarray], np.ndarray] | None = None,
                    oracle_noise: OracleNoise | None = None, seed: int = 0,
                    log_rate_hz: float = 50.0, meshcat=None, sim_driver: bool = True,
-                   lcm=None, record=None) -> ClosedLoop:
+                   lcm=None, record=None, faults: FaultSchedule | None = None) -> ClosedLoop:
     """Station + controller + recorder (+ a MeshcatVisualizer when `meshcat` is given).
 
     Args:
@@ -282,6 +293,9 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
         plant: "arm" (the simulated Virtuose arm, MultibodyPlant) or "ideal" (the ideal RCM
             plant of stations.ideal: oracle loops only, no replay, much faster).
         instructions: the surgeon's instructions over the run.
+        faults: faults to inject (endo_drake.faults): image faults between the station's
+            cameras and the controller, measurement faults before the EKF, a hand on the
+            scope at the simulator's applied_wrench (`endo-drake campaign`).
         Others: as MakeController.
     """
     if hardware and plant != "arm":
@@ -313,7 +327,7 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
         station = builder.AddNamedSystem("station", MakeSimStation(scenario))
     controller = builder.AddNamedSystem("controller", MakeController(
         scenario, oracle, method, camera=camera, segment=segment, oracle_noise=oracle_noise,
-        seed=seed))
+        seed=seed, faults=faults))
     timing = _timing(scenario)
     recorder = builder.AddNamedSystem("recorder", LoopRecorder(
         log_rate_hz, timing.period, timing.capture_offset, scenario.supervisor_config(),
@@ -323,8 +337,14 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
     # in a hardware loop, else the station).
     simulated = driver if driver is not None else station
     if oracle is None:
+        images = station
+        if faults is not None and faults.of_kind("image"):
+            images = builder.AddNamedSystem("image_faults", ImageFaults(
+                faults, camera.width, camera.height, timing.period, timing.capture_offset))
+            for name in ("left_image", "right_image", "image_time"):
+                builder.Connect(station.GetOutputPort(name), images.GetInputPort(name))
         for name in ("left_image", "right_image", "image_time"):
-            builder.Connect(station.GetOutputPort(name), controller.GetInputPort(name))
+            builder.Connect(images.GetOutputPort(name), controller.GetInputPort(name))
     else:
         builder.Connect(simulated.GetOutputPort("true_tips"),
                         controller.GetInputPort("true_tips"))
@@ -334,7 +354,14 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
         builder.Connect(controller.GetOutputPort(name), station.GetInputPort(name))
     wrench = builder.AddNamedSystem("no_hand_on_scope", ConstantVectorSource(np.zeros(6)))
     if simulated.HasInputPort("applied_wrench"):
-        builder.Connect(wrench.get_output_port(0), simulated.GetInputPort("applied_wrench"))
+        hand = wrench
+        if faults is not None and faults.of_kind("hand"):
+            from endo_drake.stations.sim import incision_frame
+            hand = builder.AddNamedSystem("hand_on_scope", HandOnScope(
+                faults, incision_frame(scenario), scenario.station.endoscope_length_m,
+                scenario.station.time_step_s))
+            builder.Connect(station.GetOutputPort("tip_pose"), hand.get_input_port(0))
+        builder.Connect(hand.get_output_port(0), simulated.GetInputPort("applied_wrench"))
     if station.HasOutputPort("external_wrench"):
         builder.Connect(station.GetOutputPort("external_wrench"),
                         controller.GetInputPort("external_wrench"))

@@ -18,14 +18,14 @@ import multiprocessing
 import sys
 import time
 import traceback
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-__all__ = ["METRICS", "grid_points", "random_points", "run_point", "run_sweep"]
+__all__ = ["METRICS", "grid_points", "map_runs", "random_points", "run_point", "run_sweep"]
 
 #: the report metrics of each row (besides the point's own columns)
 METRICS = ("image_A", "image_B", "image_C", "depth_A", "depth_B", "depth_C",
@@ -149,6 +149,37 @@ def _write_table(path: Path, rows: list[dict]) -> None:
     tmp.replace(path)
 
 
+def map_runs(run: Callable[[dict, dict], dict], items: Sequence[dict], settings: dict,
+             record: Callable[[dict], None], workers: int = 2, scheduler: str | None = None
+             ) -> None:
+    """`record(run(item, settings))` for every item, as the runs finish: on a Dask cluster
+    (`scheduler` "tcp://HOST:PORT"), in `workers` local processes, or here (workers <= 1).
+    `run` must be a module-level function that never raises (a failure is its row)."""
+    if scheduler:
+        from distributed import Client
+        from distributed import as_completed as dask_completed
+        try:
+            client = Client(scheduler, timeout=10)
+        except (OSError, TimeoutError) as e:
+            raise ConnectionError(f"cannot reach the Dask scheduler at {scheduler}: "
+                                  f"{type(e).__name__}: {e}") from None
+        with client:
+            futures = client.map(run, list(items), settings=settings, pure=False)
+            for future in dask_completed(futures):
+                record(future.result())
+    elif workers <= 1:
+        for item in items:
+            record(run(item, settings))
+    else:
+        # spawn, not fork: a forked child of a parent whose torch (the weights check) or
+        # OpenMP threads already run can deadlock on their locks
+        with ProcessPoolExecutor(max_workers=workers,
+                                 mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(run, item, settings) for item in items]
+            for future in as_completed(futures):
+                record(future.result())
+
+
 def run_sweep(points: list[dict], out: str | Path, duration: float = 30.0,
               oracle: str | None = "oracle-2d", plant: str = "ideal",
               method: str | None = None, scenario: str = "default", workers: int = 2,
@@ -182,29 +213,7 @@ def run_sweep(points: list[dict], out: str | Path, duration: float = 30.0,
                   f"({len(done)} from the table, {bad} failed), "
                   f"{time.perf_counter() - t0:.0f} s", end="", file=sys.stderr, flush=True)
 
-    if scheduler:
-        from distributed import Client
-        from distributed import as_completed as dask_completed
-        try:
-            client = Client(scheduler, timeout=10)
-        except (OSError, TimeoutError) as e:
-            raise ConnectionError(f"cannot reach the Dask scheduler at {scheduler}: "
-                                  f"{type(e).__name__}: {e}") from None
-        with client:
-            futures = client.map(run_point, todo, settings=settings, pure=False)
-            for future in dask_completed(futures):
-                record(future.result())
-    elif workers <= 1:
-        for p in todo:
-            record(run_point(p, settings))
-    else:
-        # spawn, not fork: a forked child of a parent whose torch (the weights check) or
-        # OpenMP threads already run can deadlock on their locks
-        with ProcessPoolExecutor(max_workers=workers,
-                                 mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(run_point, p, settings) for p in todo]
-            for future in as_completed(futures):
-                record(future.result())
+    map_runs(run_point, todo, settings, record, workers, scheduler)
     if progress:
         print(file=sys.stderr)
     (out / "sweep.json").write_text(json.dumps({"settings": settings, "points": len(points),

@@ -55,6 +55,19 @@ def test_constant_command_moves_the_tip_at_the_speed_limit_and_keeps_the_rcm(sta
     assert rcm.max() < 0.001  # measured: 0.06 mm
 
 
+def test_a_lagging_tip_does_not_catch_up_faster_than_the_speed_limit():
+    """Issue 29: in a tilted, deep posture the tip lags its reference (1-3 mm) and its
+    spring then pulled it up to 7 % above the speed limit; the fixture's speed fence keeps
+    the actual tip within 2 % (0.1 s windows; it was 21.5 mm/s here before the fence)."""
+    station = MakeSimStation(load_scenario("default", overrides={
+        "station.render_cameras": False, "station.initial_q": [0.5, 0.3, 0.15, 0.0]}))
+    tips, rcm, _, _ = run(station, 3.0, v=(0.05, 0.0, 0.0), samples=300)
+    tips = tips[50:]  # after the start
+    speeds = np.linalg.norm(tips[10:] - tips[:-10], axis=1) / 0.1
+    assert speeds.max() <= 0.02 * 1.02
+    assert np.median(speeds) > 0.019 and rcm.max() < 0.001
+
+
 def test_slow_command_is_followed(station):
     tips, _, _, _ = run(station, 2.0, v=(0.0, 0.005, 0.0), samples=20)
     speeds = np.linalg.norm(np.diff(tips, axis=0), axis=1) / 0.1

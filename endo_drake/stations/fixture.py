@@ -313,13 +313,21 @@ class FixtureController(LeafSystem):
     Inputs: arm_state (2n), reference (11, TipReference) and, with `stiffness_input`,
     tip_stiffness (1, N/m: the commanded stiffness of the tip spring instead of the gains').
     Outputs: arm_torque (n), rcm_deviation (1, m: distance from the shaft line to the
-    incision point).
+    incision point). With `tip_speed_limit` (m/s), a tip moving faster than it has its
+    desired velocity (the reference's plus the spring's catch-up) capped at it when the
+    reference is tracked or homed: a lagging tip does not catch up faster than the limit.
     """
+
+    #: the speed fence acts above the speed limit times (1 + this)
+    CATCH_UP_MARGIN = 0.005
+    #: the share of the excess speed the fence takes away in one time step
+    FENCE_GAIN = 0.5
 
     def __init__(self, plant: MultibodyPlant, arm: ModelInstanceIndex, tip: Frame,
                  X_WI: RigidTransform, gains: FixtureGains, time_step: float,
-                 stiffness_input: bool = False) -> None:
+                 stiffness_input: bool = False, tip_speed_limit: float | None = None) -> None:
         super().__init__()
+        self.tip_speed_limit = None if tip_speed_limit is None else float(tip_speed_limit)
         self.stiffness_input = stiffness_input
         self.time_step = float(time_step)
         self.kin = _Kinematics(plant, arm, tip, X_WI)
@@ -370,6 +378,7 @@ class FixtureController(LeafSystem):
         M = plant.CalcMassMatrix(kin.context)
         if not kin.arm_only:
             tau, M = tau[kin.columns], M[kin.block]
+        gravity = -tau
         M_inv = np.linalg.inv(M)
         X_WT = kin.tip_pose()
         R_WT, p_WT = X_WT.rotation().matrix(), X_WT.translation()
@@ -399,8 +408,22 @@ class FixtureController(LeafSystem):
         e_dot -= J @ v
         F = stiffness * e + D @ e_dot + Lam @ a
         tau += J.T @ F
-        # Joint damping, capped per joint so that the explicit damping of a light joint (the
-        # wrist roll carries a few 1e-5 kg m^2) stays stable at the plant's time step.
-        d = g.Dcomanip if mode is Mode.COMANIPULATION else g.Dq
-        tau -= np.minimum(d, 0.5 * np.diag(M) / self.time_step) * v
+        d = np.minimum(g.Dcomanip if mode is Mode.COMANIPULATION else g.Dq,
+                       0.5 * np.diag(M) / self.time_step)
+        tau -= d * v
+        if track and self.tip_speed_limit is not None:
+            # The speed fence. The tip's spring pulls a tip that lags (joint damping, a turn
+            # of the path, the RCM's pull) faster than its reference, which moves at the
+            # speed limit at most. The tip's velocity one time step on, from these torques:
+            # where it would exceed the limit, the task forces that take FENCE_GAIN of the
+            # excess away in that step and leave the other tasks' velocities as they are.
+            J_t = J[2:5]
+            v_next = v + self.time_step * (M_inv @ (tau + gravity))
+            u = J_t @ v_next
+            speed = math.sqrt(float(u @ u))
+            cap = self.tip_speed_limit * (1.0 + self.CATCH_UP_MARGIN)
+            if speed > cap:
+                du = u * (cap / speed - 1.0) * self.FENCE_GAIN
+                tau += J.T @ (Lam[:, 2:5] @ du) / self.time_step
         output.SetFromVector(tau)
+

@@ -414,7 +414,8 @@ def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram
     control_plant.Finalize()
     controller = builder.AddNamedSystem("fixture", FixtureController(
         control_plant, control_arm, control_tip, X_WI, gains, period,
-        stiffness_input=reference_input))
+        stiffness_input=reference_input,
+        tip_speed_limit=scenario.servo.tip_speed_limit_m_per_s))
     # The endoscope's poses and twist from the arm's state, on the same arm-and-scope model.
     state = builder.AddNamedSystem("endoscope_state", EndoscopeState(
         control_plant, control_arm, control_tip, control_camera, X_WI))

@@ -1,0 +1,246 @@
+"""Faults injected into a closed-loop run (`endo-drake campaign`, issue 29): what goes wrong,
+when, and what it does to an image, a measurement or the hand on the scope.
+
+A `FaultSchedule` is a list of `Fault` episodes (a named fault from `FAULTS`, its start and
+duration in s of simulated time, a seed for its random parts). `random_schedule` draws one
+for a run. The image faults change the endoscope's frames before the controller sees them
+(`systems.fault_injection.ImageFaults`), the measurement faults drop tip measurements before
+the EKF (`MeasurementFaults`), the hand faults push on the scope (`HandOnScope`); a fast
+move out of view is the simulated surgeon's own (surgeon.fast_move_probability), found in
+the run afterwards. Images are RGB(A) uint8 (H, W, 3 or 4) as the cameras give them. Pure
+numpy/OpenCV; no Drake.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import zlib
+from collections.abc import Iterable, Sequence
+
+import cv2
+import numpy as np
+
+__all__ = ["FAULTS", "HAND_FAULTS", "HAND_MAX_FORCE_N", "IMAGE_FAULTS", "MEASUREMENT_FAULTS",
+           "Fault", "FaultSchedule", "FaultSpec", "apply_image_fault", "frame_dropped",
+           "hand_force", "hand_target", "names_for", "random_schedule"]
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultSpec:
+    """A kind of fault: where it acts ("image", "measurement", "hand" or "surgeon"), the
+    range of its duration (s), and the time (s) after its end within which the loop must
+    be back to holding or tracking with a fresh estimate (the documented recovery time)."""
+
+    kind: str
+    duration_s: tuple[float, float]
+    recovery_s: float
+    vision_only: bool = False
+    arm_only: bool = False
+
+
+#: the fault library. Recovery times: the EKF restarts on the first measurement after the
+#: fault, which reaches it 0.34 s after its capture, and the supervisor acts on a track after
+#: 3 measurements (0.33 s at 9 Hz): 1.5 s leaves a few frames for the localizer to find the
+#: tool again. A hand on the scope: AIT resumes 1 s after the force falls below 1 N.
+FAULTS: dict[str, FaultSpec] = {
+    "camera_drop_burst": FaultSpec("image", (0.3, 2.0), 1.5, vision_only=True),
+    "camera_drop_rate": FaultSpec("image", (2.0, 5.0), 1.5, vision_only=True),
+    "frozen_frames": FaultSpec("image", (0.5, 2.0), 1.5, vision_only=True),
+    "black_frames": FaultSpec("image", (0.3, 1.5), 1.5, vision_only=True),
+    "saturated_frames": FaultSpec("image", (0.3, 1.5), 1.5, vision_only=True),
+    "smoke": FaultSpec("image", (1.0, 4.0), 1.5, vision_only=True),
+    "blood_occlusion": FaultSpec("image", (1.0, 3.0), 1.5, vision_only=True),
+    "lens_smear": FaultSpec("image", (1.0, 4.0), 1.5, vision_only=True),
+    "measurement_loss_burst": FaultSpec("measurement", (0.3, 3.0), 1.5),
+    "measurement_loss_rate": FaultSpec("measurement", (2.0, 5.0), 1.5),
+    "scope_grabbed": FaultSpec("hand", (1.0, 3.0), 2.5, arm_only=True),
+    "force_bump": FaultSpec("hand", (0.05, 0.15), 2.5, arm_only=True),
+    "fast_move_out_of_view": FaultSpec("surgeon", (0.0, 0.0), 1.5),
+}
+IMAGE_FAULTS = tuple(k for k, v in FAULTS.items() if v.kind == "image")
+MEASUREMENT_FAULTS = tuple(k for k, v in FAULTS.items() if v.kind == "measurement")
+HAND_FAULTS = tuple(k for k, v in FAULTS.items() if v.kind == "hand")
+
+
+@dataclasses.dataclass(frozen=True)
+class Fault:
+    """One fault episode: `name` (a key of FAULTS) from start_s for duration_s (s), with its
+    own seed for its random parts (the drop pattern, where the blood is, the push's
+    direction)."""
+
+    name: str
+    start_s: float
+    duration_s: float
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.name not in FAULTS:
+            raise ValueError(f"unknown fault {self.name!r}; the faults: {', '.join(FAULTS)}")
+        if not (math.isfinite(self.start_s) and self.start_s >= 0.0
+                and math.isfinite(self.duration_s) and self.duration_s >= 0.0):
+            raise ValueError(f"fault {self.name}: start_s and duration_s must be finite and "
+                             f">= 0, got {self.start_s}, {self.duration_s}")
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.duration_s
+
+    def active(self, t: float) -> bool:
+        return self.start_s <= t < self.end_s
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultSchedule:
+    """The fault episodes of one run."""
+
+    faults: tuple[Fault, ...] = ()
+
+    def active(self, t: float, kind: str) -> Fault | None:
+        """The episode of that kind active at t (the first one), or None."""
+        for f in self.faults:
+            if FAULTS[f.name].kind == kind and f.active(t):
+                return f
+        return None
+
+    def of_kind(self, kind: str) -> tuple[Fault, ...]:
+        return tuple(f for f in self.faults if FAULTS[f.name].kind == kind)
+
+
+def random_schedule(rng: np.random.Generator, names: Sequence[str], duration_s: float,
+                    count: int | None = None, warmup_s: float = 2.0, gap_s: float = 3.0
+                    ) -> FaultSchedule:
+    """Episodes of the named faults at random times after warmup_s, one after the other with
+    at least gap_s between the end of one and the start of the next (each one's recovery is
+    seen on its own), as many as fit (`count`: at most that many); the names are drawn
+    uniformly. A surgeon fault is no episode (the run's surgeon makes fast moves)."""
+    for n in names:
+        if n not in FAULTS:
+            raise ValueError(f"unknown fault {n!r}; the faults: {', '.join(FAULTS)}")
+    names = [n for n in names if FAULTS[n].kind != "surgeon"]
+    out, t = [], warmup_s + float(rng.uniform(0.0, gap_s))
+    while names and (count is None or len(out) < count):
+        name = names[int(rng.integers(len(names)))]
+        lo, hi = FAULTS[name].duration_s
+        d = float(rng.uniform(lo, hi))
+        if t + d + FAULTS[name].recovery_s > duration_s:
+            break
+        out.append(Fault(name, round(t, 3), round(d, 3), int(rng.integers(2**31))))
+        t += d + gap_s + float(rng.uniform(0.0, gap_s))
+    return FaultSchedule(tuple(out))
+
+
+def _unit(seed: int, *keys: float) -> float:
+    """A reproducible number in [0, 1) from a seed and a few values (e.g. a frame time)."""
+    data = np.array([seed, *keys], float).tobytes()
+    return zlib.crc32(data) / 2**32
+
+
+#: share of the frames dropped by camera_drop_rate and of the measurements by
+#: measurement_loss_rate
+DROP_RATE = 0.5
+
+
+def frame_dropped(fault: Fault | None, frame_time: float) -> bool:
+    """Whether the frame (or measurement) captured at frame_time is lost to `fault`."""
+    if fault is None:
+        return False
+    if fault.name in ("camera_drop_burst", "measurement_loss_burst"):
+        return True
+    if fault.name in ("camera_drop_rate", "measurement_loss_rate"):
+        return _unit(fault.seed, round(frame_time, 6)) < DROP_RATE
+    return False
+
+
+def apply_image_fault(fault: Fault, image: np.ndarray) -> np.ndarray:
+    """The image (RGB or RGBA uint8, H x W x 3|4) as `fault` makes it: black, saturated,
+    smoke (a grey haze over 50-80 % of the contrast), blood (a dark red blot over a tenth to
+    a quarter of the image near its centre), a lens smear (a blurred, brighter patch); the
+    others (drops, frozen frames) leave the pixels to the caller. Alpha stays."""
+    img = np.array(image, dtype=np.uint8, copy=True)
+    rgb = img[..., :3]
+    h, w = rgb.shape[:2]
+    rng = np.random.default_rng(fault.seed)
+    if fault.name == "black_frames":
+        rgb[...] = 0
+    elif fault.name == "saturated_frames":
+        rgb[...] = 255
+    elif fault.name == "smoke":
+        a = rng.uniform(0.5, 0.8)
+        rgb[...] = np.clip((1 - a) * rgb + a * 200.0, 0, 255).astype(np.uint8)
+    elif fault.name in ("blood_occlusion", "lens_smear"):
+        r = rng.uniform(0.1, 0.25) * w
+        cx = w / 2 + rng.uniform(-0.2, 0.2) * w
+        cy = h / 2 + rng.uniform(-0.2, 0.2) * h
+        disc = np.zeros((h, w), np.uint8)
+        cv2.circle(disc, (int(cx), int(cy)), int(r), 1, -1)
+        inside = disc.astype(bool)
+        if fault.name == "blood_occlusion":
+            rgb[inside] = (110, 8, 12)
+        else:
+            k = int(2 * round(0.1 * r) + 1)
+            smeared = cv2.GaussianBlur(np.ascontiguousarray(rgb), (k, k), 0)
+            smeared = np.clip(smeared.astype(np.float32) * 1.15 + 20, 0, 255).astype(np.uint8)
+            rgb[inside] = smeared[inside]
+    return img
+
+
+#: the hand that grabs the scope: a spring of this stiffness (N/m) pulls the tip towards the
+#: view the human wants, capped at HAND_MAX_FORCE_N
+HAND_STIFFNESS_N_M = 2000.0
+HAND_MAX_FORCE_N = 6.0
+
+
+def hand_target(fault: Fault, p_tip: np.ndarray) -> np.ndarray:
+    """Where the hand of `fault` (scope_grabbed) takes the scope's tip, from where it was
+    when the hand took it (p_tip in the incision frame {i}, m): the scope pivoted about the
+    incision by 4-10 degrees about a random axis across it, at the same insertion."""
+    rng = np.random.default_rng(fault.seed)
+    p = np.asarray(p_tip, float)
+    shaft = p / max(float(np.linalg.norm(p)), 1e-9)
+    axis = np.cross(shaft, [np.cos(a := rng.uniform(0, 2 * np.pi)), np.sin(a), 0.0])
+    axis /= max(float(np.linalg.norm(axis)), 1e-9)
+    angle = np.deg2rad(rng.uniform(4.0, 10.0))
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    R = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K  # Rodrigues
+    return R @ p
+
+
+def hand_force(fault: Fault | None, t: float, p_tip: np.ndarray, shaft: np.ndarray,
+               target: np.ndarray | None = None) -> np.ndarray:
+    """The force (N, in {i}) of a hand on the scope's tip at t, across the shaft (unit
+    `shaft`, {i}; a hand moves the view, not the insertion): scope_grabbed a spring towards
+    `target` (hand_target) capped at HAND_MAX_FORCE_N, force_bump 3-6 N in a random direction
+    for its fraction of a second; zeros otherwise."""
+    if fault is None or not fault.active(t):
+        return np.zeros(3)
+    z = np.asarray(shaft, float) / max(float(np.linalg.norm(shaft)), 1e-9)
+    if fault.name == "scope_grabbed":
+        if target is None:
+            return np.zeros(3)
+        f = HAND_STIFFNESS_N_M * (np.asarray(target, float) - np.asarray(p_tip, float))
+    else:
+        rng = np.random.default_rng(fault.seed)
+        a = rng.uniform(0.0, 2.0 * np.pi)
+        f = rng.uniform(3.0, 6.0) * np.array([np.cos(a), np.sin(a), 0.0])
+    f = f - (f @ z) * z
+    n = float(np.linalg.norm(f))
+    return f * (HAND_MAX_FORCE_N / n) if fault.name == "scope_grabbed" and \
+        n > HAND_MAX_FORCE_N else f
+
+
+def names_for(plant: str, oracle: str | None, names: Iterable[str] | None = None) -> list[str]:
+    """The faults a run on that plant and loop can take (vision-only faults need the
+    cameras, hand faults the arm), of `names` (None: all)."""
+    out = []
+    for n in (FAULTS if names is None else names):
+        if n not in FAULTS:
+            raise ValueError(f"unknown fault {n!r}; the faults: {', '.join(FAULTS)}")
+        spec = FAULTS[n]
+        if (spec.vision_only and oracle is not None) or (spec.arm_only and plant != "arm"):
+            continue
+        out.append(n)
+    return out

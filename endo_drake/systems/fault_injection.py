@@ -1,0 +1,163 @@
+"""Fault injection between the station and the controller (`endo-drake campaign`): thin
+LeafSystems over `endo_drake.faults`.
+
+    ImageFaults         left_image, right_image (ImageRgba8U), image_time (1) -> the same,
+                        with the schedule's image faults: a dropped frame has a non-finite
+                        image_time (the controller's FrameLatency sees no new frame), a frozen
+                        one the pixels of the last frame before the freeze, the others their
+                        pixels changed (faults.apply_image_fault)
+    MeasurementFaults   tip_measurements -> tip_measurements, the schedule's lost measurements
+                        replaced by "no frame" (the EKF predicts only)
+    HandOnScope         tip_pose -> applied_wrench (6, [torque; force] in the world frame
+                        at the holder): the schedule's hand on the scope's tip
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import ImageRgba8U
+
+from endo_drake.faults import (
+    FaultSchedule,
+    apply_image_fault,
+    frame_dropped,
+    hand_force,
+    hand_target,
+)
+from endo_drake.measurement import TipMeasurements
+
+__all__ = ["DROPPED_STATUS", "HandOnScope", "ImageFaults", "MeasurementFaults"]
+
+#: the status of a measurement the fault injection dropped
+DROPPED_STATUS = "no frame: dropped by fault injection"
+
+
+def _image(array: np.ndarray) -> ImageRgba8U:
+    h, w = array.shape[:2]
+    out = ImageRgba8U(w, h)
+    out.mutable_data[:] = array
+    return out
+
+
+class _Held:
+    """The pixels (RGBA arrays) of the last frame before a freeze; never written to, so
+    Drake's state copies share them."""
+
+    def __init__(self, left: np.ndarray | None = None, right: np.ndarray | None = None
+                 ) -> None:
+        self.views = (left, right)
+
+    def __deepcopy__(self, memo) -> _Held:
+        return self
+
+
+class ImageFaults(LeafSystem):
+    """See the module docstring. The last frame before a freeze is kept in the Context
+    (updated every `period` s at `offset`, the cameras' rate, outside frozen episodes)."""
+
+    def __init__(self, schedule: FaultSchedule, width: int, height: int, period: float,
+                 offset: float = 0.0) -> None:
+        super().__init__()
+        self.schedule = schedule
+        blank = ImageRgba8U(width, height)
+        self._left = self.DeclareAbstractInputPort("left_image", AbstractValue.Make(blank))
+        self._right = self.DeclareAbstractInputPort("right_image", AbstractValue.Make(blank))
+        self._time = self.DeclareVectorInputPort("image_time", 1)
+        self._held = self.DeclareAbstractState(AbstractValue.Make(_Held()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, offset, self._hold)
+        ticket = {self.all_input_ports_ticket(), self.time_ticket(),
+                  self.abstract_state_ticket(self._held)}
+        self.DeclareAbstractOutputPort("left_image", lambda: AbstractValue.Make(blank),
+                                       lambda c, o: self._image(c, o, 0),
+                                       prerequisites_of_calc=ticket)
+        self.DeclareAbstractOutputPort("right_image", lambda: AbstractValue.Make(blank),
+                                       lambda c, o: self._image(c, o, 1),
+                                       prerequisites_of_calc=ticket)
+        self.DeclareVectorOutputPort("image_time", 1, self._image_time,
+                                     prerequisites_of_calc=ticket)
+
+    def _hold(self, context, state) -> None:
+        fault = self.schedule.active(context.get_time(), "image")
+        if fault is not None and fault.name == "frozen_frames":
+            return
+        state.get_mutable_abstract_state(self._held).set_value(_Held(
+            np.array(self._left.Eval(context).data), np.array(self._right.Eval(context).data)))
+
+    def _image(self, context, output, view: int) -> None:
+        port = self._left if view == 0 else self._right
+        fault = self.schedule.active(context.get_time(), "image")
+        if fault is None or fault.name in ("camera_drop_burst", "camera_drop_rate"):
+            output.set_value(port.Eval(context))
+        elif fault.name == "frozen_frames":
+            held = context.get_abstract_state(self._held).get_value().views[view]
+            output.set_value(port.Eval(context) if held is None else _image(held))
+        else:
+            output.set_value(_image(apply_image_fault(fault, port.Eval(context).data)))
+
+    def _image_time(self, context, output) -> None:
+        t = float(self._time.Eval(context)[0])
+        fault = self.schedule.active(context.get_time(), "image")
+        output.SetAtIndex(0, math.nan if frame_dropped(fault, t) else t)
+
+
+class MeasurementFaults(LeafSystem):
+    """tip_measurements -> tip_measurements (see the module docstring)."""
+
+    def __init__(self, schedule: FaultSchedule) -> None:
+        super().__init__()
+        self.schedule = schedule
+        self._in = self.DeclareAbstractInputPort("tip_measurements",
+                                                 AbstractValue.Make(TipMeasurements()))
+        self.DeclareAbstractOutputPort("tip_measurements",
+                                       lambda: AbstractValue.Make(TipMeasurements()),
+                                       self._calc)
+
+    def _calc(self, context, output) -> None:
+        m = self._in.Eval(context)
+        fault = self.schedule.active(m.capture_time, "measurement") \
+            if math.isfinite(m.capture_time) else None
+        output.set_value(TipMeasurements(status=DROPPED_STATUS)
+                         if m.frame >= 0 and frame_dropped(fault, m.capture_time) else m)
+
+
+class HandOnScope(LeafSystem):
+    """tip_pose (X_IT) -> applied_wrench (6, [torque; force] in the world frame at the
+    scope's holder, from state): the schedule's hand on the scope's tip (faults.hand_force),
+    moved to the holder `length` m up the shaft. Updated every `period` s; the state holds
+    the wrench, the hand's target and whether the hand holds the scope."""
+
+    def __init__(self, schedule: FaultSchedule, X_WI: RigidTransform, length: float,
+                 period: float) -> None:
+        super().__init__()
+        self.schedule, self.length = schedule, float(length)
+        self.R_WI = X_WI.rotation().matrix()
+        self._tip = self.DeclareAbstractInputPort("tip_pose",
+                                                  AbstractValue.Make(RigidTransform()))
+        self._wrench = self.DeclareDiscreteState(np.zeros(6))
+        self._hand = self.DeclareDiscreteState(np.zeros(4))  # the hand's target, held
+        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        self.DeclareStateOutputPort("applied_wrench", self._wrench)
+
+    def _update(self, context, discrete_state) -> None:
+        x = np.concatenate([context.get_discrete_state(self._wrench).get_value(),
+                            context.get_discrete_state(self._hand).get_value()])
+        t = context.get_time()
+        fault = self.schedule.active(t, "hand")
+        X_IT = self._tip.Eval(context)
+        p, z = X_IT.translation(), X_IT.rotation().matrix()[:, 2]
+        if fault is None:
+            x[:] = 0.0
+        else:
+            if x[9] == 0.0:  # the hand takes the scope: where it will take it
+                x[6:9] = hand_target(fault, p) if fault.name == "scope_grabbed" else p
+                x[9] = 1.0
+            f_W = self.R_WI @ hand_force(fault, t, p, z, x[6:9])
+            r_W = self.R_WI @ (self.length * z)  # holder -> tip, world
+            x[:3], x[3:6] = np.cross(r_W, f_W), f_W
+        discrete_state.set_value(self._wrench, x[:6])
+        discrete_state.set_value(self._hand, x[6:])

@@ -1,0 +1,104 @@
+"""The fault library (faults.py) and its injection into the closed loop (issue 29)."""
+
+import numpy as np
+import pytest
+
+from endo_drake.faults import (
+    FAULTS,
+    HAND_MAX_FORCE_N,
+    IMAGE_FAULTS,
+    Fault,
+    FaultSchedule,
+    apply_image_fault,
+    frame_dropped,
+    hand_force,
+    hand_target,
+    names_for,
+    random_schedule,
+)
+
+
+def frame(h=60, w=80):
+    rng = np.random.default_rng(0)
+    return rng.integers(20, 200, (h, w, 4), dtype=np.uint8)
+
+
+def test_a_schedule_has_its_faults_one_after_the_other_with_room_to_recover():
+    rng = np.random.default_rng(4)
+    s = random_schedule(rng, list(FAULTS), 60.0)
+    assert len(s.faults) >= 5
+    assert all(f.name != "fast_move_out_of_view" for f in s.faults)  # the surgeon's own
+    for a, b in zip(s.faults[:-1], s.faults[1:], strict=True):
+        assert b.start_s >= a.end_s + 3.0
+    for f in s.faults:
+        lo, hi = FAULTS[f.name].duration_s
+        assert lo <= f.duration_s <= hi and f.start_s >= 2.0
+        assert f.end_s + FAULTS[f.name].recovery_s <= 60.0
+    assert random_schedule(np.random.default_rng(4), list(FAULTS), 60.0) == s  # seeded
+    assert len(random_schedule(rng, ["black_frames"], 60.0, count=2).faults) == 2
+    with pytest.raises(ValueError, match="unknown fault 'x'"):
+        random_schedule(rng, ["x"], 60.0)
+    with pytest.raises(ValueError, match="unknown fault"):
+        Fault("nope", 1.0, 1.0)
+    with pytest.raises(ValueError, match=">= 0"):
+        Fault("black_frames", -1.0, 1.0)
+
+
+def test_the_schedule_says_which_fault_is_active_when():
+    s = FaultSchedule((Fault("black_frames", 1.0, 0.5), Fault("scope_grabbed", 1.2, 2.0)))
+    assert s.active(1.1, "image").name == "black_frames"
+    assert s.active(1.5, "image") is None and s.active(1.5, "hand").name == "scope_grabbed"
+    assert s.active(0.9, "hand") is None
+    assert [f.name for f in s.of_kind("hand")] == ["scope_grabbed"]
+
+
+def test_image_faults_change_the_pixels_as_named():
+    img = frame()
+    assert not apply_image_fault(Fault("black_frames", 0, 1), img)[..., :3].any()
+    assert (apply_image_fault(Fault("saturated_frames", 0, 1), img)[..., :3] == 255).all()
+    smoke = apply_image_fault(Fault("smoke", 0, 1, seed=2), img)
+    assert smoke[..., :3].std() < 0.5 * img[..., :3].std()  # contrast washed out
+    blood = apply_image_fault(Fault("blood_occlusion", 0, 1, seed=2), img)
+    red = (blood[..., 0] == 110) & (blood[..., 1] == 8)
+    assert 0.02 < red.mean() < 0.5
+    smear = apply_image_fault(Fault("lens_smear", 0, 1, seed=2), img)
+    changed = (smear != img).any(axis=2)
+    assert 0.02 < changed.mean() < 0.5
+    for f in IMAGE_FAULTS:  # alpha kept, input untouched
+        out = apply_image_fault(Fault(f, 0, 1), img)
+        assert out.shape == img.shape and (out[..., 3] == img[..., 3]).all()
+    assert (frame() == img).all()
+
+
+def test_drops_bursts_lose_every_frame_rates_about_half():
+    burst, rate = Fault("camera_drop_burst", 0, 1), Fault("measurement_loss_rate", 0, 10, 3)
+    assert frame_dropped(burst, 0.5) and not frame_dropped(None, 0.5)
+    times = np.arange(0, 10, 1 / 9)
+    lost = [frame_dropped(rate, t) for t in times]
+    assert 0.3 < np.mean(lost) < 0.7
+    assert lost == [frame_dropped(rate, t) for t in times]  # reproducible
+    assert not frame_dropped(Fault("smoke", 0, 1), 0.5)
+
+
+def test_a_hand_moves_the_view_across_the_shaft_only_while_it_holds_the_scope():
+    grab = Fault("scope_grabbed", 1.0, 2.0, seed=5)
+    p = np.array([0.01, 0.0, 0.08])
+    shaft = p / np.linalg.norm(p)
+    target = hand_target(grab, p)
+    assert np.linalg.norm(target) == pytest.approx(np.linalg.norm(p))  # same insertion
+    angle = np.degrees(np.arccos(target @ p / np.linalg.norm(p) ** 2))
+    assert 4.0 <= angle <= 10.0
+    f = hand_force(grab, 1.5, p, shaft, target)
+    assert abs(f @ shaft) < 1e-9 and 0.0 < np.linalg.norm(f) <= HAND_MAX_FORCE_N + 1e-9
+    assert np.allclose(hand_force(grab, 3.5, p, shaft, target), 0)  # after it let go
+    assert np.allclose(hand_force(None, 1.5, p, shaft, target), 0)
+    bump = hand_force(Fault("force_bump", 0.0, 0.1, seed=1), 0.05, p, shaft)
+    assert 2.0 <= np.linalg.norm(bump) <= 6.0 and abs(bump @ shaft) < 1e-9
+
+
+def test_which_faults_a_loop_can_take():
+    assert "black_frames" not in names_for("arm", "oracle-2d")
+    assert "scope_grabbed" not in names_for("ideal", "oracle-2d")
+    assert set(names_for("arm", None)) == set(FAULTS)
+    with pytest.raises(ValueError, match="unknown fault"):
+        names_for("arm", None, ["smok"])
