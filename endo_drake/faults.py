@@ -211,25 +211,25 @@ def hand_target(fault: Fault, p_tip: np.ndarray) -> np.ndarray:
 
 def hand_force(fault: Fault | None, t: float, p_tip: np.ndarray, shaft: np.ndarray,
                target: np.ndarray | None = None) -> np.ndarray:
-    """The force (N, in {i}) of a hand on the scope's tip at t, across the shaft (unit
-    `shaft`, {i}; a hand moves the view, not the insertion): scope_grabbed a spring towards
-    `target` (hand_target) capped at HAND_MAX_FORCE_N, force_bump 3-6 N in a random direction
-    for its fraction of a second; zeros otherwise."""
+    """The force (N, in {i}) of a hand on the scope's tip at t: scope_grabbed a spring
+    towards `target` (hand_target) in all three directions, capped at HAND_MAX_FORCE_N (the
+    hand holds the insertion while it moves the view: the simulated scope has no trocar
+    friction, and a push across the shaft alone lets it slide out), force_bump 3-6 N across
+    the shaft (unit `shaft`, {i}) in a random direction for its fraction of a second; zeros
+    otherwise."""
     if fault is None or not fault.active(t):
         return np.zeros(3)
-    z = np.asarray(shaft, float) / max(float(np.linalg.norm(shaft)), 1e-9)
     if fault.name == "scope_grabbed":
         if target is None:
             return np.zeros(3)
         f = HAND_STIFFNESS_N_M * (np.asarray(target, float) - np.asarray(p_tip, float))
-    else:
-        rng = np.random.default_rng(fault.seed)
-        a = rng.uniform(0.0, 2.0 * np.pi)
-        f = rng.uniform(3.0, 6.0) * np.array([np.cos(a), np.sin(a), 0.0])
-    f = f - (f @ z) * z
-    n = float(np.linalg.norm(f))
-    return f * (HAND_MAX_FORCE_N / n) if fault.name == "scope_grabbed" and \
-        n > HAND_MAX_FORCE_N else f
+        n = float(np.linalg.norm(f))
+        return f * (HAND_MAX_FORCE_N / n) if n > HAND_MAX_FORCE_N else f
+    z = np.asarray(shaft, float) / max(float(np.linalg.norm(shaft)), 1e-9)
+    rng = np.random.default_rng(fault.seed)
+    a = rng.uniform(0.0, 2.0 * np.pi)
+    f = rng.uniform(3.0, 6.0) * np.array([np.cos(a), np.sin(a), 0.0])
+    return f - (f @ z) * z
 
 
 def names_for(plant: str, oracle: str | None, names: Iterable[str] | None = None) -> list[str]:

@@ -80,7 +80,7 @@ def test_drops_bursts_lose_every_frame_rates_about_half():
     assert not frame_dropped(Fault("smoke", 0, 1), 0.5)
 
 
-def test_a_hand_moves_the_view_across_the_shaft_only_while_it_holds_the_scope():
+def test_a_hand_moves_the_view_only_while_it_holds_the_scope():
     grab = Fault("scope_grabbed", 1.0, 2.0, seed=5)
     p = np.array([0.01, 0.0, 0.08])
     shaft = p / np.linalg.norm(p)
@@ -89,7 +89,10 @@ def test_a_hand_moves_the_view_across_the_shaft_only_while_it_holds_the_scope():
     angle = np.degrees(np.arccos(target @ p / np.linalg.norm(p) ** 2))
     assert 4.0 <= angle <= 10.0
     f = hand_force(grab, 1.5, p, shaft, target)
-    assert abs(f @ shaft) < 1e-9 and 0.0 < np.linalg.norm(f) <= HAND_MAX_FORCE_N + 1e-9
+    assert 0.0 < np.linalg.norm(f) <= HAND_MAX_FORCE_N + 1e-9
+    assert f @ (target - p) > 0.99 * np.linalg.norm(f) * np.linalg.norm(target - p)
+    near = target - 0.001 * (target - p) / np.linalg.norm(target - p)  # 1 mm short: 2 N
+    assert np.linalg.norm(hand_force(grab, 1.5, near, shaft, target)) == pytest.approx(2.0)
     assert np.allclose(hand_force(grab, 3.5, p, shaft, target), 0)  # after it let go
     assert np.allclose(hand_force(None, 1.5, p, shaft, target), 0)
     bump = hand_force(Fault("force_bump", 0.0, 0.1, seed=1), 0.05, p, shaft)

@@ -130,6 +130,34 @@ def test_endoscope_outputs_equal_the_simulated_plants_frames(station):
     assert np.linalg.norm(V.translational()) > 1e-3  # it moves
 
 
+def test_a_reference_left_outside_the_workspace_comes_back_at_the_limits():
+    """Issue 29 (the campaign): a hand left the scope 1 cm deep, outside the workspace
+    (3-10 cm); back in tracking, the reference used to jump to the border in one step (the
+    arm then followed at metres per second); now it returns at the speed and acceleration
+    limits."""
+    from pydrake.math import RigidTransform
+
+    from endo_drake.stations.fixture import TipReference, Workspace
+    T, v_max, a_max = 0.002, 0.02, 0.1
+    start = np.array([0.0, 0.0, 0.01])
+    ref = TipReference(T, v_max, a_max, start, 0.0, start, 0.0,
+                       workspace=Workspace(0.03, 0.1, np.deg2rad(40.0)))
+    ctx = ref.CreateDefaultContext()
+    ref.GetInputPort("tip_velocity_command").FixValue(ctx, np.zeros(3))
+    ref.GetInputPort("roll_rate_command").FixValue(ctx, [0.0])
+    ref.GetInputPort("mode_command").FixValue(ctx, [0.0])
+    ref.GetInputPort("tip_pose").FixValue(ctx, RigidTransform(start))
+    sim = Simulator(ref, ctx)
+    positions = []
+    for k in range(1, 1501):
+        sim.AdvanceTo(k * T)
+        positions.append(ctx.get_discrete_state_vector().value()[:3].copy())
+    steps = np.linalg.norm(np.diff(np.array(positions), axis=0), axis=1) / T
+    assert steps.max() <= v_max * (1 + 1e-9)
+    # inside, a little past the border (it brakes at a_max once in), and still
+    assert 0.03 <= np.linalg.norm(positions[-1]) < 0.035 and steps[-1] < 1e-9
+
+
 def test_reference_limits_speed_and_acceleration_and_stops_at_the_workspace():
     """TipReference in mode TRACK, step by step against the law written with numpy: the
     command (in {t}) turned into {i}, its speed capped, its change per step capped, the

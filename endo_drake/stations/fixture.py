@@ -301,8 +301,18 @@ class TipReference(LeafSystem):
         T = self.period
         qx, qy, qz = px + vx * T, py + vy * T, pz + vz * T
         if self.workspace is not None and not self.workspace.contains((qx, qy, qz)):
-            qx, qy, qz = self.workspace.clamp(np.array([qx, qy, qz])).tolist()
-            vx, vy, vz = (qx - px) / T, (qy - py) / T, (qz - pz) / T
+            if self.workspace.contains((px, py, pz)):
+                # the border is a wall
+                qx, qy, qz = self.workspace.clamp(np.array([qx, qy, qz])).tolist()
+                vx, vy, vz = (qx - px) / T, (qy - py) / T, (qz - pz) / T
+            else:
+                # Back into the workspace at the speed and acceleration limits: a reference
+                # that comanipulation left outside (a hand pulled the scope out to 1 cm)
+                # must not jump to the border in one step.
+                cx, cy, cz = self.workspace.clamp(np.array([px, py, pz])).tolist()
+                vx, vy, vz = self._limited(ox, oy, oz, (cx - px) / T, (cy - py) / T,
+                                           (cz - pz) / T)
+                qx, qy, qz = px + vx * T, py + vy * T, pz + vz * T
         return [qx, qy, qz, vx, vy, vz, (vx - ox) / T, (vy - oy) / T, (vz - oz) / T,
                 roll + w * T, float(Mode.TRACK)]
 
