@@ -11,9 +11,11 @@ a `faults.FaultSchedule` of the chosen faults, runs the closed loop with them
   1 mm of tolerance), a non-finite command or state;
 - motion on invalid data: the scope moving (> 1 mm/s) while the supervisor has no valid
   estimate (mode stale, after `STOP_S` to stop), outside a hand's push;
-- each fault episode's recovery: the time from its end (a fast move: from the tracked tool's
-  return into view) until the loop is holding or tracking again with an estimate measured
-  within max_gap_s; recovered when within the fault's documented time (faults.FAULTS).
+- each fault episode's recovery: the time from its end (or from the tracked tool's return
+  into view) until the loop is holding or tracking again with an estimate measured within
+  max_gap_s; recovered when within the fault's documented time (faults.FAULTS). An episode
+  after which the tracked tool stays out of view for that long is not scored ("out of
+  view": the loop holds and, after 10 s, falls back to comanipulation, as documented).
 
 Runs go to local processes or a Dask cluster as `sweep`'s do (`sweep.map_runs`).
 `campaign.json` has the totals and one row per run; `campaign.png` the recoveries and the
@@ -198,16 +200,18 @@ def _recovery(name: str, start: float, end: float, t: np.ndarray, valid: np.ndar
     the first sample holding or tracking with a fresh estimate."""
     spec = FAULTS[name]
     after = np.flatnonzero(t >= end - 1e-9)
-    clock = end
     seen = after[in_view[after]] if len(after) else after
-    if len(seen):
-        clock = max(end, float(t[seen[0]]))
+    base = {"fault": name, "start_s": round(start, 3), "end_s": round(end, 3),
+            "documented_s": spec.recovery_s}
+    if not len(seen) or t[seen[0]] > end + spec.recovery_s:
+        # the tracked tool stayed out of view: nothing to recover to (the loop holds, and
+        # after 10 s falls back to comanipulation, as documented)
+        return {**base, "recovery_s": None, "recovered": None, "observable": False}
+    clock = max(end, float(t[seen[0]]))
     back = [k for k in after if t[k] >= clock - 1e-9 and valid[k]]
     recovery = float(t[back[0]] - clock) if back else None
-    return {"fault": name, "start_s": round(start, 3), "end_s": round(end, 3),
-            "recovery_s": recovery,
-            "recovered": recovery is not None and recovery <= spec.recovery_s + 1e-9,
-            "documented_s": spec.recovery_s}
+    return {**base, "recovery_s": recovery, "observable": True,
+            "recovered": recovery is not None and recovery <= spec.recovery_s + 1e-9}
 
 
 def summarize(rows: list[dict], settings: dict) -> dict:
@@ -217,11 +221,13 @@ def summarize(rows: list[dict], settings: dict) -> dict:
     for r in good:
         for e in r["episodes"]:
             d = faults.setdefault(e["fault"], {"runs": set(), "episodes": 0, "recovered": 0,
-                                               "times": [], "safety_violations": 0,
+                                               "unobservable": 0, "times": [],
+                                               "safety_violations": 0,
                                                "documented_s": e["documented_s"]})
             d["runs"].add(r["index"])
             d["episodes"] += 1
-            d["recovered"] += int(e["recovered"])
+            d["recovered"] += int(bool(e["recovered"]))
+            d["unobservable"] += int(e["recovered"] is None)
             if e["recovery_s"] is not None:
                 d["times"].append(e["recovery_s"])
         for name in {e["fault"] for e in r["episodes"]}:
@@ -231,6 +237,7 @@ def summarize(rows: list[dict], settings: dict) -> dict:
         times = d["times"]
         out_faults[name] = {
             "runs": len(d["runs"]), "episodes": d["episodes"], "recovered": d["recovered"],
+            "unobservable": d["unobservable"],
             "recovery_s_median": float(np.median(times)) if times else None,
             "recovery_s_max": float(np.max(times)) if times else None,
             "documented_recovery_s": d["documented_s"],
@@ -266,13 +273,14 @@ def summary_text(result: dict) -> str:
              f"{1000 * result['max_tip_speed_m_s']:.1f} mm/s (limit "
              f"{1000 * result['speed_limit_m_s']:.0f}), max RCM deviation "
              f"{1000 * result['max_rcm_deviation_m']:.3f} mm",
-             f"{'fault':24} {'runs':>5} {'episodes':>8} {'recovered':>9} {'median s':>8} "
-             f"{'max s':>6} {'bound s':>7} {'safety':>6}"]
+             f"{'fault':24} {'runs':>5} {'episodes':>8} {'out of view':>11} {'recovered':>9} "
+             f"{'median s':>8} {'max s':>6} {'bound s':>7} {'safety':>6}"]
 
     def s(v):
         return "-" if v is None else f"{v:.2f}"
     for name, d in result["faults"].items():
-        lines.append(f"{name:24} {d['runs']:5d} {d['episodes']:8d} {d['recovered']:9d} "
+        lines.append(f"{name:24} {d['runs']:5d} {d['episodes']:8d} {d['unobservable']:11d} "
+                     f"{d['recovered']:9d} "
                      f"{s(d['recovery_s_median']):>8} {s(d['recovery_s_max']):>6} "
                      f"{d['documented_recovery_s']:7.1f} {d['safety_violations']:6d}")
     return "\n".join(lines)
@@ -342,7 +350,8 @@ def campaign_plot(result: dict, out: str | Path) -> Path:
         times = [e["recovery_s"] for r in rows for e in r["episodes"]
                  if e["fault"] == name and e["recovery_s"] is not None]
         missed = sum(1 for r in rows for e in r["episodes"]
-                     if e["fault"] == name and e["recovery_s"] is None)
+                     if e["fault"] == name and e["recovered"] is False
+                     and e["recovery_s"] is None)
         jitter = np.random.default_rng(i).uniform(-0.2, 0.2, len(times))
         a.plot(i + jitter, times, "o", ms=3, alpha=0.6, color="tab:blue")
         a.plot([i - 0.35, i + 0.35], [FAULTS[name].recovery_s] * 2, "-", color="tab:red")

@@ -70,7 +70,15 @@ def test_recovery_waits_for_the_tool_to_be_back_in_view():
     assert move["recovery_s"] == pytest.approx(0.6, abs=0.03) and move["recovered"]
     late = score_run(_log(np.zeros(n), ["holding"] * 100 + ["stale"] * 200,
                           [0.1] * 100 + [2.0] * 200, visible=visible), FaultSchedule(), SCENARIO)
-    assert late["episodes"][0]["recovery_s"] is None and not late["episodes"][0]["recovered"]
+    assert late["episodes"][0]["recovery_s"] is None
+    assert late["episodes"][0]["recovered"] is False
+    # a fault after which the tool stays out of view is not scored
+    gone = [True] * 100 + [False] * 200
+    unseen = score_run(_log(np.zeros(n), ["holding"] * 100 + ["stale"] * 200,
+                            [0.1] * 100 + [2.0] * 200, visible=gone),
+                       FaultSchedule((Fault("measurement_loss_burst", 1.5, 1.0),)), SCENARIO)
+    (e,) = unseen["episodes"]
+    assert e["recovered"] is None and not e["observable"]
 
 
 def test_every_fault_once_in_the_vision_loop_no_crash_no_safety_violation():
