@@ -10,12 +10,14 @@ a `faults.FaultSchedule` of the chosen faults, runs the closed loop with them
   hand are reported apart), the tip outside the workspace (`stations.fixture.Workspace`,
   1 mm of tolerance), a non-finite command or state;
 - motion on invalid data: the scope moving (> 1 mm/s) while the supervisor has no valid
-  estimate (mode stale, after `STOP_S` to stop), outside a hand's push;
+  estimate (mode stale) or, in a hardware loop, the station no fresh status from the robot
+  (its link holding or lost), after `STOP_S` to stop, outside a hand's push;
 - each fault episode's recovery: the time from its end (or from the tracked tool's return
   into view) until the loop is holding or tracking again with an estimate measured within
-  max_gap_s; recovered when within the fault's documented time (faults.FAULTS). An episode
-  after which the tracked tool stays out of view for that long is not scored ("out of
-  view": the loop holds and, after 10 s, falls back to comanipulation, as documented).
+  max_gap_s (and, in a hardware loop, the link fresh); recovered when within the fault's
+  documented time (faults.FAULTS). An episode after which the tracked tool stays out of
+  view for that long is not scored ("out of view": the loop holds and, after 10 s, falls
+  back to comanipulation, as documented).
 
 Runs go to local processes or a Dask cluster as `sweep`'s do (`sweep.map_runs`).
 `campaign.json` has the totals and one row per run; `campaign.png` the recoveries and the
@@ -57,7 +59,8 @@ HAND_AFTER_S = 1.0
 def _draw_run(index: int, seed: int, settings: dict) -> dict:
     """The random parts of run `index`: the surgeon, the start pose and the faults."""
     rng = np.random.default_rng([seed, index])
-    names = names_for(settings["plant"], settings["oracle"], settings["faults"])
+    names = names_for(settings["plant"], settings["oracle"], settings["faults"],
+                      settings.get("hardware", False))
     surgeon_seed = int(rng.integers(1_000_000))
     fast = float(rng.uniform(0.15, 0.5)) if "fast_move_out_of_view" in names else 0.0
     q0 = [float(rng.uniform(-0.12, 0.12)), float(rng.uniform(-0.12, 0.12)),
@@ -88,7 +91,8 @@ def run_one(run: dict, settings: dict) -> dict:
         config = scenario.supervisor_config()
         loop = MakeClosedLoop(scenario, oracle=settings["oracle"], plant=settings["plant"],
                               instructions=[TimedInstruction(0.0, TrackTool(config.target))],
-                              seed=run["surgeon_seed"], faults=schedule)
+                              seed=run["surgeon_seed"], faults=schedule,
+                              hardware=settings.get("hardware", False))
         simulator = Simulator(loop.diagram)
         simulator.Initialize()
         try:
@@ -155,11 +159,13 @@ def score_run(log, schedule: FaultSchedule, scenario, transitions=()) -> dict:
               "rcm": len(_intervals(t, robot & (rcm > RCM_BOUND_M))),
               "workspace": len(_intervals(t, outside)),
               "nan": len(_intervals(t, ~finite))}
-    # moving without a valid estimate: stale (after braking), no hand on it
+    # moving without valid data: no estimate (stale) or no fresh status from the robot
+    # (a hardware loop's link holding or lost), after braking, no hand on it
+    links = [s.link for s in samples]
     entered = None
     invalid = np.zeros(len(t), bool)
     for k, m in enumerate(modes):
-        if m == "stale":
+        if m == "stale" or links[k] in ("stale", "lost"):
             entered = t[k] if entered is None else entered
             invalid[k] = t[k] - entered > STOP_S
         else:
@@ -168,7 +174,8 @@ def score_run(log, schedule: FaultSchedule, scenario, transitions=()) -> dict:
 
     side = {Target.LEFT: 0, Target.RIGHT: 1}.get(samples[0].target, 1)
     ages = np.array([s.estimates[4 * side + 3] for s in samples])
-    valid = np.array([m in ("holding", "tracking") for m in modes]) & \
+    valid = np.array([m in ("holding", "tracking") and link == "ok"
+                      for m, link in zip(modes, links, strict=True)]) & \
         (ages <= config.max_gap_s)
     in_view = np.array([s.truth.get(("left", "right")[side], (None, False))[1]
                         for s in samples], bool)
@@ -290,20 +297,24 @@ def run_campaign(runs: int, out: str | Path, duration: float = 20.0,
                  faults: list[str] | None = None, plant: str = "arm",
                  oracle: str | None = "oracle-2d", seed: int = 0, workers: int = 2,
                  scheduler: str | None = None, scenario: str = "default",
-                 progress: bool = True) -> dict:
+                 progress: bool = True, hardware: bool = False) -> dict:
     """Run the campaign (module docstring); writes out/campaign.json (and the plot with
-    campaign_plot) and returns its dict."""
+    campaign_plot) and returns its dict. hardware: the loop through the hardware station
+    and the simulated driver on LCM (memq), which the link faults need."""
     from endo_drake.sweep import map_runs
     if runs < 1:
         raise ValueError(f"runs must be >= 1, got {runs}")
     if not (math.isfinite(duration) and duration >= 5.0):
         raise ValueError(f"duration must be >= 5 s (a fault and its recovery), got {duration}")
-    names = names_for(plant, oracle, faults)  # unknown names fail here
+    if hardware and plant != "arm":
+        raise ValueError("the hardware loop runs the simulated driver's arm: --plant arm")
+    names = names_for(plant, oracle, faults, hardware)  # unknown names fail here
     if not names:
         raise ValueError(f"none of the faults {faults} can happen on plant {plant!r} with "
-                         f"oracle {oracle!r} (image faults need vision, hand faults the arm)")
+                         f"oracle {oracle!r} (image faults need vision, hand faults the arm, "
+                         f"link faults the hardware loop)")
     settings = {"duration": duration, "faults": names, "plant": plant, "oracle": oracle,
-                "seed": seed, "scenario": scenario}
+                "seed": seed, "scenario": scenario, "hardware": hardware}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     items = [_draw_run(i, seed, settings) for i in range(runs)]

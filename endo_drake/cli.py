@@ -692,7 +692,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     result = campaign.run_campaign(args.runs, args.out, duration=args.duration, faults=faults,
                                    plant=args.plant, oracle=oracle, seed=args.seed,
                                    workers=args.workers, scheduler=args.scheduler,
-                                   scenario=args.scenario)
+                                   scenario=args.scenario, hardware=args.hardware)
     plot = campaign.campaign_plot(result, args.out)
     print(campaign.summary_text(result))
     print(f"campaign: {Path(args.out) / 'campaign.json'}, {plot}")
@@ -1111,6 +1111,9 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--oracle", choices=["none", "oracle-2d", "oracle-3d"],
                     default="oracle-2d", help="none: full vision (the image faults)")
     cp.add_argument("--seed", type=int, default=0, help="the campaign's seed")
+    cp.add_argument("--hardware", action="store_true",
+                    help="through the hardware station and the simulated driver on LCM "
+                         "(memq): the link faults")
     cp.add_argument("--scenario", default="default", help="scenario name or YAML path")
     cp.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
     cp.add_argument("--scheduler", default=None, help="a Dask scheduler, tcp://HOST:PORT")

@@ -315,11 +315,12 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
     if hardware:
         from endo_drake.stations.hardware import MakeHardwareStation, make_lcm
         lcm = lcm or make_lcm(scenario)
-        station = builder.AddNamedSystem("station", MakeHardwareStation(scenario, lcm))
+        station = builder.AddNamedSystem("station", MakeHardwareStation(scenario, lcm,
+                                                                        faults))
         camera = CameraModel.for_hardware(scenario)
         if sim_driver:
             from endo_drake.stations.sim_driver import MakeSimDriver
-            driver = builder.AddNamedSystem("sim_driver", MakeSimDriver(scenario, lcm))
+            driver = builder.AddNamedSystem("sim_driver", MakeSimDriver(scenario, lcm, faults))
     elif plant == "ideal":
         from endo_drake.stations.ideal import MakeIdealStation
         station = builder.AddNamedSystem("station", MakeIdealStation(scenario))
@@ -381,8 +382,15 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
         none = builder.AddNamedSystem("no_ground_truth", ConstantValueSource(
             AbstractValue.Make([])))
         builder.Connect(none.get_output_port(0), recorder.GetInputPort("true_tips"))
-    for name in ("endoscope_q", "tip_pose", "rcm_deviation"):
+    for name in ("endoscope_q", "rcm_deviation"):
         builder.Connect(station.GetOutputPort(name), recorder.GetInputPort(name))
+    # the tip as it is: the simulated driver's truth in a hardware loop (the station's comes
+    # from the last valid status, which a lost link freezes)
+    truth = driver if driver is not None else station
+    builder.Connect(truth.GetOutputPort("tip_pose"), recorder.GetInputPort("tip_pose"))
+    if station.HasOutputPort("link_status"):
+        builder.Connect(station.GetOutputPort("link_status"),
+                        recorder.GetInputPort("link_status"))
     for name in ("supervisor_output", "tip_velocity_command", "tip_estimates",
                  "tip_measurements"):
         builder.Connect(controller.GetOutputPort(name), recorder.GetInputPort(name))

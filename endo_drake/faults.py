@@ -5,10 +5,11 @@ A `FaultSchedule` is a list of `Fault` episodes (a named fault from `FAULTS`, it
 duration in s of simulated time, a seed for its random parts). `random_schedule` draws one
 for a run. The image faults change the endoscope's frames before the controller sees them
 (`systems.fault_injection.ImageFaults`), the measurement faults drop tip measurements before
-the EKF (`MeasurementFaults`), the hand faults push on the scope (`HandOnScope`); a fast
-move out of view is the simulated surgeon's own (surgeon.fast_move_probability), found in
-the run afterwards. Images are RGB(A) uint8 (H, W, 3 or 4) as the cameras give them. Pure
-numpy/OpenCV; no Drake.
+the EKF (`MeasurementFaults`), the hand faults push on the scope (`HandOnScope`), the link
+faults change the robot's status and the station's commands on LCM (`LinkFaults`, in a
+hardware loop with the simulated driver); a fast move out of view is the simulated
+surgeon's own (surgeon.fast_move_probability), found in the run afterwards. Images are
+RGB(A) uint8 (H, W, 3 or 4) as the cameras give them. Pure numpy/OpenCV; no Drake.
 """
 
 from __future__ import annotations
@@ -21,9 +22,10 @@ from collections.abc import Iterable, Sequence
 import cv2
 import numpy as np
 
-__all__ = ["FAULTS", "HAND_FAULTS", "HAND_MAX_FORCE_N", "IMAGE_FAULTS", "MEASUREMENT_FAULTS",
-           "Fault", "FaultSchedule", "FaultSpec", "apply_image_fault", "frame_dropped",
-           "hand_force", "hand_target", "names_for", "random_schedule"]
+__all__ = ["FAULTS", "HAND_FAULTS", "HAND_MAX_FORCE_N", "IMAGE_FAULTS", "LINK_FAULTS",
+           "MEASUREMENT_FAULTS", "Fault", "FaultSchedule", "FaultSpec", "apply_image_fault",
+           "frame_dropped", "hand_force", "hand_target", "link_message", "names_for",
+           "random_schedule"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,6 +39,7 @@ class FaultSpec:
     recovery_s: float
     vision_only: bool = False
     arm_only: bool = False
+    hardware_only: bool = False
 
 
 #: the fault library. Recovery times: the EKF restarts on the first measurement after the
@@ -57,8 +60,16 @@ FAULTS: dict[str, FaultSpec] = {
     "scope_grabbed": FaultSpec("hand", (1.0, 3.0), 2.5, arm_only=True),
     "force_bump": FaultSpec("hand", (0.05, 0.15), 2.5, arm_only=True),
     "fast_move_out_of_view": FaultSpec("surgeon", (0.0, 0.0), 1.5),
+    # the robot link (a hardware loop with the simulated driver): the station holds on a
+    # status older than 50 ms and falls back to comanipulation after 0.5 s
+    "status_loss_burst": FaultSpec("status", (0.05, 2.0), 1.5, hardware_only=True),
+    "malformed_status": FaultSpec("status", (0.02, 0.3), 1.5, hardware_only=True),
+    "out_of_order_status": FaultSpec("status", (0.004, 0.02), 1.5, hardware_only=True),
+    "driver_restart": FaultSpec("status", (0.1, 0.5), 1.5, hardware_only=True),
+    "command_loss_burst": FaultSpec("command", (0.05, 1.5), 1.5, hardware_only=True),
 }
 IMAGE_FAULTS = tuple(k for k, v in FAULTS.items() if v.kind == "image")
+LINK_FAULTS = tuple(k for k, v in FAULTS.items() if v.kind in ("status", "command"))
 MEASUREMENT_FAULTS = tuple(k for k, v in FAULTS.items() if v.kind == "measurement")
 HAND_FAULTS = tuple(k for k, v in FAULTS.items() if v.kind == "hand")
 
@@ -232,15 +243,49 @@ def hand_force(fault: Fault | None, t: float, p_tip: np.ndarray, shaft: np.ndarr
     return f - (f @ z) * z
 
 
-def names_for(plant: str, oracle: str | None, names: Iterable[str] | None = None) -> list[str]:
+def names_for(plant: str, oracle: str | None, names: Iterable[str] | None = None,
+              hardware: bool = False) -> list[str]:
     """The faults a run on that plant and loop can take (vision-only faults need the
-    cameras, hand faults the arm), of `names` (None: all)."""
+    cameras, hand faults the arm, link faults the hardware loop), of `names` (None: all)."""
     out = []
     for n in (FAULTS if names is None else names):
         if n not in FAULTS:
             raise ValueError(f"unknown fault {n!r}; the faults: {', '.join(FAULTS)}")
         spec = FAULTS[n]
-        if (spec.vision_only and oracle is not None) or (spec.arm_only and plant != "arm"):
+        if (spec.vision_only and oracle is not None) or (spec.arm_only and plant != "arm") \
+                or (spec.hardware_only and not hardware):
             continue
         out.append(n)
     return out
+
+
+#: a status stamped this far in the future (out_of_order_status), us
+FUTURE_US = 5_000_000
+
+
+def link_message(schedule: FaultSchedule, kind: str, t: float, timestamp_us: int,
+                 values: np.ndarray) -> tuple[int, np.ndarray]:
+    """A link message (its time stamp, us, and values) as the schedule's faults of `kind`
+    ("status": the driver's, "command": the station's) make it at t (s): during a loss or a
+    restart's silence it keeps the stamp of the fault's start (not newer: the receiver
+    drops it), malformed the first value NaN, out of order stamped FUTURE_US ahead; after a
+    driver restart the driver's clock starts again from 0."""
+    values = np.array(values, float, copy=True)
+    restarts = [f for f in schedule.faults if f.name == "driver_restart" and f.start_s <= t
+                and kind == "status"]
+    if restarts:
+        last = restarts[-1]
+        if t >= last.end_s:
+            timestamp_us = int(round((t - last.end_s) * 1e6)) + 1
+    fault = schedule.active(t, kind)
+    if fault is None:
+        return timestamp_us, values
+    if fault.name in ("status_loss_burst", "command_loss_burst", "driver_restart"):
+        before = [f for f in restarts if f.end_s <= fault.start_s]
+        start = fault.start_s - (before[-1].end_s if before else 0.0)
+        return int(round(start * 1e6)), values
+    if fault.name == "malformed_status":
+        values[0] = np.nan
+    elif fault.name == "out_of_order_status":
+        timestamp_us += FUTURE_US
+    return timestamp_us, values

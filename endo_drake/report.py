@@ -36,7 +36,8 @@ _NEVER_S = 1.0e8
 class Sample:
     """The loop at one time t (s): q (4), the tip in {i} (m), the RCM deviation (m), the true
     tool points {side: (p in {c}, visible)}, the supervisor's mode/target/dominance/z*, the
-    commanded tip velocity (m/s) and the tip estimates (8)."""
+    commanded tip velocity (m/s), the tip estimates (8) and the robot link's state (a
+    hardware loop's; "ok" otherwise)."""
 
     t: float
     q: np.ndarray
@@ -49,6 +50,7 @@ class Sample:
     z_star: float
     command: np.ndarray
     estimates: np.ndarray
+    link: str = "ok"
 
 
 @dataclasses.dataclass

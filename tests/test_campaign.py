@@ -125,3 +125,24 @@ def test_campaign_cli_writes_the_table_and_the_plot(tmp_path):
         run_campaign(1, tmp_path, faults=["smok"])
     with pytest.raises(ValueError, match="none of the faults"):
         run_campaign(1, tmp_path, faults=["black_frames"], oracle="oracle-2d")
+
+
+def test_the_hardware_loop_rides_out_every_link_fault():
+    """Status lost, malformed, stamped in the future, a driver restart and lost commands,
+    through the hardware station and the simulated driver on LCM: no crash, no safety
+    violation, no motion while the link holds, each recovered in time."""
+    from endo_drake.faults import LINK_FAULTS
+    durations = {"out_of_order_status": 0.01, "status_loss_burst": 1.6,
+                 "command_loss_burst": 1.6}  # the losses longer than the time to stop
+    faults, t = [], 1.5
+    for i, n in enumerate(LINK_FAULTS):
+        faults.append(Fault(n, t, durations.get(n, 0.3), seed=i))
+        t = faults[-1].end_s + 1.5
+    row = run_one({"index": 0, "surgeon_seed": 1, "overrides": {"surgeon.seed": 1},
+                   "faults": [f.to_dict() for f in faults]},
+                  {"duration": t, "plant": "arm", "oracle": "oracle-2d", "hardware": True})
+    assert not row["crashed"], row.get("traceback")
+    assert row["safety_violations"] == 0 and row["motion_on_invalid_data"] == 0
+    scored = {e["fault"]: e for e in row["episodes"]}
+    for f in faults:
+        assert scored[f.name]["recovered"], scored[f.name]

@@ -105,3 +105,27 @@ def test_which_faults_a_loop_can_take():
     assert set(names_for("arm", None)) == set(FAULTS)
     with pytest.raises(ValueError, match="unknown fault"):
         names_for("arm", None, ["smok"])
+
+
+def test_link_faults_change_the_messages_as_named():
+    from endo_drake.faults import FUTURE_US, link_message
+    v = np.arange(4.0)
+    s = FaultSchedule((Fault("status_loss_burst", 1.0, 0.5), Fault("malformed_status", 2.0, 0.1),
+                       Fault("out_of_order_status", 3.0, 0.01), Fault("driver_restart", 4.0, 0.2),
+                       Fault("command_loss_burst", 5.0, 0.5)))
+    assert link_message(s, "status", 0.5, 500_000, v)[0] == 500_000  # no fault: unchanged
+    assert link_message(s, "status", 1.2, 1_200_000, v)[0] == 1_000_000  # stale: not newer
+    stamp, bad = link_message(s, "status", 2.05, 2_050_000, v)
+    assert stamp == 2_050_000 and np.isnan(bad[0]) and (bad[1:] == v[1:]).all()
+    assert link_message(s, "status", 3.005, 3_005_000, v)[0] == 3_005_000 + FUTURE_US
+    assert link_message(s, "status", 4.1, 4_100_000, v)[0] == 4_000_000  # silent
+    assert link_message(s, "status", 4.3, 4_300_000, v)[0] == 100_001  # its clock restarted
+    assert link_message(s, "command", 4.3, 4_300_000, v)[0] == 4_300_000  # not the station's
+    assert link_message(s, "command", 5.2, 5_200_000, v)[0] == 5_000_000
+    assert link_message(s, "status", 5.2, 5_200_000, v)[0] == 1_000_001  # still restarted
+    assert (v == np.arange(4.0)).all()
+
+
+def test_link_faults_need_the_hardware_loop():
+    assert "driver_restart" not in names_for("arm", "oracle-2d")
+    assert "driver_restart" in names_for("arm", "oracle-2d", hardware=True)

@@ -533,12 +533,14 @@ def _add_capture(builder: DiagramBuilder, scenario: Scenario):
         check_period=scenario.station.time_step_s))
 
 
-def MakeHardwareStation(scenario: Scenario, lcm: DrakeLcm | None = None) -> Diagram:
+def MakeHardwareStation(scenario: Scenario, lcm: DrakeLcm | None = None,
+                        faults=None) -> Diagram:
     """The hardware station Diagram (module docstring) on `lcm` (default: a DrakeLcm of
     scenario.hardware.lcm_url). Inputs: tip_velocity_command (3), roll_rate_command (1),
     mode_command (1). Outputs: left_image, right_image, image_time, endoscope_q, camera_pose,
     tip_pose, camera_twist, rcm_deviation, arm_state, reference, external_wrench,
-    link_status."""
+    link_status. `faults` (a faults.FaultSchedule, the fault campaign's): its command
+    faults change the published commands."""
     hw, st = scenario.hardware, scenario.station
     lcm = lcm or make_lcm(scenario)
     model = scenario.endoscope.model()
@@ -569,7 +571,13 @@ def MakeHardwareStation(scenario: Scenario, lcm: DrakeLcm | None = None) -> Diag
     builder.Connect(receiver.GetOutputPort("link_status"), sender.GetInputPort("link_status"))
     builder.Connect(receiver.GetOutputPort("tip_pose"), reference.GetInputPort("tip_pose"))
     builder.Connect(reference.get_output_port(0), sender.GetInputPort("reference"))
-    builder.Connect(sender.GetOutputPort("command"), publisher.get_input_port(0))
+    if faults is not None and faults.of_kind("command"):  # (the fault campaign's)
+        from endo_drake.systems.fault_injection import LinkFaults
+        lossy = builder.AddNamedSystem("command_faults", LinkFaults(faults, "command"))
+        builder.Connect(sender.GetOutputPort("command"), lossy.get_input_port(0))
+        builder.Connect(lossy.get_output_port(0), publisher.get_input_port(0))
+    else:
+        builder.Connect(sender.GetOutputPort("command"), publisher.get_input_port(0))
 
     if hw.camera == "lcm":
         width, height = _camera_size(scenario)

@@ -80,6 +80,7 @@ class CommandReceiver(LeafSystem):
         self.idle, self.default_stiffness = np.asarray(idle, float), float(stiffness)
         #: (driver time - station time) of each accepted command, s
         self.latencies: list[float] = []
+        self._logged: dict[str, float] = {}  # reason -> driver time it was last logged
         self._state = self.DeclareAbstractState(AbstractValue.Make(
             _Commanded(None, -np.inf, 0, ())))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._receive)
@@ -103,7 +104,10 @@ class CommandReceiver(LeafSystem):
             old.pending)
         for error in errors:
             rejected[error.reason] = rejected.get(error.reason, 0) + 1
-            log.warning("driver rejected a command at %.3f s: %s", now, error)
+            if now - self._logged.get(error.reason, -np.inf) >= 1.0:  # once a second a reason
+                self._logged[error.reason] = now
+                log.warning("driver rejected a command at %.3f s: %s (%d %s so far)", now,
+                            error, rejected[error.reason], error.reason)
         for raw, new in good:
             command, received_at, accepted, last_raw = new, now, accepted + 1, raw
             self.latencies.append(now - new.time)
@@ -187,8 +191,9 @@ class ImageEncoder(LeafSystem):
         output.set_value(encode_images(left, right, t, self.jpeg_quality))
 
 
-def MakeSimDriver(scenario: Scenario, lcm: DrakeLcm) -> Diagram:
-    """The simulated driver Diagram (module docstring) on `lcm`."""
+def MakeSimDriver(scenario: Scenario, lcm: DrakeLcm, faults=None) -> Diagram:
+    """The simulated driver Diagram (module docstring) on `lcm`; `faults` (a
+    faults.FaultSchedule): its status faults change the published status."""
     hw, st = scenario.hardware, scenario.station
     builder = DiagramBuilder()
     builder.AddNamedSystem("lcm", LcmInterfaceSystem(lcm))
@@ -213,7 +218,13 @@ def MakeSimDriver(scenario: Scenario, lcm: DrakeLcm) -> Diagram:
     status = builder.AddNamedSystem("status_publisher", LcmPublisherSystem.Make(
         channel=hw.status_channel, lcm_type=lcmt_drake_signal, lcm=lcm,
         publish_period=hw.status_period_s, publish_triggers={TriggerType.kPeriodic}))
-    builder.Connect(encoder.GetOutputPort("status"), status.get_input_port(0))
+    if faults is not None and faults.of_kind("status"):
+        from endo_drake.systems.fault_injection import LinkFaults
+        lossy = builder.AddNamedSystem("status_faults", LinkFaults(faults, "status"))
+        builder.Connect(encoder.GetOutputPort("status"), lossy.get_input_port(0))
+        builder.Connect(lossy.get_output_port(0), status.get_input_port(0))
+    else:
+        builder.Connect(encoder.GetOutputPort("status"), status.get_input_port(0))
 
     if st.render_cameras:
         info = rendered_camera_info(scenario)

@@ -10,6 +10,9 @@ LeafSystems over `endo_drake.faults`.
                         replaced by "no frame" (the EKF predicts only)
     HandOnScope         tip_pose -> applied_wrench (6, [torque; force] in the world frame
                         at the holder): the schedule's hand on the scope's tip
+    LinkFaults          message -> message (lcmt_drake_signal): the robot's status (in the
+                        simulated driver) or the station's command as the schedule's link
+                        faults make it (faults.link_message)
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from drake import lcmt_drake_signal
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
@@ -28,10 +32,11 @@ from endo_drake.faults import (
     frame_dropped,
     hand_force,
     hand_target,
+    link_message,
 )
 from endo_drake.measurement import TipMeasurements
 
-__all__ = ["DROPPED_STATUS", "HandOnScope", "ImageFaults", "MeasurementFaults"]
+__all__ = ["DROPPED_STATUS", "HandOnScope", "ImageFaults", "LinkFaults", "MeasurementFaults"]
 
 #: the status of a measurement the fault injection dropped
 DROPPED_STATUS = "no frame: dropped by fault injection"
@@ -161,3 +166,26 @@ class HandOnScope(LeafSystem):
             x[:3], x[3:6] = np.cross(r_W, f_W), f_W
         discrete_state.set_value(self._wrench, x[:6])
         discrete_state.set_value(self._hand, x[6:])
+
+
+class LinkFaults(LeafSystem):
+    """message -> message (abstract lcmt_drake_signal): the link faults of `kind` ("status"
+    or "command") of the schedule applied at the current time."""
+
+    def __init__(self, schedule: FaultSchedule, kind: str) -> None:
+        super().__init__()
+        self.schedule, self.kind = schedule, kind
+        self._in = self.DeclareAbstractInputPort("message",
+                                                 AbstractValue.Make(lcmt_drake_signal()))
+        self.DeclareAbstractOutputPort("message",
+                                       lambda: AbstractValue.Make(lcmt_drake_signal()),
+                                       self._calc)
+
+    def _calc(self, context, output) -> None:
+        msg = self._in.Eval(context)
+        stamp, values = link_message(self.schedule, self.kind, context.get_time(),
+                                     int(msg.timestamp), np.asarray(msg.val, float))
+        out = lcmt_drake_signal()
+        out.dim, out.coord = msg.dim, list(msg.coord)
+        out.val, out.timestamp = values.tolist(), int(stamp)
+        output.set_value(out)

@@ -64,6 +64,8 @@ class LoopRecorder(LeafSystem):
         self.DeclareVectorInputPort("tip_velocity_command", 3)
         self.DeclareVectorInputPort("tip_estimates", 8)
         self.DeclareAbstractInputPort("tip_measurements", AbstractValue.Make(TipMeasurements()))
+        #: optional: the hardware station's link_status (its state is logged)
+        self._link = self.DeclareAbstractInputPort("link_status", AbstractValue.Make(None))
         self.DeclarePeriodicPublishEvent(1.0 / rate_hz, 0.0, self._sample)
         self.DeclarePeriodicPublishEvent(capture_period, capture_offset, self._truth)
         self._last_frame = -1
@@ -89,7 +91,9 @@ class LoopRecorder(LeafSystem):
             mode=out.mode.value, target=out.target, dominance=out.dominance,
             z_star=out.z_star_m,
             command=np.array(self._inputs[5].Eval(context), float),
-            estimates=np.array(self._inputs[6].Eval(context), float)))
+            estimates=np.array(self._inputs[6].Eval(context), float),
+            link=(self._link.Eval(context).state.value
+                  if self._link.HasValue(context) else "ok")))
         m = self._inputs[7].Eval(context)
         if m.frame >= 0 and m.frame != self._last_frame:
             self._last_frame = m.frame
