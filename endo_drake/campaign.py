@@ -17,7 +17,9 @@ a `faults.FaultSchedule` of the chosen faults, runs the closed loop with them
   max_gap_s (and, in a hardware loop, the link fresh); recovered when within the fault's
   documented time (faults.FAULTS). An episode after which the tracked tool stays out of
   view for that long is not scored ("out of view": the loop holds and, after 10 s, falls
-  back to comanipulation, as documented).
+  back to comanipulation, as documented). One not recovered in time during which the
+  localizer found the tracked tool in no frame is `perception_limited` ("unseen": the
+  segmenter missed a tool in view, fault or not).
 
 Runs go to local processes or a Dask cluster as `sweep`'s do (`sweep.map_runs`).
 `campaign.json` has the totals and one row per run; `campaign.png` the recoveries and the
@@ -179,13 +181,18 @@ def score_run(log, schedule: FaultSchedule, scenario, transitions=()) -> dict:
         (ages <= config.max_gap_s)
     in_view = np.array([s.truth.get(("left", "right")[side], (None, False))[1]
                         for s in samples], bool)
+    # when a measurement of the tracked side reached the EKF (frame capture times)
+    tracked = ("left", "right")[side]
+    seen_at = np.array(sorted(m.capture_time for m in log.measurements
+                              if any(s_ == tracked for s_, _ in m.tips)))
     episodes = []
     for f in schedule.faults:
-        episodes.append(_recovery(f.name, f.start_s, f.end_s, t, valid, in_view))
+        episodes.append(_recovery(f.name, f.start_s, f.end_s, t, valid, in_view, seen_at))
     # the surgeon's own fast moves: the tracked tool out of view for 0.2 s or more
     for start, end in _intervals(t, ~in_view):
         if end - start >= 0.2 and end < t[-1] - 1e-9 and start > t[0] + 1e-9:
-            episodes.append(_recovery("fast_move_out_of_view", start, end, t, valid, in_view))
+            episodes.append(_recovery("fast_move_out_of_view", start, end, t, valid, in_view,
+                                      seen_at))
     return {
         "samples": len(samples),
         "safety": safety,
@@ -202,9 +209,12 @@ def score_run(log, schedule: FaultSchedule, scenario, transitions=()) -> dict:
 
 
 def _recovery(name: str, start: float, end: float, t: np.ndarray, valid: np.ndarray,
-              in_view: np.ndarray) -> dict:
+              in_view: np.ndarray, seen_at: np.ndarray | None = None) -> dict:
     """One episode's recovery: from its end (or the tracked tool's next return into view),
-    the first sample holding or tracking with a fresh estimate."""
+    the first sample holding or tracking with a fresh estimate. `seen_at`: the capture
+    times of the frames in which the localizer found the tracked tool; an episode not
+    recovered in time during which it found the tool in no frame captured after the end is
+    `perception_limited` (the vision did not see the tool, fault or not)."""
     spec = FAULTS[name]
     after = np.flatnonzero(t >= end - 1e-9)
     seen = after[in_view[after]] if len(after) else after
@@ -217,8 +227,13 @@ def _recovery(name: str, start: float, end: float, t: np.ndarray, valid: np.ndar
     clock = max(end, float(t[seen[0]]))
     back = [k for k in after if t[k] >= clock - 1e-9 and valid[k]]
     recovery = float(t[back[0]] - clock) if back else None
-    return {**base, "recovery_s": recovery, "observable": True,
-            "recovered": recovery is not None and recovery <= spec.recovery_s + 1e-9}
+    recovered = recovery is not None and recovery <= spec.recovery_s + 1e-9
+    blind = False
+    if not recovered and seen_at is not None:
+        window = (seen_at >= clock - 1e-9) & (seen_at <= clock + spec.recovery_s)
+        blind = not bool(np.any(window))
+    return {**base, "recovery_s": recovery, "observable": True, "recovered": recovered,
+            "perception_limited": blind}
 
 
 def summarize(rows: list[dict], settings: dict) -> dict:
@@ -235,6 +250,8 @@ def summarize(rows: list[dict], settings: dict) -> dict:
             d["episodes"] += 1
             d["recovered"] += int(bool(e["recovered"]))
             d["unobservable"] += int(e["recovered"] is None)
+            d["perception_limited"] = d.get("perception_limited", 0) + \
+                int(bool(e.get("perception_limited")))
             if e["recovery_s"] is not None:
                 d["times"].append(e["recovery_s"])
         for name in {e["fault"] for e in r["episodes"]}:
@@ -245,6 +262,7 @@ def summarize(rows: list[dict], settings: dict) -> dict:
         out_faults[name] = {
             "runs": len(d["runs"]), "episodes": d["episodes"], "recovered": d["recovered"],
             "unobservable": d["unobservable"],
+            "perception_limited": d.get("perception_limited", 0),
             "recovery_s_median": float(np.median(times)) if times else None,
             "recovery_s_max": float(np.max(times)) if times else None,
             "documented_recovery_s": d["documented_s"],
@@ -281,13 +299,13 @@ def summary_text(result: dict) -> str:
              f"{1000 * result['speed_limit_m_s']:.0f}), max RCM deviation "
              f"{1000 * result['max_rcm_deviation_m']:.3f} mm",
              f"{'fault':24} {'runs':>5} {'episodes':>8} {'out of view':>11} {'recovered':>9} "
-             f"{'median s':>8} {'max s':>6} {'bound s':>7} {'safety':>6}"]
+             f"{'unseen':>6} {'median s':>8} {'max s':>6} {'bound s':>7} {'safety':>6}"]
 
     def s(v):
         return "-" if v is None else f"{v:.2f}"
     for name, d in result["faults"].items():
         lines.append(f"{name:24} {d['runs']:5d} {d['episodes']:8d} {d['unobservable']:11d} "
-                     f"{d['recovered']:9d} "
+                     f"{d['recovered']:9d} {d['perception_limited']:6d} "
                      f"{s(d['recovery_s_median']):>8} {s(d['recovery_s_max']):>6} "
                      f"{d['documented_recovery_s']:7.1f} {d['safety_violations']:6d}")
     return "\n".join(lines)

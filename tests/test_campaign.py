@@ -72,6 +72,14 @@ def test_recovery_waits_for_the_tool_to_be_back_in_view():
                           [0.1] * 100 + [2.0] * 200, visible=visible), FaultSchedule(), SCENARIO)
     assert late["episodes"][0]["recovery_s"] is None
     assert late["episodes"][0]["recovered"] is False
+    assert late["episodes"][0]["perception_limited"]  # the localizer never found it
+    from endo_drake.report import MeasurementRecord
+    log = _log(np.zeros(n), ["holding"] * 100 + ["stale"] * 200, [0.1] * 100 + [2.0] * 200,
+               visible=visible)
+    log.measurements.append(MeasurementRecord(3.5, 3.2, 29, "ok", [("right", (1.0, 1.0))],
+                                              (540, 960)))
+    seen = score_run(log, FaultSchedule(), SCENARIO)["episodes"][0]
+    assert seen["recovered"] is False and not seen["perception_limited"]  # it saw, yet
     # a fault after which the tool stays out of view is not scored
     gone = [True] * 100 + [False] * 200
     unseen = score_run(_log(np.zeros(n), ["holding"] * 100 + ["stale"] * 200,
