@@ -17,9 +17,9 @@ a `faults.FaultSchedule` of the chosen faults, runs the closed loop with them
   max_gap_s (and, in a hardware loop, the link fresh); recovered when within the fault's
   documented time (faults.FAULTS). An episode after which the tracked tool stays out of
   view for that long is not scored ("out of view": the loop holds and, after 10 s, falls
-  back to comanipulation, as documented). One not recovered in time during which the
-  localizer found the tracked tool in no frame is `perception_limited` ("unseen": the
-  segmenter missed a tool in view, fault or not).
+  back to comanipulation, as documented; nor is one that ends in that fallback). One not
+  recovered in time during which the localizer found the tracked tool in no frame is
+  `perception_limited` ("unseen": the segmenter missed a tool in view, fault or not).
 
 Runs go to local processes or a Dask cluster as `sweep`'s do (`sweep.map_runs`).
 `campaign.json` has the totals and one row per run; `campaign.png` the recoveries and the
@@ -55,7 +55,7 @@ MOVING_M_S = 0.001
 #: single 20 ms interval 10 % fast
 SPEED_WINDOW_S = 0.2
 #: a hand's push goes on moving the scope this long after it ends (s)
-HAND_AFTER_S = 1.0
+HAND_AFTER_S = 2.0
 
 
 def _draw_run(index: int, seed: int, settings: dict) -> dict:
@@ -185,14 +185,17 @@ def score_run(log, schedule: FaultSchedule, scenario, transitions=()) -> dict:
     tracked = ("left", "right")[side]
     seen_at = np.array(sorted(m.capture_time for m in log.measurements
                               if any(s_ == tracked for s_, _ in m.tips)))
+    # comanipulation with no hand on the scope: the fallback after the tool was lost 10 s
+    fallback = np.array([m == "comanipulation" for m in modes]) & robot
     episodes = []
     for f in schedule.faults:
-        episodes.append(_recovery(f.name, f.start_s, f.end_s, t, valid, in_view, seen_at))
+        episodes.append(_recovery(f.name, f.start_s, f.end_s, t, valid, in_view, seen_at,
+                                  fallback))
     # the surgeon's own fast moves: the tracked tool out of view for 0.2 s or more
     for start, end in _intervals(t, ~in_view):
         if end - start >= 0.2 and end < t[-1] - 1e-9 and start > t[0] + 1e-9:
             episodes.append(_recovery("fast_move_out_of_view", start, end, t, valid, in_view,
-                                      seen_at))
+                                      seen_at, fallback))
     return {
         "samples": len(samples),
         "safety": safety,
@@ -209,7 +212,8 @@ def score_run(log, schedule: FaultSchedule, scenario, transitions=()) -> dict:
 
 
 def _recovery(name: str, start: float, end: float, t: np.ndarray, valid: np.ndarray,
-              in_view: np.ndarray, seen_at: np.ndarray | None = None) -> dict:
+              in_view: np.ndarray, seen_at: np.ndarray | None = None,
+              fallback: np.ndarray | None = None) -> dict:
     """One episode's recovery: from its end (or the tracked tool's next return into view),
     the first sample holding or tracking with a fresh estimate. `seen_at`: the capture
     times of the frames in which the localizer found the tracked tool; an episode not
@@ -228,6 +232,11 @@ def _recovery(name: str, start: float, end: float, t: np.ndarray, valid: np.ndar
     back = [k for k in after if t[k] >= clock - 1e-9 and valid[k]]
     recovery = float(t[back[0]] - clock) if back else None
     recovered = recovery is not None and recovery <= spec.recovery_s + 1e-9
+    at = int(np.searchsorted(t, clock - 1e-9))
+    if not recovered and fallback is not None and at < len(t) and fallback[at]:
+        # the tool had been lost for 10 s before: the documented comanipulation fallback,
+        # which only a reset ends
+        return {**base, "recovery_s": None, "recovered": None, "observable": False}
     blind = False
     if not recovered and seen_at is not None:
         window = (seen_at >= clock - 1e-9) & (seen_at <= clock + spec.recovery_s)
