@@ -102,7 +102,7 @@ def test_a_hand_moves_the_view_only_while_it_holds_the_scope():
 def test_which_faults_a_loop_can_take():
     assert "black_frames" not in names_for("arm", "oracle-2d")
     assert "scope_grabbed" not in names_for("ideal", "oracle-2d")
-    assert set(names_for("arm", None)) == set(FAULTS)
+    assert set(names_for("arm", None, hardware=True)) == set(FAULTS)
     with pytest.raises(ValueError, match="unknown fault"):
         names_for("arm", None, ["smok"])
 
