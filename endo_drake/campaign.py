@@ -148,6 +148,7 @@ def score_run(log, schedule: FaultSchedule, scenario, transitions=()) -> dict:
     hand = np.zeros(len(t), bool)
     for f in schedule.of_kind("hand"):
         hand |= (t >= f.start_s) & (t < f.end_s + HAND_AFTER_S)
+    pushed = hand.copy()  # a hand fault's push (not a comanipulation of a lost tool)
     hand |= np.array([m == "comanipulation" for m in modes])
     robot = ~hand
     workspace = Workspace.from_scenario(scenario)
@@ -186,7 +187,7 @@ def score_run(log, schedule: FaultSchedule, scenario, transitions=()) -> dict:
     seen_at = np.array(sorted(m.capture_time for m in log.measurements
                               if any(s_ == tracked for s_, _ in m.tips)))
     # comanipulation with no hand on the scope: the fallback after the tool was lost 10 s
-    fallback = np.array([m == "comanipulation" for m in modes]) & robot
+    fallback = np.array([m == "comanipulation" for m in modes]) & ~pushed
     episodes = []
     for f in schedule.faults:
         episodes.append(_recovery(f.name, f.start_s, f.end_s, t, valid, in_view, seen_at,

@@ -80,6 +80,11 @@ def test_recovery_waits_for_the_tool_to_be_back_in_view():
                                               (540, 960)))
     seen = score_run(log, FaultSchedule(), SCENARIO)["episodes"][0]
     assert seen["recovered"] is False and not seen["perception_limited"]  # it saw, yet
+    # the tool lost for 10 s before: the loop fell back to comanipulation, not scored
+    lost = score_run(_log(np.zeros(n), ["holding"] * 100 + ["comanipulation"] * 200,
+                          [0.1] * 100 + [2.0] * 200, visible=visible), FaultSchedule(),
+                     SCENARIO)["episodes"][0]
+    assert lost["recovered"] is None and not lost["observable"]
     # a fault after which the tool stays out of view is not scored
     gone = [True] * 100 + [False] * 200
     unseen = score_run(_log(np.zeros(n), ["holding"] * 100 + ["stale"] * 200,
