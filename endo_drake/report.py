@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from endo_drake.estimation import project, triangulate
 from endo_drake.supervision import (
     SupervisorConfig,
     Target,
@@ -223,10 +224,9 @@ def belief_report(log: RunLog, config: SupervisorConfig,
             for side, (u, v, d) in m.points:
                 if side not in truth3 or not (np.isfinite(d) and d > 0.0):
                     continue
-                z = baseline_m * fx / d
-                p3 = np.array([(u - cx) * z / fx, (v - cy) * z / fy, z])
+                p3 = triangulate((u, v, d), fx, fy, cx, cy, baseline_m)
                 errors_3d.append(float(np.linalg.norm(p3 - truth3[side])))
-                depth_errors.append(abs(z - float(truth3[side][2])))
+                depth_errors.append(abs(p3[2] - float(truth3[side][2])))
     (px_med, px_p95), (mm_med, mm_p95) = stats(px), stats(mm)
     (d_med, d_p95) = stats([1e3 * e for e in depth_errors])
     return {
@@ -264,8 +264,8 @@ def measurement_rows(log: RunLog, fx: float, fy: float, cx: float, cy: float,
             if p is None or p[2] <= 0.0:
                 true = (math.nan,) * 4
             else:
-                true = (fx * p[0] / p[2] + cx, fy * p[1] / p[2] + cy,
-                        baseline_m * fx / p[2], float(p[2]))
+                true = (*(float(c) for c in project(p, fx, fy, cx, cy, baseline_m)),
+                        float(p[2]))
             rows.append((m.t, m.capture_time, m.frame, m.status, side, u, v, d, *true))
     return rows
 

@@ -66,6 +66,7 @@ __all__ = [
     "image_zone",
     "parse_instruction",
     "tracked_point",
+    "tracked_weights",
     "zone_seen",
 ]
 
@@ -313,6 +314,17 @@ def parse_instruction(text: str) -> Instruction:
                            + "; ".join(f'"{p}"' for p in accepted_phrases()))
 
 
+def tracked_weights(target: Target, known: set[str] | dict, dominance: float
+                    ) -> dict[str, float]:
+    """The sides ("left", "right") that make the tracked point, with their weights, given the
+    sides whose tips are `known` (see tracked_point)."""
+    if target is not Target.BETWEEN:
+        return {target.value: 1.0} if target.value in known else {}
+    if "left" in known and "right" in known:
+        return {"left": 1.0 - dominance, "right": dominance}
+    return {side: 1.0 for side in ("left", "right") if side in known}
+
+
 def tracked_point(target: Target, s_left: np.ndarray | None, s_right: np.ndarray | None,
                   dominance: float) -> tuple[np.ndarray | None, str]:
     """The point AIT tracks and where it came from.
@@ -321,16 +333,17 @@ def tracked_point(target: Target, s_left: np.ndarray | None, s_right: np.ndarray
     visible one when the other is missing (the paper's users found the virtual point confusing
     when a tool leaves the view); LEFT/RIGHT give that tip or None (never the other tool).
     """
-    if target is Target.LEFT:
-        return (s_left, "left") if s_left is not None else (None, "left missing")
-    if target is Target.RIGHT:
-        return (s_right, "right") if s_right is not None else (None, "right missing")
-    if s_left is not None and s_right is not None:
-        return (1.0 - dominance) * s_left + dominance * s_right, "between"
-    if s_right is not None:
-        return s_right, "right (left missing)"
-    if s_left is not None:
-        return s_left, "left (right missing)"
+    points = {side: p for side, p in (("left", s_left), ("right", s_right)) if p is not None}
+    weights = tracked_weights(target, points, dominance)
+    if target is not Target.BETWEEN:
+        name = target.value
+        return (points[name], name) if weights else (None, f"{name} missing")
+    if len(weights) == 2:
+        return weights["left"] * s_left + weights["right"] * s_right, "between"
+    if weights:
+        (side,) = weights
+        other = "left" if side == "right" else "right"
+        return points[side], f"{side} ({other} missing)"
     return None, "both missing"
 
 
@@ -684,7 +697,7 @@ class Supervisor:
         fresh = {k: o.position for k, o in valid.items() if o.age_s <= c.max_gap_s}
         s, source = tracked_point(self.target, fresh.get("left"), fresh.get("right"),
                                   self.dominance)
-        weights = self._weights(fresh)
+        weights = tracked_weights(self.target, fresh, self.dominance)
         if self._last_measured_t == -np.inf:
             self._last_measured_t = t  # nothing measured yet: the lost clock starts now
         lost_for = t - self._last_measured_t
@@ -733,15 +746,6 @@ class Supervisor:
             image_active=self.image.active, depth_active=self.depth.active, target=self.target,
             dominance=self.dominance, z_star_m=self.z_star, source=source,
             horizon_enabled=self.horizon_enabled)
-
-    def _weights(self, fresh: dict[str, np.ndarray]) -> dict[str, float]:
-        """The sides that make the tracked point and their weights (as tracked_point)."""
-        if self.target is not Target.BETWEEN:
-            side = self.target.value
-            return {side: 1.0} if side in fresh else {}
-        if "left" in fresh and "right" in fresh:
-            return {"left": 1.0 - self.dominance, "right": self.dominance}
-        return {side: 1.0 for side in fresh}
 
     def _tracked_uncertainty(self, valid: dict[str, TipObservation],
                              weights: dict[str, float]) -> tuple[np.ndarray, bool]:

@@ -323,13 +323,13 @@ class FixtureController(LeafSystem):
     Inputs: arm_state (2n), reference (11, TipReference) and, with `stiffness_input`,
     tip_stiffness (1, N/m: the commanded stiffness of the tip spring instead of the gains').
     Outputs: arm_torque (n), rcm_deviation (1, m: distance from the shaft line to the
-    incision point). With `tip_speed_limit` (m/s), a tip moving faster than it has its
-    desired velocity (the reference's plus the spring's catch-up) capped at it when the
-    reference is tracked or homed: a lagging tip does not catch up faster than the limit.
+    incision point). With `tip_speed_limit` (m/s), a speed fence keeps the actual tip within
+    it (to FENCE_MARGIN) when the reference is tracked or homed: a lagging tip is not pulled
+    back to its reference faster than the limit.
     """
 
     #: the speed fence acts above the speed limit times (1 + this)
-    CATCH_UP_MARGIN = 0.005
+    FENCE_MARGIN = 0.005
     #: the share of the excess speed the fence takes away in one time step
     FENCE_GAIN = 0.5
 
@@ -431,7 +431,7 @@ class FixtureController(LeafSystem):
             v_next = v + self.time_step * (M_inv @ (tau + gravity))
             u = J_t @ v_next
             speed = math.sqrt(float(u @ u))
-            cap = self.tip_speed_limit * (1.0 + self.CATCH_UP_MARGIN)
+            cap = self.tip_speed_limit * (1.0 + self.FENCE_MARGIN)
             if speed > cap:
                 du = u * (cap / speed - 1.0) * self.FENCE_GAIN
                 tau += J.T @ (Lam[:, 2:5] @ du) / self.time_step
