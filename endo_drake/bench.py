@@ -6,6 +6,12 @@ imports included). Vision stages run with OpenCV on one thread and torch at its 
 threads. Each stage also checks its output (tips found, finite 3D positions, ...): a stage
 whose output is wrong fails the bench.
 
+Each stage is a top-level setup function registered with `@stage(name)`, or with
+`register(name, setup, **arguments)` for the stages one function makes with different
+arguments: setup(ctx: BenchContext) builds the inputs (untimed) and returns (the function to
+time, a check of its output). The table lists the shipped stages in registration order, then
+the baselines (`compared_to=`) in theirs; `stages()` is that registry as {name: setup}.
+
 Stages (the JSON maps each name to {"median_s", "p90_s", "max_s", "peak_rss_mb"}):
 - machine_reference: a fixed workload of the loops' kind (small numpy products and Python
   arithmetic) that no change of ours touches: it tells a slow machine from a slow change
@@ -36,6 +42,7 @@ Stages (the JSON maps each name to {"median_s", "p90_s", "max_s", "peak_rss_mb"}
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import multiprocessing
@@ -47,23 +54,14 @@ import tempfile
 import time
 import traceback
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-__all__ = ["BASELINES", "PAPER", "StageCheckError", "machine", "main", "measure", "stages"]
-
-#: baseline stage -> the shipped stage it is compared to
-BASELINES = {
-    "baseline_preprocess_full_frames": "preprocess_interleaved_1080p",
-    "baseline_segmentation_paper_eager_256": "segmentation_compact_256",
-    "baseline_segmentation_compact_int8_256": "segmentation_compact_256",
-    "baseline_graph_sknw_networkx": "skeleton_graph_256",
-    "baseline_stereo_unbounded_two_tips_1080p": "stereo_two_tips_1080p",
-    "baseline_fixture_damping_pinv_cholesky": "fixture_damping",
-    "baseline_frame_to_measurement_full_frames": "frame_to_measurement",
-}
+__all__ = ["BASELINES", "PAPER", "BenchContext", "BenchStage", "StageCheckError", "machine",
+           "main", "measure", "register", "registered", "stage", "stages"]
 
 #: the paper's figures beside ours (seed: "Results"; DESIGN.md)
 PAPER = {
@@ -203,368 +201,523 @@ def _check_tips(result, n_min: int = 2) -> None:
                                f"(expected >= {n_min}): {result.tips}")
 
 
+# -- the stage registry ------------------------------------------------------------------------
+
+#: what a stage's setup returns: (the function to time, a check of its output)
+Timed = tuple[Callable[[], object], Callable[[object], None]]
+
+
+@dataclass(frozen=True)
+class BenchContext:
+    """What a stage's setup gets: the rendered frame's folder (`frame_dir`, interleaved.png),
+    `quick` (CI: short closed loops) and the torch `device` ("cpu" or "cuda")."""
+
+    frame_dir: Path
+    quick: bool
+    device: str
+
+
+_Context = BenchContext  # its former name
+
+
+@dataclass(frozen=True)
+class BenchStage:
+    """A registered stage: `setup(ctx)` builds its inputs (untimed) and returns (the function
+    to time, a check of its output).
+
+    compared_to: the shipped stage a baseline is compared to (the table's ratios).
+    slow: timed max(3, repeats // 10) times instead of `repeats`.
+    per_sim_second: a closed loop: run once; its timings are the wall time per simulated
+        second of its 0.5 s chunks (the first left out), not of calls.
+    """
+
+    name: str
+    setup: Callable[[BenchContext], Timed]
+    description: str
+    compared_to: str | None = None
+    slow: bool = False
+    per_sim_second: bool = False
+
+
+#: stage name -> stage, in registration order (`stages()` puts the baselines last)
+_REGISTRY: dict[str, BenchStage] = {}
+
+
+def register(name: str, setup: Callable[..., Timed], description: str | None = None, *,
+             compared_to: str | None = None, slow: bool = False,
+             per_sim_second: bool = False, **kwargs: object) -> None:
+    """Register `setup` (with `kwargs` bound: one function, several stages) as the stage
+    `name`; `description` defaults to the first line of setup's docstring."""
+    if name in _REGISTRY:
+        raise ValueError(f"bench stage {name!r} is registered twice")
+    if description is None:
+        description = (setup.__doc__ or "").strip().split("\n", 1)[0]
+    _REGISTRY[name] = BenchStage(
+        name, functools.partial(setup, **kwargs) if kwargs else setup, description,
+        compared_to, slow, per_sim_second)
+
+
+def stage(name: str, description: str | None = None, **options: object
+          ) -> Callable[[Callable[..., Timed]], Callable[..., Timed]]:
+    """Decorator: register the decorated setup function as the stage `name` (`options`:
+    `register`'s keywords and the arguments bound to setup)."""
+    def decorate(setup: Callable[..., Timed]) -> Callable[..., Timed]:
+        register(name, setup, description, **options)
+        return setup
+    return decorate
+
+
+def registered() -> list[BenchStage]:
+    """The stages in the table's order: the shipped ones in registration order, then the
+    baselines in theirs."""
+    return sorted(_REGISTRY.values(), key=lambda s: s.compared_to is not None)
+
+
+def stages() -> dict[str, Callable[[BenchContext], Timed]]:
+    """Stage name -> setup(ctx) returning (the function to time, a check of its output), in
+    the table's order. ctx has `frame_dir` (the rendered frame), `quick` and `device`."""
+    return {s.name: s.setup for s in registered()}
+
+
 # -- stages ------------------------------------------------------------------------------------
 
 
-def stages() -> dict[str, Callable[..., tuple[Callable[[], object], Callable[[object], None]]]]:
-    """Stage name -> factory(ctx) returning (the function to time, a check of its output).
-    ctx has `frame_dir` (the rendered frame), `quick` and `device`."""
+@stage("machine_reference")
+def machine_reference(ctx: BenchContext) -> Timed:
+    """A fixed workload: 200 6x6 matrix-vector products + Python arithmetic, seconds/call."""
+    rng = np.random.default_rng(0)
+    A, v = rng.standard_normal((6, 6)), rng.standard_normal(6)
 
-    def machine_reference(ctx):
-        rng = np.random.default_rng(0)
-        A, v = rng.standard_normal((6, 6)), rng.standard_normal(6)
+    def run():
+        x, acc = v, 0.0
+        for _ in range(200):
+            x = A @ x
+            x = x / np.linalg.norm(x)
+            acc += float(x[0]) * 0.5 + math.sqrt(abs(float(x[1])))
+        return acc
+    return run, lambda acc: _check(math.isfinite(acc), "a finite sum")
 
+
+@stage("preprocess_interleaved_1080p")
+def preprocess(ctx: BenchContext) -> Timed:
+    """A 1920x540 interleaved grab -> the rectified 256x256 left square, seconds per grab."""
+    from endo_drake.vision.frame_to_measurement import FrameToMeasurement
+    from endo_drake.vision.preprocess import InterleavedRectifier
+    cam = _Camera(ctx.frame_dir)
+    f2m = FrameToMeasurement(None, cam.content, rectifier=InterleavedRectifier(
+        cam.calibration, (1920, 1080), 270))
+    return (lambda: f2m.interleaved_square(cam.grab)[0],
+            lambda out: _check(out.shape == (256, 256, 3) and out.max() > 50,
+                               f"content square {out.shape}, max {out.max()}"))
+
+
+@stage("baseline_preprocess_full_frames", compared_to="preprocess_interleaved_1080p")
+def preprocess_full(ctx: BenchContext) -> Timed:
+    """The grab via full frames (2x 1920x1080 rectified, 256x256 crop), seconds per grab."""
+    from endo_drake.vision.preprocess import content_crop, split_interleaved
+    cam = _Camera(ctx.frame_dir)
+
+    def run():
+        left, right = split_interleaved(cam.grab, height=1080)
+        left, right = cam.calibration.rectify(left, right)
+        return content_crop(left, cam.content, 256)[0], right
+    return run, lambda out: _check(out[0].shape == (256, 256, 3), "content square")
+
+
+def segmentation(ctx: BenchContext, config_name: str, levels: int | None = None,
+                 context_bins: tuple[int, ...] | None = None, block: str | None = None
+                 ) -> Timed:
+    """A config's U-Net via `Segmenter` on a 256x256 square (cuda: a pair), seconds/call.
+
+    The shipped inference path; random weights (the time does not depend on them), with
+    `levels`, `context_bins` and `block` changed when given (the candidates and
+    unet_endovis15.pt's bn_relu order, run BatchNorm-folded, in models/README.md)."""
+    import dataclasses
+
+    import torch
+
+    from endo_drake.vision.segmentation import Segmenter
+    from endo_drake.vision.unet import CONFIGS, UNet
+    config = CONFIGS[config_name]
+    config = dataclasses.replace(
+        config, levels=config.levels if levels is None else levels,
+        context_bins=config.context_bins if context_bins is None else context_bins,
+        block=config.block if block is None else block)
+    seg = Segmenter(UNet(config), device=ctx.device)
+    rng = np.random.default_rng(0)
+    squares = [rng.integers(0, 255, (256, 256, 3), dtype=np.uint8) for _ in range(2)]
+    sync = torch.cuda.synchronize if ctx.device == "cuda" else (lambda: None)
+    if ctx.device == "cuda":  # left and right as one batch
         def run():
-            x, acc = v, 0.0
-            for _ in range(200):
-                x = A @ x
-                x = x / np.linalg.norm(x)
-                acc += float(x[0]) * 0.5 + math.sqrt(abs(float(x[1])))
-            return acc
-        return run, lambda acc: _check(math.isfinite(acc), "a finite sum")
-
-    def preprocess(ctx):
-        from endo_drake.vision.frame_to_measurement import FrameToMeasurement
-        from endo_drake.vision.preprocess import InterleavedRectifier
-        cam = _Camera(ctx.frame_dir)
-        f2m = FrameToMeasurement(None, cam.content, rectifier=InterleavedRectifier(
-            cam.calibration, (1920, 1080), 270))
-        return (lambda: f2m.interleaved_square(cam.grab)[0],
-                lambda out: _check(out.shape == (256, 256, 3) and out.max() > 50,
-                                   f"content square {out.shape}, max {out.max()}"))
-
-    def preprocess_full(ctx):
-        from endo_drake.vision.preprocess import content_crop, split_interleaved
-        cam = _Camera(ctx.frame_dir)
-
+            p = seg.probabilities_squares(squares)
+            sync()
+            return p
+    else:
         def run():
-            left, right = split_interleaved(cam.grab, height=1080)
-            left, right = cam.calibration.rectify(left, right)
-            return content_crop(left, cam.content, 256)[0], right
-        return run, lambda out: _check(out[0].shape == (256, 256, 3), "content square")
+            return seg.probabilities_square(squares[0])
+    return run, lambda p: _check(p.shape[-2:] == (256, 256) and np.all(
+        (p >= 0) & (p <= 1)), f"probabilities {p.shape}")
 
-    def segmentation(config_name: str, levels: int | None = None,
-                     context_bins: tuple[int, ...] | None = None, block: str | None = None):
-        """A named config's U-Net (random weights: the time does not depend on them), with
-        `levels`, `context_bins` and `block` changed when given (the candidates and
-        unet_endovis15.pt's bn_relu order, run BatchNorm-folded, in models/README.md)."""
-        def factory(ctx):
-            import dataclasses
 
-            import torch
+register("segmentation_compact_256", segmentation,
+         "The compact U-Net (the shipped config), seconds per 256x256 square.",
+         config_name="compact")
+register("segmentation_paper_256", segmentation,
+         "The paper's U-Net, seconds per 256x256 square.", slow=True, config_name="paper")
+register("segmentation_compact_context_256", segmentation,
+         "The compact U-Net with context bins (1, 2, 4), seconds per 256x256 square.",
+         config_name="compact", context_bins=(1, 2, 4))
+register("segmentation_compact5_context_256", segmentation,
+         "The compact U-Net at 5 levels with context bins (1, 2, 4), seconds per 256x256 "
+         "square.", config_name="compact", levels=5, context_bins=(1, 2, 4))
+register("segmentation_compact_bn_relu_256", segmentation,
+         "The compact U-Net with Conv-BN-ReLU blocks, BatchNorm folded (unet_endovis15.pt's "
+         "architecture), seconds per 256x256 square.", config_name="compact", block="bn_relu")
 
-            from endo_drake.vision.segmentation import Segmenter
-            from endo_drake.vision.unet import CONFIGS, UNet
-            config = CONFIGS[config_name]
-            config = dataclasses.replace(
-                config, levels=config.levels if levels is None else levels,
-                context_bins=config.context_bins if context_bins is None else context_bins,
-                block=config.block if block is None else block)
-            seg = Segmenter(UNet(config), device=ctx.device)
-            rng = np.random.default_rng(0)
-            squares = [rng.integers(0, 255, (256, 256, 3), dtype=np.uint8) for _ in range(2)]
-            sync = torch.cuda.synchronize if ctx.device == "cuda" else (lambda: None)
-            if ctx.device == "cuda":  # left and right as one batch
-                def run():
-                    p = seg.probabilities_squares(squares)
-                    sync()
-                    return p
-            else:
-                def run():
-                    return seg.probabilities_square(squares[0])
-            return run, lambda p: _check(p.shape[-2:] == (256, 256) and np.all(
-                (p >= 0) & (p <= 1)), f"probabilities {p.shape}")
-        return factory
 
-    def segmentation_eager(ctx):
-        """The paper's U-Net in plain eager PyTorch: NCHW, float conversion in numpy."""
-        import torch
+@stage("baseline_segmentation_paper_eager_256", compared_to="segmentation_compact_256",
+       slow=True)
+def segmentation_eager(ctx: BenchContext) -> Timed:
+    """The paper's U-Net in plain eager PyTorch (NCHW), seconds per 256x256 square."""
+    import torch
 
-        from endo_drake.vision.unet import PAPER, UNet
-        model = UNet(PAPER).eval().to(ctx.device)
-        img = np.random.default_rng(0).integers(0, 255, (256, 256, 3), dtype=np.uint8)
+    from endo_drake.vision.unet import PAPER, UNet
+    model = UNet(PAPER).eval().to(ctx.device)
+    img = np.random.default_rng(0).integers(0, 255, (256, 256, 3), dtype=np.uint8)
 
-        def run():
-            x = torch.from_numpy(img[..., ::-1].astype(np.float32) / 255.0)
-            with torch.no_grad():
-                y = model(x.permute(2, 0, 1)[None].to(ctx.device))
-            return torch.softmax(y, dim=1)[0, 1].cpu().numpy()
-        return run, lambda p: _check(p.shape == (256, 256), f"probabilities {p.shape}")
+    def run():
+        x = torch.from_numpy(img[..., ::-1].astype(np.float32) / 255.0)
+        with torch.no_grad():
+            y = model(x.permute(2, 0, 1)[None].to(ctx.device))
+        return torch.softmax(y, dim=1)[0, 1].cpu().numpy()
+    return run, lambda p: _check(p.shape == (256, 256), f"probabilities {p.shape}")
 
-    def segmentation_int8(ctx):
-        """The compact U-Net quantized to int8 (FX graph mode, static, the x86 engine,
-        calibrated on 8 random squares): tried for speed on CPU, not used (slower)."""
-        import warnings
 
-        import torch
-        from torch.ao.quantization import get_default_qconfig_mapping
-        from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
+@stage("baseline_segmentation_compact_int8_256", compared_to="segmentation_compact_256")
+def segmentation_int8(ctx: BenchContext) -> Timed:
+    """The compact U-Net quantized to int8, seconds per 256x256 square.
 
-        from endo_drake.vision.unet import COMPACT, UNet
-        torch.backends.quantized.engine = "x86"
-        x = torch.rand(1, 3, 256, 256, generator=torch.Generator().manual_seed(0))
-        with warnings.catch_warnings():  # torch.ao.quantization's deprecation notices
-            warnings.simplefilter("ignore")
-            prepared = prepare_fx(UNet(COMPACT).eval(), get_default_qconfig_mapping("x86"),
-                                  example_inputs=(x,))
-            with torch.no_grad():
-                for _ in range(8):
-                    prepared(torch.rand_like(x))
-            model = convert_fx(prepared)
-        img = np.random.default_rng(0).integers(0, 255, (256, 256, 3), dtype=np.uint8)
+    FX graph mode, static, the x86 engine, calibrated on 8 random squares: tried for speed on
+    CPU, not used (slower)."""
+    import warnings
 
-        def run():
-            t = torch.from_numpy(np.ascontiguousarray(img[..., ::-1]).astype(np.float32) / 255.0)
-            with torch.inference_mode():
-                y = model(t.permute(2, 0, 1)[None].contiguous(memory_format=torch.channels_last))
-            return torch.softmax(y, dim=1)[0, 1].numpy()
-        return run, lambda p: _check(p.shape == (256, 256), f"probabilities {p.shape}")
+    import torch
+    from torch.ao.quantization import get_default_qconfig_mapping
+    from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
 
-    def _scenes():
-        from endo_drake.vision.synthetic import random_scene
-        rng = np.random.default_rng(0)
-        return [random_scene(rng, (256, 256), n_tools=2) for _ in range(16)]
+    from endo_drake.vision.unet import COMPACT, UNet
+    torch.backends.quantized.engine = "x86"
+    x = torch.rand(1, 3, 256, 256, generator=torch.Generator().manual_seed(0))
+    with warnings.catch_warnings():  # torch.ao.quantization's deprecation notices
+        warnings.simplefilter("ignore")
+        prepared = prepare_fx(UNet(COMPACT).eval(), get_default_qconfig_mapping("x86"),
+                              example_inputs=(x,))
+        with torch.no_grad():
+            for _ in range(8):
+                prepared(torch.rand_like(x))
+        model = convert_fx(prepared)
+    img = np.random.default_rng(0).integers(0, 255, (256, 256, 3), dtype=np.uint8)
 
-    def mask_to_tips(ctx):
-        from endo_drake.vision.tooltips import localize
-        scenes, it = _scenes(), iter(range(10**9))
+    def run():
+        t = torch.from_numpy(np.ascontiguousarray(img[..., ::-1]).astype(np.float32) / 255.0)
+        with torch.inference_mode():
+            y = model(t.permute(2, 0, 1)[None].contiguous(memory_format=torch.channels_last))
+        return torch.softmax(y, dim=1)[0, 1].numpy()
+    return run, lambda p: _check(p.shape == (256, 256), f"probabilities {p.shape}")
 
-        def run():
-            scene = scenes[next(it) % 16]
-            return localize(scene.mask, scene.content)
-        return run, lambda inst: _check(any(i.tips for i in inst), "no tips in a 2-tool mask")
 
-    def _skeletons():
-        from endo_drake.vision.skeleton_graph import skeletonize_mask
-        return [skeletonize_mask(s.mask) for s in _scenes()]
+def _scenes():
+    """16 synthetic 256x256 scenes with 2 tools each (seed 0)."""
+    from endo_drake.vision.synthetic import random_scene
+    rng = np.random.default_rng(0)
+    return [random_scene(rng, (256, 256), n_tools=2) for _ in range(16)]
 
-    def skeleton_graph(ctx):
-        from endo_drake.vision.skeleton_graph import build_graph
-        skeletons, it = _skeletons(), iter(range(10**9))
-        return (lambda: build_graph(skeletons[next(it) % 16]),
-                lambda g: _check(len(g.pos) >= 2, f"{len(g.pos)} graph nodes"))
 
-    def graph_sknw(ctx):
-        import sknw
-        skeletons, it = _skeletons(), iter(range(10**9))
-        return (lambda: sknw.build_sknw(skeletons[next(it) % 16].astype(np.uint16)),
-                lambda g: _check(g.number_of_nodes() >= 2, "sknw graph nodes"))
+def _skeletons():
+    """The skeletons of `_scenes()`'s masks."""
+    from endo_drake.vision.skeleton_graph import skeletonize_mask
+    return [skeletonize_mask(s.mask) for s in _scenes()]
 
-    def stereo(bounded: bool):
-        def factory(ctx):
-            from endo_drake.vision.stereo import match_disparity
-            left = cv2.cvtColor(_textured(1080, 1920), cv2.COLOR_GRAY2BGR)
-            right = cv2.warpAffine(left, np.float32([[1, 0, -8], [0, 1, 0]]), (1920, 1080))
-            pts = np.array([[900.0, 500.0], [1200.0, 600.0]])
-            # the disparities of depths 1-50 cm for the simulated endoscope at 1080p
-            camera = _Camera(None)
-            fx, baseline = camera.intrinsics[0], camera.intrinsics[4]
-            d_range = (fx * baseline / 0.5, fx * baseline / 0.01) if bounded else (0.0, None)
 
-            def run():
-                return match_disparity(left, right, pts, max_disparity=d_range[1],
-                                       min_disparity=d_range[0])
-            return run, lambda ds: _check(all(d.ok and abs(d.value - 8) < 0.2 for d in ds),
-                                          f"disparities {ds}")
-        return factory
+@stage("mask_to_tips_256")
+def mask_to_tips(ctx: BenchContext) -> Timed:
+    """`tooltips.localize` on a 256x256 synthetic 2-tool mask, seconds per mask."""
+    from endo_drake.vision.tooltips import localize
+    scenes, it = _scenes(), iter(range(10**9))
 
-    def ekf_step(ctx):
-        from endo_drake.estimation import TipEKF, project
-        ekf = TipEKF(1400, 1400, 960, 540, 0.0016, 1 / 9)
-        z = project([0.01, 0.0, 0.08], 1400, 1400, 960, 540, 0.0016)
+    def run():
+        scene = scenes[next(it) % 16]
+        return localize(scene.mask, scene.content)
+    return run, lambda inst: _check(any(i.tips for i in inst), "no tips in a 2-tool mask")
+
+
+@stage("skeleton_graph_256")
+def skeleton_graph(ctx: BenchContext) -> Timed:
+    """`skeleton_graph.build_graph` on a 256x256 skeleton, seconds per skeleton."""
+    from endo_drake.vision.skeleton_graph import build_graph
+    skeletons, it = _skeletons(), iter(range(10**9))
+    return (lambda: build_graph(skeletons[next(it) % 16]),
+            lambda g: _check(len(g.pos) >= 2, f"{len(g.pos)} graph nodes"))
+
+
+@stage("baseline_graph_sknw_networkx", compared_to="skeleton_graph_256")
+def graph_sknw(ctx: BenchContext) -> Timed:
+    """`sknw.build_sknw` (networkx) on the same 256x256 skeletons, seconds per skeleton."""
+    import sknw
+    skeletons, it = _skeletons(), iter(range(10**9))
+    return (lambda: sknw.build_sknw(skeletons[next(it) % 16].astype(np.uint16)),
+            lambda g: _check(g.number_of_nodes() >= 2, "sknw graph nodes"))
+
+
+def stereo(ctx: BenchContext, bounded: bool) -> Timed:
+    """NCC disparities of two tips on rectified 1920x1080 views, seconds per pair of tips.
+
+    Textured views 8 px apart; `bounded`: the search limited to the disparities of depths
+    1-50 cm (the simulated endoscope at 1080p), else unbounded."""
+    from endo_drake.vision.stereo import match_disparity
+    left = cv2.cvtColor(_textured(1080, 1920), cv2.COLOR_GRAY2BGR)
+    right = cv2.warpAffine(left, np.float32([[1, 0, -8], [0, 1, 0]]), (1920, 1080))
+    pts = np.array([[900.0, 500.0], [1200.0, 600.0]])
+    # the disparities of depths 1-50 cm for the simulated endoscope at 1080p
+    camera = _Camera(None)
+    fx, baseline = camera.intrinsics[0], camera.intrinsics[4]
+    d_range = (fx * baseline / 0.5, fx * baseline / 0.01) if bounded else (0.0, None)
+
+    def run():
+        return match_disparity(left, right, pts, max_disparity=d_range[1],
+                               min_disparity=d_range[0])
+    return run, lambda ds: _check(all(d.ok and abs(d.value - 8) < 0.2 for d in ds),
+                                  f"disparities {ds}")
+
+
+register("stereo_two_tips_1080p", stereo,
+         "NCC of two tips at 1920x1080, the search bounded by the depth range (1-50 cm), "
+         "seconds per pair.", bounded=True)
+register("baseline_stereo_unbounded_two_tips_1080p", stereo,
+         "NCC of two tips at 1920x1080, the search unbounded, seconds per pair.",
+         compared_to="stereo_two_tips_1080p", bounded=False)
+
+
+@stage("ekf_step")
+def ekf_step(ctx: BenchContext) -> Timed:
+    """One tip EKF predict + update (`TipEKF`, 1920x1080 camera), seconds per step."""
+    from endo_drake.estimation import TipEKF, project
+    ekf = TipEKF(1400, 1400, 960, 540, 0.0016, 1 / 9)
+    z = project([0.01, 0.0, 0.08], 1400, 1400, 960, 540, 0.0016)
+    ekf.update(z)
+    twist = np.zeros(6)
+
+    def run():
+        ekf.predict(twist)
         ekf.update(z)
-        twist = np.zeros(6)
+        return ekf.x
+    return run, lambda x: _check(bool(np.all(np.isfinite(x))), "EKF state")
 
+
+@stage("servo_step")
+def servo_step(ctx: BenchContext) -> Timed:
+    """One hybrid visual-servo tip velocity (`servo.tip_velocity`), seconds per call."""
+    from endo_drake.kinematics import EndoscopeModel
+    from endo_drake.servo import tip_velocity
+    model = EndoscopeModel()
+    q, s, s_star = np.array([0.1, 0.05, 0.1]), np.array([0.03, 0.01, 0.07]), [0, 0, 0.08]
+    return (lambda: tip_velocity("hybrid", s, s_star, q, model, 1.0),
+            lambda v: _check(bool(np.all(np.isfinite(np.asarray(v[0] if isinstance(
+                v, tuple) else v, float)))), "servo velocity"))
+
+
+def fixture_damping(ctx: BenchContext, two_step: bool) -> Timed:
+    """The holder's 6x6 task-space inertia and critical damping, seconds per call.
+
+    `two_step`: `task_inertia` then `critical_damping` (pinv, Cholesky), else
+    `damped_task_inertia` in one."""
+    from endo_drake.stations.fixture import (
+        critical_damping,
+        damped_task_inertia,
+        task_inertia,
+    )
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((6, 6))
+    M_inv = np.linalg.inv(A @ A.T + 6 * np.eye(6))
+    J, K = rng.standard_normal((6, 6)), np.diag([5e3, 5e3, 300, 300, 300, 2.0])
+    if two_step:
         def run():
-            ekf.predict(twist)
-            ekf.update(z)
-            return ekf.x
-        return run, lambda x: _check(bool(np.all(np.isfinite(x))), "EKF state")
-
-    def servo_step(ctx):
-        from endo_drake.kinematics import EndoscopeModel
-        from endo_drake.servo import tip_velocity
-        model = EndoscopeModel()
-        q, s, s_star = np.array([0.1, 0.05, 0.1]), np.array([0.03, 0.01, 0.07]), [0, 0, 0.08]
-        return (lambda: tip_velocity("hybrid", s, s_star, q, model, 1.0),
-                lambda v: _check(bool(np.all(np.isfinite(np.asarray(v[0] if isinstance(
-                    v, tuple) else v, float)))), "servo velocity"))
-
-    def fixture_damping(two_step: bool):
-        def factory(ctx):
-            from endo_drake.stations.fixture import (
-                critical_damping,
-                damped_task_inertia,
-                task_inertia,
-            )
-            rng = np.random.default_rng(0)
-            A = rng.standard_normal((6, 6))
-            M_inv = np.linalg.inv(A @ A.T + 6 * np.eye(6))
-            J, K = rng.standard_normal((6, 6)), np.diag([5e3, 5e3, 300, 300, 300, 2.0])
-            if two_step:
-                def run():
-                    Lam = task_inertia(J, M_inv)
-                    return Lam, critical_damping(Lam, K, 1.0)
-            else:
-                def run():
-                    return damped_task_inertia(J, M_inv, K, 1.0)
-            return run, lambda r: _check(bool(np.all(np.isfinite(r[1]))), "damping")
-        return factory
-
-    def frame_to_measurement(ctx):
-        from endo_drake.vision.frame_to_measurement import FrameToMeasurement, StereoIntrinsics
-        from endo_drake.vision.preprocess import InterleavedRectifier
-        from endo_drake.vision.segmentation import Segmenter
-        cam = _Camera(ctx.frame_dir)
-        f2m = FrameToMeasurement(Segmenter.load(device=ctx.device), cam.content,
-                                 StereoIntrinsics(*cam.intrinsics),
-                                 InterleavedRectifier(cam.calibration, (1920, 1080), 270))
-        return lambda: f2m.interleaved(cam.grab), _check_tips
-
-    def track_720x576(ctx):
-        """`endo-drake track` on a 720x576 video without overlays, per frame: decode the next
-        frame (an MJPG video of the rendered frame's left view), then vision.track.Tracker
-        (segmentation area, U-Net at 256, localization at 256, tip EKF)."""
-        from endo_drake.vision import track
-        from endo_drake.vision.segmentation import Segmenter
-        cam = _Camera(ctx.frame_dir)
-        view = cv2.resize(cam.grab[0::2], (1920, 1080), interpolation=cv2.INTER_LINEAR)
-        left = cv2.resize(view[:, 285:1635], (720, 576), interpolation=cv2.INTER_AREA)  # 5:4
-        video = Path(tempfile.mkdtemp(prefix="endo_drake_bench_")) / "track.avi"
-        writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 25, (720, 576))
-        for k in range(16):
-            writer.write(np.roll(left, k, axis=1))
-        writer.release()
-        tracker = track.Tracker(Segmenter.load(device=ctx.device), fps=25.0)
-        state = {"frames": iter(()), "index": 0}
-
+            Lam = task_inertia(J, M_inv)
+            return Lam, critical_damping(Lam, K, 1.0)
+    else:
         def run():
-            frame = next(state["frames"], None)
-            if frame is None:
-                state["frames"] = iter(track.open_frames(str(video)))
-                frame = next(state["frames"])
-            frame.index = state["index"]
-            state["index"] += 1
-            return tracker.step(frame)
-        return run, lambda r: _check(r.status == "ok" and bool(r.instruments),
-                                     f"tracked frame status {r.status!r}")
-
-    def frame_to_measurement_full(ctx):
-        """The same frame through full-resolution images: split + upsample + rectify both
-        views, segment the left (its content disc searched), resize the mask back, localize
-        on the full mask (pipeline.localize_frame)."""
-        from endo_drake.vision.pipeline import localize_frame
-        from endo_drake.vision.preprocess import split_interleaved
-        from endo_drake.vision.segmentation import Segmenter
-        cam = _Camera(ctx.frame_dir)
-        seg = Segmenter.load(device=ctx.device)
-
-        def run():
-            left, right = cam.calibration.rectify(*split_interleaved(cam.grab, height=1080))
-            return localize_frame(left, seg.predict(left), 256, right=right,
-                                  intrinsics=cam.intrinsics, content=cam.content)
-        return run, _check_tips
-
-    def closed_loop(oracle: str | None, plant: str, duration: float, quick_duration: float):
-        def factory(ctx):
-            from endo_drake.scenario import load_scenario
-            from endo_drake.simulate import simulate
-            d = quick_duration if ctx.quick else duration
-            out = Path(tempfile.mkdtemp(prefix="endo_drake_bench_"))
-            walls: list[float] = []
-
-            def run():
-                walls.clear()
-                report = simulate(load_scenario("default"), d, out, oracle=oracle,
-                                  plant=plant, progress=False, replay=oracle is None,
-                                  plots=oracle is None, chunk_walls=walls)
-                return report, walls
-            return run, lambda r: _check(r[0]["sim_time_s"] >= d - 1e-6 and len(r[1]) >= 2,
-                                         f"simulated {r[0]['sim_time_s']} s of {d}")
-        factory.closed_loop = True
-        return factory
-
-    def lcm_link(kind: str):
-        """One message over the robot link in-process (memq://): encode, publish, handle,
-        decode and check: the wall time the LCM path adds per message."""
-        def factory(ctx):
-            from pydrake.lcm import DrakeLcm
-
-            from endo_drake.stations import link
-            lcm = DrakeLcm("memq://")
-            got = []
-            lcm.Subscribe("BENCH", got.append)
-            status = link.RobotStatus(0.0, np.array([0.0, 0.0, 0.08]), np.eye(3), np.zeros(3),
-                                      np.zeros(3), np.zeros(6), np.zeros(6), np.zeros(6))
-            command = link.RobotCommand(0.0, np.array([0.0, 0.0, 0.08]), np.zeros(3),
-                                        np.zeros(3), 0.0, 300.0, 0)
-            rng = np.random.default_rng(0)
-            image = rng.integers(0, 255, (270, 480, 4), dtype=np.uint8)
-            encode, decode = {
-                "status": (lambda: link.encode_status(status),
-                           lambda b: link.decode_status(b, 0.3)),
-                "command": (lambda: link.encode_command(command),
-                            lambda b: link.decode_command(b, 0.3, 0.02, 2000.0)),
-                "images": (lambda: link.encode_images(image, image, 0.0), link.decode_images),
-            }[kind]
-
-            def run():
-                lcm.Publish("BENCH", encode().encode(), None)
-                lcm.HandleSubscriptions(0)
-                return decode(got.pop())
-            return run, lambda r: _check(r is not None, "decoded message")
-        return factory
-
-    return {
-        "machine_reference": machine_reference,
-        "preprocess_interleaved_1080p": preprocess,
-        "segmentation_compact_256": segmentation("compact"),
-        "segmentation_paper_256": segmentation("paper"),
-        "segmentation_compact_context_256": segmentation("compact", context_bins=(1, 2, 4)),
-        "segmentation_compact5_context_256": segmentation("compact", 5, (1, 2, 4)),
-        "segmentation_compact_bn_relu_256": segmentation("compact", block="bn_relu"),
-        "mask_to_tips_256": mask_to_tips,
-        "skeleton_graph_256": skeleton_graph,
-        "stereo_two_tips_1080p": stereo(True),
-        "ekf_step": ekf_step,
-        "servo_step": servo_step,
-        "fixture_damping": fixture_damping(False),
-        "frame_to_measurement": frame_to_measurement,
-        "track_720x576": track_720x576,
-        "closed_loop_vision": closed_loop(None, "arm", 60.0, 2.0),
-        "closed_loop_oracle_arm": closed_loop("oracle-3d", "arm", 20.0, 2.0),
-        "closed_loop_oracle_ideal": closed_loop("oracle-3d", "ideal", 60.0, 5.0),
-        "lcm_status_message": lcm_link("status"),
-        "lcm_command_message": lcm_link("command"),
-        "lcm_stereo_images_480x270": lcm_link("images"),
-        "baseline_preprocess_full_frames": preprocess_full,
-        "baseline_segmentation_paper_eager_256": segmentation_eager,
-        "baseline_segmentation_compact_int8_256": segmentation_int8,
-        "baseline_graph_sknw_networkx": graph_sknw,
-        "baseline_stereo_unbounded_two_tips_1080p": stereo(False),
-        "baseline_fixture_damping_pinv_cholesky": fixture_damping(True),
-        "baseline_frame_to_measurement_full_frames": frame_to_measurement_full,
-    }
+            return damped_task_inertia(J, M_inv, K, 1.0)
+    return run, lambda r: _check(bool(np.all(np.isfinite(r[1]))), "damping")
 
 
-class _Context:
-    def __init__(self, frame_dir: Path, quick: bool, device: str) -> None:
-        self.frame_dir, self.quick, self.device = frame_dir, quick, device
+register("fixture_damping", fixture_damping,
+         "The holder controller's 6x6 inertia and damping in one (`damped_task_inertia`), "
+         "seconds per call.", two_step=False)
+register("baseline_fixture_damping_pinv_cholesky", fixture_damping,
+         "The holder controller's 6x6 inertia, then damping (`task_inertia` + "
+         "`critical_damping`: pinv, Cholesky), seconds per call.",
+         compared_to="fixture_damping", two_step=True)
+
+
+@stage("frame_to_measurement")
+def frame_to_measurement(ctx: BenchContext) -> Timed:
+    """A rendered 1920x540 grab -> the tips' 3D positions (FrameToMeasurement), s/frame."""
+    from endo_drake.vision.frame_to_measurement import FrameToMeasurement, StereoIntrinsics
+    from endo_drake.vision.preprocess import InterleavedRectifier
+    from endo_drake.vision.segmentation import Segmenter
+    cam = _Camera(ctx.frame_dir)
+    f2m = FrameToMeasurement(Segmenter.load(device=ctx.device), cam.content,
+                             StereoIntrinsics(*cam.intrinsics),
+                             InterleavedRectifier(cam.calibration, (1920, 1080), 270))
+    return lambda: f2m.interleaved(cam.grab), _check_tips
+
+
+@stage("baseline_frame_to_measurement_full_frames", compared_to="frame_to_measurement",
+       slow=True)
+def frame_to_measurement_full(ctx: BenchContext) -> Timed:
+    """A rendered grab -> 3D tips via full 1920x1080 images, seconds per frame.
+
+    Split + upsample + rectify both views, segment the left (its content disc searched),
+    resize the mask back, localize on the full mask (`pipeline.localize_frame`)."""
+    from endo_drake.vision.pipeline import localize_frame
+    from endo_drake.vision.preprocess import split_interleaved
+    from endo_drake.vision.segmentation import Segmenter
+    cam = _Camera(ctx.frame_dir)
+    seg = Segmenter.load(device=ctx.device)
+
+    def run():
+        left, right = cam.calibration.rectify(*split_interleaved(cam.grab, height=1080))
+        return localize_frame(left, seg.predict(left), 256, right=right,
+                              intrinsics=cam.intrinsics, content=cam.content)
+    return run, _check_tips
+
+
+@stage("track_720x576")
+def track_720x576(ctx: BenchContext) -> Timed:
+    """`endo-drake track` on a 720x576 MJPG video, no overlays, seconds per frame.
+
+    Decode the next frame (an MJPG video of the rendered frame's left view), then
+    `vision.track.Tracker.step` (segmentation area, U-Net at 256, localization at 256, tip
+    EKF)."""
+    from endo_drake.vision import track
+    from endo_drake.vision.segmentation import Segmenter
+    cam = _Camera(ctx.frame_dir)
+    view = cv2.resize(cam.grab[0::2], (1920, 1080), interpolation=cv2.INTER_LINEAR)
+    left = cv2.resize(view[:, 285:1635], (720, 576), interpolation=cv2.INTER_AREA)  # 5:4
+    video = Path(tempfile.mkdtemp(prefix="endo_drake_bench_")) / "track.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 25, (720, 576))
+    for k in range(16):
+        writer.write(np.roll(left, k, axis=1))
+    writer.release()
+    tracker = track.Tracker(Segmenter.load(device=ctx.device), fps=25.0)
+    state = {"frames": iter(()), "index": 0}
+
+    def run():
+        frame = next(state["frames"], None)
+        if frame is None:
+            state["frames"] = iter(track.open_frames(str(video)))
+            frame = next(state["frames"])
+        frame.index = state["index"]
+        state["index"] += 1
+        return tracker.step(frame)
+    return run, lambda r: _check(r.status == "ok" and bool(r.instruments),
+                                 f"tracked frame status {r.status!r}")
+
+
+def closed_loop(ctx: BenchContext, oracle: str | None, plant: str, duration: float,
+                quick_duration: float) -> Timed:
+    """`simulate` of the default scenario, wall seconds per simulated second.
+
+    Run once for `duration` s (`quick_duration` with --quick), timed over its 0.5 s chunks
+    (`per_sim_second`); vision, with its replay and plots, when `oracle` is None."""
+    from endo_drake.scenario import load_scenario
+    from endo_drake.simulate import simulate
+    d = quick_duration if ctx.quick else duration
+    out = Path(tempfile.mkdtemp(prefix="endo_drake_bench_"))
+    walls: list[float] = []
+
+    def run():
+        walls.clear()
+        report = simulate(load_scenario("default"), d, out, oracle=oracle,
+                          plant=plant, progress=False, replay=oracle is None,
+                          plots=oracle is None, chunk_walls=walls)
+        return report, walls
+    return run, lambda r: _check(r[0]["sim_time_s"] >= d - 1e-6 and len(r[1]) >= 2,
+                                 f"simulated {r[0]['sim_time_s']} s of {d}")
+
+
+register("closed_loop_vision", closed_loop,
+         "The closed loop with vision on the arm, 60 s (2 s quick), wall s per simulated s.",
+         per_sim_second=True, oracle=None, plant="arm", duration=60.0, quick_duration=2.0)
+register("closed_loop_oracle_arm", closed_loop,
+         "The closed loop with the 3D oracle on the arm, 20 s (2 s quick), wall s per "
+         "simulated s.", per_sim_second=True, oracle="oracle-3d", plant="arm", duration=20.0,
+         quick_duration=2.0)
+register("closed_loop_oracle_ideal", closed_loop,
+         "The closed loop with the 3D oracle on the ideal plant, 60 s (5 s quick), wall s per "
+         "simulated s.", per_sim_second=True, oracle="oracle-3d", plant="ideal",
+         duration=60.0, quick_duration=5.0)
+
+
+def lcm_link(ctx: BenchContext, kind: str) -> Timed:
+    """One `kind` message over the robot link in-process (memq://), seconds per message.
+
+    Encode, publish, handle, decode and check: the wall time the LCM path adds."""
+    from pydrake.lcm import DrakeLcm
+
+    from endo_drake.stations import link
+    lcm = DrakeLcm("memq://")
+    got = []
+    lcm.Subscribe("BENCH", got.append)
+    status = link.RobotStatus(0.0, np.array([0.0, 0.0, 0.08]), np.eye(3), np.zeros(3),
+                              np.zeros(3), np.zeros(6), np.zeros(6), np.zeros(6))
+    command = link.RobotCommand(0.0, np.array([0.0, 0.0, 0.08]), np.zeros(3),
+                                np.zeros(3), 0.0, 300.0, 0)
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (270, 480, 4), dtype=np.uint8)
+    encode, decode = {
+        "status": (lambda: link.encode_status(status),
+                   lambda b: link.decode_status(b, 0.3)),
+        "command": (lambda: link.encode_command(command),
+                    lambda b: link.decode_command(b, 0.3, 0.02, 2000.0)),
+        "images": (lambda: link.encode_images(image, image, 0.0), link.decode_images),
+    }[kind]
+
+    def run():
+        lcm.Publish("BENCH", encode().encode(), None)
+        lcm.HandleSubscriptions(0)
+        return decode(got.pop())
+    return run, lambda r: _check(r is not None, "decoded message")
+
+
+register("lcm_status_message", lcm_link,
+         "One robot status message over LCM in-process, seconds per message.", kind="status")
+register("lcm_command_message", lcm_link,
+         "One robot command message over LCM in-process, seconds per message.",
+         kind="command")
+register("lcm_stereo_images_480x270", lcm_link,
+         "One raw 480x270 RGBA stereo pair over LCM in-process, seconds per message.",
+         kind="images")
+
+#: baseline stage -> the shipped stage it is compared to (from the registrations)
+BASELINES = {s.name: s.compared_to for s in registered() if s.compared_to is not None}
+
+
+# -- running -----------------------------------------------------------------------------------
 
 
 def _repeats(name: str, repeats: int) -> int:
-    slow = ("segmentation_paper", "baseline_segmentation_paper", "baseline_frame_to")
-    return max(3, repeats // 10) if name.startswith(slow) else repeats
+    return max(3, repeats // 10) if _REGISTRY[name].slow else repeats
 
 
 def _run_stage(name: str, repeats: int, frame_dir: str, quick: bool, device: str,
                queue) -> None:
     """In the stage's own process: build, time, check; put (name, result or error)."""
     try:
-        factory = stages()[name]
-        ctx = _Context(Path(frame_dir), quick, device)
-        run, check = factory(ctx)
-        if getattr(factory, "closed_loop", False):
+        bench_stage = _REGISTRY[name]
+        ctx = BenchContext(Path(frame_dir), quick, device)
+        run, check = bench_stage.setup(ctx)
+        if bench_stage.per_sim_second:
             result = run()
             check(result)
             walls = result[1][1:] or result[1]  # the first chunk is the warm-up

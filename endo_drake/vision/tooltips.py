@@ -21,7 +21,8 @@ import numpy as np
 from endo_drake.vision.content import border_distance
 from endo_drake.vision.skeleton_graph import SkeletonGraph, build_graph, skeletonize_mask
 
-__all__ = ["Instrument", "Localization", "localize", "localize_detailed"]
+__all__ = ["DEFAULT_PARAMS", "Instrument", "Localization", "LocalizerParams", "localize",
+           "localize_detailed"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,10 +60,103 @@ class Localization:
     rejected: str = ""
 
 
-#: a mask with more regions and holes than this fraction of the content's area in specks
-#: (discs of 2 % of its radius, the smallest island kept) is noise: real masks have at most a
-#: few dozen at any size (the segmenters on EndoVis'15: 34), noise thousands
-NOISE_PARTS_PER_SPECK = 0.1
+@dataclasses.dataclass(frozen=True)
+class LocalizerParams:
+    """The localizer's thresholds. Lengths are fractions of the content area's radius
+    (`*_radius_fraction`), multiples of the tool's local half-width (`*_half_widths`: the
+    distance from the skeleton to the mask's side there), or px where a floor keeps them
+    meaningful on small images (`*_px`). The defaults are the tuned values (the ones the
+    docstrings and comments of this module quote)."""
+
+    # -- scale of the view: fractions of the content area's radius ----------------------------
+    #: ring along the content border where the mask counts as touching it (real masks stop a
+    #: few px short of the edge); and no narrower than border_band_min_px
+    border_band_radius_fraction: float = 0.035
+    border_band_min_px: float = 2.0
+    #: length of skeleton path over which an edge's direction is measured (the traversal's
+    #: dot products, crossings, a tip's direction); and at least tangent_window_min_px px
+    tangent_window_radius_fraction: float = 0.04
+    tangent_window_min_px: int = 3
+    #: an island that comes this close to the content border is bridged to it
+    island_gap_radius_fraction: float = 0.1
+    #: that bridge runs down the border distance for at most this many such gaps
+    border_bridge_max_gaps: float = 2.0
+    #: a speck: a disc of this radius; smaller islands are never bridged, and the noise test
+    #: counts the content's area in specks
+    speck_radius_fraction: float = 0.02
+    #: passes of bridging islands (a second pass joins pieces to islands joined in the first)
+    bridge_passes: int = 2
+    #: an island is a shaft (bridged along its axis) when it is at least this many times as
+    #: long as wide
+    min_shaft_elongation: float = 3.0
+    #: a mask with more regions and holes than this fraction of the content's area in specks
+    #: is noise: real masks have at most a few dozen at any size (the segmenters on
+    #: EndoVis'15: 34), noise thousands
+    noise_parts_per_speck: float = 0.1
+
+    # -- the graph: multiples of the local half-width --------------------------------------------
+    #: entry zone: mask pixels within the border band plus this many half-widths
+    entry_zone_half_widths: float = 1.5
+    #: a self-loop (a hole in the mask) shorter than this is noise and dropped; a longer
+    #: one gets a node at its far end
+    min_self_loop_half_widths: float = 2.0
+    #: a spur (leaf to junction) shorter than this many of the junction's half-widths is
+    #: dropped
+    max_spur_half_widths: float = 0.5
+    #: an entry-to-entry edge (tools meeting tip to tip) is cut no nearer either entry than
+    #: this many of that entry's half-widths
+    bridge_end_margin_half_widths: float = 2.0
+    #: ... at its narrowest stretch when that is at most this fraction of the shafts' median
+    #: half-width (the jaws meet there), else half way
+    bridge_narrowing_ratio: float = 0.8
+    #: the narrowest stretch: half-widths within this fraction of the narrowest (and at least
+    #: narrow_run_tolerance_min_px px) of it
+    narrow_run_tolerance_fraction: float = 0.15
+    narrow_run_tolerance_min_px: float = 1.0
+    #: rounds of splitting hidden leaves and overlaps, each followed by a new traversal
+    max_split_rounds: int = 3
+    #: a cycle of one tool shorter than this is not the hole between jaws that meet
+    min_jaw_cycle_half_widths: float = 2.0
+    #: a second tip whose path is shorter than this fraction of the first's is a spur
+    min_second_tip_path_fraction: float = 0.7
+
+    # -- tips: multiples of the local half-width -------------------------------------------------
+    #: a leaf's direction is measured over this many half-widths of its edge (at least the
+    #: tangent window: the skeleton's last pixels often hook)
+    tip_direction_half_widths: float = 3.0
+    #: from a leaf the tip moves on to the mask's edge, at most this many half-widths plus
+    #: tip_reach_extra_px px
+    tip_reach_half_widths: float = 2.0
+    tip_reach_extra_px: float = 2.0
+    #: that walk's first sample and step, px
+    tip_walk_start_px: float = 1.0
+    tip_walk_step_px: float = 0.5
+    #: a hooked end: its last edge is at least this long (chord)...
+    min_hook_edge_half_widths: float = 4.0
+    #: ... and its extreme point along the chord lies more than this beyond the leaf
+    min_hook_overshoot_half_widths: float = 0.5
+    #: notched end: the tool's half-width is the largest along this many half-widths of
+    #: skeleton from the end (the `width` of the notch fields below)
+    notch_width_search_half_widths: float = 6.0
+    #: the tool's axis runs from the skeleton this many widths behind the end (at least
+    #: notch_axis_back_min_px px: near the end the skeleton bends into a prong)
+    notch_axis_back_half_widths: float = 8.0
+    notch_axis_back_min_px: int = 3
+    #: the notch is searched in the mask within this many widths of the tip; other
+    #: instruments within this plus one width rule it out
+    notch_search_radius_half_widths: float = 2.0
+    #: a notch is deeper than this many widths and than min_notch_depth_px px
+    min_notch_depth_half_widths: float = 0.5
+    min_notch_depth_px: float = 1.5
+    #: its mouth's corners lie at least this many depths ahead of its bottom (opens forward)
+    notch_mouth_ahead_depths: float = 0.5
+    #: the two prongs' tips lie at most this many widths apart (and at least one): further
+    #: apart is another tool touching this one's end
+    max_jaw_tip_gap_half_widths: float = 2.5
+
+
+#: the tuned parameters (the default of every function that takes `params`)
+DEFAULT_PARAMS = LocalizerParams()
 
 
 def _mask_parts(mask: np.ndarray) -> int:
@@ -74,18 +168,19 @@ def _mask_parts(mask: np.ndarray) -> int:
 
 
 def localize(mask: np.ndarray, content: np.ndarray | None = None, max_instruments: int = 2,
-             max_tips: int = 2) -> list[Instrument]:
+             max_tips: int = 2, params: LocalizerParams = DEFAULT_PARAMS) -> list[Instrument]:
     """The instruments in a binary tool mask: side ("left"/"right"), entry and tips.
 
     Args:
         mask: (H, W) tool mask (nonzero = tool).
         content: (H, W) bool visible area; None: the whole frame.
         max_instruments, max_tips: at most this many instruments, tips per instrument.
+        params: the thresholds (LocalizerParams; the tuned ones by default).
 
     Never raises on the mask's content (empty, full, loops, tips on the border); raises
     ValueError for arrays of the wrong shape.
     """
-    return localize_detailed(mask, content, max_instruments, max_tips).instruments
+    return localize_detailed(mask, content, max_instruments, max_tips, params).instruments
 
 
 def _tangent(path: np.ndarray, window: int) -> np.ndarray:
@@ -127,13 +222,16 @@ class _Pipeline:
     """State of one localization run."""
 
     def __init__(self, mask: np.ndarray, content: np.ndarray, max_instruments: int,
-                 max_tips: int) -> None:
+                 max_tips: int, params: LocalizerParams = DEFAULT_PARAMS) -> None:
         self.max_instruments, self.max_tips = max_instruments, max_tips
+        self.params = prm = params
         self.content = content
         self.h, self.w = mask.shape
         self.radius = max(float(np.sqrt(content.sum() / np.pi)), 1.0)
-        self.band = max(2.0, 0.035 * self.radius)  # real masks stop a few px short of the edge
-        self.window = max(3, int(round(0.04 * self.radius)))
+        # real masks stop a few px short of the edge
+        self.band = max(prm.border_band_min_px, prm.border_band_radius_fraction * self.radius)
+        self.window = max(prm.tangent_window_min_px,
+                          int(round(prm.tangent_window_radius_fraction * self.radius)))
         self.dist_border = _border_distance_cached(content)
         self.mask = mask & content
         self._measure_widths()
@@ -175,12 +273,14 @@ class _Pipeline:
             self.mask = keep
             return
         _, labels, stats, _ = cv2.connectedComponentsWithStats(mask8, connectivity=8)
-        near, min_area = 0.1 * self.radius, np.pi * (0.02 * self.radius) ** 2
+        prm = self.params
+        near = prm.island_gap_radius_fraction * self.radius
+        min_area = np.pi * (prm.speck_radius_fraction * self.radius) ** 2
         # the largest islands first: a shaft joined to the border can anchor a piece beyond
         order = sorted((lab for lab in range(1, n) if lab not in touching
                         and stats[lab, cv2.CC_STAT_AREA] >= min_area),
                        key=lambda lab: -stats[lab, cv2.CC_STAT_AREA])
-        for _ in range(2):  # a second pass joins pieces to islands joined in the first
+        for _ in range(prm.bridge_passes):  # later passes join pieces to islands joined before
             left = []
             for label in order:
                 x0, y0, bw, bh = (int(v) for v in stats[label, :4])
@@ -194,7 +294,8 @@ class _Pipeline:
                 k = int(np.argmin(d))
                 if d[k] <= near:
                     start = np.array([x0 + xs[k], y0 + ys[k]], float)
-                    bridge, thickness = (start, self._to_border(start, 2.0 * near)), width
+                    bridge = (start, self._to_border(start, prm.border_bridge_max_gaps * near))
+                    thickness = width
                 else:  # the shaft goes on as wide as it is
                     bridge = self._axis_bridge(np.column_stack([xs + x0, ys + y0]), width,
                                                keep)
@@ -227,13 +328,13 @@ class _Pipeline:
         axis = np.linalg.eigh(cov)[1][:, 1]  # the direction of largest spread
         along = (points - c) @ axis
         length = float(along.max() - along.min())
-        if length < 3.0 * 2 * width:  # width is the half-width
+        if length < self.params.min_shaft_elongation * 2 * width:  # width is the half-width
             return None
         best = None
         for sign, t in ((1.0, along.max()), (-1.0, along.min())):
             start = c + t * axis
             direction = sign * axis
-            for step in np.arange(1.0, length, 1.0):
+            for step in np.arange(1.0, length, 1.0):  # px by px
                 q = start + step * direction
                 x, y = int(round(q[0])), int(round(q[1]))
                 if (0 <= x < self.w and 0 <= y < self.h and self.dist_border[y, x] > self.band
@@ -252,7 +353,7 @@ class _Pipeline:
         for _ in range(int(np.ceil(max_length))):
             x = int(np.clip(round(q[0]), 0, self.w - 1))
             y = int(np.clip(round(q[1]), 0, self.h - 1))
-            if self.dist_border[y, x] <= 0.5:
+            if self.dist_border[y, x] <= 0.5:  # on the border (within half a px)
                 break
             step = np.array([gx[y, x], gy[y, x]])
             norm = np.linalg.norm(step)
@@ -262,8 +363,10 @@ class _Pipeline:
         return q
 
     def entry_zone(self) -> np.ndarray:
-        """Mask pixels near the border, within the band plus 1.5 local half-widths."""
-        return self.mask & (self.dist_border <= self.band + 1.5 * self.half_width)
+        """Mask pixels near the border, within the band plus entry_zone_half_widths local
+        half-widths."""
+        return self.mask & (self.dist_border
+                            <= self.band + self.params.entry_zone_half_widths * self.half_width)
 
     def collapse_entries(self, g: SkeletonGraph, zone: np.ndarray) -> list[int]:
         """One entry node per connected part of the entry zone, at the centroid of the graph
@@ -330,6 +433,7 @@ class _Pipeline:
     def simplify(self, g: SkeletonGraph, entries: set[int]) -> None:
         """Drop self-loops and short spurs off junctions; merge junctions joined by an edge
         shorter than the local half-width (two close forks are one crossing)."""
+        prm = self.params
         changed = True
         while changed:
             changed = False
@@ -340,7 +444,7 @@ class _Pipeline:
                     # A loop: a hole in the mask (a hollow jaw, a clip). Small ones are noise;
                     # a real one gets a node at its far end, which can be a tip.
                     g.remove_edge(eid)
-                    if e.length >= 2.0 * self.hw(g.pos[e.u]):
+                    if e.length >= prm.min_self_loop_half_widths * self.hw(g.pos[e.u]):
                         half = np.concatenate([[0.0], np.cumsum(np.linalg.norm(
                             np.diff(e.path, axis=0), axis=1))])
                         k = int(np.searchsorted(half, 0.5 * half[-1]))
@@ -355,7 +459,7 @@ class _Pipeline:
                 du, dv = g.degree(e.u), g.degree(e.v)
                 for leaf, junction, dl, dj in ((e.u, e.v, du, dv), (e.v, e.u, dv, du)):
                     if (dl == 1 and dj >= 3 and leaf not in entries
-                            and e.length < 0.5 * self.hw(g.pos[junction])):
+                            and e.length < prm.max_spur_half_widths * self.hw(g.pos[junction])):
                         g.remove_node(leaf)
                         changed = True
                         break
@@ -382,22 +486,26 @@ class _Pipeline:
         """An edge from one entry straight to another is two tools meeting tip to tip (the
         paper's pin passing; every entry is an instrument): cut it into two leaves at its
         narrowest stretch (the jaws), or halfway when it is equally wide throughout."""
+        prm = self.params
         for eid, e in list(g.edges.items()):
             if e.u == e.v or e.u not in entries or e.v not in entries or len(e.path) < 5:
                 continue
             widths = np.array([self.hw(p) for p in e.path])
             along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(e.path, axis=0),
                                                                     axis=1))])
-            inner = np.flatnonzero((along > 2 * widths[0])
-                                   & (along < along[-1] - 2 * widths[-1]))
+            margin = prm.bridge_end_margin_half_widths
+            inner = np.flatnonzero((along > margin * widths[0])
+                                   & (along < along[-1] - margin * widths[-1]))
             if not inner.size:
                 continue
             narrow = widths[inner].min()
             shafts = min(np.median(widths[: max(2, inner[0])]),
                          np.median(widths[inner[-1]:]))
-            if narrow <= 0.8 * shafts:
+            if narrow <= prm.bridge_narrowing_ratio * shafts:
                 # The middle of the narrowest stretch: where the two (thin) jaws meet.
-                run = inner[widths[inner] <= narrow + max(1.0, 0.15 * narrow)]
+                tolerance = max(prm.narrow_run_tolerance_min_px,
+                                prm.narrow_run_tolerance_fraction * narrow)
+                run = inner[widths[inner] <= narrow + tolerance]
             else:
                 run = np.flatnonzero(along >= 0.5 * along[-1])[:1]
             k = int(run[len(run) // 2])
@@ -569,7 +677,7 @@ class _Pipeline:
                                                                   axis=1))])
             k = int(np.clip(np.searchsorted(arc, t), 0, len(path) - 1))
             point = np.asarray(path[k], float)
-            if cycle < 2.0 * self.hw(point):
+            if cycle < self.params.min_jaw_cycle_half_widths * self.hw(point):
                 continue
             if any(np.linalg.norm(point - q) <= self.hw(point) for q in taken):
                 continue
@@ -637,6 +745,7 @@ class _Pipeline:
         """The skeleton ends inside the tool: go on along its direction to the mask's edge
         (for a leaf, along its edge; for the far end of a loop, away from the loop's base).
         Split nodes and junctions stay where they are (the tip lies on the other tool)."""
+        prm = self.params
         p = g.pos[leaf]
         direction = None
         if leaf in self.loop_direction:
@@ -649,18 +758,20 @@ class _Pipeline:
             else:
                 # the tool's direction over a few widths: the last pixels of a skeleton often
                 # hook
-                window = max(self.window, int(round(3 * self.hw(p))))
+                window = max(self.window,
+                             int(round(prm.tip_direction_half_widths * self.hw(p))))
                 direction = -_tangent(path, window)
         if direction is not None:
-            reach = 2.0 * self.hw(p) + 2.0
-            for step in np.arange(1.0, reach, 0.5):
+            reach = prm.tip_reach_half_widths * self.hw(p) + prm.tip_reach_extra_px
+            step_px = prm.tip_walk_step_px
+            for step in np.arange(prm.tip_walk_start_px, reach, step_px):
                 q = p + step * direction
                 x, y = int(round(q[0])), int(round(q[1]))
                 if not (0 <= x < self.w and 0 <= y < self.h) or not self.mask[y, x]:
-                    p = p + (step - 0.5) * direction
+                    p = p + (step - step_px) * direction  # the last step inside the mask
                     break
             else:
-                p = p + (reach - 0.5) * direction
+                p = p + (reach - step_px) * direction
         x = float(np.clip(p[0], 0, self.w - 1))
         y = float(np.clip(p[1], 0, self.h - 1))
         return x, y
@@ -674,25 +785,29 @@ class _Pipeline:
         the tool are the jaws' tips, when they lie between one and two and a half half-widths
         apart (further apart is another tool touching this one's end). None when there is
         no such notch, or when `others` (skeleton points (N, 2) of the other instruments)
-        come near: the notch is where two tools meet."""
+        come near: the notch is where two tools meet. (The numbers are LocalizerParams'
+        notch_* and jaw-tip fields.)"""
+        prm = self.params
         if leaf in self.split_nodes or g.degree(leaf) != 1:
             return None
         path = g.edges[g.adj[leaf][0]].path_from(leaf)
         if len(path) < 4:
             return None
         p = np.asarray(tip, float)
-        near = np.round(path[: max(2, int(round(6 * self.hw(path[0]))))]).astype(int)
+        near = np.round(path[: max(2, int(round(prm.notch_width_search_half_widths
+                                                 * self.hw(path[0]))))]).astype(int)
         width = max(1.0, float(self.half_width[np.clip(near[:, 1], 0, self.h - 1),
                                                 np.clip(near[:, 0], 0, self.w - 1)].max()))
         # the tool's axis, from the skeleton well behind the end (near the end it bends into
         # the prong it reached)
-        back = path[min(len(path) - 1, max(3, int(round(8 * width))))]
+        back = path[min(len(path) - 1, max(prm.notch_axis_back_min_px,
+                                           int(round(prm.notch_axis_back_half_widths * width))))]
         direction = p - np.asarray(back, float)
         norm = np.linalg.norm(direction)
         if norm < 1e-6:
             return None
         direction /= norm
-        r = 2.0 * width
+        r = prm.notch_search_radius_half_widths * width
         if len(others) and float(np.min(np.hypot(*(others - p).T))) <= r + width:
             return None
         x0, y0 = int(max(0, np.floor(p[0] - r))), int(max(0, np.floor(p[1] - r)))
@@ -717,11 +832,11 @@ class _Pipeline:
         along = (pts - p) @ direction
         best = None
         for start, end, far, depth in defects.reshape(-1, 4):
-            depth = depth / 256.0
-            if depth < max(1.5, 0.5 * width):
+            depth = depth / 256.0  # OpenCV's fixed point (8 fractional bits)
+            if depth < max(prm.min_notch_depth_px, prm.min_notch_depth_half_widths * width):
                 continue
             # the notch opens forward: both its mouth's corners lie ahead of its bottom
-            if min(along[start], along[end]) < along[far] + 0.5 * depth:
+            if min(along[start], along[end]) < along[far] + prm.notch_mouth_ahead_depths * depth:
                 continue
             if best is None or depth > best[3]:
                 best = (int(start), int(end), int(far), depth)
@@ -738,7 +853,7 @@ class _Pipeline:
         # short jaws are as far apart as the tool is wide, give or take: wider is another
         # tool touching this one's end
         if not width <= np.hypot(tips[0][0] - tips[1][0], tips[0][1] - tips[1][1]) \
-                <= 2.5 * width:
+                <= prm.max_jaw_tip_gap_half_widths * width:
             return None
         return tips
 
@@ -747,14 +862,16 @@ class _Pipeline:
         the tool's extreme point along its last edge's chord (path runs from the leaf),
         and that direction, when it lies more than half a half-width beyond the leaf; else
         None."""
+        prm = self.params
         leaf = np.asarray(path[0], float)
-        if len(path) < 3 or np.linalg.norm(path[-1] - leaf) < 4.0 * self.hw(leaf):
+        if len(path) < 3 or \
+                np.linalg.norm(path[-1] - leaf) < prm.min_hook_edge_half_widths * self.hw(leaf):
             return None
         axis = leaf - np.asarray(path[-1], float)
         axis /= np.linalg.norm(axis)
         along = (np.asarray(path, float) - leaf) @ axis
         k = int(np.argmax(along))
-        if along[k] <= 0.5 * self.hw(leaf):
+        if along[k] <= prm.min_hook_overshoot_half_widths * self.hw(leaf):
             return None
         return np.asarray(path[k], float), axis
 
@@ -770,7 +887,8 @@ class _Pipeline:
 
 
 def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
-                      max_instruments: int = 2, max_tips: int = 2) -> Localization:
+                      max_instruments: int = 2, max_tips: int = 2,
+                      params: LocalizerParams = DEFAULT_PARAMS) -> Localization:
     """localize() with the intermediate results; see localize for the arguments."""
     m = np.asarray(mask)
     if m.ndim == 3:
@@ -784,15 +902,16 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
     if max_instruments < 1 or max_tips < 1:
         raise ValueError("max_instruments and max_tips must be >= 1")
     parts = _mask_parts(m & c)
-    limit = NOISE_PARTS_PER_SPECK * max(1.0, float(c.sum()) / (np.pi * (0.02 * max(
-        float(np.sqrt(c.sum() / np.pi)), 1.0)) ** 2))
+    # the content's area in specks (at least one)
+    limit = params.noise_parts_per_speck * max(1.0, float(c.sum()) / (np.pi * (
+        params.speck_radius_fraction * max(float(np.sqrt(c.sum() / np.pi)), 1.0)) ** 2))
     if parts > limit:
         # Noise, not tools: a segmenter's mask has a few regions and holes, at any size;
         # a noise mask has thousands, and its skeleton graph takes seconds to traverse.
         empty = np.zeros_like(m)
         return Localization([], m & c, empty, build_graph(empty), [], empty, [],
                             f"noise: {parts} regions and holes (more than {limit:.0f})")
-    pipe = _Pipeline(m, c, max_instruments, max_tips)
+    pipe = _Pipeline(m, c, max_instruments, max_tips, params)
     pipe.clean_mask()
     skeleton = skeletonize_mask(pipe.mask) if pipe.mask.any() else np.zeros_like(m)
     g = build_graph(skeleton)
@@ -803,7 +922,7 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
     pipe.simplify(g, entry_set)
     pipe.split_bridges(g, entry_set)
     matches, traversed, labels = pipe.match(g, entry_set)
-    for _ in range(3):  # split hidden leaves / overlaps, then match again
+    for _ in range(params.max_split_rounds):  # split hidden leaves / overlaps, match again
         if not pipe.split_overlaps(g, labels, entry_set):
             break
         matches, traversed, labels = pipe.match(g, entry_set)
@@ -839,8 +958,10 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
             if pipe.hw(g.pos[entry]) < pipe.hw(g.pos[other]) or (
                     pipe.hw(g.pos[entry]) == pipe.hw(g.pos[other]) and entry > other):
                 continue
-        # A second tip far behind the first (< 70 % of its path) is a spur, not a jaw.
-        tips = [tips[0]] + [tp for tp in tips[1:] if tp[1] >= 0.7 * tips[0][1]]
+        # A second tip far behind the first (its path < 70 % of the first's) is a spur, not
+        # a jaw.
+        tips = [tips[0]] + [tp for tp in tips[1:]
+                            if tp[1] >= params.min_second_tip_path_fraction * tips[0][1]]
         kept.append((entry, tips[: max_tips]))
     kept.sort(key=lambda et: -et[1][0][1])
     kept = kept[: max_instruments]
