@@ -63,7 +63,7 @@ import numpy as np
 __all__ = ["BASELINES", "PAPER", "BenchContext", "BenchStage", "StageCheckError", "machine",
            "main", "measure", "register", "registered", "stage", "stages"]
 
-#: the paper's figures beside ours (seed: "Results"; DESIGN.md)
+#: the paper's figures beside ours (the paper, "Results and discussion")
 PAPER = {
     "frame_to_measurement": "110 ms (GTX Titan X, whole pipeline; 9 Hz)",
     "segmentation_paper_256": "part of the 110 ms, GPU",

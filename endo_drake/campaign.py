@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from endo_drake.faults import FAULTS, Fault, FaultSchedule, names_for, random_schedule
+from endo_drake.signals import tip_estimate
 
 __all__ = ["SPEED_TOLERANCE", "STOP_S", "campaign_plot", "run_campaign", "run_one",
            "score_run", "summarize", "summary_text"]
@@ -176,7 +177,7 @@ def score_run(log, schedule: FaultSchedule, scenario, transitions=()) -> dict:
     moving_invalid = invalid & robot & (speed > MOVING_M_S)
 
     side = {Target.LEFT: 0, Target.RIGHT: 1}.get(samples[0].target, 1)
-    ages = np.array([s.estimates[4 * side + 3] for s in samples])
+    ages = np.array([tip_estimate(s.estimates, ("left", "right")[side])[1] for s in samples])
     valid = np.array([m in ("holding", "tracking") and link == "ok"
                       for m, link in zip(modes, links, strict=True)]) & \
         (ages <= config.max_gap_s)

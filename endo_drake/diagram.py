@@ -1,4 +1,5 @@
-"""The controller and the closed loop, wired with one DiagramBuilder each (DESIGN.md "The loop").
+"""The controller and the closed loop, wired with one DiagramBuilder each (docs/design.md,
+"The loop").
 
     MakeController(scenario)      camera frames -> latency -> segmenter -> localizer (+ stereo)
                                   -> tip EKFs -> supervisor -> servo, a Diagram whose ports
@@ -15,6 +16,7 @@ with noise, dropout and the same delay) and "oracle-3d" (exact s^c, as (u, v, d)
 from __future__ import annotations
 
 import dataclasses
+import logging
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -26,6 +28,7 @@ from endo_drake.estimation import TipEKF
 from endo_drake.faults import FaultSchedule
 from endo_drake.measurement import StageTiming
 from endo_drake.scenario import Scenario
+from endo_drake.signals import CAMERA_TWIST, SERVO_STATUS, TIP_ESTIMATES, WRENCH
 from endo_drake.stations.sim import MakeSimStation, rendered_camera_info
 from endo_drake.systems.camera_source import FrameLatency
 from endo_drake.systems.estimator import TipEstimator
@@ -34,12 +37,15 @@ from endo_drake.systems.localizer import TooltipLocalizer, dropped_frame
 from endo_drake.systems.oracle import OracleNoise, OracleTips
 from endo_drake.systems.prefetch import FramePrefetcher
 from endo_drake.systems.recorder import LoopRecorder
-from endo_drake.systems.segmenter import ToolSegmenter
+from endo_drake.systems.segmenter import ToolMask, ToolSegmenter
 from endo_drake.systems.servo import ServoSystem
 from endo_drake.systems.supervisor import SupervisorSystem, TimedInstruction
 
+log = logging.getLogger(__name__)
+
 __all__ = ["CONTROLLER_INPUTS", "CONTROLLER_OUTPUTS", "ORACLES", "PLANTS", "CameraModel",
-           "ClosedLoop", "MakeClosedLoop", "MakeController", "closed_loop_scenario"]
+           "ClosedLoop", "MakeClosedLoop", "MakeController", "closed_loop_overrides",
+           "closed_loop_scenario"]
 
 ORACLES = ("oracle-2d", "oracle-3d")
 PLANTS = ("arm", "ideal")
@@ -51,13 +57,15 @@ MERGE_FRACTION = 0.025
 CONTROLLER_INPUTS = {
     "left_image": "abstract", "right_image": "abstract", "image_time": 1,  # vision only
     "true_tips": "abstract",  # oracle only
-    "endoscope_q": 4, "camera_pose": "abstract", "tip_pose": "abstract", "camera_twist": 6,
-    "external_wrench": 6, "instructions": "abstract",
+    "endoscope_q": 4, "camera_pose": "abstract", "tip_pose": "abstract",
+    "camera_twist": CAMERA_TWIST.size, "external_wrench": WRENCH.size, "instructions": "abstract",
 }
 #: the controller's output ports
 CONTROLLER_OUTPUTS = {
-    "tip_velocity_command": 3, "roll_rate_command": 1, "mode_command": 1, "servo_status": 4,
-    "tip_estimates": 8, "supervisor_output": "abstract", "tip_measurements": "abstract",
+    "tip_velocity_command": 3, "roll_rate_command": 1, "mode_command": 1,
+    "servo_status": SERVO_STATUS.size, "tip_estimates": TIP_ESTIMATES.size,
+    "supervisor_output": "abstract", "tip_measurements": "abstract",
+    "tool_mask": "abstract",  # the segmenter's ToolMask (an oracle's: no frame)
 }
 
 
@@ -187,11 +195,12 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
                                        overrun=dropped_frame)
             segmenter.prefetch = localizer.prefetch = prefetch
             latency.on_capture = prefetch.submit
-        builder.Connect(latency.GetOutputPort("frame"), segmenter.get_input_port(0))
-        builder.Connect(segmenter.get_output_port(0), localizer.get_input_port(0))
+        builder.Connect(latency.GetOutputPort("frame"), segmenter.GetInputPort("frame"))
+        builder.Connect(segmenter.GetOutputPort("mask"), localizer.GetInputPort("mask"))
         for name in ("left_image", "right_image", "image_time"):
             builder.ExportInput(latency.GetInputPort(name), name)
         measurements = localizer.GetOutputPort("tip_measurements")
+        tool_mask = segmenter.GetOutputPort("mask")
     else:
         noise = OracleNoise(0.0, 0.0, 0.0) if oracle == "oracle-3d" else (oracle_noise
                                                                            or OracleNoise())
@@ -200,6 +209,9 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
             merge_px=MERGE_FRACTION * camera.width))
         builder.ExportInput(source.GetInputPort("true_tips"), "true_tips")
         measurements = source.GetOutputPort("tip_measurements")
+        no_mask = builder.AddNamedSystem("no_tool_mask", ConstantValueSource(
+            AbstractValue.Make(ToolMask(None, None, f"{oracle}: no images"))))
+        tool_mask = no_mask.get_output_port()
 
     estimator = builder.AddNamedSystem("estimator", TipEstimator(
         timing, _filter_factory(scenario, camera, timing.period)))
@@ -211,8 +223,9 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
 
     if faults is not None and faults.of_kind("measurement"):
         lossy = builder.AddNamedSystem("measurement_faults", MeasurementFaults(faults))
-        builder.Connect(measurements, lossy.get_input_port(0))
-        builder.Connect(lossy.get_output_port(0), estimator.GetInputPort("tip_measurements"))
+        builder.Connect(measurements, lossy.GetInputPort("tip_measurements"))
+        builder.Connect(lossy.GetOutputPort("tip_measurements"),
+                        estimator.GetInputPort("tip_measurements"))
     else:
         builder.Connect(measurements, estimator.GetInputPort("tip_measurements"))
     builder.Connect(estimator.GetOutputPort("tip_estimates"),
@@ -234,22 +247,32 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
     builder.ExportOutput(estimator.GetOutputPort("tip_estimates"), "tip_estimates")
     builder.ExportOutput(supervisor.GetOutputPort("supervisor_output"), "supervisor_output")
     builder.ExportOutput(measurements, "tip_measurements")
+    builder.ExportOutput(tool_mask, "tool_mask")
     diagram = builder.Build()
     diagram.set_name("controller")
     return diagram
 
 
-def closed_loop_scenario(scenario: Scenario, oracle: str | None) -> Scenario:
-    """The station settings the closed loop needs: the cameras render colour only, at
+def closed_loop_overrides(scenario: Scenario, oracle: str | None) -> dict[str, object]:
+    """The station settings the closed loop sets, by dotted name, where they differ from the
+    scenario's: the cameras render colour only (station.render_truth_images false), at
     station.closed_loop_render_scale and the measurement rate (each capture takes a fresh
     frame), and not at all with an oracle (whose pixels stay at station.render_scale)."""
     st = scenario.station
     vision = oracle is None
-    station = dataclasses.replace(
-        st, render_rate_hz=scenario.measurement.rate_hz, render_cameras=vision,
-        render_scale=st.closed_loop_render_scale if vision else st.render_scale,
-        render_truth_images=False)
-    return dataclasses.replace(scenario, station=station)
+    wanted = {"render_rate_hz": scenario.measurement.rate_hz, "render_cameras": vision,
+              "render_scale": st.closed_loop_render_scale if vision else st.render_scale,
+              "render_truth_images": False}
+    return {f"station.{k}": v for k, v in wanted.items() if getattr(st, k) != v}
+
+
+def closed_loop_scenario(scenario: Scenario, oracle: str | None) -> Scenario:
+    """The scenario with closed_loop_overrides applied (MakeClosedLoop logs them, and
+    ClosedLoop.overrides and simulate's report keep them)."""
+    changes = {k.split(".", 1)[1]: v for k, v in closed_loop_overrides(scenario,
+                                                                        oracle).items()}
+    return dataclasses.replace(scenario, station=dataclasses.replace(scenario.station,
+                                                                     **changes))
 
 
 @dataclasses.dataclass
@@ -267,6 +290,8 @@ class ClosedLoop:
     lcm: object | None = None  # the DrakeLcm of the hardware link
     session: object | None = None  # the SessionRecorder of a recorded hardware loop
     camera: CameraModel | None = None  # the rectified left camera of the controller's images
+    overrides: dict | None = None  # the station settings the loop set (closed_loop_overrides)
+    view_recorder: object | None = None  # the ViewRecorder (MakeClosedLoop(view=True))
 
     def supervisor(self) -> SupervisorSystem:
         return self.controller.GetSubsystemByName("supervisor")
@@ -278,7 +303,8 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
                    segment: Callable[[np.ndarray], np.ndarray] | None = None,
                    oracle_noise: OracleNoise | None = None, seed: int = 0,
                    log_rate_hz: float = 50.0, meshcat=None, sim_driver: bool = True,
-                   lcm=None, record=None, faults: FaultSchedule | None = None) -> ClosedLoop:
+                   lcm=None, record=None, faults: FaultSchedule | None = None,
+                   view: bool = False) -> ClosedLoop:
     """Station + controller + recorder (+ a MeshcatVisualizer when `meshcat` is given).
 
     Args:
@@ -296,6 +322,8 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
         faults: faults to inject (endo_drake.faults): image faults between the station's
             cameras and the controller, measurement faults before the EKF, a hand on the
             scope at the simulator's applied_wrench (`endo-drake campaign`).
+        view: keep each captured frame's left view and tool mask (loop.view_recorder,
+            systems.view_recorder) for the run's overlay video (vision loops).
         Others: as MakeController.
     """
     if hardware and plant != "arm":
@@ -308,6 +336,10 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
     if plant == "ideal" and (oracle is None or meshcat is not None):
         raise ValueError("the ideal plant has no cameras and no geometry: use it with an "
                          "oracle and without Meshcat")
+    overrides = closed_loop_overrides(scenario, oracle)
+    if overrides:
+        log.info("the closed loop sets %s", ", ".join(f"{k}={v}" for k, v in
+                                                      overrides.items()))
     scenario = closed_loop_scenario(scenario, oracle)
     builder = DiagramBuilder()
     driver = None
@@ -353,27 +385,29 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
         builder.Connect(station.GetOutputPort(name), controller.GetInputPort(name))
     for name in ("tip_velocity_command", "roll_rate_command", "mode_command"):
         builder.Connect(controller.GetOutputPort(name), station.GetInputPort(name))
-    wrench = builder.AddNamedSystem("no_hand_on_scope", ConstantVectorSource(np.zeros(6)))
+    no_wrench = builder.AddNamedSystem("no_hand_on_scope", ConstantVectorSource(
+        np.zeros(WRENCH.size))).get_output_port()
     if simulated.HasInputPort("applied_wrench"):
-        hand = wrench
+        hand_wrench = no_wrench
         if faults is not None and faults.of_kind("hand"):
             from endo_drake.stations.sim import incision_frame
             hand = builder.AddNamedSystem("hand_on_scope", HandOnScope(
                 faults, incision_frame(scenario), scenario.station.endoscope_length_m,
                 scenario.station.time_step_s))
-            builder.Connect(station.GetOutputPort("tip_pose"), hand.get_input_port(0))
-        builder.Connect(hand.get_output_port(0), simulated.GetInputPort("applied_wrench"))
+            builder.Connect(station.GetOutputPort("tip_pose"), hand.GetInputPort("tip_pose"))
+            hand_wrench = hand.GetOutputPort("applied_wrench")
+        builder.Connect(hand_wrench, simulated.GetInputPort("applied_wrench"))
     if station.HasOutputPort("external_wrench"):
         builder.Connect(station.GetOutputPort("external_wrench"),
                         controller.GetInputPort("external_wrench"))
     else:
-        builder.Connect(wrench.get_output_port(0), controller.GetInputPort("external_wrench"))
+        builder.Connect(no_wrench, controller.GetInputPort("external_wrench"))
     if driver is not None:
         clutch = builder.AddNamedSystem("no_clutch", ConstantVectorSource(np.zeros(1)))
-        builder.Connect(clutch.get_output_port(0), driver.GetInputPort("buttons"))
+        builder.Connect(clutch.get_output_port(), driver.GetInputPort("buttons"))
     script = builder.AddNamedSystem("instructions", ConstantValueSource(
         AbstractValue.Make(tuple(sorted(instructions, key=lambda i: i.time_s)))))
-    builder.Connect(script.get_output_port(0), controller.GetInputPort("instructions"))
+    builder.Connect(script.get_output_port(), controller.GetInputPort("instructions"))
 
     if simulated.HasOutputPort("true_tips"):
         builder.Connect(simulated.GetOutputPort("true_tips"),
@@ -381,7 +415,7 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
     else:  # a real robot: nothing to score the localization against
         none = builder.AddNamedSystem("no_ground_truth", ConstantValueSource(
             AbstractValue.Make([])))
-        builder.Connect(none.get_output_port(0), recorder.GetInputPort("true_tips"))
+        builder.Connect(none.get_output_port(), recorder.GetInputPort("true_tips"))
     for name in ("endoscope_q", "rcm_deviation"):
         builder.Connect(station.GetOutputPort(name), recorder.GetInputPort(name))
     # the tip as it is: the simulated driver's truth in a hardware loop (the station's comes
@@ -394,6 +428,13 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
     for name in ("supervisor_output", "tip_velocity_command", "tip_estimates",
                  "tip_measurements"):
         builder.Connect(controller.GetOutputPort(name), recorder.GetInputPort(name))
+    view_recorder = None
+    if view and oracle is None:
+        from endo_drake.systems.view_recorder import ViewRecorder
+        view_recorder = builder.AddNamedSystem("view_recorder", ViewRecorder(
+            1.0 / log_rate_hz))
+        builder.Connect(controller.GetOutputPort("tool_mask"),
+                        view_recorder.GetInputPort("mask"))
     session = None
     if record is not None:
         if not hardware:
@@ -418,4 +459,4 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
     diagram = builder.Build()
     diagram.set_name("closed_loop")
     return ClosedLoop(diagram, station, controller, recorder, scenario, oracle, meshcat,
-                      driver, lcm, session, camera)
+                      driver, lcm, session, camera, overrides, view_recorder)

@@ -1,4 +1,4 @@
-"""Extended Kalman filter for a tool tip's 3D position (seed: "EKF for tooltip 3D position
+"""Extended Kalman filter for a tool tip's 3D position (the paper, "EKF for tooltip 3D position
 reconstruction").
 
 State x = [s^c; sdot^i]: the tip position in the camera frame {c} (m) and its velocity in the

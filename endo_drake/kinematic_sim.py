@@ -2,7 +2,7 @@
 
 The endoscope follows the commanded tip velocity exactly while pivoting about the incision;
 the target is a fixed point in {i}. This is the paper's simulation of the visual servoing
-methods (seed: "Simulation of visual servoing methods"). Pure numpy; no Drake.
+methods (the paper, "Simulation of visual servoing methods"). Pure numpy; no Drake.
 
 Horizon modes (roll about the shaft is not the servo's to control):
   "level": an ideal horizon controller keeps the chain's roll coordinate constant (the paper's

@@ -1,8 +1,10 @@
-"""The paper's generalized endoscope model (seed: "Generalized endoscope model", Appendix A).
+"""The paper's generalized endoscope model (the paper, "Generalized endoscope model",
+Appendix A).
 
-Frames (DESIGN.md): {i} the incision frame, its z axis the inward normal of the body wall;
-{t} the distal tip of the straight shaft, z along the shaft; {c} the camera (OpenCV: z
-forward, x right, y down). Poses are 4x4 homogeneous arrays X_AB (frame B in frame A), metres.
+Frames (docs/design.md, "Frames and conventions"): {i} the incision frame, its z axis the
+inward normal of the body wall; {t} the distal tip of the straight shaft, z along the shaft;
+{c} the camera (OpenCV: z forward, x right, y down). Poses are 4x4 homogeneous arrays X_AB
+(frame B in frame A), metres.
 
 Configuration q = (theta1, theta2, l[, roll]):
     X_IT(q) = [R_y(theta1) R_x(theta2) R_z(roll) | l R_y(theta1) R_x(theta2) e3]
@@ -28,12 +30,18 @@ __all__ = [
     "EndoscopeModel",
     "ViewUnreachableError",
     "as_finite_vector",
+    "camera_twist",
     "cross3",
+    "endoscope_q",
     "homogeneous",
+    "roll_angle",
     "rot_x",
     "rot_y",
     "rot_z",
+    "shaft_angles",
     "skew",
+    "tip_twist",
+    "twist_transform",
 ]
 
 
@@ -93,6 +101,69 @@ def as_finite_vector(name: str, value: ArrayLike, size: int | tuple[int, ...]) -
     if not np.isfinite(v).all():
         raise ValueError(f"{name} must be finite, got {v.tolist()}")
     return v
+
+
+def shaft_angles(p: ArrayLike) -> np.ndarray:
+    """(theta1, theta2, length) with R_y(theta1) R_x(theta2) (0, 0, length) = p: the pivot
+    angles (rad) and length (m) of a shaft from the origin to p, the inverse of the chain of
+    EndoscopeModel.tip_position (and of a grasper's pivot about its trocar). p of shape (3,)
+    or (n, 3) gives (3,) or (n, 3); theta2 is in [-pi/2, pi/2]."""
+    P = np.asarray(p, float)
+    x, y, z = P[..., 0], P[..., 1], P[..., 2]
+    return np.stack([np.arctan2(x, z), np.arctan2(-y, np.hypot(x, z)),
+                     np.sqrt(x * x + y * y + z * z)], axis=-1)
+
+
+def roll_angle(R_IT: np.ndarray) -> float:
+    """Roll of the shaft: the angle of {t}'s x axis from the paper's roll-free chain, rad.
+
+    The roll-free chain R_y(th1) R_x(th2) keeps x_t in the x-z plane of {i}; roll rotates it
+    about z_t (EndoscopeModel). In plain floats: the fixture's 500 Hz path."""
+    z = R_IT[:, 2]
+    th1 = math.atan2(z[0], z[2])  # shaft_angles(z)[0], written out
+    c, s = math.cos(th1), math.sin(th1)
+    # x0 = R_y(th1) R_x(th2) e_x = (c, 0, -s) (no th2 in it); y0 = z x x0
+    y0 = (z[1] * -s, z[2] * c - z[0] * -s, -z[1] * c)
+    x = R_IT[:, 0]
+    return math.atan2(x[0] * y0[0] + x[1] * y0[1] + x[2] * y0[2], x[0] * c - x[2] * s)
+
+
+def endoscope_q(p_IT: ArrayLike, R_IT: np.ndarray) -> np.ndarray:
+    """q = (theta1, theta2, l, roll) of the endoscope model from the tip pose in {i} (the
+    inverse of EndoscopeModel.tip_pose for l > 0 and |theta2| < pi/2)."""
+    return np.append(shaft_angles(p_IT), roll_angle(np.asarray(R_IT, float)))
+
+
+def twist_transform(X_TC: np.ndarray) -> np.ndarray:
+    """J^c_t (6x6): the twist [v; w] of {t} in {t} -> the twist of {c} in {c}, for the rigid
+    X_TC (4x4): the matrix of camera_twist with {t} as the common frame."""
+    X_TC = np.asarray(X_TC, dtype=float)
+    if X_TC.shape != (4, 4) or not np.all(np.isfinite(X_TC)):
+        raise ValueError(f"X_TC must be a finite 4x4 transform, got shape {X_TC.shape}")
+    R_ct = X_TC[:3, :3].T
+    J = np.zeros((6, 6))
+    J[:3, :3] = R_ct
+    J[:3, 3:] = -R_ct @ skew(X_TC[:3, 3])
+    J[3:, 3:] = R_ct
+    return J
+
+
+def camera_twist(v_AT: ArrayLike, w_AT: ArrayLike, R_AC: np.ndarray, p_TC_A: ArrayLike
+                 ) -> np.ndarray:
+    """[v; w] of the camera {c} expressed in {c} (m/s, rad/s), from the velocity of a point T
+    of the same rigid body and the body's angular velocity, both in a frame A, the camera's
+    orientation R_AC and its offset from T, p_TC, expressed in A. (The one rigid-body shift
+    of the project: the stations, the hardware link and the servo's J^c_t use it.)"""
+    R_CA = np.asarray(R_AC).T
+    return np.concatenate([R_CA @ (np.asarray(v_AT) + cross3(w_AT, p_TC_A)),
+                           R_CA @ np.asarray(w_AT)])
+
+
+def tip_twist(twist_C: np.ndarray, R_AC: np.ndarray, p_TC_A: ArrayLike
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(v_AT, w_AT) in A from the camera's [v; w] in {c}: camera_twist's inverse."""
+    w_A = R_AC @ twist_C[3:]
+    return R_AC @ twist_C[:3] - cross3(w_A, p_TC_A), w_A
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""The closed-loop report: the paper's metrics computed from a run's log (seed: "Results").
+"""The closed-loop report: the paper's metrics computed from a run's log (the paper,
+"Results and discussion").
 
 Zones are those of the supervisor (supervision.image_zone / depth_zone) evaluated on the ground
 truth of the tracked point (the target and dominance in force at each sample). A violation of a
@@ -15,6 +16,7 @@ import math
 import numpy as np
 
 from endo_drake.estimation import project, triangulate
+from endo_drake.signals import tip_estimate
 from endo_drake.supervision import (
     SupervisorConfig,
     Target,
@@ -37,8 +39,8 @@ _NEVER_S = 1.0e8
 class Sample:
     """The loop at one time t (s): q (4), the tip in {i} (m), the RCM deviation (m), the true
     tool points {side: (p in {c}, visible)}, the supervisor's mode/target/dominance/z*, the
-    commanded tip velocity (m/s), the tip estimates (8) and the robot link's state (a
-    hardware loop's; "ok" otherwise)."""
+    commanded tip velocity (m/s), the tip estimates (signals.TIP_ESTIMATES) and the robot
+    link's state (a hardware loop's; "ok" otherwise)."""
 
     t: float
     q: np.ndarray
@@ -102,7 +104,7 @@ def zones(samples: list[Sample], config: SupervisorConfig
             continue
         image.append(image_zone(image_radius_fraction(s, config.image_radius),
                                 config.image_target_fraction, config.image_transition_fraction))
-        depth.append(depth_zone(s[2] - sample.z_star, config.depth_target_m,
+        depth.append(depth_zone(s[2] - sample.z_star, config.depth_zone_a_half_width_m,
                                 config.depth_violation_m))
     return image, depth
 
@@ -160,10 +162,10 @@ def false_corrections(times: np.ndarray, image: list[Zone | None], depth: list[Z
 
 def _estimated_tracked(sample: Sample) -> np.ndarray | None:
     """The tracked point of the EKF's estimates in {c} (None: not estimated)."""
-    e = np.asarray(sample.estimates, float)
-    left = e[0:3] if e[3] < _NEVER_S else None
-    right = e[4:7] if e[7] < _NEVER_S else None
-    s, _ = tracked_point(sample.target, left, right, sample.dominance)
+    (left, left_age), (right, right_age) = (tip_estimate(sample.estimates, side)
+                                            for side in ("left", "right"))
+    s, _ = tracked_point(sample.target, left if left_age < _NEVER_S else None,
+                         right if right_age < _NEVER_S else None, sample.dominance)
     return s
 
 

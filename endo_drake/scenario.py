@@ -2,10 +2,10 @@
 
 (No `from __future__ import annotations` here: yaml_load_typed reads real field types.)
 
-A scenario is a tree of dataclasses read with pydrake.common.yaml.yaml_load_typed. The
-defaults are the paper's numbers (DESIGN.md); `endo_drake/scenarios/default.yaml` writes
-them out. Each field's metadata carries its valid range, so an unknown key, a wrong type or an
-out-of-range value is a ScenarioError that names the file and the dotted field.
+A scenario is a tree of dataclasses read with pydrake.common.yaml.yaml_load_typed. The defaults
+are the paper's numbers (docs/design.md, "Configuration"); `endo_drake/scenarios/default.yaml`
+writes them out. Each field's metadata carries its valid range, so an unknown key, a wrong type
+or an out-of-range value is a ScenarioError that names the file and the dotted field.
 
     scenario = load_scenario("default", overrides={"servo.gain_per_s": 2.0})
 
@@ -16,6 +16,7 @@ Later stages add their sections here.
 import copy
 import dataclasses
 import math
+import re
 import typing
 from collections.abc import Mapping
 from pathlib import Path
@@ -28,12 +29,45 @@ from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from endo_drake.estimation import EKFNoise, TipEKF
 from endo_drake.kinematics import EndoscopeModel
 from endo_drake.servo import METHODS
-from endo_drake.supervision import HorizonController, SupervisorConfig, Target
+from endo_drake.supervision import (
+    HorizonController,
+    SupervisorConfig,
+    SupervisorConfigError,
+    Target,
+)
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
+#: the supervisor's defaults (the paper's numbers): the scenario's fields below that feed it
+#: take their defaults from here, and its checks are theirs (Scenario._check)
+_SUPERVISOR = SupervisorConfig()
+#: SupervisorConfig field -> the scenario field it is read from (image_radius comes from
+#: endoscope.field_of_view_deg)
+SUPERVISOR_FIELDS = {
+    "image_target_fraction": "hysteresis.image_target_fraction",
+    "image_transition_fraction": "hysteresis.image_transition_fraction",
+    "depth_zone_a_half_width_m": "hysteresis.depth_zone_a_half_width_m",
+    "depth_violation_m": "hysteresis.depth_violation_m",
+    "zone_c_sigma": "hysteresis.zone_c_sigma",
+    "zone_c_confirmations": "hysteresis.zone_c_confirmations",
+    "z_star_m": "servo.depth_target_m",
+    "zoom_step_m": "supervision.zoom_step_m",
+    "zoom_min_m": "supervision.zoom_min_m",
+    "zoom_max_m": "supervision.zoom_max_m",
+    "max_gap_s": "estimation.max_gap_s",
+    "lost_timeout_s": "supervision.instruments_lost_timeout_s",
+    "grab_force_n": "supervision.grab_force_n",
+    "release_force_n": "supervision.release_force_n",
+    "release_time_s": "supervision.release_time_s",
+    "target": "supervision.initial_target",
+    "dominance": "supervision.dominance",
+    "horizon_enabled": "supervision.horizon_enabled",
+}
+
 __all__ = [
+    "RETIRED_FIELDS",
     "SCENARIO_DIR",
+    "SUPERVISOR_FIELDS",
     "Scenario",
     "ScenarioError",
     "available_scenarios",
@@ -45,6 +79,22 @@ __all__ = [
 
 class ScenarioError(ValueError):
     """A scenario file or override is wrong; the message names the source and the field."""
+
+
+#: fields that were renamed or removed: what a file that still has them is told
+RETIRED_FIELDS = {
+    "hysteresis.depth_target_m": "renamed hysteresis.depth_zone_a_half_width_m (zone A's "
+                                 "half-width; z* is servo.depth_target_m)",
+    "camera.row_interleaved_stereo": "removed: hardware.camera_layout says how captured "
+                                     "frames hold the pair",
+    "camera.content_crop_px": "removed: the segmentation area is the square around the "
+                              "content disc found in each frame",
+    "robot.workspace_cube_mm": "removed: the commanded tip's workspace is hardware."
+                               "min_insertion_m, max_insertion_m and max_tilt_deg",
+    "robot.envelope_mm": "removed: it was never a limit of the simulated arm",
+    "robot.continuous_force_n": "removed: robot.peak_force_n is the arm's force limit",
+    "robot.gravity_compensation_n": "removed: the simulated arm compensates its own gravity",
+}
 
 
 def _field(default: Any, *, ge: float | None = None, gt: float | None = None,
@@ -65,6 +115,7 @@ class EndoscopeConfig:
     oblique_angle_deg: float = _field(30.0, ge=-90.0, le=90.0)
     # p^t_c, the camera's optical centre in the shaft tip frame {t}, m.
     camera_offset_m: list[float] = _field([0.0, 0.0, 0.0], ge=-0.1, le=0.1, length=3)
+    # The shaft's diameter (the simulated scope's geometry).
     shaft_diameter_mm: float = _field(4.0, gt=0.0, le=20.0)
     # Distance between the left and right optical centres.
     stereo_baseline_mm: float = _field(1.6, gt=0.0, le=20.0)
@@ -83,19 +134,11 @@ class CameraConfig:
     width_px: int = _field(1920, gt=0)
     height_px: int = _field(1080, gt=0)
     frame_rate_hz: float = _field(60.0, gt=0.0)
-    # Framegrabber frames hold the pair row-interleaved (left even rows, right odd rows).
-    row_interleaved_stereo: bool = True
-    # Side of the square crop of the circular content area, at full resolution.
-    content_crop_px: int = _field(495, gt=0)
+    # (How captured frames hold the pair is hardware.camera_layout.)
     # Side of the image the segmenter and the localizer work on.
     localization_size_px: int = _field(256, gt=0)
     # NCC stereo window side at 1920x1080 (scaled with the images; 64 in the paper).
     stereo_window_px: int = _field(64, ge=8, le=512)
-
-    def _check(self, path: str) -> None:
-        if self.content_crop_px > min(self.width_px, self.height_px):
-            raise ScenarioError(f"{path}.content_crop_px: {self.content_crop_px} exceeds the "
-                                f"image ({self.width_px}x{self.height_px} px)")
 
 
 @dataclasses.dataclass
@@ -112,13 +155,13 @@ class MeasurementConfig:
 
 @dataclasses.dataclass
 class ServoConfig:
-    """The visual servo (seed: "Configuration of the autonomous endoscope for the study")."""
+    """The visual servo (the paper, "Configuration of the autonomous endoscope for the study")."""
 
     method: str = _field("hybrid", choices=METHODS)
     # lambda: the inverse of the error's time constant (not given in the paper; ours).
     gain_per_s: float = _field(1.0, gt=0.0, le=100.0)
     # z* of s* = (0, 0, z*): the desired camera-to-tip distance.
-    depth_target_m: float = _field(0.08, gt=0.0, le=1.0)
+    depth_target_m: float = _field(_SUPERVISOR.z_star_m, gt=0.0, le=1.0)
     tip_speed_limit_m_per_s: float = _field(0.02, gt=0.0, le=1.0)
     # Hybrid: PBVS while ||e_n|| >= blend_start, 3D IBVS once ||e_n|| <= blend_end.
     blend_start: float = _field(0.6, ge=0.0)
@@ -145,6 +188,10 @@ class FixtureConfig:
     """The soft virtual fixture that makes the arm track the servo's trajectory."""
 
     stiffness_n_per_mm: float = _field(0.3, gt=0.0, le=100.0)
+    # The torsional spring holding the roll reference, and the joints' light damping while
+    # tracking (ours).
+    roll_stiffness_n_m_per_rad: float = _field(2.0, gt=0.0)
+    joint_damping_n_m_s_per_rad: float = _field(0.02, ge=0.0)
 
 
 @dataclasses.dataclass
@@ -152,24 +199,19 @@ class HysteresisConfig:
     """Zones A (target), B (transition), C (violation), in the image and along the view."""
 
     # Fractions of the endoscopic image radius: A is the inner 40 %, B the next 20 %.
-    image_target_fraction: float = _field(0.4, gt=0.0, lt=1.0)
-    image_transition_fraction: float = _field(0.2, ge=0.0, lt=1.0)
-    # Depth: A is z* +- 3 cm, C starts 5 cm away from z*.
-    depth_target_m: float = _field(0.03, gt=0.0, le=1.0)
-    depth_violation_m: float = _field(0.05, gt=0.0, le=1.0)
+    image_target_fraction: float = _field(_SUPERVISOR.image_target_fraction, gt=0.0, lt=1.0)
+    image_transition_fraction: float = _field(_SUPERVISOR.image_transition_fraction, ge=0.0,
+                                              lt=1.0)
+    # Depth: A is z* +- 3 cm (its half-width), C starts 5 cm away from z* (z* itself is
+    # servo.depth_target_m).
+    depth_zone_a_half_width_m: float = _field(_SUPERVISOR.depth_zone_a_half_width_m, gt=0.0,
+                                              le=1.0)
+    depth_violation_m: float = _field(_SUPERVISOR.depth_violation_m, gt=0.0, le=1.0)
     # A correction starts on a zone C the tip estimate is sure of: beyond C's border by this
     # many of its standard deviations (the EKF's covariance), on a track that has accepted
     # this many measurements since it (re)started (ours: issue 28).
-    zone_c_sigma: float = _field(2.0, ge=0.0)
-    zone_c_confirmations: int = _field(3, ge=0)
-
-    def _check(self, path: str) -> None:
-        if self.image_target_fraction + self.image_transition_fraction > 1.0:
-            raise ScenarioError(f"{path}: image_target_fraction + image_transition_fraction "
-                                "must not exceed 1")
-        if not self.depth_violation_m >= self.depth_target_m:
-            raise ScenarioError(f"{path}.depth_violation_m: {self.depth_violation_m} must be >= "
-                                f"{path}.depth_target_m ({self.depth_target_m})")
+    zone_c_sigma: float = _field(_SUPERVISOR.zone_c_sigma, ge=0.0)
+    zone_c_confirmations: int = _field(_SUPERVISOR.zone_c_confirmations, ge=0)
 
 
 @dataclasses.dataclass
@@ -177,7 +219,7 @@ class EstimationConfig:
     """The tip EKF (estimation.TipEKF; the noise defaults are explained in EKFNoise)."""
 
     # Dead reckoning bridges gaps up to this long; after it the estimate is stale.
-    max_gap_s: float = _field(1.0, gt=0.0, le=60.0)
+    max_gap_s: float = _field(_SUPERVISOR.max_gap_s, gt=0.0, le=60.0)
     # Velocity decay lambda_s = exp(-dt / this) per step.
     velocity_time_constant_s: float = _field(2.0, gt=0.0)
     pixel_noise_px: float = _field(2.0, gt=0.0)
@@ -212,31 +254,27 @@ class SupervisionConfig:
     """Operating modes."""
 
     # Instruments lost for longer than this: fall back to comanipulation.
-    instruments_lost_timeout_s: float = _field(10.0, gt=0.0)
+    instruments_lost_timeout_s: float = _field(_SUPERVISOR.lost_timeout_s, gt=0.0)
     # The human grabs the scope above grab_force_n; AIT resumes once the force stayed below
     # release_force_n for release_time_s.
-    grab_force_n: float = _field(3.0, gt=0.0)
-    release_force_n: float = _field(1.0, gt=0.0)
-    release_time_s: float = _field(1.0, ge=0.0)
+    grab_force_n: float = _field(_SUPERVISOR.grab_force_n, gt=0.0)
+    release_force_n: float = _field(_SUPERVISOR.release_force_n, gt=0.0)
+    release_time_s: float = _field(_SUPERVISOR.release_time_s, ge=0.0)
     # What AIT tracks at start (the paper's users: the right, dominant hand) and w_d.
-    initial_target: str = _field("right", choices=("left", "right", "between"))
-    dominance: float = _field(0.5, ge=0.0, le=1.0)
+    initial_target: str = _field(_SUPERVISOR.target.value,
+                                 choices=tuple(t.value for t in Target))
+    dominance: float = _field(_SUPERVISOR.dominance, ge=0.0, le=1.0)
     # "zoom in" / "zoom out" change z* by this; z* stays within [zoom_min_m, zoom_max_m].
-    zoom_step_m: float = _field(0.01, gt=0.0)
-    zoom_min_m: float = _field(0.03, gt=0.0)
-    zoom_max_m: float = _field(0.15, gt=0.0)
+    zoom_step_m: float = _field(_SUPERVISOR.zoom_step_m, gt=0.0)
+    zoom_min_m: float = _field(_SUPERVISOR.zoom_min_m, gt=0.0)
+    zoom_max_m: float = _field(_SUPERVISOR.zoom_max_m, gt=0.0)
     # Horizon controller: roll about the shaft so the image's x axis is horizontal; "up" in {i}.
-    horizon_enabled: bool = True
+    horizon_enabled: bool = _SUPERVISOR.horizon_enabled
     horizon_gain_per_s: float = _field(2.0, gt=0.0)
     horizon_max_rate_rad_s: float = _field(0.5, gt=0.0)
     horizon_up_in_incision: list[float] = _field([0.0, -1.0, 0.0], ge=-1.0, le=1.0, length=3)
 
     def _check(self, path: str) -> None:
-        if self.release_force_n > self.grab_force_n:
-            raise ScenarioError(f"{path}.release_force_n: {self.release_force_n} exceeds "
-                                f"{path}.grab_force_n ({self.grab_force_n})")
-        if not self.zoom_min_m < self.zoom_max_m:
-            raise ScenarioError(f"{path}.zoom_min_m: must be below {path}.zoom_max_m")
         if np.linalg.norm(self.horizon_up_in_incision) < 0.5:
             raise ScenarioError(f"{path}.horizon_up_in_incision: must be a direction "
                                 f"(norm about 1), got {self.horizon_up_in_incision}")
@@ -246,16 +284,9 @@ class SupervisionConfig:
 class RobotConfig:
     """The Haption Virtuose 6D holding the endoscope."""
 
-    workspace_cube_mm: float = _field(450.0, gt=0.0)
-    envelope_mm: list[float] = _field([1330.0, 575.0, 1020.0], gt=0.0, length=3)
+    # The largest force the arm applies at the scope's tip (the Virtuose 6D's peak force):
+    # the simulated fixture's tip force saturates there.
     peak_force_n: float = _field(35.0, gt=0.0)
-    continuous_force_n: float = _field(10.0, gt=0.0)
-    gravity_compensation_n: float = _field(8.0, ge=0.0)
-
-    def _check(self, path: str) -> None:
-        if self.continuous_force_n > self.peak_force_n:
-            raise ScenarioError(f"{path}.continuous_force_n: {self.continuous_force_n} exceeds "
-                                f"{path}.peak_force_n ({self.peak_force_n})")
 
 
 @dataclasses.dataclass
@@ -290,6 +321,8 @@ class StationConfig:
     light_intensity: float = _field(1.6, gt=0.0)
     light_cone_deg: float = _field(75.0, gt=0.0, lt=180.0)
     light_attenuation_quadratic: float = _field(12.0, ge=0.0)
+    light_attenuation_constant: float = _field(0.3, ge=0.0)
+    light_attenuation_linear: float = _field(0.0, ge=0.0)
     # Diffuse colour (RGB, 0..1) of the graspers' shafts: black plastic by default; a light
     # grey renders steel instruments (the segmentation data set draws both).
     grasper_shaft_rgb: list[float] = _field([0.07, 0.07, 0.08], ge=0.0, le=1.0, length=3)
@@ -300,6 +333,14 @@ class StationConfig:
     right_grasper_q: list[float] = _field([-0.4967, 0.5952, 0.1928, 0.0, 0.0, 0.0], ge=-3.2, le=3.2,
                                            length=6)
     render_rate_hz: float = _field(10.0, gt=0.0, le=240.0)
+    # The graspers' joint PD gains (pivot_y, pivot_x in N m/rad and N m s/rad, insertion in
+    # N/m and N s/m, roll, jaw_a, jaw_b), with which they follow the simulated surgeon.
+    grasper_kp: list[float] = _field([20.0, 20.0, 400.0, 1.0, 0.5, 0.5], gt=0.0, length=6)
+    grasper_kd: list[float] = _field([0.5, 0.5, 8.0, 0.02, 0.005, 0.005], ge=0.0, length=6)
+    # The arm's joint angles (rad) where inverse kinematics starts: the solution nearest
+    # to this elbow-up posture is the one the arm takes.
+    arm_ik_guess: list[float] = _field([0.0, -0.6, 1.5, 0.0, 0.6, 0.0], ge=-3.2, le=3.2,
+                                       length=6)
 
     def _check(self, path: str) -> None:
         for name in ("initial_q", "home_q"):
@@ -444,14 +485,12 @@ class Scenario:
     def _check(self, path: str) -> None:
         if not self.name:
             raise ScenarioError("name: must not be empty")
-        z = self.servo.depth_target_m
-        sup = self.supervision
-        if not sup.zoom_min_m <= z <= sup.zoom_max_m:
-            raise ScenarioError(f"servo.depth_target_m: {z} is outside supervision.zoom_min_m.."
-                                f"zoom_max_m ({sup.zoom_min_m}..{sup.zoom_max_m})")
-        if not self.estimation.max_gap_s < sup.instruments_lost_timeout_s:
-            raise ScenarioError("estimation.max_gap_s: must be shorter than "
-                                "supervision.instruments_lost_timeout_s")
+        try:  # the supervisor's checks of the fields that feed it, in the scenario's names
+            self.supervisor_config()
+        except SupervisorConfigError as e:
+            words = re.compile(r"\b(" + "|".join(SUPERVISOR_FIELDS) + r")\b")
+            problem = words.sub(lambda m: SUPERVISOR_FIELDS[m.group(1)], e.problem)
+            raise ScenarioError(f"{SUPERVISOR_FIELDS[e.field]}: {problem}") from None
 
     def horizon_controller(self) -> HorizonController:
         """The horizon (roll) controller of the supervision section."""
@@ -462,20 +501,14 @@ class Scenario:
     def supervisor_config(self) -> SupervisorConfig:
         """The supervisor's configuration from the hysteresis, supervision, servo, estimation
         and endoscope sections."""
-        h, sup = self.hysteresis, self.supervision
+        values = {}
+        for name, dotted in SUPERVISOR_FIELDS.items():
+            section, field = dotted.split(".")
+            values[name] = getattr(getattr(self, section), field)
+        values["target"] = Target(values["target"])
         return SupervisorConfig(
             image_radius=float(np.tan(np.deg2rad(self.endoscope.field_of_view_deg) / 2.0)),
-            image_target_fraction=h.image_target_fraction,
-            image_transition_fraction=h.image_transition_fraction,
-            depth_target_m=h.depth_target_m, depth_violation_m=h.depth_violation_m,
-            z_star_m=self.servo.depth_target_m, zoom_step_m=sup.zoom_step_m,
-            zoom_min_m=sup.zoom_min_m, zoom_max_m=sup.zoom_max_m,
-            max_gap_s=self.estimation.max_gap_s,
-            lost_timeout_s=sup.instruments_lost_timeout_s, grab_force_n=sup.grab_force_n,
-            release_force_n=sup.release_force_n, release_time_s=sup.release_time_s,
-            target=Target(sup.initial_target), dominance=sup.dominance,
-            horizon_enabled=sup.horizon_enabled, zone_c_sigma=h.zone_c_sigma,
-            zone_c_confirmations=h.zone_c_confirmations)
+            **values)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -508,6 +541,8 @@ def _check_raw(value: Any, tp: Any, path: str) -> None:
         for key, item in value.items():
             sub = f"{path}.{key}" if path else str(key)
             if key not in known:
+                if sub in RETIRED_FIELDS:
+                    raise ScenarioError(f"{sub}: {RETIRED_FIELDS[sub]}")
                 raise ScenarioError(f"{sub}: unknown field; {_type_name(tp)} has "
                                     f"{', '.join(known)}")
             _check_raw(item, hints[key], sub)

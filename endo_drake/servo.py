@@ -1,4 +1,4 @@
-"""Visual servoing laws for an endoscope through an incision (seed: "Visual servoing with
+"""Visual servoing laws for an endoscope through an incision (the paper, "Visual servoing with
 generalized endoscope model" and "Hybrid PBVS and 3D IBVS").
 
 All laws return v^t_t, the desired linear velocity of the tip of the straight shaft, expressed
@@ -15,7 +15,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from endo_drake.kinematics import EndoscopeModel, ViewUnreachableError, as_finite_vector, skew
+from endo_drake.kinematics import (
+    EndoscopeModel,
+    ViewUnreachableError,
+    as_finite_vector,
+    skew,
+    twist_transform,
+)
 
 ArrayLike = Sequence[float] | np.ndarray
 
@@ -61,19 +67,6 @@ def interaction_depth(s: ArrayLike) -> np.ndarray:
 def interaction_3d(s: ArrayLike) -> np.ndarray:
     """L_3D = [-I, [s]x] (3x6): ds/dt = L_3D t^c_c for a fixed point at s (in {c}, m)."""
     return np.hstack([-np.eye(3), skew(as_finite_vector("s", s, 3))])
-
-
-def twist_transform(X_TC: np.ndarray) -> np.ndarray:
-    """J^c_t (6x6): the twist of {t} in {t} -> the twist of {c} in {c}, for the rigid X_TC."""
-    X_TC = np.asarray(X_TC, dtype=float)
-    if X_TC.shape != (4, 4) or not np.all(np.isfinite(X_TC)):
-        raise ValueError(f"X_TC must be a finite 4x4 transform, got shape {X_TC.shape}")
-    R_ct = X_TC[:3, :3].T
-    J = np.zeros((6, 6))
-    J[:3, :3] = R_ct
-    J[:3, 3:] = -R_ct @ skew(X_TC[:3, 3])
-    J[3:, 3:] = R_ct
-    return J
 
 
 def incision_jacobian(l: float) -> np.ndarray:

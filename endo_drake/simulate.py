@@ -1,11 +1,13 @@
 """`endo-drake simulate`: the closed loop in the simulated trainer, its report, plots and a
-Meshcat replay (seed: "Results"; the paper's closed-loop metrics).
+Meshcat replay (the paper, "Results and discussion"; the paper's closed-loop metrics).
 
 The simulated surgeon does the LASTT exercise; the endoscope tracks the scenario's target
 (the right hand, as in the paper's study) from t = 0. Writes to the output folder:
-report.json (the contract keys below), summary.txt, image_trajectory.png, zone_presence.png,
-correction_times.png, depth_over_time.png, tip_path_3d.png and replay.html (open it in a
-browser: it needs no server).
+index.html (open it: the page of the run, endo_drake.run_page), report.json (the contract
+keys below), summary.txt, measurements.csv, image_trajectory.png, zone_presence.png,
+correction_times.png, depth_over_time.png, tip_path_3d.png, view.webm (the endoscope's view
+with the loop's overlay, endo_drake.loop_view; vision loops) and replay.html (the Meshcat
+replay; open it in a browser: it needs no server).
 """
 
 from __future__ import annotations
@@ -30,12 +32,14 @@ from endo_drake.report import (
     tracked_truth,
 )
 from endo_drake.scenario import Scenario
+from endo_drake.signals import tip_estimate
 from endo_drake.supervision import Target, TrackTool
 from endo_drake.systems.supervisor import TimedInstruction
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PAPER", "RCM_BOUND_M", "replay_session", "simulate", "write_plots"]
+__all__ = ["PAPER", "RCM_BOUND_M", "TRAINER_WALLS", "replay_session", "see_through_walls",
+           "simulate", "write_plots"]
 
 #: the maximum RCM deviation the simulated station guarantees (the scene's bound)
 RCM_BOUND_M = 0.001
@@ -93,7 +97,7 @@ def _advance(simulator, loop, duration: float, progress: bool, chunk_s: float = 
 
 
 def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = None,
-             seed: int = 0, oracle: str | None = None, method: str | None = None,
+             seed: int | None = None, oracle: str | None = None, method: str | None = None,
              instructions: Sequence[TimedInstruction] = (), progress: bool = True,
              replay: bool = True, plots: bool = True, segment=None,
              plant: str = "arm", chunk_s: float = 0.5, hardware: bool = False,
@@ -102,7 +106,8 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
     """Run the closed loop for `duration` s and return the report (also written to out_dir).
 
     Args:
-        seed: the surgeon's plan and the oracle's noise.
+        seed: the surgeon's plan and the oracle's noise (None: the scenario's surgeon.seed;
+            given, it replaces surgeon.seed for this run).
         oracle: None (full vision), "oracle-2d" or "oracle-3d".
         method: servo law (default: the scenario's).
         instructions: more instructions (the first, at 0 s, tracks the scenario's target).
@@ -125,8 +130,10 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
         raise ValueError(f"duration must be > 0 s, got {duration}")
     if oracle not in (None, *ORACLES):
         raise ValueError(f"oracle must be one of {', '.join(ORACLES)} or None, got {oracle!r}")
-    scenario = dataclasses.replace(scenario, surgeon=dataclasses.replace(scenario.surgeon,
-                                                                         seed=seed))
+    if seed is not None:
+        scenario = dataclasses.replace(scenario, surgeon=dataclasses.replace(scenario.surgeon,
+                                                                             seed=seed))
+    seed = scenario.surgeon.seed
     config = scenario.supervisor_config()
     script = [TimedInstruction(0.0, TrackTool(config.target)), *instructions]
     meshcat = visualizer = None
@@ -135,7 +142,8 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
         meshcat = Meshcat(MeshcatParams(host="localhost"))
     loop = MakeClosedLoop(scenario, oracle=oracle, method=method, instructions=script,
                           segment=segment, seed=seed, meshcat=meshcat, plant=plant,
-                          hardware=hardware, sim_driver=sim_driver, record=record)
+                          hardware=hardware, sim_driver=sim_driver, record=record,
+                          view=plots and out_dir is not None)
     if meshcat is not None:
         from pydrake.geometry import MeshcatVisualizer
         visualizer = next(s for s in loop.diagram.GetSystems()
@@ -181,8 +189,10 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
         "loop": {"oracle": oracle or "vision", "method": method or scenario.servo.method,
                  "plant": plant, "station": "hardware+sim-driver" if hardware else "sim",
                  "measurement_rate_hz": scenario.measurement.rate_hz,
-                 "delay_s": scenario.measurement.delay_s},
-        "scenario": json.loads(json.dumps(dataclasses.asdict(scenario), default=str)),
+                 "delay_s": scenario.measurement.delay_s,
+                 "station_overrides": loop.overrides or {}},
+        # the scenario the loop ran: the given one with the loop's station_overrides
+        "scenario": json.loads(json.dumps(dataclasses.asdict(loop.scenario), default=str)),
         "seed": seed,
         "paper": PAPER,
     })
@@ -201,13 +211,24 @@ def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = N
         try:  # the report is written: a second Ctrl-C skips only the pictures
             if plots:
                 write_plots(loop.recorder.log, config, scenario, report, out)
+            if loop.view_recorder is not None and camera is not None:
+                from endo_drake.loop_view import write_view_video
+                write_view_video(loop.view_recorder.views, loop.recorder.log, config,
+                                 (camera.fx, camera.fy, camera.cx, camera.cy), out / "view",
+                                 scenario.measurement.rate_hz, scenario.estimation.max_gap_s)
             if visualizer is not None:
                 _add_tip_markers(visualizer, loop, scenario)
+                see_through_walls(meshcat)
+                # the replay opens on the arm and the trainer (world frame, m)
+                meshcat.SetCameraPose(np.array([0.35, -0.75, 0.75]),
+                                      np.array([-0.1, 0.0, 0.15]))
                 visualizer.PublishRecording()
                 (out / "replay.html").write_text(meshcat.StaticHtml())
         except KeyboardInterrupt:
             log.warning("interrupted again: plots and replay skipped; the report is in %s",
                         out)
+        from endo_drake.run_page import write_run_page
+        write_run_page(out, report, summary(report))
     return report
 
 
@@ -293,6 +314,22 @@ def replay_session(scenario: Scenario, session: str | Path, method: str | None =
     return report
 
 
+#: the trainer's visuals that the replay shows see-through (sdf/lastt_trainer.sdf), and how
+TRAINER_WALLS = ("wall_front", "wall_back", "wall_left", "wall_right", "top")
+WALL_OPACITY = 0.15
+
+
+def see_through_walls(meshcat, opacity: float = WALL_OPACITY) -> list[str]:
+    """Make the trainer's walls and top see-through in Meshcat (so one watches the scope
+    inside); returns the paths changed (MeshcatVisualizer's: model/body/model/visual)."""
+    paths = [f"/drake/visualizer/lastt_trainer/box/lastt_trainer/{name}"
+             for name in TRAINER_WALLS]
+    for path in paths:
+        if meshcat.HasPath(path):
+            meshcat.SetProperty(path, "modulated_opacity", opacity)
+    return [p for p in paths if meshcat.HasPath(p)]
+
+
 def _add_tip_markers(visualizer, loop, scenario: Scenario) -> None:
     """The EKF's tip estimates as spheres in the replay (green: right, blue: left) and the
     camera's view as a frustum (yellow, to z*)."""
@@ -319,8 +356,8 @@ def _add_tip_markers(visualizer, loop, scenario: Scenario) -> None:
         X_WC = X_WI @ model.camera_pose(sample.q)
         frame = int(round(sample.t * fps))
         animation.SetTransform(frame, "/drake/estimates/camera_view", RigidTransform(X_WC))
-        for i, side in enumerate(("left", "right")):
-            s, age = sample.estimates[4 * i:4 * i + 3], sample.estimates[4 * i + 3]
+        for side in ("left", "right"):
+            s, age = tip_estimate(sample.estimates, side)
             visible = age < scenario.estimation.max_gap_s
             p = (X_WC @ np.append(s, 1.0))[:3] if visible else np.array([0.0, 0.0, -1.0])
             animation.SetTransform(frame, f"/drake/estimates/{side}", RigidTransform(p))
@@ -465,14 +502,13 @@ def write_plots(run_log, config, scenario: Scenario, report: dict, out: Path) ->
 
     fig, ax = plt.subplots(figsize=(8, 3.5))
     z_true = np.array([p[2] if p is not None else np.nan for p in pts])
-    side = {Target.LEFT: 0, Target.RIGHT: 1}
-    z_est = np.array([s.estimates[4 * side.get(s.target, 1) + 2]
-                      if s.estimates[4 * side.get(s.target, 1) + 3] < 1.0 else np.nan
-                      for s in samples])
+    side = {Target.LEFT: "left", Target.RIGHT: "right"}
+    estimates = [tip_estimate(s.estimates, side.get(s.target, "right")) for s in samples]
+    z_est = np.array([p[2] if age < 1.0 else np.nan for p, age in estimates])
     z_star = np.array([s.z_star for s in samples])
-    ax.fill_between(t, 100 * (z_star - config.depth_target_m),
-                    100 * (z_star + config.depth_target_m), color="tab:green", alpha=0.15,
-                    label="zone A")
+    half_a = config.depth_zone_a_half_width_m
+    ax.fill_between(t, 100 * (z_star - half_a), 100 * (z_star + half_a), color="tab:green",
+                    alpha=0.15, label="zone A")
     ax.fill_between(t, 100 * (z_star - config.depth_violation_m),
                     100 * (z_star + config.depth_violation_m), color="tab:orange", alpha=0.1,
                     label="zone B")

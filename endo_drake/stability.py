@@ -1,4 +1,4 @@
-"""Delay and stiffness analysis of the loop with Drake's tools (seed: "Configuration of the
+"""Delay and stiffness analysis of the loop with Drake's tools (the paper, "Configuration of the
 autonomous endoscope for the study"; the paper chose 2 cm/s and 0.3 N/mm "because of the
 340 ms delay").
 
@@ -31,8 +31,9 @@ from scipy.linalg import expm
 from endo_drake.estimation import TipEKF, project, triangulate
 from endo_drake.scenario import Scenario
 from endo_drake.servo import servo_command
+from endo_drake.signals import ANALYSIS_CAMERA, CAMERA_TWIST
 from endo_drake.stations.fixture import critical_damping, task_inertia
-from endo_drake.stations.ideal import camera_twist, configuration
+from endo_drake.stations.ideal import configuration, pivot_camera_twist
 
 __all__ = ["AnalysisModel", "LoopPoint", "MakeAnalysisLoop", "damping_of", "delay_steps",
            "linearize", "max_stable_gain", "spectral_radius", "step_response"]
@@ -137,10 +138,12 @@ class AnalysisModel:
         return np.concatenate([triangulate(z, *self.intrinsics), np.zeros(3)])
 
     def camera(self, state: np.ndarray) -> np.ndarray:
-        """[twist of {c} in {c} (6), R_ci (9)] from the plant state [x, xdot, ...]."""
+        """signals.ANALYSIS_CAMERA ([twist of {c} in {c} (6), R_ci (9)]) from the plant state
+        [x, xdot, ...]."""
         x, xdot = state[:3], state[3:6]
-        twist = camera_twist(self.model, x, xdot, self.roll)
-        return np.concatenate([twist, self.camera_pose(x)[:3, :3].T.reshape(-1)])
+        twist = pivot_camera_twist(self.model, x, xdot, self.roll)
+        return ANALYSIS_CAMERA.pack(**CAMERA_TWIST.unpack(twist),
+                                    R_ci=self.camera_pose(x)[:3, :3].T)
 
     def law(self, method: str, gain: float):
         def v_I(s: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -211,8 +214,8 @@ def MakeAnalysisLoop(model: AnalysisModel, point: LoopPoint,
                                                         point.speed_limit_m_s))
     measure = builder.AddNamedSystem("measurement", VectorFunction(
         model.measure if target_I is None else lambda x: model.measure(x, target_I), 3, 3))
-    builder.Connect(plant.GetOutputPort("tip"), measure.get_input_port(0))
-    z = measure.get_output_port(0)
+    builder.Connect(plant.GetOutputPort("tip"), measure.GetInputPort("u"))
+    z = measure.GetOutputPort("y")
     n = delay_steps(point.delay_s, point.rate_hz)
     z0 = model.measure(model.x0)
     if n > 0:
@@ -225,13 +228,15 @@ def MakeAnalysisLoop(model: AnalysisModel, point: LoopPoint,
             K, T, decay, np.concatenate([model.s_star, np.zeros(3)]), model.observe))
         builder.Connect(z, est.GetInputPort("z"))
         builder.Connect(plant.GetOutputPort("camera"), est.GetInputPort("camera"))
+        estimate = est.GetOutputPort("estimate")
     else:
         est = builder.AddNamedSystem("estimator", VectorFunction(model.triangulate, 3, 6))
-        builder.Connect(z, est.get_input_port(0))
+        builder.Connect(z, est.GetInputPort("u"))
+        estimate = est.GetOutputPort("y")
     servo = builder.AddNamedSystem("servo", Servo(model.law(point.method, point.gain_per_s)))
-    builder.Connect(est.get_output_port(0), servo.GetInputPort("estimate"))
+    builder.Connect(estimate, servo.GetInputPort("estimate"))
     builder.Connect(plant.GetOutputPort("tip"), servo.GetInputPort("tip"))
-    builder.Connect(servo.get_output_port(0), plant.get_input_port(0))
+    builder.Connect(servo.GetOutputPort("tip_velocity_I"), plant.GetInputPort("tip_velocity_I"))
     diagram = builder.Build()
     diagram.set_name("analysis_loop")
     if n > 0:  # (Drake's buffer holds the current input too: n + 1 entries)
@@ -337,7 +342,8 @@ def step_response(model: AnalysisModel, point: LoopPoint, offset_m=(0.02, 0.0, 0
         if not np.isfinite(e) or e > 0.2 or s[2] <= 0.0:
             diverged = True
             break
-        v = servo.get_output_port(0).Eval(servo.GetMyContextFromRoot(sim.get_context()))
+        v = servo.GetOutputPort("tip_velocity_I").Eval(
+            servo.GetMyContextFromRoot(sim.get_context()))
         saturated.append(point.speed_limit_m_s is not None
                          and float(np.linalg.norm(v)) > point.speed_limit_m_s)
     errors_a = np.array(errors)

@@ -1,4 +1,4 @@
-"""Zone hysteresis, AIT instructions, operating modes and the horizon controller (seed:
+"""Zone hysteresis, AIT instructions, operating modes and the horizon controller (the paper,
 "Centering instrument tips in FoV", "Comanipulation fallback", "Configuration of the autonomous
 endoscope for the study").
 
@@ -47,9 +47,11 @@ __all__ = [
     "SetDominance",
     "SetHorizon",
     "SetZoom",
+    "StationMode",
     "StopTracking",
     "Supervisor",
     "SupervisorConfig",
+    "SupervisorConfigError",
     "SupervisorOutput",
     "Target",
     "TipObservation",
@@ -410,8 +412,17 @@ class HorizonController:
 # ---------------------------------------------------------------------------------------------
 # The supervisor
 
+class StationMode(enum.IntEnum):
+    """The station's mode_command, what the holder does (one definition for the supervisor,
+    the simulated station, the hardware link and the driver)."""
+
+    TRACK = 0  # follow the reference (tracking and holding)
+    COMANIPULATION = 1  # the arm yields to the hand: gravity compensation, damping, the RCM
+    HOME = 2  # move to the home pose
+
+
 class Mode(enum.Enum):
-    """Operating modes; station_mode is the station's mode_command (DESIGN.md)."""
+    """Operating modes; station_mode is the station's mode_command (StationMode)."""
 
     HOLDING = "holding"
     TRACKING = "tracking"
@@ -421,14 +432,27 @@ class Mode(enum.Enum):
     HOMING = "homing"
 
     @property
-    def station_mode(self) -> int:
-        """0 track/hold, 1 comanipulation, 2 go home."""
-        return {Mode.COMANIPULATION: 1, Mode.HOMING: 2}.get(self, 0)
+    def station_mode(self) -> StationMode:
+        """What the station does in this mode: TRACK (also holding), COMANIPULATION, HOME."""
+        return {Mode.COMANIPULATION: StationMode.COMANIPULATION,
+                Mode.HOMING: StationMode.HOME}.get(self, StationMode.TRACK)
+
+
+class SupervisorConfigError(ValueError):
+    """A SupervisorConfig whose values do not fit together; `field` names the first field
+    concerned (the scenario maps it to its own dotted name)."""
+
+    def __init__(self, field: str, problem: str) -> None:
+        super().__init__(f"SupervisorConfig.{field}: {problem}")
+        self.field, self.problem = field, problem
 
 
 @dataclasses.dataclass(frozen=True)
 class SupervisorConfig:
     """Zones, timeouts and instruction limits (scenario: hysteresis, supervision, servo).
+    Its defaults are the paper's numbers and the scenario's (scenario.py takes them from
+    here), and its checks are the scenario's checks of these fields (Scenario._check calls
+    them through Scenario.supervisor_config).
 
     zone_c_sigma: a correction starts only on a zone C the estimate is sure of, beyond C's
     border by this many standard deviations of the estimate (its covariance, where the
@@ -439,7 +463,7 @@ class SupervisorConfig:
     image_radius: float = float(np.tan(np.deg2rad(60.0)))  # tan(FoV / 2), normalized units
     image_target_fraction: float = 0.4
     image_transition_fraction: float = 0.2
-    depth_target_m: float = 0.03
+    depth_zone_a_half_width_m: float = 0.03
     depth_violation_m: float = 0.05
     z_star_m: float = 0.08
     zoom_step_m: float = 0.01
@@ -457,21 +481,40 @@ class SupervisorConfig:
     zone_c_confirmations: int = 3
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.zone_c_sigma) and self.zone_c_sigma >= 0.0):
-            raise ValueError(f"SupervisorConfig.zone_c_sigma must be >= 0, got "
-                             f"{self.zone_c_sigma}")
-        if self.zone_c_confirmations < 0:
-            raise ValueError(f"SupervisorConfig.zone_c_confirmations must be >= 0, got "
-                             f"{self.zone_c_confirmations}")
-        if not 0.0 < self.zoom_min_m <= self.z_star_m <= self.zoom_max_m:
-            raise ValueError(f"SupervisorConfig: need 0 < zoom_min_m <= z_star_m <= zoom_max_m, "
-                             f"got {self.zoom_min_m}, {self.z_star_m}, {self.zoom_max_m}")
-        if not 0.0 <= self.dominance <= 1.0:
-            raise ValueError(f"SupervisorConfig.dominance must be in [0, 1], got {self.dominance}")
-        if not 0.0 < self.max_gap_s < self.lost_timeout_s:
-            raise ValueError("SupervisorConfig: need 0 < max_gap_s < lost_timeout_s")
-        if not 0.0 < self.release_force_n <= self.grab_force_n:
-            raise ValueError("SupervisorConfig: need 0 < release_force_n <= grab_force_n")
+        for field, problem in self.problems():
+            raise SupervisorConfigError(field, problem)
+
+    def problems(self) -> list[tuple[str, str]]:
+        """(field, what is wrong) for each value that does not fit (empty: none)."""
+        found = []
+
+        def need(ok: bool, field: str, problem: str) -> None:
+            if not ok:
+                found.append((field, problem))
+        need(bool(np.isfinite(self.zone_c_sigma) and self.zone_c_sigma >= 0.0),
+             "zone_c_sigma", f"must be >= 0, got {self.zone_c_sigma}")
+        need(self.zone_c_confirmations >= 0, "zone_c_confirmations",
+             f"must be >= 0, got {self.zone_c_confirmations}")
+        need(self.image_target_fraction + self.image_transition_fraction <= 1.0,
+             "image_transition_fraction", "image_target_fraction + image_transition_fraction "
+             "must not exceed 1")
+        need(self.depth_violation_m >= self.depth_zone_a_half_width_m, "depth_violation_m",
+             f"{self.depth_violation_m} must be >= depth_zone_a_half_width_m "
+             f"({self.depth_zone_a_half_width_m})")
+        need(0.0 < self.zoom_min_m < self.zoom_max_m, "zoom_min_m",
+             f"must be above 0 and below zoom_max_m ({self.zoom_max_m}), got {self.zoom_min_m}")
+        need(self.zoom_min_m <= self.z_star_m <= self.zoom_max_m, "z_star_m",
+             f"{self.z_star_m} is outside zoom_min_m..zoom_max_m ({self.zoom_min_m}.."
+             f"{self.zoom_max_m})")
+        need(0.0 <= self.dominance <= 1.0, "dominance",
+             f"must be in [0, 1], got {self.dominance}")
+        need(0.0 < self.max_gap_s < self.lost_timeout_s, "max_gap_s",
+             f"must be above 0 and shorter than lost_timeout_s ({self.lost_timeout_s}), got "
+             f"{self.max_gap_s}")
+        need(0.0 < self.release_force_n <= self.grab_force_n, "release_force_n",
+             f"{self.release_force_n} must be above 0 and not exceed grab_force_n "
+             f"({self.grab_force_n})")
+        return found
 
 
 @dataclasses.dataclass(frozen=True)
@@ -514,7 +557,7 @@ class SupervisorOutput:
     """
 
     mode: Mode
-    station_mode: int
+    station_mode: StationMode
     move: bool
     s: np.ndarray | None
     s_star: np.ndarray | None
@@ -706,7 +749,8 @@ class Supervisor:
         if s is not None:
             r = image_radius_fraction(s, c.image_radius)
             image_z = image_zone(r, c.image_target_fraction, c.image_transition_fraction)
-            depth_z = depth_zone(s[2] - self.z_star, c.depth_target_m, c.depth_violation_m)
+            depth_z = depth_zone(s[2] - self.z_star, c.depth_zone_a_half_width_m,
+                                 c.depth_violation_m)
             # A correction starts on a zone C the estimate is sure of: beyond the border by
             # zone_c_sigma of its standard deviations, on a track past its first few
             # measurements (a re-acquired tip is not taken at face value).

@@ -1,4 +1,4 @@
-"""A simulated surgeon doing the LASTT bimanual-coordination exercise (seed: "Bi-manual
+"""A simulated surgeon doing the LASTT bimanual-coordination exercise (the paper, "Bi-manual
 coordination task"): pick a pin with the non-dominant hand, pass it to the dominant hand, place
 it in the pocket of its colour; minimum-jerk moves with pauses, jaws opening and closing, now
 and then a fast move that leaves the endoscope's view. Seeded and reproducible.

@@ -18,6 +18,7 @@ from endo_drake.faults import (
 )
 from endo_drake.report import RunLog, Sample
 from endo_drake.scenario import load_scenario
+from endo_drake.signals import TIP_ESTIMATES
 from endo_drake.supervision import Target
 
 
@@ -31,7 +32,8 @@ def _log(speeds, modes, ages, dt=0.02, visible=None):
             t=k * dt, q=np.zeros(4), tip_I=np.array([x, 0.0, 0.08]), rcm_deviation=0.0,
             truth={"right": (np.array([0.0, 0.0, 0.08]), seen)}, mode=mode,
             target=Target.RIGHT, dominance=0.5, z_star=0.08, command=np.zeros(3),
-            estimates=np.array([0, 0, 0, 1e9, 0, 0, 0.08, age])))
+            estimates=TIP_ESTIMATES.pack(s_left=np.zeros(3), age_left=1e9,
+                                         s_right=[0.0, 0.0, 0.08], age_right=age)))
     return RunLog(samples=samples)
 
 

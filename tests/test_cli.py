@@ -98,3 +98,38 @@ def test_output_folders_are_checked_before_the_job_runs(tmp_path, capsys):
     assert main(["dataset", "--out", str(a_file), "--frames", "1"]) == 2
     assert "exists and is not a folder" in capsys.readouterr().err
     assert a_file.read_text() == "{}"
+
+
+def test_diagram_draws_the_closed_loop(tmp_path, capsys):
+    from endo_drake.graphviz import DotNotFoundError, dot_program
+    dot = tmp_path / "loop.dot"
+    assert main(["diagram", "--out", str(dot)]) == 0
+    text = dot.read_text()
+    assert text.startswith("digraph") and "controller" in text and "station" in text
+    assert main(["diagram", "--oracle", "--system", "controller", "--depth", "1", "--out",
+                 str(tmp_path / "oracle.dot")]) == 0
+    oracle = (tmp_path / "oracle.dot").read_text()
+    assert "OracleTips" in oracle and "ToolSegmenter" not in oracle
+    assert main(["diagram", "--system", "nothing", "--out", str(dot)]) == 2
+    assert "no such system" in capsys.readouterr().err
+    assert main(["diagram", "--out", str(tmp_path / "loop.pdf")]) == 2
+    assert ".svg" in capsys.readouterr().err
+    try:
+        dot_program()
+    except DotNotFoundError:
+        pytest.skip("no dot program to draw SVG")
+    svg = tmp_path / "loop.svg"
+    assert main(["diagram", "--system", "controller", "--out", str(svg)]) == 0
+    assert "<svg" in svg.read_text() and "supervisor" in svg.read_text()
+
+
+def test_the_seed_is_given_once(tmp_path, capsys):
+    argv = ["simulate", "--oracle", "--plant", "ideal", "--duration", "0.2", "--quiet",
+            "--no-replay", "--out", str(tmp_path)]
+    assert main([*argv, "--seed", "3", "--set", "surgeon.seed=5"]) == 2
+    assert "the seed is given twice" in capsys.readouterr().err
+    assert main([*argv, "--set", "surgeon.seed=5"]) == 0  # the scenario's seed is the run's
+    assert json.loads((tmp_path / "report.json").read_text())["seed"] == 5
+    assert main([*argv, "--seed", "7"]) == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["seed"] == 7 and report["scenario"]["surgeon"]["seed"] == 7

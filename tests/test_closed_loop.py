@@ -220,6 +220,11 @@ def test_simulate_job_writes_report_plots_and_replay(tmp_path):
     assert set(data["localization"]) >= {"precision", "recall"}
     assert data["mode_changes"] and set(data["mode_changes"][0]) == {"t", "from", "to", "cause"}
     assert data["scenario"]["station"]["initial_q"] == [-0.45, 0.0, 0.08, 0.0]
+    # what the loop set in the station is said, and the report's scenario is what ran
+    assert data["loop"]["station_overrides"] == {
+        "station.render_rate_hz": 9.0, "station.render_cameras": False,
+        "station.render_truth_images": False}
+    assert data["scenario"]["station"]["render_cameras"] is False
     assert report["seed"] == 0
     assert "zone presence" in (tmp_path / "summary.txt").read_text()
     for name in ("image_trajectory.png", "zone_presence.png", "correction_times.png",
@@ -227,6 +232,9 @@ def test_simulate_job_writes_report_plots_and_replay(tmp_path):
         assert (tmp_path / name).stat().st_size > 1000, name
     html = (tmp_path / "replay.html").read_text()
     assert html.lstrip().startswith("<") and "meshcat" in html.lower()
+    page = (tmp_path / "index.html").read_text()
+    assert 'href="replay.html"' in page and 'src="depth_over_time.png"' in page
+    assert "<video" not in page  # an oracle loop renders no images
     # each measurement beside the truth at its capture (the oracle's: a pixel or so off)
     import csv
 
@@ -268,6 +276,20 @@ def test_simulate_runs_the_loop_with_other_weights(tmp_path, capsys):
     assert main(["evaluate", "segmentation", "--data", str(tmp_path), "--weights",
                  str(missing)]) == 2
     assert "no such weights file" in capsys.readouterr().err
+
+
+def test_a_vision_run_writes_the_view_video_and_its_page(tmp_path):
+    scenario = load_scenario("default", overrides=TOOL_IN_C)
+
+    def dark_pixels(bgr):  # the shafts are black plastic: a stand-in for the U-Net
+        return bgr.max(axis=2) < 25
+    simulate(scenario, 1.5, tmp_path, segment=dark_pixels, progress=False, replay=False)
+    capture = cv2.VideoCapture(str(tmp_path / "view.webm"))
+    frames = 0
+    while capture.read()[0]:
+        frames += 1
+    assert 10 <= frames <= 14  # a frame per capture: 9 per second
+    assert 'src="view.webm"' in (tmp_path / "index.html").read_text()
 
 
 def test_ctrl_c_stops_cleanly_and_still_reports(tmp_path):

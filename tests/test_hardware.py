@@ -16,8 +16,9 @@ from endo_drake.cli import main
 from endo_drake.diagram import MakeClosedLoop
 from endo_drake.report import compute_report
 from endo_drake.scenario import load_scenario
+from endo_drake.signals import REFERENCE
 from endo_drake.simulate import RCM_BOUND_M, replay_session
-from endo_drake.stations.fixture import Mode, Workspace
+from endo_drake.stations.fixture import Workspace
 from endo_drake.stations.hardware import (
     HARDWARE_ONLY_PORTS,
     SIM_ONLY_PORTS,
@@ -43,7 +44,7 @@ from endo_drake.stations.link import (
 from endo_drake.stations.session import read_session
 from endo_drake.stations.sim import MakeSimStation, fix_inputs
 from endo_drake.stations.sim_driver import MakeSimDriver
-from endo_drake.supervision import Target, TrackTool
+from endo_drake.supervision import StationMode, Target, TrackTool
 from endo_drake.systems.supervisor import TimedInstruction
 from endo_drake.vision.preprocess import StereoCalibration, split_interleaved
 
@@ -111,12 +112,12 @@ def test_status_and_command_round_trip_and_checks():
     assert e.value.reason == "undecodable"
 
     command = RobotCommand(2.0, np.array([0.0, 0.01, 0.08]), np.array([0.0, 0.0, 0.01]),
-                           np.zeros(3), 0.2, 300.0, int(Mode.TRACK), hold=True)
+                           np.zeros(3), 0.2, 300.0, int(StationMode.TRACK), hold=True)
     msg = encode_command(command)
     assert tuple(msg.coord) == COMMAND_FIELDS
     back = decode_command(msg.encode(), 0.3, 0.02, 2000.0)
     assert back.hold and back.mode == 0 and back.stiffness == 300.0
-    np.testing.assert_allclose(back.reference()[:3], command.p_ref)
+    np.testing.assert_allclose(REFERENCE.get(back.reference(), "p_I"), command.p_ref)
     too_fast = encode_command(RobotCommand(2.0, command.p_ref, np.array([0.1, 0, 0]),
                                            np.zeros(3), 0.0, 300.0, 0))
     with pytest.raises(MessageError, match="speed"):
@@ -284,11 +285,11 @@ def test_stale_and_lost_status_hold_then_comanipulation():
     fake = _FakeDriver(scenario)
     fake.run(0.02)
     assert fake.link().state is LinkState.NEVER
-    assert fake.last_command().mode == Mode.COMANIPULATION  # nothing moves before a status
+    assert fake.last_command().mode == StationMode.COMANIPULATION  # nothing moves before a status
     fake.run(0.3, status_every=0.002)
     assert fake.link().state is LinkState.OK
     moving = fake.last_command()
-    assert moving.mode == Mode.TRACK and not moving.hold
+    assert moving.mode == StationMode.TRACK and not moving.hold
     assert np.linalg.norm(moving.v_ref) > 0.005  # the commanded 1 cm/s
     # The driver stops publishing: hold after 50 ms ...
     fake.run(0.36)
@@ -297,17 +298,17 @@ def test_stale_and_lost_status_hold_then_comanipulation():
     held = [c for c in (decode_command(m, 1, 1, 1e9) for m in fake.commands)
             if c.time > 0.351]
     assert len(held) >= 3
-    assert all(c.hold and c.mode == Mode.TRACK and np.allclose(c.v_ref, 0.0) for c in held)
+    assert all(c.hold and c.mode == StationMode.TRACK and np.allclose(c.v_ref, 0.0) for c in held)
     assert all(np.allclose(c.p_ref, held[0].p_ref) for c in held)  # frozen, no motion
     # ... comanipulation after 500 ms, saying why.
     fake.run(0.9)
     link = fake.link()
     assert link.state is LinkState.LOST and "comanipulation" in link.reason
-    assert fake.last_command().mode == Mode.COMANIPULATION
+    assert fake.last_command().mode == StationMode.COMANIPULATION
     # A fresh status: tracking resumes.
     fake.run(1.0, status_every=0.002)
     assert fake.link().state is LinkState.OK
-    assert fake.last_command().mode == Mode.TRACK
+    assert fake.last_command().mode == StationMode.TRACK
 
 
 def test_malformed_and_out_of_order_status_are_rejected_and_counted():
@@ -366,7 +367,7 @@ def test_a_clock_that_goes_back_is_followed_not_locked_out(fault, caplog):
     order = [r for r in caplog.records if "out_of_order" in r.getMessage()]
     assert len(order) <= 2  # not one a message
     assert any("clock went back" in r.getMessage() for r in caplog.records)
-    assert fake.last_command().mode == Mode.TRACK
+    assert fake.last_command().mode == StationMode.TRACK
 
 
 def test_out_of_order_messages_that_are_not_one_clock_are_never_accepted():
@@ -454,7 +455,8 @@ def test_driver_watchdog_and_rejected_commands():
         lcm.Publish(channel, encode_command(RobotCommand(t, p, np.zeros(3), np.zeros(3), 0.0,
                                                          300.0, 0)).encode(), None)
         sim.AdvanceTo(t + 0.002)
-    assert receiver.GetOutputPort("reference").Eval(rctx)[10] == Mode.TRACK
+    assert REFERENCE.get(receiver.GetOutputPort("reference").Eval(rctx),
+                         "mode") == StationMode.TRACK
     bad = encode_command(RobotCommand(0.2, p, np.zeros(3), np.zeros(3), 0.0, 300.0, 0))
     bad.val = [*bad.val[:11], 7.0, 0.0]  # mode 7
     lcm.Publish(channel, bad.encode(), None)
@@ -463,7 +465,8 @@ def test_driver_watchdog_and_rejected_commands():
     sim.AdvanceTo(0.104)
     assert receiver.counts(rctx)["rejected"] == {"out_of_range": 1, "out_of_order": 1}
     sim.AdvanceTo(0.25)  # no command for > 100 ms: the watchdog
-    assert receiver.GetOutputPort("reference").Eval(rctx)[10] == Mode.COMANIPULATION
+    assert REFERENCE.get(receiver.GetOutputPort("reference").Eval(rctx),
+                         "mode") == StationMode.COMANIPULATION
 
 
 # -- the closed loop over LCM, recording and replay -------------------------------------------

@@ -6,11 +6,16 @@ import pytest
 from endo_drake.kinematics import (
     EndoscopeModel,
     ViewUnreachableError,
+    camera_twist,
+    endoscope_q,
     homogeneous,
     rot_x,
     rot_y,
     rot_z,
+    shaft_angles,
     skew,
+    tip_twist,
+    twist_transform,
 )
 
 
@@ -156,3 +161,35 @@ def test_configuration_rate_moves_tip_with_commanded_velocity_about_the_incision
 def test_configuration_rate_is_singular_at_zero_insertion():
     with pytest.raises(np.linalg.LinAlgError):
         EndoscopeModel().configuration_rate([0.1, 0.1, 0.0], [0.01, 0, 0])
+
+
+def test_shaft_angles_and_endoscope_q_invert_the_chain():
+    model = EndoscopeModel(np.deg2rad(30.0), (0.0, 0.002, 0.0))
+    rng = np.random.default_rng(3)
+    qs = np.column_stack([rng.uniform(-1.2, 1.2, 50), rng.uniform(-1.2, 1.2, 50),
+                          rng.uniform(0.01, 0.3, 50), rng.uniform(-3.0, 3.0, 50)])
+    positions = np.array([model.tip_position(q) for q in qs])
+    np.testing.assert_allclose(shaft_angles(positions), qs[:, :3], atol=1e-12)
+    for q in qs:
+        X = model.tip_pose(q)
+        np.testing.assert_allclose(shaft_angles(X[:3, 3]), q[:3], atol=1e-12)
+        np.testing.assert_allclose(endoscope_q(X[:3, 3], X[:3, :3]), q, atol=1e-12)
+
+
+def test_camera_twist_is_twist_transform_and_tip_twist_inverts_it():
+    model = EndoscopeModel(np.deg2rad(30.0), (0.001, 0.002, 0.003))
+    X_TC = model.X_TC
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        v, w = rng.normal(size=3), rng.normal(size=3)
+        # in {t}: the matrix and the function agree
+        np.testing.assert_allclose(camera_twist(v, w, X_TC[:3, :3], X_TC[:3, 3]),
+                                   twist_transform(X_TC) @ np.concatenate([v, w]), atol=1e-12)
+        # in {i}, and back
+        X_IT = model.tip_pose([0.3, -0.2, 0.1, 0.5])
+        X_IC = X_IT @ X_TC
+        p_TC_I = X_IC[:3, 3] - X_IT[:3, 3]
+        twist = camera_twist(v, w, X_IC[:3, :3], p_TC_I)
+        v_back, w_back = tip_twist(twist, X_IC[:3, :3], p_TC_I)
+        np.testing.assert_allclose(v_back, v, atol=1e-12)
+        np.testing.assert_allclose(w_back, w, atol=1e-12)

@@ -11,6 +11,7 @@ from endo_drake.report import (
     corrections,
     zone_presence,
 )
+from endo_drake.signals import TIP_ESTIMATES
 from endo_drake.supervision import SupervisorConfig, Target, Zone
 
 CONFIG = SupervisorConfig()
@@ -102,7 +103,8 @@ def test_belief_against_truth_counts_unconfirmed_corrections_and_estimate_errors
     for i, f in enumerate(fr):
         s = sample(float(i), point(f), tip_x=0.002 * i if i < 4 else 0.006)
         est = point(f, depth_error=0.004)  # the EKF 4 mm deeper than the truth
-        s.estimates = np.array([0.0, 0.0, 0.0, 1e9, *est, 0.1])
+        s.estimates = TIP_ESTIMATES.pack(s_left=np.zeros(3), age_left=1e9, s_right=est,
+                                         age_right=0.1)
         samples.append(s)
     log = RunLog(samples=samples, measurements=[
         MeasurementRecord(1.0, 0.9, 1, "ok", [("right", (100.0, 100.0))], (480, 640)),

@@ -22,14 +22,14 @@ def test_default_file_holds_the_dataclass_defaults_and_the_papers_numbers():
     assert s.endoscope.oblique_angle_deg == 30.0
     assert s.endoscope.stereo_baseline_mm == 1.6 and s.endoscope.shaft_diameter_mm == 4.0
     assert (s.camera.width_px, s.camera.height_px, s.camera.frame_rate_hz) == (1920, 1080, 60.0)
-    assert s.camera.content_crop_px == 495 and s.camera.localization_size_px == 256
+    assert s.camera.localization_size_px == 256 and s.robot.peak_force_n == 35.0
     assert s.measurement.delay_s == 0.34 and s.measurement.rate_hz == 9.0
     assert s.servo.method == "hybrid" and s.servo.blend == (0.6, 0.3)
     np.testing.assert_array_equal(s.servo.s_star, [0.0, 0.0, 0.08])
     assert s.servo.tip_speed_limit_m_per_s == 0.02 and s.fixture.stiffness_n_per_mm == 0.3
     assert (s.hysteresis.image_target_fraction, s.hysteresis.image_transition_fraction) == (0.4,
                                                                                           0.2)
-    assert (s.hysteresis.depth_target_m, s.hysteresis.depth_violation_m) == (0.03, 0.05)
+    assert (s.hysteresis.depth_zone_a_half_width_m, s.hysteresis.depth_violation_m) == (0.03, 0.05)
     assert s.estimation.max_gap_s == 1.0 and s.supervision.instruments_lost_timeout_s == 10.0
     model = s.endoscope.model()
     assert np.isclose(model.oblique_angle, np.deg2rad(30.0))
@@ -68,13 +68,17 @@ def test_partial_file_keeps_defaults(tmp_path):
     ("servo:\n  method: magic\n", "servo.method", "not one of"),
     ("servo: 3\n", "servo", "expected a mapping"),
     ("camera:\n  width_px: 19.5\n", "camera.width_px", "expected an integer"),
-    ("camera:\n  row_interleaved_stereo: 1\n", "camera.row_interleaved_stereo", "true or false"),
+    ("station:\n  render_cameras: 1\n", "station.render_cameras", "true or false"),
     ("endoscope:\n  camera_offset_m: [0, 0]\n", "endoscope.camera_offset_m", "expected 3"),
     ("endoscope:\n  camera_offset_m: [0, x, 0]\n", "endoscope.camera_offset_m[1]", "number"),
     ("endoscope:\n  camera_offset_m: [0, 0, 5.0]\n", "endoscope.camera_offset_m[2]", "range"),
     ("servo:\n  blend_start: 0.2\n", "servo.blend_start", "greater than"),
     ("hysteresis:\n  image_target_fraction: 0.9\n", "hysteresis", "must not exceed 1"),
-    ("camera:\n  content_crop_px: 2000\n", "camera.content_crop_px", "exceeds"),
+    ("hysteresis:\n  depth_violation_m: 0.01\n", "hysteresis.depth_violation_m", "must be >="),
+    ("hysteresis:\n  depth_target_m: 0.03\n", "hysteresis.depth_target_m",
+     "renamed hysteresis.depth_zone_a_half_width_m"),
+    ("camera:\n  content_crop_px: 495\n", "camera.content_crop_px", "removed"),
+    ("robot:\n  continuous_force_n: 10\n", "robot.continuous_force_n", "removed"),
     ("servo: [1, 2\n", "", "not valid YAML"),
 ])
 def test_bad_files_name_the_file_and_the_field(tmp_path, text, field, problem):
@@ -199,3 +203,18 @@ def test_a_key_given_twice_is_an_error_not_last_wins(tmp_path, text, key, lines)
     with pytest.raises(ScenarioError, match=rf"s.yaml: line {lines[0]}: key '{key}' is given "
                                             rf"twice \(first on line {lines[1]}\)"):
         load_scenario(path)
+
+
+def test_the_supervisor_is_configured_from_one_field_each_with_one_default():
+    """Every SupervisorConfig field but image_radius (the field of view's) is read from one
+    scenario field, whose default is the supervisor's: the two cannot drift apart."""
+    import dataclasses
+
+    from endo_drake.scenario import SUPERVISOR_FIELDS
+    from endo_drake.supervision import SupervisorConfig
+    names = {f.name for f in dataclasses.fields(SupervisorConfig)} - {"image_radius"}
+    assert set(SUPERVISOR_FIELDS) == names
+    assert Scenario().supervisor_config() == SupervisorConfig()
+    s = load_scenario("default", overrides={"hysteresis.zone_c_sigma": 1.5,
+                                            "supervision.dominance": 0.25})
+    assert (s.supervisor_config().zone_c_sigma, s.supervisor_config().dominance) == (1.5, 0.25)

@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
+from endo_drake.kinematics import roll_angle
 from endo_drake.scenario import load_scenario
-from endo_drake.stations.fixture import critical_damping, roll_angle
+from endo_drake.signals import REFERENCE
+from endo_drake.stations.fixture import critical_damping
 from endo_drake.stations.sim import MakeSimStation, fix_inputs
 
 INPUTS = {"tip_velocity_command": 3, "roll_rate_command": 1, "mode_command": 1,
@@ -66,6 +68,22 @@ def test_a_lagging_tip_does_not_catch_up_faster_than_the_speed_limit():
     speeds = np.linalg.norm(tips[10:] - tips[:-10], axis=1) / 0.1
     assert speeds.max() <= 0.02 * 1.02
     assert np.median(speeds) > 0.019 and rcm.max() < 0.001
+
+
+def test_the_tip_force_saturates_at_the_arms_peak_force():
+    """robot.peak_force_n is the arm's force limit: a hand pushing 1.5 N on the scope is held
+    by the fixture's spring (0.3 N/mm) when the arm may push back with 35 N, and pushes the
+    scope away (at the speed fence's 2 cm/s) when it may push back with 0.5 N only."""
+    moved = {}
+    for peak in (35.0, 0.5):
+        station = MakeSimStation(load_scenario("default", overrides={
+            "station.render_cameras": False, "robot.peak_force_n": peak}))
+        tips, rcm, _, _ = run(station, 1.5, wrench=(0.0, 0.0, 0.0, 1.5, 0.0, 0.0), samples=15)
+        moved[peak] = np.linalg.norm(tips - tips[0], axis=1)
+        assert rcm.max() < 0.002
+    assert moved[35.0][-1] - moved[35.0][-2] < 0.0003  # settling: measured 13.4 mm, +0.2
+    assert moved[0.5][-1] > 1.6 * moved[35.0][-1]  # measured 27.3 mm
+    assert moved[0.5][-1] - moved[0.5][-2] > 0.0015  # still going at ~18 mm/s
 
 
 def test_slow_command_is_followed(station):
@@ -192,10 +210,10 @@ def test_reference_limits_speed_and_acceleration_and_stops_at_the_workspace():
             p_new = p_new / np.linalg.norm(p_new) * 0.1
             v_new = (p_new - p) / T
         x = ctx.get_discrete_state_vector().value()
-        np.testing.assert_allclose(x[:3], p_new, atol=1e-12)
-        np.testing.assert_allclose(x[6:9], (v_new - v) / T, atol=1e-9)
+        np.testing.assert_allclose(REFERENCE.get(x, "p_I"), p_new, atol=1e-12)
+        np.testing.assert_allclose(REFERENCE.get(x, "a_I"), (v_new - v) / T, atol=1e-9)
         p, v, roll = p_new, v_new, roll + 0.1 * T
-        assert abs(x[9] - roll) < 1e-12 and x[10] == 0.0
+        assert abs(REFERENCE.get(x, "roll") - roll) < 1e-12 and REFERENCE.get(x, "mode") == 0.0
     assert np.linalg.norm(p) == pytest.approx(0.1)  # reached the border and stays on it
     ref.GetInputPort("tip_velocity_command").FixValue(ctx, [np.nan, 0.0, 0.0])
     sim.AdvanceTo(sim.get_context().get_time() + 10 * T)

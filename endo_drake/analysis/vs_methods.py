@@ -1,4 +1,4 @@
-"""The paper's comparison of the visual servoing methods (seed: Fig. "vs_methods").
+"""The paper's comparison of the visual servoing methods (the paper, Fig. "vs_methods").
 
 A 30 deg oblique endoscope with a 120 deg field of view sees a fixed target enter its view
 from the side, and each servo law brings the target to s* = (0, 0, z*), for a small and a

@@ -1,11 +1,11 @@
-# endo-drake default scenario: the numbers of the paper (DESIGN.md, "Numbers from the paper").
+# endo-drake default scenario: the numbers of the paper (the paper's; docs/design.md, "Configuration").
 # Units are in the field names. Load with endo_drake.scenario.load_scenario("default").
 name: default
 
 endoscope:                    # Karl Storz Tipcam1 S 3D ORL
   oblique_angle_deg: 30.0     # camera rotated about the tip's x axis
   camera_offset_m: [0.0, 0.0, 0.0]   # p^t_c: optical centre in the shaft tip frame {t}
-  shaft_diameter_mm: 4.0
+  shaft_diameter_mm: 4.0      # the simulated scope's shaft
   stereo_baseline_mm: 1.6     # between the left and right optical centres
   field_of_view_deg: 120.0    # as in the paper's servo simulation
 
@@ -13,8 +13,6 @@ camera:                       # Image1 S D3-LINK -> Epiphan DVI2PCIe Duo framegr
   width_px: 1920
   height_px: 1080
   frame_rate_hz: 60.0
-  row_interleaved_stereo: true   # 1920x540 frames: left on even rows, right on odd rows
-  content_crop_px: 495        # square crop of the circular content area
   localization_size_px: 256   # segmentation and localization image
   stereo_window_px: 64        # NCC window at 1080p (scaled with the images)
 
@@ -33,11 +31,13 @@ servo:
 
 fixture:
   stiffness_n_per_mm: 0.3     # soft virtual fixture tracking the servo trajectory
+  roll_stiffness_n_m_per_rad: 2.0    # holds the roll reference (ours)
+  joint_damping_n_m_s_per_rad: 0.02  # the joints' light damping while tracking (ours)
 
 hysteresis:
   image_target_fraction: 0.4      # zone A: inner 40 % of the image radius
   image_transition_fraction: 0.2  # zone B: the next 20 %; zone C: the rest
-  depth_target_m: 0.03            # zone A along the view: z* +- 3 cm
+  depth_zone_a_half_width_m: 0.03 # zone A along the view: z* +- 3 cm
   depth_violation_m: 0.05         # zone C beyond 5 cm from z*
   zone_c_sigma: 2.0               # a correction starts on a C the estimate is sure of (ours)
   zone_c_confirmations: 3         # ... on a track with 3 measurements since it (re)started
@@ -68,11 +68,7 @@ supervision:
   horizon_up_in_incision: [0.0, -1.0, 0.0]   # "up" in {i}
 
 robot:                        # Haption Virtuose 6D
-  workspace_cube_mm: 450.0
-  envelope_mm: [1330.0, 575.0, 1020.0]
-  peak_force_n: 35.0
-  continuous_force_n: 10.0
-  gravity_compensation_n: 8.0
+  peak_force_n: 35.0          # the simulated fixture's tip force saturates here
 
 station:                      # the simulated station (ours: geometry of the scene and the fixture)
   time_step_s: 0.002
@@ -86,7 +82,6 @@ station:                      # the simulated station (ours: geometry of the sce
   damping_ratio: 1.0                        # of the fixture, from the arm's effective inertia
   comanipulation_damping: 0.5              # N m s/rad per joint
   render_scale: 0.25                       # 1920x1080 -> 480x270 rendered
-  render_rate_hz: 10.0
   render_cameras: true
   render_truth_images: true                # label + depth images (the closed loop: off)
   closed_loop_render_scale: 0.5            # the closed loop's cameras: 960x540 (stereo)
@@ -94,11 +89,17 @@ station:                      # the simulated station (ours: geometry of the sce
   light_intensity: 1.6                     # the spot light on the scope
   light_cone_deg: 75.0
   light_attenuation_quadratic: 12.0        # 1/m^2
+  light_attenuation_constant: 0.3
+  light_attenuation_linear: 0.0            # 1/m
   grasper_shaft_rgb: [0.07, 0.07, 0.08]    # black plastic shafts (light grey: steel)
   # Grasper joints (pivot_y, pivot_x, insertion, roll, jaw_a, jaw_b) when the surgeon is off:
   # tips 18 mm left and right of the view's centre at 8 cm (stations.grasper.grasper_q).
   left_grasper_q: [0.4967, 0.5953, 0.1928, 0.0, 0.3, 0.3]
   right_grasper_q: [-0.4967, 0.5952, 0.1928, 0.0, 0.0, 0.0]
+  render_rate_hz: 10.0
+  grasper_kp: [20.0, 20.0, 400.0, 1.0, 0.5, 0.5]     # joint PD gains (N m/rad; insertion N/m)
+  grasper_kd: [0.5, 0.5, 8.0, 0.02, 0.005, 0.005]
+  arm_ik_guess: [0.0, -0.6, 1.5, 0.0, 0.6, 0.0]      # the arm's IK starts here (rad)
 
 surgeon:                      # the simulated surgeon doing the LASTT exercise (ours)
   enabled: true

@@ -70,14 +70,14 @@ class EndoscopeOptics(LeafSystem):
         gain4 = np.concatenate([self.gain, np.full((height, width, 1), 255, np.uint8)], axis=2)
         self._gain_rendered = np.ascontiguousarray(gain4[:, self.x0:self.x0
                                                           + self.rendered_width])
-        self.DeclareAbstractInputPort("color", AbstractValue.Make(
+        self._color_in = self.DeclareAbstractInputPort("color", AbstractValue.Make(
             ImageRgba8U(self.rendered_width, height)))
-        self.DeclareAbstractInputPort("label", AbstractValue.Make(ImageLabel16I(width, height)))
+        self._label_in = self.DeclareAbstractInputPort("label", AbstractValue.Make(
+            ImageLabel16I(width, height)))
         self.DeclareAbstractOutputPort("image", lambda: AbstractValue.Make(
             ImageRgba8U(width, height)), self._color)
         self.DeclareAbstractOutputPort("label_image", lambda: AbstractValue.Make(
             ImageLabel16I(width, height)), self._label)
-        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def shade(self, rgb: np.ndarray) -> np.ndarray:
         """The optics on a full-width (height, width, 3) uint8 RGB image: a new image, black
@@ -85,7 +85,7 @@ class EndoscopeOptics(LeafSystem):
         return cv2.multiply(np.ascontiguousarray(rgb), self.gain, scale=1.0 / 255.0)
 
     def _color(self, context, output) -> None:
-        src = self._inputs[0].Eval(context).data
+        src = self._color_in.Eval(context).data
         out = output.get_mutable_value().mutable_data
         x0, x1 = self.x0, self.x0 + self.rendered_width
         product = cv2.multiply(np.asarray(src), self._gain_rendered, scale=1.0 / 255.0)
@@ -97,7 +97,7 @@ class EndoscopeOptics(LeafSystem):
         out[:, x1:] = (0, 0, 0, 255)
 
     def _label(self, context, output) -> None:
-        src = self._inputs[1].Eval(context).data
+        src = self._label_in.Eval(context).data
         img = output.get_mutable_value()
         img.mutable_data[:] = np.where(self.inside[..., None], src, int(RenderLabel.kEmpty))
 
@@ -137,12 +137,12 @@ class TrueTips(LeafSystem):
         self.plant, self.camera, self.tips, self.info = plant, camera, tips, info
         self.project = TipProjector(info)
         self.context = plant.CreateDefaultContext()
-        self.DeclareVectorInputPort("plant_state", plant.num_multibody_states())
+        self._plant_state = self.DeclareVectorInputPort("plant_state",
+                                                        plant.num_multibody_states())
         self.DeclareAbstractOutputPort("true_tips", lambda: AbstractValue.Make([]), self._calc)
-        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _calc(self, context, output) -> None:
-        self.plant.SetPositionsAndVelocities(self.context, self._inputs[0].Eval(context))
+        self.plant.SetPositionsAndVelocities(self.context, self._plant_state.Eval(context))
         output.set_value([
             self.project(side, jaw, self.plant.CalcRelativeTransform(
                 self.context, self.camera, frame).translation())

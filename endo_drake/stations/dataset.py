@@ -217,7 +217,7 @@ def _arm_for(plant, q_scope, model, scenario):
     tip = plant.GetFrameByName("tip")
     arm = plant.GetModelInstanceByName("virtuose6d")
     X_WT = incision_frame(scenario) @ RigidTransform(model.tip_pose(q_scope))
-    guess = _IK_CACHE.get("last", np.array([0.0, -0.6, 1.5, 0.0, 0.6, 0.0]))
+    guess = _IK_CACHE.get("last", np.asarray(scenario.station.arm_ik_guess, float))
     try:
         q = solve_arm(plant, arm, tip, X_WT, guess)
     except RuntimeError:

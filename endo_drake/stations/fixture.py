@@ -1,5 +1,5 @@
 """The endoscope holder's controller in the simulated station: reference trajectory and the
-soft virtual fixture with the remote centre of motion (seed: "Configuration of the autonomous
+soft virtual fixture with the remote centre of motion (the paper, "Configuration of the autonomous
 endoscope for the study", "Comanipulation fallback").
 
 `TipReference` integrates the servo's tip velocity v^t_t (in {t}) and roll rate into a
@@ -16,7 +16,6 @@ an external wrench moves the scope.
 
 from __future__ import annotations
 
-import enum
 import math
 
 import numpy as np
@@ -27,39 +26,12 @@ from pydrake.multibody.tree import Frame, JacobianWrtVariable, ModelInstanceInde
 from pydrake.systems.framework import BasicVector, LeafSystem
 from scipy.linalg import lapack
 
-__all__ = ["FixtureController", "FixtureGains", "Mode", "TipReference", "Workspace",
-           "critical_damping", "damped_task_inertia", "endoscope_q", "roll_angle",
-           "shaft_offset", "task_inertia"]
+from endo_drake.kinematics import roll_angle
+from endo_drake.signals import REFERENCE
+from endo_drake.supervision import StationMode
 
-
-class Mode(enum.IntEnum):
-    """The station's mode_command (DESIGN.md)."""
-
-    TRACK = 0
-    COMANIPULATION = 1
-    HOME = 2
-
-
-def roll_angle(R_IT: np.ndarray) -> float:
-    """Roll of the shaft: the angle of {t}'s x axis from the paper's roll-free chain, rad.
-
-    The roll-free chain R_y(th1) R_x(th2) keeps x_t in the x-z plane of {i}; roll rotates it
-    about z_t (see kinematics.EndoscopeModel)."""
-    z = R_IT[:, 2]
-    th1 = math.atan2(z[0], z[2])
-    c, s = math.cos(th1), math.sin(th1)
-    # x0 = R_y(th1) R_x(th2) e_x = (c, 0, -s) (no th2 in it); y0 = z x x0
-    y0 = (z[1] * -s, z[2] * c - z[0] * -s, -z[1] * c)
-    x = R_IT[:, 0]
-    return math.atan2(x[0] * y0[0] + x[1] * y0[1] + x[2] * y0[2], x[0] * c - x[2] * s)
-
-
-def endoscope_q(p_IT: np.ndarray, R_IT: np.ndarray) -> np.ndarray:
-    """(theta1, theta2, l, roll) of the paper's endoscope model from the tip pose in {i}."""
-    p = np.asarray(p_IT, float)
-    return np.array([float(np.arctan2(p[0], p[2])),
-                     float(np.arctan2(-p[1], np.hypot(p[0], p[2]))),
-                     float(np.linalg.norm(p)), roll_angle(R_IT)])
+__all__ = ["FixtureController", "FixtureGains", "TipReference", "Workspace",
+           "critical_damping", "damped_task_inertia", "shaft_offset", "task_inertia"]
 
 
 def shaft_offset(p_T: np.ndarray, z_T: np.ndarray, p_incision: np.ndarray) -> float:
@@ -194,8 +166,14 @@ class _Kinematics:
         return J[:, self.columns]
 
 
-_MODES = {int(m): m for m in Mode}
+_MODES = {int(m): m for m in StationMode}
 _ORIGIN = np.zeros(3)
+#: the reference's entries (signals.REFERENCE), taken once: the fixture reads them at 500 Hz
+_P, _V, _A = (REFERENCE.slice(f) for f in ("p_I", "v_I", "a_I"))
+_P_V = REFERENCE.span("p_I", "v_I")
+_ROLL, _MODE = REFERENCE.index("roll"), REFERENCE.index("mode")
+assert REFERENCE.fields == ("p_I", "v_I", "a_I", "roll", "mode"), \
+    "TipReference._track writes the reference as a list in this order"
 
 
 class TipReference(LeafSystem):
@@ -203,13 +181,14 @@ class TipReference(LeafSystem):
 
     Inputs: tip_velocity_command (3, in {t}, m/s), roll_rate_command (1, rad/s),
     mode_command (1), tip_pose (abstract RigidTransform X_IT, the actual tip).
-    Output: reference (11) = [p_ref_I (3), v_ref_I (3), a_ref_I (3), roll_ref, mode], from
-    state. The velocity is limited to v_max and changes by at most a_max (m/s^2), so the soft
-    fixture can follow it without overshooting the speed limit; with a `workspace` the
-    reference stops at its border.
+    Output: reference (signals.REFERENCE, 11) = [p_ref_I (3), v_ref_I (3), a_ref_I (3),
+    roll_ref, mode], from state. The velocity is limited to v_max and changes by at most
+    a_max (m/s^2), so the soft fixture can follow it without overshooting the speed limit;
+    with a `workspace` the reference stops at its border.
     """
 
-    SIZE = 11
+    #: the size of the reference (signals.REFERENCE)
+    SIZE = REFERENCE.size
 
     def __init__(self, period: float, v_max: float, a_max: float, home_tip_I: np.ndarray,
                  home_roll: float, initial_tip_I: np.ndarray, initial_roll: float,
@@ -218,26 +197,27 @@ class TipReference(LeafSystem):
         self.v_max, self.a_max = float(v_max), float(a_max)
         self.workspace = workspace
         self.home, self.home_roll = np.asarray(home_tip_I, float), float(home_roll)
-        self.DeclareVectorInputPort("tip_velocity_command", 3)
-        self.DeclareVectorInputPort("roll_rate_command", 1)
-        self.DeclareVectorInputPort("mode_command", 1)
-        self.DeclareAbstractInputPort("tip_pose", AbstractValue.Make(RigidTransform()))
-        x0 = np.concatenate([initial_tip_I, np.zeros(6), [initial_roll, Mode.TRACK]])
+        self._velocity_command = self.DeclareVectorInputPort("tip_velocity_command", 3)
+        self._roll_rate_command = self.DeclareVectorInputPort("roll_rate_command", 1)
+        self._mode_command = self.DeclareVectorInputPort("mode_command", 1)
+        self._tip_pose = self.DeclareAbstractInputPort("tip_pose",
+                                                       AbstractValue.Make(RigidTransform()))
+        x0 = REFERENCE.pack(p_I=initial_tip_I, v_I=np.zeros(3), a_I=np.zeros(3),
+                            roll=initial_roll, mode=float(StationMode.TRACK))
         self._state = self.DeclareDiscreteState(x0)
         self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
         self.DeclareStateOutputPort("reference", self._state)
         self.period = period
         self.bad_commands = 0
-        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
-    def _mode(self, context) -> Mode:
-        value = float(self._inputs[2].Eval(context)[0])
+    def _mode(self, context) -> StationMode:
+        value = float(self._mode_command.Eval(context)[0])
         mode = _MODES.get(value)  # 0.0, 1.0 or 2.0 (hash(1.0) == hash(1))
         if mode is not None:
             return mode
         if not math.isfinite(value) or round(value) not in (0, 1, 2):
             self.bad_commands += 1
-            return Mode.TRACK
+            return StationMode.TRACK
         return _MODES[round(value)]
 
     def _limited(self, ox: float, oy: float, oz: float, vx: float, vy: float, vz: float
@@ -262,12 +242,12 @@ class TipReference(LeafSystem):
     def _update(self, context, discrete_state) -> None:
         x = context.get_discrete_state(self._state).get_value()
         mode = self._mode(context)
-        p, v_old, roll = x[:3], x[3:6], float(x[9])
-        if mode is Mode.COMANIPULATION:
-            X_IT: RigidTransform = self._inputs[3].Eval(context)
+        p, v_old, roll = x[_P], x[_V], float(x[_ROLL])
+        if mode is StationMode.COMANIPULATION:
+            X_IT: RigidTransform = self._tip_pose.Eval(context)
             p, v, roll = X_IT.translation(), np.zeros(3), roll_angle(X_IT.rotation().matrix())
             v_old = v
-        elif mode is Mode.HOME:
+        elif mode is StationMode.HOME:
             d = self.home - p
             dist = np.linalg.norm(d)
             # Slow down in time to stop at home: v <= sqrt(2 a d).
@@ -278,22 +258,23 @@ class TipReference(LeafSystem):
         else:
             discrete_state.set_value(self._state, self._track(context, x))
             return
-        x_new = np.empty(self.SIZE)
-        x_new[:3], x_new[3:6], x_new[6:9] = p, v, (v - v_old) / self.period
-        x_new[9], x_new[10] = roll, float(mode)
+        x_new = np.empty(REFERENCE.size)
+        x_new[_P], x_new[_V], x_new[_A] = p, v, (v - v_old) / self.period
+        x_new[_ROLL], x_new[_MODE] = roll, float(mode)
         discrete_state.set_value(self._state, x_new)
 
     def _track(self, context, x: np.ndarray) -> list[float]:
-        """The next state in mode TRACK, in plain floats (the 500 Hz path: few numpy calls)."""
-        px, py, pz, ox, oy, oz = x[:6].tolist()
-        roll = float(x[9])
-        vx, vy, vz = self._inputs[0].Eval(context).tolist()
-        w = float(self._inputs[1].Eval(context)[0])
+        """The next state in mode TRACK, in plain floats (the 500 Hz path: few numpy calls),
+        in REFERENCE's order."""
+        px, py, pz, ox, oy, oz = x[_P_V].tolist()
+        roll = float(x[_ROLL])
+        vx, vy, vz = self._velocity_command.Eval(context).tolist()
+        w = float(self._roll_rate_command.Eval(context)[0])
         if not (math.isfinite(vx + vy + vz) and math.isfinite(w)):
             self.bad_commands += 1  # hold on a bad command
             vx = vy = vz = w = 0.0
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = \
-            self._inputs[3].Eval(context).rotation().matrix().tolist()
+            self._tip_pose.Eval(context).rotation().matrix().tolist()
         # the command in {i}, limited to v_max and to a_max from the last velocity
         vx, vy, vz = self._limited(ox, oy, oz, r00 * vx + r01 * vy + r02 * vz,
                                    r10 * vx + r11 * vy + r12 * vz,
@@ -313,17 +294,20 @@ class TipReference(LeafSystem):
                 vx, vy, vz = self._limited(ox, oy, oz, (cx - px) / T, (cy - py) / T,
                                            (cz - pz) / T)
                 qx, qy, qz = px + vx * T, py + vy * T, pz + vz * T
+        # p_I, v_I, a_I, roll, mode (REFERENCE)
         return [qx, qy, qz, vx, vy, vz, (vx - ox) / T, (vy - oy) / T, (vz - oz) / T,
-                roll + w * T, float(Mode.TRACK)]
+                roll + w * T, float(StationMode.TRACK)]
 
 
 class FixtureController(LeafSystem):
     """Joint torques of the arm from its state and the tip reference (module docstring).
 
-    Inputs: arm_state (2n), reference (11, TipReference) and, with `stiffness_input`,
-    tip_stiffness (1, N/m: the commanded stiffness of the tip spring instead of the gains').
+    Inputs: arm_state (2n), reference (signals.REFERENCE, TipReference's) and, with
+    `stiffness_input`, tip_stiffness (1, N/m: the commanded stiffness of the tip spring
+    instead of the gains').
     Outputs: arm_torque (n), rcm_deviation (1, m: distance from the shaft line to the
-    incision point). With `tip_speed_limit` (m/s), a speed fence keeps the actual tip within
+    incision point). With `max_tip_force` (N), the tip's spring-damper force saturates there
+    (the arm's peak force). With `tip_speed_limit` (m/s), a speed fence keeps the actual tip within
     it (to FENCE_MARGIN) when the reference is tracked or homed: a lagging tip is not pulled
     back to its reference faster than the limit.
     """
@@ -335,21 +319,24 @@ class FixtureController(LeafSystem):
 
     def __init__(self, plant: MultibodyPlant, arm: ModelInstanceIndex, tip: Frame,
                  X_WI: RigidTransform, gains: FixtureGains, time_step: float,
-                 stiffness_input: bool = False, tip_speed_limit: float | None = None) -> None:
+                 stiffness_input: bool = False, tip_speed_limit: float | None = None,
+                 max_tip_force: float | None = None) -> None:
         super().__init__()
+        if max_tip_force is not None and not max_tip_force > 0.0:
+            raise ValueError(f"max_tip_force must be > 0 N, got {max_tip_force}")
+        self.max_tip_force = None if max_tip_force is None else float(max_tip_force)
         self.tip_speed_limit = None if tip_speed_limit is None else float(tip_speed_limit)
         self.stiffness_input = stiffness_input
         self.time_step = float(time_step)
         self.kin = _Kinematics(plant, arm, tip, X_WI)
         self.gains = gains
         self.n = plant.num_velocities(arm)
-        self.DeclareVectorInputPort("arm_state", 2 * self.n)
-        self.DeclareVectorInputPort("reference", TipReference.SIZE)
-        if stiffness_input:
-            self.DeclareVectorInputPort("tip_stiffness", 1)
+        self._arm_state = self.DeclareVectorInputPort("arm_state", 2 * self.n)
+        self._reference = self.DeclareVectorInputPort("reference", REFERENCE.size)
+        self._tip_stiffness = (self.DeclareVectorInputPort("tip_stiffness", 1)
+                               if stiffness_input else None)
         self.DeclareVectorOutputPort("arm_torque", self.n, self._torque)
         self.DeclareVectorOutputPort("rcm_deviation", 1, self._rcm_deviation)
-        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
         self._stiffness_key: tuple | None = None
         self._stiffness_value: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros((0, 0)))
 
@@ -359,7 +346,7 @@ class FixtureController(LeafSystem):
         return np.array([0.0, 0.0, s])
 
     def _rcm_deviation(self, context, output: BasicVector) -> None:
-        self.kin.set(self._inputs[0].Eval(context))
+        self.kin.set(self._arm_state.Eval(context))
         X_WT = self.kin.tip_pose()
         p_TQ = self._shaft_point(X_WT)
         output.SetAtIndex(0, float(np.linalg.norm(X_WT @ p_TQ - self.kin.p_WInc)))
@@ -378,8 +365,8 @@ class FixtureController(LeafSystem):
         """Task-space impedance: tasks = tip position (3), shaft across the incision (2),
         roll (1); each a spring of the given stiffness, the damping modal-critical for the
         arm's inertia in those tasks, plus the force the reference's acceleration needs."""
-        x = self._inputs[0].Eval(context)
-        ref = self._inputs[1].Eval(context)
+        x = self._arm_state.Eval(context)
+        ref = self._reference.Eval(context)
         g, kin = self.gains, self.kin
         kin.set(x)
         v = x[self.n:]
@@ -394,9 +381,9 @@ class FixtureController(LeafSystem):
         R_WT, p_WT = X_WT.rotation().matrix(), X_WT.translation()
         across = R_WT[:, :2].T  # two directions across the shaft (x, y of {t}), 2 x 3
         p_TQ = self._shaft_point(X_WT)
-        mode = _MODES.get(float(ref[10]))
-        mode = Mode(int(round(ref[10]))) if mode is None else mode
-        track = mode is not Mode.COMANIPULATION
+        mode = _MODES.get(float(ref[_MODE]))
+        mode = StationMode(int(round(ref[_MODE]))) if mode is None else mode
+        track = mode is not StationMode.COMANIPULATION
         k = 6 if track else 2  # tasks: across the shaft (2) [, tip position (3), roll (1)]
         J = np.empty((k, self.n))
         e, e_dot, a = np.zeros((3, k))  # task error, its rate and the reference's acceleration
@@ -408,17 +395,23 @@ class FixtureController(LeafSystem):
             J_T = kin.jacobian(_ORIGIN)
             roll = roll_angle(R_WI.T @ R_WT)
             J[2:5], J[5] = J_T[3:], R_WT[:, 2] @ J_T[:3]
-            e[2:5] = R_WI @ ref[:3] + kin.p_WInc - p_WT
-            e[5] = math.atan2(math.sin(ref[9] - roll), math.cos(ref[9] - roll))
-            e_dot[2:5], a[2:5] = R_WI @ ref[3:6], R_WI @ ref[6:9]
-            if self.stiffness_input:
-                Kt = float(self._inputs[2].Eval(context)[0])
+            e[2:5] = R_WI @ ref[_P] + kin.p_WInc - p_WT
+            e[5] = math.atan2(math.sin(ref[_ROLL] - roll), math.cos(ref[_ROLL] - roll))
+            e_dot[2:5], a[2:5] = R_WI @ ref[_V], R_WI @ ref[_A]
+            if self._tip_stiffness is not None:
+                Kt = float(self._tip_stiffness.Eval(context)[0])
         stiffness, K = self._stiffness(track, Kt)
         Lam, D = damped_task_inertia(J, M_inv, K, g.zeta)
         e_dot -= J @ v
         F = stiffness * e + D @ e_dot + Lam @ a
+        if track and self.max_tip_force is not None:
+            # the arm's force limit at the tip (robot.peak_force_n): the tip's task force
+            # saturates, in its direction
+            force = math.sqrt(float(F[2:5] @ F[2:5]))
+            if force > self.max_tip_force:
+                F[2:5] *= self.max_tip_force / force
         tau += J.T @ F
-        d = np.minimum(g.Dcomanip if mode is Mode.COMANIPULATION else g.Dq,
+        d = np.minimum(g.Dcomanip if mode is StationMode.COMANIPULATION else g.Dq,
                        0.5 * np.diag(M) / self.time_step)
         tau -= d * v
         if track and self.tip_speed_limit is not None:

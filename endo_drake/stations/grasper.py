@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from endo_drake.kinematics import as_finite_vector
+from endo_drake.kinematics import as_finite_vector, shaft_angles
 
 __all__ = ["JAW_LENGTH_M", "grasper_q", "grasper_q_many"]
 
@@ -27,10 +27,7 @@ def grasper_q(p_G_tip: np.ndarray, opening: float = 0.0, roll: float = 0.0) -> n
     if p[2] <= 0.0 or np.linalg.norm(p) <= JAW_LENGTH_M + 0.01:
         raise ValueError(f"grasper tip {p.tolist()} m is not reachable through the trocar")
     direction = p / np.linalg.norm(p)
-    wrist = p - JAW_LENGTH_M * direction
-    d = float(np.linalg.norm(wrist))
-    a = float(np.arctan2(wrist[0], wrist[2]))
-    b = float(np.arctan2(-wrist[1], np.hypot(wrist[0], wrist[2])))
+    a, b, d = shaft_angles(p - JAW_LENGTH_M * direction)
     return np.array([a, b, d, roll, opening / 2.0, opening / 2.0])
 
 
@@ -49,10 +46,7 @@ def grasper_q_many(P_G_tip: np.ndarray, opening: np.ndarray) -> np.ndarray:
         i = int(np.flatnonzero(bad)[0])
         raise ValueError(f"grasper tip {P[i].tolist()} m (row {i}) is not reachable through "
                          "the trocar")
-    wrist = P * (1.0 - JAW_LENGTH_M / norm)[:, None]
     q = np.zeros((len(P), 6))
-    q[:, 0] = np.arctan2(wrist[:, 0], wrist[:, 2])
-    q[:, 1] = np.arctan2(-wrist[:, 1], np.hypot(wrist[:, 0], wrist[:, 2]))
-    q[:, 2] = norm - JAW_LENGTH_M
+    q[:, :3] = shaft_angles(P * (1.0 - JAW_LENGTH_M / norm)[:, None])
     q[:, 4] = q[:, 5] = opening / 2.0
     return q

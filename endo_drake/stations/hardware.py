@@ -40,13 +40,14 @@ from pydrake.systems.framework import (
 from pydrake.systems.lcm import LcmInterfaceSystem, LcmPublisherSystem, LcmSubscriberSystem
 from pydrake.systems.sensors import ImageRgba8U
 
+from endo_drake.kinematics import camera_twist, endoscope_q, roll_angle
 from endo_drake.scenario import Scenario, lcm_url_problem
-from endo_drake.stations.fixture import Mode, Workspace, endoscope_q, roll_angle, shaft_offset
+from endo_drake.signals import ARM_STATE, CAMERA_TWIST, REFERENCE, WRENCH
+from endo_drake.stations.fixture import Workspace, shaft_offset
 from endo_drake.stations.link import (
     MessageError,
     RobotCommand,
     RobotStatus,
-    camera_twist,
     decode_images,
     decode_status,
     encode_command,
@@ -54,6 +55,7 @@ from endo_drake.stations.link import (
     status_follows,
 )
 from endo_drake.stations.sim import rendered_camera_info, tip_reference
+from endo_drake.supervision import StationMode
 
 __all__ = ["HARDWARE_ONLY_PORTS", "SIM_ONLY_PORTS", "CommandSender", "ImageReceiver",
            "LinkGate", "LinkState", "LinkStatus", "MakeHardwareStation", "StatusReceiver",
@@ -67,6 +69,9 @@ SIM_ONLY_PORTS = frozenset({"applied_wrench", "true_tips", "query_object", "left
                             "right_label_image", "depth_image"})
 #: ports only the hardware station has
 HARDWARE_ONLY_PORTS = frozenset({"link_status"})
+
+_P, _V, _A = (REFERENCE.slice(f) for f in ("p_I", "v_I", "a_I"))
+_ROLL, _MODE = REFERENCE.index("roll"), REFERENCE.index("mode")
 
 
 def make_lcm(scenario: Scenario) -> DrakeLcm:
@@ -164,9 +169,9 @@ class StatusReceiver(LeafSystem):
     scenario's start pose) and link_status says "never"; after a gap (and at start-up) it
     says "sync" for a few steps, while the reference takes the tip's pose, then "ok".
 
-    Outputs: tip_pose, camera_pose (abstract X_IT, X_IC), endoscope_q (4), camera_twist (6),
-    rcm_deviation (1), arm_state (12), external_wrench (6, [torque; force] in {i}),
-    link_status (abstract LinkStatus)."""
+    Outputs: tip_pose, camera_pose (abstract X_IT, X_IC), endoscope_q (4), camera_twist
+    (signals.CAMERA_TWIST), rcm_deviation (1), arm_state (signals.ARM_STATE), external_wrench
+    (signals.WRENCH, [torque; force] in {i}), link_status (abstract LinkStatus)."""
 
     def __init__(self, lcm: DrakeLcm, channel: str, period: float, X_TC: RigidTransform,
                  initial: RobotStatus, max_tip_distance: float, timeout_s: float,
@@ -189,13 +194,14 @@ class StatusReceiver(LeafSystem):
                 name, lambda value=value: AbstractValue.Make(value),
                 lambda context, output, name=name: output.set_value(self._outputs(context)[name]),
                 prerequisites_of_calc=state)
-        for name, size in (("endoscope_q", 4), ("camera_twist", 6), ("rcm_deviation", 1)):
+        for name, size in (("endoscope_q", 4), ("camera_twist", CAMERA_TWIST.size),
+                           ("rcm_deviation", 1)):
             self.DeclareVectorOutputPort(
                 name, size, lambda context, output, name=name: output.SetFromVector(
                     self._outputs(context)[name]), prerequisites_of_calc=state)
-        self.DeclareVectorOutputPort("arm_state", 12, self._arm_state,
+        self.DeclareVectorOutputPort("arm_state", ARM_STATE.size, self._arm_state,
                                      prerequisites_of_calc=state)
-        self.DeclareVectorOutputPort("external_wrench", 6, self._wrench,
+        self.DeclareVectorOutputPort("external_wrench", WRENCH.size, self._wrench,
                                      prerequisites_of_calc=state)
         self.DeclareAbstractOutputPort(
             "link_status", lambda: AbstractValue.Make(self._link(None, 0.0)),
@@ -214,12 +220,13 @@ class StatusReceiver(LeafSystem):
 
     def _arm_state(self, context, output: BasicVector) -> None:
         s = self._status(context)
-        output.SetFromVector(np.concatenate([s.q, s.v]))
+        output.SetFromVector(ARM_STATE.pack(q=s.q, v=s.v))
 
     def _wrench(self, context, output: BasicVector) -> None:
         received = context.get_abstract_state(self._state).get_value()
         # No wrench is reported until the link is up (the supervisor must not see a grab).
-        output.SetFromVector(received.status.wrench_I if received.status else np.zeros(6))
+        output.SetFromVector(received.status.wrench_I if received.status
+                             else np.zeros(WRENCH.size))
 
     def _receive(self, context, state) -> None:
         old = context.get_abstract_state(self._state).get_value()
@@ -302,32 +309,32 @@ class LinkGate(LeafSystem):
 
     def __init__(self) -> None:
         super().__init__()
-        self.DeclareVectorInputPort("tip_velocity_command", 3)
-        self.DeclareVectorInputPort("roll_rate_command", 1)
-        self.DeclareVectorInputPort("mode_command", 1)
-        self.DeclareAbstractInputPort("link_status", AbstractValue.Make(
+        self._velocity_command = self.DeclareVectorInputPort("tip_velocity_command", 3)
+        self._roll_rate_command = self.DeclareVectorInputPort("roll_rate_command", 1)
+        self._mode_command = self.DeclareVectorInputPort("mode_command", 1)
+        self._link_status = self.DeclareAbstractInputPort("link_status", AbstractValue.Make(
             LinkStatus(LinkState.NEVER, "", np.inf, False, 0, {})))
         self.DeclareVectorOutputPort("tip_velocity_command", 3, self._velocity)
         self.DeclareVectorOutputPort("roll_rate_command", 1, self._roll)
         self.DeclareVectorOutputPort("mode_command", 1, self._mode)
 
     def _link(self, context) -> LinkStatus:
-        return self.GetInputPort("link_status").Eval(context)
+        return self._link_status.Eval(context)
 
     def _velocity(self, context, output: BasicVector) -> None:
         ok = self._link(context).ok
-        output.SetFromVector(self.get_input_port(0).Eval(context) if ok else np.zeros(3))
+        output.SetFromVector(self._velocity_command.Eval(context) if ok else np.zeros(3))
 
     def _roll(self, context, output: BasicVector) -> None:
         ok = self._link(context).ok
-        output.SetFromVector(self.get_input_port(1).Eval(context) if ok else np.zeros(1))
+        output.SetFromVector(self._roll_rate_command.Eval(context) if ok else np.zeros(1))
 
     def _mode(self, context, output: BasicVector) -> None:
         link = self._link(context)
         if link.state in (LinkState.NEVER, LinkState.SYNC, LinkState.LOST) or link.clutch:
-            output.SetAtIndex(0, float(Mode.COMANIPULATION))
+            output.SetAtIndex(0, float(StationMode.COMANIPULATION))
         else:
-            output.SetFromVector(self.get_input_port(2).Eval(context))
+            output.SetFromVector(self._mode_command.Eval(context))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -341,22 +348,22 @@ class _Sent:
 
 
 class CommandSender(LeafSystem):
-    """The reference (fixture.TipReference's 11-vector) -> the VIRTUOSE_COMMAND message, made
-    safe before it leaves the process: speed clamped to v_max, acceleration to a_max, the
-    position to the workspace (each clamp counted), the stiffness to (0, max]. A stale link
-    freezes the reference where it was (hold, zero velocity); a lost link, or none yet, sends
-    comanipulation.
+    """The reference (signals.REFERENCE, fixture.TipReference's) -> the VIRTUOSE_COMMAND
+    message, made safe before it leaves the process: speed clamped to v_max, acceleration to
+    a_max, the position to the workspace (each clamp counted), the stiffness to (0, max]. A
+    stale link freezes the reference where it was (hold, zero velocity); a lost link, or none
+    yet, sends comanipulation.
 
-    Inputs: reference (11), link_status. Output: command (abstract lcmt_drake_signal), from
-    state, updated every `period`."""
+    Inputs: reference (signals.REFERENCE), link_status. Output: command (abstract
+    lcmt_drake_signal), from state, updated every `period`."""
 
     def __init__(self, period: float, v_max: float, a_max: float, workspace: Workspace,
                  stiffness: float, initial: RobotCommand) -> None:
         super().__init__()
         self.v_max, self.a_max, self.workspace = v_max, a_max, workspace
         self.stiffness = float(stiffness)
-        self.DeclareVectorInputPort("reference", 11)
-        self.DeclareAbstractInputPort("link_status", AbstractValue.Make(
+        self._reference = self.DeclareVectorInputPort("reference", REFERENCE.size)
+        self._link_status = self.DeclareAbstractInputPort("link_status", AbstractValue.Make(
             LinkStatus(LinkState.NEVER, "", np.inf, False, 0, {})))
         self._state = self.DeclareAbstractState(AbstractValue.Make(_Sent(initial, {}, None)))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
@@ -374,12 +381,12 @@ class CommandSender(LeafSystem):
 
     def _update(self, context, state) -> None:
         old = context.get_abstract_state(self._state).get_value()
-        link: LinkStatus = self.GetInputPort("link_status").Eval(context)
-        ref = np.asarray(self.GetInputPort("reference").Eval(context), float)
+        link: LinkStatus = self._link_status.Eval(context)
+        ref = np.asarray(self._reference.Eval(context), float)
         t = context.get_time()
         clamped, held = dict(old.clamped), None
         if link.ok and np.all(np.isfinite(ref)):
-            p, v, a = ref[:3], ref[3:6], ref[6:9]
+            p, v, a = ref[_P], ref[_V], ref[_A]
             speed, accel = np.linalg.norm(v), np.linalg.norm(a)
             slack = 1.0 + 1e-6  # the reference sits on its limits up to rounding
             if speed > self.v_max * slack:
@@ -390,8 +397,9 @@ class CommandSender(LeafSystem):
             if not self.workspace.contains(p, tolerance=1e-7):
                 p, v, a = self.workspace.clamp(p), np.zeros(3), np.zeros(3)
                 clamped["workspace"] = clamped.get("workspace", 0) + 1
-            mode = int(round(ref[10])) if round(ref[10]) in (0, 1, 2) else int(Mode.TRACK)
-            command = RobotCommand(t, p, v, a, float(ref[9]), self.stiffness, mode)
+            mode = (int(round(ref[_MODE])) if round(ref[_MODE]) in (0, 1, 2)
+                    else int(StationMode.TRACK))
+            command = RobotCommand(t, p, v, a, float(ref[_ROLL]), self.stiffness, mode)
         elif link.state is LinkState.STALE:
             held = old.held or dataclasses.replace(old.command, v_ref=np.zeros(3),
                                                    a_ref=np.zeros(3), hold=True)
@@ -399,7 +407,7 @@ class CommandSender(LeafSystem):
         else:  # never up, synchronising, lost, or a reference that is not finite
             last = old.command
             command = RobotCommand(t, last.p_ref, np.zeros(3), np.zeros(3), last.roll_ref,
-                                   self.stiffness, int(Mode.COMANIPULATION))
+                                   self.stiffness, int(StationMode.COMANIPULATION))
         state.get_mutable_abstract_state(self._state).set_value(_Sent(command, clamped, held))
 
 
@@ -423,8 +431,8 @@ class ImageReceiver(LeafSystem):
         self.width, self.height = width, height
         self.rejected: dict[str, int] = {}
         self.frames = 0
-        self.DeclareAbstractInputPort("lcmt_image_array",
-                                      AbstractValue.Make(lcmt_image_array()))
+        self._message = self.DeclareAbstractInputPort("lcmt_image_array",
+                                                      AbstractValue.Make(lcmt_image_array()))
         blank = ImageRgba8U(width, height)
         self._state = self.DeclareAbstractState(AbstractValue.Make(_Frame(-np.inf, blank,
                                                                           blank)))
@@ -442,7 +450,7 @@ class ImageReceiver(LeafSystem):
             prerequisites_of_calc=ticket)
 
     def _update(self, context, state) -> None:
-        msg = self.get_input_port(0).Eval(context)
+        msg = self._message.Eval(context)
         t_old = context.get_abstract_state(self._state).get_value().time
         if msg.num_images == 0 or msg.header.utime * 1e-6 <= t_old:
             return  # nothing new
@@ -559,7 +567,7 @@ def MakeHardwareStation(scenario: Scenario, lcm: DrakeLcm | None = None,
         hw.command_period_s, scenario.servo.tip_speed_limit_m_per_s,
         st.tip_acceleration_limit_m_s2, Workspace.from_scenario(scenario), stiffness,
         RobotCommand(0.0, initial.p_IT, np.zeros(3), np.zeros(3),
-                     roll_angle(initial.R_IT), stiffness, int(Mode.COMANIPULATION))))
+                     roll_angle(initial.R_IT), stiffness, int(StationMode.COMANIPULATION))))
     publisher = builder.AddNamedSystem("command_publisher", LcmPublisherSystem.Make(
         channel=hw.command_channel, lcm_type=lcmt_drake_signal, lcm=lcm,
         publish_period=hw.command_period_s, publish_triggers={TriggerType.kPeriodic}))
@@ -570,21 +578,21 @@ def MakeHardwareStation(scenario: Scenario, lcm: DrakeLcm | None = None,
     builder.Connect(receiver.GetOutputPort("link_status"), gate.GetInputPort("link_status"))
     builder.Connect(receiver.GetOutputPort("link_status"), sender.GetInputPort("link_status"))
     builder.Connect(receiver.GetOutputPort("tip_pose"), reference.GetInputPort("tip_pose"))
-    builder.Connect(reference.get_output_port(0), sender.GetInputPort("reference"))
+    builder.Connect(reference.GetOutputPort("reference"), sender.GetInputPort("reference"))
     if faults is not None and faults.of_kind("command"):  # (the fault campaign's)
         from endo_drake.systems.fault_injection import LinkFaults
         lossy = builder.AddNamedSystem("command_faults", LinkFaults(faults, "command"))
-        builder.Connect(sender.GetOutputPort("command"), lossy.get_input_port(0))
-        builder.Connect(lossy.get_output_port(0), publisher.get_input_port(0))
+        builder.Connect(sender.GetOutputPort("command"), lossy.GetInputPort("message"))
+        builder.Connect(lossy.GetOutputPort("message"), publisher.get_input_port())
     else:
-        builder.Connect(sender.GetOutputPort("command"), publisher.get_input_port(0))
+        builder.Connect(sender.GetOutputPort("command"), publisher.get_input_port())
 
     if hw.camera == "lcm":
         width, height = _camera_size(scenario)
         subscriber = builder.AddNamedSystem("image_subscriber", LcmSubscriberSystem.Make(
             channel=hw.image_channel, lcm_type=lcmt_image_array, lcm=lcm))
         camera = builder.AddNamedSystem("image_receiver", ImageReceiver(width, height, period))
-        builder.Connect(subscriber.get_output_port(0), camera.get_input_port(0))
+        builder.Connect(subscriber.get_output_port(), camera.GetInputPort("lcmt_image_array"))
     else:
         camera = _add_capture(builder, scenario)
     for name in ("left_image", "right_image", "image_time"):
@@ -592,7 +600,7 @@ def MakeHardwareStation(scenario: Scenario, lcm: DrakeLcm | None = None,
     for name in ("endoscope_q", "camera_pose", "tip_pose", "camera_twist", "rcm_deviation",
                  "arm_state", "external_wrench", "link_status"):
         builder.ExportOutput(receiver.GetOutputPort(name), name)
-    builder.ExportOutput(reference.get_output_port(0), "reference")
+    builder.ExportOutput(reference.GetOutputPort("reference"), "reference")
     diagram = builder.Build()
     diagram.set_name("hardware_station")
     return diagram

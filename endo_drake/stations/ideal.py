@@ -10,8 +10,6 @@ human in this model).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
@@ -20,9 +18,10 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource
 
-from endo_drake.kinematics import EndoscopeModel
+from endo_drake.kinematics import EndoscopeModel, camera_twist, shaft_angles
 from endo_drake.paths import register_package
 from endo_drake.scenario import Scenario
+from endo_drake.signals import CAMERA_TWIST, REFERENCE, WRENCH
 from endo_drake.stations.camera import TipProjector
 from endo_drake.stations.fixture import TipReference
 from endo_drake.stations.sim import (
@@ -33,50 +32,61 @@ from endo_drake.stations.sim import (
 from endo_drake.stations.surgeon import SimulatedSurgeon
 from endo_drake.surgeon import plan_lastt
 
-__all__ = ["IdealEndoscope", "KinematicTrueTips", "MakeIdealStation", "camera_twist",
-           "configuration"]
+__all__ = [
+    "IdealEndoscope",
+    "KinematicTrueTips",
+    "MakeIdealStation",
+    "configuration",
+    "pivot_camera_twist",
+]
 
 
 def configuration(p_I: np.ndarray, roll: float) -> np.ndarray:
     """q = (theta1, theta2, l, roll) of the endoscope model whose tip is at p_I ({i}, m)."""
-    x, y, z = (float(c) for c in p_I)
-    length = math.sqrt(x * x + y * y + z * z)
-    if not length > 0.0:
+    q = np.append(shaft_angles(p_I), float(roll))
+    if not (q[2] > 0.0 and np.isfinite(q).all()):
         raise ValueError(f"the tip cannot be at the incision point or undefined, got "
-                         f"{[x, y, z]} m")
-    return np.array([math.atan2(x, z), math.asin(min(1.0, max(-1.0, -y / length))), length,
-                     float(roll)])
+                         f"{np.asarray(p_I, float).tolist()} m")
+    return q
+
+
+_P, _V, _ROLL = REFERENCE.slice("p_I"), REFERENCE.slice("v_I"), REFERENCE.index("roll")
 
 
 def _vee(W: np.ndarray) -> np.ndarray:
     return np.array([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]]) / 2.0
 
 
-def camera_twist(model: EndoscopeModel, p_I: np.ndarray, v_I: np.ndarray, roll: float = 0.0,
-                 roll_rate: float = 0.0, h: float = 1e-4) -> np.ndarray:
+def pivot_camera_twist(model: EndoscopeModel, p_I: np.ndarray, v_I: np.ndarray,
+                       roll: float = 0.0, roll_rate: float = 0.0, h: float = 1e-4
+                       ) -> np.ndarray:
     """[v; w] of {c} in {c} (m/s, rad/s) when the tip at p_I moves at v_I (both in {i}) and
-    the shaft rolls at roll_rate, pivoting about the incision (a forward difference over h s)."""
+    the shaft rolls at roll_rate, pivoting about the incision: the tip's angular velocity
+    from a forward difference of its orientation over h s, shifted to the camera by
+    kinematics.camera_twist."""
     p, v = np.asarray(p_I, float), np.asarray(v_I, float)
-    X0 = model.camera_pose(configuration(p, roll))
-    X1 = model.camera_pose(configuration(p + h * v, roll + h * roll_rate))
+    X0 = model.tip_pose(configuration(p, roll))
+    R1 = model.tip_rotation(configuration(p + h * v, roll + h * roll_rate))
     R0 = X0[:3, :3]
-    return np.concatenate([R0.T @ (X1[:3, 3] - X0[:3, 3]) / h,
-                           _vee(R0.T @ (X1[:3, :3] - R0) / h)])
+    w_I = R0 @ _vee(R0.T @ (R1 - R0) / h)
+    X_IC = X0 @ model.X_TC
+    return camera_twist(v, w_I, X_IC[:3, :3], X_IC[:3, 3] - X0[:3, 3])
 
 
 class IdealEndoscope(LeafSystem):
-    """reference (11, TipReference), roll_rate_command (1) -> endoscope_q (4), tip_pose
-    (X_IT), camera_pose (X_IC), camera_twist (6, [v; w] of {c} in {c}), rcm_deviation (1, 0)."""
+    """reference (signals.REFERENCE, TipReference's), roll_rate_command (1) -> endoscope_q
+    (4), tip_pose (X_IT), camera_pose (X_IC), camera_twist (signals.CAMERA_TWIST, [v; w] of
+    {c} in {c}), rcm_deviation (1, 0)."""
 
     def __init__(self, model: EndoscopeModel) -> None:
         super().__init__()
         self.model = model
-        self.DeclareVectorInputPort("reference", TipReference.SIZE)
-        self.DeclareVectorInputPort("roll_rate_command", 1)
+        self._reference = self.DeclareVectorInputPort("reference", REFERENCE.size)
+        self._roll_rate_command = self.DeclareVectorInputPort("roll_rate_command", 1)
         # The outputs are functions of the inputs alone: cached until those change (not
         # recomputed at every event time of the loop's other systems).
         # q, then X_IT from the cached q, then X_IC from the cached X_IT.
-        ref = {self.input_port_ticket(self.get_input_port(0).get_index())}
+        ref = {self.input_port_ticket(self._reference.get_index())}
         X_TC = RigidTransform(model.X_TC)
         q_port = self.DeclareVectorOutputPort(
             "endoscope_q", 4, lambda c, o: o.SetFromVector(self._q(c)),
@@ -88,20 +98,19 @@ class IdealEndoscope(LeafSystem):
         self.DeclareAbstractOutputPort(
             "camera_pose", lambda: AbstractValue.Make(RigidTransform()),
             lambda c, o: o.set_value(tip_port.Eval(c) @ X_TC), prerequisites_of_calc=ref)
-        self.DeclareVectorOutputPort("camera_twist", 6, self._twist,
+        self.DeclareVectorOutputPort("camera_twist", CAMERA_TWIST.size, self._twist,
                                      prerequisites_of_calc={self.all_input_ports_ticket()})
         self.DeclareVectorOutputPort("rcm_deviation", 1, lambda c, o: o.SetAtIndex(0, 0.0),
                                      prerequisites_of_calc={self.nothing_ticket()})
-        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _q(self, context) -> np.ndarray:
-        x = self._inputs[0].Eval(context)
-        return configuration(x[:3], x[9])
+        x = self._reference.Eval(context)
+        return configuration(x[_P], x[_ROLL])
 
     def _twist(self, context, output) -> None:
-        x = self._inputs[0].Eval(context)
-        w = float(self._inputs[1].Eval(context)[0])
-        output.SetFromVector(camera_twist(self.model, x[:3], x[3:6], x[9], w))
+        x = self._reference.Eval(context)
+        w = float(self._roll_rate_command.Eval(context)[0])
+        output.SetFromVector(pivot_camera_twist(self.model, x[_P], x[_V], x[_ROLL], w))
 
 
 class KinematicTrueTips(LeafSystem):
@@ -117,18 +126,18 @@ class KinematicTrueTips(LeafSystem):
         self.context = plant.CreateDefaultContext()
         self.tips = {(side, jaw): plant.GetFrameByName(f"tip_{jaw}", g)
                      for side, g in graspers.items() for jaw in ("a", "b")}
-        for side in graspers:
-            self.DeclareVectorInputPort(f"{side}_desired_state", 12)
-        self.DeclareAbstractInputPort("camera_pose", AbstractValue.Make(RigidTransform()))
+        self._desired = {side: self.DeclareVectorInputPort(f"{side}_desired_state", 12)
+                         for side in graspers}
+        self._camera_pose = self.DeclareAbstractInputPort("camera_pose",
+                                                          AbstractValue.Make(RigidTransform()))
         self.DeclareAbstractOutputPort("true_tips", lambda: AbstractValue.Make([]), self._calc,
                                        prerequisites_of_calc={self.all_input_ports_ticket()})
-        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _calc(self, context, output) -> None:
-        for i, g in enumerate(self.graspers.values()):
-            self.plant.SetPositions(self.context, g,
-                                    self._inputs[i].Eval(context)[:6])
-        X_CW = (self.X_WI @ self._inputs[len(self.graspers)].Eval(context)).inverse()
+        for side, g in self.graspers.items():
+            # the grasper's desired state is [q (6), v (6)]: its joint positions
+            self.plant.SetPositions(self.context, g, self._desired[side].Eval(context)[:6])
+        X_CW = (self.X_WI @ self._camera_pose.Eval(context)).inverse()
         world = self.plant.world_frame()
         P_W = np.array([self.plant.CalcRelativeTransform(self.context, world, frame)
                         .translation() for frame in self.tips.values()])
@@ -171,22 +180,22 @@ def MakeIdealStation(scenario: Scenario, time_step: float = 0.01) -> Diagram:
     else:
         sources = {side: builder.AddNamedSystem(f"{side}_grasper_hold", ConstantVectorSource(
             np.concatenate([np.asarray(getattr(st, f"{side}_grasper_q"), float),
-                            np.zeros(6)]))).get_output_port(0) for side in graspers}
+                            np.zeros(6)]))).get_output_port() for side in graspers}
     for side, port in sources.items():
         builder.Connect(port, truth.GetInputPort(f"{side}_desired_state"))
 
-    builder.Connect(reference.get_output_port(0), scope.GetInputPort("reference"))
+    builder.Connect(reference.GetOutputPort("reference"), scope.GetInputPort("reference"))
     builder.Connect(scope.GetOutputPort("tip_pose"), reference.GetInputPort("tip_pose"))
     builder.Connect(scope.GetOutputPort("camera_pose"), truth.GetInputPort("camera_pose"))
     builder.ExportInput(reference.GetInputPort("tip_velocity_command"), "tip_velocity_command")
     builder.ExportInput(reference.GetInputPort("roll_rate_command"), "roll_rate_command")
     builder.ConnectInput("roll_rate_command", scope.GetInputPort("roll_rate_command"))
     builder.ExportInput(reference.GetInputPort("mode_command"), "mode_command")
-    sink = builder.AddNamedSystem("applied_wrench_ignored", _Sink(6))
-    builder.ExportInput(sink.get_input_port(0), "applied_wrench")
+    sink = builder.AddNamedSystem("applied_wrench_ignored", _Sink(WRENCH.size))
+    builder.ExportInput(sink.GetInputPort("u"), "applied_wrench")
     for name in ("endoscope_q", "camera_pose", "tip_pose", "camera_twist", "rcm_deviation"):
         builder.ExportOutput(scope.GetOutputPort(name), name)
-    builder.ExportOutput(reference.get_output_port(0), "reference")
+    builder.ExportOutput(reference.GetOutputPort("reference"), "reference")
     builder.ExportOutput(truth.GetOutputPort("true_tips"), "true_tips")
     diagram = builder.Build()
     diagram.set_name("ideal_station")

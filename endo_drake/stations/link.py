@@ -3,7 +3,8 @@
 Three LCM channels (names from scenario.hardware), Drake's lcmtypes:
 
 ``VIRTUOSE_STATUS`` (driver -> station), ``lcmt_drake_signal``; ``timestamp`` = driver time,
-us; ``coord`` names the 32 values in this order (STATUS_FIELDS):
+us; ``coord`` names the 32 values in this order (STATUS_FIELDS, the entries of
+signals.ROBOT_STATUS):
 
     tip_x tip_y tip_z                 tip position p_IT in the incision frame {i}, m
     tip_qw tip_qx tip_qy tip_qz       tip orientation R_IT, unit quaternion
@@ -16,7 +17,7 @@ us; ``coord`` names the 32 values in this order (STATUS_FIELDS):
     buttons                           bit 0: the comanipulation clutch is pressed
 
 ``VIRTUOSE_COMMAND`` (station -> driver), ``lcmt_drake_signal``; ``timestamp`` = station
-time, us; 13 values (COMMAND_FIELDS):
+time, us; 13 values (COMMAND_FIELDS, the entries of signals.ROBOT_COMMAND):
 
     ref_x ref_y ref_z                 reference tip position in {i}, m
     ref_vx ref_vy ref_vz              reference tip velocity in {i}, m/s (<= the speed limit)
@@ -45,22 +46,25 @@ import cv2
 import numpy as np
 from drake import lcmt_drake_signal, lcmt_header, lcmt_image, lcmt_image_array
 
-from endo_drake.kinematics import cross3
+from endo_drake.signals import REFERENCE, ROBOT_COMMAND, ROBOT_STATUS, WRENCH
 
 __all__ = ["COMMAND_FIELDS", "RESYNC_AFTER", "STATUS_FIELDS", "LcmLogReader", "LcmLogWriter",
-           "MessageError", "RobotCommand", "RobotStatus", "camera_twist", "decode_command",
+           "MessageError", "RobotCommand", "RobotStatus", "decode_command",
            "decode_images", "decode_status", "encode_command", "encode_images", "encode_status",
            "quaternion_from_rotation", "rotation_from_quaternion", "screen_messages",
-           "status_follows", "tip_twist", "utime"]
+           "status_follows", "utime"]
 
-STATUS_FIELDS: tuple[str, ...] = (
-    "tip_x", "tip_y", "tip_z", "tip_qw", "tip_qx", "tip_qy", "tip_qz",
-    "tip_vx", "tip_vy", "tip_vz", "tip_wx", "tip_wy", "tip_wz",
-    "wrench_tx", "wrench_ty", "wrench_tz", "wrench_fx", "wrench_fy", "wrench_fz",
-    *(f"q{i}" for i in range(1, 7)), *(f"v{i}" for i in range(1, 7)), "buttons")
-COMMAND_FIELDS: tuple[str, ...] = (
-    "ref_x", "ref_y", "ref_z", "ref_vx", "ref_vy", "ref_vz", "ref_ax", "ref_ay", "ref_az",
-    "ref_roll", "stiffness", "mode", "hold")
+STATUS_FIELDS: tuple[str, ...] = ROBOT_STATUS.names()
+COMMAND_FIELDS: tuple[str, ...] = ROBOT_COMMAND.names()
+
+# the messages' entries (signals.ROBOT_STATUS, ROBOT_COMMAND), taken once (500 Hz paths)
+_S_P, _S_QUAT, _S_V, _S_W, _S_WRENCH, _S_Q, _S_QDOT = (ROBOT_STATUS.slice(f) for f in (
+    "p_IT", "quat_IT", "v_IT", "w_IT", "wrench_I", "q", "v"))
+_S_BUTTONS = ROBOT_STATUS.index("buttons")
+_TORQUE, _FORCE = WRENCH.slice("torque"), WRENCH.slice("force")
+_C_P, _C_V, _C_A = (ROBOT_COMMAND.slice(f) for f in ("p_ref", "v_ref", "a_ref"))
+_C_ROLL, _C_STIFFNESS, _C_MODE, _C_HOLD = (ROBOT_COMMAND.index(f) for f in (
+    "roll_ref", "stiffness", "mode", "hold"))
 
 
 class MessageError(ValueError):
@@ -106,21 +110,6 @@ def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0.0 else -q
 
 
-def camera_twist(v_IT: np.ndarray, w_IT: np.ndarray, R_IC: np.ndarray,
-                 p_TC_I: np.ndarray) -> np.ndarray:
-    """[v; w] of the camera {c} expressed in {c}, from the tip's velocity and angular velocity
-    in {i} and the camera's offset from the tip, p_TC (in {i})."""
-    R_CI = np.asarray(R_IC).T
-    return np.concatenate([R_CI @ (v_IT + cross3(w_IT, p_TC_I)), R_CI @ w_IT])
-
-
-def tip_twist(twist_C: np.ndarray, R_IC: np.ndarray, p_TC_I: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """(v_IT, w_IT) in {i} from the camera's [v; w] in {c}: camera_twist's inverse."""
-    w_I = R_IC @ twist_C[3:]
-    return R_IC @ twist_C[:3] - cross3(w_I, p_TC_I), w_I
-
-
 @dataclasses.dataclass(frozen=True)
 class RobotStatus:
     """One status of the arm (see the module docstring for frames and units)."""
@@ -157,9 +146,10 @@ class RobotCommand:
     hold: bool = False
 
     def reference(self) -> np.ndarray:
-        """The 11-vector of stations.fixture.TipReference (p, v, a, roll, mode)."""
-        return np.concatenate([self.p_ref, self.v_ref, self.a_ref,
-                               [self.roll_ref, float(self.mode)]])
+        """The reference of stations.fixture.TipReference (signals.REFERENCE: p, v, a, roll,
+        mode)."""
+        return REFERENCE.pack(p_I=self.p_ref, v_I=self.v_ref, a_I=self.a_ref,
+                              roll=self.roll_ref, mode=float(self.mode))
 
     def __deepcopy__(self, memo) -> RobotCommand:
         return self
@@ -206,9 +196,9 @@ def _values(msg, fields: tuple[str, ...], what: str) -> tuple[float, np.ndarray]
 
 
 def encode_status(status: RobotStatus) -> lcmt_drake_signal:
-    values = np.concatenate([status.p_IT, quaternion_from_rotation(status.R_IT), status.v_IT,
-                             status.w_IT, status.wrench_I, status.q, status.v,
-                             [float(status.buttons)]])
+    values = ROBOT_STATUS.pack(p_IT=status.p_IT, quat_IT=quaternion_from_rotation(status.R_IT),
+                               v_IT=status.v_IT, w_IT=status.w_IT, wrench_I=status.wrench_I,
+                               q=status.q, v=status.v, buttons=float(status.buttons))
     return _signal(STATUS_FIELDS, values, status.time)
 
 
@@ -238,7 +228,7 @@ def decode_status(msg, max_tip_distance: float, max_speed: float = 1.0,
             MAX_FORCE_N / MAX_TORQUE_NM.
     """
     t, x = _values(msg, STATUS_FIELDS, "status")
-    p, quat = x[0:3], x[3:7]
+    p, quat = x[_S_P], x[_S_QUAT]
     norm = float(np.linalg.norm(quat))
     if abs(norm - 1.0) > 1e-3:
         raise MessageError("out_of_range", f"status: tip quaternion norm {norm:.4f}, not 1")
@@ -246,11 +236,12 @@ def decode_status(msg, max_tip_distance: float, max_speed: float = 1.0,
         raise MessageError("out_of_range", f"status: tip {np.round(p, 4).tolist()} m is "
                                            f"farther than {max_tip_distance} m from the "
                                            f"incision")
-    if np.linalg.norm(x[7:10]) > max_speed:
-        raise MessageError("out_of_range", f"status: tip speed {np.linalg.norm(x[7:10]):.3f} "
+    v_IT, w_IT, wrench, q, v = x[_S_V], x[_S_W], x[_S_WRENCH], x[_S_Q], x[_S_QDOT]
+    if np.linalg.norm(v_IT) > max_speed:
+        raise MessageError("out_of_range", f"status: tip speed {np.linalg.norm(v_IT):.3f} "
                                            f"m/s above {max_speed} m/s")
-    if np.any(np.abs(x[19:25]) > max_joint):
-        raise MessageError("out_of_range", f"status: joint angles {np.round(x[19:25], 3)} "
+    if np.any(np.abs(q) > max_joint):
+        raise MessageError("out_of_range", f"status: joint angles {np.round(q, 3)} "
                                            f"beyond +-{max_joint:.3f} rad")
     R = rotation_from_quaternion(quat / norm)
     shaft = R[:, 2]  # the tip frame's z: along the shaft, into the body
@@ -264,24 +255,25 @@ def decode_status(msg, max_tip_distance: float, max_speed: float = 1.0,
                                            f"{miss * 1e3:.1f} mm (> "
                                            f"{MAX_RCM_DEVIATION_M * 1e3:.0f} mm)")
     for what, values, limit, unit in (
-            ("tip angular speed", x[10:13], MAX_ANGULAR_SPEED, "rad/s"),
-            ("hand torque", x[13:16], MAX_TORQUE_NM, "N m"),
-            ("hand force", x[16:19], MAX_FORCE_N, "N")):
+            ("tip angular speed", w_IT, MAX_ANGULAR_SPEED, "rad/s"),
+            ("hand torque", wrench[_TORQUE], MAX_TORQUE_NM, "N m"),
+            ("hand force", wrench[_FORCE], MAX_FORCE_N, "N")):
         if np.linalg.norm(values) > limit:
             raise MessageError("out_of_range", f"status: {what} {np.linalg.norm(values):.3g} "
                                                f"{unit} above {limit} {unit}")
-    if np.any(np.abs(x[25:31]) > MAX_JOINT_SPEED):
-        raise MessageError("out_of_range", f"status: joint speeds {np.round(x[25:31], 2)} "
+    if np.any(np.abs(v) > MAX_JOINT_SPEED):
+        raise MessageError("out_of_range", f"status: joint speeds {np.round(v, 2)} "
                                            f"beyond +-{MAX_JOINT_SPEED} rad/s")
-    if x[31] != round(x[31]) or not 0 <= x[31] < 256:
-        raise MessageError("out_of_range", f"status: buttons {x[31]} is not a bit mask")
-    return RobotStatus(t, p, R, x[7:10], x[10:13], x[13:19], x[19:25], x[25:31], int(x[31]))
+    buttons = x[_S_BUTTONS]
+    if buttons != round(buttons) or not 0 <= buttons < 256:
+        raise MessageError("out_of_range", f"status: buttons {buttons} is not a bit mask")
+    return RobotStatus(t, p, R, v_IT, w_IT, wrench, q, v, int(buttons))
 
 
 def encode_command(command: RobotCommand) -> lcmt_drake_signal:
-    values = np.concatenate([command.p_ref, command.v_ref, command.a_ref,
-                             [command.roll_ref, command.stiffness, float(command.mode),
-                              float(command.hold)]])
+    values = ROBOT_COMMAND.pack(p_ref=command.p_ref, v_ref=command.v_ref, a_ref=command.a_ref,
+                                roll_ref=command.roll_ref, stiffness=command.stiffness,
+                                mode=float(command.mode), hold=float(command.hold))
     return _signal(COMMAND_FIELDS, values, command.time)
 
 
@@ -295,20 +287,21 @@ def decode_command(msg, max_tip_distance: float, max_speed: float,
             outside (0, max_stiffness] N/m.
     """
     t, x = _values(msg, COMMAND_FIELDS, "command")
-    if x[11] not in (0.0, 1.0, 2.0) or x[12] not in (0.0, 1.0):
-        raise MessageError("out_of_range", f"command: mode {x[11]} / hold {x[12]} unknown")
-    if np.linalg.norm(x[:3]) > max_tip_distance:
-        raise MessageError("out_of_range", f"command: reference {np.round(x[:3], 4).tolist()} "
+    p, v, mode, hold, stiffness = x[_C_P], x[_C_V], x[_C_MODE], x[_C_HOLD], x[_C_STIFFNESS]
+    if mode not in (0.0, 1.0, 2.0) or hold not in (0.0, 1.0):
+        raise MessageError("out_of_range", f"command: mode {mode} / hold {hold} unknown")
+    if np.linalg.norm(p) > max_tip_distance:
+        raise MessageError("out_of_range", f"command: reference {np.round(p, 4).tolist()} "
                                            f"m beyond {max_tip_distance} m")
-    if np.linalg.norm(x[3:6]) > 1.01 * max_speed:
+    if np.linalg.norm(v) > 1.01 * max_speed:
         raise MessageError("out_of_range", f"command: reference speed "
-                                           f"{np.linalg.norm(x[3:6]):.4f} m/s above "
+                                           f"{np.linalg.norm(v):.4f} m/s above "
                                            f"{max_speed} m/s")
-    if not 0.0 < x[10] <= max_stiffness:
-        raise MessageError("out_of_range", f"command: stiffness {x[10]} N/m outside "
+    if not 0.0 < stiffness <= max_stiffness:
+        raise MessageError("out_of_range", f"command: stiffness {stiffness} N/m outside "
                                            f"(0, {max_stiffness}]")
-    return RobotCommand(t, x[:3], x[3:6], x[6:9], float(x[9]), float(x[10]), int(x[11]),
-                        bool(x[12]))
+    return RobotCommand(t, p, v, x[_C_A], float(x[_C_ROLL]), float(stiffness), int(mode),
+                        bool(hold))
 
 
 #: consecutive messages, each earlier than the last accepted one but later than the one

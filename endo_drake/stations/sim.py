@@ -3,7 +3,7 @@
 A MultibodyPlant with the Virtuose-like arm holding the endoscope through the incision of the
 trainer's top wall (the LASTT box trainer), the holder controller (stations.fixture), two
 PD-driven graspers through their trocars moved by the simulated surgeon (stations.surgeon), the
-stereo cameras (stations.camera), and the ports of DESIGN.md's "Station ports" table. World
+stereo cameras (stations.camera), and the station ports of docs/design.md ("Ports"). World
 frame: z up, the trainer's floor at z = 0; the incision frame {i} has z pointing into the
 trainer.
 """
@@ -37,9 +37,10 @@ from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, Leaf
 from pydrake.systems.primitives import ConstantVectorSource, ZeroOrderHold
 from pydrake.systems.sensors import CameraInfo, ImageRgba8U, RgbdSensor, RgbdSensorDiscrete
 
-from endo_drake.kinematics import cross3
+from endo_drake.kinematics import camera_twist, endoscope_q
 from endo_drake.paths import SDF_DIR, register_package
 from endo_drake.scenario import Scenario
+from endo_drake.signals import CAMERA_TWIST, WRENCH
 from endo_drake.stations.camera import (
     EndoscopeOptics,
     ImageTime,
@@ -52,7 +53,6 @@ from endo_drake.stations.fixture import (
     FixtureGains,
     TipReference,
     Workspace,
-    endoscope_q,
 )
 from endo_drake.stations.surgeon import SimulatedSurgeon
 from endo_drake.surgeon import SurgeonPlan, plan_lastt
@@ -60,6 +60,11 @@ from endo_drake.surgeon import SurgeonPlan, plan_lastt
 __all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "add_trainer_and_graspers",
            "body_labels", "fix_inputs",
            "incision_frame", "rendered_camera_info", "solve_arm", "surgeon_plan", "tip_reference"]
+
+#: the graspers' actuated joints, in the order of station.grasper_kp / grasper_kd and of
+#: grasper_q (pivot_y, pivot_x, insertion, roll, jaw_a, jaw_b)
+GRASPER_ACTUATORS = ("pivot_y", "pivot_x", "insertion", "roll", "jaw_a_joint", "jaw_b_joint")
+_TORQUE, _FORCE = WRENCH.slice("torque"), WRENCH.slice("force")
 
 
 def fix_inputs(station: Diagram, context, tip_velocity=(0.0, 0.0, 0.0), roll_rate: float = 0.0,
@@ -79,13 +84,14 @@ def incision_frame(scenario: Scenario) -> RigidTransform:
                           np.asarray(scenario.station.incision_position_m, float))
 
 
-def _endoscope_sdf(length: float) -> str:
-    """endoscope.sdf with the shaft length of the scenario."""
+def _endoscope_sdf(length: float, diameter: float) -> str:
+    """endoscope.sdf with the shaft length and diameter (m) of the scenario."""
     root = ET.parse(SDF_DIR / "endoscope.sdf").getroot()
     for visual in root.iter("visual"):
         if visual.get("name") == "shaft":
             visual.find("pose").text = f"0 0 {-length / 2} 0 0 0"
             visual.find("geometry/cylinder/length").text = str(length)
+            visual.find("geometry/cylinder/radius").text = str(diameter / 2.0)
     for frame in root.iter("frame"):
         if frame.get("name") == "tip":
             frame.find("pose").text = f"0 0 {-length} 3.141592653589793 0 0"
@@ -94,7 +100,8 @@ def _endoscope_sdf(length: float) -> str:
 
 class EndoscopeState(LeafSystem):
     """Endoscope state from the arm state: X_IT and X_IC (abstract), endoscope_q (4) =
-    (theta1, theta2, l, roll) and camera_twist (6, [v; w] of {c} in {c})."""
+    (theta1, theta2, l, roll) and camera_twist (signals.CAMERA_TWIST, [v; w] of {c} in
+    {c})."""
 
     def __init__(self, plant: MultibodyPlant, arm, tip: Frame, camera: Frame,
                  X_WI: RigidTransform) -> None:
@@ -104,18 +111,17 @@ class EndoscopeState(LeafSystem):
         self.context = plant.CreateDefaultContext()
         self._x = b""  # the arm state last set in self.context (its bytes)
         self.n = plant.num_velocities(arm)
-        self.DeclareVectorInputPort("arm_state", 2 * self.n)
+        self._arm_state = self.DeclareVectorInputPort("arm_state", 2 * self.n)
         self.DeclareAbstractOutputPort("tip_pose", lambda: AbstractValue.Make(RigidTransform()),
                                        self._tip_pose)
         self.DeclareAbstractOutputPort("camera_pose",
                                        lambda: AbstractValue.Make(RigidTransform()),
                                        self._camera_pose)
         self.DeclareVectorOutputPort("endoscope_q", 4, self._q)
-        self.DeclareVectorOutputPort("camera_twist", 6, self._twist)
-        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
+        self.DeclareVectorOutputPort("camera_twist", CAMERA_TWIST.size, self._twist)
 
     def _set(self, context) -> None:
-        x = self._inputs[0].Eval(context)
+        x = self._arm_state.Eval(context)
         # Setting the state clears the plant's kinematics: only when it changed (the four
         # outputs read the same state).
         key = x.tobytes()
@@ -145,52 +151,52 @@ class EndoscopeState(LeafSystem):
         V = self.plant.EvalBodySpatialVelocityInWorld(self.context, self.camera.body())
         X_WC = self.plant.CalcRelativeTransform(self.context, self.plant.world_frame(),
                                                 self.camera)
-        R_CW = X_WC.rotation().inverse()
-        # Velocity of the camera's origin: the body's velocity shifted to that point.
+        # The body's twist at its origin, shifted to the camera's origin.
         p_BoCo_W = X_WC.translation() - self.plant.EvalBodyPoseInWorld(
             self.context, self.camera.body()).translation()
-        v = V.translational() + cross3(V.rotational(), p_BoCo_W)
-        output.SetFromVector(np.concatenate([R_CW @ v, R_CW @ V.rotational()]))
+        output.SetFromVector(camera_twist(V.translational(), V.rotational(),
+                                          X_WC.rotation().matrix(), p_BoCo_W))
 
 
 class ExternalWrench(LeafSystem):
-    """applied_wrench (6) = [torque; force] in the world frame, N m and N, applied to the
-    endoscope at its holder (the model frame) -> the plant's applied spatial force port, and
-    external_wrench (6): the same wrench expressed in {i}, as the holder's sensor reports it."""
+    """applied_wrench (signals.WRENCH) = [torque; force] in the world frame, N m and N,
+    applied to the endoscope at its holder (the model frame) -> the plant's applied spatial
+    force port, and external_wrench (signals.WRENCH): the same wrench expressed in {i}, as
+    the holder's sensor reports it."""
 
     def __init__(self, body_index, R_WI: RotationMatrix) -> None:
         super().__init__()
         self.body_index = body_index
         self.R_IW = R_WI.inverse().matrix()
-        self.DeclareVectorInputPort("applied_wrench", 6)
+        self._applied = self.DeclareVectorInputPort("applied_wrench", WRENCH.size)
         self._last: tuple[bytes, list] = (b"", [])  # (input bytes, its spatial forces)
         # Both depend on the input only (not on time): computed again only when it changes.
         inputs = {self.all_input_ports_ticket()}
         self.DeclareAbstractOutputPort(
             "spatial_forces", lambda: AbstractValue.Make([ExternallyAppliedSpatialForce()]),
             self._calc, prerequisites_of_calc=inputs)
-        self.DeclareVectorOutputPort("external_wrench", 6, self._measured,
+        self.DeclareVectorOutputPort("external_wrench", WRENCH.size, self._measured,
                                      prerequisites_of_calc=inputs)
-        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _wrench(self, context) -> np.ndarray:
-        w = np.asarray(self._inputs[0].Eval(context), float)
-        return w if np.all(np.isfinite(w)) else np.zeros(6)
+        w = np.asarray(self._applied.Eval(context), float)
+        return w if np.all(np.isfinite(w)) else np.zeros(WRENCH.size)
 
     def _measured(self, context, output: BasicVector) -> None:
         w = self._wrench(context)
-        output.SetFromVector(np.concatenate([self.R_IW @ w[:3], self.R_IW @ w[3:]]))
+        output.SetFromVector(WRENCH.pack(torque=self.R_IW @ w[_TORQUE],
+                                         force=self.R_IW @ w[_FORCE]))
 
     def _calc(self, context, output) -> None:
         # A constant source's output is recomputed at every time step (it depends on time for
         # Drake): the plant asks at every step, so the force of an unchanged wrench is reused.
-        key = self._inputs[0].Eval(context).tobytes()
+        key = self._applied.Eval(context).tobytes()
         if key != self._last[0]:
             w = self._wrench(context)
             force = ExternallyAppliedSpatialForce()
             force.body_index = self.body_index
             force.p_BoBq_B = np.zeros(3)
-            force.F_Bq_W = SpatialForce(w[:3], w[3:])
+            force.F_Bq_W = SpatialForce(w[_TORQUE], w[_FORCE])
             self._last = (key, [force])
         output.set_value(self._last[1])
 
@@ -230,7 +236,8 @@ def _add_cameras(builder: DiagramBuilder, plant: MultibodyPlant, scene_graph,
     params.lights = [LightParameter(type="spot", frame="camera", position=[0.0, 0.0, 0.0],
                                     direction=[0.0, 0.0, 1.0], cone_angle=st.light_cone_deg,
                                     intensity=st.light_intensity,
-                                    attenuation_values=[0.3, 0.0,
+                                    attenuation_values=[st.light_attenuation_constant,
+                                                        st.light_attenuation_linear,
                                                         st.light_attenuation_quadratic])]
     scene_graph.AddRenderer("endoscope", MakeRenderEngineVtk(params))
     info = rendered_camera_info(scenario)
@@ -256,8 +263,8 @@ def _add_cameras(builder: DiagramBuilder, plant: MultibodyPlant, scene_graph,
         if truth:
             sensor = RgbdSensorDiscrete(RgbdSensor(parent, X, color, depth), period, True)
             sensor = builder.AddNamedSystem(f"{side}_camera", sensor)
-            builder.Connect(sensor.color_image_output_port(), optics.get_input_port(0))
-            builder.Connect(sensor.label_image_output_port(), optics.get_input_port(1))
+            builder.Connect(sensor.color_image_output_port(), optics.GetInputPort("color"))
+            builder.Connect(sensor.label_image_output_port(), optics.GetInputPort("label"))
             builder.ExportOutput(optics.GetOutputPort("label_image"), f"{side}_label_image")
             if side == "left":
                 builder.ExportOutput(sensor.depth_image_32F_output_port(), "depth_image")
@@ -266,13 +273,13 @@ def _add_cameras(builder: DiagramBuilder, plant: MultibodyPlant, scene_graph,
                                                                          depth))
             hold = builder.AddNamedSystem(f"{side}_color_hold", ZeroOrderHold(
                 period, AbstractValue.Make(ImageRgba8U(optics.rendered_width, height))))
-            builder.Connect(sensor.color_image_output_port(), hold.get_input_port(0))
-            builder.Connect(hold.get_output_port(0), optics.get_input_port(0))
+            builder.Connect(sensor.color_image_output_port(), hold.get_input_port())
+            builder.Connect(hold.get_output_port(), optics.GetInputPort("color"))
         builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
         builder.ExportOutput(optics.GetOutputPort("image"), f"{side}_image")
         if side == "left":
             clock = builder.AddNamedSystem("image_time", ImageTime(period))
-            builder.ExportOutput(clock.get_output_port(0), "image_time")
+            builder.ExportOutput(clock.GetOutputPort("image_time"), "image_time")
 
 
 def _add_arm_and_scope(plant: MultibodyPlant, parser: Parser, scenario: Scenario
@@ -280,7 +287,8 @@ def _add_arm_and_scope(plant: MultibodyPlant, parser: Parser, scenario: Scenario
     """The Virtuose arm welded at its base and the endoscope welded to its flange."""
     st = scenario.station
     (arm,) = parser.AddModels(url="package://endo_drake/virtuose6d.sdf")
-    (scope,) = parser.AddModelsFromString(_endoscope_sdf(st.endoscope_length_m), "sdf")
+    (scope,) = parser.AddModelsFromString(_endoscope_sdf(
+        st.endoscope_length_m, scenario.endoscope.shaft_diameter_mm / 1000.0), "sdf")
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("base", arm),
                      RigidTransform(np.asarray(st.arm_base_position_m, float)))
     plant.WeldFrames(plant.GetFrameByName("flange", arm),
@@ -356,17 +364,19 @@ def body_labels(plant: MultibodyPlant) -> dict[int, str]:
 
 
 def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram:
-    """The simulated station Diagram with the ports of DESIGN.md (see the module docstring).
+    """The simulated station Diagram with the station ports of docs/design.md ("Ports"; see
+    the module docstring).
 
     Inputs: tip_velocity_command (3), roll_rate_command (1), mode_command (1),
     applied_wrench (6). Outputs: endoscope_q (4), camera_pose (X_IC), tip_pose (X_IT),
-    camera_twist (6), rcm_deviation (1), arm_state (12), reference (11), external_wrench (6,
-    in {i}); the simulator's truth: true_tips, query_object and, with cameras and
-    station.render_truth_images, left/right_label_image and depth_image (without it only the
-    colour images are rendered: the closed loop's setting).
+    camera_twist (6), rcm_deviation (1), arm_state (12), reference (signals.REFERENCE),
+    external_wrench (signals.WRENCH, in {i}); the simulator's truth: true_tips, query_object
+    and, with cameras and station.render_truth_images, left/right_label_image and
+    depth_image (without it only the colour images are rendered: the closed loop's
+    setting).
 
     reference_input=True leaves the reference trajectory out (the robot's side of the link,
-    stations.sim_driver): inputs reference (11, fixture.TipReference's layout) and
+    stations.sim_driver): inputs reference (signals.REFERENCE, fixture.TipReference's) and
     tip_stiffness (1, N/m) instead of the three command inputs.
     """
     st = scenario.station
@@ -380,27 +390,27 @@ def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram
     tip = plant.GetFrameByName("tip", scope)
     model = scenario.endoscope.model()
     camera = plant.AddFrame(FixedOffsetFrame("camera", tip, RigidTransform(model.X_TC)))
-    gains = {"pivot_y": (20.0, 0.5), "pivot_x": (20.0, 0.5), "insertion": (400.0, 8.0),
-             "roll": (1.0, 0.02), "jaw_a_joint": (0.5, 0.005), "jaw_b_joint": (0.5, 0.005)}
     for g in graspers.values():  # (actuator indices by model exist only after Finalize)
-        for name, (kp, kd) in gains.items():
+        for name, kp, kd in zip(GRASPER_ACTUATORS, st.grasper_kp, st.grasper_kd, strict=True):
             plant.GetJointActuatorByName(name, g).set_controller_gains(
                 PdControllerGains(p=kp, d=kd))
     plant.Finalize()
 
     X_WI = incision_frame(scenario)
     q_init = np.asarray(st.initial_q, float)
-    guess = np.array([0.0, -0.6, 1.5, 0.0, 0.6, 0.0])
     X_WT0 = X_WI @ RigidTransform(model.tip_pose(q_init))
-    q_arm = solve_arm(plant, arm, tip, X_WT0, guess)
+    q_arm = solve_arm(plant, arm, tip, X_WT0, np.asarray(st.arm_ik_guess, float))
     plant.SetDefaultPositions(arm, q_arm)
 
     period = st.time_step_s
     if not reference_input:
         reference = builder.AddNamedSystem("tip_reference", tip_reference(scenario))
-    gains = FixtureGains(tip_stiffness=scenario.fixture.stiffness_n_per_mm * 1000.0,
+    fx = scenario.fixture
+    gains = FixtureGains(tip_stiffness=fx.stiffness_n_per_mm * 1000.0,
                          rcm_stiffness=st.rcm_stiffness_n_per_mm * 1000.0,
                          damping_ratio=st.damping_ratio,
+                         roll_stiffness=fx.roll_stiffness_n_m_per_rad,
+                         joint_damping=fx.joint_damping_n_m_s_per_rad,
                          comanipulation_damping=st.comanipulation_damping)
     # The controller's model of the arm holds the arm and the scope only (6 joints, not the
     # plant's 18 with the graspers'): its mass matrix, gravity and Jacobians are 3x cheaper.
@@ -415,7 +425,8 @@ def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram
     controller = builder.AddNamedSystem("fixture", FixtureController(
         control_plant, control_arm, control_tip, X_WI, gains, period,
         stiffness_input=reference_input,
-        tip_speed_limit=scenario.servo.tip_speed_limit_m_per_s))
+        tip_speed_limit=scenario.servo.tip_speed_limit_m_per_s,
+        max_tip_force=scenario.robot.peak_force_n))
     # The endoscope's poses and twist from the arm's state, on the same arm-and-scope model.
     state = builder.AddNamedSystem("endoscope_state", EndoscopeState(
         control_plant, control_arm, control_tip, control_camera, X_WI))
@@ -438,7 +449,7 @@ def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram
             q_d = np.asarray(getattr(st, f"{side}_grasper_q"), float)
             hold = builder.AddNamedSystem(
                 f"{side}_grasper_hold", ConstantVectorSource(np.concatenate([q_d, np.zeros(6)])))
-            source = hold.get_output_port(0)
+            source = hold.get_output_port()
         builder.Connect(source, plant.get_desired_state_input_port(g))
         plant.SetDefaultPositions(g, q_d)
 
@@ -449,24 +460,25 @@ def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram
             for side, g in graspers.items() for jaw in ("a", "b")}
     truth = builder.AddNamedSystem("true_tips", TrueTips(plant, camera, tips,
                                                          rendered_camera_info(scenario)))
-    builder.Connect(plant.get_state_output_port(), truth.get_input_port(0))
-    builder.ExportOutput(truth.get_output_port(0), "true_tips")
+    builder.Connect(plant.get_state_output_port(), truth.GetInputPort("plant_state"))
+    builder.ExportOutput(truth.GetOutputPort("true_tips"), "true_tips")
 
     arm_state = plant.get_state_output_port(arm)
-    builder.Connect(arm_state, controller.get_input_port(0))
-    builder.Connect(arm_state, state.get_input_port(0))
-    builder.Connect(controller.get_output_port(0), plant.get_actuation_input_port(arm))
-    builder.Connect(wrench.get_output_port(0), plant.get_applied_spatial_force_input_port())
+    builder.Connect(arm_state, controller.GetInputPort("arm_state"))
+    builder.Connect(arm_state, state.GetInputPort("arm_state"))
+    builder.Connect(controller.GetOutputPort("arm_torque"), plant.get_actuation_input_port(arm))
+    builder.Connect(wrench.GetOutputPort("spatial_forces"),
+                    plant.get_applied_spatial_force_input_port())
     if reference_input:
         builder.ExportInput(controller.GetInputPort("reference"), "reference")
         builder.ExportInput(controller.GetInputPort("tip_stiffness"), "tip_stiffness")
     else:
-        builder.Connect(reference.get_output_port(0), controller.get_input_port(1))
+        builder.Connect(reference.GetOutputPort("reference"), controller.GetInputPort("reference"))
         builder.Connect(state.GetOutputPort("tip_pose"), reference.GetInputPort("tip_pose"))
         for name in ("tip_velocity_command", "roll_rate_command", "mode_command"):
             builder.ExportInput(reference.GetInputPort(name), name)
-        builder.ExportOutput(reference.get_output_port(0), "reference")
-    builder.ExportInput(wrench.get_input_port(0), "applied_wrench")
+        builder.ExportOutput(reference.GetOutputPort("reference"), "reference")
+    builder.ExportInput(wrench.GetInputPort("applied_wrench"), "applied_wrench")
     for name in ("endoscope_q", "camera_pose", "tip_pose", "camera_twist"):
         builder.ExportOutput(state.GetOutputPort(name), name)
     builder.ExportOutput(controller.GetOutputPort("rcm_deviation"), "rcm_deviation")

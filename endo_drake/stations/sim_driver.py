@@ -32,8 +32,9 @@ from pydrake.systems.framework import (
 from pydrake.systems.lcm import LcmInterfaceSystem, LcmPublisherSystem
 from pydrake.systems.sensors import ImageRgba8U
 
+from endo_drake.kinematics import tip_twist
 from endo_drake.scenario import Scenario
-from endo_drake.stations.fixture import Mode
+from endo_drake.signals import ARM_STATE, CAMERA_TWIST, REFERENCE, WRENCH
 from endo_drake.stations.hardware import _Queue
 from endo_drake.stations.link import (
     RobotCommand,
@@ -42,13 +43,17 @@ from endo_drake.stations.link import (
     encode_images,
     encode_status,
     screen_messages,
-    tip_twist,
 )
 from endo_drake.stations.sim import MakeSimStation, rendered_camera_info
+from endo_drake.supervision import StationMode
 
 __all__ = ["CommandReceiver", "ImageEncoder", "MakeSimDriver", "StatusEncoder"]
 
 log = logging.getLogger(__name__)
+
+_MOTION = REFERENCE.span("v_I", "a_I")  # the reference's velocity and acceleration
+_MODE = REFERENCE.index("mode")
+_Q, _V = ARM_STATE.slice("q"), ARM_STATE.slice("v")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,10 +70,11 @@ class _Commanded:
 
 
 class CommandReceiver(LeafSystem):
-    """VIRTUOSE_COMMAND -> the fixture's reference (11) and tip_stiffness (1, N/m), as a
-    driver does: every message checked (link.decode_command, station time increasing),
-    rejected ones counted; no valid command yet, or none for `timeout_s` (the watchdog): the
-    comanipulation mode; "hold": keep the held reference with zero velocity."""
+    """VIRTUOSE_COMMAND -> the fixture's reference (signals.REFERENCE) and tip_stiffness (1,
+    N/m), as a driver does: every message checked (link.decode_command, station time
+    increasing), rejected ones counted; no valid command yet, or none for `timeout_s` (the
+    watchdog): the comanipulation mode; "hold": keep the held reference with zero
+    velocity."""
 
     def __init__(self, lcm: DrakeLcm, channel: str, period: float, timeout_s: float,
                  max_tip_distance: float, max_speed: float, max_stiffness: float,
@@ -85,7 +91,7 @@ class CommandReceiver(LeafSystem):
             _Commanded(None, -np.inf, 0, ())))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._receive)
         ticket = {self.time_ticket(), self.abstract_state_ticket(self._state)}
-        self.DeclareVectorOutputPort("reference", 11, self._reference,
+        self.DeclareVectorOutputPort("reference", REFERENCE.size, self._reference,
                                      prerequisites_of_calc=ticket)
         self.DeclareVectorOutputPort("tip_stiffness", 1, self._stiffness,
                                      prerequisites_of_calc=ticket)
@@ -125,11 +131,11 @@ class CommandReceiver(LeafSystem):
         command = self._current(context)
         if command is None:
             ref = self.idle.copy()
-            ref[10] = float(Mode.COMANIPULATION)
+            ref[_MODE] = float(StationMode.COMANIPULATION)
         else:
             ref = command.reference()
             if command.hold:
-                ref[3:9] = 0.0
+                ref[_MOTION] = 0.0
         output.SetFromVector(ref)
 
     def _stiffness(self, context, output: BasicVector) -> None:
@@ -140,32 +146,33 @@ class CommandReceiver(LeafSystem):
 class StatusEncoder(LeafSystem):
     """The arm's state -> the VIRTUOSE_STATUS message (abstract lcmt_drake_signal).
 
-    Inputs: tip_pose (X_IT), camera_pose (X_IC), camera_twist (6), arm_state (12),
-    external_wrench (6, {i}), buttons (1)."""
+    Inputs: tip_pose (X_IT), camera_pose (X_IC), camera_twist (signals.CAMERA_TWIST),
+    arm_state (signals.ARM_STATE), external_wrench (signals.WRENCH, {i}), buttons (1)."""
 
     def __init__(self) -> None:
         super().__init__()
-        self.DeclareAbstractInputPort("tip_pose", AbstractValue.Make(RigidTransform()))
-        self.DeclareAbstractInputPort("camera_pose", AbstractValue.Make(RigidTransform()))
-        self.DeclareVectorInputPort("camera_twist", 6)
-        self.DeclareVectorInputPort("arm_state", 12)
-        self.DeclareVectorInputPort("external_wrench", 6)
-        self.DeclareVectorInputPort("buttons", 1)
+        self._tip_pose = self.DeclareAbstractInputPort("tip_pose",
+                                                       AbstractValue.Make(RigidTransform()))
+        self._camera_pose = self.DeclareAbstractInputPort("camera_pose",
+                                                          AbstractValue.Make(RigidTransform()))
+        self._camera_twist = self.DeclareVectorInputPort("camera_twist", CAMERA_TWIST.size)
+        self._arm_state = self.DeclareVectorInputPort("arm_state", ARM_STATE.size)
+        self._wrench = self.DeclareVectorInputPort("external_wrench", WRENCH.size)
+        self._buttons = self.DeclareVectorInputPort("buttons", 1)
         self.DeclareAbstractOutputPort("status", lambda: AbstractValue.Make(lcmt_drake_signal()),
                                        self._calc)
 
     def status(self, context) -> RobotStatus:
-        X_IT = self.GetInputPort("tip_pose").Eval(context)
-        X_IC = self.GetInputPort("camera_pose").Eval(context)
-        twist = self.GetInputPort("camera_twist").Eval(context)
+        X_IT = self._tip_pose.Eval(context)
+        X_IC = self._camera_pose.Eval(context)
+        twist = self._camera_twist.Eval(context)
         v_I, w_I = tip_twist(twist, X_IC.rotation().matrix(),
                              X_IC.translation() - X_IT.translation())
-        x = self.GetInputPort("arm_state").Eval(context)
-        buttons = int(round(float(self.GetInputPort("buttons").Eval(context)[0])))
+        x = self._arm_state.Eval(context)
+        buttons = int(round(float(self._buttons.Eval(context)[0])))
         return RobotStatus(context.get_time(), X_IT.translation(),
                            X_IT.rotation().matrix(), v_I, w_I,
-                           np.asarray(self.GetInputPort("external_wrench").Eval(context)),
-                           x[:6], x[6:], buttons)
+                           np.asarray(self._wrench.Eval(context)), x[_Q], x[_V], buttons)
 
     def _calc(self, context, output) -> None:
         output.set_value(encode_status(self.status(context)))
@@ -177,17 +184,17 @@ class ImageEncoder(LeafSystem):
     def __init__(self, width: int, height: int, jpeg_quality: int = 0) -> None:
         super().__init__()
         self.jpeg_quality = jpeg_quality
-        for side in ("left", "right"):
-            self.DeclareAbstractInputPort(f"{side}_image",
-                                          AbstractValue.Make(ImageRgba8U(width, height)))
-        self.DeclareVectorInputPort("image_time", 1)
+        self._images = {side: self.DeclareAbstractInputPort(
+            f"{side}_image", AbstractValue.Make(ImageRgba8U(width, height)))
+            for side in ("left", "right")}
+        self._image_time = self.DeclareVectorInputPort("image_time", 1)
         self.DeclareAbstractOutputPort("images", lambda: AbstractValue.Make(lcmt_image_array()),
                                        self._calc)
 
     def _calc(self, context, output) -> None:
-        left = np.asarray(self.GetInputPort("left_image").Eval(context).data)
-        right = np.asarray(self.GetInputPort("right_image").Eval(context).data)
-        t = float(self.GetInputPort("image_time").Eval(context)[0])
+        left = np.asarray(self._images["left"].Eval(context).data)
+        right = np.asarray(self._images["right"].Eval(context).data)
+        t = float(self._image_time.Eval(context)[0])
         output.set_value(encode_images(left, right, t, self.jpeg_quality))
 
 
@@ -201,7 +208,8 @@ def MakeSimDriver(scenario: Scenario, lcm: DrakeLcm, faults=None) -> Diagram:
                                                                    reference_input=True))
     model = scenario.endoscope.model()
     q0 = np.asarray(st.initial_q, float)
-    idle = np.concatenate([model.tip_position(q0), np.zeros(6), [q0[3], Mode.COMANIPULATION]])
+    idle = REFERENCE.pack(p_I=model.tip_position(q0), v_I=np.zeros(3), a_I=np.zeros(3),
+                          roll=q0[3], mode=float(StationMode.COMANIPULATION))
     stiffness = scenario.fixture.stiffness_n_per_mm * 1000.0
     receiver = builder.AddNamedSystem("command_receiver", CommandReceiver(
         lcm, hw.command_channel, st.time_step_s, hw.driver_command_timeout_s,
@@ -221,10 +229,10 @@ def MakeSimDriver(scenario: Scenario, lcm: DrakeLcm, faults=None) -> Diagram:
     if faults is not None and faults.of_kind("status"):
         from endo_drake.systems.fault_injection import LinkFaults
         lossy = builder.AddNamedSystem("status_faults", LinkFaults(faults, "status"))
-        builder.Connect(encoder.GetOutputPort("status"), lossy.get_input_port(0))
-        builder.Connect(lossy.get_output_port(0), status.get_input_port(0))
+        builder.Connect(encoder.GetOutputPort("status"), lossy.GetInputPort("message"))
+        builder.Connect(lossy.GetOutputPort("message"), status.get_input_port())
     else:
-        builder.Connect(encoder.GetOutputPort("status"), status.get_input_port(0))
+        builder.Connect(encoder.GetOutputPort("status"), status.get_input_port())
 
     if st.render_cameras:
         info = rendered_camera_info(scenario)
@@ -236,7 +244,7 @@ def MakeSimDriver(scenario: Scenario, lcm: DrakeLcm, faults=None) -> Diagram:
             channel=hw.image_channel, lcm_type=lcmt_image_array, lcm=lcm,
             publish_period=1.0 / st.render_rate_hz,
             publish_offset=st.time_step_s, publish_triggers={TriggerType.kPeriodic}))
-        builder.Connect(images.GetOutputPort("images"), camera.get_input_port(0))
+        builder.Connect(images.GetOutputPort("images"), camera.get_input_port())
 
     builder.ExportInput(station.GetInputPort("applied_wrench"), "applied_wrench")
     for name in ("tip_pose", "true_tips", "query_object"):

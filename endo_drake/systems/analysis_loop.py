@@ -29,6 +29,7 @@ from pydrake.systems.framework import LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
 from endo_drake.kinematics import cross3
+from endo_drake.signals import ANALYSIS_CAMERA
 
 __all__ = ["EstimatorGainEKF", "LiftedPlant", "Servo", "VectorFunction", "autodiff_apply",
            "numerical_jacobian"]
@@ -36,6 +37,8 @@ __all__ = ["EstimatorGainEKF", "LiftedPlant", "Servo", "VectorFunction", "autodi
 
 #: double and AutoDiffXd (the float code inside has no symbolic form)
 SCALARS = [float, AutoDiffXd]
+#: the camera input's entries (signals.ANALYSIS_CAMERA)
+_V_C, _W_C, _R_CI = (ANALYSIS_CAMERA.slice(f) for f in ("v_C", "w_C", "R_ci"))
 
 
 def numerical_jacobian(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray,
@@ -77,8 +80,8 @@ def _vector(context, port) -> np.ndarray:
 def LiftedPlant_(T):
     """x[k+1] = Ad x[k] + Bd u[k], u the commanded tip velocity in {i} (saturated to v_max
     when given); outputs `tip` (the tip position, rows `position_rows` of the state) and
-    `state` (all of it). `camera` (15) = [twist of {c} in {c} (6), R_ci (9)] from
-    `camera_of(state)`."""
+    `state` (all of it). `camera` (signals.ANALYSIS_CAMERA, 15) = [twist of {c} in {c} (6),
+    R_ci (9)] from `camera_of(state)`."""
 
     class Impl(LeafSystem_[T]):
         def _construct(self, Ad, Bd, period, x0, camera_of, v_max=None, converter=None):
@@ -87,13 +90,13 @@ def LiftedPlant_(T):
             self.period, self.x0, self.v_max = float(period), np.asarray(x0, float), v_max
             self.camera_of = camera_of
             n = self.Ad.shape[0]
-            self.DeclareVectorInputPort("tip_velocity_I", 3)
+            self._u = self.DeclareVectorInputPort("tip_velocity_I", 3)
             state = self.DeclareDiscreteState(self.x0)
             self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
             self.DeclareStateOutputPort("state", state)
             self.DeclareVectorOutputPort("tip", 3, self._tip,
                                          prerequisites_of_calc={self.xd_ticket()})
-            self.DeclareVectorOutputPort("camera", 15, self._camera,
+            self.DeclareVectorOutputPort("camera", ANALYSIS_CAMERA.size, self._camera,
                                          prerequisites_of_calc={self.xd_ticket()})
             self.n = n
 
@@ -103,7 +106,7 @@ def LiftedPlant_(T):
 
         def _update(self, context, discrete_state):
             x = np.asarray(context.get_discrete_state_vector().CopyToVector())
-            u = _vector(context, self.get_input_port(0))
+            u = _vector(context, self._u)
             if self.v_max is not None:
                 speed = np.sqrt(sum(ui * ui for ui in u))
                 value = speed.value() if isinstance(speed, AutoDiffXd) else float(speed)
@@ -131,15 +134,14 @@ def VectorFunction_(T):
         def _construct(self, f, n_in, n_out, converter=None):
             LeafSystem_[T].__init__(self, converter)
             self.f, self.n_in, self.n_out = f, n_in, n_out
-            self.DeclareVectorInputPort("u", n_in)
+            self._u = self.DeclareVectorInputPort("u", n_in)
             self.DeclareVectorOutputPort("y", n_out, self._calc)
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.f, other.n_in, other.n_out, converter=converter)
 
         def _calc(self, context, output):
-            output.SetFromVector(autodiff_apply(self.f, _vector(context,
-                                                                self.get_input_port(0))))
+            output.SetFromVector(autodiff_apply(self.f, _vector(context, self._u)))
 
     return Impl
 
@@ -147,17 +149,17 @@ def VectorFunction_(T):
 @TemplateSystem.define("EstimatorGainEKF_", T_list=SCALARS)
 def EstimatorGainEKF_(T):
     """The tip EKF with a fixed (steady-state) gain K (6x3): state [s^c (3), sdot^i (3)];
-    inputs z (3, px) and camera (15, [twist (6), R_ci (9)]). Each period: predict with the
-    EKF's transition (estimation.TipEKF.transition), correct with K (z - h(x)). Output
-    `estimate` (6) from state. `observe(x)` is h."""
+    inputs z (3, px) and camera (signals.ANALYSIS_CAMERA: [twist (6), R_ci (9)]). Each
+    period: predict with the EKF's transition (estimation.TipEKF.transition), correct with
+    K (z - h(x)). Output `estimate` (6) from state. `observe(x)` is h."""
 
     class Impl(LeafSystem_[T]):
         def _construct(self, K, period, decay, x0, observe, converter=None):
             LeafSystem_[T].__init__(self, converter)
             self.K, self.period, self.decay = np.asarray(K, float), float(period), float(decay)
             self.x0, self.observe = np.asarray(x0, float), observe
-            self.DeclareVectorInputPort("z", 3)
-            self.DeclareVectorInputPort("camera", 15)
+            self._z = self.DeclareVectorInputPort("z", 3)
+            self._camera = self.DeclareVectorInputPort("camera", ANALYSIS_CAMERA.size)
             state = self.DeclareDiscreteState(self.x0)
             self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
             self.DeclareStateOutputPort("estimate", state)
@@ -168,12 +170,12 @@ def EstimatorGainEKF_(T):
 
         def _update(self, context, discrete_state):
             x = np.asarray(context.get_discrete_state_vector().CopyToVector())
-            cam = _vector(context, self.get_input_port(1))
-            v, w, R_ci = cam[:3], cam[3:6], cam[6:].reshape(3, 3)
+            cam = _vector(context, self._camera)
+            v, w, R_ci = cam[_V_C], cam[_W_C], cam[_R_CI].reshape(3, 3)
             s, sdot = x[:3], x[3:]
             s_pred = s + self.period * (R_ci @ sdot - v + cross3(s, w))
             x_pred = np.concatenate([s_pred, self.decay * sdot])
-            z = _vector(context, self.get_input_port(0))
+            z = _vector(context, self._z)
             innovation = z - autodiff_apply(self.observe, x_pred[:3])
             discrete_state.get_mutable_vector().SetFromVector(x_pred + self.K @ innovation)
 
@@ -189,16 +191,16 @@ def Servo_(T):
         def _construct(self, law, converter=None):
             LeafSystem_[T].__init__(self, converter)
             self.law = law
-            self.DeclareVectorInputPort("estimate", 6)
-            self.DeclareVectorInputPort("tip", 3)
+            self._estimate = self.DeclareVectorInputPort("estimate", 6)
+            self._tip = self.DeclareVectorInputPort("tip", 3)
             self.DeclareVectorOutputPort("tip_velocity_I", 3, self._calc)
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.law, converter=converter)
 
         def _calc(self, context, output):
-            s = _vector(context, self.get_input_port(0))[:3]
-            x = _vector(context, self.get_input_port(1))
+            s = _vector(context, self._estimate)[:3]
+            x = _vector(context, self._tip)
             output.SetFromVector(autodiff_apply(lambda y: self.law(y[:3], y[3:]),
                                                 np.concatenate([s, x])))
 

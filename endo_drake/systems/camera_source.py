@@ -242,11 +242,11 @@ class FrameLatency(LeafSystem):
                  on_capture: Callable[[StereoFrame], None] | None = None) -> None:
         super().__init__()
         self.timing, self.stereo, self.on_capture = timing, stereo, on_capture
-        self.DeclareAbstractInputPort("left_image", AbstractValue.Make(ImageRgba8U(width,
-                                                                                   height)))
-        self.DeclareAbstractInputPort("right_image", AbstractValue.Make(ImageRgba8U(width,
-                                                                                    height)))
-        self.DeclareVectorInputPort("image_time", 1)
+        self._left = self.DeclareAbstractInputPort("left_image", AbstractValue.Make(
+            ImageRgba8U(width, height)))
+        self._right = self.DeclareAbstractInputPort("right_image", AbstractValue.Make(
+            ImageRgba8U(width, height)))
+        self._image_time = self.DeclareVectorInputPort("image_time", 1)
         self._line = self.DeclareAbstractState(AbstractValue.Make((0, DelayLine(
             timing.delay_s))))
         self.DeclarePeriodicUnrestrictedUpdateEvent(timing.period, timing.capture_offset,
@@ -258,11 +258,11 @@ class FrameLatency(LeafSystem):
 
     def _capture(self, context, state) -> None:
         count, line = context.get_abstract_state(self._line).get_value()
-        t = float(self.get_input_port(2).Eval(context)[0])
+        t = float(self._image_time.Eval(context)[0])
         if not math.isfinite(t) or (line.times and t <= line.times[-1]):
             return  # no new frame since the last capture
-        left = _bgr(self.get_input_port(0).Eval(context))
-        right = _bgr(self.get_input_port(1).Eval(context)) if self.stereo else None
+        left = _bgr(self._left.Eval(context))
+        right = _bgr(self._right.Eval(context)) if self.stereo else None
         frame = StereoFrame(count, t, left, right)
         state.get_mutable_abstract_state(self._line).set_value((count + 1,
                                                                 line.pushed(t, frame)))

@@ -35,6 +35,7 @@ from endo_drake.faults import (
     link_message,
 )
 from endo_drake.measurement import TipMeasurements
+from endo_drake.signals import WRENCH, VectorLayout
 
 __all__ = ["DROPPED_STATUS", "HandOnScope", "ImageFaults", "LinkFaults", "MeasurementFaults"]
 
@@ -130,8 +131,13 @@ class MeasurementFaults(LeafSystem):
                          if m.frame >= 0 and frame_dropped(fault, m.capture_time) else m)
 
 
+#: HandOnScope's hand: where it takes the scope's tip to, in {i} (m), and 1 while it holds it
+_HAND = VectorLayout("hand_on_scope", [("target_I", 3), ("holding", 1)])
+_TARGET, _HOLDING = _HAND.slice("target_I"), _HAND.index("holding")
+
+
 class HandOnScope(LeafSystem):
-    """tip_pose (X_IT) -> applied_wrench (6, [torque; force] in the world frame at the
+    """tip_pose (X_IT) -> applied_wrench (signals.WRENCH, [torque; force] in the world frame at the
     scope's holder, from state): the schedule's hand on the scope's tip (faults.hand_force),
     moved to the holder `length` m up the shaft. Updated every `period` s; the state holds
     the wrench, the hand's target and whether the hand holds the scope."""
@@ -143,29 +149,28 @@ class HandOnScope(LeafSystem):
         self.R_WI = X_WI.rotation().matrix()
         self._tip = self.DeclareAbstractInputPort("tip_pose",
                                                   AbstractValue.Make(RigidTransform()))
-        self._wrench = self.DeclareDiscreteState(np.zeros(6))
-        self._hand = self.DeclareDiscreteState(np.zeros(4))  # the hand's target, held
+        self._wrench = self.DeclareDiscreteState(np.zeros(WRENCH.size))
+        self._hand = self.DeclareDiscreteState(np.zeros(_HAND.size))  # the hand, held
         self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
         self.DeclareStateOutputPort("applied_wrench", self._wrench)
 
     def _update(self, context, discrete_state) -> None:
-        x = np.concatenate([context.get_discrete_state(self._wrench).get_value(),
-                            context.get_discrete_state(self._hand).get_value()])
+        hand = np.array(context.get_discrete_state(self._hand).get_value(), float)
         t = context.get_time()
         fault = self.schedule.active(t, "hand")
         X_IT = self._tip.Eval(context)
         p, z = X_IT.translation(), X_IT.rotation().matrix()[:, 2]
         if fault is None:
-            x[:] = 0.0
+            wrench, hand[:] = np.zeros(WRENCH.size), 0.0
         else:
-            if x[9] == 0.0:  # the hand takes the scope: where it will take it
-                x[6:9] = hand_target(fault, p) if fault.name == "scope_grabbed" else p
-                x[9] = 1.0
-            f_W = self.R_WI @ hand_force(fault, t, p, z, x[6:9])
+            if hand[_HOLDING] == 0.0:  # the hand takes the scope: where it will take it
+                hand[_TARGET] = hand_target(fault, p) if fault.name == "scope_grabbed" else p
+                hand[_HOLDING] = 1.0
+            f_W = self.R_WI @ hand_force(fault, t, p, z, hand[_TARGET])
             r_W = self.R_WI @ (self.length * z)  # holder -> tip, world
-            x[:3], x[3:6] = np.cross(r_W, f_W), f_W
-        discrete_state.set_value(self._wrench, x[:6])
-        discrete_state.set_value(self._hand, x[6:])
+            wrench = WRENCH.pack(torque=np.cross(r_W, f_W), force=f_W)
+        discrete_state.set_value(self._wrench, wrench)
+        discrete_state.set_value(self._hand, hand)
 
 
 class LinkFaults(LeafSystem):

@@ -1,5 +1,5 @@
 """Tooltip localizer stage: tool mask -> instrument tips (skeleton graph) -> disparity on the
-full-resolution stereo pair -> `TipMeasurements` (seed: Fig. 3)."""
+full-resolution stereo pair -> `TipMeasurements` (the paper, Fig. 3)."""
 
 from __future__ import annotations
 
@@ -83,8 +83,8 @@ class TooltipLocalizer(LeafSystem):
         self.counts = {"frames": 0, "no tips": 0, "mask is noise": 0, "localizer failed": 0,
                        "over budget": 0}
         self._memo = None
-        self.DeclareAbstractInputPort("mask", AbstractValue.Make(ToolMask(None, None,
-                                                                          "no frame")))
+        self._mask = self.DeclareAbstractInputPort("mask", AbstractValue.Make(
+            ToolMask(None, None, "no frame")))
         self.DeclareAbstractOutputPort("tip_measurements",
                                        lambda: AbstractValue.Make(TipMeasurements()),
                                        self._calc)
@@ -94,7 +94,7 @@ class TooltipLocalizer(LeafSystem):
         return measure(tool_mask, self.size, self.window, self.content, self.pipeline)
 
     def _calc(self, context, output) -> None:
-        tool_mask = self.get_input_port(0).Eval(context)
+        tool_mask = self._mask.Eval(context)
         frame = tool_mask.frame
         key = None if frame is None else (frame.index, frame.time)
         if key is None or self._memo is None or self._memo[0] != key:

@@ -68,7 +68,7 @@ class OracleTips(LeafSystem):
         super().__init__()
         self.timing, self.fx, self.baseline, self.merge_px = timing, fx, baseline, merge_px
         self.image_size, self.noise, self.seed = image_size, noise, seed
-        self.DeclareAbstractInputPort("true_tips", AbstractValue.Make([]))
+        self._true_tips = self.DeclareAbstractInputPort("true_tips", AbstractValue.Make([]))
         self._line = self.DeclareAbstractState(AbstractValue.Make((0, DelayLine(
             timing.delay_s))))
         self.DeclarePeriodicUnrestrictedUpdateEvent(timing.period, timing.capture_offset,
@@ -77,13 +77,12 @@ class OracleTips(LeafSystem):
             "tip_measurements", lambda: AbstractValue.Make(TipMeasurements()), self._release,
             prerequisites_of_calc={self.time_ticket(),
                                    self.abstract_state_ticket(self._line)})
-        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _capture(self, context, state) -> None:
         count, line = context.get_abstract_state(self._line).get_value()
         # The frame time is the cameras' sample time k T (the capture runs one step later).
         t = context.get_time() - self.timing.capture_offset
-        m = oracle_measurements(self._inputs[0].Eval(context), t, count, self.fx,
+        m = oracle_measurements(self._true_tips.Eval(context), t, count, self.fx,
                                 self.baseline, self.image_size, self.noise, self.seed,
                                 self.merge_px)
         state.get_mutable_abstract_state(self._line).set_value((count + 1, line.pushed(t, m)))

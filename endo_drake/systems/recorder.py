@@ -13,6 +13,7 @@ from pydrake.systems.framework import LeafSystem
 
 from endo_drake.measurement import TipMeasurements
 from endo_drake.report import MeasurementRecord, RunLog, Sample
+from endo_drake.signals import TIP_ESTIMATES
 from endo_drake.stations.camera import group_pixel, visible_jaw_groups
 from endo_drake.supervision import SupervisorConfig
 from endo_drake.systems.supervisor import initial_output
@@ -45,7 +46,8 @@ def true_tool_points(true_tips) -> dict[str, tuple[np.ndarray, bool]]:
 
 class LoopRecorder(LeafSystem):
     """Inputs: true_tips, endoscope_q (4), tip_pose (X_IT), rcm_deviation (1),
-    supervisor_output, tip_velocity_command (3), tip_estimates (8), tip_measurements. Samples
+    supervisor_output, tip_velocity_command (3), tip_estimates (signals.TIP_ESTIMATES),
+    tip_measurements. Samples
     at `rate_hz`; measurements and the truth at capture times (every `capture_period` s, at
     `capture_offset`) as they come. `log` is the RunLog."""
 
@@ -55,46 +57,47 @@ class LoopRecorder(LeafSystem):
         self.log = RunLog()
         self.merge_px = merge_px
         self._capture_offset = capture_offset
-        self.DeclareAbstractInputPort("true_tips", AbstractValue.Make([]))
-        self.DeclareVectorInputPort("endoscope_q", 4)
-        self.DeclareAbstractInputPort("tip_pose", AbstractValue.Make(RigidTransform()))
-        self.DeclareVectorInputPort("rcm_deviation", 1)
-        self.DeclareAbstractInputPort("supervisor_output",
-                                      AbstractValue.Make(initial_output(config)))
-        self.DeclareVectorInputPort("tip_velocity_command", 3)
-        self.DeclareVectorInputPort("tip_estimates", 8)
-        self.DeclareAbstractInputPort("tip_measurements", AbstractValue.Make(TipMeasurements()))
+        self._true_tips = self.DeclareAbstractInputPort("true_tips", AbstractValue.Make([]))
+        self._q = self.DeclareVectorInputPort("endoscope_q", 4)
+        self._tip_pose = self.DeclareAbstractInputPort("tip_pose",
+                                                       AbstractValue.Make(RigidTransform()))
+        self._rcm_deviation = self.DeclareVectorInputPort("rcm_deviation", 1)
+        self._supervisor = self.DeclareAbstractInputPort(
+            "supervisor_output", AbstractValue.Make(initial_output(config)))
+        self._command = self.DeclareVectorInputPort("tip_velocity_command", 3)
+        self._estimates = self.DeclareVectorInputPort("tip_estimates", TIP_ESTIMATES.size)
+        self._measurements = self.DeclareAbstractInputPort(
+            "tip_measurements", AbstractValue.Make(TipMeasurements()))
         #: optional: the hardware station's link_status (its state is logged)
         self._link = self.DeclareAbstractInputPort("link_status", AbstractValue.Make(None))
         self.DeclarePeriodicPublishEvent(1.0 / rate_hz, 0.0, self._sample)
         self.DeclarePeriodicPublishEvent(capture_period, capture_offset, self._truth)
         self._last_frame = -1
-        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _truth(self, context) -> None:
         t = context.get_time() - self._capture_offset
-        true_tips = self._inputs[0].Eval(context)
+        true_tips = self._true_tips.Eval(context)
         self.log.truth_at_capture[round(t, 6)] = visible_tips(true_tips, self.merge_px)
         self.log.points_at_capture[round(t, 6)] = {
             side: p for side, (p, visible) in true_tool_points(true_tips).items() if visible}
 
     def _sample(self, context) -> None:
         t = context.get_time()
-        out = self._inputs[4].Eval(context)
-        points = true_tool_points(self._inputs[0].Eval(context))
+        out = self._supervisor.Eval(context)
+        points = true_tool_points(self._true_tips.Eval(context))
         self.log.samples.append(Sample(
             t=t,
-            q=np.array(self._inputs[1].Eval(context), float),
-            tip_I=self._inputs[2].Eval(context).translation().copy(),
-            rcm_deviation=float(self._inputs[3].Eval(context)[0]),
+            q=np.array(self._q.Eval(context), float),
+            tip_I=self._tip_pose.Eval(context).translation().copy(),
+            rcm_deviation=float(self._rcm_deviation.Eval(context)[0]),
             truth=points,
             mode=out.mode.value, target=out.target, dominance=out.dominance,
             z_star=out.z_star_m,
-            command=np.array(self._inputs[5].Eval(context), float),
-            estimates=np.array(self._inputs[6].Eval(context), float),
+            command=np.array(self._command.Eval(context), float),
+            estimates=np.array(self._estimates.Eval(context), float),
             link=(self._link.Eval(context).state.value
                   if self._link.HasValue(context) else "ok")))
-        m = self._inputs[7].Eval(context)
+        m = self._measurements.Eval(context)
         if m.frame >= 0 and m.frame != self._last_frame:
             self._last_frame = m.frame
             self.log.measurements.append(MeasurementRecord(

@@ -63,12 +63,12 @@ class ToolSegmenter(LeafSystem):
         #: a FramePrefetcher whose work gives (ToolMask, ...) of a frame: frames segmented
         #: from their capture on, in its worker
         self.prefetch = None
-        self.DeclareAbstractInputPort("frame", AbstractValue.Make(None))
+        self._frame = self.DeclareAbstractInputPort("frame", AbstractValue.Make(None))
         self.DeclareAbstractOutputPort("mask", lambda: AbstractValue.Make(
             ToolMask(None, None, "no frame")), self._calc)
 
     def _calc(self, context, output) -> None:
-        frame = self.get_input_port(0).Eval(context)
+        frame = self._frame.Eval(context)
         output.set_value(self.mask(frame))
 
     def mask(self, frame: StereoFrame | None) -> ToolMask:

@@ -1,9 +1,11 @@
 """Servo stage: the supervisor's tracked point and goal -> the station's commands, stepped at
-the measurement rate and held in between (seed: "Visual servoing").
+the measurement rate and held in between (the paper, "Visual servoing for robotic endoscope
+control").
 
 Outputs (from state): tip_velocity_command (3, v^t_t in {t}, m/s, within the speed limit),
 roll_rate_command (1, rad/s, the horizon controller), mode_command (1, the station's mode) and
-servo_status (4) = [hybrid weight, ||e_n||, saturated (0/1), view solved (0/1)].
+servo_status (signals.SERVO_STATUS, 4) = [hybrid weight, ||e_n||, saturated (0/1), view solved
+(0/1)].
 """
 
 from __future__ import annotations
@@ -18,15 +20,20 @@ from pydrake.systems.framework import LeafSystem
 from endo_drake.kinematics import EndoscopeModel
 from endo_drake.measurement import StageTiming
 from endo_drake.servo import METHODS, servo_command
+from endo_drake.signals import SERVO_STATUS
 from endo_drake.supervision import HorizonController, Mode, SupervisorConfig
 from endo_drake.systems.supervisor import initial_output
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ServoSystem"]
+__all__ = ["IDLE_STATUS", "ServoSystem"]
 
 #: modes in which the horizon controller may roll the scope
 ROLLING = (Mode.HOLDING, Mode.TRACKING, Mode.STALE)
+#: servo_status while the servo does not move the scope
+IDLE_STATUS = SERVO_STATUS.pack(hybrid_weight=0.0, image_error=0.0, saturated=0.0,
+                                view_solved=1.0)
+IDLE_STATUS.setflags(write=False)
 
 
 class ServoSystem(LeafSystem):
@@ -44,40 +51,42 @@ class ServoSystem(LeafSystem):
                                                                       v_max, blend)
         self.horizon = horizon
         self.failures = 0
-        self.DeclareAbstractInputPort("supervisor_output",
-                                      AbstractValue.Make(initial_output(config)))
-        self.DeclareVectorInputPort("endoscope_q", 4)
-        self.DeclareAbstractInputPort("tip_pose", AbstractValue.Make(RigidTransform()))
-        self.DeclareAbstractInputPort("camera_pose", AbstractValue.Make(RigidTransform()))
+        self._supervisor = self.DeclareAbstractInputPort(
+            "supervisor_output", AbstractValue.Make(initial_output(config)))
+        self._q = self.DeclareVectorInputPort("endoscope_q", 4)
+        self._tip_pose = self.DeclareAbstractInputPort("tip_pose",
+                                                       AbstractValue.Make(RigidTransform()))
+        self._camera_pose = self.DeclareAbstractInputPort("camera_pose",
+                                                          AbstractValue.Make(RigidTransform()))
         self._v = self.DeclareDiscreteState(3)
         self._roll = self.DeclareDiscreteState(1)
         self._mode = self.DeclareDiscreteState([float(Mode.HOLDING.station_mode)])
-        self._status = self.DeclareDiscreteState([0.0, 0.0, 0.0, 1.0])
+        self._status = self.DeclareDiscreteState(IDLE_STATUS)
         self.DeclarePeriodicDiscreteUpdateEvent(timing.period, timing.servo_offset, self._step)
         self.DeclareStateOutputPort("tip_velocity_command", self._v)
         self.DeclareStateOutputPort("roll_rate_command", self._roll)
         self.DeclareStateOutputPort("mode_command", self._mode)
         self.DeclareStateOutputPort("servo_status", self._status)
-        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def _step(self, context, discrete_state) -> None:
-        out = self._inputs[0].Eval(context)
-        q = np.asarray(self._inputs[1].Eval(context), float)
-        v, status = np.zeros(3), [0.0, 0.0, 0.0, 1.0]
+        out = self._supervisor.Eval(context)
+        q = np.asarray(self._q.Eval(context), float)
+        v, status = np.zeros(3), IDLE_STATUS
         if out.move and out.s is not None and out.s_star is not None:
             try:
                 cmd = servo_command(self.method, out.s, out.s_star, q, self.model, self.gain,
                                     self.v_max, self.blend)
                 v = cmd.v
-                status = [cmd.weight, cmd.image_error, float(cmd.saturated),
-                          float(cmd.view_solved)]
+                status = SERVO_STATUS.pack(
+                    hybrid_weight=cmd.weight, image_error=cmd.image_error,
+                    saturated=float(cmd.saturated), view_solved=float(cmd.view_solved))
             except ValueError as e:  # a broken q or point: stand still this period
                 self.failures += 1
                 log.warning("t=%.2f s: servo command failed: %s", context.get_time(), e)
         roll = 0.0
         if out.mode in ROLLING:
-            X_IT = self._inputs[2].Eval(context).GetAsMatrix4()
-            X_IC = self._inputs[3].Eval(context).GetAsMatrix4()
+            X_IT = self._tip_pose.Eval(context).GetAsMatrix4()
+            X_IC = self._camera_pose.Eval(context).GetAsMatrix4()
             roll = self.horizon.roll_rate(X_IT, X_IC, out.horizon_enabled)
         if not (np.all(np.isfinite(v)) and np.isfinite(roll)):
             self.failures += 1

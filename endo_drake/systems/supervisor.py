@@ -18,6 +18,7 @@ from pydrake.systems.framework import LeafSystem
 
 from endo_drake.kinematics import EndoscopeModel
 from endo_drake.measurement import StageTiming
+from endo_drake.signals import TIP_ESTIMATES, TIP_UNCERTAINTY, WRENCH
 from endo_drake.supervision import (
     Instruction,
     InstructionError,
@@ -27,14 +28,11 @@ from endo_drake.supervision import (
     SupervisorOutput,
     TipObservation,
 )
-from endo_drake.systems.estimator import (
-    NEVER,
-    UNCERTAINTY_SIZE,
-    unpack_estimates,
-    unpack_uncertainty,
-)
+from endo_drake.systems.estimator import NEVER, unpack_estimates, unpack_uncertainty
 
 log = logging.getLogger(__name__)
+
+_FORCE = WRENCH.slice("force")
 
 __all__ = ["SupervisorStage", "SupervisorSystem", "TimedInstruction", "initial_output"]
 
@@ -68,9 +66,10 @@ def initial_output(config: SupervisorConfig) -> SupervisorOutput:
 
 
 class SupervisorSystem(LeafSystem):
-    """tip_estimates (8), external_wrench (6, [torque; force], N m and N), endoscope_q (4),
-    instructions (tuple of TimedInstruction), tip_uncertainty (20, optional: the estimator's
-    covariances and track ages; unconnected, the estimates are taken as certain) ->
+    """tip_estimates (signals.TIP_ESTIMATES), external_wrench (signals.WRENCH: [torque;
+    force], N m and N), endoscope_q (4), instructions (tuple of TimedInstruction),
+    tip_uncertainty (signals.TIP_UNCERTAINTY, optional: the estimator's covariances and track
+    ages; unconnected, the estimates are taken as certain) ->
     supervisor_output (SupervisorOutput, from state). Home is reached when the tip is within
     `home_tolerance_m` of home_q's tip."""
 
@@ -80,18 +79,19 @@ class SupervisorSystem(LeafSystem):
         self.timing, self.model = timing, model
         self.home_tip = model.tip_position(np.asarray(home_q, float))
         self.home_tolerance = home_tolerance_m
-        self.DeclareVectorInputPort("tip_estimates", 8)
-        self.DeclareVectorInputPort("external_wrench", 6)
-        self.DeclareVectorInputPort("endoscope_q", 4)
-        self.DeclareAbstractInputPort("instructions", AbstractValue.Make(()))
-        self._uncertainty = self.DeclareVectorInputPort("tip_uncertainty", UNCERTAINTY_SIZE)
+        self._estimates = self.DeclareVectorInputPort("tip_estimates", TIP_ESTIMATES.size)
+        self._wrench = self.DeclareVectorInputPort("external_wrench", WRENCH.size)
+        self._q = self.DeclareVectorInputPort("endoscope_q", 4)
+        self._instructions = self.DeclareAbstractInputPort("instructions",
+                                                           AbstractValue.Make(()))
+        self._uncertainty = self.DeclareVectorInputPort("tip_uncertainty",
+                                                        TIP_UNCERTAINTY.size)
         self._stage = self.DeclareAbstractState(AbstractValue.Make(SupervisorStage(
             Supervisor(config))))
         self._out = self.DeclareAbstractState(AbstractValue.Make(initial_output(config)))
         self.DeclarePeriodicUnrestrictedUpdateEvent(timing.period, timing.supervisor_offset,
                                                     self._step)
         self.DeclareStateOutputPort("supervisor_output", self._out)
-        self._inputs = tuple(self.get_input_port(i) for i in range(self.num_input_ports()))
 
     def stage(self, root_context) -> SupervisorStage:
         """The supervisor's state (transitions, counts, refusals) in the diagram's context."""
@@ -103,7 +103,7 @@ class SupervisorSystem(LeafSystem):
         # `state` starts as a copy of the context's state: change the supervisor in place.
         stage = state.get_mutable_abstract_state(self._stage).get_mutable_value()
         sup = stage.supervisor
-        pending = self._inputs[3].Eval(context) if self._inputs[3].HasValue(
+        pending = self._instructions.Eval(context) if self._instructions.HasValue(
             context) else ()
         while stage.applied < len(pending) and pending[stage.applied].time_s <= t + 1e-9:
             item = pending[stage.applied]
@@ -116,13 +116,13 @@ class SupervisorSystem(LeafSystem):
         observations = {}
         uncertainty = (unpack_uncertainty(self._uncertainty.Eval(context))
                        if self._uncertainty.HasValue(context) else {})
-        for side, (s, age) in unpack_estimates(self._inputs[0].Eval(context)).items():
+        for side, (s, age) in unpack_estimates(self._estimates.Eval(context)).items():
             if age < NEVER:
                 P, accepted = uncertainty.get(side, (None, None))
                 observations[side] = TipObservation(s, age, P, accepted)
-        wrench = np.asarray(self._inputs[1].Eval(context), float)
-        force = float(np.linalg.norm(wrench[3:])) if np.all(np.isfinite(wrench)) else 0.0
-        q = np.asarray(self._inputs[2].Eval(context), float)
+        wrench = np.asarray(self._wrench.Eval(context), float)
+        force = float(np.linalg.norm(wrench[_FORCE])) if np.all(np.isfinite(wrench)) else 0.0
+        q = np.asarray(self._q.Eval(context), float)
         home = bool(np.all(np.isfinite(q)) and np.linalg.norm(
             self.model.tip_position(q) - self.home_tip) < self.home_tolerance)
         out = sup.step(t, observations.get("left"), observations.get("right"), force,

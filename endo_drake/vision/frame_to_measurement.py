@@ -1,4 +1,5 @@
-"""One stereo frame -> the 3D measurement of each instrument's tips, the fast way (seed: Fig. 3).
+"""One stereo frame -> the 3D measurement of each instrument's tips, the fast way (the paper,
+Fig. 3).
 
 The same steps as `pipeline.localize_frame` with a shipped `Segmenter`, but every image stays
 at the localization size until stereo needs full resolution, and only there:

@@ -1,4 +1,4 @@
-"""The paper's tip detection protocol and a distance-based variant (seed: "Validation of
+"""The paper's tip detection protocol and a distance-based variant (the paper, "Validation of
 instrument localization pipeline").
 
 Paper: a 200 x 200 px box around each predicted and true tip at 1080p (the side scales with the

@@ -1,5 +1,5 @@
 """One frame through the vision pipeline: content area -> crop to the localization size ->
-tips from the mask -> tips at full resolution -> stereo disparity -> 3D (seed: Fig. 3).
+tips from the mask -> tips at full resolution -> stereo disparity -> 3D (the paper, Fig. 3).
 
 The segmenter is a later stage: until then the tool mask comes with the frame.
 """

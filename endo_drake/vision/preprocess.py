@@ -1,4 +1,4 @@
-"""Preprocessing for the paper's camera (seed: "Imaging hardware and preprocessing procedure").
+"""Preprocessing for the paper's camera (the paper, "Imaging hardware and preprocessing procedure").
 
 1920x540 framegrabber frames hold the stereo pair row-interleaved (left on even rows, right on
 odd rows): split them, upsample the rows back to 1080, rectify both with a stereo calibration

@@ -1,4 +1,4 @@
-"""Tooltip stereo matching on rectified pairs (seed: "Tooltip stereo matching").
+"""Tooltip stereo matching on rectified pairs (the paper, "Tooltip stereo matching").
 
 A window around the tip in the left image is searched for along the same row of the right
 image, in one direction (the right view sees the point further left: disparity

@@ -1,4 +1,4 @@
-"""Markerless tooltip localization from a tool mask (seed: "Instrument localization pipeline").
+"""Markerless tooltip localization from a tool mask (the paper, "Instrument localization pipeline").
 
 mask -> skeleton (Lee 1994) -> pixel graph -> entry nodes where the tool crosses the content
 border -> prune what no entry reaches -> leaves -> dot-product traversal leaf -> entry, labelling

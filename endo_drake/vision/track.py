@@ -1,5 +1,5 @@
 """The loop's perception on a recorded video: frames -> segmenter -> localizer -> stereo ->
-tip EKF, frame by frame, as `endo-drake track` runs it (seed: Fig. 3, "EKF for tooltip 3D
+tip EKF, frame by frame, as `endo-drake track` runs it (the paper: Fig. 3, "EKF for tooltip 3D
 position reconstruction").
 
 It is the loop's own code, not a second implementation: `FrameToMeasurement` (segmentation

@@ -1,4 +1,4 @@
-"""Training the U-Net (seed: "Instrument segmentation"): SGD with momentum 0.9 or Adam (the
+"""Training the U-Net (the paper, "Instrument segmentation"): SGD with momentum 0.9 or Adam (the
 paper names no optimizer), LR halved every `halve_every` epochs, batch 4, left-right flips,
 optionally online augmentation (`vision.augmentation`: rotation, zoom, photometry), soft IoU
 loss, optionally plus a per-pixel cross-entropy (`ce_weight`), optionally an exponential

@@ -1,4 +1,4 @@
-"""The paper's U-Net for tool-background segmentation and its soft IoU loss (seed: "Instrument
+"""The paper's U-Net for tool-background segmentation and its soft IoU loss (the paper, "Instrument
 segmentation").
 
 Blocks are two Conv3x3 + ReLU + BatchNorm (`block="relu_bn"`, the paper's); the encoder
