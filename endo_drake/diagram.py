@@ -26,6 +26,7 @@ from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
 
 from endo_drake.estimation import TipEKF
 from endo_drake.faults import FaultSchedule
+from endo_drake.loop_options import ORACLES, PLANTS
 from endo_drake.measurement import StageTiming
 from endo_drake.scenario import Scenario
 from endo_drake.signals import CAMERA_TWIST, SERVO_STATUS, TIP_ESTIMATES, WRENCH
@@ -47,8 +48,6 @@ __all__ = ["CONTROLLER_INPUTS", "CONTROLLER_OUTPUTS", "ORACLES", "PLANTS", "Came
            "ClosedLoop", "MakeClosedLoop", "MakeController", "closed_loop_overrides",
            "closed_loop_scenario"]
 
-ORACLES = ("oracle-2d", "oracle-3d")
-PLANTS = ("arm", "ideal")
 #: closed jaws are one tip when their tips are closer than this fraction of the image width
 #: (the detection protocol's distance tolerance)
 MERGE_FRACTION = 0.025
