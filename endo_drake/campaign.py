@@ -104,7 +104,8 @@ def run_one(run: dict, settings: dict) -> dict:
             row.update(crashed=True, error=f"{type(e).__name__}: {e}",
                        traceback=traceback.format_exc(limit=5))
         stage = loop.supervisor().stage(simulator.get_context())
-        row.update(score_run(loop.recorder.log, schedule, loop.scenario,
+        loop.close()
+        row.update(score_run(loop.run_log(simulator.get_context()), schedule, loop.scenario,
                              [(tr.time, tr.cause) for tr in stage.supervisor.transitions]))
     except Exception as e:  # the campaign's own set-up failed: a crash of the run as well
         row.update(crashed=True, error=f"{type(e).__name__}: {e}",

@@ -22,7 +22,11 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import Diagram, DiagramBuilder
-from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
+from pydrake.systems.primitives import (
+    ConstantValueSource,
+    ConstantVectorSource,
+    ZeroOrderHold,
+)
 
 from endo_drake.estimation import TipEKF
 from endo_drake.faults import FaultSchedule
@@ -32,13 +36,14 @@ from endo_drake.scenario import Scenario
 from endo_drake.signals import CAMERA_TWIST, SERVO_STATUS, TIP_ESTIMATES, WRENCH
 from endo_drake.stations.sim import MakeSimStation, rendered_camera_info
 from endo_drake.systems.camera_source import FrameLatency
+from endo_drake.systems.diagnostics import VisionCounts
 from endo_drake.systems.estimator import TipEstimator
 from endo_drake.systems.fault_injection import HandOnScope, ImageFaults, MeasurementFaults
-from endo_drake.systems.localizer import TooltipLocalizer, dropped_frame
+from endo_drake.systems.localizer import TooltipLocalizer, dropped_frame, measure
 from endo_drake.systems.oracle import OracleNoise, OracleTips
 from endo_drake.systems.prefetch import FramePrefetcher
 from endo_drake.systems.recorder import LoopRecorder
-from endo_drake.systems.segmenter import ToolMask, ToolSegmenter
+from endo_drake.systems.segmenter import ToolMask, ToolSegmenter, segment_frame
 from endo_drake.systems.servo import ServoSystem
 from endo_drake.systems.supervisor import SupervisorSystem, TimedInstruction
 
@@ -124,6 +129,14 @@ def _timing(scenario: Scenario) -> StageTiming:
                        scenario.station.time_step_s)
 
 
+def _release_offset(timing: StageTiming) -> float:
+    """When in each period the frame captured at its start is released, `delay` after its
+    image time (after its capture, one step in, when the delay is shorter)."""
+    d = timing.delay_s
+    return timing._offset(d if d > timing.capture_offset + 1e-9
+                          else timing.capture_offset + 0.5 * timing.step_s)
+
+
 def _filter_factory(scenario: Scenario, camera: CameraModel, dt: float) -> Callable[[],
                                                                                      TipEKF]:
     def make() -> TipEKF:
@@ -136,7 +149,7 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
                    camera: CameraModel | None = None,
                    segment: Callable[[np.ndarray], np.ndarray] | None = None,
                    oracle_noise: OracleNoise | None = None, seed: int = 0,
-                   faults: FaultSchedule | None = None) -> Diagram:
+                   faults: FaultSchedule | None = None, prefetch: bool = True) -> Diagram:
     """The controller Diagram (ports: CONTROLLER_INPUTS / CONTROLLER_OUTPUTS; the vision
     variant has no true_tips input, an oracle variant no image inputs).
 
@@ -151,6 +164,9 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
         faults: its measurement faults drop tip measurements before the EKF
             (systems.fault_injection.MeasurementFaults; the tip_measurements output keeps
             them all).
+        prefetch: with a delay, run each frame's vision from its capture on in a worker
+            thread (systems.prefetch; the same results as in line). ClosedLoop.close()
+            stops the worker.
     """
     if oracle not in (None, *ORACLES):
         raise ValueError(f"oracle must be None or one of {', '.join(ORACLES)}, got {oracle!r}")
@@ -179,23 +195,33 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
                 unet, content, StereoIntrinsics(
                     camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline),
                 size=size, window=window)
-        latency = builder.AddNamedSystem("frame_latency", FrameLatency(
-            timing, camera.width, camera.height))
-        segmenter = builder.AddNamedSystem("segmenter", ToolSegmenter(
-            pipeline or segment, camera.height, camera.width))
-        localizer = builder.AddNamedSystem("localizer", TooltipLocalizer(
-            size, window, content, pipeline))
-        if scenario.measurement.delay_s > 0.0:
-            # Each frame's vision starts at its capture, in a worker thread (prefetch.py).
+        model_for_masks = pipeline or segment
+        prefetcher = None
+        if prefetch and scenario.measurement.delay_s > 0.0:
+            # Each frame's vision starts at its capture, in a worker thread (prefetch.py):
+            # the same pure functions the stages run in line.
             def vision(frame):
-                tool_mask = segmenter.compute(frame)
-                return tool_mask, localizer.compute(tool_mask)
-            prefetch = FramePrefetcher(vision, budget_s=scenario.measurement.vision_budget_s,
-                                       overrun=dropped_frame)
-            segmenter.prefetch = localizer.prefetch = prefetch
-            latency.on_capture = prefetch.submit
-        builder.Connect(latency.GetOutputPort("frame"), segmenter.GetInputPort("frame"))
+                tool_mask = segment_frame(model_for_masks, frame, camera.height, camera.width)
+                return tool_mask, measure(tool_mask, size, window, content, pipeline)
+            prefetcher = FramePrefetcher(vision, budget_s=scenario.measurement.vision_budget_s,
+                                         overrun=dropped_frame)
+        latency = builder.AddNamedSystem("frame_latency", FrameLatency(
+            timing, camera.width, camera.height,
+            on_capture=None if prefetcher is None else prefetcher.submit))
+        # The released frame, held from its release to the next one: the segmenter's and
+        # the localizer's outputs (functions of it alone) are computed once a frame.
+        release = builder.AddNamedSystem("released_frame", ZeroOrderHold(
+            timing.period, AbstractValue.Make(None), offset_sec=_release_offset(timing)))
+        segmenter = builder.AddNamedSystem("segmenter", ToolSegmenter(
+            model_for_masks, camera.height, camera.width, prefetch=prefetcher))
+        localizer = builder.AddNamedSystem("localizer", TooltipLocalizer(
+            size, window, content, pipeline, prefetch=prefetcher))
+        counts = builder.AddNamedSystem("vision_counts", VisionCounts(timing))
+        builder.Connect(latency.GetOutputPort("frame"), release.get_input_port())
+        builder.Connect(release.get_output_port(), segmenter.GetInputPort("frame"))
         builder.Connect(segmenter.GetOutputPort("mask"), localizer.GetInputPort("mask"))
+        builder.Connect(localizer.GetOutputPort("tip_measurements"),
+                        counts.GetInputPort("tip_measurements"))
         for name in ("left_image", "right_image", "image_time"):
             builder.ExportInput(latency.GetInputPort(name), name)
         measurements = localizer.GetOutputPort("tip_measurements")
@@ -295,6 +321,43 @@ class ClosedLoop:
     def supervisor(self) -> SupervisorSystem:
         return self.controller.GetSubsystemByName("supervisor")
 
+    def run_log(self, root_context):
+        """The loop recorder's RunLog in a (root) context."""
+        return self.recorder.run_log(root_context)
+
+    def views(self, root_context) -> list:
+        """The view recorder's views in a (root) context (none without one)."""
+        return [] if self.view_recorder is None else self.view_recorder.views(root_context)
+
+    def diagnostics(self, root_context) -> dict[str, dict]:
+        """What the stages counted in a (root) context: the segmenter's and the localizer's
+        statuses (vision), the estimator's, the servo's failures and, with the vision worker,
+        its counts (a resource outside the diagram)."""
+        c = self.controller
+        out = {}
+        if c.HasSubsystemNamed("vision_counts"):
+            out.update(c.GetSubsystemByName("vision_counts").counts(root_context))
+        out["estimator"] = dict(c.GetSubsystemByName("estimator").estimator_state(
+            root_context).counts)
+        out["servo"] = {"failures": c.GetSubsystemByName("servo").failures(root_context)}
+        prefetcher = self.prefetcher()
+        if prefetcher is not None:
+            out["vision_worker"] = dict(prefetcher.counts)
+        return out
+
+    def prefetcher(self):
+        """The vision worker (systems.prefetch.FramePrefetcher), or None."""
+        if not self.controller.HasSubsystemNamed("segmenter"):
+            return None
+        return self.controller.GetSubsystemByName("segmenter").prefetch
+
+    def close(self) -> None:
+        """Stop the vision worker (idempotent; a session recording closes on its own,
+        loop.session.close())."""
+        prefetcher = self.prefetcher()
+        if prefetcher is not None:
+            prefetcher.close()
+
 
 def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | None = None,
                    method: str | None = None, plant: str = "arm",
@@ -303,7 +366,7 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
                    oracle_noise: OracleNoise | None = None, seed: int = 0,
                    log_rate_hz: float = 50.0, meshcat=None, sim_driver: bool = True,
                    lcm=None, record=None, faults: FaultSchedule | None = None,
-                   view: bool = False) -> ClosedLoop:
+                   view: bool = False, prefetch: bool = True) -> ClosedLoop:
     """Station + controller + recorder (+ a MeshcatVisualizer when `meshcat` is given).
 
     Args:
@@ -359,7 +422,7 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
         station = builder.AddNamedSystem("station", MakeSimStation(scenario))
     controller = builder.AddNamedSystem("controller", MakeController(
         scenario, oracle, method, camera=camera, segment=segment, oracle_noise=oracle_noise,
-        seed=seed, faults=faults))
+        seed=seed, faults=faults, prefetch=prefetch))
     timing = _timing(scenario)
     recorder = builder.AddNamedSystem("recorder", LoopRecorder(
         log_rate_hz, timing.period, timing.capture_offset, scenario.supervisor_config(),

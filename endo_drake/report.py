@@ -28,8 +28,8 @@ from endo_drake.supervision import (
 )
 from endo_drake.vision.metrics import DetectionCounts, count_tips
 
-__all__ = ["MeasurementRecord", "RunLog", "Sample", "belief_report", "compute_report",
-           "corrections", "false_corrections", "zone_presence"]
+__all__ = ["LogChain", "MeasurementRecord", "RunLog", "Sample", "belief_report",
+           "compute_report", "corrections", "false_corrections", "zone_presence"]
 
 #: an estimate with an age at or above this (s) was never measured (systems.estimator.NEVER)
 _NEVER_S = 1.0e8
@@ -83,6 +83,42 @@ class RunLog:
     truth_at_capture: dict[float, list] = dataclasses.field(default_factory=dict)
     points_at_capture: dict[float, dict[str, np.ndarray]] = dataclasses.field(
         default_factory=dict)
+
+
+class LogChain:
+    """An append-only log as an immutable chain: `appended(item)` gives a new chain that
+    shares this one. A recorder keeps its chains in the Context's abstract state: Drake
+    copies that state on every update and on a context's Clone, and an immutable chain is
+    copied in O(1) (deepcopy returns it) while two clones still log apart."""
+
+    __slots__ = ("_item", "_length", "_previous")
+
+    def __init__(self, item: object = None, previous: LogChain | None = None,
+                 length: int = 0) -> None:
+        """An empty log (LogChain()); `appended` makes the others."""
+        self._item, self._previous, self._length = item, previous, length
+
+    def appended(self, item: object) -> LogChain:
+        """This log with `item` at its end."""
+        return LogChain(item, self if self._length else None, self._length + 1)
+
+    def __len__(self) -> int:
+        return self._length
+
+    def items(self) -> list:
+        """The items, oldest first."""
+        out, node = [], self
+        while node is not None and node._length:
+            out.append(node._item)
+            node = node._previous
+        out.reverse()
+        return out
+
+    def __deepcopy__(self, memo) -> LogChain:
+        return self  # immutable (its items are never changed once logged)
+
+    def __copy__(self) -> LogChain:
+        return self
 
 
 def tracked_truth(sample: Sample) -> np.ndarray | None:

@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import sys
 import time
 from collections.abc import Sequence
@@ -23,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from endo_drake.diagram import ORACLES, MakeClosedLoop
+from endo_drake.diagram import ClosedLoop, MakeClosedLoop
+from endo_drake.loop_options import LoopOptions
 from endo_drake.report import (
     MEASUREMENT_COLUMNS,
     belief_report,
@@ -38,8 +38,9 @@ from endo_drake.systems.supervisor import TimedInstruction
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PAPER", "RCM_BOUND_M", "TRAINER_WALLS", "replay_session", "see_through_walls",
-           "simulate", "write_plots"]
+__all__ = ["PAPER", "RCM_BOUND_M", "TRAINER_WALLS", "LoopRun", "advance_run", "build_run",
+           "replay_session", "run_report", "see_through_walls", "simulate", "write_plots",
+           "write_run"]
 
 #: the maximum RCM deviation the simulated station guarantees (the scene's bound)
 RCM_BOUND_M = 0.001
@@ -88,6 +89,8 @@ def _advance(simulator, loop, duration: float, progress: bool, chunk_s: float = 
             if chunk_walls is not None:
                 chunk_walls.append(time.perf_counter() - started)
             bar.show(t, loop.supervisor().stage(context).supervisor.mode.value)
+        # the events at the end time (the recorders' last samples among them)
+        simulator.AdvancePendingEvents()
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted at %.2f s sim time: reporting what ran", context.get_time())
@@ -96,139 +99,179 @@ def _advance(simulator, loop, duration: float, progress: bool, chunk_s: float = 
     return wall, interrupted
 
 
-def simulate(scenario: Scenario, duration: float, out_dir: str | Path | None = None,
-             seed: int | None = None, oracle: str | None = None, method: str | None = None,
-             instructions: Sequence[TimedInstruction] = (), progress: bool = True,
-             replay: bool = True, plots: bool = True, segment=None,
-             plant: str = "arm", chunk_s: float = 0.5, hardware: bool = False,
-             sim_driver: bool = True, record: str | Path | None = None,
-             chunk_walls: list[float] | None = None) -> dict:
-    """Run the closed loop for `duration` s and return the report (also written to out_dir).
+@dataclasses.dataclass
+class LoopRun:
+    """A closed loop built for a run (`build_run`) and, once `advance_run` ran it, its
+    simulator, wall time (s) and whether Ctrl-C stopped it."""
 
-    Args:
-        seed: the surgeon's plan and the oracle's noise (None: the scenario's surgeon.seed;
-            given, it replaces surgeon.seed for this run).
-        oracle: None (full vision), "oracle-2d" or "oracle-3d".
-        method: servo law (default: the scenario's).
-        instructions: more instructions (the first, at 0 s, tracks the scenario's target).
-        replay: record the run in Meshcat and save replay.html.
-        segment: bgr -> mask, or a Segmenter (e.g. Segmenter.load(other weights)), instead
-            of the shipped segmenter.
-        plant: "arm" (MultibodyPlant arm) or "ideal" (ideal RCM plant; oracle only, no
-            replay).
-        hardware: run through the hardware station (scenario.hardware): with the simulated
-            robot driver on the same LCM (sim_driver=True; an oracle reads its truth), or in
-            real time against the robot's driver (sim_driver=False: full vision, and no
-            ground truth to score the localization against).
-        record: a folder to record the hardware session in (stations.session).
-        chunk_walls: gets the wall time of each chunk_s of simulated time (the bench).
-    Ctrl-C stops the run early; the report then covers what ran.
-    """
+    loop: ClosedLoop
+    options: LoopOptions
+    simulator: object
+    meshcat: object | None = None
+    visualizer: object | None = None
+    wall_s: float = 0.0
+    interrupted: bool = False
+
+    @property
+    def context(self):
+        return self.simulator.get_context()
+
+
+def build_run(scenario: Scenario, options: LoopOptions,
+              instructions: Sequence[TimedInstruction] = (), segment=None,
+              out_dir: str | Path | None = None) -> LoopRun:
+    """The closed loop of a run and its simulator, initialized: the scenario's target tracked
+    from 0 s, then `instructions`; Meshcat recording when options.replay with an output
+    folder on the arm; the view recorder when options.plots with an output folder."""
     from pydrake.systems.analysis import Simulator
 
-    if not (math.isfinite(duration) and duration > 0.0):
-        raise ValueError(f"duration must be > 0 s, got {duration}")
-    if oracle not in (None, *ORACLES):
-        raise ValueError(f"oracle must be one of {', '.join(ORACLES)} or None, got {oracle!r}")
-    if seed is not None:
-        scenario = dataclasses.replace(scenario, surgeon=dataclasses.replace(scenario.surgeon,
-                                                                             seed=seed))
-    seed = scenario.surgeon.seed
+    if options.seed is not None:
+        scenario = dataclasses.replace(scenario, surgeon=dataclasses.replace(
+            scenario.surgeon, seed=options.seed))
     config = scenario.supervisor_config()
     script = [TimedInstruction(0.0, TrackTool(config.target)), *instructions]
     meshcat = visualizer = None
-    if replay and out_dir is not None and plant == "arm":
+    if options.replay and out_dir is not None and options.plant == "arm":
         from pydrake.geometry import Meshcat, MeshcatParams
         meshcat = Meshcat(MeshcatParams(host="localhost"))
-    loop = MakeClosedLoop(scenario, oracle=oracle, method=method, instructions=script,
-                          segment=segment, seed=seed, meshcat=meshcat, plant=plant,
-                          hardware=hardware, sim_driver=sim_driver, record=record,
-                          view=plots and out_dir is not None)
+    loop = MakeClosedLoop(scenario, oracle=options.oracle, method=options.method,
+                          instructions=script, segment=segment, seed=scenario.surgeon.seed,
+                          meshcat=meshcat, plant=options.plant, hardware=options.hardware,
+                          sim_driver=options.sim_driver, record=options.record,
+                          view=options.plots and out_dir is not None)
     if meshcat is not None:
         from pydrake.geometry import MeshcatVisualizer
         visualizer = next(s for s in loop.diagram.GetSystems()
                           if isinstance(s, MeshcatVisualizer))
         visualizer.StartRecording(False)
     simulator = Simulator(loop.diagram)
-    if hardware and not sim_driver:
+    if options.hardware and not options.sim_driver:
         simulator.set_target_realtime_rate(1.0)  # the robot lives in real time
     simulator.Initialize()
-    context = simulator.get_context()
-    wall, interrupted = _advance(simulator, loop, duration, progress, chunk_s, chunk_walls)
+    return LoopRun(loop, options, simulator, meshcat, visualizer)
 
+
+def advance_run(run: LoopRun, chunk_walls: list[float] | None = None) -> LoopRun:
+    """Run it for options.duration_s (the progress bar; Ctrl-C stops it early). The vision
+    worker runs on: loop.close() stops it once the run is reported."""
+    o = run.options
+    run.wall_s, run.interrupted = _advance(run.simulator, run.loop, o.duration_s, o.progress,
+                                           o.chunk_s, chunk_walls)
+    return run
+
+
+def run_report(run: LoopRun) -> dict:
+    """The report of a run that ran (the contract keys of the module docstring)."""
+    loop, context, o = run.loop, run.context, run.options
+    scenario = loop.scenario
+    config = scenario.supervisor_config()
     sim_time = context.get_time()
     stage = loop.supervisor().stage(context)
-    report = compute_report(loop.recorder.log, config, scenario.servo.tip_speed_limit_m_per_s,
+    run_log = loop.run_log(context)
+    report = compute_report(run_log, config, scenario.servo.tip_speed_limit_m_per_s,
                             RCM_BOUND_M)
-    counts = {}
-    for name in ("segmenter", "localizer", "estimator"):
-        if loop.controller.HasSubsystemNamed(name):
-            sub = loop.controller.GetSubsystemByName(name)
-            if name == "estimator":
-                counts[name] = dict(sub.estimator_state(context).counts)
-            else:
-                counts[name] = dict(sub.counts)
-            if name == "segmenter" and sub.prefetch is not None:
-                counts["vision_worker"] = dict(sub.prefetch.counts)
     camera = loop.camera
     report.update(belief_report(
-        loop.recorder.log, config,
+        run_log, config,
         [(tr.time, tr.cause) for tr in stage.supervisor.transitions],
         None if camera is None else (camera.fx, camera.fy, camera.cx, camera.cy),
         baseline_m=None if camera is None else camera.baseline))
     report.update({
-        "real_time_factor": sim_time / wall if wall > 0 else float("inf"),
-        "wall_time_s": wall,
+        "real_time_factor": sim_time / run.wall_s if run.wall_s > 0 else float("inf"),
+        "wall_time_s": run.wall_s,
         "sim_time_s": sim_time,
-        "interrupted": interrupted,
+        "interrupted": run.interrupted,
         "mode_changes": [{"t": tr.time, "from": tr.previous.value, "to": tr.mode.value,
                           "cause": tr.cause} for tr in stage.supervisor.transitions],
         "instructions_refused": [{"t": t_, "why": why} for t_, why in stage.refused],
         "zone_c_held_back": dict(stage.supervisor.zone_c_held_back),
-        "degraded": counts,
-        "loop": {"oracle": oracle or "vision", "method": method or scenario.servo.method,
-                 "plant": plant, "station": "hardware+sim-driver" if hardware else "sim",
+        "degraded": loop.diagnostics(context),
+        "loop": {"oracle": o.oracle or "vision", "method": o.method or scenario.servo.method,
+                 "plant": o.plant, "station": "hardware+sim-driver" if o.hardware else "sim",
                  "measurement_rate_hz": scenario.measurement.rate_hz,
                  "delay_s": scenario.measurement.delay_s,
                  "station_overrides": loop.overrides or {}},
         # the scenario the loop ran: the given one with the loop's station_overrides
-        "scenario": json.loads(json.dumps(dataclasses.asdict(loop.scenario), default=str)),
-        "seed": seed,
+        "scenario": json.loads(json.dumps(dataclasses.asdict(scenario), default=str)),
+        "seed": scenario.surgeon.seed,
         "paper": PAPER,
     })
-    if hardware:
+    if o.hardware:
         from endo_drake.stations.hardware import link_report
         report["link"] = link_report(loop, context)
-    if loop.session is not None:
-        report["session"] = {"folder": str(record), **loop.session.close()}
-    if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
-        (out / "summary.txt").write_text(summary(report) + "\n")
-        if camera is not None:
-            _write_measurements(out / "measurements.csv", loop.recorder.log, camera)
-        try:  # the report is written: a second Ctrl-C skips only the pictures
-            if plots:
-                write_plots(loop.recorder.log, config, scenario, report, out)
-            if loop.view_recorder is not None and camera is not None:
-                from endo_drake.loop_view import write_view_video
-                write_view_video(loop.view_recorder.views, loop.recorder.log, config,
-                                 (camera.fx, camera.fy, camera.cx, camera.cy), out / "view",
-                                 scenario.measurement.rate_hz, scenario.estimation.max_gap_s)
-            if visualizer is not None:
-                _add_tip_markers(visualizer, loop, scenario)
-                see_through_walls(meshcat)
-                # the replay opens on the arm and the trainer (world frame, m)
-                meshcat.SetCameraPose(np.array([0.35, -0.75, 0.75]),
+    return report
+
+
+def write_run(run: LoopRun, report: dict, out_dir: str | Path) -> Path:
+    """Write a run's folder: report.json, summary.txt, measurements.csv, the plots, the view
+    video, replay.html and index.html (a second Ctrl-C skips only the pictures)."""
+    loop, context, o = run.loop, run.context, run.options
+    scenario, camera = loop.scenario, loop.camera
+    config = scenario.supervisor_config()
+    run_log = loop.run_log(context)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
+    (out / "summary.txt").write_text(summary(report) + "\n")
+    if camera is not None:
+        _write_measurements(out / "measurements.csv", run_log, camera)
+    try:  # the report is written: a second Ctrl-C skips only the pictures
+        if o.plots:
+            write_plots(run_log, config, scenario, report, out)
+        if loop.view_recorder is not None and camera is not None:
+            from endo_drake.loop_view import write_view_video
+            write_view_video(loop.views(context), run_log, config,
+                             (camera.fx, camera.fy, camera.cx, camera.cy), out / "view",
+                             scenario.measurement.rate_hz, scenario.estimation.max_gap_s)
+        if run.visualizer is not None:
+            _add_tip_markers(run.visualizer, loop, scenario, run_log)
+            see_through_walls(run.meshcat)
+            # the replay opens on the arm and the trainer (world frame, m)
+            run.meshcat.SetCameraPose(np.array([0.35, -0.75, 0.75]),
                                       np.array([-0.1, 0.0, 0.15]))
-                visualizer.PublishRecording()
-                (out / "replay.html").write_text(meshcat.StaticHtml())
-        except KeyboardInterrupt:
-            log.warning("interrupted again: plots and replay skipped; the report is in %s",
-                        out)
-        from endo_drake.run_page import write_run_page
-        write_run_page(out, report, summary(report))
+            run.visualizer.PublishRecording()
+            (out / "replay.html").write_text(run.meshcat.StaticHtml())
+    except KeyboardInterrupt:
+        log.warning("interrupted again: plots and replay skipped; the report is in %s", out)
+    from endo_drake.run_page import write_run_page
+    write_run_page(out, report, summary(report))
+    return out
+
+
+def simulate(scenario: Scenario, duration: float | LoopOptions,
+             out_dir: str | Path | None = None, *,
+             instructions: Sequence[TimedInstruction] = (), segment=None,
+             chunk_walls: list[float] | None = None, **options) -> dict:
+    """Run the closed loop and return its report (also written to out_dir): build_run,
+    advance_run, run_report, write_run.
+
+    Args:
+        duration: the run's LoopOptions, or its duration (s) with the other options as
+            keywords (`seed`, `oracle`, `method`, `plant`, `hardware`, `sim_driver`,
+            `record`, `replay`, `plots`, `progress`, `chunk_s`: loop_options.LoopOptions).
+        instructions: more instructions (the first, at 0 s, tracks the scenario's target).
+        segment: bgr -> mask, or a Segmenter (e.g. Segmenter.load(other weights)), instead
+            of the shipped segmenter.
+        chunk_walls: gets the wall time of each chunk_s of simulated time (the bench).
+    Ctrl-C stops the run early; the report then covers what ran.
+    """
+    if isinstance(duration, LoopOptions):
+        if options:
+            raise TypeError(f"simulate: give the options in the LoopOptions or as keywords, "
+                            f"not both ({', '.join(options)})")
+        opts = duration
+    else:
+        opts = LoopOptions(duration, **options)
+    run = build_run(scenario, opts, instructions, segment, out_dir)
+    try:
+        advance_run(run, chunk_walls)
+        report = run_report(run)
+    finally:
+        run.loop.close()  # the vision worker
+    if run.loop.session is not None:
+        report["session"] = {"folder": str(opts.record), **run.loop.session.close()}
+    if out_dir is not None:
+        write_run(run, report, out_dir)
     return report
 
 
@@ -330,7 +373,7 @@ def see_through_walls(meshcat, opacity: float = WALL_OPACITY) -> list[str]:
     return [p for p in paths if meshcat.HasPath(p)]
 
 
-def _add_tip_markers(visualizer, loop, scenario: Scenario) -> None:
+def _add_tip_markers(visualizer, loop, scenario: Scenario, run_log) -> None:
     """The EKF's tip estimates as spheres in the replay (green: right, blue: left) and the
     camera's view as a frustum (yellow, to z*)."""
     from pydrake.geometry import Rgba, Sphere
@@ -352,7 +395,7 @@ def _add_tip_markers(visualizer, loop, scenario: Scenario) -> None:
     starts = np.array([np.zeros(3)] * 4 + corners).T
     ends = np.array(corners + corners[1:] + corners[:1]).T
     mc.SetLineSegments("estimates/camera_view", starts, ends, 2.0, Rgba(1.0, 0.8, 0.1, 1.0))
-    for sample in loop.recorder.log.samples[::2]:
+    for sample in run_log.samples[::2]:
         X_WC = X_WI @ model.camera_pose(sample.q)
         frame = int(round(sample.t * fps))
         animation.SetTransform(frame, "/drake/estimates/camera_view", RigidTransform(X_WC))

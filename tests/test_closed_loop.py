@@ -59,8 +59,8 @@ def _run(scenario, duration, **kw):
     return loop, sim.get_context()
 
 
-def _zones(loop, scenario):
-    return zones(loop.recorder.log.samples, scenario.supervisor_config())
+def _zones(loop, ctx, scenario):
+    return zones(loop.run_log(ctx).samples, scenario.supervisor_config())
 
 
 @pytest.mark.parametrize("plant", ["ideal", "arm"])
@@ -68,11 +68,11 @@ def test_the_endoscope_recentres_a_tip_placed_in_zone_c(plant):
     scenario = load_scenario("default", overrides=TOOL_IN_C)
     loop, ctx = _run(scenario, 6.0 if plant == "arm" else 10.0, oracle="oracle-3d",
                      plant=plant, instructions=TRACK_RIGHT)
-    image, _ = _zones(loop, scenario)
+    image, _ = _zones(loop, ctx, scenario)
     assert image[0] is Zone.C and image[-1] is Zone.A
     modes = [(tr.previous, tr.mode) for tr in loop.supervisor().stage(ctx).supervisor.transitions]
     assert (Mode.TRACKING, Mode.HOLDING) in modes
-    report = compute_report(loop.recorder.log, scenario.supervisor_config(), 0.02, RCM_BOUND_M)
+    report = compute_report(loop.run_log(ctx), scenario.supervisor_config(), 0.02, RCM_BOUND_M)
     assert len(report["correction_times_s"]["image"]) == 1
     assert 0.5 < report["correction_times_s"]["image"][0] < 5.0
     assert report["max_tip_speed_m_s"] <= 0.02 * 1.05
@@ -86,9 +86,9 @@ def test_safety_invariants_in_randomized_runs(seed):
     scenario = load_scenario("default", overrides={
         "station.initial_q": q0, "surgeon.seed": seed,
         "surgeon.fast_move_probability": 0.5, "servo.gain_per_s": float(rng.uniform(0.5, 3))})
-    loop, _ = _run(scenario, 40.0, oracle="oracle-2d", plant="ideal",
-                   instructions=TRACK_RIGHT, seed=seed)
-    log = loop.recorder.log
+    loop, ctx = _run(scenario, 40.0, oracle="oracle-2d", plant="ideal",
+                     instructions=TRACK_RIGHT, seed=seed)
+    log = loop.run_log(ctx)
     speeds = [np.linalg.norm(b.tip_I - a.tip_I) / (b.t - a.t)
               for a, b in zip(log.samples, log.samples[1:], strict=False)]
     assert max(speeds) <= 0.02 * (1 + 1e-6)
@@ -99,8 +99,8 @@ def test_safety_invariants_in_randomized_runs(seed):
 
 def test_rcm_holds_with_the_arm():
     scenario = load_scenario("default", overrides=TOOL_IN_C)
-    loop, _ = _run(scenario, 3.0, oracle="oracle-3d", instructions=TRACK_RIGHT)
-    rcm = max(s.rcm_deviation for s in loop.recorder.log.samples)
+    loop, ctx = _run(scenario, 3.0, oracle="oracle-3d", instructions=TRACK_RIGHT)
+    rcm = max(s.rcm_deviation for s in loop.run_log(ctx).samples)
     assert rcm < RCM_BOUND_M
 
 
@@ -110,9 +110,9 @@ def test_lost_instrument_holds_then_comanipulation_after_10_s():
         "surgeon.enabled": False, "station.initial_q": [0.0, 0.6, 0.08, 0.0]})
     loop, ctx = _run(scenario, 12.0, oracle="oracle-2d", plant="ideal",
                      instructions=TRACK_RIGHT)
-    image, _ = _zones(loop, scenario)
+    image, _ = _zones(loop, ctx, scenario)
     assert all(z is None for z in image)  # never in view
-    log = loop.recorder.log.samples
+    log = loop.run_log(ctx).samples
     assert all(np.allclose(s.command, 0.0) for s in log)  # the scope holds
     moved = max(np.linalg.norm(s.tip_I - log[0].tip_I) for s in log)
     assert moved < 1e-6
@@ -125,10 +125,10 @@ def test_lost_instrument_holds_then_comanipulation_after_10_s():
 def test_stop_halts_the_command_within_one_control_period():
     scenario = load_scenario("default", overrides=TOOL_IN_C)
     stop_at = 1.0
-    loop, _ = _run(scenario, 2.5, oracle="oracle-3d", plant="ideal",
-                   instructions=[*TRACK_RIGHT, TimedInstruction(stop_at, "stop tracking")])
+    loop, ctx = _run(scenario, 2.5, oracle="oracle-3d", plant="ideal",
+                     instructions=[*TRACK_RIGHT, TimedInstruction(stop_at, "stop tracking")])
     period = StageTiming(scenario.measurement.rate_hz, scenario.measurement.delay_s).period
-    samples = loop.recorder.log.samples
+    samples = loop.run_log(ctx).samples
     before = [s for s in samples if 0.5 < s.t < stop_at]
     assert any(np.linalg.norm(s.command) > 1e-3 for s in before)  # it was moving
     after = [s for s in samples if s.t >= stop_at + period + 0.01]
@@ -149,12 +149,12 @@ def test_full_vision_loop_survives_failing_and_corrupt_frames():
         # A crude tool mask: the instruments are grey (low saturation) and bright.
         hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
         return (hsv[..., 1] < 40) & (hsv[..., 2] > 60)
-    loop, _ = _run(scenario, 1.6, segment=flaky_segmenter, instructions=TRACK_RIGHT)
-    seg = loop.controller.GetSubsystemByName("segmenter")
-    assert seg.counts["segmenter failed"] >= 3 and seg.counts["segmented"] >= 3
-    statuses = {m.status.split(":")[0] for m in loop.recorder.log.measurements}
+    loop, ctx = _run(scenario, 1.6, segment=flaky_segmenter, instructions=TRACK_RIGHT)
+    seg = loop.diagnostics(ctx)["segmenter"]
+    assert seg["segmenter failed"] >= 3 and seg["segmented"] >= 3
+    statuses = {m.status.split(":")[0] for m in loop.run_log(ctx).measurements}
     assert "segmenter failed" in statuses
-    assert all(np.all(np.isfinite(s.command)) for s in loop.recorder.log.samples)
+    assert all(np.all(np.isfinite(s.command)) for s in loop.run_log(ctx).samples)
 
 
 def test_a_frame_whose_vision_overruns_its_budget_is_dropped_and_the_loop_goes_on():
@@ -172,12 +172,12 @@ def test_a_frame_whose_vision_overruns_its_budget_is_dropped_and_the_loop_goes_o
             time.sleep(1.5)
         hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
         return (hsv[..., 1] < 40) & (hsv[..., 2] > 60)
-    loop, _ = _run(scenario, 1.6, segment=slow_once, instructions=TRACK_RIGHT)
-    statuses = [m.status.split(":")[0] for m in loop.recorder.log.measurements]
+    loop, ctx = _run(scenario, 1.6, segment=slow_once, instructions=TRACK_RIGHT)
+    statuses = [m.status.split(":")[0] for m in loop.run_log(ctx).measurements]
     assert statuses.count("vision over budget") >= 1
     assert statuses[-1] != "vision over budget" and len(statuses) >= 8
-    assert loop.controller.GetSubsystemByName("localizer").counts["over budget"] >= 1
-    assert all(np.all(np.isfinite(s.command)) for s in loop.recorder.log.samples)
+    assert loop.diagnostics(ctx)["localizer"]["over budget"] >= 1
+    assert all(np.all(np.isfinite(s.command)) for s in loop.run_log(ctx).samples)
 
 
 def test_prefetched_vision_measures_what_the_stages_measure_in_line():
@@ -187,18 +187,15 @@ def test_prefetched_vision_measures_what_the_stages_measure_in_line():
     scenario = load_scenario("default")
     runs = []
     for prefetch in (True, False):
-        loop = MakeClosedLoop(scenario, instructions=TRACK_RIGHT)
-        seg = loop.controller.GetSubsystemByName("segmenter")
-        latency = loop.controller.GetSubsystemByName("frame_latency")
-        assert seg.prefetch is not None and latency.on_capture is not None
-        if not prefetch:
-            seg.prefetch = loop.controller.GetSubsystemByName("localizer").prefetch = None
-            latency.on_capture = None
-        Simulator(loop.diagram).AdvanceTo(1.5)
-        runs.append(loop.recorder.log.measurements)
+        loop = MakeClosedLoop(scenario, instructions=TRACK_RIGHT, prefetch=prefetch)
+        assert (loop.prefetcher() is not None) == prefetch
+        simulator = Simulator(loop.diagram)
+        simulator.AdvanceTo(1.5)
+        runs.append(loop.run_log(simulator.get_context()).measurements)
         if prefetch:
-            counts = seg.prefetch.counts
+            counts = loop.diagnostics(simulator.get_context())["vision_worker"]
             assert counts["computed in line"] == 0 and counts["submitted"] >= 10
+        loop.close()
     with_prefetch, in_line = runs
     assert len(with_prefetch) == len(in_line) >= 8
     assert any(m.tips for m in in_line)
@@ -290,6 +287,36 @@ def test_a_vision_run_writes_the_view_video_and_its_page(tmp_path):
         frames += 1
     assert 10 <= frames <= 14  # a frame per capture: 9 per second
     assert 'src="view.webm"' in (tmp_path / "index.html").read_text()
+
+
+@pytest.mark.parametrize("oracle", ["oracle-2d", None])
+def test_a_context_cloned_mid_run_runs_on_by_itself_to_the_same_report(oracle):
+    """Everything the loop counts and logs is Context state: a context cloned mid-run and
+    advanced beside the original gives the same log, report, counts and mode changes."""
+    scenario = load_scenario("default", overrides=TOOL_IN_C)
+
+    def dark_pixels(bgr):
+        return bgr.max(axis=2) < 25
+    kw = ({"oracle": oracle, "plant": "ideal"} if oracle else
+          {"segment": dark_pixels, "prefetch": False})
+    loop = MakeClosedLoop(scenario, instructions=TRACK_RIGHT, **kw)
+    split, end = (2.0, 4.0) if oracle else (0.8, 1.6)
+    simulator = Simulator(loop.diagram)
+    simulator.AdvanceTo(split)
+    twin = Simulator(loop.diagram, simulator.get_context().Clone())
+    simulator.AdvanceTo(end)
+    twin.AdvanceTo(end)
+    contexts = (simulator.get_context(), twin.get_context())
+    config = scenario.supervisor_config()
+    logs = [loop.run_log(c) for c in contexts]
+    assert len(logs[0].samples) == len(logs[1].samples) == round(end * 50) + 1 - 1
+    reports = [compute_report(log, config, 0.02, RCM_BOUND_M) for log in logs]
+    assert reports[0] == reports[1]
+    assert loop.diagnostics(contexts[0]) == loop.diagnostics(contexts[1])
+    assert loop.diagnostics(contexts[0])["estimator"]["frames"] >= 5
+    modes = [[(tr.time, tr.mode) for tr in loop.supervisor().stage(c).supervisor.transitions]
+             for c in contexts]
+    assert modes[0] == modes[1] and modes[0]
 
 
 def test_ctrl_c_stops_cleanly_and_still_reports(tmp_path):

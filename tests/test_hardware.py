@@ -1,6 +1,7 @@
 """The hardware station: messages, port parity with the simulation, the loop over memq://
 against the simulated driver, the link's safety reactions, the capture path, record/replay."""
 
+import dataclasses
 import json
 import sys
 
@@ -24,6 +25,7 @@ from endo_drake.stations.hardware import (
     SIM_ONLY_PORTS,
     LinkState,
     MakeHardwareStation,
+    link_report,
 )
 from endo_drake.stations.link import (
     COMMAND_FIELDS,
@@ -311,6 +313,37 @@ def test_stale_and_lost_status_hold_then_comanipulation():
     assert fake.last_command().mode == StationMode.TRACK
 
 
+def test_the_link_logs_each_change_of_state_once(caplog):
+    """The receiver logs each change of the link's state from its update, the state before
+    kept in its Context (the link_status port's Calc is pure): once a change, and the state
+    it keeps is the port's at every age of the status."""
+    scenario = load_scenario("default", overrides=NO_CAMERAS)
+    fake = _FakeDriver(scenario)
+    with caplog.at_level("INFO", logger="endo_drake.stations.hardware"):
+        fake.run(0.02)
+        fake.run(0.3, status_every=0.002)
+        for _ in range(3):
+            fake.link()  # (evaluating the port logs nothing)
+        fake.run(0.36)
+        fake.run(0.9)
+        fake.run(1.0, status_every=0.002)
+    changes = [r.getMessage().split(": ", 1)[1] for r in caplog.records
+               if r.getMessage().startswith("robot link at")]
+    assert [c.split()[-1] for c in changes] == ["(comanipulation)", "ok", "holding",
+                                                "comanipulation", "(comanipulation)", "ok"]
+    receiver = fake.station.GetSubsystemByName("status_receiver")
+    received = receiver.GetMyContextFromRoot(fake.ctx).get_abstract_state(0).get_value()
+    states = set()
+    for now in np.arange(0.9, 1.8, 0.0005):
+        state = receiver._link(received, now).state
+        assert receiver._link_state(received, now) is state
+        states.add(state)
+    assert states == {LinkState.SYNC, LinkState.OK, LinkState.STALE, LinkState.LOST}
+    never = dataclasses.replace(received, status=None)
+    assert receiver._link_state(never, 1.0) is receiver._link(never, 1.0).state \
+        is LinkState.NEVER
+
+
 def test_malformed_and_out_of_order_status_are_rejected_and_counted():
     scenario = load_scenario("default", overrides=NO_CAMERAS)
     fake = _FakeDriver(scenario)
@@ -485,7 +518,7 @@ def test_closed_loop_over_lcm_follows_the_simulated_path():
     paths = {}
     for hardware in (False, True):
         loop, ctx = _loop(scenario, 4.0, oracle="oracle-3d", hardware=hardware)
-        paths[hardware] = np.array([s.tip_I for s in loop.recorder.log.samples])
+        paths[hardware] = np.array([s.tip_I for s in loop.run_log(ctx).samples])
     sim, lcm = paths[False], paths[True]
     assert len(sim) == len(lcm)
     assert np.linalg.norm(sim[-1] - sim[0]) > 0.01  # the scope moved > 1 cm
@@ -494,6 +527,40 @@ def test_closed_loop_over_lcm_follows_the_simulated_path():
     link = loop.station.GetOutputPort("link_status").Eval(
         loop.station.GetMyContextFromRoot(ctx))
     assert link.ok and link.rejected == {}
+
+
+def test_a_context_cloned_mid_run_counts_the_link_as_the_original():
+    """The link's counts (messages, latencies, clamps) are the Context's state: a context of
+    the hardware loop cloned at 1 s and advanced to 2 s gives the original's counts at 2 s,
+    and the clone's own stay those of 1 s while the original runs on. (The messages on the
+    wire are the LCM's, not the Context's: the test gives the clone those in flight at 1 s.)"""
+    from pydrake.systems.analysis import InitializeParams
+    scenario = load_scenario("default", overrides={**TOOL_IN_C, **NO_CAMERAS})
+    lcm = DrakeLcm("memq://")
+    loop = MakeClosedLoop(scenario, instructions=TRACK_RIGHT, oracle="oracle-3d",
+                          hardware=True, lcm=lcm)
+    queues = [loop.station.GetSubsystemByName("status_receiver").queue,
+              loop.driver.GetSubsystemByName("command_receiver").queue]
+    sim = Simulator(loop.diagram)
+    sim.AdvanceTo(1.001)  # between two steps: what was sent is in the receivers' queues
+    in_flight = [list(queue.items) for queue in queues]
+    clone = sim.get_context().Clone()
+    at_clone = link_report(loop, clone)
+    sim.AdvanceTo(2.0)
+    original = link_report(loop, sim.get_context())
+    assert link_report(loop, clone) == at_clone  # nothing shared with the original
+    assert original["status_accepted"] > at_clone["status_accepted"] > 400
+    lcm.HandleSubscriptions(0)  # the original's last messages off the wire ...
+    for queue, items in zip(queues, in_flight, strict=True):
+        queue.items.clear()  # ... and the clone's in flight instead
+        queue.items.extend(items)
+    again = Simulator(loop.diagram, clone)
+    again.Initialize(InitializeParams(suppress_initialization_events=True))
+    again.AdvanceTo(2.0)
+    assert link_report(loop, clone) == original
+    tip = [loop.station.GetOutputPort("tip_pose").Eval(loop.station.GetMyContextFromRoot(c))
+           .translation() for c in (sim.get_context(), clone)]
+    np.testing.assert_array_equal(tip[0], tip[1])
 
 
 @pytest.fixture(scope="module")
@@ -513,14 +580,14 @@ def test_full_vision_loop_over_lcm_behaves_like_the_simulation(recorded):
     in a frame), so compare behaviour: the same re-centring, in about the same time."""
     scenario, runs, _ = recorded
     config = scenario.supervisor_config()
-    reports = {hw: compute_report(loop.recorder.log, config, 0.02, RCM_BOUND_M)
-               for hw, (loop, _) in runs.items()}
+    reports = {hw: compute_report(loop.run_log(ctx), config, 0.02, RCM_BOUND_M)
+               for hw, (loop, ctx) in runs.items()}
     sim, lcm = reports[False], reports[True]
     assert len(sim["correction_times_s"]["image"]) == len(lcm["correction_times_s"]["image"]) == 1
     assert abs(sim["correction_times_s"]["image"][0]
                - lcm["correction_times_s"]["image"][0]) < 0.5
-    for loop, _ in runs.values():
-        assert loop.recorder.log.samples[-1].mode == "holding"
+    for loop, ctx in runs.values():
+        assert loop.run_log(ctx).samples[-1].mode == "holding"
     assert abs(sim["zone_presence"]["image"]["A"] - lcm["zone_presence"]["image"]["A"]) < 0.1
     assert lcm["max_tip_speed_m_s"] <= 0.02 * 1.05 and lcm["safety_violations"] == 0
     loop, ctx = runs[True]

@@ -169,7 +169,7 @@ def test_a_reference_left_outside_the_workspace_comes_back_at_the_limits():
     positions = []
     for k in range(1, 1501):
         sim.AdvanceTo(k * T)
-        positions.append(ctx.get_discrete_state_vector().value()[:3].copy())
+        positions.append(ctx.get_discrete_state(0).value()[:3].copy())
     steps = np.linalg.norm(np.diff(np.array(positions), axis=0), axis=1) / T
     assert steps.max() <= v_max * (1 + 1e-9)
     # inside, a little past the border (it brakes at a_max once in), and still
@@ -209,7 +209,7 @@ def test_reference_limits_speed_and_acceleration_and_stops_at_the_workspace():
         if np.linalg.norm(p_new) > 0.1:  # the workspace's deepest insertion
             p_new = p_new / np.linalg.norm(p_new) * 0.1
             v_new = (p_new - p) / T
-        x = ctx.get_discrete_state_vector().value()
+        x = ctx.get_discrete_state(0).value()
         np.testing.assert_allclose(REFERENCE.get(x, "p_I"), p_new, atol=1e-12)
         np.testing.assert_allclose(REFERENCE.get(x, "a_I"), (v_new - v) / T, atol=1e-9)
         p, v, roll = p_new, v_new, roll + 0.1 * T
@@ -217,4 +217,4 @@ def test_reference_limits_speed_and_acceleration_and_stops_at_the_workspace():
     assert np.linalg.norm(p) == pytest.approx(0.1)  # reached the border and stays on it
     ref.GetInputPort("tip_velocity_command").FixValue(ctx, [np.nan, 0.0, 0.0])
     sim.AdvanceTo(sim.get_context().get_time() + 10 * T)
-    assert ref.bad_commands == 10
+    assert ref.bad_commands(ctx) == 10

@@ -10,6 +10,7 @@ from pydrake.systems.framework import DiagramBuilder
 from endo_drake.measurement import DelayLine, StageTiming, TipMeasurements, tool_tip
 from endo_drake.stations.camera import TrueTip
 from endo_drake.systems.camera_source import FrameLatency, FrameSource, StereoFrame, open_frames
+from endo_drake.systems.diagnostics import count_status
 from endo_drake.systems.localizer import measure
 from endo_drake.systems.oracle import OracleNoise, oracle_measurements
 from endo_drake.systems.segmenter import ToolMask, ToolSegmenter, check_frame
@@ -107,7 +108,8 @@ def test_frame_source_through_latency(frames):
     assert frame.left.shape == (40, 32, 3) and frame.right is not None
     assert int(frame.left.mean()) == 70  # the second image (30 + 40)
     sim.AdvanceTo(1.0)
-    assert source.finished and source.frames_read == 3
+    source_context = source.GetMyContextFromRoot(sim.get_context())
+    assert source.finished(source_context) and source.frames_read(source_context) == 3
 
 
 def _frame(h=40, w=64, value=100):
@@ -120,13 +122,21 @@ def test_bad_frames_and_segmenter_failures_are_statuses():
     assert "expected (40, 64, 3)" in check_frame(_frame(30, 64), 40, 64)
     assert "all black" in check_frame(_frame(value=0), 40, 64)
 
+    calls = []
+
     def broken(bgr):
+        calls.append(1)
         raise RuntimeError("CUDA out of memory")
     seg = ToolSegmenter(broken, 40, 64)
     out = seg.mask(_frame())
     assert out.mask is None and out.status.startswith("segmenter failed: RuntimeError")
-    assert seg.counts["segmenter failed"] == 1
-    assert seg.mask(_frame()) is out  # memoized by frame
+    assert count_status(out.status) == ("segmenter failed", None)  # what VisionCounts counts
+    # computed once a frame: the output depends on its input alone (Drake's cache)
+    context = seg.CreateDefaultContext()
+    seg.GetInputPort("frame").FixValue(context, _frame())
+    first = seg.GetOutputPort("mask").Eval(context)
+    context.SetTime(3.0)
+    assert seg.GetOutputPort("mask").Eval(context) is first and len(calls) == 2
     m = measure(out)
     assert m.tools == () and m.frame == 7 and m.status.startswith("segmenter failed")
     nothing = measure(ToolMask(_frame(), np.zeros((40, 64), bool), "ok"))

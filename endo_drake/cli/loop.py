@@ -17,6 +17,7 @@ from endo_drake.cli.common import (
     scenario_from_args,
 )
 from endo_drake.faults import FAULTS
+from endo_drake.loop_options import LoopOptions
 from endo_drake.servo import METHODS
 
 
@@ -60,9 +61,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.weights is not None:
         from endo_drake.vision.segmentation import Segmenter
         segment = Segmenter.load(args.weights)
-    report = simulate(scenario, args.duration, args.out, seed=seed, oracle=oracle,
-                      method=args.method, instructions=args.instruct,
-                      progress=not args.quiet, replay=not args.no_replay, plant=args.plant,
+    options = LoopOptions(args.duration, oracle=oracle, method=args.method, plant=args.plant,
+                          seed=seed, replay=not args.no_replay, progress=not args.quiet)
+    report = simulate(scenario, options, args.out, instructions=args.instruct,
                       segment=segment)
     print(summary(report))
     out = Path(args.out)
@@ -125,10 +126,11 @@ def _cmd_hardware(args: argparse.Namespace) -> int:
         raise ValueError("--oracle needs --sim-driver (its ground truth feeds the oracle)")
     duration = args.duration if args.duration is not None else 60.0
     seed = _seed(args)
-    report = simulate(scenario, duration, args.out, seed=seed, method=args.method,
-                      oracle=oracle,
-                      progress=not args.quiet, replay=args.sim_driver and not args.no_replay,
-                      hardware=True, sim_driver=args.sim_driver, record=args.record)
+    options = LoopOptions(duration, oracle=oracle, method=args.method, seed=seed,
+                          hardware=True, sim_driver=args.sim_driver, record=args.record,
+                          replay=args.sim_driver and not args.no_replay,
+                          progress=not args.quiet)
+    report = simulate(scenario, options, args.out)
     print(summary(report))
     print(_link_line(report["link"]))
     if args.record:

@@ -184,7 +184,9 @@ class TipReference(LeafSystem):
     Output: reference (signals.REFERENCE, 11) = [p_ref_I (3), v_ref_I (3), a_ref_I (3),
     roll_ref, mode], from state. The velocity is limited to v_max and changes by at most
     a_max (m/s^2), so the soft fixture can follow it without overshooting the speed limit;
-    with a `workspace` the reference stops at its border.
+    with a `workspace` the reference stops at its border. A command that is not finite (or
+    a mode that is none) holds the reference (tracks); their count is in the Context's
+    state: bad_commands(context).
     """
 
     #: the size of the reference (signals.REFERENCE)
@@ -205,19 +207,23 @@ class TipReference(LeafSystem):
         x0 = REFERENCE.pack(p_I=initial_tip_I, v_I=np.zeros(3), a_I=np.zeros(3),
                             roll=initial_roll, mode=float(StationMode.TRACK))
         self._state = self.DeclareDiscreteState(x0)
+        self._bad = self.DeclareDiscreteState(1)  # the bad commands so far
         self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
         self.DeclareStateOutputPort("reference", self._state)
         self.period = period
-        self.bad_commands = 0
 
-    def _mode(self, context) -> StationMode:
+    def bad_commands(self, context) -> int:
+        """The updates whose command was not finite or whose mode was none (each held)."""
+        return int(context.get_discrete_state(self._bad).get_value()[0])
+
+    def _mode(self, context) -> StationMode | None:
+        """The commanded mode; None: not a mode (a bad command, tracked)."""
         value = float(self._mode_command.Eval(context)[0])
         mode = _MODES.get(value)  # 0.0, 1.0 or 2.0 (hash(1.0) == hash(1))
         if mode is not None:
             return mode
         if not math.isfinite(value) or round(value) not in (0, 1, 2):
-            self.bad_commands += 1
-            return StationMode.TRACK
+            return None
         return _MODES[round(value)]
 
     def _limited(self, ox: float, oy: float, oz: float, vx: float, vy: float, vz: float
@@ -242,6 +248,9 @@ class TipReference(LeafSystem):
     def _update(self, context, discrete_state) -> None:
         x = context.get_discrete_state(self._state).get_value()
         mode = self._mode(context)
+        bad = mode is None
+        if bad:
+            mode = StationMode.TRACK
         p, v_old, roll = x[_P], x[_V], float(x[_ROLL])
         if mode is StationMode.COMANIPULATION:
             X_IT: RigidTransform = self._tip_pose.Eval(context)
@@ -256,7 +265,11 @@ class TipReference(LeafSystem):
             p = p + v * self.period
             roll += float(np.clip(self.home_roll - roll, -0.5 * self.period, 0.5 * self.period))
         else:
-            discrete_state.set_value(self._state, self._track(context, x))
+            x_new, held = self._tracked(context, x)
+            discrete_state.set_value(self._state, x_new)
+            if bad or held:
+                discrete_state.set_value(self._bad, [
+                    context.get_discrete_state(self._bad).get_value()[0] + bad + held])
             return
         x_new = np.empty(REFERENCE.size)
         x_new[_P], x_new[_V], x_new[_A] = p, v, (v - v_old) / self.period
@@ -266,12 +279,16 @@ class TipReference(LeafSystem):
     def _track(self, context, x: np.ndarray) -> list[float]:
         """The next state in mode TRACK, in plain floats (the 500 Hz path: few numpy calls),
         in REFERENCE's order."""
+        return self._tracked(context, x)[0]
+
+    def _tracked(self, context, x: np.ndarray) -> tuple[list[float], bool]:
+        """_track's state, and whether the command was bad (not finite: held)."""
         px, py, pz, ox, oy, oz = x[_P_V].tolist()
         roll = float(x[_ROLL])
         vx, vy, vz = self._velocity_command.Eval(context).tolist()
         w = float(self._roll_rate_command.Eval(context)[0])
-        if not (math.isfinite(vx + vy + vz) and math.isfinite(w)):
-            self.bad_commands += 1  # hold on a bad command
+        held = not (math.isfinite(vx + vy + vz) and math.isfinite(w))
+        if held:  # hold on a bad command
             vx = vy = vz = w = 0.0
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = \
             self._tip_pose.Eval(context).rotation().matrix().tolist()
@@ -296,7 +313,7 @@ class TipReference(LeafSystem):
                 qx, qy, qz = px + vx * T, py + vy * T, pz + vz * T
         # p_I, v_I, a_I, roll, mode (REFERENCE)
         return [qx, qy, qz, vx, vy, vz, (vx - ox) / T, (vy - oy) / T, (vz - oz) / T,
-                roll + w * T, float(StationMode.TRACK)]
+                roll + w * T, float(StationMode.TRACK)], held
 
 
 class FixtureController(LeafSystem):
@@ -337,8 +354,11 @@ class FixtureController(LeafSystem):
                                if stiffness_input else None)
         self.DeclareVectorOutputPort("arm_torque", self.n, self._torque)
         self.DeclareVectorOutputPort("rcm_deviation", 1, self._rcm_deviation)
-        self._stiffness_key: tuple | None = None
-        self._stiffness_value: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros((0, 0)))
+        # the tasks' stiffnesses of the gains (fixed), comanipulation and track; a commanded
+        # tip stiffness other than the gains' makes its own (_stiffness)
+        self._comanipulation_stiffness = self._stiffnesses([gains.Kr, gains.Kr])
+        self._track_stiffness = self._stiffnesses([gains.Kr, gains.Kr, gains.Kt, gains.Kt,
+                                                   gains.Kt, gains.Kroll])
 
     def _shaft_point(self, X_WT: RigidTransform) -> np.ndarray:
         """The shaft's point closest to the incision, in {t} (on its z axis)."""
@@ -351,15 +371,25 @@ class FixtureController(LeafSystem):
         p_TQ = self._shaft_point(X_WT)
         output.SetAtIndex(0, float(np.linalg.norm(X_WT @ p_TQ - self.kin.p_WInc)))
 
+    @staticmethod
+    def _stiffnesses(values: list[float]) -> tuple[np.ndarray, np.ndarray]:
+        """Stiffnesses as a vector and a diagonal matrix, both read-only (shared)."""
+        stiffness = np.array(values, float)
+        K = np.diag(stiffness)
+        stiffness.setflags(write=False)
+        K.setflags(write=False)
+        return stiffness, K
+
     def _stiffness(self, track: bool, Kt: float) -> tuple[np.ndarray, np.ndarray]:
-        """The tasks' stiffnesses (N/m, N m/rad) as a vector and a diagonal matrix (kept for
-        the last tip stiffness)."""
-        key = (track, Kt)
-        if key != self._stiffness_key:
-            g = self.gains
-            stiffness = np.array([g.Kr, g.Kr, Kt, Kt, Kt, g.Kroll] if track else [g.Kr, g.Kr])
-            self._stiffness_key, self._stiffness_value = key, (stiffness, np.diag(stiffness))
-        return self._stiffness_value
+        """The tasks' stiffnesses (N/m, N m/rad) as a vector and a diagonal matrix, for the
+        tip stiffness Kt (N/m)."""
+        if not track:
+            return self._comanipulation_stiffness
+        if Kt == self.gains.Kt:
+            return self._track_stiffness
+        K = self._track_stiffness[1].copy()  # (4x faster than np.diag of a new vector)
+        K[2, 2] = K[3, 3] = K[4, 4] = Kt
+        return K.diagonal(), K
 
     def _torque(self, context, output: BasicVector) -> None:
         """Task-space impedance: tasks = tip position (3), shaft across the incision (2),

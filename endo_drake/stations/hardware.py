@@ -24,6 +24,7 @@ import collections
 import dataclasses
 import enum
 import logging
+import typing
 
 import numpy as np
 from drake import lcmt_drake_signal, lcmt_image_array
@@ -58,8 +59,8 @@ from endo_drake.stations.sim import rendered_camera_info, tip_reference
 from endo_drake.supervision import StationMode
 
 __all__ = ["HARDWARE_ONLY_PORTS", "SIM_ONLY_PORTS", "CommandSender", "ImageReceiver",
-           "LinkGate", "LinkState", "LinkStatus", "MakeHardwareStation", "StatusReceiver",
-           "endoscope_outputs", "link_report", "make_lcm"]
+           "LinkGate", "LinkState", "LinkStatus", "MakeHardwareStation", "Samples",
+           "StatusReceiver", "endoscope_outputs", "link_report", "make_lcm"]
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +117,51 @@ class LinkStatus:
         return self
 
 
+class Samples(typing.NamedTuple):
+    """An append-only sequence of floats as an immutable value, for a list that grows every
+    step in abstract state (the link's latencies): appending copies at most SAMPLES_CHUNK
+    values (the full chunks before are shared by every later version), and a copy (Drake's,
+    of the state on every update and of a cloned Context) is the value itself."""
+
+    chunk: tuple = ()  # the newest values, in order (at most SAMPLES_CHUNK)
+    rest: Samples | None = None  # the older ones (full chunks)
+    n: int = 0  # how many in all
+
+    def appended(self, value: float) -> Samples:
+        """These samples and then `value`."""
+        if len(self.chunk) < SAMPLES_CHUNK:
+            return _new_tuple(Samples, (self.chunk + (value,), self.rest, self.n + 1))
+        return _new_tuple(Samples, ((value,), self, self.n + 1))
+
+    def values(self) -> list[float]:
+        """All of them, oldest first."""
+        chunks, cell = [], self
+        while cell is not None:
+            chunks.append(cell.chunk)
+            cell = cell.rest
+        return [value for chunk in reversed(chunks) for value in chunk]
+
+    def __deepcopy__(self, memo) -> Samples:
+        return self  # immutable
+
+    # (compared by value, without recursing down the chain as a tuple would)
+    def __eq__(self, other) -> bool:
+        return self is other or (isinstance(other, Samples) and self.n == other.n
+                                 and self.values() == other.values())
+
+    def __ne__(self, other) -> bool:
+        return not self == other
+
+    def __hash__(self) -> int:
+        return hash(tuple(self.values()))
+
+
+#: the values in a Samples' newest chunk at most
+SAMPLES_CHUNK = 64
+_new_tuple = tuple.__new__
+_NO_SAMPLES = Samples()
+
+
 class _Queue:
     """The raw messages of one LCM channel, in arrival order, until drained (the handler runs
     inside DrakeLcm.HandleSubscriptions, which the diagram's LcmInterfaceSystem calls)."""
@@ -157,6 +203,9 @@ class _Received:
     outputs: dict | None = None  # endoscope_outputs of `status`
     pending: tuple = ()  # out-of-order statuses of a clock that may have restarted
     resyncs: int = 0  # times the driver's clock was followed back (link.screen_messages)
+    latencies: Samples = _NO_SAMPLES  # (station time - driver time) of each accepted status
+    logged: tuple = ()  # ((reason, station time it was last logged), ...)
+    link_state: LinkState = LinkState.NEVER  # the link's state at the last update (logged)
 
     def __deepcopy__(self, memo) -> _Received:
         return self
@@ -168,6 +217,8 @@ class StatusReceiver(LeafSystem):
     and never passed on. Before the first valid status the ports show `initial` (the
     scenario's start pose) and link_status says "never"; after a gap (and at start-up) it
     says "sync" for a few steps, while the reference takes the tip's pose, then "ok".
+    Everything it counts, and the link's state it logs the changes of, is in its Context's
+    state (updated every `period`): latencies(context), link(context).
 
     Outputs: tip_pose, camera_pose (abstract X_IT, X_IC), endoscope_q (4), camera_twist
     (signals.CAMERA_TWIST), rcm_deviation (1), arm_state (signals.ARM_STATE), external_wrench
@@ -183,8 +234,6 @@ class StatusReceiver(LeafSystem):
         self.timeout_s, self.comanipulation_after_s = timeout_s, comanipulation_after_s
         #: after a gap, the reference follows the tip for this long before tracking resumes
         self.resync_s = 2.5 * period
-        #: (station time - driver time) of each accepted status, s
-        self.latencies: list[float] = []
         self._state = self.DeclareAbstractState(AbstractValue.Make(
             _Received(None, -np.inf, 0, (), "")))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._receive)
@@ -207,8 +256,6 @@ class StatusReceiver(LeafSystem):
             "link_status", lambda: AbstractValue.Make(self._link(None, 0.0)),
             lambda context, output: output.set_value(self.link(context)),
             prerequisites_of_calc={self.time_ticket(), *state})
-        self._last_state = LinkState.NEVER
-        self._logged: dict[str, float] = {}  # reason -> station time it was last logged
 
     def _status(self, context) -> RobotStatus:
         received = context.get_abstract_state(self._state).get_value()
@@ -228,42 +275,74 @@ class StatusReceiver(LeafSystem):
         output.SetFromVector(received.status.wrench_I if received.status
                              else np.zeros(WRENCH.size))
 
+    def latencies(self, context) -> list[float]:
+        """(station time of use - driver time of the sample) of each accepted status, s,
+        in order."""
+        return context.get_abstract_state(self._state).get_value().latencies.values()
+
     def _receive(self, context, state) -> None:
         old = context.get_abstract_state(self._state).get_value()
         status, received_at, up_since = old.status, old.received_at, old.up_since
-        accepted, rejected, last_error = old.accepted, dict(old.rejected), old.last_error
+        accepted, rejected, last_error = old.accepted, old.rejected, old.last_error
+        logged_at = old.logged
         now = context.get_time()
         good, errors, pending = screen_messages(
             self.queue.drain(), lambda raw: decode_status(raw, self.max_tip_distance),
             status.time if status is not None else -np.inf, old.last_raw, "status",
             old.pending, last=status, follows=status_follows)
-        for error in errors:
-            rejected[error.reason] = rejected.get(error.reason, 0) + 1
-            # at most one line a second per reason (a flood must not slow the station)
-            if now - self._logged.get(error.reason, -np.inf) >= 1.0:
-                self._logged[error.reason] = now
-                log.warning("rejected robot status at %.3f s: %s (%d %s so far)", now, error,
-                            rejected[error.reason], error.reason)
-            last_error = str(error)
+        if errors:
+            counts = dict(rejected)
+            logged = dict(logged_at)  # reason -> station time it was last logged
+            for error in errors:
+                counts[error.reason] = counts.get(error.reason, 0) + 1
+                # at most one line a second per reason (a flood must not slow the station)
+                if now - logged.get(error.reason, -np.inf) >= 1.0:
+                    logged[error.reason] = now
+                    log.warning("rejected robot status at %.3f s: %s (%d %s so far)", now,
+                                error, counts[error.reason], error.reason)
+                last_error = str(error)
+            rejected = tuple(sorted(counts.items()))
+            logged_at = tuple(sorted(logged.items()))
         resyncs = old.resyncs
         if good and status is not None and good[0][1].time <= status.time:
             resyncs += 1
             log.warning("robot status at %.3f s: the driver's clock went back from %.6f to "
                         "%.6f s (a restart?); following it", now, status.time,
                         good[0][1].time)
-        last_raw = old.last_raw
+        last_raw, latencies = old.last_raw, old.latencies
         for raw, new in good:
             if status is None or now - received_at > self.timeout_s:
                 up_since = now  # the link comes (back) up
             status, received_at, last_raw = new, now, raw
             accepted += 1
-            self.latencies.append(now - new.time)
-        state.get_mutable_abstract_state(self._state).set_value(_Received(
-            status, received_at, accepted, tuple(sorted(rejected.items())), last_error,
-            last_raw, up_since,
-            endoscope_outputs(status, self.X_TC) if good else old.outputs, pending, resyncs))
+            latencies = latencies.appended(now - new.time)
+        received = _Received(
+            status, received_at, accepted, rejected, last_error, last_raw, up_since,
+            endoscope_outputs(status, self.X_TC) if good else old.outputs, pending, resyncs,
+            latencies, logged_at, old.link_state)
+        link_state = self._link_state(received, now)
+        if link_state is not old.link_state:  # log each change of the link's state
+            quiet = link_state in (LinkState.OK, LinkState.SYNC)
+            (log.info if quiet else log.warning)("robot link at %.3f s: %s", now,
+                                                 self._link(received, now).reason)
+            received = dataclasses.replace(received, link_state=link_state)
+        state.get_mutable_abstract_state(self._state).set_value(received)
+
+    def _link_state(self, received: _Received | None, now: float) -> LinkState:
+        """_link(received, now).state, without the rest (the update's, every step)."""
+        if received is None or received.status is None:
+            return LinkState.NEVER
+        age = now - received.received_at
+        if age > self.comanipulation_after_s:
+            return LinkState.LOST
+        if age > self.timeout_s:
+            return LinkState.STALE
+        if now - received.up_since < self.resync_s:
+            return LinkState.SYNC
+        return LinkState.OK
 
     def _link(self, received: _Received | None, now: float) -> LinkStatus:
+        # (the tests of _link_state, inline: the link_status port's every step)
         if received is None or received.status is None:
             rejected = dict(received.rejected) if received else {}
             why = "no valid robot status yet" + (f" (last rejected: {received.last_error})"
@@ -287,15 +366,10 @@ class StatusReceiver(LeafSystem):
                           dict(received.rejected))
 
     def link(self, context) -> LinkStatus:
-        """The link's state at the context's time (also logs each change of state)."""
-        status = self._link(context.get_abstract_state(self._state).get_value(),
-                            context.get_time())
-        if status.state is not self._last_state:
-            quiet = status.state in (LinkState.OK, LinkState.SYNC)
-            (log.info if quiet else log.warning)("robot link at %.3f s: %s",
-                                                 context.get_time(), status.reason)
-            self._last_state = status.state
-        return status
+        """The link's state at the context's time (the receiver logs each change of it when
+        its state is updated)."""
+        return self._link(context.get_abstract_state(self._state).get_value(),
+                          context.get_time())
 
 
 class LinkGate(LeafSystem):
@@ -416,6 +490,8 @@ class _Frame:
     time: float
     left: ImageRgba8U
     right: ImageRgba8U
+    frames: int = 0  # frames received
+    rejected: tuple = ()  # ((reason, count), ...) of the messages refused, first seen first
 
     def __deepcopy__(self, memo) -> _Frame:
         return self  # never written to after it is made
@@ -424,13 +500,12 @@ class _Frame:
 class ImageReceiver(LeafSystem):
     """ENDOSCOPE_IMAGES (the LcmSubscriberSystem's latest lcmt_image_array) -> left_image,
     right_image (ImageRgba8U, width x height) and image_time (the capture time). A message
-    that does not decode, or has another size, is counted and the last good frame stays."""
+    that does not decode, or has another size, is counted and the last good frame stays
+    (the counts are in its state: frames(context), rejected(context))."""
 
     def __init__(self, width: int, height: int, period: float) -> None:
         super().__init__()
         self.width, self.height = width, height
-        self.rejected: dict[str, int] = {}
-        self.frames = 0
         self._message = self.DeclareAbstractInputPort("lcmt_image_array",
                                                       AbstractValue.Make(lcmt_image_array()))
         blank = ImageRgba8U(width, height)
@@ -449,10 +524,18 @@ class ImageReceiver(LeafSystem):
                 0, context.get_abstract_state(self._state).get_value().time),
             prerequisites_of_calc=ticket)
 
+    def frames(self, context) -> int:
+        """The frames received."""
+        return context.get_abstract_state(self._state).get_value().frames
+
+    def rejected(self, context) -> dict:
+        """The messages refused, by reason."""
+        return dict(context.get_abstract_state(self._state).get_value().rejected)
+
     def _update(self, context, state) -> None:
         msg = self._message.Eval(context)
-        t_old = context.get_abstract_state(self._state).get_value().time
-        if msg.num_images == 0 or msg.header.utime * 1e-6 <= t_old:
+        old = context.get_abstract_state(self._state).get_value()
+        if msg.num_images == 0 or msg.header.utime * 1e-6 <= old.time:
             return  # nothing new
         try:
             t, left, right = decode_images(msg, rgb=True)
@@ -460,8 +543,11 @@ class ImageReceiver(LeafSystem):
                 raise MessageError("layout", f"images: {left.shape[1]}x{left.shape[0]}, the "
                                              f"station expects {self.width}x{self.height}")
         except MessageError as error:
-            self.rejected[error.reason] = self.rejected.get(error.reason, 0) + 1
+            rejected = dict(old.rejected)
+            rejected[error.reason] = rejected.get(error.reason, 0) + 1
             log.warning("rejected camera frame at %.3f s: %s", context.get_time(), error)
+            state.get_mutable_abstract_state(self._state).set_value(dataclasses.replace(
+                old, rejected=tuple(rejected.items())))  # (in the order first seen)
             return
         images = []
         for rgb in (left, right):
@@ -469,8 +555,8 @@ class ImageReceiver(LeafSystem):
             image.mutable_data[..., :3] = rgb
             image.mutable_data[..., 3] = 255
             images.append(image)
-        self.frames += 1
-        state.get_mutable_abstract_state(self._state).set_value(_Frame(t, *images))
+        state.get_mutable_abstract_state(self._state).set_value(
+            _Frame(t, *images, old.frames + 1, old.rejected))
 
 
 def _stats_ms(values) -> dict:
@@ -489,20 +575,24 @@ def link_report(loop, root_context) -> dict:
     station = loop.station
     receiver = station.GetSubsystemByName("status_receiver")
     sender = station.GetSubsystemByName("command_sender")
-    link = receiver.link(receiver.GetMyContextFromRoot(root_context))
+    receiver_context = receiver.GetMyContextFromRoot(root_context)
+    link = receiver.link(receiver_context)
     report = {"state": link.state.value, "reason": link.reason,
               "status_accepted": link.accepted, "status_rejected": link.rejected,
               "commands_clamped": sender.clamped(sender.GetMyContextFromRoot(root_context)),
-              "status_latency": _stats_ms(receiver.latencies)}
+              "status_latency": _stats_ms(receiver.latencies(receiver_context))}
     if station.HasSubsystemNamed("image_receiver"):
         images = station.GetSubsystemByName("image_receiver")
-        report.update(frames_received=images.frames, frames_rejected=dict(images.rejected))
+        images_context = images.GetMyContextFromRoot(root_context)
+        report.update(frames_received=images.frames(images_context),
+                      frames_rejected=images.rejected(images_context))
     if loop.driver is not None:
         commands = loop.driver.GetSubsystemByName("command_receiver")
-        counts = commands.counts(commands.GetMyContextFromRoot(root_context))
+        commands_context = commands.GetMyContextFromRoot(root_context)
+        counts = commands.counts(commands_context)
         report.update(commands_accepted=counts["accepted"],
                       commands_rejected=counts["rejected"],
-                      command_latency=_stats_ms(commands.latencies))
+                      command_latency=_stats_ms(commands.latencies(commands_context)))
     return report
 
 

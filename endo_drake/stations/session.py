@@ -64,10 +64,37 @@ def read_frame_times(video: str | Path) -> list[float] | None:
     return times
 
 
+class _CameraFiles:
+    """The camera's files of a session: camera/NNNNNN.png and camera.times.csv."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        (folder / VIDEO_NAME).mkdir(exist_ok=True)
+        self._times = (folder / TIMES_NAME).open("w", buffering=1)  # line by line
+        self._times.write("frame,time_s\n")
+        self.frames = 0  # frames written
+
+    def write(self, index: int, bgr: np.ndarray, time: float) -> None:
+        path = self.folder / VIDEO_NAME / f"{index:06d}.png"
+        tmp = path.with_suffix(".tmp.png")
+        cv2.imwrite(str(tmp), np.ascontiguousarray(bgr),
+                    [cv2.IMWRITE_PNG_COMPRESSION, 1])  # fast, still lossless
+        os.replace(tmp, path)  # whole, or not there
+        self._times.write(f"{index},{time:.6f}\n")
+        self.frames += 1
+
+    def close(self) -> None:
+        self._times.close()
+
+
 class SessionRecorder(LeafSystem):
     """Records a session into `folder` (module docstring): the LCM messages of `channels`
     from `lcm` and, with a camera size (width, height), the station's camera (inputs
-    left_image, right_image, image_time). Call close() at the end (it writes session.json)."""
+    left_image, right_image, image_time). Call close() at the end (it writes session.json).
+
+    The files are written by a periodic publish event; which frame is new and its number
+    are the Context's state ([frames recorded, the last frame's time], advanced by an
+    update event at the same times from the same values): frames(context)."""
 
     def __init__(self, lcm: DrakeLcm, channels: list[str], folder: str | Path,
                  camera: tuple[int, int] | None = None, period: float = 0.002,
@@ -81,17 +108,17 @@ class SessionRecorder(LeafSystem):
         for channel in self.channels:
             lcm.Subscribe(channel, lambda data, channel=channel: self._queue.append((channel,
                                                                                      data)))
-        self.camera, self.frames, self._last_time = camera, 0, -np.inf
-        self._times = None
+        self.camera = camera
+        self._camera_files = None
         if camera is not None:
             width, height = camera
-            (self.folder / VIDEO_NAME).mkdir(exist_ok=True)
-            self._times = (self.folder / TIMES_NAME).open("w", buffering=1)  # line by line
-            self._times.write("frame,time_s\n")
+            self._camera_files = _CameraFiles(self.folder)
             for side in ("left", "right"):
                 self.DeclareAbstractInputPort(f"{side}_image",
                                               AbstractValue.Make(ImageRgba8U(width, height)))
             self.DeclareVectorInputPort("image_time", 1)
+            self._frames = self.DeclareDiscreteState([0.0, -np.inf])  # frames, last time
+            self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._advance)
         self.closed = False
         self._write_info(complete=False)
         self.DeclarePeriodicPublishEvent(period, 0.0, self._record)
@@ -99,9 +126,39 @@ class SessionRecorder(LeafSystem):
     def _files(self) -> list[str]:
         return [LOG_NAME] + ([VIDEO_NAME, TIMES_NAME] if self.camera is not None else [])
 
+    def frames(self, context) -> int:
+        """The camera frames recorded."""
+        if self.camera is None:
+            return 0
+        return int(context.get_discrete_state(self._frames).get_value()[0])
+
+    def _new_frame(self, context) -> tuple[float, list[np.ndarray] | None] | None:
+        """The camera's frame if the recorder has not had it (by its time; None: it has):
+        its time and its left and right images (RGB; None: not of the camera's size)."""
+        last_time = context.get_discrete_state(self._frames).get_value()[1]
+        frame_time = float(self.GetInputPort("image_time").Eval(context)[0])
+        if not (np.isfinite(frame_time) and frame_time > last_time):
+            return None
+        width, height = self.camera
+        left = np.asarray(self.GetInputPort("left_image").Eval(context).data)[..., :3]
+        right = np.asarray(self.GetInputPort("right_image").Eval(context).data)[..., :3]
+        if left.shape[:2] != (height, width) or right.shape != left.shape:
+            return frame_time, None
+        return frame_time, [left, right]
+
+    def _advance(self, context, state) -> None:
+        """The state after this step's recording (_record's, at the same time)."""
+        new = self._new_frame(context)
+        if new is not None:
+            frame_time, images = new
+            frames = context.get_discrete_state(self._frames).get_value()[0]
+            state.get_mutable_discrete_state(self._frames).SetFromVector(
+                [frames + (images is not None), frame_time])
+
     def _write_info(self, complete: bool) -> dict:
+        frames = self._camera_files.frames if self._camera_files is not None else 0
         info = {"scenario": self.name, "channels": self.channels, "events": self.log.events,
-                "frames": self.frames, "image_size": list(self.camera or []),
+                "frames": frames, "image_size": list(self.camera or []),
                 "files": self._files(), "complete": complete}
         tmp = self.folder / "session.json.tmp"
         tmp.write_text(json.dumps(info, indent=1) + "\n")
@@ -119,21 +176,11 @@ class SessionRecorder(LeafSystem):
         self._queue.clear()
         if self.camera is None:
             return
-        frame_time = float(self.GetInputPort("image_time").Eval(context)[0])
-        if np.isfinite(frame_time) and frame_time > self._last_time:
-            width, height = self.camera
-            left = np.asarray(self.GetInputPort("left_image").Eval(context).data)[..., :3]
-            right = np.asarray(self.GetInputPort("right_image").Eval(context).data)[..., :3]
-            if left.shape[:2] == (height, width) and right.shape == left.shape:
-                pair = np.concatenate([left, right], axis=1)[..., ::-1]  # RGB -> BGR
-                path = self.folder / VIDEO_NAME / f"{self.frames:06d}.png"
-                tmp = path.with_suffix(".tmp.png")
-                cv2.imwrite(str(tmp), np.ascontiguousarray(pair),
-                            [cv2.IMWRITE_PNG_COMPRESSION, 1])  # fast, still lossless
-                os.replace(tmp, path)  # whole, or not there
-                self._times.write(f"{self.frames},{frame_time:.6f}\n")
-                self.frames += 1
-            self._last_time = frame_time
+        new = self._new_frame(context)
+        if new is not None and new[1] is not None:
+            frame_time, images = new
+            pair = np.concatenate(images, axis=1)[..., ::-1]  # RGB -> BGR
+            self._camera_files.write(self.frames(context), pair, frame_time)
 
     def close(self) -> dict:
         """Finish the files; returns what session.json says (again: nothing more)."""
@@ -141,8 +188,8 @@ class SessionRecorder(LeafSystem):
             return json.loads((self.folder / "session.json").read_text())
         self.closed = True
         self.log.close()
-        if self._times is not None:
-            self._times.close()
+        if self._camera_files is not None:
+            self._camera_files.close()
         return self._write_info(complete=True)
 
 
@@ -180,7 +227,9 @@ class LogPlayback(LeafSystem):
 
     The recorder logs a message at the station step that took it, one step (`period`) after
     the driver published it; playback publishes one step early, so that the station takes
-    each message at the step it took it in the recording."""
+    each message at the step it took it in the recording. How far it has published is the
+    Context's state (advanced by an update event at the publishing times): published(context).
+    """
 
     def __init__(self, log: str | Path, channels: list[str], lcm: DrakeLcm,
                  period: float) -> None:
@@ -189,15 +238,29 @@ class LogPlayback(LeafSystem):
         self.events = [(t - period, c, d) for t, c, d in LcmLogReader(log)
                        if c in set(channels)]
         self._times = [t for t, _, _ in self.events]
-        self.published = 0
+        self._published = self.DeclareDiscreteState(1)  # the events published
         self.DeclarePeriodicPublishEvent(period, 0.0, self._publish)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._advance)
 
     @property
     def end_time(self) -> float:
         return self._times[-1] if self._times else 0.0
 
+    def published(self, context) -> int:
+        """The events published."""
+        return int(context.get_discrete_state(self._published).get_value()[0])
+
+    def _due(self, context) -> int:
+        """The events due by the context's time."""
+        return bisect.bisect_right(self._times, context.get_time() + 1e-9)
+
     def _publish(self, context) -> None:
-        end = bisect.bisect_right(self._times, context.get_time() + 1e-9)
-        for _, channel, data in self.events[self.published:end]:
+        for _, channel, data in self.events[self.published(context):self._due(context)]:
             self.lcm.Publish(channel, data, None)
-        self.published = max(self.published, end)
+
+    def _advance(self, context, state) -> None:
+        """The state after this step's publishing (_publish's, at the same time)."""
+        published = self.published(context)
+        end = self._due(context)
+        if end > published:
+            state.get_mutable_discrete_state(self._published).SetAtIndex(0, end)

@@ -35,7 +35,7 @@ from pydrake.systems.sensors import ImageRgba8U
 from endo_drake.kinematics import tip_twist
 from endo_drake.scenario import Scenario
 from endo_drake.signals import ARM_STATE, CAMERA_TWIST, REFERENCE, WRENCH
-from endo_drake.stations.hardware import _Queue
+from endo_drake.stations.hardware import Samples, _Queue
 from endo_drake.stations.link import (
     RobotCommand,
     RobotStatus,
@@ -64,6 +64,8 @@ class _Commanded:
     rejected: tuple
     last_raw: bytes = b""
     pending: tuple = ()  # out-of-order commands of a clock that may have restarted
+    latencies: Samples = Samples()  # (driver time - station time) of each accepted command
+    logged: tuple = ()  # ((reason, driver time it was last logged), ...)
 
     def __deepcopy__(self, memo) -> _Commanded:
         return self
@@ -74,7 +76,7 @@ class CommandReceiver(LeafSystem):
     N/m), as a driver does: every message checked (link.decode_command, station time
     increasing), rejected ones counted; no valid command yet, or none for `timeout_s` (the
     watchdog): the comanipulation mode; "hold": keep the held reference with zero
-    velocity."""
+    velocity. Its counts are in its Context's state: counts(context), latencies(context)."""
 
     def __init__(self, lcm: DrakeLcm, channel: str, period: float, timeout_s: float,
                  max_tip_distance: float, max_speed: float, max_stiffness: float,
@@ -84,9 +86,6 @@ class CommandReceiver(LeafSystem):
         self.timeout_s = timeout_s
         self.limits = (max_tip_distance, max_speed, max_stiffness)
         self.idle, self.default_stiffness = np.asarray(idle, float), float(stiffness)
-        #: (driver time - station time) of each accepted command, s
-        self.latencies: list[float] = []
-        self._logged: dict[str, float] = {}  # reason -> driver time it was last logged
         self._state = self.DeclareAbstractState(AbstractValue.Make(
             _Commanded(None, -np.inf, 0, ())))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._receive)
@@ -100,26 +99,37 @@ class CommandReceiver(LeafSystem):
         got = context.get_abstract_state(self._state).get_value()
         return {"accepted": got.accepted, "rejected": dict(got.rejected)}
 
+    def latencies(self, context) -> list[float]:
+        """(driver time of use - station time of sending) of each accepted command, s, in
+        order."""
+        return context.get_abstract_state(self._state).get_value().latencies.values()
+
     def _receive(self, context, state) -> None:
         old = context.get_abstract_state(self._state).get_value()
         command, received_at, accepted = old.command, old.received_at, old.accepted
-        rejected, last_raw, now = dict(old.rejected), old.last_raw, context.get_time()
+        rejected, last_raw, now = old.rejected, old.last_raw, context.get_time()
+        logged_at, latencies = old.logged, old.latencies
         good, errors, pending = screen_messages(
             self.queue.drain(), lambda raw: decode_command(raw, *self.limits),
             command.time if command is not None else -np.inf, last_raw, "command",
             old.pending)
-        for error in errors:
-            rejected[error.reason] = rejected.get(error.reason, 0) + 1
-            if now - self._logged.get(error.reason, -np.inf) >= 1.0:  # once a second a reason
-                self._logged[error.reason] = now
-                log.warning("driver rejected a command at %.3f s: %s (%d %s so far)", now,
-                            error, rejected[error.reason], error.reason)
+        if errors:
+            counts = dict(rejected)
+            logged = dict(logged_at)  # reason -> driver time it was last logged
+            for error in errors:
+                counts[error.reason] = counts.get(error.reason, 0) + 1
+                if now - logged.get(error.reason, -np.inf) >= 1.0:  # once a second a reason
+                    logged[error.reason] = now
+                    log.warning("driver rejected a command at %.3f s: %s (%d %s so far)",
+                                now, error, counts[error.reason], error.reason)
+            rejected = tuple(sorted(counts.items()))
+            logged_at = tuple(sorted(logged.items()))
         for raw, new in good:
             command, received_at, accepted, last_raw = new, now, accepted + 1, raw
-            self.latencies.append(now - new.time)
+            latencies = latencies.appended(now - new.time)
         state.get_mutable_abstract_state(self._state).set_value(_Commanded(
-            command, received_at, accepted, tuple(sorted(rejected.items())), last_raw,
-            pending))
+            command, received_at, accepted, rejected, last_raw, pending, latencies,
+            logged_at))
 
     def _current(self, context) -> RobotCommand | None:
         got = context.get_abstract_state(self._state).get_value()

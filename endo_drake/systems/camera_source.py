@@ -149,7 +149,8 @@ class FrameSource(LeafSystem):
     (left, right)` (e.g. StereoCalibration.rectify) is applied to each stereo pair. With
     `times` (the recorded capture time of each frame) frame k appears at times[k] instead
     (checked every check_period s). Reads its stream once: use one FrameSource per
-    simulation."""
+    simulation. How many frames it has read, and whether the stream has ended, are in its
+    Context's state: frames_read(context), finished(context)."""
 
     def __init__(self, reader: FrameReader, frame_rate: float,
                  rectify: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -162,10 +163,10 @@ class FrameSource(LeafSystem):
         self.times = None if times is None else [float(t) for t in times]
         first = self._rectified(reader.first)
         h, w = first[0].shape[:2]
-        self.frames_read = 0
-        self.finished = False
         self._frame = self.DeclareAbstractState(AbstractValue.Make(
             StereoFrame(0, 0.0 if self.times is None else -math.inf, *first)))
+        #: [frames read after the first, 1 once the stream has ended]
+        self._progress = self.DeclareDiscreteState(2)
         if self.times is None:
             self.DeclarePeriodicUnrestrictedUpdateEvent(self.period, self.period, self._next)
         else:  # recorded capture times (a recorded session's video)
@@ -184,34 +185,49 @@ class FrameSource(LeafSystem):
             return pair
         return self.rectify(*pair)
 
+    def frames_read(self, context) -> int:
+        """The frames read from the stream after the first (the one shown from the start)."""
+        return int(context.get_discrete_state(self._progress).get_value()[0])
+
+    def finished(self, context) -> bool:
+        """Whether the stream has ended (its last frame stays on the ports)."""
+        return bool(context.get_discrete_state(self._progress).get_value()[1])
+
     def _next(self, context, state) -> None:
-        if self.finished:
+        read, finished = context.get_discrete_state(self._progress).get_value()
+        if finished:
             return
         pair = self.reader.read()
+        progress = state.get_mutable_discrete_state(self._progress)
         if pair is None:
-            self.finished = True
+            progress.SetAtIndex(1, 1.0)
             return
         pair = self._rectified(pair)
         old = context.get_abstract_state(self._frame).get_value()
-        self.frames_read += 1
+        progress.SetAtIndex(0, read + 1.0)
         state.get_mutable_abstract_state(self._frame).set_value(
             StereoFrame(old.index + 1, context.get_time(), *pair))
 
     def _timed(self, context, state) -> None:
         frame = context.get_abstract_state(self._frame).get_value()
         index, t = frame.index, context.get_time() + 1e-9
+        progress = context.get_discrete_state(self._progress).get_value()
+        read, finished = progress
         if not math.isfinite(frame.time):
             if t < self.times[0]:
                 return
             frame = StereoFrame(0, self.times[0], frame.left, frame.right)
-        while index + 1 < len(self.times) and self.times[index + 1] <= t and not self.finished:
+        while index + 1 < len(self.times) and self.times[index + 1] <= t and not finished:
             pair = self.reader.read()
             if pair is None:
-                self.finished = True
+                finished = True
                 break
             index += 1
-            self.frames_read += 1
+            read += 1.0
             frame = StereoFrame(index, self.times[index], *self._rectified(pair))
+        if (read, finished) != tuple(progress):
+            state.get_mutable_discrete_state(self._progress).SetFromVector(
+                [read, float(finished)])
         state.get_mutable_abstract_state(self._frame).set_value(frame)
 
     def _image(self, context, output, side: str) -> None:

@@ -12,7 +12,6 @@ from endo_drake.measurement import TipMeasurements
 from endo_drake.systems.segmenter import ToolMask
 from endo_drake.vision.content import ContentArea
 from endo_drake.vision.frame_to_measurement import (
-    NOISE_STATUS,
     FrameToMeasurement,
     RectifiedPair,
     tip_measurements,
@@ -64,30 +63,28 @@ def measure(tool_mask: ToolMask, size: int | None = 256, window: int = 64,
 
 
 class TooltipLocalizer(LeafSystem):
-    """mask (ToolMask) -> tip_measurements (TipMeasurements), once per frame.
+    """mask (ToolMask) -> tip_measurements (TipMeasurements), a function of the mask alone
+    (computed when it changes: the output's only prerequisite is its input).
 
     Args:
         size: side of the localization image (the content square resized), px.
         window: NCC window for the disparity, px of the frame (64 at 1080p in the paper).
         content: the endoscope's content area in the frames (None: found in each frame).
         pipeline: localizes masks at the localization size (`ToolMask.square`).
+        prefetch: a systems.prefetch.FramePrefetcher whose work gives (..., TipMeasurements)
+            of a frame (its vision started at capture, in a worker).
     """
 
     def __init__(self, size: int = 256, window: int = 64, content: ContentArea | None = None,
-                 pipeline: FrameToMeasurement | None = None) -> None:
+                 pipeline: FrameToMeasurement | None = None, prefetch=None) -> None:
         super().__init__()
         self.size, self.window, self.content = size, window, content
-        self.pipeline = pipeline
-        #: a FramePrefetcher whose work gives (..., TipMeasurements) of a frame
-        self.prefetch = None
-        self.counts = {"frames": 0, "no tips": 0, "mask is noise": 0, "localizer failed": 0,
-                       "over budget": 0}
-        self._memo = None
+        self.pipeline, self.prefetch = pipeline, prefetch
         self._mask = self.DeclareAbstractInputPort("mask", AbstractValue.Make(
             ToolMask(None, None, "no frame")))
-        self.DeclareAbstractOutputPort("tip_measurements",
-                                       lambda: AbstractValue.Make(TipMeasurements()),
-                                       self._calc)
+        self.DeclareAbstractOutputPort(
+            "tip_measurements", lambda: AbstractValue.Make(TipMeasurements()), self._calc,
+            prerequisites_of_calc={self.input_port_ticket(self._mask.get_index())})
 
     def compute(self, tool_mask: ToolMask) -> TipMeasurements:
         """The TipMeasurements of a segmented frame (`measure` with this stage's settings)."""
@@ -95,18 +92,7 @@ class TooltipLocalizer(LeafSystem):
 
     def _calc(self, context, output) -> None:
         tool_mask = self._mask.Eval(context)
-        frame = tool_mask.frame
-        key = None if frame is None else (frame.index, frame.time)
-        if key is None or self._memo is None or self._memo[0] != key:
-            result = (self.prefetch.get(frame)[1] if self.prefetch is not None and key
-                      else self.compute(tool_mask))
-            if key is not None:
-                self.counts["frames"] += 1
-                if result.status in ("no tips", NOISE_STATUS):
-                    self.counts[result.status] += 1
-                elif result.status.startswith("localizer failed"):
-                    self.counts["localizer failed"] += 1
-                elif result.status.startswith(OVER_BUDGET_STATUS):
-                    self.counts["over budget"] += 1
-            self._memo = (key, result)
-        output.set_value(self._memo[1])
+        if self.prefetch is not None and tool_mask.frame is not None:
+            output.set_value(self.prefetch.get(tool_mask.frame)[1])
+        else:
+            output.set_value(self.compute(tool_mask))

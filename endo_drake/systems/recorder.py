@@ -1,10 +1,13 @@
 """Logs a closed-loop run for the report: the state of the loop at a fixed rate, and every new
 measurement with the ground truth of its capture time (sim only).
 
-The log lives in the recorder (publish events append to it): use one recorder per simulation.
+The log is Context state (immutable chains, report.LogChain, in abstract state): a cloned
+context logs on by itself, and `run_log(context)` gives the RunLog of a context.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -12,7 +15,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from endo_drake.measurement import TipMeasurements
-from endo_drake.report import MeasurementRecord, RunLog, Sample
+from endo_drake.report import LogChain, MeasurementRecord, RunLog, Sample
 from endo_drake.signals import TIP_ESTIMATES
 from endo_drake.stations.camera import group_pixel, visible_jaw_groups
 from endo_drake.supervision import SupervisorConfig
@@ -44,17 +47,29 @@ def true_tool_points(true_tips) -> dict[str, tuple[np.ndarray, bool]]:
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class _Record:
+    """The recorder's abstract state: the logs so far and the last measurement's frame."""
+
+    samples: LogChain
+    measurements: LogChain
+    truth: LogChain  # (t, visible tips, tool points) at each capture
+    last_frame: int = -1
+
+    def __deepcopy__(self, memo) -> _Record:
+        return self  # immutable: its chains are
+
+
 class LoopRecorder(LeafSystem):
     """Inputs: true_tips, endoscope_q (4), tip_pose (X_IT), rcm_deviation (1),
     supervisor_output, tip_velocity_command (3), tip_estimates (signals.TIP_ESTIMATES),
-    tip_measurements. Samples
-    at `rate_hz`; measurements and the truth at capture times (every `capture_period` s, at
-    `capture_offset`) as they come. `log` is the RunLog."""
+    tip_measurements and, optionally, link_status. Samples at `rate_hz`; measurements and the
+    truth at capture times (every `capture_period` s, at `capture_offset`) as they come.
+    `run_log(context)` is the RunLog (the log is in the context's state)."""
 
     def __init__(self, rate_hz: float, capture_period: float, capture_offset: float,
                  config: SupervisorConfig, merge_px: float = 12.0) -> None:
         super().__init__()
-        self.log = RunLog()
         self.merge_px = merge_px
         self._capture_offset = capture_offset
         self._true_tips = self.DeclareAbstractInputPort("true_tips", AbstractValue.Make([]))
@@ -70,22 +85,42 @@ class LoopRecorder(LeafSystem):
             "tip_measurements", AbstractValue.Make(TipMeasurements()))
         #: optional: the hardware station's link_status (its state is logged)
         self._link = self.DeclareAbstractInputPort("link_status", AbstractValue.Make(None))
-        self.DeclarePeriodicPublishEvent(1.0 / rate_hz, 0.0, self._sample)
-        self.DeclarePeriodicPublishEvent(capture_period, capture_offset, self._truth)
-        self._last_frame = -1
+        self._record = self.DeclareAbstractState(AbstractValue.Make(
+            _Record(LogChain(), LogChain(), LogChain())))
+        # Update events (the log is state) at time t see the loop as the other systems'
+        # updates at t left it before t: what a publish event at t saw. The simulator
+        # handles a step's last updates only when it goes on (simulate advances the pending
+        # events at its end: Simulator.AdvancePendingEvents).
+        self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, 0.0, self._sample)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(capture_period, capture_offset,
+                                                    self._truth)
 
-    def _truth(self, context) -> None:
-        t = context.get_time() - self._capture_offset
+    def run_log(self, root_context) -> RunLog:
+        """The RunLog recorded in a (root) context."""
+        record: _Record = self.GetMyContextFromRoot(root_context).get_abstract_state(
+            self._record).get_value()
+        log = RunLog(samples=record.samples.items(), measurements=record.measurements.items())
+        for t, tips, points in record.truth.items():
+            log.truth_at_capture[t] = tips
+            log.points_at_capture[t] = points
+        return log
+
+    def _truth(self, context, state) -> None:
+        record: _Record = context.get_abstract_state(self._record).get_value()
+        t = round(context.get_time() - self._capture_offset, 6)
         true_tips = self._true_tips.Eval(context)
-        self.log.truth_at_capture[round(t, 6)] = visible_tips(true_tips, self.merge_px)
-        self.log.points_at_capture[round(t, 6)] = {
-            side: p for side, (p, visible) in true_tool_points(true_tips).items() if visible}
+        points = {side: p for side, (p, visible) in true_tool_points(true_tips).items()
+                  if visible}
+        state.get_mutable_abstract_state(self._record).set_value(dataclasses.replace(
+            record, truth=record.truth.appended((t, visible_tips(true_tips, self.merge_px),
+                                                 points))))
 
-    def _sample(self, context) -> None:
+    def _sample(self, context, state) -> None:
+        record: _Record = context.get_abstract_state(self._record).get_value()
         t = context.get_time()
         out = self._supervisor.Eval(context)
         points = true_tool_points(self._true_tips.Eval(context))
-        self.log.samples.append(Sample(
+        samples = record.samples.appended(Sample(
             t=t,
             q=np.array(self._q.Eval(context), float),
             tip_I=self._tip_pose.Eval(context).translation().copy(),
@@ -97,10 +132,13 @@ class LoopRecorder(LeafSystem):
             estimates=np.array(self._estimates.Eval(context), float),
             link=(self._link.Eval(context).state.value
                   if self._link.HasValue(context) else "ok")))
+        measurements, last = record.measurements, record.last_frame
         m = self._measurements.Eval(context)
-        if m.frame >= 0 and m.frame != self._last_frame:
-            self._last_frame = m.frame
-            self.log.measurements.append(MeasurementRecord(
+        if m.frame >= 0 and m.frame != last:
+            last = m.frame
+            measurements = measurements.appended(MeasurementRecord(
                 t, m.capture_time, m.frame, m.status,
                 [(tool.side, xy) for tool in m.tools for xy in tool.tips], m.image_size,
                 [(tool.side, (*tool.xy, tool.disparity)) for tool in m.tools]))
+        state.get_mutable_abstract_state(self._record).set_value(
+            _Record(samples, measurements, record.truth, last))

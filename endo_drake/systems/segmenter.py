@@ -5,7 +5,8 @@ localization size (`ToolMask.square`); with a plain `segment(bgr) -> mask` calla
 frame's size (`ToolMask.mask`).
 
 A frame that cannot be segmented (wrong size, all black, a segmenter exception) gives a mask of
-None with the reason in `status`; the loop goes on without a measurement and counts it.
+None with the reason in `status`; the loop goes on without a measurement (systems.diagnostics
+counts it).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from endo_drake.vision.frame_to_measurement import FrameToMeasurement, SquareMas
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ToolMask", "ToolSegmenter", "check_frame"]
+__all__ = ["ToolMask", "ToolSegmenter", "check_frame", "segment_frame"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,59 +50,58 @@ def check_frame(frame: StereoFrame, height: int, width: int) -> str:
     return "ok"
 
 
+def segment_frame(segment: Callable[[np.ndarray], np.ndarray] | FrameToMeasurement,
+                  frame: StereoFrame, height: int, width: int) -> ToolMask:
+    """The ToolMask of a frame (never raises: a bad frame or a segmenter failure is the
+    status; systems.diagnostics counts them)."""
+    status = check_frame(frame, height, width)
+    mask = square = None
+    if status == "ok":
+        try:
+            if isinstance(segment, FrameToMeasurement):
+                square = segment.segment_left(frame.left)
+            else:
+                mask = np.asarray(segment(frame.left), bool)
+                if mask.shape != frame.left.shape[:2]:
+                    raise ValueError(f"mask {mask.shape} for a frame {frame.left.shape[:2]}")
+        except Exception as e:  # a model failure must not stop the loop
+            status = f"segmenter failed: {type(e).__name__}: {e}"
+            log.warning("frame %d: %s", frame.index, status)
+    else:
+        log.warning("frame %d: %s", frame.index, status)
+    return ToolMask(frame, mask, status, square)
+
+
 class ToolSegmenter(LeafSystem):
     """frame (StereoFrame or None) -> mask (ToolMask). The model is either `segment(bgr) ->
     bool mask` (e.g. `Segmenter.load().predict`) or a `FrameToMeasurement` (its
-    `segment_left`); each frame is segmented once (by its index)."""
+    `segment_left`). The mask is a function of the frame alone, computed when the frame
+    changes (the output's only prerequisite is its input: the controller holds each
+    released frame in a ZeroOrderHold). With `prefetch` (a systems.prefetch.FramePrefetcher
+    whose work gives (ToolMask, ...) of a frame) the frame was segmented from its capture on,
+    in a worker."""
 
     def __init__(self, segment: Callable[[np.ndarray], np.ndarray] | FrameToMeasurement,
-                 height: int, width: int) -> None:
+                 height: int, width: int, prefetch=None) -> None:
         super().__init__()
         self.segment, self.height, self.width = segment, height, width
-        self.counts = {"segmented": 0, "bad frame": 0, "segmenter failed": 0}
-        self._memo: tuple[int, ToolMask] | None = None
-        #: a FramePrefetcher whose work gives (ToolMask, ...) of a frame: frames segmented
-        #: from their capture on, in its worker
-        self.prefetch = None
+        self.prefetch = prefetch
         self._frame = self.DeclareAbstractInputPort("frame", AbstractValue.Make(None))
-        self.DeclareAbstractOutputPort("mask", lambda: AbstractValue.Make(
-            ToolMask(None, None, "no frame")), self._calc)
+        self.DeclareAbstractOutputPort(
+            "mask", lambda: AbstractValue.Make(ToolMask(None, None, "no frame")), self._calc,
+            prerequisites_of_calc={self.input_port_ticket(self._frame.get_index())})
 
     def _calc(self, context, output) -> None:
-        frame = self._frame.Eval(context)
-        output.set_value(self.mask(frame))
+        output.set_value(self.mask(self._frame.Eval(context)))
 
     def mask(self, frame: StereoFrame | None) -> ToolMask:
-        """The ToolMask of a frame (memoized on the frame's index and capture time)."""
+        """The ToolMask of a frame (the prefetcher's, when there is one)."""
         if frame is None:
             return ToolMask(None, None, "no frame")
-        key = (frame.index, frame.time)
-        if self._memo is not None and self._memo[0] == key:
-            return self._memo[1]
-        result = self.prefetch.get(frame)[0] if self.prefetch is not None else \
-            self.compute(frame)
-        self._memo = (key, result)
-        return result
+        if self.prefetch is not None:
+            return self.prefetch.get(frame)[0]
+        return self.compute(frame)
 
     def compute(self, frame: StereoFrame) -> ToolMask:
-        """The ToolMask of a frame, computed (counted in `counts`; never raises)."""
-        status = check_frame(frame, self.height, self.width)
-        mask = square = None
-        if status == "ok":
-            try:
-                if isinstance(self.segment, FrameToMeasurement):
-                    square = self.segment.segment_left(frame.left)
-                else:
-                    mask = np.asarray(self.segment(frame.left), bool)
-                    if mask.shape != frame.left.shape[:2]:
-                        raise ValueError(f"mask {mask.shape} for a frame "
-                                         f"{frame.left.shape[:2]}")
-                self.counts["segmented"] += 1
-            except Exception as e:  # a model failure must not stop the loop
-                status = f"segmenter failed: {type(e).__name__}: {e}"
-                log.warning("frame %d: %s", frame.index, status)
-                self.counts["segmenter failed"] += 1
-        else:
-            log.warning("frame %d: %s", frame.index, status)
-            self.counts["bad frame"] += 1
-        return ToolMask(frame, mask, status, square)
+        """The ToolMask of a frame, computed here (segment_frame)."""
+        return segment_frame(self.segment, frame, self.height, self.width)

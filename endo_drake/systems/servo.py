@@ -50,7 +50,6 @@ class ServoSystem(LeafSystem):
         self.method, self.model, self.gain, self.v_max, self.blend = (method, model, gain,
                                                                       v_max, blend)
         self.horizon = horizon
-        self.failures = 0
         self._supervisor = self.DeclareAbstractInputPort(
             "supervisor_output", AbstractValue.Make(initial_output(config)))
         self._q = self.DeclareVectorInputPort("endoscope_q", 4)
@@ -62,16 +61,24 @@ class ServoSystem(LeafSystem):
         self._roll = self.DeclareDiscreteState(1)
         self._mode = self.DeclareDiscreteState([float(Mode.HOLDING.station_mode)])
         self._status = self.DeclareDiscreteState(IDLE_STATUS)
+        #: the periods whose command could not be computed (the scope stood still)
+        self._failures = self.DeclareDiscreteState(1)
         self.DeclarePeriodicDiscreteUpdateEvent(timing.period, timing.servo_offset, self._step)
         self.DeclareStateOutputPort("tip_velocity_command", self._v)
         self.DeclareStateOutputPort("roll_rate_command", self._roll)
         self.DeclareStateOutputPort("mode_command", self._mode)
         self.DeclareStateOutputPort("servo_status", self._status)
 
+    def failures(self, root_context) -> int:
+        """The periods whose command failed (the scope stood still), in a (root) context."""
+        return int(self.GetMyContextFromRoot(root_context).get_discrete_state(
+            self._failures).get_value()[0])
+
     def _step(self, context, discrete_state) -> None:
         out = self._supervisor.Eval(context)
         q = np.asarray(self._q.Eval(context), float)
         v, status = np.zeros(3), IDLE_STATUS
+        failures = float(context.get_discrete_state(self._failures).get_value()[0])
         if out.move and out.s is not None and out.s_star is not None:
             try:
                 cmd = servo_command(self.method, out.s, out.s_star, q, self.model, self.gain,
@@ -81,7 +88,7 @@ class ServoSystem(LeafSystem):
                     hybrid_weight=cmd.weight, image_error=cmd.image_error,
                     saturated=float(cmd.saturated), view_solved=float(cmd.view_solved))
             except ValueError as e:  # a broken q or point: stand still this period
-                self.failures += 1
+                failures += 1
                 log.warning("t=%.2f s: servo command failed: %s", context.get_time(), e)
         roll = 0.0
         if out.mode in ROLLING:
@@ -89,8 +96,9 @@ class ServoSystem(LeafSystem):
             X_IC = self._camera_pose.Eval(context).GetAsMatrix4()
             roll = self.horizon.roll_rate(X_IT, X_IC, out.horizon_enabled)
         if not (np.all(np.isfinite(v)) and np.isfinite(roll)):
-            self.failures += 1
+            failures += 1
             v, roll = np.zeros(3), 0.0
+        discrete_state.get_mutable_vector(self._failures).SetFromVector([failures])
         discrete_state.get_mutable_vector(self._v).SetFromVector(v)
         discrete_state.get_mutable_vector(self._roll).SetFromVector([roll])
         discrete_state.get_mutable_vector(self._mode).SetFromVector([float(out.station_mode)])
