@@ -247,7 +247,8 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
         (sv.blend_start, sv.blend_end), scenario.horizon_controller(), config))
 
     if faults is not None and faults.of_kind("measurement"):
-        lossy = builder.AddNamedSystem("measurement_faults", MeasurementFaults(faults))
+        lossy = builder.AddNamedSystem("measurement_faults", MeasurementFaults(
+            faults, timing.period, timing.estimator_offset))
         builder.Connect(measurements, lossy.GetInputPort("tip_measurements"))
         builder.Connect(lossy.GetOutputPort("tip_measurements"),
                         estimator.GetInputPort("tip_measurements"))

@@ -57,6 +57,10 @@ FAULTS: dict[str, FaultSpec] = {
     "lens_smear": FaultSpec("image", (1.0, 4.0), 1.5, vision_only=True),
     "measurement_loss_burst": FaultSpec("measurement", (0.3, 3.0), 1.5),
     "measurement_loss_rate": FaultSpec("measurement", (2.0, 5.0), 1.5),
+    # each frame's measurement reaches the EKF 1 to JITTER_MAX_FRAMES frame periods later
+    # than the delay after its capture (a framegrabber or pipeline running late): the
+    # frames overtaken are lost
+    "image_delay_jitter": FaultSpec("measurement", (1.0, 4.0), 1.5),
     "scope_grabbed": FaultSpec("hand", (1.0, 3.0), 2.5, arm_only=True),
     "force_bump": FaultSpec("hand", (0.05, 0.15), 2.5, arm_only=True),
     "fast_move_out_of_view": FaultSpec("surgeon", (0.0, 0.0), 1.5),
@@ -153,6 +157,19 @@ def _unit(seed: int, *keys: float) -> float:
 #: share of the frames dropped by camera_drop_rate and of the measurements by
 #: measurement_loss_rate
 DROP_RATE = 0.5
+
+
+#: image_delay_jitter delays each frame's measurement by 1 to this many frame periods
+JITTER_MAX_FRAMES = 2
+
+
+def frame_lag(fault: Fault | None, frame_time: float) -> int:
+    """How many frame periods late the measurement due at frame_time (its frame's capture)
+    reaches the EKF: 1 to JITTER_MAX_FRAMES under image_delay_jitter (reproducibly drawn per
+    frame), else 0."""
+    if fault is None or fault.name != "image_delay_jitter":
+        return 0
+    return 1 + int(_unit(fault.seed, round(frame_time, 6)) * JITTER_MAX_FRAMES)
 
 
 def frame_dropped(fault: Fault | None, frame_time: float) -> bool:

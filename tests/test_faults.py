@@ -11,6 +11,7 @@ from endo_drake.faults import (
     FaultSchedule,
     apply_image_fault,
     frame_dropped,
+    frame_lag,
     hand_force,
     hand_target,
     names_for,
@@ -129,3 +130,57 @@ def test_link_faults_change_the_messages_as_named():
 def test_link_faults_need_the_hardware_loop():
     assert "driver_restart" not in names_for("arm", "oracle-2d")
     assert "driver_restart" in names_for("arm", "oracle-2d", hardware=True)
+
+
+def test_jitter_makes_frames_one_or_two_periods_late_reproducibly():
+    jitter = Fault("image_delay_jitter", 0, 10, 5)
+    times = np.arange(0, 10, 1 / 9)
+    lags = [frame_lag(jitter, t) for t in times]
+    assert set(lags) == {1, 2} and lags == [frame_lag(jitter, t) for t in times]
+    assert frame_lag(None, 1.0) == 0 and frame_lag(Fault("smoke", 0, 1), 0.5) == 0
+
+
+def test_jittered_measurements_reach_the_ekf_one_or_two_periods_late():
+    """image_delay_jitter between the localizer and the EKF: while it lasts, the EKF gets
+    the measurement of the frame 1 or 2 periods before the one due (its own capture time and
+    frame), never an older frame after a newer one; before and after it, the one due."""
+    from pydrake.common.value import AbstractValue
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder, LeafSystem
+
+    from endo_drake.measurement import TipMeasurements
+    from endo_drake.systems.fault_injection import MeasurementFaults
+
+    period, offset = 1 / 9, 0.05
+
+    class Frames(LeafSystem):  # frame k (captured at k T) is the one due from k T + offset
+        def __init__(self):
+            super().__init__()
+            self.DeclareAbstractOutputPort(
+                "m", lambda: AbstractValue.Make(TipMeasurements()),
+                lambda c, o: o.set_value(TipMeasurements(
+                    (k := int((c.get_time() - offset + 1e-9) // period)) * period, k)))
+
+    class Received(LeafSystem):
+        def __init__(self):
+            super().__init__()
+            self.got = []  # (the frame due, the frame received) at each EKF time
+            self._m = self.DeclareAbstractInputPort("m", AbstractValue.Make(TipMeasurements()))
+            self.DeclarePeriodicPublishEvent(period, offset, lambda c: self.got.append((
+                int((c.get_time() - offset + 1e-9) // period), self._m.Eval(c).frame)))
+
+    builder = DiagramBuilder()
+    frames = builder.AddSystem(Frames())
+    jitter = builder.AddSystem(MeasurementFaults(FaultSchedule((Fault(
+        "image_delay_jitter", 1.0, 2.0, 7),)), period, offset))
+    received = builder.AddSystem(Received())
+    builder.Connect(frames.get_output_port(), jitter.get_input_port())
+    builder.Connect(jitter.get_output_port(), received.get_input_port())
+    Simulator(builder.Build()).AdvanceTo(4.0)
+    lags = {due: due - got for due, got in received.got if due >= 0 and got >= 0}
+    during = [lag for due, lag in lags.items() if 1.0 < due * period < 3.0]
+    assert set(during) == {1, 2}  # the others overtaken: lost (no frame)
+    assert len(during) >= 10
+    assert all(lag == 0 for due, lag in lags.items() if not 1.0 <= due * period < 3.0)
+    frames_received = [got for _, got in received.got if got >= 0]
+    assert frames_received == sorted(frames_received)  # never back in time

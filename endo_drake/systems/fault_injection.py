@@ -7,7 +7,8 @@ LeafSystems over `endo_drake.faults`.
                         one the pixels of the last frame before the freeze, the others their
                         pixels changed (faults.apply_image_fault)
     MeasurementFaults   tip_measurements -> tip_measurements, the schedule's lost measurements
-                        replaced by "no frame" (the EKF predicts only)
+                        replaced by "no frame" (the EKF predicts only), jittered ones
+                        delivered one or two frame periods late
     HandOnScope         tip_pose -> applied_wrench (6, [torque; force] in the world frame
                         at the holder): the schedule's hand on the scope's tip
     LinkFaults          message -> message (lcmt_drake_signal): the robot's status (in the
@@ -27,9 +28,11 @@ from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageRgba8U
 
 from endo_drake.faults import (
+    JITTER_MAX_FRAMES,
     FaultSchedule,
     apply_image_fault,
     frame_dropped,
+    frame_lag,
     hand_force,
     hand_target,
     link_message,
@@ -112,21 +115,50 @@ class ImageFaults(LeafSystem):
 
 
 class MeasurementFaults(LeafSystem):
-    """tip_measurements -> tip_measurements (see the module docstring)."""
+    """tip_measurements -> tip_measurements (see the module docstring): lost measurements
+    replaced by "no frame", and under image_delay_jitter the measurement of a frame 1 to
+    JITTER_MAX_FRAMES periods earlier (faults.frame_lag). The last measurements are kept in
+    the Context, every `period` s at `offset` (the EKF's times)."""
 
-    def __init__(self, schedule: FaultSchedule) -> None:
+    def __init__(self, schedule: FaultSchedule, period: float, offset: float) -> None:
         super().__init__()
         self.schedule = schedule
         self._in = self.DeclareAbstractInputPort("tip_measurements",
                                                  AbstractValue.Make(TipMeasurements()))
-        self.DeclareAbstractOutputPort("tip_measurements",
-                                       lambda: AbstractValue.Make(TipMeasurements()),
-                                       self._calc)
+        # the last JITTER_MAX_FRAMES measurements of distinct frames, oldest first
+        self._recent = self.DeclareAbstractState(AbstractValue.Make(()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, offset, self._keep)
+        self.DeclareAbstractOutputPort(
+            "tip_measurements", lambda: AbstractValue.Make(TipMeasurements()), self._calc,
+            prerequisites_of_calc={self.all_input_ports_ticket(),
+                                   self.abstract_state_ticket(self._recent)})
+
+    def _keep(self, context, state) -> None:
+        recent: tuple = context.get_abstract_state(self._recent).get_value()
+        m = self._in.Eval(context)
+        if m.frame >= 0 and (not recent or recent[-1].frame != m.frame):
+            state.get_mutable_abstract_state(self._recent).set_value(
+                (*recent, m)[-JITTER_MAX_FRAMES:])
 
     def _calc(self, context, output) -> None:
         m = self._in.Eval(context)
         fault = self.schedule.active(m.capture_time, "measurement") \
             if math.isfinite(m.capture_time) else None
+        lag = frame_lag(fault, m.capture_time)
+        if lag:
+            recent = context.get_abstract_state(self._recent).get_value()
+            # (the measurement kept now is this one when it is not new yet)
+            earlier = [r for r in recent if r.frame < m.frame]
+            late = earlier[-lag] if lag <= len(earlier) else None
+            if late is not None and earlier[-1].frame == m.frame - 1:
+                # never a frame older than the one the period before gave: it is lost
+                prev = earlier[-1]
+                before = prev.frame - frame_lag(self.schedule.active(
+                    prev.capture_time, "measurement"), prev.capture_time)
+                late = late if late.frame > before else None
+            output.set_value(late if late is not None else TipMeasurements(
+                status=DROPPED_STATUS))
+            return
         output.set_value(TipMeasurements(status=DROPPED_STATUS)
                          if m.frame >= 0 and frame_dropped(fault, m.capture_time) else m)
 
