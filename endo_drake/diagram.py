@@ -262,6 +262,8 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
                     servo.GetInputPort("supervisor_output"))
     builder.ExportInput(estimator.GetInputPort("camera_twist"), "camera_twist")
     builder.ExportInput(estimator.GetInputPort("camera_pose"), "camera_pose")
+    if oracle is None:  # frozen frames are told by the camera's motion
+        builder.ConnectInput("camera_pose", latency.GetInputPort("camera_pose"))
     builder.ConnectInput("camera_pose", servo.GetInputPort("camera_pose"))
     builder.ExportInput(supervisor.GetInputPort("endoscope_q"), "endoscope_q")
     builder.ConnectInput("endoscope_q", servo.GetInputPort("endoscope_q"))

@@ -319,6 +319,23 @@ def test_a_context_cloned_mid_run_runs_on_by_itself_to_the_same_report(oracle):
     assert modes[0] == modes[1] and modes[0]
 
 
+def test_frozen_frames_while_the_scope_moves_give_no_measurement():
+    """Issue 29: the camera frozen while the scope re-centres: the repeated frames are told
+    by the camera's motion (FrameLatency's camera_pose) and give no tips, counted."""
+    from endo_drake.faults import Fault, FaultSchedule
+    scenario = load_scenario("default", overrides=TOOL_IN_C)
+
+    def dark_pixels(bgr):
+        return bgr.max(axis=2) < 25
+    loop, ctx = _run(scenario, 2.4, segment=dark_pixels, instructions=TRACK_RIGHT,
+                     faults=FaultSchedule((Fault("frozen_frames", 0.8, 1.0, 3),)),
+                     prefetch=False)
+    frozen = loop.diagnostics(ctx)["segmenter"]["frozen frame"]
+    statuses = [m.status.split(":")[0] for m in loop.run_log(ctx).measurements]
+    assert frozen >= 5 and statuses.count("frozen frame") == frozen
+    assert statuses[-1] == "ok"  # measuring again after it
+
+
 def test_ctrl_c_stops_cleanly_and_still_reports(tmp_path):
     scenario = load_scenario("default", overrides=TOOL_IN_C)
     calls = {"n": 0}

@@ -235,3 +235,27 @@ def test_tip_estimator_gives_each_sides_covariance_and_track_age():
     # direction
     assert np.sqrt(P[2, 2]) > 10 * np.sqrt(P[0, 0])
     assert u["left"][1] == 0 and np.allclose(u["left"][0], 0.0)
+
+
+def test_a_frame_repeated_while_the_camera_moved_is_frozen():
+    """Issue 29: a grabber's stuck buffer repeats the last image while the time goes on; a
+    camera that moved cannot give the same image twice, so that frame is frozen (no mask),
+    while a still camera's repeat (a still scene) is not."""
+    from endo_drake.systems.camera_source import frozen_reason
+    from endo_drake.systems.diagnostics import count_status
+    image = np.random.default_rng(1).integers(0, 255, (40, 64, 3), dtype=np.uint8)
+    still, moved = np.eye(4), np.eye(4)
+    moved[:3, 3] = (0.002, 0.0, 0.0)  # 2 mm
+    reason = frozen_reason(image, image.copy(), still, moved)
+    assert reason.startswith("frozen frame") and "2.0 mm" in reason
+    assert frozen_reason(image, image.copy(), still, still.copy()) == ""  # nothing moved
+    other = image.copy()
+    other[0, 0, 0] ^= 1
+    assert frozen_reason(other, image, still, moved) == ""  # one pixel changed
+    assert frozen_reason(image, None, None, moved) == ""  # the first frame
+    assert frozen_reason(image, image, still, None) == ""  # the motion unknown
+    frame = StereoFrame(3, 0.3, image, None, reason)
+    assert check_frame(frame, 40, 64) == reason
+    assert count_status(reason) == ("frozen frame", None)
+    seg = ToolSegmenter(lambda bgr: np.ones(bgr.shape[:2], bool), 40, 64)
+    assert seg.mask(frame).mask is None and seg.mask(frame).status == reason

@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageRgba8U
 
@@ -32,12 +33,14 @@ LAYOUTS = ("mono", "side-by-side", "interleaved")
 @dataclasses.dataclass(frozen=True)
 class StereoFrame:
     """One captured frame: index (0, 1, ...), capture time (s), left and right BGR images
-    (right None for a mono source)."""
+    (right None for a mono source), and why it is a frozen repeat of the frame before ("":
+    it is not; FrameLatency)."""
 
     index: int
     time: float
     left: np.ndarray
     right: np.ndarray | None
+    frozen: str = ""
 
     def __deepcopy__(self, memo) -> StereoFrame:
         return self  # the images are never written to: no copy on Drake's state updates
@@ -247,12 +250,39 @@ def _bgr(image: ImageRgba8U) -> np.ndarray:
     return cv2.cvtColor(np.asarray(image.data), cv2.COLOR_RGBA2BGR)
 
 
+#: a new frame whose left image is the same, pixel for pixel, as the frame before while the
+#: camera moved more than this (m, rad) is a frozen repeat (a grabber's stuck buffer): a
+#: real camera that moves cannot give the same image twice
+FROZEN_MOTION_M = 0.0005
+FROZEN_MOTION_RAD = np.deg2rad(0.5)
+
+
+def frozen_reason(left: np.ndarray, previous_left: np.ndarray | None, X_before: np.ndarray |
+                  None, X_now: np.ndarray | None) -> str:
+    """Why a frame is a frozen repeat of the one before ("" when it is not, or when the
+    camera's motion is unknown): the same left image while the camera (poses X_IC, 4x4)
+    moved more than FROZEN_MOTION_M or FROZEN_MOTION_RAD."""
+    if previous_left is None or X_before is None or X_now is None:
+        return ""
+    moved = float(np.linalg.norm(X_now[:3, 3] - X_before[:3, 3]))
+    c = (np.trace(X_before[:3, :3].T @ X_now[:3, :3]) - 1.0) / 2.0
+    turned = float(np.arccos(np.clip(c, -1.0, 1.0)))
+    if (moved <= FROZEN_MOTION_M and turned <= FROZEN_MOTION_RAD) or \
+            left.shape != previous_left.shape or not np.array_equal(left, previous_left):
+        return ""
+    return (f"frozen frame: the image did not change while the camera moved "
+            f"{1000 * moved:.1f} mm, {np.rad2deg(turned):.1f} deg")
+
+
 class FrameLatency(LeafSystem):
     """Samples left_image, right_image and image_time at the measurement rate and releases
     each frame `timing.delay_s` after its capture on `frame` (abstract StereoFrame, or None
     before the first release). Captures happen `timing.step_s` after each k T (after the
     cameras have rendered). `stereo=False` leaves the right image out. `on_capture(frame)`
-    is called with each new frame as it is captured (`prefetch.FramePrefetcher.submit`)."""
+    is called with each new frame as it is captured (`prefetch.FramePrefetcher.submit`).
+    With the optional camera_pose input (X_IC) connected, a frame that repeats the one
+    before while the camera moved is marked frozen (`frozen_reason`; the segmenter then
+    gives it no mask)."""
 
     def __init__(self, timing: StageTiming, width: int, height: int, stereo: bool = True,
                  on_capture: Callable[[StereoFrame], None] | None = None) -> None:
@@ -263,8 +293,12 @@ class FrameLatency(LeafSystem):
         self._right = self.DeclareAbstractInputPort("right_image", AbstractValue.Make(
             ImageRgba8U(width, height)))
         self._image_time = self.DeclareVectorInputPort("image_time", 1)
+        #: optional: the camera's pose X_IC at the capture
+        self._camera_pose = self.DeclareAbstractInputPort("camera_pose", AbstractValue.Make(
+            RigidTransform()))
+        # (frames captured, the delay line, the camera pose at the last capture)
         self._line = self.DeclareAbstractState(AbstractValue.Make((0, DelayLine(
-            timing.delay_s))))
+            timing.delay_s), None)))
         self.DeclarePeriodicUnrestrictedUpdateEvent(timing.period, timing.capture_offset,
                                                     self._capture)
         self.DeclareAbstractOutputPort(
@@ -273,18 +307,22 @@ class FrameLatency(LeafSystem):
                                    self.abstract_state_ticket(self._line)})
 
     def _capture(self, context, state) -> None:
-        count, line = context.get_abstract_state(self._line).get_value()
+        count, line, X_before = context.get_abstract_state(self._line).get_value()
         t = float(self._image_time.Eval(context)[0])
         if not math.isfinite(t) or (line.times and t <= line.times[-1]):
             return  # no new frame since the last capture
         left = _bgr(self._left.Eval(context))
         right = _bgr(self._right.Eval(context)) if self.stereo else None
-        frame = StereoFrame(count, t, left, right)
+        X_now = (self._camera_pose.Eval(context).GetAsMatrix4()
+                 if self._camera_pose.HasValue(context) else None)
+        previous = line.values[-1].left if line.values else None
+        frame = StereoFrame(count, t, left, right,
+                            frozen_reason(left, previous, X_before, X_now))
         state.get_mutable_abstract_state(self._line).set_value((count + 1,
-                                                                line.pushed(t, frame)))
+                                                                line.pushed(t, frame), X_now))
         if self.on_capture is not None:
             self.on_capture(frame)
 
     def _release(self, context, output) -> None:
-        _, line = context.get_abstract_state(self._line).get_value()
+        line = context.get_abstract_state(self._line).get_value()[1]
         output.set_value(line.latest(context.get_time()))

@@ -20,7 +20,7 @@ from endo_drake.vision.frame_to_measurement import NOISE_STATUS
 __all__ = ["VisionCounts", "count_status"]
 
 #: the counts of each stage, by name (their keys in the report's `degraded`)
-SEGMENTER_KEYS = ("segmented", "bad frame", "segmenter failed")
+SEGMENTER_KEYS = ("segmented", "bad frame", "frozen frame", "segmenter failed")
 LOCALIZER_KEYS = ("frames", "no tips", "mask is noise", "localizer failed", "over budget")
 
 
@@ -37,6 +37,8 @@ def count_status(status: str) -> tuple[str | None, str | None]:
     "segmented"; every frame counts in the localizer's "frames" as well."""
     if status.startswith("bad frame"):
         return "bad frame", None
+    if status.startswith("frozen frame"):
+        return "frozen frame", None
     if status.startswith("segmenter failed"):
         return "segmenter failed", None
     if status.startswith(OVER_BUDGET_STATUS):

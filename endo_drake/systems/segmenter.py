@@ -39,7 +39,10 @@ class ToolMask:
 
 
 def check_frame(frame: StereoFrame, height: int, width: int) -> str:
-    """"ok" or what is wrong with the frame ("bad frame: ...")."""
+    """"ok" or what is wrong with the frame ("bad frame: ...", or a frozen repeat's
+    "frozen frame: ...", camera_source.frozen_reason)."""
+    if frame.frozen:
+        return frame.frozen
     for name, image in (("left", frame.left), ("right", frame.right)):
         if image is None:
             continue
