@@ -23,7 +23,7 @@ test: $(STAMP)
 # The main job: the closed loop with the full vision pipeline in the simulated trainer.
 demo: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/endo-drake simulate --out analysis/out/simulate
-	@echo "report: analysis/out/simulate/report.json; replay: open analysis/out/simulate/replay.html"
+	@echo "open analysis/out/simulate/index.html (the run: its view, plots, replay); report: analysis/out/simulate/report.json"
 
 # The paper's comparison of the servo laws (the first demo).
 demo-servo: $(STAMP)

@@ -204,8 +204,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "simulate", help="the closed loop in the simulated trainer: report, plots, replay",
         description="The simulated surgeon does the LASTT exercise while the endoscope tracks "
                     "the scenario's target (right hand) with the full vision loop (or an "
-                    "oracle). Writes report.json, summary.txt, plots and replay.html (Meshcat) "
-                    "to --out. Ctrl-C stops early and still writes the report.")
+                    "oracle). Writes index.html (the run's page: the endoscope's view with the "
+                    "loop's overlay, view.webm; the plots; the replay), report.json, "
+                    "summary.txt, measurements.csv, the plots and replay.html (Meshcat) to "
+                    "--out. Ctrl-C stops early and still writes the report.")
     add_scenario_args(sim)
     add_out(sim, "simulate")
     sim.add_argument("--duration", type=positive, default=60.0,
