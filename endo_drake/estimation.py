@@ -22,6 +22,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from endo_drake.kinematics import as_finite_vector, cross3, skew
+from endo_drake.signals import SIDES  # the instruments' sides, one filter each
 
 ArrayLike = Sequence[float] | np.ndarray
 
@@ -348,8 +349,6 @@ class TipEKF:
 
 #: an estimate closer to the camera than this (m) is not a tip: the filter restarts
 MIN_DEPTH_M = 0.005
-#: the instruments' sides, one filter each
-SIDES = ("left", "right")
 
 
 @dataclasses.dataclass

@@ -29,7 +29,7 @@ __all__ = ["ANALYSIS_CAMERA", "ARM_STATE", "CAMERA_TWIST", "REFERENCE", "ROBOT_C
            "ROBOT_STATUS", "SERVO_STATUS", "SIDES", "TIP_ESTIMATES", "TIP_UNCERTAINTY", "WRENCH",
            "VectorLayout", "tip_estimate"]
 
-#: the instrument sides, in the order of the per-side layouts (estimation.SIDES)
+#: the instrument sides, in the order of the per-side layouts (and of the EKFs: estimation)
 SIDES = ("left", "right")
 
 
