@@ -10,6 +10,11 @@ incision frame {i} (m/s). Transition, per step of dt seconds:
 Observation, pixels of the rectified left image: z = [u, v, d] with u = x fx / z + cx,
 v = y fy / z + cy, d = baseline fx / z (disparity = u_left - u_right).
 
+Delayed measurements (ours; the paper takes each as of its arrival, 340 ms after capture):
+a filter built with `max_lag_steps` > 0 keeps its last steps (state, covariance, the camera's
+twist); `update(z, lag_steps=k)` corrects the state of k steps ago, when the frame was captured,
+and predicts again through the k steps since with the camera motion recorded for them.
+
 Pure numpy; no Drake.
 """
 
@@ -140,12 +145,14 @@ class TipEKF:
         max_gap: s without an accepted measurement after which the estimate is stale.
         reinit_after: consecutive gate rejections after which the filter restarts from the
             next measurement (a tip that really jumped, e.g. another instrument took over).
+        max_lag_steps: the steps kept for delayed measurements (0: none; a measurement is
+            taken as of now whatever its age).
     """
 
     def __init__(self, fx: float, fy: float, cx: float, cy: float, baseline: float, dt: float,
                  decay: float | None = None, velocity_time_constant: float = 2.0,
                  noise: EKFNoise | None = None, gate: float = CHI2_3DOF_999,
-                 max_gap: float = 1.0, reinit_after: int = 3) -> None:
+                 max_gap: float = 1.0, reinit_after: int = 3, max_lag_steps: int = 0) -> None:
         for name, value in (("fx", fx), ("fy", fy), ("baseline", baseline), ("dt", dt),
                             ("velocity_time_constant", velocity_time_constant),
                             ("gate", gate), ("max_gap", max_gap)):
@@ -159,6 +166,10 @@ class TipEKF:
             raise ValueError(f"TipEKF: decay must be in (0, 1], got {decay}")
         if reinit_after < 1:
             raise ValueError(f"TipEKF: reinit_after must be >= 1, got {reinit_after}")
+        if not (isinstance(max_lag_steps, int | np.integer) and 0 <= max_lag_steps <= 1000):
+            raise ValueError(f"TipEKF: max_lag_steps must be an integer in [0, 1000], got "
+                             f"{max_lag_steps!r}")
+        self.max_lag_steps = int(max_lag_steps)
         self.fx, self.fy, self.cx, self.cy = float(fx), float(fy), float(cx), float(cy)
         self.baseline, self.dt, self.decay = float(baseline), float(dt), float(decay)
         self.noise = noise or EKFNoise()
@@ -186,7 +197,10 @@ class TipEKF:
         #: wrong tip taken at face value (the supervisor waits for a few before acting)
         self.accepted_since_start = 0
         self.counts = {"accepted": 0, "non-finite": 0, "non-positive disparity": 0, "gate": 0,
-                       "maneuver": 0, "reinitialized": 0}
+                       "maneuver": 0, "reinitialized": 0, "delayed": 0}
+        #: the last max_lag_steps predictions, oldest first: (initialized, x and P before the
+        #: step, camera twist, R_ci). Arrays in it are never changed in place (shared by copies).
+        self._history: list[tuple[bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
 
     def __deepcopy__(self, memo) -> TipEKF:
         # Drake copies abstract state at every update: copy the state, share the constants
@@ -194,6 +208,7 @@ class TipEKF:
         new = object.__new__(TipEKF)
         new.__dict__.update(self.__dict__)
         new.x, new.P, new.counts = self.x.copy(), self.P.copy(), dict(self.counts)
+        new._history = list(self._history)
         memo[id(self)] = new
         return new
 
@@ -265,6 +280,12 @@ class TipEKF:
         if R.shape != (3, 3) or not np.isfinite(R).all():
             raise ValueError(f"R_ci must be a finite 3x3 rotation, got shape {R.shape}")
         self.time_since_update += self.dt
+        if self.max_lag_steps:
+            self._history.append((self.initialized, self.x, self.P, twist, R))
+            del self._history[:-self.max_lag_steps]
+        self._advance(twist, R)
+
+    def _advance(self, twist: np.ndarray, R: np.ndarray) -> None:
         if not self.initialized:
             return
         F = self.transition_jacobian(twist, R)
@@ -290,10 +311,12 @@ class TipEKF:
         self.rejected_in_a_row = 0
         self.accepted_since_start = 1
 
-    def update(self, z: ArrayLike) -> UpdateResult:
-        """Correct with a measurement z = [u, v, d] (px). Never raises on bad data: a
-        non-finite or non-positive-disparity measurement, or one outside the Mahalanobis gate,
-        is rejected and counted, and the result says why."""
+    def update(self, z: ArrayLike, lag_steps: int = 0) -> UpdateResult:
+        """Correct with a measurement z = [u, v, d] (px) of the tip as it was `lag_steps`
+        steps ago (its capture; one older than the steps kept, up to max_lag_steps, or
+        lag_steps 0 is taken as of now). Never raises on bad
+        data: a non-finite or non-positive-disparity measurement, or one outside the
+        Mahalanobis gate, is rejected and counted, and the result says why."""
         z = np.asarray(z, dtype=float).reshape(-1)
         if z.size != 3 or not np.all(np.isfinite(z)):
             self.counts["non-finite"] += 1
@@ -301,6 +324,26 @@ class TipEKF:
         if z[2] <= 0.0:
             self.counts["non-positive disparity"] += 1
             return UpdateResult(False, "non-positive disparity")
+        k = int(lag_steps)
+        if not 0 < k <= len(self._history):  # none, or nothing kept of that time: as of now
+            return self._update_now(z)
+        # Back to the capture: the state before the last k predictions; correct it there,
+        # then predict again through those k steps (rewriting them for the next measurement).
+        now = (self.initialized, self.x, self.P, self.time_since_update)
+        replay = self._history[-k:]
+        self.initialized, self.x, self.P = replay[0][0], replay[0][1], replay[0][2]
+        result = self._update_now(z)
+        if not result.accepted:
+            self.initialized, self.x, self.P, self.time_since_update = now
+            return result
+        self.counts["delayed"] += 1
+        for j, (_, _, _, twist, R) in enumerate(replay):
+            self._history[len(self._history) - k + j] = (self.initialized, self.x, self.P,
+                                                         twist, R)
+            self._advance(twist, R)
+        return result
+
+    def _update_now(self, z: np.ndarray) -> UpdateResult:
         if not self.initialized or self.stale:
             restarted = self.initialized
             self._initialize(z)
@@ -347,6 +390,17 @@ class TipEKF:
         return UpdateResult(True, "updated", m2)
 
 
+def _lag_steps(age_s: float, ekf: TipEKF) -> int | None:
+    """A measurement's age in the filter's steps; None where it cannot be a capture the
+    filter keeps (negative, non-finite, older than its max_lag_steps; 0 without any)."""
+    if not ekf.max_lag_steps:
+        return 0
+    if not (np.isfinite(age_s) and age_s > -0.5 * ekf.dt):
+        return None
+    lag = int(round(age_s / ekf.dt))
+    return lag if lag <= ekf.max_lag_steps else None
+
+
 #: an estimate closer to the camera than this (m) is not a tip: the filter restarts
 MIN_DEPTH_M = 0.005
 
@@ -367,18 +421,20 @@ class EstimatorState:
     last_frame: int = -1
     counts: dict[str, int] = dataclasses.field(default_factory=lambda: {
         "frames": 0, "measurements": 0, "accepted": 0, "rejected": 0, "no disparity": 0,
-        "bad inputs": 0, "non-physical": 0})
+        "bad inputs": 0, "non-physical": 0, "age out of range": 0})
 
     def __deepcopy__(self, memo) -> EstimatorState:
         return EstimatorState({side: copy.deepcopy(f, memo) for side, f in self.filters.items()},
                               self.last_frame, dict(self.counts))
 
     def step(self, camera_twist: ArrayLike, R_ci: np.ndarray | None, frame: int,
-             measurements: Mapping[str, np.ndarray | None]) -> None:
+             measurements: Mapping[str, np.ndarray | None], age_s: float = 0.0) -> None:
         """One filter step: predict every side with the camera's twist ([v; w] of {c} in {c})
         and R^c_i (None: the incision frame is the camera's); then, if `frame` is new (>= 0
         and not the last one used), correct each side named in `measurements` with its
-        [u, v, d] (None: a tip without disparity, counted). A non-finite twist or rotation
+        [u, v, d] (None: a tip without disparity, counted), captured `age_s` seconds ago (a
+        filter that keeps its past steps corrects the state of that time; see
+        TipEKF.update). A non-finite twist or rotation
         predicts with no camera motion and is counted; an estimate that ends at or behind the
         camera (z <= MIN_DEPTH_M) restarts its filter. Never raises on the values."""
         twist = np.asarray(camera_twist, float).reshape(-1)
@@ -391,6 +447,9 @@ class EstimatorState:
         if frame != self.last_frame and frame >= 0:
             self.last_frame = frame
             self.counts["frames"] += 1
+            lags = {side: _lag_steps(age_s, ekf) for side, ekf in self.filters.items()}
+            if measurements and any(lag is None for lag in lags.values()):
+                self.counts["age out of range"] += 1
             for side, z in measurements.items():
                 if side not in self.filters:
                     continue
@@ -398,7 +457,7 @@ class EstimatorState:
                 if z is None:
                     self.counts["no disparity"] += 1
                     continue
-                ok = self.filters[side].update(z).accepted
+                ok = self.filters[side].update(z, lags[side] or 0).accepted
                 self.counts["accepted" if ok else "rejected"] += 1
         for ekf in self.filters.values():
             if ekf.initialized and not (np.all(np.isfinite(ekf.x)) and ekf.x[2] > MIN_DEPTH_M):

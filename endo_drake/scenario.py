@@ -229,6 +229,11 @@ class EstimationConfig:
     maneuver_speed_m_s: float = _field(0.02, gt=0.0)
     # Squared Mahalanobis distance above which a measurement is rejected (chi2, 3 dof, 99.9 %).
     gate_mahalanobis_sq: float = _field(16.266, gt=0.0)
+    # Correct the state of the frame's capture time, not of its arrival (the measurement
+    # delay), and predict it forward to now with the camera motion since (ours; off by
+    # default: better with exact measurements, not yet with the segmenter's, README "Tip
+    # EKF"; the paper takes each measurement as of its arrival).
+    compensate_delay: bool = False
 
     def noise(self, pixel_scale: float = 1.0) -> EKFNoise:
         """The EKF's noise model; pixel_scale converts the scenario camera's pixels (in which
@@ -242,11 +247,13 @@ class EstimationConfig:
     def tip_filter(self, fx: float, fy: float, cx: float, cy: float, baseline: float,
                    dt: float, pixel_scale: float = 1.0) -> TipEKF:
         """A TipEKF for a rectified camera (px, m) stepped every dt s, with this section's
-        noise, velocity time constant, gate and gap."""
+        noise, velocity time constant, gate and gap; with compensate_delay it keeps the steps
+        of the last max_gap_s (a measurement older than that finds the estimate stale)."""
+        lag_steps = int(math.ceil(self.max_gap_s / dt)) + 1 if self.compensate_delay else 0
         return TipEKF(fx, fy, cx, cy, baseline, dt,
                       velocity_time_constant=self.velocity_time_constant_s,
                       noise=self.noise(pixel_scale), gate=self.gate_mahalanobis_sq,
-                      max_gap=self.max_gap_s)
+                      max_gap=self.max_gap_s, max_lag_steps=lag_steps)
 
 
 @dataclasses.dataclass

@@ -363,3 +363,31 @@ def test_a_second_ctrl_c_while_plotting_keeps_the_report(tmp_path, monkeypatch):
                                  plant="ideal", progress=False, replay=False, plots=True)
     assert report["sim_time_s"] == pytest.approx(0.5)
     assert json.loads((tmp_path / "report.json").read_text())["sim_time_s"] == pytest.approx(0.5)
+
+
+def test_delay_compensation_follows_the_camera_while_it_re_centres():
+    """estimation.compensate_delay: the held right tool is still while the scope re-centres
+    on it (oracle-3d, exact measurements 340 ms late). The paper's filter takes each as of
+    its arrival and trails the camera's motion; the compensated one corrects the state of
+    the capture and carries it through the camera motion since, so its estimate of the tip
+    in the moving camera's frame is nearer the truth."""
+    from endo_drake.signals import tip_estimate
+    errors = {}
+    for compensate in (False, True):
+        scenario = load_scenario("default", overrides={
+            **TOOL_IN_C, "estimation.compensate_delay": compensate})
+        loop, ctx = _run(scenario, 3.0, oracle="oracle-3d", plant="ideal",
+                         instructions=TRACK_RIGHT)
+        counts = loop.diagnostics(ctx)["estimator"]
+        delayed = loop.controller.GetSubsystemByName("estimator").estimator_state(
+            ctx).filters["right"].counts["delayed"]
+        assert (delayed > 10) == compensate and counts["age out of range"] == 0
+        e = []
+        for s in loop.run_log(ctx).samples:
+            est, age = tip_estimate(s.estimates, "right")
+            truth, visible = s.truth["right"]
+            if visible and age < 1.0 and np.linalg.norm(s.command) > 1e-3:
+                e.append(np.linalg.norm(est - truth))
+        assert len(e) > 30  # the scope moved for a while
+        errors[compensate] = float(np.median(e))
+    assert errors[True] < 0.5 * errors[False]  # measured: 2.0 against 14.0 mm

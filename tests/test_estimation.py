@@ -253,3 +253,140 @@ def test_a_copy_filters_on_its_own():
     ekf.predict(np.array([0.001, 0.0, 0.0, 0.0, 0.02, 0.0]))
     ekf.update(z)
     np.testing.assert_array_equal(ekf.P, twin.P)
+
+
+def _moving_tip(t: float) -> np.ndarray:
+    return np.array([0.01 + 0.02 * t, -0.005, 0.08])  # 2 cm/s across the view
+
+
+def test_a_delayed_measurement_is_the_measurement_at_its_capture_predicted_forward():
+    """update(z, lag_steps=k) after k predictions equals taking z at its capture and then
+    the same k predictions (the camera's motion over them included)."""
+    twists = [np.array([0.002, -0.001, 0.003, 0.02, -0.05, 0.1]) * (j + 1) for j in range(3)]
+    rotations = [expm(skew([0.0, 0.01 * j, 0.02])) for j in range(3)]
+    z0, z1 = (project(_moving_tip(t), FX, FY, CX, CY, B) for t in (0.0, DT))
+    delayed, at_capture = make(max_lag_steps=5), make(max_lag_steps=5)
+    delayed.update(z0)
+    at_capture.update(z0)
+    for j, (twist, R) in enumerate(zip(twists, rotations, strict=True)):
+        delayed.predict(twist, R)
+        at_capture.predict(twist, R)
+        if j == 0:
+            at_capture.update(z1)  # captured after the first step
+    assert delayed.update(z1, lag_steps=2).accepted
+    np.testing.assert_allclose(delayed.x, at_capture.x, atol=1e-12)
+    np.testing.assert_allclose(delayed.P, at_capture.P, atol=1e-15)
+    assert delayed.counts["delayed"] == 1 and delayed.time_since_update == 0.0
+
+
+def test_delay_compensation_removes_the_lag_of_a_moving_tip():
+    """Exact measurements three steps (333 ms) late of a tip circling at 1.9 cm/s: taken as
+    of their arrival the estimate trails the tip by more than those steps' 6.3 mm (median,
+    after 3 s); corrected at their capture and predicted forward, by half of that or less."""
+    lag, w = 3, 2 * np.pi * 0.2
+
+    def tip(t):
+        return np.array([0.015 * np.cos(w * t), 0.015 * np.sin(w * t),
+                         0.08 + 0.01 * np.sin(w * t)])
+
+    errors = {}
+    for keep in (0, 10):
+        ekf = make(max_lag_steps=keep)
+        e = []
+        for k in range(lag, 150):
+            ekf.predict()
+            ekf.update(project(tip((k - lag) * DT), FX, FY, CX, CY, B), lag_steps=lag)
+            e.append(np.linalg.norm(ekf.position - tip(k * DT)))
+        errors[keep] = float(np.median(e[27:]))
+    assert errors[0] > 0.0063
+    assert errors[10] < 0.55 * errors[0]
+
+
+def test_delay_compensation_follows_the_camera_motion_since_the_capture():
+    """A still tip, a camera turning: a measurement 3 steps old, initializing the filter, is
+    carried to now by the camera's recorded motion (taken as of now it would be off by the
+    apparent motion)."""
+    p_world = np.array([0.01, 0.0, 0.09])
+    twist = np.array([0.01, 0.0, 0.0, 0.0, 0.2, 0.0])
+    hat = np.zeros((4, 4))
+    hat[:3, :3], hat[:3, 3] = skew(twist[3:]), twist[:3]
+
+    def seen(k):  # the still point in the camera's frame after k steps
+        return (np.linalg.inv(expm(hat * k * DT)) @ np.append(p_world, 1.0))[:3]
+
+    compensated, plain = make(max_lag_steps=4), make()
+    for k in range(1, 4):
+        R_ci = expm(hat * k * DT)[:3, :3].T
+        compensated.predict(twist, R_ci)
+        plain.predict(twist, R_ci)
+    z = project(seen(0), FX, FY, CX, CY, B)
+    assert compensated.update(z, lag_steps=3).reason == "initialized"
+    plain.update(z, lag_steps=3)  # keeps no steps: taken as of now
+    apparent = np.linalg.norm(seen(3) - seen(0))
+    assert apparent > 0.005
+    assert np.linalg.norm(compensated.position - seen(3)) < 0.05 * apparent
+    np.testing.assert_allclose(plain.position, seen(0))
+
+
+def test_a_rejected_delayed_measurement_leaves_the_estimate_as_it_was():
+    ekf = make(max_lag_steps=4)
+    ekf.update(project([0.0, 0.0, 0.08], FX, FY, CX, CY, B))
+    for _ in range(3):
+        ekf.predict()
+    x, P = ekf.x.copy(), ekf.P.copy()
+    result = ekf.update(project([0.03, 0.02, 0.05], FX, FY, CX, CY, B), lag_steps=3)
+    assert not result.accepted and result.reason == "gate"
+    np.testing.assert_array_equal(ekf.x, x)
+    np.testing.assert_array_equal(ekf.P, P)
+    assert np.isclose(ekf.time_since_update, 3 * DT)
+
+
+def test_a_copy_keeps_its_own_past_steps():
+    import copy
+
+    ekf = make(max_lag_steps=4)
+    ekf.update(project(_moving_tip(0.0), FX, FY, CX, CY, B))
+    for _ in range(3):
+        ekf.predict()
+    twin = copy.deepcopy(ekf)
+    twin.update(project(_moving_tip(DT), FX, FY, CX, CY, B), lag_steps=2)
+    assert twin._history is not ekf._history
+    z = project(_moving_tip(DT), FX, FY, CX, CY, B)
+    ekf.update(z, lag_steps=2)
+    np.testing.assert_array_equal(ekf.x, twin.x)
+
+
+@pytest.mark.parametrize("steps", [-1, 1.5, 10_000])
+def test_bad_lag_steps(steps):
+    with pytest.raises(ValueError, match="max_lag_steps"):
+        make(max_lag_steps=steps)
+
+
+def test_the_estimator_takes_each_frame_at_its_capture_time():
+    """EstimatorState.step with the frame's age: a filter that keeps its steps corrects the
+    state of the capture; an age the filters cannot place (in the future, older than the
+    steps kept, not finite) is taken as of now and counted."""
+    from endo_drake.estimation import EstimatorState
+
+    def run(age_s, keep=10):
+        est = EstimatorState({"right": make(max_lag_steps=keep)})
+        for k in range(40):
+            captured = max(k * DT - 3 * DT, 0.0)
+            est.step(np.zeros(6), None, k,
+                     {"right": project(_moving_tip(captured), FX, FY, CX, CY, B)}, age_s)
+        return est
+
+    delayed = run(3 * DT)
+    assert delayed.filters["right"].counts["delayed"] > 30
+    assert delayed.counts["age out of range"] == 0
+    plain = run(3 * DT, keep=0)
+    assert plain.filters["right"].counts["delayed"] == 0
+    assert plain.counts["age out of range"] == 0
+    truth = _moving_tip(39 * DT)
+    assert (np.linalg.norm(delayed.filters["right"].position - truth)
+            < np.linalg.norm(plain.filters["right"].position - truth))
+    for bad in (-1.0, 5.0, float("nan"), float("inf")):
+        est = run(bad)
+        assert est.counts["age out of range"] == 40
+        assert est.filters["right"].counts["delayed"] == 0
+        assert est.counts["accepted"] == 40

@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
 
 from endo_drake.measurement import DelayLine, StageTiming, TipMeasurements, tool_tip
 from endo_drake.stations.camera import TrueTip
@@ -204,6 +204,54 @@ def test_estimator_restarts_a_filter_behind_the_camera():
     (s, age) = unpack_estimates(est.GetOutputPort("tip_estimates").Eval(ctx))["right"]
     assert est.estimator_state(sim.get_context()).counts["non-physical"] >= 1
     assert age >= 1e9 and np.allclose(s, 0.0)  # no estimate rather than one behind the camera
+
+
+class _ReleasedAt(LeafSystem):
+    """Frame 0 (captured at 0 s, a right tip at 8 cm) from `release_s` on; nothing before."""
+
+    def __init__(self, release_s: float) -> None:
+        super().__init__()
+        from pydrake.common.value import AbstractValue
+        self.release_s = release_s
+        self.DeclareAbstractOutputPort("tip_measurements",
+                                       lambda: AbstractValue.Make(TipMeasurements()),
+                                       self._calc, prerequisites_of_calc={self.time_ticket()})
+
+    def _calc(self, context, output) -> None:
+        m = TipMeasurements(0.0, 0, (tool_tip("right", [(240.0, 135.0)],
+                                              [78 * 0.0016 / 0.08]),), "ok", (270, 480))
+        output.set_value(m if context.get_time() >= self.release_s else TipMeasurements())
+
+
+def test_tip_estimator_takes_a_frame_at_its_capture_time():
+    """The frame arrives 0.3 s after its capture while the camera moves towards the tip at
+    5 cm/s: a filter that keeps its steps puts the tip where it is now (1.5 cm nearer than
+    when it was captured), one that does not where it was."""
+    from pydrake.common.value import AbstractValue
+    from pydrake.math import RigidTransform
+    from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
+
+    from endo_drake.estimation import TipEKF
+    from endo_drake.systems.estimator import TipEstimator, unpack_estimates
+    depths = {}
+    for keep in (0, 5):
+        timing = StageTiming(10.0, 0.3, 0.001)
+        builder = DiagramBuilder()
+        est = builder.AddSystem(TipEstimator(timing, lambda keep=keep: TipEKF(
+            78, 78, 240, 135, 0.0016, 0.1, max_lag_steps=keep)))
+        builder.Connect(builder.AddSystem(_ReleasedAt(0.25)).get_output_port(0),
+                        est.GetInputPort("tip_measurements"))
+        builder.Connect(builder.AddSystem(ConstantVectorSource([0, 0, 0.05, 0, 0, 0]))
+                        .get_output_port(0), est.GetInputPort("camera_twist"))
+        builder.Connect(builder.AddSystem(ConstantValueSource(AbstractValue.Make(
+            RigidTransform()))).get_output_port(0), est.GetInputPort("camera_pose"))
+        sim = Simulator(builder.Build())
+        sim.AdvanceTo(0.31)  # the estimator's first step with the frame: 0.302 s
+        ctx = est.GetMyContextFromRoot(sim.get_context())
+        s, _ = unpack_estimates(est.GetOutputPort("tip_estimates").Eval(ctx))["right"]
+        depths[keep] = s[2]
+    assert np.isclose(depths[0], 0.08, atol=1e-6)
+    assert np.isclose(depths[5], 0.08 - 0.05 * 0.3, atol=1e-6)
 
 
 def test_tip_estimator_gives_each_sides_covariance_and_track_age():

@@ -51,6 +51,8 @@ estimation:                   # tip EKF; noise defaults explained in estimation.
   position_noise_m_sqrt_s: 0.0005
   maneuver_speed_m_s: 0.02    # outside the gate: re-tested as an abrupt start at this speed
   gate_mahalanobis_sq: 16.266 # chi-square, 3 dof, 99.9 %
+  compensate_delay: false     # true: correct the state of the capture time and predict to
+                              # now (ours; README "Tip EKF"); false: as of its arrival (paper)
 
 supervision:
   instruments_lost_timeout_s: 10.0   # then the comanipulation fallback

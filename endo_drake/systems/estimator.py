@@ -1,7 +1,9 @@
 """Tip EKF stage: one estimation.TipEKF per instrument side, stepped at the measurement rate.
 
 Each step predicts with the camera's twist and then corrects with the newest measurement if it
-is new (its frame index changed). Output `tip_estimates` (signals.TIP_ESTIMATES, 8) =
+is new (its frame index changed), as of its capture time where the filters keep their past
+steps (the scenario's `estimation.compensate_delay`). Output `tip_estimates`
+(signals.TIP_ESTIMATES, 8) =
 [s_left (3), age_left, s_right (3), age_right]: s^c in {c} (m) and the time since the side's
 last accepted measurement (s; NEVER before the first one, with s = 0). Output
 `tip_uncertainty` (signals.TIP_UNCERTAINTY, 20) = per side [the covariance of s^c, 3x3
@@ -87,7 +89,8 @@ class TipEstimator(LeafSystem):
         twist = self._camera_twist.Eval(context)
         R_ci = self._camera_pose.Eval(context).rotation().inverse().matrix()
         m = self._measurements.Eval(context)
-        est.step(twist, R_ci, m.frame, {tool.side: tool.measurement for tool in m.tools})
+        est.step(twist, R_ci, m.frame, {tool.side: tool.measurement for tool in m.tools},
+                 age_s=context.get_time() - m.capture_time)
         state.get_mutable_discrete_state(self._out).SetFromVector(
             _pack_estimates(est.estimates()))
         state.get_mutable_discrete_state(self._uncertainty).SetFromVector(
