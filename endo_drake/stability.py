@@ -202,6 +202,7 @@ def MakeAnalysisLoop(model: AnalysisModel, point: LoopPoint,
     from pydrake.systems.primitives import DiscreteTimeDelay
 
     from endo_drake.systems.analysis_loop import (
+        DelayCompensatedEKF,
         EstimatorGainEKF,
         LiftedPlant,
         Servo,
@@ -224,8 +225,14 @@ def MakeAnalysisLoop(model: AnalysisModel, point: LoopPoint,
         z = delay.get_output_port()
     if point.estimator == "ekf":
         K, decay = model.steady_state_gain(T)
-        est = builder.AddNamedSystem("estimator", EstimatorGainEKF(
-            K, T, decay, np.concatenate([model.s_star, np.zeros(3)]), model.observe))
+        x_goal = np.concatenate([model.s_star, np.zeros(3)])
+        if model.scenario.estimation.compensate_delay:  # the n periods of the delay line
+            camera0 = model.camera(np.concatenate([model.x0, np.zeros(3)]))
+            est = builder.AddNamedSystem("estimator", DelayCompensatedEKF(
+                K, T, decay, x_goal, model.observe, n, camera0))
+        else:
+            est = builder.AddNamedSystem("estimator", EstimatorGainEKF(
+                K, T, decay, x_goal, model.observe))
         builder.Connect(z, est.GetInputPort("z"))
         builder.Connect(plant.GetOutputPort("camera"), est.GetInputPort("camera"))
         estimate = est.GetOutputPort("estimate")

@@ -98,3 +98,35 @@ def test_autodiff_apply_chains_a_float_function():
     J = ExtractGradient(y)
     assert np.allclose(J, [[np.cos(0.3) * -1.2, np.sin(0.3)], [0.0, -2.4]], atol=1e-6)
     assert np.allclose(autodiff_apply(np.cos, x), np.cos(x))
+
+
+def test_delay_compensation_raises_the_stable_gain_and_simulation_agrees():
+    """estimation.compensate_delay in the analysis: the EKF corrects the state of the
+    capture and carries it to now through the camera inputs of the delay line's periods
+    (none at one period of latency: then it is the same filter). At the paper's operating
+    point the largest stable gain rises (measured: 3.0 -> 4.0 1/s), and the linearization's
+    verdict is what the simulated step response does."""
+    plain = AnalysisModel.from_scenario(load_scenario("default"))
+    compensated = AnalysisModel.from_scenario(load_scenario(
+        "default", overrides={"estimation.compensate_delay": True}))
+    point = LoopPoint()
+    d, p = MakeAnalysisLoop(compensated, point)
+    assert type(p["estimator"]).__name__.startswith("DelayCompensatedEKF")
+    ctx = d.CreateDefaultContext()  # at the equilibrium the estimate is the goal
+    est = p["estimator"].GetOutputPort("estimate").Eval(
+        p["estimator"].GetMyContextFromRoot(ctx))
+    assert np.allclose(est, np.concatenate([plain.s_star, np.zeros(3)]))
+    g_plain, g = max_stable_gain(plain, point), max_stable_gain(compensated, point)
+    assert g > 1.2 * g_plain
+    one_period = LoopPoint(delay_s=1 / 9)  # no delay line: the same loop
+    np.testing.assert_allclose(linearize(*MakeAnalysisLoop(compensated, one_period)),
+                               linearize(*MakeAnalysisLoop(plain, one_period)), atol=1e-9)
+    for factor, stable in ((0.7, True), (1.4, False)):
+        q = dataclasses.replace(point, gain_per_s=factor * g)
+        assert (spectral_radius(linearize(*MakeAnalysisLoop(compensated, q))) < 1.0) is stable
+        r = step_response(compensated, q, offset_m=(0.002, 0.0, 0.0), duration=25.0)
+        err = np.asarray(r["error_m"])
+        if stable:
+            assert r["converged"] and err[-1] < 0.05 * err[0]
+        else:
+            assert not r["converged"] and err[len(err) // 2:].max() > err[0]

@@ -3,7 +3,8 @@ AutoDiffXd so that Drake's `Linearize` gives the loop's transition matrix.
 
     plant (lifted to the measurement period) -> measurement model (projection + disparity of
     the tracked tip) -> DiscreteTimeDelay (the latency, in periods) -> tip EKF (steady-state
-    gain) -> servo (3D IBVS or PBVS, the project's own laws) -> plant
+    gain; with estimation.compensate_delay, DelayCompensatedEKF) -> servo (3D IBVS or PBVS,
+    the project's own laws) -> plant
 
 Everything runs at the measurement period T: the plant's continuous dynamics (the soft fixture
 pulling the arm's effective tip inertia towards the reference the servo integrates, or the ideal
@@ -31,8 +32,8 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 from endo_drake.kinematics import cross3
 from endo_drake.signals import ANALYSIS_CAMERA
 
-__all__ = ["EstimatorGainEKF", "LiftedPlant", "Servo", "VectorFunction", "autodiff_apply",
-           "numerical_jacobian"]
+__all__ = ["DelayCompensatedEKF", "EstimatorGainEKF", "LiftedPlant", "Servo", "VectorFunction",
+           "autodiff_apply", "numerical_jacobian"]
 
 
 #: double and AutoDiffXd (the float code inside has no symbolic form)
@@ -171,13 +172,71 @@ def EstimatorGainEKF_(T):
         def _update(self, context, discrete_state):
             x = np.asarray(context.get_discrete_state_vector().CopyToVector())
             cam = _vector(context, self._camera)
-            v, w, R_ci = cam[_V_C], cam[_W_C], cam[_R_CI].reshape(3, 3)
-            s, sdot = x[:3], x[3:]
-            s_pred = s + self.period * (R_ci @ sdot - v + cross3(s, w))
-            x_pred = np.concatenate([s_pred, self.decay * sdot])
+            x_pred = _transition(x, cam, self.period, self.decay)
             z = _vector(context, self._z)
             innovation = z - autodiff_apply(self.observe, x_pred[:3])
             discrete_state.get_mutable_vector().SetFromVector(x_pred + self.K @ innovation)
+
+    return Impl
+
+
+def _transition(x, cam, period: float, decay: float):
+    """estimation.TipEKF.transition on any scalar type: x = [s^c, sdot^i], cam =
+    signals.ANALYSIS_CAMERA."""
+    v, w, R_ci = cam[_V_C], cam[_W_C], cam[_R_CI].reshape(3, 3)
+    s, sdot = x[:3], x[3:]
+    return np.concatenate([s + period * (R_ci @ sdot - v + cross3(s, w)), decay * sdot])
+
+
+@TemplateSystem.define("DelayCompensatedEKF_", T_list=SCALARS)
+def DelayCompensatedEKF_(T):
+    """EstimatorGainEKF taking each measurement at its capture (estimation.compensate_delay):
+    the measurement that arrives comes through `lag` periods of DiscreteTimeDelay. State
+    [x_c (6): the estimate of the capture time; the camera inputs of the last `lag` periods,
+    oldest first (lag x 15)]. Each period: predict x_c one period with the camera input of
+    the capture's period (the oldest kept, or the current one when lag is 0), correct it
+    with K (z - h), keep the current input. Output `estimate` (6): x_c predicted through the
+    kept inputs to now, where EstimatorGainEKF's state stands (lag 0: the same filter)."""
+
+    class Impl(LeafSystem_[T]):
+        def _construct(self, K, period, decay, x0, observe, lag, camera0, converter=None):
+            LeafSystem_[T].__init__(self, converter)
+            if int(lag) < 0:
+                raise ValueError(f"DelayCompensatedEKF: lag must be >= 0 periods, got {lag}")
+            self.K, self.period, self.decay = np.asarray(K, float), float(period), float(decay)
+            self.x0, self.observe, self.lag = np.asarray(x0, float), observe, int(lag)
+            self.camera0 = np.asarray(camera0, float)
+            self._z = self.DeclareVectorInputPort("z", 3)
+            self._camera = self.DeclareVectorInputPort("camera", ANALYSIS_CAMERA.size)
+            self.DeclareDiscreteState(np.concatenate([self.x0, np.tile(self.camera0,
+                                                                       self.lag)]))
+            self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
+            self.DeclareVectorOutputPort(
+                "estimate", 6, self._estimate,
+                prerequisites_of_calc={self.all_state_ticket()})
+
+        def _construct_copy(self, other, converter=None):
+            Impl._construct(self, other.K, other.period, other.decay, other.x0, other.observe,
+                            other.lag, other.camera0, converter=converter)
+
+        def _cameras(self, state):
+            return state[6:].reshape(self.lag, ANALYSIS_CAMERA.size)
+
+        def _update(self, context, discrete_state):
+            state = np.asarray(context.get_discrete_state_vector().CopyToVector())
+            kept = list(self._cameras(state)) + [_vector(context, self._camera)]
+            x_pred = _transition(state[:6], kept[0], self.period, self.decay)
+            innovation = _vector(context, self._z) - autodiff_apply(self.observe, x_pred[:3])
+            x_c = x_pred + self.K @ innovation
+            discrete_state.get_mutable_vector().SetFromVector(
+                np.concatenate([x_c, *kept[1:]]))
+
+        def _estimate(self, context, output):
+            state = np.asarray(context.get_discrete_state_vector().CopyToVector())
+            x = state[:6]
+            for cam in self._cameras(state):
+                x = _transition(x, cam, self.period, self.decay)
+            output.SetFromVector(x)
 
     return Impl
 
@@ -210,4 +269,5 @@ def Servo_(T):
 LiftedPlant = LiftedPlant_[None]
 VectorFunction = VectorFunction_[None]
 EstimatorGainEKF = EstimatorGainEKF_[None]
+DelayCompensatedEKF = DelayCompensatedEKF_[None]
 Servo = Servo_[None]
