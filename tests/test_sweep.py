@@ -70,6 +70,13 @@ def test_sweep_cli(tmp_path, capsys):
     assert "2 points (0 failed)" in capsys.readouterr().out
     assert (tmp_path / "sweep.png").is_file()
     assert main(["sweep", "--out", str(tmp_path)]) == 2
+    assert "nothing to sweep" in capsys.readouterr().err
+    # --seeds alone: the scenario as it is, once per seed
+    assert main(["sweep", "--seeds", "3,4", "--duration", "1.0", "--plant", "ideal",
+                 "--workers", "1", "--out", str(tmp_path / "seeds")]) == 0
+    assert "2 points (0 failed)" in capsys.readouterr().out
+    assert sorted(r["seed"] for r in _rows(tmp_path / "seeds" / "results.csv").values()) \
+        == ["3", "4"]
     assert main(["sweep", "--param", "servo.nope=1", "--out", str(tmp_path / "x")]) == 2
     assert main(["sweep", "--param", "servo.gain_per_s=1", "--weights",
                  str(tmp_path / "none.pt"), "--out", str(tmp_path / "y")]) == 2

@@ -142,7 +142,7 @@ def _cmd_hardware(args: argparse.Namespace) -> int:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from endo_drake import sweep
-    seeds = [int(v) for v in args.seeds.split(",") if v.strip()]
+    seeds = [int(v) for v in (args.seeds or "0").split(",") if v.strip()]
     points: list[dict] = []
     if args.param:
         grid = {}
@@ -166,9 +166,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                 raise ValueError(f"--range {text!r}: expected KEY=LOW:HIGH")
             ranges[key.strip()] = (float(lo), float(hi))
         points += sweep.random_points(ranges, args.random, seed=seeds[0] if seeds else 0)
+    if not points and args.seeds is not None and not args.random:
+        points = sweep.grid_points({}, seeds)  # the scenario as it is, on each seed
     if not points:
-        raise ValueError("nothing to sweep: give --param KEY=V1,V2 and/or --random N "
-                         "--range KEY=LOW:HIGH")
+        raise ValueError("nothing to sweep: give --param KEY=V1,V2, --random N --range "
+                         "KEY=LOW:HIGH, or --seeds S1,S2 alone (the scenario as it is)")
     from endo_drake.scenario import load_scenario
     for p in points[:1]:  # a bad key or value fails here, once, with the field's name
         load_scenario(args.scenario, overrides=p["overrides"])
@@ -261,7 +263,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sw.add_argument("--random", type=int, default=0, metavar="N",
                     help="N random samples of the --range fields")
     sw.add_argument("--range", action="append", default=[], metavar="KEY=LOW:HIGH")
-    sw.add_argument("--seeds", default="0", help="seeds of each grid point (default 0)")
+    sw.add_argument("--seeds", default=None,
+                    help="seeds of each grid point (default 0); alone, the scenario as it "
+                         "is on each seed")
     sw.add_argument("--duration", type=positive, default=30.0, help="s per run")
     sw.add_argument("--oracle", choices=ORACLE_CHOICES, default="oracle-2d")
     sw.add_argument("--plant", choices=PLANT_CHOICES, default="ideal")
