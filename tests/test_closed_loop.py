@@ -172,7 +172,14 @@ def test_a_frame_whose_vision_overruns_its_budget_is_dropped_and_the_loop_goes_o
             time.sleep(1.5)
         hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
         return (hsv[..., 1] < 40) & (hsv[..., 2] > 60)
-    loop, ctx = _run(scenario, 1.6, segment=slow_once, instructions=TRACK_RIGHT)
+    # The budget is wall clock: the simulation runs no faster than real time, so that the
+    # frames after the slow one (the last 1.5 s of wall clock) come whatever this machine's
+    # speed (faster than real time, the whole run could fit in the slow frame's 1.5 s).
+    loop = MakeClosedLoop(scenario, segment=slow_once, instructions=TRACK_RIGHT)
+    sim = Simulator(loop.diagram)
+    sim.set_target_realtime_rate(1.0)
+    sim.AdvanceTo(3.0)
+    ctx = sim.get_context()
     statuses = [m.status.split(":")[0] for m in loop.run_log(ctx).measurements]
     assert statuses.count("vision over budget") >= 1
     assert statuses[-1] != "vision over budget" and len(statuses) >= 8
