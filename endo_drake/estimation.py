@@ -43,6 +43,7 @@ __all__ = [
     "TipEKF",
     "UpdateResult",
     "project",
+    "transition",
     "triangulate",
 ]
 
@@ -52,6 +53,16 @@ def project(s: ArrayLike, fx: float, fy: float, cx: float, cy: float,
     """h(s): [u, v, d] in pixels for a point s in {c} (m) in front of the camera."""
     x, y, z = np.asarray(s, dtype=float)
     return np.array([x * fx / z + cx, y * fy / z + cy, baseline * fx / z])
+
+
+def transition(x: np.ndarray, v: np.ndarray, w: np.ndarray, R_ci: np.ndarray, dt: float,
+               decay: float) -> np.ndarray:
+    """The state x = [s^c; sdot^i] after a step of dt s with the camera's twist [v; w] (of
+    {c} in {c}) and R^c_i (module docstring). Plain array arithmetic, so that it also runs
+    on AutoDiffXd arrays (systems.analysis_loop)."""
+    s, sdot = x[:3], x[3:]
+    s_next = s + dt * (R_ci @ sdot - v + cross3(s, w))  # L_3D(s) t = -v + s x w
+    return np.concatenate([s_next, decay * sdot])
 
 
 def triangulate(meas: ArrayLike, fx: float, fy: float, cx: float, cy: float,
@@ -236,10 +247,7 @@ class TipEKF:
 
     def transition(self, x: np.ndarray, camera_twist: np.ndarray, R_ci: np.ndarray) -> np.ndarray:
         """g(x, t^c_c): the state after one step."""
-        s, sdot = x[:3], x[3:]
-        v, w = camera_twist[:3], camera_twist[3:]
-        s_next = s + self.dt * (R_ci @ sdot - v + cross3(s, w))  # L_3D(s) t = -v + s x w
-        return np.concatenate([s_next, self.decay * sdot])
+        return transition(x, camera_twist[:3], camera_twist[3:], R_ci, self.dt, self.decay)
 
     def transition_jacobian(self, camera_twist: np.ndarray, R_ci: np.ndarray) -> np.ndarray:
         """dg/dx (6x6); d(s x w)/ds = -[w]x."""
@@ -329,12 +337,12 @@ class TipEKF:
             return self._update_now(z)
         # Back to the capture: the state before the last k predictions; correct it there,
         # then predict again through those k steps (rewriting them for the next measurement).
-        now = (self.initialized, self.x, self.P, self.time_since_update)
+        now = (self.initialized, self.x, self.P)
         replay = self._history[-k:]
-        self.initialized, self.x, self.P = replay[0][0], replay[0][1], replay[0][2]
+        self.initialized, self.x, self.P = replay[0][:3]
         result = self._update_now(z)
-        if not result.accepted:
-            self.initialized, self.x, self.P, self.time_since_update = now
+        if not result.accepted:  # (a rejection changes only the counts and the gate's state)
+            self.initialized, self.x, self.P = now
             return result
         self.counts["delayed"] += 1
         for j, (_, _, _, twist, R) in enumerate(replay):

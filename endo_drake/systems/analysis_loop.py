@@ -29,7 +29,7 @@ from pydrake.autodiffutils import AutoDiffXd
 from pydrake.systems.framework import LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
-from endo_drake.kinematics import cross3
+from endo_drake.estimation import transition
 from endo_drake.signals import ANALYSIS_CAMERA
 
 __all__ = ["DelayCompensatedEKF", "EstimatorGainEKF", "LiftedPlant", "Servo", "VectorFunction",
@@ -181,11 +181,8 @@ def EstimatorGainEKF_(T):
 
 
 def _transition(x, cam, period: float, decay: float):
-    """estimation.TipEKF.transition on any scalar type: x = [s^c, sdot^i], cam =
-    signals.ANALYSIS_CAMERA."""
-    v, w, R_ci = cam[_V_C], cam[_W_C], cam[_R_CI].reshape(3, 3)
-    s, sdot = x[:3], x[3:]
-    return np.concatenate([s + period * (R_ci @ sdot - v + cross3(s, w)), decay * sdot])
+    """estimation.transition (the TipEKF's model) with cam = signals.ANALYSIS_CAMERA."""
+    return transition(x, cam[_V_C], cam[_W_C], cam[_R_CI].reshape(3, 3), period, decay)
 
 
 @TemplateSystem.define("DelayCompensatedEKF_", T_list=SCALARS)
