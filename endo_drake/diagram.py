@@ -39,11 +39,11 @@ from endo_drake.systems.camera_source import FrameLatency
 from endo_drake.systems.diagnostics import VisionCounts
 from endo_drake.systems.estimator import TipEstimator
 from endo_drake.systems.fault_injection import HandOnScope, ImageFaults, MeasurementFaults
-from endo_drake.systems.localizer import TooltipLocalizer, dropped_frame, measure
+from endo_drake.systems.localizer import TooltipLocalizer, dropped_frame
 from endo_drake.systems.oracle import OracleNoise, OracleTips
 from endo_drake.systems.prefetch import FramePrefetcher
 from endo_drake.systems.recorder import LoopRecorder
-from endo_drake.systems.segmenter import ToolMask, ToolSegmenter, segment_frame
+from endo_drake.systems.segmenter import ToolMask, ToolSegmenter
 from endo_drake.systems.servo import ServoSystem
 from endo_drake.systems.supervisor import SupervisorSystem, TimedInstruction
 
@@ -129,14 +129,6 @@ def _timing(scenario: Scenario) -> StageTiming:
                        scenario.station.time_step_s)
 
 
-def _release_offset(timing: StageTiming) -> float:
-    """When in each period the frame captured at its start is released, `delay` after its
-    image time (after its capture, one step in, when the delay is shorter)."""
-    d = timing.delay_s
-    return timing._offset(d if d > timing.capture_offset + 1e-9
-                          else timing.capture_offset + 0.5 * timing.step_s)
-
-
 def _filter_factory(scenario: Scenario, camera: CameraModel, dt: float) -> Callable[[],
                                                                                      TipEKF]:
     def make() -> TipEKF:
@@ -199,10 +191,10 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
         prefetcher = None
         if prefetch and scenario.measurement.delay_s > 0.0:
             # Each frame's vision starts at its capture, in a worker thread (prefetch.py):
-            # the same pure functions the stages run in line.
+            # the stages' own computations (the stages below, built before any capture).
             def vision(frame):
-                tool_mask = segment_frame(model_for_masks, frame, camera.height, camera.width)
-                return tool_mask, measure(tool_mask, size, window, content, pipeline)
+                tool_mask = segmenter.compute(frame)
+                return tool_mask, localizer.compute(tool_mask)
             prefetcher = FramePrefetcher(vision, budget_s=scenario.measurement.vision_budget_s,
                                          overrun=dropped_frame)
         latency = builder.AddNamedSystem("frame_latency", FrameLatency(
@@ -211,7 +203,7 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
         # The released frame, held from its release to the next one: the segmenter's and
         # the localizer's outputs (functions of it alone) are computed once a frame.
         release = builder.AddNamedSystem("released_frame", ZeroOrderHold(
-            timing.period, AbstractValue.Make(None), offset_sec=_release_offset(timing)))
+            timing.period, AbstractValue.Make(None), offset_sec=timing.release_offset))
         segmenter = builder.AddNamedSystem("segmenter", ToolSegmenter(
             model_for_masks, camera.height, camera.width, prefetch=prefetcher))
         localizer = builder.AddNamedSystem("localizer", TooltipLocalizer(

@@ -150,6 +150,14 @@ class StageTiming:
         return self.step_s
 
     @property
+    def release_offset(self) -> float:
+        """When in each period the frame captured at its start is released, `delay` after its
+        image time (after its capture, one step in, when the delay is shorter)."""
+        d = self.delay_s
+        return self._offset(d if d > self.capture_offset + 1e-9
+                            else self.capture_offset + 0.5 * self.step_s)
+
+    @property
     def estimator_offset(self) -> float:
         return self._offset(self.delay_s + 2 * self.step_s)
 
