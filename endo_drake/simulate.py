@@ -26,6 +26,7 @@ from endo_drake.diagram import ClosedLoop, MakeClosedLoop
 from endo_drake.loop_options import LoopOptions
 from endo_drake.report import (
     MEASUREMENT_COLUMNS,
+    RunLog,
     belief_report,
     compute_report,
     measurement_rows,
@@ -160,14 +161,15 @@ def advance_run(run: LoopRun, chunk_walls: list[float] | None = None) -> LoopRun
     return run
 
 
-def run_report(run: LoopRun) -> dict:
-    """The report of a run that ran (the contract keys of the module docstring)."""
+def run_report(run: LoopRun, run_log: RunLog | None = None) -> dict:
+    """The report of a run that ran (the contract keys of the module docstring); run_log:
+    the loop's RunLog of the run's context, if already read (loop.run_log)."""
     loop, context, o = run.loop, run.context, run.options
     scenario = loop.scenario
     config = scenario.supervisor_config()
     sim_time = context.get_time()
     stage = loop.supervisor().stage(context)
-    run_log = loop.run_log(context)
+    run_log = run_log if run_log is not None else loop.run_log(context)
     report = compute_report(run_log, config, scenario.servo.tip_speed_limit_m_per_s,
                             RCM_BOUND_M)
     camera = loop.camera
@@ -202,13 +204,15 @@ def run_report(run: LoopRun) -> dict:
     return report
 
 
-def write_run(run: LoopRun, report: dict, out_dir: str | Path) -> Path:
+def write_run(run: LoopRun, report: dict, out_dir: str | Path,
+              run_log: RunLog | None = None) -> Path:
     """Write a run's folder: report.json, summary.txt, measurements.csv, the plots, the view
-    video, replay.html and index.html (a second Ctrl-C skips only the pictures)."""
+    video, replay.html and index.html (a second Ctrl-C skips only the pictures); run_log as
+    in run_report."""
     loop, context, o = run.loop, run.context, run.options
     scenario, camera = loop.scenario, loop.camera
     config = scenario.supervisor_config()
-    run_log = loop.run_log(context)
+    run_log = run_log if run_log is not None else loop.run_log(context)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
@@ -265,13 +269,14 @@ def simulate(scenario: Scenario, duration: float | LoopOptions,
     run = build_run(scenario, opts, instructions, segment, out_dir)
     try:
         advance_run(run, chunk_walls)
-        report = run_report(run)
+        run_log = run.loop.run_log(run.context)  # read once, for the report and the folder
+        report = run_report(run, run_log)
     finally:
         run.loop.close()  # the vision worker
     if run.loop.session is not None:
         report["session"] = {"folder": str(opts.record), **run.loop.session.close()}
     if out_dir is not None:
-        write_run(run, report, out_dir)
+        write_run(run, report, out_dir, run_log)
     return report
 
 
