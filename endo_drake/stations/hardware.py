@@ -342,26 +342,25 @@ class StatusReceiver(LeafSystem):
         return LinkState.OK
 
     def _link(self, received: _Received | None, now: float) -> LinkStatus:
-        # (the tests of _link_state, inline: the link_status port's every step)
-        if received is None or received.status is None:
+        state = self._link_state(received, now)
+        if state is LinkState.NEVER:
             rejected = dict(received.rejected) if received else {}
             why = "no valid robot status yet" + (f" (last rejected: {received.last_error})"
                                                  if received and received.last_error else "")
             return LinkStatus(LinkState.NEVER, why, np.inf, False,
                               received.accepted if received else 0, rejected)
         age = now - received.received_at
-        if age > self.comanipulation_after_s:
-            state, why = LinkState.LOST, (f"no valid robot status for {age * 1e3:.0f} ms (> "
-                                          f"{self.comanipulation_after_s * 1e3:.0f} ms): "
-                                          f"comanipulation")
-        elif age > self.timeout_s:
-            state, why = LinkState.STALE, (f"robot status {age * 1e3:.0f} ms old (> "
-                                           f"{self.timeout_s * 1e3:.0f} ms): holding")
-        elif now - received.up_since < self.resync_s:
-            state, why = LinkState.SYNC, ("robot status fresh again: the reference "
-                                          "re-synchronises with the tip (comanipulation)")
+        if state is LinkState.LOST:
+            why = (f"no valid robot status for {age * 1e3:.0f} ms (> "
+                   f"{self.comanipulation_after_s * 1e3:.0f} ms): comanipulation")
+        elif state is LinkState.STALE:
+            why = (f"robot status {age * 1e3:.0f} ms old (> {self.timeout_s * 1e3:.0f} ms): "
+                   f"holding")
+        elif state is LinkState.SYNC:
+            why = ("robot status fresh again: the reference re-synchronises with the tip "
+                   "(comanipulation)")
         else:
-            state, why = LinkState.OK, "ok"
+            why = "ok"
         return LinkStatus(state, why, age, received.status.clutch, received.accepted,
                           dict(received.rejected))
 
