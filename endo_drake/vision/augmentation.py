@@ -5,7 +5,10 @@ Geometric: a rotation of the square about its centre (the content disc's centre:
 stays where it is, tools enter from every side) and, in some frames, a zoom towards a random
 point (tools closer to the scope, larger than the renders make them). Photometric: brightness,
 contrast, gamma, saturation (grey in some frames), a small hue rotation. The black surround
-stays black. Pure torch; images (N, 3, S, S) RGB float in [0, 1], masks (N, S, S).
+stays black. Distractors (`endo-drake train --distractors SHARE`, `add_distractors`): bright
+tissue painted over the background of some frames, what a segmenter trained on renders takes
+for tools in real video (white fat, fascia, glare). Pure torch; images (N, 3, S, S) RGB float
+in [0, 1], masks (N, S, S).
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["Augmentation", "augment_batch"]
+__all__ = ["Augmentation", "Distractors", "add_distractors", "augment_batch"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,3 +91,71 @@ def _hue_rotations(angles: np.ndarray) -> torch.Tensor:
     out = [np.cos(t) * np.eye(3) + np.sin(t) * cross + (1 - np.cos(t)) * np.outer(k, k)
            for t in angles]
     return torch.from_numpy(np.array(out)).float()
+
+
+@dataclasses.dataclass(frozen=True)
+class Distractors:
+    """Bright, pale tissue over the background: `share` of the frames get 1..max_count
+    patches, each a blob (fat) or, with `streak_share`, a band (fascia, a glare along a
+    fold): whitish to yellowish, textured, blended at `opacity`. Sizes are fractions of the
+    square's side S (scale-free); a blob covers `blob_area` of the square."""
+
+    share: float = 0.5
+    max_count: int = 3
+    streak_share: float = 0.3
+    blob_area: tuple[float, float] = (0.02, 0.15)
+    streak_width: tuple[float, float] = (0.05, 0.14)
+    streak_length: tuple[float, float] = (0.3, 0.9)
+    opacity: tuple[float, float] = (0.55, 1.0)
+    value: tuple[float, float] = (0.7, 1.0)
+
+
+def _smooth_noise(rng: np.random.Generator, cells: int, size: int) -> torch.Tensor:
+    """(size, size) smooth noise, about [0, 1], bicubic from a cells x cells grid."""
+    grid = torch.from_numpy(rng.random((1, 1, cells, cells))).float()
+    return F.interpolate(grid, size=(size, size), mode="bicubic", align_corners=False)[0, 0]
+
+
+def _distractor_alpha(rng: np.random.Generator, d: Distractors, size: int) -> torch.Tensor:
+    """(size, size) opacity in [0, 1] of one blob or band."""
+    if rng.random() < d.streak_share:
+        yy, xx = torch.meshgrid(torch.arange(size, dtype=torch.float32),
+                                torch.arange(size, dtype=torch.float32), indexing="ij")
+        cx, cy = rng.uniform(0.15, 0.85, 2) * size
+        t = rng.uniform(0.0, np.pi)
+        along = (xx - cx) * np.cos(t) + (yy - cy) * np.sin(t)
+        across = -(xx - cx) * np.sin(t) + (yy - cy) * np.cos(t)
+        half_w = rng.uniform(*d.streak_width) * size / 2.0
+        half_l = rng.uniform(*d.streak_length) * size / 2.0
+        alpha = torch.exp(-0.5 * (across / half_w) ** 2 * 4.0)  # soft-edged band
+        alpha = alpha * (1.0 - (along.abs() / half_l) ** 2).clamp(min=0.0)
+        return (alpha * (0.5 + 0.6 * _smooth_noise(rng, 8, size))).clamp(0.0, 1.0)
+    field = _smooth_noise(rng, int(rng.integers(3, 7)), size)
+    area = rng.uniform(*d.blob_area)
+    threshold = torch.quantile(field.flatten(), 1.0 - area)
+    return ((field - threshold) / 0.08).clamp(0.0, 1.0)
+
+
+def add_distractors(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Generator,
+                    d: Distractors | None = None) -> torch.Tensor:
+    """A copy of a batch (images (N, 3, S, S) RGB float in [0, 1], masks (N, S, S)) with
+    distractors painted where the mask is 0 inside the content disc; tool pixels and the
+    black surround are unchanged, the masks stay as they are. Draws from rng only."""
+    d = d or Distractors()
+    if images.ndim != 4 or images.shape[1] != 3 or masks.shape != (images.shape[0],
+                                                                    *images.shape[2:]):
+        raise ValueError(f"images must be (N, 3, S, S) and masks (N, S, S); got "
+                         f"{tuple(images.shape)} and {tuple(masks.shape)}")
+    x = images.float().clone()
+    size = x.shape[-1]
+    free = ((masks == 0) & (x.amax(dim=1) > 0.01)).float()  # background inside the disc
+    for i in np.flatnonzero(rng.random(x.shape[0]) < d.share):
+        for _ in range(int(rng.integers(1, d.max_count + 1))):
+            alpha = _distractor_alpha(rng, d, size) * rng.uniform(*d.opacity) * free[i]
+            yellow = rng.uniform(0.0, 1.0)  # 0: white fascia or glare, 1: yellow fat
+            colour = torch.tensor([1.0, 1.0 - 0.12 * yellow, 1.0 - 0.45 * yellow])
+            colour = colour * rng.uniform(*d.value)
+            texture = 0.75 + 0.25 * _smooth_noise(rng, 20, size)  # lobules
+            paint = colour.view(3, 1, 1) * texture
+            x[i] = x[i] * (1.0 - alpha) + paint * alpha
+    return x.clamp(0.0, 1.0)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from endo_drake.vision.augmentation import augment_batch
+from endo_drake.vision.augmentation import Distractors, add_distractors, augment_batch
 from endo_drake.vision.segmentation import save_weights
 from endo_drake.vision.unet import (
     COMPACT,
@@ -48,6 +48,11 @@ class TrainConfig:
     optimizer: str = "sgd"  # "sgd" (with momentum) or "adam"
     flips: bool = True
     augment: bool = False  # online rotation, zoom and photometry (vision.augmentation)
+    # > 0: this share of the frames gets bright tissue painted over its background
+    # (vision.augmentation.add_distractors: white fat, fascia, glare; labelled background)
+    distractors: float = 0.0
+    # also save each epoch's weights as epoch_NN.pt (to measure them on other data later)
+    keep_epochs: bool = False
     # > 0: validate and save an exponential moving average of the weights (and BN
     # statistics), updated every step with this decay (0.999: a horizon of about 1000 steps)
     ema_decay: float = 0.0
@@ -152,6 +157,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
     else:
         raise ValueError(f"optimizer must be 'sgd' or 'adam', got {cfg.optimizer!r}")
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, cfg.halve_every, gamma=0.5)
+    if not 0.0 <= cfg.distractors <= 1.0:
+        raise ValueError(f"distractors is a share of the frames, 0-1, got {cfg.distractors}")
     if not cfg.ce_weight >= 0.0:
         raise ValueError(f"ce_weight must be >= 0, got {cfg.ce_weight}")
     if not 0.0 <= cfg.ema_decay < 1.0:
@@ -181,6 +188,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
                 flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
                 x[flip] = x[flip].flip(-1)
                 y[flip] = y[flip].flip(-1)
+            if cfg.distractors > 0:
+                x = add_distractors(x, y, rng, Distractors(share=cfg.distractors))
             if cfg.augment:
                 x, y = augment_batch(x, y, rng)
             y = y.float().div_(255.0) if cfg.soft_masks else y.long()
@@ -215,6 +224,9 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
             best = score
             save_weights(kept, out / "best.pt", {"epoch": epoch + 1, "log": log,
                                                  **(record or {})})
+        if cfg.keep_epochs:
+            save_weights(kept, out / f"epoch_{epoch + 1:02d}.pt",
+                         {"epoch": epoch + 1, "log": log, **(record or {})})
         torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                     "schedule": schedule.state_dict(), "epoch": epoch + 1, "best": best,
                     "log": log, **(record or {}),
