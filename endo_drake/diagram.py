@@ -40,7 +40,7 @@ from endo_drake.systems.diagnostics import VisionCounts
 from endo_drake.systems.estimator import TipEstimator
 from endo_drake.systems.fault_injection import HandOnScope, ImageFaults, MeasurementFaults
 from endo_drake.systems.localizer import TooltipLocalizer, dropped_frame
-from endo_drake.systems.oracle import OracleNoise, OracleTips
+from endo_drake.systems.oracle import OracleNoise, OracleTips, TrueMasks, TrueToolMask
 from endo_drake.systems.prefetch import FramePrefetcher
 from endo_drake.systems.recorder import LoopRecorder
 from endo_drake.systems.segmenter import ToolMask, ToolSegmenter
@@ -61,6 +61,7 @@ MERGE_FRACTION = 0.025
 CONTROLLER_INPUTS = {
     "left_image": "abstract", "right_image": "abstract", "image_time": 1,  # vision only
     "true_tips": "abstract",  # oracle only
+    "left_true_mask": "abstract",  # true-mask loops only (systems.oracle.TrueMasks)
     "endoscope_q": 4, "camera_pose": "abstract", "tip_pose": "abstract",
     "camera_twist": CAMERA_TWIST.size, "external_wrench": WRENCH.size, "instructions": "abstract",
 }
@@ -150,7 +151,8 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
         method: servo law (default: the scenario's servo.method).
         camera: the images' camera (default: the simulated station's).
         segment: bgr -> bool mask, or a Segmenter (its U-Net on the fast path below;
-            default: the shipped one, Segmenter.load()).
+            default: the shipped one, Segmenter.load()), or TrueMasks(): the frames' true
+            tool masks (the left_true_mask input) instead of a model, on the same fast path.
         oracle_noise: oracle-2d's noise (default OracleNoise()); oracle-3d is exact.
         seed: oracle-2d's noise seed.
         faults: its measurement faults drop tip measurements before the EKF
@@ -162,6 +164,9 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
     """
     if oracle not in (None, *ORACLES):
         raise ValueError(f"oracle must be None or one of {', '.join(ORACLES)}, got {oracle!r}")
+    true_masks = isinstance(segment, TrueMasks)
+    if true_masks and oracle is not None:
+        raise ValueError(f"true masks are a segmenter of the vision loop, not of {oracle}")
     camera = camera or CameraModel.simulated(scenario)
     timing = _timing(scenario)
     model = scenario.endoscope.model()
@@ -175,14 +180,15 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
         size, content = scenario.camera.localization_size_px, camera.content()
         pipeline = None
         from endo_drake.vision.segmentation import Segmenter
-        if segment is None or isinstance(segment, Segmenter):
+        if segment is None or isinstance(segment, (Segmenter, TrueMasks)):
             from endo_drake.vision.frame_to_measurement import (
                 FrameToMeasurement,
                 StereoIntrinsics,
             )
             # The fast path: masks stay at the localization size (the content disc found in
-            # the frames when the camera does not know it).
-            unet = segment if segment is not None else Segmenter.load()
+            # the frames when the camera does not know it). With true masks the U-Net is
+            # never run (its input size sets the square's).
+            unet = segment if isinstance(segment, Segmenter) else Segmenter.load()
             pipeline = FrameToMeasurement(
                 unet, content, StereoIntrinsics(
                     camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline),
@@ -216,6 +222,8 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
                         counts.GetInputPort("tip_measurements"))
         for name in ("left_image", "right_image", "image_time"):
             builder.ExportInput(latency.GetInputPort(name), name)
+        if true_masks:
+            builder.ExportInput(latency.GetInputPort("left_true_mask"), "left_true_mask")
         measurements = localizer.GetOutputPort("tip_measurements")
         tool_mask = segmenter.GetOutputPort("mask")
     else:
@@ -273,24 +281,27 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
     return diagram
 
 
-def closed_loop_overrides(scenario: Scenario, oracle: str | None) -> dict[str, object]:
+def closed_loop_overrides(scenario: Scenario, oracle: str | None,
+                          true_masks: bool = False) -> dict[str, object]:
     """The station settings the closed loop sets, by dotted name, where they differ from the
-    scenario's: the cameras render colour only (station.render_truth_images false), at
-    station.closed_loop_render_scale and the measurement rate (each capture takes a fresh
-    frame), and not at all with an oracle (whose pixels stay at station.render_scale)."""
+    scenario's: the cameras render colour only (station.render_truth_images false; with
+    true masks their label images too), at station.closed_loop_render_scale and the
+    measurement rate (each capture takes a fresh frame), and not at all with an oracle
+    (whose pixels stay at station.render_scale)."""
     st = scenario.station
     vision = oracle is None
     wanted = {"render_rate_hz": scenario.measurement.rate_hz, "render_cameras": vision,
               "render_scale": st.closed_loop_render_scale if vision else st.render_scale,
-              "render_truth_images": False}
+              "render_truth_images": vision and true_masks}
     return {f"station.{k}": v for k, v in wanted.items() if getattr(st, k) != v}
 
 
-def closed_loop_scenario(scenario: Scenario, oracle: str | None) -> Scenario:
+def closed_loop_scenario(scenario: Scenario, oracle: str | None,
+                         true_masks: bool = False) -> Scenario:
     """The scenario with closed_loop_overrides applied (MakeClosedLoop logs them, and
     ClosedLoop.overrides and simulate's report keep them)."""
-    changes = {k.split(".", 1)[1]: v for k, v in closed_loop_overrides(scenario,
-                                                                        oracle).items()}
+    changes = {k.split(".", 1)[1]: v for k, v in closed_loop_overrides(
+        scenario, oracle, true_masks).items()}
     return dataclasses.replace(scenario, station=dataclasses.replace(scenario.station,
                                                                      **changes))
 
@@ -312,6 +323,7 @@ class ClosedLoop:
     camera: CameraModel | None = None  # the rectified left camera of the controller's images
     overrides: dict | None = None  # the station settings the loop set (closed_loop_overrides)
     view_recorder: object | None = None  # the ViewRecorder (MakeClosedLoop(view=True))
+    true_masks: bool = False  # the segmenter replaced by the renderer's tool masks
 
     def supervisor(self) -> SupervisorSystem:
         return self.controller.GetSubsystemByName("supervisor")
@@ -393,11 +405,15 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
     if plant == "ideal" and (oracle is None or meshcat is not None):
         raise ValueError("the ideal plant has no cameras and no geometry: use it with an "
                          "oracle and without Meshcat")
-    overrides = closed_loop_overrides(scenario, oracle)
+    true_masks = isinstance(segment, TrueMasks)
+    if true_masks and (hardware or oracle is not None):
+        raise ValueError("true masks come from the simulated station's renderer: a vision "
+                         "loop on the simulated station (no hardware, no oracle)")
+    overrides = closed_loop_overrides(scenario, oracle, true_masks)
     if overrides:
         log.info("the closed loop sets %s", ", ".join(f"{k}={v}" for k, v in
                                                       overrides.items()))
-    scenario = closed_loop_scenario(scenario, oracle)
+    scenario = closed_loop_scenario(scenario, oracle, true_masks)
     builder = DiagramBuilder()
     driver = None
     camera = CameraModel.simulated(scenario)
@@ -435,6 +451,16 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
                 builder.Connect(station.GetOutputPort(name), images.GetInputPort(name))
         for name in ("left_image", "right_image", "image_time"):
             builder.Connect(images.GetOutputPort(name), controller.GetInputPort(name))
+        if true_masks:
+            from endo_drake.stations.sim import body_labels
+            tools = [v for v, n in body_labels(station.GetSubsystemByName("plant")).items()
+                     if "_grasper/" in n]
+            truth_mask = builder.AddNamedSystem("true_tool_mask", TrueToolMask(
+                tools, camera.width, camera.height))
+            builder.Connect(station.GetOutputPort("left_label_image"),
+                            truth_mask.GetInputPort("label_image"))
+            builder.Connect(truth_mask.GetOutputPort("tool_mask"),
+                            controller.GetInputPort("left_true_mask"))
     else:
         builder.Connect(simulated.GetOutputPort("true_tips"),
                         controller.GetInputPort("true_tips"))
@@ -516,4 +542,4 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
     diagram = builder.Build()
     diagram.set_name("closed_loop")
     return ClosedLoop(diagram, station, controller, recorder, scenario, oracle, meshcat,
-                      driver, lcm, session, camera, overrides, view_recorder)
+                      driver, lcm, session, camera, overrides, view_recorder, true_masks)

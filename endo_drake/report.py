@@ -26,7 +26,7 @@ from endo_drake.supervision import (
     image_zone,
     tracked_point,
 )
-from endo_drake.vision.metrics import DetectionCounts, count_tips
+from endo_drake.vision.metrics import DetectionCounts, count_tips, merge_close_tips
 
 __all__ = ["LogChain", "MeasurementRecord", "RunLog", "Sample", "belief_report",
            "compute_report", "corrections", "false_corrections", "zone_presence"]
@@ -75,14 +75,16 @@ class MeasurementRecord:
 @dataclasses.dataclass
 class RunLog:
     """Everything a run recorded; truth_at_capture maps a capture time (rounded to 1 us) to
-    the visible true jaw tips [(side, (x, y))] in the left image, points_at_capture to the
-    true tool points {side: p in {c} (m), the mean of its jaw tips} of the sides in view."""
+    the visible true jaw tips [(side, (x, y))] in the left image (a tool's two tips closer
+    than merge_px are one, closed jaws), points_at_capture to the true tool points {side: p
+    in {c} (m), the mean of its jaw tips} of the sides in view."""
 
     samples: list[Sample] = dataclasses.field(default_factory=list)
     measurements: list[MeasurementRecord] = dataclasses.field(default_factory=list)
     truth_at_capture: dict[float, list] = dataclasses.field(default_factory=dict)
     points_at_capture: dict[float, dict[str, np.ndarray]] = dataclasses.field(
         default_factory=dict)
+    merge_px: float = 0.0
 
 
 class LogChain:
@@ -169,13 +171,19 @@ def corrections(times: np.ndarray, z: list[Zone | None]) -> tuple[list[float], i
 
 
 def localization_counts(log: RunLog) -> DetectionCounts:
-    """The paper's tip detection counts of the measurements against the truth at capture."""
+    """The paper's tip detection counts of the measurements against the truth at capture.
+    Closed jaws are one tip on both sides: each side's measured tips closer than
+    log.merge_px are merged as the truth's are (the protocol of `evaluate track`)."""
     counts = DetectionCounts()
     for m in log.measurements:
         truth = log.truth_at_capture.get(round(m.capture_time, 6))
         if truth is None or m.image_size == (0, 0):
             continue
-        count_tips(counts, [xy for _, xy in m.tips], [xy for _, xy in truth], m.image_size)
+        found = []
+        for side in dict.fromkeys(s for s, _ in m.tips):
+            tips = [xy for s, xy in m.tips if s == side]
+            found += merge_close_tips(tips, log.merge_px) if log.merge_px > 0 else tips
+        count_tips(counts, found, [xy for _, xy in truth], m.image_size)
     return counts
 
 

@@ -189,6 +189,8 @@ def run_report(run: LoopRun, run_log: RunLog | None = None) -> dict:
         "zone_c_held_back": dict(stage.supervisor.zone_c_held_back),
         "degraded": loop.diagnostics(context),
         "loop": {"oracle": o.oracle or "vision", "method": o.method or scenario.servo.method,
+                 "segmenter": ("none" if o.oracle else "true masks" if loop.true_masks
+                               else "U-Net"),
                  "plant": o.plant, "station": "hardware+sim-driver" if o.hardware else "sim",
                  "measurement_rate_hz": scenario.measurement.rate_hz,
                  "delay_s": scenario.measurement.delay_s,
@@ -255,7 +257,8 @@ def simulate(scenario: Scenario, duration: float | LoopOptions,
             `record`, `replay`, `plots`, `progress`, `chunk_s`: loop_options.LoopOptions).
         instructions: more instructions (the first, at 0 s, tracks the scenario's target).
         segment: bgr -> mask, or a Segmenter (e.g. Segmenter.load(other weights)), instead
-            of the shipped segmenter.
+            of the shipped segmenter; or systems.oracle.TrueMasks(): the renderer's tool
+            masks.
         chunk_walls: gets the wall time of each chunk_s of simulated time (the bench).
     Ctrl-C stops the run early; the report then covers what ran.
     """
@@ -419,7 +422,9 @@ def summary(report: dict) -> str:
     def med(x):
         return f"{np.median(x):.2f} s (n = {len(x)})" if x else "none"
     lines = [
-        f"closed loop: {report['loop']['oracle']}, servo {report['loop']['method']}, "
+        f"closed loop: {report['loop']['oracle']}"
+        + (" with true masks" if report["loop"].get("segmenter") == "true masks" else "")
+        + f", servo {report['loop']['method']}, "
         f"{report['sim_time_s']:.1f} s simulated in {report['wall_time_s']:.1f} s "
         f"(real-time factor {report['real_time_factor']:.2f}), seed {report['seed']}"
         + (" [interrupted]" if report.get("interrupted") else ""),

@@ -96,7 +96,10 @@ def run_point(point: dict, settings: dict) -> dict:
         scenario = load_scenario(settings.get("scenario", "default"),
                                  overrides=point["overrides"])
         segment = None
-        if settings.get("weights"):
+        if settings.get("true_masks"):
+            from endo_drake.systems.oracle import TrueMasks
+            segment = TrueMasks()
+        elif settings.get("weights"):
             from endo_drake.vision.segmentation import Segmenter
             segment = Segmenter.load(settings["weights"])
         report = simulate(scenario, settings["duration"], None, seed=point["seed"],
@@ -184,9 +187,11 @@ def run_sweep(points: list[dict], out: str | Path, duration: float = 30.0,
               oracle: str | None = "oracle-2d", plant: str = "ideal",
               method: str | None = None, scenario: str = "default", workers: int = 2,
               scheduler: str | None = None, resume: bool = True,
-              progress: bool = True, weights: str | Path | None = None) -> list[dict]:
+              progress: bool = True, weights: str | Path | None = None,
+              true_masks: bool = False) -> list[dict]:
     """Run the points (module docstring); returns all rows of the table (results.csv).
-    weights: the full-vision loop's segmenter weights (None: the shipped file)."""
+    weights: the full-vision loop's segmenter weights (None: the shipped file); true_masks:
+    the renderer's tool masks instead (systems.oracle.TrueMasks)."""
     if not (math.isfinite(duration) and duration > 0):
         raise ValueError(f"duration must be > 0 s, got {duration}")
     out = Path(out)
@@ -198,6 +203,11 @@ def run_sweep(points: list[dict], out: str | Path, duration: float = 30.0,
         from endo_drake.vision.segmentation import Segmenter
         Segmenter.load(weights)  # a missing or corrupt file fails here, once
         settings["weights"] = str(Path(weights).resolve())
+    if true_masks:
+        if weights is not None or oracle is not None:
+            raise ValueError("true masks replace the segmenter of the vision loop: no weights, "
+                             "no oracle")
+        settings["true_masks"] = True
     # a resumed sweep keeps the points that ran and runs the failed ones again
     done = {r["id"]: r for r in _read_table(table) if not r.get("error")} if resume else {}
     todo = [p for p in points if point_id(p, settings) not in done]

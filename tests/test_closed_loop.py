@@ -20,6 +20,7 @@ from endo_drake.report import compute_report, zones
 from endo_drake.scenario import load_scenario
 from endo_drake.simulate import RCM_BOUND_M, simulate
 from endo_drake.supervision import Mode, Target, TrackTool, Zone
+from endo_drake.systems.oracle import TrueMasks
 from endo_drake.systems.supervisor import TimedInstruction
 
 #: the held right tool sits in zone C of this initial view (radius fraction 0.79)
@@ -41,12 +42,17 @@ def _ports(system, kind):
 def test_controller_ports_are_fixed():
     scenario = load_scenario("default")
     vision = MakeController(scenario, segment=lambda bgr: np.zeros(bgr.shape[:2], bool))
-    expected_in = {k: v for k, v in CONTROLLER_INPUTS.items() if k != "true_tips"}
+    expected_in = {k: v for k, v in CONTROLLER_INPUTS.items()
+                   if k not in ("true_tips", "left_true_mask")}
     assert _ports(vision, "in") == expected_in
     assert _ports(vision, "out") == CONTROLLER_OUTPUTS
+    true_masks = MakeController(scenario, segment=TrueMasks())
+    assert _ports(true_masks, "in") == {**expected_in, "left_true_mask": "abstract"}
+    assert _ports(true_masks, "out") == CONTROLLER_OUTPUTS
     oracle = MakeController(scenario, oracle="oracle-2d")
     assert _ports(oracle, "in") == {k: v for k, v in CONTROLLER_INPUTS.items()
-                                    if k not in ("left_image", "right_image", "image_time")}
+                                    if k not in ("left_image", "right_image", "image_time",
+                                                 "left_true_mask")}
     assert _ports(oracle, "out") == CONTROLLER_OUTPUTS
     with pytest.raises(ValueError, match="oracle must be"):
         MakeController(scenario, oracle="oracle-4d")
@@ -280,6 +286,26 @@ def test_simulate_runs_the_loop_with_other_weights(tmp_path, capsys):
     assert main(["evaluate", "segmentation", "--data", str(tmp_path), "--weights",
                  str(missing)]) == 2
     assert "no such weights file" in capsys.readouterr().err
+
+
+def test_a_loop_with_true_masks_localizes_from_the_renderers_masks(tmp_path, capsys):
+    """--true-masks / segment=TrueMasks(): the renderer's tool mask of each frame replaces the
+    U-Net's, the rest of the vision loop runs as it is; only on the simulated station."""
+    scenario = load_scenario("default", overrides=TOOL_IN_C)
+    report = simulate(scenario, 1.6, None, segment=TrueMasks(), progress=False,
+                      replay=False, plots=False)
+    assert report["loop"]["segmenter"] == "true masks"
+    assert report["scenario"]["station"]["render_truth_images"] is True  # label images too
+    loc = report["localization"]
+    assert report["measurements"]["frames"] >= 8 and loc["tp"] >= 8
+    assert loc["precision"] >= 0.9 and loc["recall"] >= 0.9
+    with pytest.raises(ValueError, match="simulated station"):
+        MakeClosedLoop(scenario, segment=TrueMasks(), oracle="oracle-2d")
+    with pytest.raises(ValueError, match="vision loop"):
+        MakeController(scenario, segment=TrueMasks(), oracle="oracle-3d")
+    assert main(["simulate", "--true-masks", "--weights", "models/unet_compact.pt",
+                 "--duration", "1", "--out", str(tmp_path)]) == 2
+    assert "--true-masks replaces the segmenter" in capsys.readouterr().err
 
 
 def test_a_vision_run_writes_the_view_video_and_its_page(tmp_path):

@@ -151,3 +151,19 @@ def test_stereo_measurements_against_the_truth_in_3d():
     assert len(rows) == 4 and len(rows[0]) == len(MEASUREMENT_COLUMNS)
     assert rows[0][8:11] == pytest.approx((u, v, d)) and rows[1][7] == 20.0
     assert np.isnan(rows[3][8])  # the left tool was not in view
+
+
+def test_closed_jaws_are_one_tip_in_the_measurements_as_in_the_truth():
+    """localization_counts merges each side's measured tips closer than the log's merge_px
+    (the truth's closed-jaws rule): two tips of one open-jawed instrument 10 px apart
+    against their one merged true tip are one correct tip, not one right and one false; tips
+    of the two sides are never merged."""
+    from endo_drake.report import localization_counts
+    measured = [("left", (100.0, 100.0)), ("left", (110.0, 100.0)), ("right", (112.0, 102.0))]
+    truth = [("left", (105.0, 100.0)), ("right", (112.0, 102.0))]
+    records = [MeasurementRecord(1.0, 0.9, 1, "ok", measured, (480, 640))]
+    merged = localization_counts(RunLog(measurements=records, truth_at_capture={0.9: truth},
+                                        merge_px=16.0))
+    assert (merged.tp, merged.fp, merged.fn) == (2, 0, 0)
+    apart = localization_counts(RunLog(measurements=records, truth_at_capture={0.9: truth}))
+    assert (apart.tp, apart.fp, apart.fn) == (2, 1, 0)

@@ -58,7 +58,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.plant == "ideal" and oracle is None:
         raise ValueError("--plant ideal has no cameras: use it with --oracle")
     segment = None
-    if args.weights is not None:
+    if args.true_masks:
+        if args.weights is not None or oracle is not None:
+            raise ValueError("--true-masks replaces the segmenter of the vision loop: not with "
+                             "--weights or --oracle")
+        from endo_drake.systems.oracle import TrueMasks
+        segment = TrueMasks()
+    elif args.weights is not None:
         from endo_drake.vision.segmentation import Segmenter
         segment = Segmenter.load(args.weights)
     options = LoopOptions(args.duration, oracle=oracle, method=args.method, plant=args.plant,
@@ -175,10 +181,14 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     for p in points[:1]:  # a bad key or value fails here, once, with the field's name
         load_scenario(args.scenario, overrides=p["overrides"])
     oracle = None if args.oracle == "none" else args.oracle
+    if args.true_masks and (args.weights is not None or oracle is not None):
+        raise ValueError("--true-masks replaces the segmenter of the vision loop: use it with "
+                         "--oracle none and without --weights")
     rows = sweep.run_sweep(points, args.out, duration=args.duration, oracle=oracle,
                            plant=args.plant, method=args.method, scenario=args.scenario,
                            workers=args.workers, scheduler=args.scheduler,
-                           resume=not args.no_resume, weights=args.weights)
+                           resume=not args.no_resume, weights=args.weights,
+                           true_masks=args.true_masks)
     plot = sweep.summary_plots(rows, args.out)
     bad = sum(1 for r in rows if r.get("error"))
     print(f"{len(rows)} points ({bad} failed): {Path(args.out) / 'results.csv'}"
@@ -225,6 +235,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sim.add_argument("--weights", default=None, metavar="FILE",
                      help="the segmenter's weights (default: the shipped models/unet_compact.pt"
                           "; e.g. a candidate of models/README.md)")
+    sim.add_argument("--true-masks", action="store_true",
+                     help="the renderer's own tool masks instead of the segmenter's (the rest "
+                          "of the vision loop unchanged): what the segmenter costs")
     sim.set_defaults(func=_cmd_simulate)
 
     hw = subparsers.add_parser(
@@ -275,6 +288,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sw.add_argument("--no-resume", action="store_true", help="ignore an existing table")
     sw.add_argument("--weights", default=None, metavar="FILE",
                     help="the full-vision loop's segmenter weights (default: the shipped file)")
+    sw.add_argument("--true-masks", action="store_true",
+                    help="the full-vision loop with the renderer's own tool masks instead of "
+                         "the segmenter's")
     add_out(sw, "sweep")
     sw.set_defaults(func=_cmd_sweep)
 

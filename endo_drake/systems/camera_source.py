@@ -33,14 +33,16 @@ LAYOUTS = ("mono", "side-by-side", "interleaved")
 @dataclasses.dataclass(frozen=True)
 class StereoFrame:
     """One captured frame: index (0, 1, ...), capture time (s), left and right BGR images
-    (right None for a mono source), and why it is a frozen repeat of the frame before ("":
-    it is not; FrameLatency)."""
+    (right None for a mono source), why it is a frozen repeat of the frame before ("": it is
+    not; FrameLatency) and, in a loop with true masks (systems.oracle.TrueMasks), the
+    simulator's tool mask of the left image (bool, its size; else None)."""
 
     index: int
     time: float
     left: np.ndarray
     right: np.ndarray | None
     frozen: str = ""
+    true_mask: np.ndarray | None = None
 
     def __deepcopy__(self, memo) -> StereoFrame:
         return self  # the images are never written to: no copy on Drake's state updates
@@ -282,7 +284,8 @@ class FrameLatency(LeafSystem):
     is called with each new frame as it is captured (`prefetch.FramePrefetcher.submit`).
     With the optional camera_pose input (X_IC) connected, a frame that repeats the one
     before while the camera moved is marked frozen (`frozen_reason`; the segmenter then
-    gives it no mask)."""
+    gives it no mask). With the optional left_true_mask input connected (a loop with true
+    masks), each frame carries the simulator's tool mask of its left image."""
 
     def __init__(self, timing: StageTiming, width: int, height: int, stereo: bool = True,
                  on_capture: Callable[[StereoFrame], None] | None = None) -> None:
@@ -296,6 +299,9 @@ class FrameLatency(LeafSystem):
         #: optional: the camera's pose X_IC at the capture
         self._camera_pose = self.DeclareAbstractInputPort("camera_pose", AbstractValue.Make(
             RigidTransform()))
+        #: optional: the simulator's tool mask of the left image (bool (height, width))
+        self._true_mask = self.DeclareAbstractInputPort("left_true_mask", AbstractValue.Make(
+            np.zeros((height, width), bool)))
         # (frames captured, the delay line, the camera pose at the last capture)
         self._line = self.DeclareAbstractState(AbstractValue.Make((0, DelayLine(
             timing.delay_s), None)))
@@ -316,8 +322,10 @@ class FrameLatency(LeafSystem):
         X_now = (self._camera_pose.Eval(context).GetAsMatrix4()
                  if self._camera_pose.HasValue(context) else None)
         previous = line.values[-1].left if line.values else None
+        true_mask = (np.array(self._true_mask.Eval(context), bool)
+                     if self._true_mask.HasValue(context) else None)
         frame = StereoFrame(count, t, left, right,
-                            frozen_reason(left, previous, X_before, X_now))
+                            frozen_reason(left, previous, X_before, X_now), true_mask)
         state.get_mutable_abstract_state(self._line).set_value((count + 1,
                                                                 line.pushed(t, frame), X_now))
         if self.on_capture is not None:

@@ -4,6 +4,11 @@ stages (segmenter, localizer, stereo), with the same timing (measurement rate an
 "oracle-2d": the true jaw tips projected into the left image, with Gaussian pixel and
 disparity noise and a per-instrument dropout probability. "oracle-3d": the true s^c (exact
 projection and disparity, no noise, no dropout) into the EKF.
+
+True masks (`simulate --true-masks`, `segment=TrueMasks()`): the vision loop with the
+renderer's own tool mask in place of the U-Net's (`TrueToolMask`); the localizer, stereo and
+everything after run as in the vision loop, so its figures beside the U-Net's show what the
+segmenter costs and what the rest of the chain does with perfect masks.
 """
 
 from __future__ import annotations
@@ -13,11 +18,12 @@ import dataclasses
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import ImageLabel16I
 
 from endo_drake.measurement import DelayLine, StageTiming, TipMeasurements, tool_tip
 from endo_drake.stations.camera import group_pixel, visible_jaw_groups
 
-__all__ = ["OracleNoise", "OracleTips", "oracle_measurements"]
+__all__ = ["OracleNoise", "OracleTips", "TrueMasks", "TrueToolMask", "oracle_measurements"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,3 +97,38 @@ class OracleTips(LeafSystem):
         _, line = context.get_abstract_state(self._line).get_value()
         m = line.latest(context.get_time())
         output.set_value(TipMeasurements() if m is None else m)
+
+
+class TrueMasks:
+    """The `segment` of a closed loop (MakeClosedLoop, simulate) whose segmenter is the
+    simulator's tool mask of each left frame (TrueToolMask): a simulated station only."""
+
+    def __repr__(self) -> str:
+        return "TrueMasks()"
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, TrueMasks)
+
+    def __hash__(self) -> int:
+        return hash(TrueMasks)
+
+
+class TrueToolMask(LeafSystem):
+    """label_image (ImageLabel16I, the station's left_label_image: body labels, kEmpty outside
+    the optics' disc) -> tool_mask (bool (height, width), the pixels of the graspers' bodies:
+    any label in `tool_labels`)."""
+
+    def __init__(self, tool_labels, width: int, height: int) -> None:
+        super().__init__()
+        self.tool_labels = np.array(sorted(tool_labels), np.int16)
+        if self.tool_labels.size == 0:
+            raise ValueError("TrueToolMask: no tool labels (the plant has no grasper bodies)")
+        self._label = self.DeclareAbstractInputPort("label_image", AbstractValue.Make(
+            ImageLabel16I(width, height)))
+        self.DeclareAbstractOutputPort(
+            "tool_mask", lambda: AbstractValue.Make(np.zeros((height, width), bool)),
+            self._calc)
+
+    def _calc(self, context, output) -> None:
+        label = np.asarray(self._label.Eval(context).data)[..., 0]
+        output.set_value(np.isin(label, self.tool_labels))

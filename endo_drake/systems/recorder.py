@@ -99,7 +99,8 @@ class LoopRecorder(LeafSystem):
         """The RunLog recorded in a (root) context."""
         record: _Record = self.GetMyContextFromRoot(root_context).get_abstract_state(
             self._record).get_value()
-        log = RunLog(samples=record.samples.items(), measurements=record.measurements.items())
+        log = RunLog(samples=record.samples.items(), measurements=record.measurements.items(),
+                     merge_px=self.merge_px)
         for t, tips, points in record.truth.items():
             log.truth_at_capture[t] = tips
             log.points_at_capture[t] = points

@@ -56,12 +56,18 @@ def check_frame(frame: StereoFrame, height: int, width: int) -> str:
 def segment_frame(segment: Callable[[np.ndarray], np.ndarray] | FrameToMeasurement,
                   frame: StereoFrame, height: int, width: int) -> ToolMask:
     """The ToolMask of a frame (never raises: a bad frame or a segmenter failure is the
-    status; systems.diagnostics counts them)."""
+    status; systems.diagnostics counts them). A frame that carries the simulator's tool mask
+    (a loop with true masks) is segmented by it, not by the model."""
     status = check_frame(frame, height, width)
     mask = square = None
     if status == "ok":
         try:
-            if isinstance(segment, FrameToMeasurement):
+            if frame.true_mask is not None:  # a loop with true masks: the simulator's
+                if isinstance(segment, FrameToMeasurement):
+                    square = segment.square_of_mask(frame.left, frame.true_mask)
+                else:
+                    mask = frame.true_mask
+            elif isinstance(segment, FrameToMeasurement):
                 square = segment.segment_left(frame.left)
             else:
                 mask = np.asarray(segment(frame.left), bool)

@@ -274,7 +274,24 @@ class FrameToMeasurement:
                 disc: bool = False) -> SquareMask:
         """The tool probability of a segmentation square (`crop`: where it lies; None: the
         content's square), in the content's square."""
-        p = self.segmenter.probabilities_square(square_bgr).astype(np.float32)
+        return self._in_content_square(
+            self.segmenter.probabilities_square(square_bgr).astype(np.float32), crop, disc)
+
+    def square_of_mask(self, left: np.ndarray, mask: np.ndarray) -> SquareMask:
+        """A given tool mask of a rectified left view (bool, its size; e.g. the simulator's
+        own) as the segmenter's output would be: the segmentation square's share of tool per
+        pixel (area-averaged), in the content's square, so that the localization after it is
+        the loop's."""
+        mask = np.asarray(mask)
+        if mask.shape != left.shape[:2]:
+            raise ValueError(f"mask {mask.shape} for a left view {left.shape[:2]}")
+        _, crop, disc = self.left_square(left)
+        return self._in_content_square(crop.of(mask.astype(np.float32)), crop, disc)
+
+    def _in_content_square(self, p: np.ndarray, crop: CropTransform | None,
+                           disc: bool) -> SquareMask:
+        """A tool probability of a segmentation square (at the model's size) in the
+        content's square."""
         if disc:  # outside the segmentation area's disc: no tool (as Segmenter.probabilities)
             n = self.size
             p = p * content_from_circle((n, n), (n - 1) / 2, (n - 1) / 2, n / 2).mask
