@@ -11,7 +11,11 @@ import pytest
 from endo_drake.stations.fixture import critical_damping, damped_task_inertia, task_inertia
 from endo_drake.systems.prefetch import FramePrefetcher
 from endo_drake.vision.content import content_from_circle
-from endo_drake.vision.frame_to_measurement import FrameToMeasurement, StereoIntrinsics
+from endo_drake.vision.frame_to_measurement import (
+    FrameToMeasurement,
+    RectifiedPair,
+    StereoIntrinsics,
+)
 from endo_drake.vision.preprocess import (
     InterleavedRectifier,
     StereoCalibration,
@@ -269,3 +273,29 @@ def test_an_unknown_content_disc_is_found_in_the_frames():
     for ta, tb in zip(a.tips, b.tips, strict=True):
         assert np.hypot(ta.xy[0] - tb.xy[0], ta.xy[1] - tb.xy[1]) < 3
         assert tb.disparity.ok and abs(tb.disparity.value - DISPARITY) < 0.3
+
+
+def test_a_given_true_mask_takes_the_segmenters_place_on_the_fast_path():
+    """square_of_mask: a full-resolution tool mask as the segmenter's square (area-averaged),
+    so that the tips are the loop's; segment_frame uses a frame's true mask (a loop with
+    true masks) and never calls the model."""
+    from endo_drake.systems.camera_source import StereoFrame
+    from endo_drake.systems.segmenter import segment_frame
+    left, right, content, mask, tips = tool_scene()
+    seg, f2m = pipeline(content)
+    square = f2m.square_of_mask(left, mask > 0)
+    assert seg.calls == 0
+    from_model = f2m.segment_left(left)
+    assert np.mean(square.mask != from_model.mask) < 0.01
+    result = f2m.localize(RectifiedPair(left, right), square)
+    for truth in tips:
+        assert min(np.hypot(t.xy[0] - truth[0], t.xy[1] - truth[1]) for t in result.tips) < 15
+    with pytest.raises(ValueError, match="mask"):
+        f2m.square_of_mask(left, mask[:100])
+    seg.calls = 0
+    frame = StereoFrame(0, 0.0, left, right, true_mask=mask > 0)
+    tool = segment_frame(f2m, frame, H, W)
+    assert tool.status == "ok" and seg.calls == 0
+    assert np.array_equal(tool.square.mask, square.mask)
+    blind = segment_frame(lambda bgr: np.zeros(bgr.shape[:2], bool), frame, H, W)
+    assert np.array_equal(blind.mask, mask > 0)

@@ -1,6 +1,7 @@
 """U-Net, soft IoU loss, training, weights files and the Segmenter."""
 
 import dataclasses
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -469,6 +470,38 @@ def test_online_augmentation_moves_image_and_mask_together_and_keeps_the_disc():
     assert torch.equal(same, y) and (changed - x).abs().mean() > 0.01
     with pytest.raises(ValueError, match="masks"):
         augment_batch(x, y[:, :32], np.random.default_rng(0))
+
+
+def test_distractors_paint_pale_tissue_on_the_background_only():
+    """add_distractors: bright, low-saturation patches where the mask is 0 inside the disc;
+    tool pixels, the black surround and the masks stay as they are; deterministic for a
+    generator's state; share 0 changes nothing."""
+    from endo_drake.vision.augmentation import Distractors, add_distractors
+    X, Y = frames(6, size=96)
+    yy, xx = np.mgrid[:96, :96]
+    disc = torch.from_numpy((xx - 47.5) ** 2 + (yy - 47.5) ** 2 <= 45.0 ** 2)
+    x = torch.from_numpy(X) * disc
+    y = torch.from_numpy(Y).long() * disc
+    out = add_distractors(x, y, np.random.default_rng(7), Distractors(share=1.0))
+    assert out.shape == x.shape
+    tool = (y > 0)[:, None].expand_as(x)
+    assert torch.equal(out[tool], x[tool]) and out[:, :, ~disc].max() == 0.0
+    changed = (out - x).abs().amax(dim=1) > 0.05  # (N, S, S)
+    assert changed.any(dim=(1, 2)).sum() >= 4  # most frames got some (a patch may fall outside)
+    assert not (changed & (y > 0)).any()
+    # what was painted is pale: bright and far less saturated than the red tissue around it
+    painted = out.permute(0, 2, 3, 1)[changed & (out.amax(dim=1) > 0.0)]
+    sat = (painted.amax(dim=1) - painted.amin(dim=1)) / painted.amax(dim=1)
+    assert painted.amax(dim=1).median() > 0.6 and sat.median() < 0.5
+    again = add_distractors(x, y, np.random.default_rng(7), Distractors(share=1.0))
+    assert torch.equal(again, out)
+    assert torch.equal(add_distractors(x, y, np.random.default_rng(7), Distractors(share=0.0)),
+                       x.float())
+    with pytest.raises(ValueError, match="masks"):
+        add_distractors(x, y[:, :32], np.random.default_rng(0))
+    with pytest.raises(ValueError, match="share of the frames"):
+        train(X, Y, Path("unused"), TINY, TrainConfig(epochs=1, distractors=1.5),
+              progress=False)
 
 
 def test_training_with_online_augmentation_learns(tmp_path):
