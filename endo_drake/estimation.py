@@ -33,6 +33,9 @@ ArrayLike = Sequence[float] | np.ndarray
 
 #: 99.9 % quantile of chi-square with 3 degrees of freedom: the default Mahalanobis gate.
 CHI2_3DOF_999 = 16.266
+#: the same with 2 degrees of freedom: the gate of an image-only correction is the filter's
+#: gate scaled by CHI2_2DOF_999 / CHI2_3DOF_999
+CHI2_2DOF_999 = 13.816
 
 __all__ = [
     "CHI2_3DOF_999",
@@ -158,12 +161,15 @@ class TipEKF:
             next measurement (a tip that really jumped, e.g. another instrument took over).
         max_lag_steps: the steps kept for delayed measurements (0: none; a measurement is
             taken as of now whatever its age).
+        image_updates: a tip without disparity corrects the image position of a running
+            estimate (`update_image`; EstimatorState.step) instead of being left out.
     """
 
     def __init__(self, fx: float, fy: float, cx: float, cy: float, baseline: float, dt: float,
                  decay: float | None = None, velocity_time_constant: float = 2.0,
                  noise: EKFNoise | None = None, gate: float = CHI2_3DOF_999,
-                 max_gap: float = 1.0, reinit_after: int = 3, max_lag_steps: int = 0) -> None:
+                 max_gap: float = 1.0, reinit_after: int = 3, max_lag_steps: int = 0,
+                 image_updates: bool = False) -> None:
         for name, value in (("fx", fx), ("fy", fy), ("baseline", baseline), ("dt", dt),
                             ("velocity_time_constant", velocity_time_constant),
                             ("gate", gate), ("max_gap", max_gap)):
@@ -181,6 +187,7 @@ class TipEKF:
             raise ValueError(f"TipEKF: max_lag_steps must be an integer in [0, 1000], got "
                              f"{max_lag_steps!r}")
         self.max_lag_steps = int(max_lag_steps)
+        self.image_updates = bool(image_updates)
         self.fx, self.fy, self.cx, self.cy = float(fx), float(fy), float(cx), float(cy)
         self.baseline, self.dt, self.decay = float(baseline), float(dt), float(decay)
         self.noise = noise or EKFNoise()
@@ -208,7 +215,8 @@ class TipEKF:
         #: wrong tip taken at face value (the supervisor waits for a few before acting)
         self.accepted_since_start = 0
         self.counts = {"accepted": 0, "non-finite": 0, "non-positive disparity": 0, "gate": 0,
-                       "maneuver": 0, "reinitialized": 0, "delayed": 0}
+                       "maneuver": 0, "reinitialized": 0, "delayed": 0, "no disparity": 0,
+                       "image only": 0}
         #: the last max_lag_steps predictions, oldest first: (initialized, x and P before the
         #: step, camera twist, R_ci). Arrays in it are never changed in place (shared by copies).
         self._history: list[tuple[bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
@@ -332,6 +340,28 @@ class TipEKF:
         if z[2] <= 0.0:
             self.counts["non-positive disparity"] += 1
             return UpdateResult(False, "non-positive disparity")
+        return self._update_at(z, lag_steps)
+
+    def update_image(self, uv: ArrayLike, lag_steps: int = 0) -> UpdateResult:
+        """Correct a running estimate with the tip's image point alone, uv = [u, v] (px; a
+        tip whose disparity stereo could not measure): the rows u, v of the measurement
+        model, gated at the filter's gate scaled to 2 degrees of freedom; depth is left to
+        the prediction (its covariance grows). It cannot start or restart a filter (rejected
+        "no disparity" before the first measurement and once stale); otherwise as update."""
+        uv = np.asarray(uv, dtype=float).reshape(-1)
+        if uv.size != 2 or not np.all(np.isfinite(uv)):
+            self.counts["non-finite"] += 1
+            return UpdateResult(False, "non-finite")
+        if self.stale:
+            self.counts["no disparity"] += 1
+            return UpdateResult(False, "no disparity")
+        result = self._update_at(np.array([uv[0], uv[1], np.nan]), lag_steps)
+        if result.accepted:
+            self.counts["image only"] += 1
+        return result
+
+    def _update_at(self, z: np.ndarray, lag_steps: int) -> UpdateResult:
+        """_update_now as of now or, with lag_steps, at the capture (then predicted again)."""
         k = int(lag_steps)
         if not 0 < k <= len(self._history):  # none, or nothing kept of that time: as of now
             return self._update_now(z)
@@ -352,36 +382,44 @@ class TipEKF:
         return result
 
     def _update_now(self, z: np.ndarray) -> UpdateResult:
+        """The correction with z = [u, v, d], or [u, v, NaN] (the image rows alone)."""
+        rows = [0, 1, 2] if np.isfinite(z[2]) else [0, 1]
+        image_only = len(rows) == 2
         if not self.initialized or self.stale:
+            if image_only:  # (update_image checked this before a delayed correction too)
+                self.counts["no disparity"] += 1
+                return UpdateResult(False, "no disparity")
             restarted = self.initialized
             self._initialize(z)
             self.counts["accepted"] += 1
             self.counts["reinitialized"] += int(restarted)
             return UpdateResult(True, "reinitialized" if restarted else "initialized")
-        H = self.observation_jacobian(self.x)
-        innovation = z - self.observe(self.x)
-        S = H @ self.P @ H.T + self.R
+        gate = self.gate * (CHI2_2DOF_999 / CHI2_3DOF_999 if image_only else 1.0)
+        R = self.R[np.ix_(rows, rows)]
+        H = self.observation_jacobian(self.x)[rows]
+        innovation = (z - self.observe(self.x))[rows]
+        S = H @ self.P @ H.T + R
         m2 = float(innovation @ np.linalg.solve(S, innovation))
         # Maneuver detection: innovations larger than the model expects (their mean is 3)
         # scale the acceleration noise up for the next predictions, gated ones included.
         a = self.noise.maneuver_smoothing
         self.nis = (1 - a) * self.nis + a * min(m2, 10 * self.gate)
         self.maneuver_scale = float(np.clip(self.nis / 3.0, 1.0, self.noise.maneuver_max_scale))
-        if m2 > self.gate:
+        if m2 > gate:
             # A maneuver the model did not expect, or an outlier? Re-test with the covariance
             # of a tip that may have moved at up to maneuver_speed since the last step.
             P_m = self.P.copy()
             P_m[:3, :3] += np.eye(3) * (self.noise.maneuver_speed_m_s * self.dt) ** 2
             P_m[3:, 3:] += np.eye(3) * self.noise.maneuver_speed_m_s**2
-            S_m = H @ P_m @ H.T + self.R
+            S_m = H @ P_m @ H.T + R
             m2_m = float(innovation @ np.linalg.solve(S_m, innovation))
-            if m2_m <= self.gate:
+            if m2_m <= gate:
                 self.P, S, m2 = P_m, S_m, m2_m
                 self.counts["maneuver"] += 1
-        if m2 > self.gate:
+        if m2 > gate:
             self.counts["gate"] += 1
             self.rejected_in_a_row += 1
-            if self.rejected_in_a_row >= self.reinit_after:
+            if self.rejected_in_a_row >= self.reinit_after and not image_only:
                 self._initialize(z)
                 self.counts["reinitialized"] += 1
                 self.counts["accepted"] += 1
@@ -390,7 +428,7 @@ class TipEKF:
         K = self.P @ H.T @ np.linalg.inv(S)
         self.x = self.x + K @ innovation
         I_KH = np.eye(6) - K @ H
-        self.P = I_KH @ self.P @ I_KH.T + K @ self.R @ K.T  # Joseph form: stays symmetric PSD
+        self.P = I_KH @ self.P @ I_KH.T + K @ R @ K.T  # Joseph form: stays symmetric PSD
         self.time_since_update = 0.0
         self.rejected_in_a_row = 0
         self.accepted_since_start += 1
@@ -421,7 +459,8 @@ class EstimatorState:
     Attributes:
         filters: side ("left", "right") -> its filter.
         last_frame: index of the last frame whose measurements were used (-1: none).
-        counts: frames, measurements, accepted, rejected, no disparity, bad inputs (a
+        counts: frames, measurements, accepted, rejected, no disparity, image only (of
+            those, the ones that corrected the image position), bad inputs (a
             non-finite camera motion), non-physical (an estimate at or behind the camera).
     """
 
@@ -429,7 +468,7 @@ class EstimatorState:
     last_frame: int = -1
     counts: dict[str, int] = dataclasses.field(default_factory=lambda: {
         "frames": 0, "measurements": 0, "accepted": 0, "rejected": 0, "no disparity": 0,
-        "bad inputs": 0, "non-physical": 0, "age out of range": 0})
+        "image only": 0, "bad inputs": 0, "non-physical": 0, "age out of range": 0})
 
     def __deepcopy__(self, memo) -> EstimatorState:
         return EstimatorState({side: copy.deepcopy(f, memo) for side, f in self.filters.items()},
@@ -440,7 +479,8 @@ class EstimatorState:
         """One filter step: predict every side with the camera's twist ([v; w] of {c} in {c})
         and R^c_i (None: the incision frame is the camera's); then, if `frame` is new (>= 0
         and not the last one used), correct each side named in `measurements` with its
-        [u, v, d] (None: a tip without disparity, counted), captured `age_s` seconds ago (a
+        [u, v, d] (None, or d NaN: a tip without disparity, counted; with the filter's
+        image_updates, [u, v] corrects a running estimate), captured `age_s` seconds ago (a
         filter that keeps its past steps corrects the state of that time; see
         TipEKF.update). A non-finite twist or rotation
         predicts with no camera motion and is counted; an estimate that ends at or behind the
@@ -462,10 +502,16 @@ class EstimatorState:
                 if side not in self.filters:
                     continue
                 self.counts["measurements"] += 1
-                if z is None:
+                ekf = self.filters[side]
+                z = None if z is None else np.asarray(z, float).reshape(-1)
+                if z is None or z.size != 3 or not (np.isfinite(z[2]) and z[2] > 0.0):
                     self.counts["no disparity"] += 1
+                    if z is None or z.size != 3 or not ekf.image_updates or ekf.stale:
+                        continue
+                    ok = ekf.update_image(z[:2], lags[side] or 0).accepted
+                    self.counts["image only" if ok else "rejected"] += 1
                     continue
-                ok = self.filters[side].update(z, lags[side] or 0).accepted
+                ok = ekf.update(z, lags[side] or 0).accepted
                 self.counts["accepted" if ok else "rejected"] += 1
         for ekf in self.filters.values():
             if ekf.initialized and not (np.all(np.isfinite(ekf.x)) and ekf.x[2] > MIN_DEPTH_M):

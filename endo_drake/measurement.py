@@ -39,6 +39,15 @@ class ToolTip:
         z = np.array([self.xy[0], self.xy[1], self.disparity], float)
         return z if np.all(np.isfinite(z)) and z[2] > 0.0 else None
 
+    @property
+    def observation(self) -> np.ndarray | None:
+        """[u, v, d] for the EKF's estimator (estimation.EstimatorState.step), d NaN without
+        a positive finite disparity; None without a finite tip point."""
+        if not (np.isfinite(self.xy[0]) and np.isfinite(self.xy[1])):
+            return None
+        d = float(self.disparity)
+        return np.array([self.xy[0], self.xy[1], d if np.isfinite(d) and d > 0.0 else np.nan])
+
 
 def tool_tip(side: str, tips: Sequence[Sequence[float]], disparities: Sequence[float]
              ) -> ToolTip:

@@ -234,6 +234,9 @@ class EstimationConfig:
     # default: better with exact measurements, not yet with the segmenter's, README "Tip
     # EKF"; the paper takes each measurement as of its arrival).
     compensate_delay: bool = False
+    # A tip whose disparity stereo could not measure corrects the image position of a running
+    # estimate (the EKF's u, v rows; ours: the paper's loop leaves such a tip out).
+    image_only_updates: bool = False
 
     def noise(self, pixel_scale: float = 1.0) -> EKFNoise:
         """The EKF's noise model; pixel_scale converts the scenario camera's pixels (in which
@@ -253,7 +256,8 @@ class EstimationConfig:
         return TipEKF(fx, fy, cx, cy, baseline, dt,
                       velocity_time_constant=self.velocity_time_constant_s,
                       noise=self.noise(pixel_scale), gate=self.gate_mahalanobis_sq,
-                      max_gap=self.max_gap_s, max_lag_steps=lag_steps)
+                      max_gap=self.max_gap_s, max_lag_steps=lag_steps,
+                      image_updates=self.image_only_updates)
 
 
 @dataclasses.dataclass

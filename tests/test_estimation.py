@@ -390,3 +390,38 @@ def test_the_estimator_takes_each_frame_at_its_capture_time():
         assert est.counts["age out of range"] == 40
         assert est.filters["right"].counts["delayed"] == 0
         assert est.counts["accepted"] == 40
+
+
+def test_an_image_only_correction_moves_the_image_point_and_leaves_depth_to_the_model():
+    """update_image: a tip without disparity corrects u, v of a running estimate (the
+    projection moves to the measured point; the depth's variance is not reduced as a full
+    measurement reduces it), is gated at 2 degrees of freedom, and cannot
+    start or restart a filter; EstimatorState uses it only for a filter with
+    image_updates."""
+    from endo_drake.estimation import EstimatorState
+    s = np.array([0.0, 0.0, 0.08])
+    ekf = make(image_updates=True)
+    first = ekf.update_image([CX, CY])
+    assert not first.accepted and first.reason == "no disparity"
+    assert not ekf.initialized and ekf.counts["no disparity"] == 1
+    ekf.update(project(s, FX, FY, CX, CY, B))
+    P_depth = ekf.P[2, 2]
+    moved = project(s + [0.004, 0.0, 0.0], FX, FY, CX, CY, B)
+    for _ in range(6):
+        ekf.predict(np.zeros(6))
+        assert ekf.update_image(moved[:2]).accepted
+    u, v, _ = ekf.observe(ekf.x)
+    assert abs(u - moved[0]) < 1.5 and abs(v - moved[1]) < 0.5
+    # depth: only what the model's correlations carry (within its standard deviations), and
+    # its variance not reduced as by measurements with disparity
+    assert abs(ekf.position[2] - s[2]) < 3.0 * np.sqrt(ekf.P[2, 2])
+    assert ekf.P[2, 2] > 0.5 * P_depth
+    assert ekf.counts["image only"] == 6
+    far = ekf.update_image([moved[0] + 400.0, moved[1]])
+    assert not far.accepted and far.reason == "gate"
+    # the estimator: a tip without disparity is counted, and used where the filter allows
+    for updates, used in ((True, 1), (False, 0)):
+        est = EstimatorState({"right": make(image_updates=updates)})
+        est.step(np.zeros(6), None, 0, {"right": project(s, FX, FY, CX, CY, B)})
+        est.step(np.zeros(6), None, 1, {"right": np.array([moved[0], moved[1], np.nan])})
+        assert est.counts["no disparity"] == 1 and est.counts["image only"] == used

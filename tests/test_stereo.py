@@ -115,6 +115,49 @@ def test_tool_mask_keeps_the_background_out_of_the_window():
         match_disparity(left, right, (98, 40), mask=np.zeros((3, 3), bool))
 
 
+def test_a_silhouette_that_shows_the_background_is_refused():
+    """A pale, hardly textured tool (disparity 6 px) before a strongly textured background
+    (2 px): the template's rim around the tool holds the background's texture and matches
+    it; the tool's pixels alone match the tool. Where the two disagree the disparity is
+    NaN, not the background's (a pale jaw over the white board in the loop's scene)."""
+    rng = np.random.default_rng(4)
+    h, w = 80, 200
+    back = rng.uniform(0, 255, (h, w + 20)).astype(np.float32)
+    tool = 128 + rng.normal(0, 6, (h, w + 20)).astype(np.float32)
+    inside = np.zeros((h, w), bool)
+    inside[34:46, 60:101] = True
+    left = np.where(inside, tool[:, 10:10 + w], back[:, 10:10 + w]).astype(np.uint8)
+    right_inside = np.zeros((h, w), bool)
+    right_inside[34:46, 54:95] = True
+    right = np.where(right_inside, tool[:, 16:16 + w], back[:, 12:12 + w]).astype(np.uint8)
+    d = match_disparity(left, right, (98, 40), window=32, mask=inside)
+    assert not d.ok and d.reason == "silhouette and tool disagree"
+    # the same tool with texture of its own: both agree on its disparity
+    textured = np.where(inside, rng.uniform(0, 255, (h, w)), left).astype(np.uint8)
+    shifted_tool = np.roll(np.where(inside, textured, 0), -6, axis=1)
+    right2 = np.where(right_inside, shifted_tool, right).astype(np.uint8)
+    d2 = match_disparity(textured, right2, (98, 40), window=32, mask=inside)
+    assert d2.ok and abs(d2.value - 6.0) < 0.3
+
+
+def test_a_window_the_tool_fills_too_little_of_shrinks_about_the_tip():
+    """A thin textured bar (4 px) ending at the tip fills under 15 % of a 32 px window even
+    with its rim: the window shrinks about the tip until the tool fills enough, and the
+    match is the tool's (6 px), not the background's (2 px)."""
+    rng = np.random.default_rng(5)
+    h, w = 80, 200
+    back = rng.uniform(0, 255, (h, w + 20)).astype(np.float32)
+    tool = rng.uniform(0, 255, (h, w + 20)).astype(np.float32)
+    inside = np.zeros((h, w), bool)
+    inside[38:42, 60:101] = True
+    left = np.where(inside, tool[:, 10:10 + w], back[:, 10:10 + w]).astype(np.uint8)
+    right_inside = np.zeros((h, w), bool)
+    right_inside[38:42, 54:95] = True
+    right = np.where(right_inside, tool[:, 16:16 + w], back[:, 12:12 + w]).astype(np.uint8)
+    d = match_disparity(left, right, (99, 40), window=32, mask=inside)
+    assert d.ok and abs(d.value - 6.0) < 0.3
+
+
 def test_images_of_other_channel_counts_are_clear_errors():
     """Issue 29, item 6: 1- or 2-channel input gave a raw OpenCV error."""
     rng = np.random.default_rng(0)

@@ -53,6 +53,8 @@ estimation:                   # tip EKF; noise defaults explained in estimation.
   gate_mahalanobis_sq: 16.266 # chi-square, 3 dof, 99.9 %
   compensate_delay: false     # true: correct the state of the capture time and predict to
                               # now (ours; README "Tip EKF"); false: as of its arrival (paper)
+  image_only_updates: false   # true: a tip without disparity corrects the image position
+                              # of a running estimate (ours); false: it is left out (paper)
 
 supervision:
   instruments_lost_timeout_s: 10.0   # then the comanipulation fallback

@@ -89,7 +89,7 @@ class TipEstimator(LeafSystem):
         twist = self._camera_twist.Eval(context)
         R_ci = self._camera_pose.Eval(context).rotation().inverse().matrix()
         m = self._measurements.Eval(context)
-        est.step(twist, R_ci, m.frame, {tool.side: tool.measurement for tool in m.tools},
+        est.step(twist, R_ci, m.frame, {tool.side: tool.observation for tool in m.tools},
                  age_s=context.get_time() - m.capture_time)
         state.get_mutable_discrete_state(self._out).SetFromVector(
             _pack_estimates(est.estimates()))

@@ -4,8 +4,10 @@ A window around the tip in the left image is searched for along the same row of 
 image, in one direction (the right view sees the point further left: disparity
 d = x_left - x_right >= 0), by normalized cross-correlation; the peak is refined to sub-pixel
 precision with a parabola. A window cut by the image edge shrinks (keeping the tip where it is)
-down to 30 % of its area;
-a window with no texture, or with no clear peak, gives NaN and says why.
+down to 30 % of its area; with a tool mask, only the tool's pixels count, and a window the
+tool fills too little of shrinks about the tip (rather than match the background behind it);
+a window with no texture, or with no clear peak, or (masked) whose silhouette and tool pixels
+disagree, gives NaN and says why.
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ class Disparity:
         value: x_left - x_right, px (sub-pixel); NaN when there is no trustworthy match.
         score: the NCC peak in [-1, 1] (NaN when not computed).
         reason: "ok", "outside the image", "window cut too small", "untextured",
-            "search range empty" or "no clear match".
+            "search range empty", "no clear match" or (with a mask) "silhouette and tool
+            disagree".
     """
 
     value: float
@@ -42,6 +45,37 @@ class Disparity:
 
 #: the masked template needs the tool in at least this fraction of the window
 MIN_MASKED_FRACTION = 0.15
+#: a masked window with too little tool shrinks by this factor a step, to a quarter of its
+#: side at most and never below MIN_SHRUNK_WINDOW_PX
+SHRINK_STEP = 2 ** 0.5
+#: the masked template's rim around the tool, px (its silhouette)
+RIM_PX = 1
+#: a masked match whose tool pixels alone (no rim) give a disparity more than this fraction
+#: of the larger one apart is ambiguous: the silhouette is the background's texture's, or
+#: the tool's inside has none (NaN, "silhouette and tool disagree")
+CONSISTENCY_FRACTION = 0.2
+
+
+def _match_checked(left: np.ndarray, right: np.ndarray, x: float, y: float, window: int,
+                   max_disparity: float | None, min_disparity: float, min_score: float,
+                   min_texture: float, mask: np.ndarray | None) -> Disparity:
+    """_match_one; with a mask, checked against the match of the tool's pixels alone."""
+    args = (left, right, x, y, window, max_disparity, min_disparity, min_score, min_texture)
+    with_rim = _match_one(*args, mask, RIM_PX)
+    if mask is None or not with_rim.ok:
+        return with_rim
+    inside = _match_one(*args, mask, 0)
+    if inside.ok and abs(inside.value - with_rim.value) > CONSISTENCY_FRACTION * max(
+            inside.value, with_rim.value):
+        return Disparity(float("nan"), with_rim.score, "silhouette and tool disagree")
+    return with_rim
+MIN_SHRUNK_WINDOW_PX = 8
+
+
+def _window_bounds(xi: int, yi: int, size: int, w: int, h: int) -> tuple[int, int, int, int]:
+    """(x0, x1, y0, y1) of a size x size window about (xi, yi), cut by the image."""
+    half = size // 2
+    return max(0, xi - half), min(w, xi + half), max(0, yi - half), min(h, yi + half)
 
 
 def _gray(patch: np.ndarray) -> np.ndarray:
@@ -55,26 +89,37 @@ def _gray(patch: np.ndarray) -> np.ndarray:
 
 def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: int,
                max_disparity: float | None, min_disparity: float, min_score: float,
-               min_texture: float, mask: np.ndarray | None = None) -> Disparity:
-    """Works on the two strips it needs only (no full-frame conversion)."""
+               min_texture: float, mask: np.ndarray | None = None,
+               rim_px: int = 1) -> Disparity:
+    """One NCC match (with a mask: its tool pixels and a rim of rim_px around them). Works
+    on the two strips it needs only (no full-frame conversion)."""
     h, w = left.shape[:2]
     xi, yi = int(round(x)), int(round(y))
     if not (0 <= xi < w and 0 <= yi < h):
         return Disparity(float("nan"), float("nan"), "outside the image")
-    half = window // 2
-    x0, x1 = max(0, xi - half), min(w, xi + half)
-    y0, y1 = max(0, yi - half), min(h, yi + half)
-    if (x1 - x0) * (y1 - y0) < 0.3 * window * window or min(x1 - x0, y1 - y0) < 4:
-        return Disparity(float("nan"), float("nan"), "window cut too small")
-    template = _gray(left[y0:y1, x0:x1])
     weights = None
     if mask is not None:
         # Only the tool's pixels (and a 1 px rim for its silhouette): the background behind
-        # a tip is further away and would pull the disparity down.
-        m = cv2.dilate(np.ascontiguousarray(mask[y0:y1, x0:x1], dtype=np.uint8),
-                       np.ones((3, 3), np.uint8))
-        if m.sum() >= MIN_MASKED_FRACTION * m.size:
-            weights = m.astype(np.float32)
+        # a tip is further away and would pull the disparity down. Where the tool fills too
+        # little of the window (a thin or short tool, a horizontal shaft ending at the tip)
+        # the window shrinks about the tip until it fills enough (down to a quarter of it).
+        size = window
+        while True:
+            x0, x1, y0, y1 = _window_bounds(xi, yi, size, w, h)
+            m = np.ascontiguousarray(mask[y0:y1, x0:x1], dtype=np.uint8)
+            if rim_px > 0:
+                m = cv2.dilate(m, np.ones((2 * rim_px + 1, 2 * rim_px + 1), np.uint8))
+            if m.size and m.sum() >= MIN_MASKED_FRACTION * m.size:
+                weights, window = m.astype(np.float32), size
+                break
+            smaller = int(round(size / SHRINK_STEP))
+            if smaller < max(MIN_SHRUNK_WINDOW_PX, window / 4):
+                break
+            size = smaller
+    x0, x1, y0, y1 = _window_bounds(xi, yi, window, w, h)
+    if (x1 - x0) * (y1 - y0) < 0.3 * window * window or min(x1 - x0, y1 - y0) < 4:
+        return Disparity(float("nan"), float("nan"), "window cut too small")
+    template = _gray(left[y0:y1, x0:x1])
     texture = template[weights > 0] if weights is not None else template
     if float(texture.std()) < min_texture:
         return Disparity(float("nan"), float("nan"), "untextured")
@@ -122,7 +167,12 @@ def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | n
         min_score: NCC below this is "no clear match".
         min_texture: template standard deviation (grey levels) below this is "untextured".
         mask: the left image's tool mask (bool, its size): the template then counts only the
-            tool's pixels and a 1 px rim, where they fill at least 15 % of the window.
+            tool's pixels and a 1 px rim, where they fill at least 15 % of the window, else
+            of a window shrunk about the point (by sqrt 2 a step, to a quarter of `window`
+            and 8 px at most) until they do; failing that, the whole window. The match is
+            checked against the tool's pixels alone (no rim): more than 20 % apart, the
+            disparity is NaN ("silhouette and tool disagree": the rim holds the background's
+            texture, e.g. a pale jaw on a white board).
 
     Returns a Disparity for one point, a list for several.
     """
@@ -142,8 +192,8 @@ def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | n
     pts = pts.reshape(-1, 2)
     if mask is not None and np.asarray(mask).shape != L.shape[:2]:
         raise ValueError(f"mask {np.asarray(mask).shape} is not the images' size {L.shape[:2]}")
-    out = [_match_one(L, R, x, y, window, max_disparity, min_disparity, min_score, min_texture,
-                      None if mask is None else np.asarray(mask))
+    out = [_match_checked(L, R, x, y, window, max_disparity, min_disparity, min_score,
+                          min_texture, None if mask is None else np.asarray(mask))
            if np.isfinite(x) and np.isfinite(y) else
            Disparity(float("nan"), float("nan"), "outside the image") for x, y in pts]
     return out[0] if single else out

@@ -352,7 +352,7 @@ class Tracker:
                     "tips_xyz_m": xyz_out, "entry": [_r(inst.entry[0]), _r(inst.entry[1])]})
             m = tip_measurements(result, t, frame.index, shape)
             status = m.status
-            measurements = {tool.side: tool.measurement for tool in m.tools}
+            measurements = {tool.side: tool.observation for tool in m.tools}
         except Exception as e:  # one bad frame never stops the run
             status = str(e) if isinstance(e, TrackError) else f"{type(e).__name__}: {e}"
         estimates: dict[str, list[float] | None] = {s: None for s in SIDES}
