@@ -192,7 +192,8 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
             pipeline = FrameToMeasurement(
                 unet, content, StereoIntrinsics(
                     camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline),
-                size=size, window=window)
+                size=size, window=window,
+                stereo_consistency=scenario.camera.stereo_consistency or None)
         model_for_masks = pipeline or segment
         prefetcher = None
         if prefetch and scenario.measurement.delay_s > 0.0:

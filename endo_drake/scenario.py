@@ -139,6 +139,10 @@ class CameraConfig:
     localization_size_px: int = _field(256, gt=0)
     # NCC stereo window side at 1920x1080 (scaled with the images; 64 in the paper).
     stereo_window_px: int = _field(64, ge=8, le=512)
+    # > 0: refuse a tip's disparity when the match of the tool's pixels alone and that with
+    # their rim (the silhouette) are more than this fraction apart (stereo.match_disparity's
+    # consistency; ours); 0: no check, as the paper.
+    stereo_consistency: float = _field(0.0, ge=0.0, le=1.0)
 
 
 @dataclasses.dataclass

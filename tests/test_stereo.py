@@ -119,7 +119,8 @@ def test_a_silhouette_that_shows_the_background_is_refused():
     """A pale, hardly textured tool (disparity 6 px) before a strongly textured background
     (2 px): the template's rim around the tool holds the background's texture and matches
     it; the tool's pixels alone match the tool. Where the two disagree the disparity is
-    NaN, not the background's (a pale jaw over the white board in the loop's scene)."""
+    NaN with `consistency`, not the background's (a pale jaw over the white board in the
+    loop's scene)."""
     rng = np.random.default_rng(4)
     h, w = 80, 200
     back = rng.uniform(0, 255, (h, w + 20)).astype(np.float32)
@@ -130,13 +131,17 @@ def test_a_silhouette_that_shows_the_background_is_refused():
     right_inside = np.zeros((h, w), bool)
     right_inside[34:46, 54:95] = True
     right = np.where(right_inside, tool[:, 16:16 + w], back[:, 12:12 + w]).astype(np.uint8)
-    d = match_disparity(left, right, (98, 40), window=32, mask=inside)
+    d = match_disparity(left, right, (98, 40), window=32, mask=inside, consistency=0.2)
     assert not d.ok and d.reason == "silhouette and tool disagree"
+    unchecked = match_disparity(left, right, (98, 40), window=32, mask=inside)
+    assert unchecked.ok and abs(unchecked.value - 2.0) < 0.5  # the background's
+    with pytest.raises(ValueError, match="consistency"):
+        match_disparity(left, right, (98, 40), mask=inside, consistency=-1.0)
     # the same tool with texture of its own: both agree on its disparity
     textured = np.where(inside, rng.uniform(0, 255, (h, w)), left).astype(np.uint8)
     shifted_tool = np.roll(np.where(inside, textured, 0), -6, axis=1)
     right2 = np.where(right_inside, shifted_tool, right).astype(np.uint8)
-    d2 = match_disparity(textured, right2, (98, 40), window=32, mask=inside)
+    d2 = match_disparity(textured, right2, (98, 40), window=32, mask=inside, consistency=0.2)
     assert d2.ok and abs(d2.value - 6.0) < 0.3
 
 

@@ -15,6 +15,8 @@ camera:                       # Image1 S D3-LINK -> Epiphan DVI2PCIe Duo framegr
   frame_rate_hz: 60.0
   localization_size_px: 256   # segmentation and localization image
   stereo_window_px: 64        # NCC window at 1080p (scaled with the images)
+  stereo_consistency: 0.0     # > 0: refuse a disparity whose silhouette and tool-only
+                              # matches differ by more than this fraction (ours); 0: off
 
 measurement:
   delay_s: 0.34               # 230 ms framegrabber + 110 ms pipeline (GTX Titan X)

@@ -177,8 +177,8 @@ class FrameToMeasurement:
                  intrinsics: StereoIntrinsics | None = None,
                  rectifier: InterleavedRectifier | None = None, size: int = 256,
                  window: int = 64, depth_range_m: tuple[float, float] = (0.01, 0.5),
-                 max_instruments: int = 2, max_tips: int = 2, extend_jaws: bool = True
-                 ) -> None:
+                 max_instruments: int = 2, max_tips: int = 2, extend_jaws: bool = True,
+                 stereo_consistency: float | None = None) -> None:
         near, far = depth_range_m
         if not 0.0 < near < far:
             raise ValueError(f"depth_range_m must be 0 < near < far, got {depth_range_m}")
@@ -187,6 +187,7 @@ class FrameToMeasurement:
         self.depth_range_m = (float(near), float(far))
         self.max_instruments, self.max_tips = max_instruments, max_tips
         self.extend_jaws = extend_jaws
+        self.stereo_consistency = stereo_consistency  # stereo.match_disparity's consistency
         self.find_content = content is None
         self._shape: tuple[int, int] | None = None
         if content is not None:
@@ -398,7 +399,8 @@ class FrameToMeasurement:
         right = views.window(1, x0, y0, x1, y1)
         return match_disparity(left, right, (xy[0] - x0, xy[1] - y0), self.window_px,
                                max_disparity=d_max, min_disparity=d_min,
-                               mask=square.window(x0, y0, x1, y1))
+                               mask=square.window(x0, y0, x1, y1),
+                               consistency=self.stereo_consistency)
 
     # -- whole frames ----------------------------------------------------------------------
 

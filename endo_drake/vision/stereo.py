@@ -6,8 +6,8 @@ d = x_left - x_right >= 0), by normalized cross-correlation; the peak is refined
 precision with a parabola. A window cut by the image edge shrinks (keeping the tip where it is)
 down to 30 % of its area; with a tool mask, only the tool's pixels count, and a window the
 tool fills too little of shrinks about the tip (rather than match the background behind it);
-a window with no texture, or with no clear peak, or (masked) whose silhouette and tool pixels
-disagree, gives NaN and says why.
+a window with no texture, or with no clear peak, or (masked, with `consistency`) whose
+silhouette and tool pixels disagree, gives NaN and says why.
 """
 
 from __future__ import annotations
@@ -50,22 +50,20 @@ MIN_MASKED_FRACTION = 0.15
 SHRINK_STEP = 2 ** 0.5
 #: the masked template's rim around the tool, px (its silhouette)
 RIM_PX = 1
-#: a masked match whose tool pixels alone (no rim) give a disparity more than this fraction
-#: of the larger one apart is ambiguous: the silhouette is the background's texture's, or
-#: the tool's inside has none (NaN, "silhouette and tool disagree")
-CONSISTENCY_FRACTION = 0.2
 
 
 def _match_checked(left: np.ndarray, right: np.ndarray, x: float, y: float, window: int,
                    max_disparity: float | None, min_disparity: float, min_score: float,
-                   min_texture: float, mask: np.ndarray | None) -> Disparity:
-    """_match_one; with a mask, checked against the match of the tool's pixels alone."""
+                   min_texture: float, mask: np.ndarray | None,
+                   consistency: float | None) -> Disparity:
+    """_match_one; with a mask and `consistency`, checked against the match of the tool's
+    pixels alone."""
     args = (left, right, x, y, window, max_disparity, min_disparity, min_score, min_texture)
     with_rim = _match_one(*args, mask, RIM_PX)
-    if mask is None or not with_rim.ok:
+    if mask is None or not consistency or not with_rim.ok:
         return with_rim
     inside = _match_one(*args, mask, 0)
-    if inside.ok and abs(inside.value - with_rim.value) > CONSISTENCY_FRACTION * max(
+    if inside.ok and abs(inside.value - with_rim.value) > consistency * max(
             inside.value, with_rim.value):
         return Disparity(float("nan"), with_rim.score, "silhouette and tool disagree")
     return with_rim
@@ -154,8 +152,8 @@ def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: 
 def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | np.ndarray,
                     window: int = 64, max_disparity: float | None = None,
                     min_disparity: float = 0.0, min_score: float = 0.5,
-                    min_texture: float = 2.0, mask: np.ndarray | None = None
-                    ) -> Disparity | list[Disparity]:
+                    min_texture: float = 2.0, mask: np.ndarray | None = None,
+                    consistency: float | None = None) -> Disparity | list[Disparity]:
     """Disparity of the left-image point(s) xy by NCC along the row in the right image.
 
     Args:
@@ -169,10 +167,11 @@ def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | n
         mask: the left image's tool mask (bool, its size): the template then counts only the
             tool's pixels and a 1 px rim, where they fill at least 15 % of the window, else
             of a window shrunk about the point (by sqrt 2 a step, to a quarter of `window`
-            and 8 px at most) until they do; failing that, the whole window. The match is
-            checked against the tool's pixels alone (no rim): more than 20 % apart, the
-            disparity is NaN ("silhouette and tool disagree": the rim holds the background's
-            texture, e.g. a pale jaw on a white board).
+            and 8 px at most) until they do; failing that, the whole window.
+        consistency: with a mask, check the match against the tool's pixels alone (no
+            rim): more than this fraction of the larger disparity apart (e.g. 0.2), the
+            disparity is NaN ("silhouette and tool disagree": the rim holds the
+            background's texture, e.g. a pale jaw on a white board). None or 0: no check.
 
     Returns a Disparity for one point, a list for several.
     """
@@ -192,8 +191,11 @@ def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | n
     pts = pts.reshape(-1, 2)
     if mask is not None and np.asarray(mask).shape != L.shape[:2]:
         raise ValueError(f"mask {np.asarray(mask).shape} is not the images' size {L.shape[:2]}")
+    if consistency is not None and not (np.isfinite(consistency) and consistency >= 0.0):
+        raise ValueError(f"consistency must be a fraction >= 0 or None, got {consistency}")
     out = [_match_checked(L, R, x, y, window, max_disparity, min_disparity, min_score,
-                          min_texture, None if mask is None else np.asarray(mask))
+                          min_texture, None if mask is None else np.asarray(mask),
+                          consistency)
            if np.isfinite(x) and np.isfinite(y) else
            Disparity(float("nan"), float("nan"), "outside the image") for x, y in pts]
     return out[0] if single else out
