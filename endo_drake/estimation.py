@@ -346,8 +346,11 @@ class TipEKF:
         """Correct a running estimate with the tip's image point alone, uv = [u, v] (px; a
         tip whose disparity stereo could not measure): the rows u, v of the measurement
         model, gated at the filter's gate scaled to 2 degrees of freedom; depth is left to
-        the prediction (its covariance grows). It cannot start or restart a filter (rejected
-        "no disparity" before the first measurement and once stale); otherwise as update."""
+        the prediction (its covariance grows). It cannot start, restart or keep a filter
+        fresh: rejected "no disparity" before the first measurement and once stale, and
+        neither the track's age (time_since_update) nor its confirmations
+        (accepted_since_start) nor a gate rejection's count towards a restart change with
+        it; otherwise as update."""
         uv = np.asarray(uv, dtype=float).reshape(-1)
         if uv.size != 2 or not np.all(np.isfinite(uv)):
             self.counts["non-finite"] += 1
@@ -403,7 +406,8 @@ class TipEKF:
         # Maneuver detection: innovations larger than the model expects (their mean is 3)
         # scale the acceleration noise up for the next predictions, gated ones included.
         a = self.noise.maneuver_smoothing
-        self.nis = (1 - a) * self.nis + a * min(m2, 10 * self.gate)
+        # (scaled to 3 degrees of freedom: an image-only m2 has a mean of 2)
+        self.nis = (1 - a) * self.nis + a * min(m2 * 3.0 / len(rows), 10 * self.gate)
         self.maneuver_scale = float(np.clip(self.nis / 3.0, 1.0, self.noise.maneuver_max_scale))
         if m2 > gate:
             # A maneuver the model did not expect, or an outlier? Re-test with the covariance
@@ -418,8 +422,10 @@ class TipEKF:
                 self.counts["maneuver"] += 1
         if m2 > gate:
             self.counts["gate"] += 1
+            if image_only:  # (only measurements with depth count towards a restart)
+                return UpdateResult(False, "gate", m2)
             self.rejected_in_a_row += 1
-            if self.rejected_in_a_row >= self.reinit_after and not image_only:
+            if self.rejected_in_a_row >= self.reinit_after:
                 self._initialize(z)
                 self.counts["reinitialized"] += 1
                 self.counts["accepted"] += 1
@@ -429,10 +435,14 @@ class TipEKF:
         self.x = self.x + K @ innovation
         I_KH = np.eye(6) - K @ H
         self.P = I_KH @ self.P @ I_KH.T + K @ R @ K.T  # Joseph form: stays symmetric PSD
+        self.counts["accepted"] += 1
+        if image_only:
+            # The track's age and confirmations are those of its depth: an image point alone
+            # neither keeps a track fresh nor confirms it (zone C needs both).
+            return UpdateResult(True, "image only", m2)
         self.time_since_update = 0.0
         self.rejected_in_a_row = 0
         self.accepted_since_start += 1
-        self.counts["accepted"] += 1
         return UpdateResult(True, "updated", m2)
 
 
@@ -459,8 +469,9 @@ class EstimatorState:
     Attributes:
         filters: side ("left", "right") -> its filter.
         last_frame: index of the last frame whose measurements were used (-1: none).
-        counts: frames, measurements, accepted, rejected, no disparity, image only (of
-            those, the ones that corrected the image position), bad inputs (a
+        counts: frames, measurements, accepted, rejected, no disparity, image only and
+            image only rejected (of those, the ones used or refused for the image position),
+            bad inputs (a
             non-finite camera motion), non-physical (an estimate at or behind the camera).
     """
 
@@ -468,7 +479,8 @@ class EstimatorState:
     last_frame: int = -1
     counts: dict[str, int] = dataclasses.field(default_factory=lambda: {
         "frames": 0, "measurements": 0, "accepted": 0, "rejected": 0, "no disparity": 0,
-        "image only": 0, "bad inputs": 0, "non-physical": 0, "age out of range": 0})
+        "image only": 0, "image only rejected": 0, "bad inputs": 0, "non-physical": 0,
+        "age out of range": 0})
 
     def __deepcopy__(self, memo) -> EstimatorState:
         return EstimatorState({side: copy.deepcopy(f, memo) for side, f in self.filters.items()},
@@ -509,7 +521,7 @@ class EstimatorState:
                     if z is None or z.size != 3 or not ekf.image_updates or ekf.stale:
                         continue
                     ok = ekf.update_image(z[:2], lags[side] or 0).accepted
-                    self.counts["image only" if ok else "rejected"] += 1
+                    self.counts["image only" if ok else "image only rejected"] += 1
                     continue
                 ok = ekf.update(z, lags[side] or 0).accepted
                 self.counts["accepted" if ok else "rejected"] += 1

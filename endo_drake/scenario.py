@@ -141,7 +141,7 @@ class CameraConfig:
     stereo_window_px: int = _field(64, ge=8, le=512)
     # > 0: refuse a tip's disparity when the match of the tool's pixels alone and that with
     # their rim (the silhouette) are more than this fraction apart (stereo.match_disparity's
-    # consistency; ours); 0: no check, as the paper.
+    # consistency, on the loop's fast path; ours); 0: no check, as the paper.
     stereo_consistency: float = _field(0.0, ge=0.0, le=1.0)
 
 

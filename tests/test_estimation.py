@@ -395,9 +395,8 @@ def test_the_estimator_takes_each_frame_at_its_capture_time():
 def test_an_image_only_correction_moves_the_image_point_and_leaves_depth_to_the_model():
     """update_image: a tip without disparity corrects u, v of a running estimate (the
     projection moves to the measured point; the depth's variance is not reduced as a full
-    measurement reduces it), is gated at 2 degrees of freedom, and cannot
-    start or restart a filter; EstimatorState uses it only for a filter with
-    image_updates."""
+    measurement reduces it), is gated at 2 degrees of freedom, and cannot start, restart or
+    keep a filter fresh; EstimatorState uses it only for a filter with image_updates."""
     from endo_drake.estimation import EstimatorState
     s = np.array([0.0, 0.0, 0.08])
     ekf = make(image_updates=True)
@@ -418,7 +417,13 @@ def test_an_image_only_correction_moves_the_image_point_and_leaves_depth_to_the_
     assert ekf.P[2, 2] > 0.5 * P_depth
     assert ekf.counts["image only"] == 6
     far = ekf.update_image([moved[0] + 400.0, moved[1]])
-    assert not far.accepted and far.reason == "gate"
+    assert not far.accepted and far.reason == "gate" and ekf.rejected_in_a_row == 0
+    # the track's age and confirmations are its depth's: image points keep neither
+    assert ekf.accepted_since_start == 1 and ekf.time_since_update == pytest.approx(6 * DT)
+    for _ in range(4):
+        ekf.predict(np.zeros(6))
+        ekf.update_image(moved[:2])
+    assert ekf.stale and ekf.update_image(moved[:2]).reason == "no disparity"
     # the estimator: a tip without disparity is counted, and used where the filter allows
     for updates, used in ((True, 1), (False, 0)):
         est = EstimatorState({"right": make(image_updates=updates)})

@@ -299,3 +299,7 @@ def test_a_given_true_mask_takes_the_segmenters_place_on_the_fast_path():
     assert np.array_equal(tool.square.mask, square.mask)
     blind = segment_frame(lambda bgr: np.zeros(bgr.shape[:2], bool), frame, H, W)
     assert np.array_equal(blind.mask, mask > 0)
+    # a loop with true masks whose frame came without one: no mask, never the model's
+    missing = segment_frame(f2m, StereoFrame(1, 0.1, left, right), H, W, true_masks=True)
+    assert missing.status.startswith("no true mask") and missing.square is None
+    assert seg.calls == 0

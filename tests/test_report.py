@@ -155,7 +155,7 @@ def test_stereo_measurements_against_the_truth_in_3d():
 
 def test_closed_jaws_are_one_tip_in_the_measurements_as_in_the_truth():
     """localization_counts merges each side's measured tips closer than the log's merge_px
-    (the truth's closed-jaws rule): two tips of one open-jawed instrument 10 px apart
+    (the truth's closed-jaws rule): two found jaw tips of one instrument 10 px apart
     against their one merged true tip are one correct tip, not one right and one false; tips
     of the two sides are never merged."""
     from endo_drake.report import localization_counts

@@ -115,6 +115,20 @@ def test_tool_mask_keeps_the_background_out_of_the_window():
         match_disparity(left, right, (98, 40), mask=np.zeros((3, 3), bool))
 
 
+def bar_before_a_background(seed, rows, tool):
+    """A horizontal bar (the given rows, x 60-100, its tip at x = 100) of texture `tool`
+    (h, w + 20) at 6 px of disparity before a random texture at 2 px: (left, right, the
+    bar's left mask, its right mask)."""
+    h, w = 80, 200
+    back = np.random.default_rng(seed).uniform(0, 255, (h, w + 20)).astype(np.float32)
+    inside, right_inside = np.zeros((h, w), bool), np.zeros((h, w), bool)
+    inside[rows, 60:101] = True
+    right_inside[rows, 54:95] = True
+    left = np.where(inside, tool[:, 10:10 + w], back[:, 10:10 + w]).astype(np.uint8)
+    right = np.where(right_inside, tool[:, 16:16 + w], back[:, 12:12 + w]).astype(np.uint8)
+    return left, right, inside, right_inside
+
+
 def test_a_silhouette_that_shows_the_background_is_refused():
     """A pale, hardly textured tool (disparity 6 px) before a strongly textured background
     (2 px): the template's rim around the tool holds the background's texture and matches
@@ -122,15 +136,8 @@ def test_a_silhouette_that_shows_the_background_is_refused():
     NaN with `consistency`, not the background's (a pale jaw over the white board in the
     loop's scene)."""
     rng = np.random.default_rng(4)
-    h, w = 80, 200
-    back = rng.uniform(0, 255, (h, w + 20)).astype(np.float32)
-    tool = 128 + rng.normal(0, 6, (h, w + 20)).astype(np.float32)
-    inside = np.zeros((h, w), bool)
-    inside[34:46, 60:101] = True
-    left = np.where(inside, tool[:, 10:10 + w], back[:, 10:10 + w]).astype(np.uint8)
-    right_inside = np.zeros((h, w), bool)
-    right_inside[34:46, 54:95] = True
-    right = np.where(right_inside, tool[:, 16:16 + w], back[:, 12:12 + w]).astype(np.uint8)
+    pale = 128 + rng.normal(0, 6, (80, 220)).astype(np.float32)
+    left, right, inside, right_inside = bar_before_a_background(4, slice(34, 46), pale)
     d = match_disparity(left, right, (98, 40), window=32, mask=inside, consistency=0.2)
     assert not d.ok and d.reason == "silhouette and tool disagree"
     unchecked = match_disparity(left, right, (98, 40), window=32, mask=inside)
@@ -138,7 +145,7 @@ def test_a_silhouette_that_shows_the_background_is_refused():
     with pytest.raises(ValueError, match="consistency"):
         match_disparity(left, right, (98, 40), mask=inside, consistency=-1.0)
     # the same tool with texture of its own: both agree on its disparity
-    textured = np.where(inside, rng.uniform(0, 255, (h, w)), left).astype(np.uint8)
+    textured = np.where(inside, rng.uniform(0, 255, inside.shape), left).astype(np.uint8)
     shifted_tool = np.roll(np.where(inside, textured, 0), -6, axis=1)
     right2 = np.where(right_inside, shifted_tool, right).astype(np.uint8)
     d2 = match_disparity(textured, right2, (98, 40), window=32, mask=inside, consistency=0.2)
@@ -149,16 +156,8 @@ def test_a_window_the_tool_fills_too_little_of_shrinks_about_the_tip():
     """A thin textured bar (4 px) ending at the tip fills under 15 % of a 32 px window even
     with its rim: the window shrinks about the tip until the tool fills enough, and the
     match is the tool's (6 px), not the background's (2 px)."""
-    rng = np.random.default_rng(5)
-    h, w = 80, 200
-    back = rng.uniform(0, 255, (h, w + 20)).astype(np.float32)
-    tool = rng.uniform(0, 255, (h, w + 20)).astype(np.float32)
-    inside = np.zeros((h, w), bool)
-    inside[38:42, 60:101] = True
-    left = np.where(inside, tool[:, 10:10 + w], back[:, 10:10 + w]).astype(np.uint8)
-    right_inside = np.zeros((h, w), bool)
-    right_inside[38:42, 54:95] = True
-    right = np.where(right_inside, tool[:, 16:16 + w], back[:, 12:12 + w]).astype(np.uint8)
+    tool = np.random.default_rng(6).uniform(0, 255, (80, 220)).astype(np.float32)
+    left, right, inside, _ = bar_before_a_background(5, slice(38, 42), tool)
     d = match_disparity(left, right, (99, 40), window=32, mask=inside)
     assert d.ok and abs(d.value - 6.0) < 0.3
 

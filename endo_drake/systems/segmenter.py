@@ -54,11 +54,15 @@ def check_frame(frame: StereoFrame, height: int, width: int) -> str:
 
 
 def segment_frame(segment: Callable[[np.ndarray], np.ndarray] | FrameToMeasurement,
-                  frame: StereoFrame, height: int, width: int) -> ToolMask:
+                  frame: StereoFrame, height: int, width: int,
+                  true_masks: bool = False) -> ToolMask:
     """The ToolMask of a frame (never raises: a bad frame or a segmenter failure is the
     status; systems.diagnostics counts them). A frame that carries the simulator's tool mask
-    (a loop with true masks) is segmented by it, not by the model."""
+    (a loop with true masks) is segmented by it, not by the model; with `true_masks` a
+    frame without one has no mask ("no true mask"), never the model's."""
     status = check_frame(frame, height, width)
+    if status == "ok" and true_masks and frame.true_mask is None:
+        status = "no true mask: the loop's left_true_mask input gave none"
     mask = square = None
     if status == "ok":
         try:
@@ -86,14 +90,16 @@ class ToolSegmenter(LeafSystem):
     bool mask` (e.g. `Segmenter.load().predict`) or a `FrameToMeasurement` (its
     `segment_left`). The mask is a function of the frame alone, computed when the frame
     changes (the output's only prerequisite is its input: the controller holds each
-    released frame in a ZeroOrderHold). With `prefetch` (a systems.prefetch.FramePrefetcher
+    released frame in a ZeroOrderHold). With `true_masks` the frames' own true masks are the
+    masks (a loop with true masks). With `prefetch` (a systems.prefetch.FramePrefetcher
     whose work gives (ToolMask, ...) of a frame) the frame was segmented from its capture on,
     in a worker."""
 
     def __init__(self, segment: Callable[[np.ndarray], np.ndarray] | FrameToMeasurement,
-                 height: int, width: int, prefetch=None) -> None:
+                 height: int, width: int, prefetch=None, true_masks: bool = False) -> None:
         super().__init__()
         self.segment, self.height, self.width = segment, height, width
+        self.true_masks = true_masks  # the frames' true masks only (segment_frame)
         self.prefetch = prefetch
         self._frame = self.DeclareAbstractInputPort("frame", AbstractValue.Make(None))
         self.DeclareAbstractOutputPort(
@@ -113,4 +119,4 @@ class ToolSegmenter(LeafSystem):
 
     def compute(self, frame: StereoFrame) -> ToolMask:
         """The ToolMask of a frame, computed here (segment_frame)."""
-        return segment_frame(self.segment, frame, self.height, self.width)
+        return segment_frame(self.segment, frame, self.height, self.width, self.true_masks)

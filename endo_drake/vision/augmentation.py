@@ -110,17 +110,19 @@ class Distractors:
     value: tuple[float, float] = (0.7, 1.0)
 
 
-def _smooth_noise(rng: np.random.Generator, cells: int, size: int) -> torch.Tensor:
+def _smooth_noise(rng: np.random.Generator, cells: int, size: int,
+                  device: torch.device | str = "cpu") -> torch.Tensor:
     """(size, size) smooth noise, about [0, 1], bicubic from a cells x cells grid."""
-    grid = torch.from_numpy(rng.random((1, 1, cells, cells))).float()
+    grid = torch.from_numpy(rng.random((1, 1, cells, cells))).float().to(device)
     return F.interpolate(grid, size=(size, size), mode="bicubic", align_corners=False)[0, 0]
 
 
-def _distractor_alpha(rng: np.random.Generator, d: Distractors, size: int) -> torch.Tensor:
+def _distractor_alpha(rng: np.random.Generator, d: Distractors, size: int,
+                      device: torch.device | str = "cpu") -> torch.Tensor:
     """(size, size) opacity in [0, 1] of one blob or band."""
     if rng.random() < d.streak_share:
-        yy, xx = torch.meshgrid(torch.arange(size, dtype=torch.float32),
-                                torch.arange(size, dtype=torch.float32), indexing="ij")
+        axis = torch.arange(size, dtype=torch.float32, device=device)
+        yy, xx = torch.meshgrid(axis, axis, indexing="ij")
         cx, cy = rng.uniform(0.15, 0.85, 2) * size
         t = rng.uniform(0.0, np.pi)
         along = (xx - cx) * np.cos(t) + (yy - cy) * np.sin(t)
@@ -129,8 +131,8 @@ def _distractor_alpha(rng: np.random.Generator, d: Distractors, size: int) -> to
         half_l = rng.uniform(*d.streak_length) * size / 2.0
         alpha = torch.exp(-0.5 * (across / half_w) ** 2 * 4.0)  # soft-edged band
         alpha = alpha * (1.0 - (along.abs() / half_l) ** 2).clamp(min=0.0)
-        return (alpha * (0.5 + 0.6 * _smooth_noise(rng, 8, size))).clamp(0.0, 1.0)
-    field = _smooth_noise(rng, int(rng.integers(3, 7)), size)
+        return (alpha * (0.5 + 0.6 * _smooth_noise(rng, 8, size, device))).clamp(0.0, 1.0)
+    field = _smooth_noise(rng, int(rng.integers(3, 7)), size, device)
     area = rng.uniform(*d.blob_area)
     threshold = torch.quantile(field.flatten(), 1.0 - area)
     return ((field - threshold) / 0.08).clamp(0.0, 1.0)
@@ -151,11 +153,12 @@ def add_distractors(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Ge
     free = ((masks == 0) & (x.amax(dim=1) > 0.01)).float()  # background inside the disc
     for i in np.flatnonzero(rng.random(x.shape[0]) < d.share):
         for _ in range(int(rng.integers(1, d.max_count + 1))):
-            alpha = _distractor_alpha(rng, d, size) * rng.uniform(*d.opacity) * free[i]
+            alpha = (_distractor_alpha(rng, d, size, x.device) * rng.uniform(*d.opacity)
+                     * free[i])
             yellow = rng.uniform(0.0, 1.0)  # 0: white fascia or glare, 1: yellow fat
-            colour = torch.tensor([1.0, 1.0 - 0.12 * yellow, 1.0 - 0.45 * yellow])
-            colour = colour * rng.uniform(*d.value)
-            texture = 0.75 + 0.25 * _smooth_noise(rng, 20, size)  # lobules
+            colour = torch.tensor([1.0, 1.0 - 0.12 * yellow, 1.0 - 0.45 * yellow],
+                                  device=x.device) * rng.uniform(*d.value)
+            texture = 0.75 + 0.25 * _smooth_noise(rng, 20, size, x.device)  # lobules
             paint = colour.view(3, 1, 1) * texture
             x[i] = x[i] * (1.0 - alpha) + paint * alpha
     return x.clamp(0.0, 1.0)

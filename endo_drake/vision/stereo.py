@@ -48,6 +48,7 @@ MIN_MASKED_FRACTION = 0.15
 #: a masked window with too little tool shrinks by this factor a step, to a quarter of its
 #: side at most and never below MIN_SHRUNK_WINDOW_PX
 SHRINK_STEP = 2 ** 0.5
+MIN_SHRUNK_WINDOW_PX = 8
 #: the masked template's rim around the tool, px (its silhouette)
 RIM_PX = 1
 
@@ -57,17 +58,18 @@ def _match_checked(left: np.ndarray, right: np.ndarray, x: float, y: float, wind
                    min_texture: float, mask: np.ndarray | None,
                    consistency: float | None) -> Disparity:
     """_match_one; with a mask and `consistency`, checked against the match of the tool's
-    pixels alone."""
+    pixels alone (masked, no rim). Where those alone give no match (too few of them, or no
+    texture inside: a black shaft) there is nothing to check against and the silhouette's
+    match stands."""
     args = (left, right, x, y, window, max_disparity, min_disparity, min_score, min_texture)
     with_rim = _match_one(*args, mask, RIM_PX)
     if mask is None or not consistency or not with_rim.ok:
         return with_rim
-    inside = _match_one(*args, mask, 0)
+    inside = _match_one(*args, mask, 0, masked_only=True)
     if inside.ok and abs(inside.value - with_rim.value) > consistency * max(
             inside.value, with_rim.value):
         return Disparity(float("nan"), with_rim.score, "silhouette and tool disagree")
     return with_rim
-MIN_SHRUNK_WINDOW_PX = 8
 
 
 def _window_bounds(xi: int, yi: int, size: int, w: int, h: int) -> tuple[int, int, int, int]:
@@ -88,9 +90,11 @@ def _gray(patch: np.ndarray) -> np.ndarray:
 def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: int,
                max_disparity: float | None, min_disparity: float, min_score: float,
                min_texture: float, mask: np.ndarray | None = None,
-               rim_px: int = 1) -> Disparity:
-    """One NCC match (with a mask: its tool pixels and a rim of rim_px around them). Works
-    on the two strips it needs only (no full-frame conversion)."""
+               rim_px: int = 1, masked_only: bool = False) -> Disparity:
+    """One NCC match (with a mask: its tool pixels and a rim of rim_px around them; where
+    they fill too little of every window tried, the whole window, or with masked_only
+    NaN "too little tool"). Works on the two strips it needs only (no full-frame
+    conversion)."""
     h, w = left.shape[:2]
     xi, yi = int(round(x)), int(round(y))
     if not (0 <= xi < w and 0 <= yi < h):
@@ -112,6 +116,8 @@ def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: 
                 break
             smaller = int(round(size / SHRINK_STEP))
             if smaller < max(MIN_SHRUNK_WINDOW_PX, window / 4):
+                if masked_only:
+                    return Disparity(float("nan"), float("nan"), "too little tool")
                 break
             size = smaller
     x0, x1, y0, y1 = _window_bounds(xi, yi, window, w, h)
@@ -166,12 +172,14 @@ def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | n
         min_texture: template standard deviation (grey levels) below this is "untextured".
         mask: the left image's tool mask (bool, its size): the template then counts only the
             tool's pixels and a 1 px rim, where they fill at least 15 % of the window, else
-            of a window shrunk about the point (by sqrt 2 a step, to a quarter of `window`
-            and 8 px at most) until they do; failing that, the whole window.
+            of a window shrunk about the point (by sqrt 2 a step, down to a quarter of
+            `window`, never below 8 px) until they do; failing that, the whole window.
         consistency: with a mask, check the match against the tool's pixels alone (no
             rim): more than this fraction of the larger disparity apart (e.g. 0.2), the
             disparity is NaN ("silhouette and tool disagree": the rim holds the
-            background's texture, e.g. a pale jaw on a white board). None or 0: no check.
+            background's texture, e.g. a pale jaw on a white board). Where the tool's pixels
+            alone give no match (too few, or untextured inside) the check is skipped. None
+            or 0: no check.
 
     Returns a Disparity for one point, a list for several.
     """
