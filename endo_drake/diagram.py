@@ -193,7 +193,8 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
                 unet, content, StereoIntrinsics(
                     camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline),
                 size=size, window=window,
-                stereo_consistency=scenario.camera.stereo_consistency or None)
+                stereo_consistency=scenario.camera.stereo_consistency or None,
+                stereo_shrink=scenario.camera.stereo_shrink_window)
         model_for_masks = pipeline or segment
         prefetcher = None
         if prefetch and scenario.measurement.delay_s > 0.0:

@@ -154,12 +154,14 @@ def test_a_silhouette_that_shows_the_background_is_refused():
 
 def test_a_window_the_tool_fills_too_little_of_shrinks_about_the_tip():
     """A thin textured bar (4 px) ending at the tip fills under 15 % of a 32 px window even
-    with its rim: the window shrinks about the tip until the tool fills enough, and the
-    match is the tool's (6 px), not the background's (2 px)."""
+    with its rim: with `shrink` the window shrinks about the tip until the tool fills
+    enough, and the match is the tool's (6 px), not the background's (2 px)."""
     tool = np.random.default_rng(6).uniform(0, 255, (80, 220)).astype(np.float32)
     left, right, inside, _ = bar_before_a_background(5, slice(38, 42), tool)
-    d = match_disparity(left, right, (99, 40), window=32, mask=inside)
+    d = match_disparity(left, right, (99, 40), window=32, mask=inside, shrink=True)
     assert d.ok and abs(d.value - 6.0) < 0.3
+    whole = match_disparity(left, right, (99, 40), window=32, mask=inside)
+    assert not whole.ok or abs(whole.value - 6.0) > 1.0  # the background's
 
 
 def test_images_of_other_channel_counts_are_clear_errors():

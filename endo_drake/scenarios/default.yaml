@@ -17,6 +17,8 @@ camera:                       # Image1 S D3-LINK -> Epiphan DVI2PCIe Duo framegr
   stereo_window_px: 64        # NCC window at 1080p (scaled with the images)
   stereo_consistency: 0.0     # > 0: refuse a disparity whose silhouette and tool-only
                               # matches differ by more than this fraction (ours); 0: off
+  stereo_shrink_window: false # true: a masked window the tool fills too little of shrinks
+                              # about the tip (ours); false: the whole window (paper)
 
 measurement:
   delay_s: 0.34               # 230 ms framegrabber + 110 ms pipeline (GTX Titan X)

@@ -178,7 +178,8 @@ class FrameToMeasurement:
                  rectifier: InterleavedRectifier | None = None, size: int = 256,
                  window: int = 64, depth_range_m: tuple[float, float] = (0.01, 0.5),
                  max_instruments: int = 2, max_tips: int = 2, extend_jaws: bool = True,
-                 stereo_consistency: float | None = None) -> None:
+                 stereo_consistency: float | None = None, stereo_shrink: bool = False
+                 ) -> None:
         near, far = depth_range_m
         if not 0.0 < near < far:
             raise ValueError(f"depth_range_m must be 0 < near < far, got {depth_range_m}")
@@ -187,7 +188,8 @@ class FrameToMeasurement:
         self.depth_range_m = (float(near), float(far))
         self.max_instruments, self.max_tips = max_instruments, max_tips
         self.extend_jaws = extend_jaws
-        self.stereo_consistency = stereo_consistency  # stereo.match_disparity's consistency
+        # stereo.match_disparity's consistency and shrink
+        self.stereo_consistency, self.stereo_shrink = stereo_consistency, stereo_shrink
         self.find_content = content is None
         self._shape: tuple[int, int] | None = None
         if content is not None:
@@ -400,7 +402,8 @@ class FrameToMeasurement:
         return match_disparity(left, right, (xy[0] - x0, xy[1] - y0), self.window_px,
                                max_disparity=d_max, min_disparity=d_min,
                                mask=square.window(x0, y0, x1, y1),
-                               consistency=self.stereo_consistency)
+                               consistency=self.stereo_consistency,
+                               shrink=self.stereo_shrink)
 
     # -- whole frames ----------------------------------------------------------------------
 

@@ -4,8 +4,9 @@ A window around the tip in the left image is searched for along the same row of 
 image, in one direction (the right view sees the point further left: disparity
 d = x_left - x_right >= 0), by normalized cross-correlation; the peak is refined to sub-pixel
 precision with a parabola. A window cut by the image edge shrinks (keeping the tip where it is)
-down to 30 % of its area; with a tool mask, only the tool's pixels count, and a window the
-tool fills too little of shrinks about the tip (rather than match the background behind it);
+down to 30 % of its area; with a tool mask, only the tool's pixels count (and, with
+`shrink`, a window the tool fills too little of shrinks about the tip rather than match the
+background behind it);
 a window with no texture, or with no clear peak, or (masked, with `consistency`) whose
 silhouette and tool pixels disagree, gives NaN and says why.
 """
@@ -56,16 +57,16 @@ RIM_PX = 1
 def _match_checked(left: np.ndarray, right: np.ndarray, x: float, y: float, window: int,
                    max_disparity: float | None, min_disparity: float, min_score: float,
                    min_texture: float, mask: np.ndarray | None,
-                   consistency: float | None) -> Disparity:
+                   consistency: float | None, shrink: bool = False) -> Disparity:
     """_match_one; with a mask and `consistency`, checked against the match of the tool's
     pixels alone (masked, no rim). Where those alone give no match (too few of them, or no
     texture inside: a black shaft) there is nothing to check against and the silhouette's
     match stands."""
     args = (left, right, x, y, window, max_disparity, min_disparity, min_score, min_texture)
-    with_rim = _match_one(*args, mask, RIM_PX)
+    with_rim = _match_one(*args, mask, RIM_PX, shrink=shrink)
     if mask is None or not consistency or not with_rim.ok:
         return with_rim
-    inside = _match_one(*args, mask, 0, masked_only=True)
+    inside = _match_one(*args, mask, 0, masked_only=True, shrink=shrink)
     if inside.ok and abs(inside.value - with_rim.value) > consistency * max(
             inside.value, with_rim.value):
         return Disparity(float("nan"), with_rim.score, "silhouette and tool disagree")
@@ -90,11 +91,12 @@ def _gray(patch: np.ndarray) -> np.ndarray:
 def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: int,
                max_disparity: float | None, min_disparity: float, min_score: float,
                min_texture: float, mask: np.ndarray | None = None,
-               rim_px: int = 1, masked_only: bool = False) -> Disparity:
+               rim_px: int = 1, masked_only: bool = False,
+               shrink: bool = False) -> Disparity:
     """One NCC match (with a mask: its tool pixels and a rim of rim_px around them; where
-    they fill too little of every window tried, the whole window, or with masked_only
-    NaN "too little tool"). Works on the two strips it needs only (no full-frame
-    conversion)."""
+    they fill too little of the window, or with `shrink` of every window tried, the whole
+    window, or with masked_only NaN "too little tool"). Works on the two strips it needs
+    only (no full-frame conversion)."""
     h, w = left.shape[:2]
     xi, yi = int(round(x)), int(round(y))
     if not (0 <= xi < w and 0 <= yi < h):
@@ -104,7 +106,8 @@ def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: 
         # Only the tool's pixels (and a 1 px rim for its silhouette): the background behind
         # a tip is further away and would pull the disparity down. Where the tool fills too
         # little of the window (a thin or short tool, a horizontal shaft ending at the tip)
-        # the window shrinks about the tip until it fills enough (down to a quarter of it).
+        # the window shrinks about the tip, with `shrink`, until it fills enough (down to a
+        # quarter of it).
         size = window
         while True:
             x0, x1, y0, y1 = _window_bounds(xi, yi, size, w, h)
@@ -115,7 +118,7 @@ def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: 
                 weights, window = m.astype(np.float32), size
                 break
             smaller = int(round(size / SHRINK_STEP))
-            if smaller < max(MIN_SHRUNK_WINDOW_PX, window / 4):
+            if not shrink or smaller < max(MIN_SHRUNK_WINDOW_PX, window / 4):
                 if masked_only:
                     return Disparity(float("nan"), float("nan"), "too little tool")
                 break
@@ -159,7 +162,8 @@ def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | n
                     window: int = 64, max_disparity: float | None = None,
                     min_disparity: float = 0.0, min_score: float = 0.5,
                     min_texture: float = 2.0, mask: np.ndarray | None = None,
-                    consistency: float | None = None) -> Disparity | list[Disparity]:
+                    consistency: float | None = None, shrink: bool = False
+                    ) -> Disparity | list[Disparity]:
     """Disparity of the left-image point(s) xy by NCC along the row in the right image.
 
     Args:
@@ -171,9 +175,11 @@ def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | n
         min_score: NCC below this is "no clear match".
         min_texture: template standard deviation (grey levels) below this is "untextured".
         mask: the left image's tool mask (bool, its size): the template then counts only the
-            tool's pixels and a 1 px rim, where they fill at least 15 % of the window, else
-            of a window shrunk about the point (by sqrt 2 a step, down to a quarter of
-            `window`, never below 8 px) until they do; failing that, the whole window.
+            tool's pixels and a 1 px rim, where they fill at least 15 % of the window (else
+            the whole window is matched).
+        shrink: with a mask, a window the tool fills too little of shrinks about the point
+            (by sqrt 2 a step, down to a quarter of `window`, never below 8 px) until it
+            fills enough, before the whole window is used.
         consistency: with a mask, check the match against the tool's pixels alone (no
             rim): more than this fraction of the larger disparity apart (e.g. 0.2), the
             disparity is NaN ("silhouette and tool disagree": the rim holds the
@@ -203,7 +209,7 @@ def match_disparity(left: np.ndarray, right: np.ndarray, xy: Sequence[float] | n
         raise ValueError(f"consistency must be a fraction >= 0 or None, got {consistency}")
     out = [_match_checked(L, R, x, y, window, max_disparity, min_disparity, min_score,
                           min_texture, None if mask is None else np.asarray(mask),
-                          consistency)
+                          consistency, shrink)
            if np.isfinite(x) and np.isfinite(y) else
            Disparity(float("nan"), float("nan"), "outside the image") for x, y in pts]
     return out[0] if single else out
