@@ -736,3 +736,33 @@ def test_cli_hardware_sim_driver_and_refusals(tmp_path, capsys):
 
 def test_utime():
     assert utime(1.5) == 1_500_000
+
+
+def test_a_refused_camera_message_is_counted_and_logged_once(caplog):
+    """A frame of the wrong size stays the latest message on the channel: the receiver
+    refuses it once (one count, one warning), not at every update, keeps the last good frame
+    and takes the next good message."""
+    import logging
+
+    from pydrake.systems.analysis import Simulator
+
+    from endo_drake.stations.hardware import ImageReceiver
+    receiver = ImageReceiver(64, 48, 0.002)
+    context = receiver.CreateDefaultContext()
+    port = receiver.GetInputPort("lcmt_image_array")
+    good = np.full((48, 64, 3), 90, np.uint8)
+    port.FixValue(context, encode_images(good, good, 0.001))
+    sim = Simulator(receiver, context)
+    sim.AdvanceTo(0.004)
+    assert receiver.frames(context) == 1
+    small = np.zeros((24, 32, 3), np.uint8)
+    port.FixValue(context, encode_images(small, small, 0.005))
+    with caplog.at_level(logging.WARNING, logger="endo_drake.stations.hardware"):
+        sim.AdvanceTo(0.1)  # 48 updates with the bad message still the latest
+    assert receiver.rejected(context) == {"layout": 1}
+    assert sum("rejected camera frame" in r.getMessage() for r in caplog.records) == 1
+    time_port = receiver.GetOutputPort("image_time")
+    assert time_port.Eval(context)[0] == pytest.approx(0.001)  # the last good frame stays
+    port.FixValue(context, encode_images(good, good, 0.2))
+    sim.AdvanceTo(0.21)
+    assert receiver.frames(context) == 2 and time_port.Eval(context)[0] == pytest.approx(0.2)

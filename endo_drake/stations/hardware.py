@@ -491,6 +491,7 @@ class _Frame:
     right: ImageRgba8U
     frames: int = 0  # frames received
     rejected: tuple = ()  # ((reason, count), ...) of the messages refused, first seen first
+    refused_stamp: float = -np.inf  # header time (s) of the last message refused
 
     def __deepcopy__(self, memo) -> _Frame:
         return self  # never written to after it is made
@@ -500,7 +501,9 @@ class ImageReceiver(LeafSystem):
     """ENDOSCOPE_IMAGES (the LcmSubscriberSystem's latest lcmt_image_array) -> left_image,
     right_image (ImageRgba8U, width x height) and image_time (the capture time). A message
     that does not decode, or has another size, is counted and the last good frame stays
-    (the counts are in its state: frames(context), rejected(context))."""
+    (the counts are in its state: frames(context), rejected(context)). A refused message
+    that stays the latest one on the channel is refused, counted and logged once, not at
+    every update."""
 
     def __init__(self, width: int, height: int, period: float) -> None:
         super().__init__()
@@ -534,8 +537,9 @@ class ImageReceiver(LeafSystem):
     def _update(self, context, state) -> None:
         msg = self._message.Eval(context)
         old = context.get_abstract_state(self._state).get_value()
-        if msg.num_images == 0 or msg.header.utime * 1e-6 <= old.time:
-            return  # nothing new
+        stamp = msg.header.utime * 1e-6
+        if msg.num_images == 0 or stamp <= old.time or stamp == old.refused_stamp:
+            return  # nothing new (or the message refused already)
         try:
             t, left, right = decode_images(msg, rgb=True)
             if left.shape[:2] != (self.height, self.width):
@@ -546,7 +550,8 @@ class ImageReceiver(LeafSystem):
             rejected[error.reason] = rejected.get(error.reason, 0) + 1
             log.warning("rejected camera frame at %.3f s: %s", context.get_time(), error)
             state.get_mutable_abstract_state(self._state).set_value(dataclasses.replace(
-                old, rejected=tuple(rejected.items())))  # (in the order first seen)
+                old, rejected=tuple(rejected.items()),  # (in the order first seen)
+                refused_stamp=stamp))
             return
         images = []
         for rgb in (left, right):
@@ -555,7 +560,7 @@ class ImageReceiver(LeafSystem):
             image.mutable_data[..., 3] = 255
             images.append(image)
         state.get_mutable_abstract_state(self._state).set_value(
-            _Frame(t, *images, old.frames + 1, old.rejected))
+            _Frame(t, *images, old.frames + 1, old.rejected, old.refused_stamp))
 
 
 def _stats_ms(values) -> dict:
