@@ -455,11 +455,10 @@ def MakeClosedLoop(scenario: Scenario, hardware: bool = False, oracle: str | Non
         for name in ("left_image", "right_image", "image_time"):
             builder.Connect(images.GetOutputPort(name), controller.GetInputPort(name))
         if true_masks:
-            from endo_drake.stations.sim import body_labels
-            tools = [v for v, n in body_labels(station.GetSubsystemByName("plant")).items()
-                     if "_grasper/" in n]
+            from endo_drake.stations.sim import tool_labels
             truth_mask = builder.AddNamedSystem("true_tool_mask", TrueToolMask(
-                tools, camera.width, camera.height))
+                tool_labels(station.GetSubsystemByName("plant")), camera.width,
+                camera.height))
             builder.Connect(station.GetOutputPort("left_label_image"),
                             truth_mask.GetInputPort("label_image"))
             builder.Connect(truth_mask.GetOutputPort("tool_mask"),

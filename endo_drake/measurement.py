@@ -35,9 +35,10 @@ class ToolTip:
 
     @property
     def measurement(self) -> np.ndarray | None:
-        """[u, v, d] for the EKF, or None without a positive finite disparity."""
-        z = np.array([self.xy[0], self.xy[1], self.disparity], float)
-        return z if np.all(np.isfinite(z)) and z[2] > 0.0 else None
+        """[u, v, d] for the EKF, or None without a positive finite disparity (the
+        observation, where it has one)."""
+        z = self.observation
+        return None if z is None or not np.isfinite(z[2]) else z
 
     @property
     def observation(self) -> np.ndarray | None:

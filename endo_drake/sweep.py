@@ -194,6 +194,9 @@ def run_sweep(points: list[dict], out: str | Path, duration: float = 30.0,
     the renderer's tool masks instead (systems.oracle.TrueMasks)."""
     if not (math.isfinite(duration) and duration > 0):
         raise ValueError(f"duration must be > 0 s, got {duration}")
+    if true_masks and (weights is not None or oracle is not None):
+        raise ValueError("true masks replace the segmenter of the vision loop: no weights, "
+                         "no oracle (--true-masks with --oracle none and without --weights)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     table = out / "results.csv"
@@ -204,9 +207,6 @@ def run_sweep(points: list[dict], out: str | Path, duration: float = 30.0,
         Segmenter.load(weights)  # a missing or corrupt file fails here, once
         settings["weights"] = str(Path(weights).resolve())
     if true_masks:
-        if weights is not None or oracle is not None:
-            raise ValueError("true masks replace the segmenter of the vision loop: no weights, "
-                             "no oracle")
         settings["true_masks"] = True
     # a resumed sweep keeps the points that ran and runs the failed ones again
     done = {r["id"]: r for r in _read_table(table) if not r.get("error")} if resume else {}

@@ -181,9 +181,6 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     for p in points[:1]:  # a bad key or value fails here, once, with the field's name
         load_scenario(args.scenario, overrides=p["overrides"])
     oracle = None if args.oracle == "none" else args.oracle
-    if args.true_masks and (args.weights is not None or oracle is not None):
-        raise ValueError("--true-masks replaces the segmenter of the vision loop: use it with "
-                         "--oracle none and without --weights")
     rows = sweep.run_sweep(points, args.out, duration=args.duration, oracle=oracle,
                            plant=args.plant, method=args.method, scenario=args.scenario,
                            workers=args.workers, scheduler=args.scheduler,

@@ -150,19 +150,16 @@ def _render(station, context, plant, blur_px: float = 0.0) -> tuple[np.ndarray, 
     """The left camera's BGR image through the station's optics and its tool mask (0, 1 shaft,
     2 jaws), inside the optics' disc; blur_px > 0: the render through `defocus` (by its depth
     image) before the optics."""
-    from endo_drake.stations.sim import body_labels
+    from endo_drake.stations.sim import tool_labels
 
     cam = station.GetSubsystemByName("left_camera")
     sensor = cam.sensor()  # the continuous sensor inside the discrete one: renders on Eval
     sensor_ctx = cam.GetSubsystemContext(sensor, cam.GetMyContextFromRoot(context))
     color = sensor.color_image_output_port().Eval(sensor_ctx).data[..., :3]
     label = sensor.label_image_output_port().Eval(sensor_ctx).data[..., 0]
-    names = body_labels(plant)
-    tool_labels = [v for v, n in names.items() if "_grasper/" in n]
-    jaw_labels = [v for v, n in names.items() if "_grasper/jaw" in n]
     optics = station.GetSubsystemByName("left_optics")  # the station's disc and vignetting
-    mask = (np.isin(label, tool_labels) & optics.inside).astype(np.uint8)
-    mask[(mask > 0) & np.isin(label, jaw_labels)] = 2
+    mask = (np.isin(label, tool_labels(plant)) & optics.inside).astype(np.uint8)
+    mask[(mask > 0) & np.isin(label, tool_labels(plant, "jaw"))] = 2
     if blur_px > 0:
         depth = sensor.depth_image_32F_output_port().Eval(sensor_ctx).data[..., 0].copy()
         depth[~np.isfinite(depth) | (depth <= 0)] = np.inf  # out of range: far

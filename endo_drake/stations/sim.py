@@ -58,8 +58,8 @@ from endo_drake.stations.surgeon import SimulatedSurgeon
 from endo_drake.surgeon import SurgeonPlan, plan_lastt
 
 __all__ = ["EndoscopeState", "ExternalWrench", "MakeSimStation", "add_trainer_and_graspers",
-           "body_labels", "fix_inputs",
-           "incision_frame", "rendered_camera_info", "solve_arm", "surgeon_plan", "tip_reference"]
+           "body_labels", "fix_inputs", "incision_frame", "rendered_camera_info", "solve_arm",
+           "surgeon_plan", "tip_reference", "tool_labels"]
 
 #: the graspers' actuated joints, in the order of station.grasper_kp / grasper_kd and of
 #: grasper_q (pivot_y, pivot_x, insertion, roll, jaw_a, jaw_b)
@@ -361,6 +361,12 @@ def body_labels(plant: MultibodyPlant) -> dict[int, str]:
         body = plant.get_body(BodyIndex(i))
         labels[i] = f"{plant.GetModelInstanceName(body.model_instance())}/{body.name()}"
     return labels
+
+
+def tool_labels(plant: MultibodyPlant, part: str = "") -> list[int]:
+    """The render labels of the graspers' bodies (body_labels), or of those whose body name
+    starts with `part` (e.g. "jaw")."""
+    return [v for v, n in body_labels(plant).items() if f"_grasper/{part}" in n]
 
 
 def MakeSimStation(scenario: Scenario, reference_input: bool = False) -> Diagram:
