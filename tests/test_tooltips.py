@@ -301,6 +301,31 @@ def test_a_tool_that_stops_just_short_of_the_border_is_kept():
     assert_found(inst, [t], mask.shape)
 
 
+def test_a_jaw_end_just_entering_the_view_is_a_tip_a_rim_of_noise_is_not():
+    # A tool parked outside the view with only its jaws' end inside the rim (5 px deep at a
+    # radius of 123 px): its skeleton never leaves the entry zone, yet it is a tip, at the
+    # part's innermost pixel. A rim of noise thinner than a speck's radius is not.
+    mask, content = scene()
+    t = tool(mask, "right", (250, 128), (150, 128), opening=0.0)
+    c, r = 128.0, 0.48 * 256
+    depth = 5
+    cv2.circle(mask, (int(round(c - r - 6)), 128), 11, 1, -1)  # reaches r - depth
+    inst = localize(mask & content, content)
+    left = [i for i in inst if i.side == "left"]
+    assert len(left) == 1 and len(left[0].tips) == 1, inst
+    assert math.dist(left[0].tips[0], (c - r + depth, 128)) <= 1.5, left[0].tips
+    assert_found([i for i in inst if i.side == "right"], [t], mask.shape)
+
+    mask, content = scene()
+    t = tool(mask, "right", (250, 128), (150, 128), opening=0.0)
+    rim = (border_distance(content) < 1.5) & content
+    rim[:, 128:] = False
+    rim[:40] = False
+    mask[rim] = 1  # a 1.5 px rim along the left quarter
+    inst = localize(mask & content, content)
+    assert_found(inst, [t], mask.shape)
+
+
 def test_a_window_at_the_front_of_a_closed_jaw_gives_the_front():
     """The window reaches almost to the front (CholecSeg8k frame 16): the skeleton ends in the
     loop round it, whose far junction is refined outwards to the tool's end."""

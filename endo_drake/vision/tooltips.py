@@ -875,6 +875,25 @@ class _Pipeline:
             return None
         return np.asarray(path[k], float), axis
 
+    def entering_tip(self, entry: np.ndarray) -> tuple[tuple[float, float], float] | None:
+        """The tip of a tool that only enters the view (its skeleton ends in the entry
+        zone): the innermost pixel (farthest from the content border) of the mask's part at
+        `entry`, and that distance (px); None when the part reaches no further in than a
+        speck's radius (a rim of noise, not a tool)."""
+        x = min(max(int(round(float(entry[0]))), 0), self.w - 1)
+        y = min(max(int(round(float(entry[1]))), 0), self.h - 1)
+        ys, xs = np.nonzero(self.mask)
+        if not xs.size:
+            return None
+        k = int(np.argmin((xs - x) ** 2 + (ys - y) ** 2))
+        _, labels = cv2.connectedComponents(self.mask.astype(np.uint8), connectivity=8)
+        part = labels == labels[ys[k], xs[k]]
+        depth = np.where(part, self.dist_border, -1.0)
+        iy, ix = np.unravel_index(int(np.argmax(depth)), depth.shape)
+        if depth[iy, ix] < self.params.speck_radius_fraction * self.radius:
+            return None
+        return (float(ix), float(iy)), float(depth[iy, ix])
+
     def sides(self, entries: list[tuple[float, float]]) -> list[str]:
         """Left/right from the entry points (the paper's rule)."""
         if len(entries) == 2:
@@ -929,11 +948,18 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
 
     has_cycle = g.has_cycle()
     found = []
+    entering: dict[int, tuple[tuple[float, float], float]] = {}  # entry -> (tip, depth px)
     for entry in entries:
         tips = sorted(matches[entry], key=lambda t: -t[1])
         far = pipe.furthest(g, entry, traversed, entry_set)
         if not tips:
             if far is None:
+                # nothing of the skeleton beyond the entry zone: a tool just entering the view
+                # (a jaw's end at the rim) has its tip at its part's innermost pixel
+                tip = pipe.entering_tip(g.pos[entry])
+                if tip is not None:
+                    entering[entry] = tip
+                    found.append((entry, [(-1, tip[1])]))  # -1: no graph node
                 continue
             tips = [far]
         elif far is not None and far[0] not in {leaf for leaf, _ in tips} \
@@ -969,6 +995,10 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
     sides = pipe.sides(points)
     instruments = []
     for (entry, tips), side, point in zip(kept, sides, points, strict=True):
+        if entry in entering:
+            instruments.append(Instrument(side, point, [entering[entry][0]],
+                                          entering[entry][1]))
+            continue
         tip_xy = [pipe.refine_tip(g, leaf) for leaf, _ in tips]
         if len(tip_xy) == 1 and max_tips >= 2:
             others = [g.edges[eid].path for eid, owners in traversed.items()
