@@ -326,6 +326,20 @@ def test_a_jaw_end_just_entering_the_view_is_a_tip_a_rim_of_noise_is_not():
     assert_found(inst, [t], mask.shape)
 
 
+def test_a_piece_broken_off_a_shaft_at_the_rim_is_not_a_tool_entering():
+    # The segmenter's mask of a shaft close to the lens breaks up at the rim: a piece of it
+    # beside the shaft (about a half-width away) only "enters the view". It is part of that
+    # tool, not a second instrument (it would take the side "left" from the real tool).
+    mask, content = scene()
+    t = tool(mask, "right", (250, 128), (150, 128), opening=0.0)
+    c, r = 128.0, 0.48 * 256
+    a = math.asin(30 / r)
+    cv2.circle(mask, (round(c + (r + 5) * math.cos(a)), round(c + (r + 5) * math.sin(a))),
+               11, 1, -1)
+    inst = localize(mask & content, content)
+    assert_found(inst, [t], mask.shape)
+
+
 def test_a_window_at_the_front_of_a_closed_jaw_gives_the_front():
     """The window reaches almost to the front (CholecSeg8k frame 16): the skeleton ends in the
     loop round it, whose far junction is refined outwards to the tool's end."""

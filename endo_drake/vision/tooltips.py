@@ -119,6 +119,10 @@ class LocalizerParams:
     min_jaw_cycle_half_widths: float = 2.0
     #: a second tip whose path is shorter than this fraction of the first's is a spur
     min_second_tip_path_fraction: float = 0.7
+    #: a part of the mask that only enters the view (no skeleton beyond the entry zone) this
+    #: close to another tool's part, in that tool's half-widths at its entry, is a piece of
+    #: that tool, not a tool of its own
+    entering_gap_half_widths: float = 2.0
 
     # -- tips: multiples of the local half-width -------------------------------------------------
     #: a leaf's direction is measured over this many half-widths of its edge (at least the
@@ -236,6 +240,7 @@ class _Pipeline:
         self.mask = mask & content
         self._measure_widths()
         self.hidden: list[tuple[float, float]] = []
+        self._parts: np.ndarray | None = None  # part_labels of the cleaned mask
         self.split_nodes: set[int] = set()  # copies made by splitting: tips where they are
         self.loop_direction: dict[int, np.ndarray] = {}  # far end of a loop -> outward
 
@@ -875,24 +880,50 @@ class _Pipeline:
             return None
         return np.asarray(path[k], float), axis
 
+    def part_labels(self) -> np.ndarray:
+        """The cleaned mask's 8-connected parts (0: not tool), made once (after
+        clean_mask)."""
+        if self._parts is None:
+            self._parts = cv2.connectedComponents(self.mask.astype(np.uint8),
+                                                  connectivity=8)[1]
+        return self._parts
+
+    def part_at(self, p: np.ndarray) -> int:
+        """The label of the mask's part at (or nearest to) a point (0: an empty mask)."""
+        ys, xs = np.nonzero(self.mask)
+        if not xs.size:
+            return 0
+        k = int(np.argmin((xs - float(p[0])) ** 2 + (ys - float(p[1])) ** 2))
+        return int(self.part_labels()[ys[k], xs[k]])
+
     def entering_tip(self, entry: np.ndarray) -> tuple[tuple[float, float], float] | None:
         """The tip of a tool that only enters the view (its skeleton ends in the entry
         zone): the innermost pixel (farthest from the content border) of the mask's part at
         `entry`, and that distance (px); None when the part reaches no further in than a
         speck's radius (a rim of noise, not a tool)."""
-        x = min(max(int(round(float(entry[0]))), 0), self.w - 1)
-        y = min(max(int(round(float(entry[1]))), 0), self.h - 1)
-        ys, xs = np.nonzero(self.mask)
-        if not xs.size:
+        label = self.part_at(entry)
+        if not label:
             return None
-        k = int(np.argmin((xs - x) ** 2 + (ys - y) ** 2))
-        _, labels = cv2.connectedComponents(self.mask.astype(np.uint8), connectivity=8)
-        part = labels == labels[ys[k], xs[k]]
-        depth = np.where(part, self.dist_border, -1.0)
+        depth = np.where(self.part_labels() == label, self.dist_border, -1.0)
         iy, ix = np.unravel_index(int(np.argmax(depth)), depth.shape)
         if depth[iy, ix] < self.params.speck_radius_fraction * self.radius:
             return None
         return (float(ix), float(iy)), float(depth[iy, ix])
+
+    def beside_a_tool(self, entry: np.ndarray, tools: list[np.ndarray]) -> bool:
+        """Whether the mask's part at `entry` lies within entering_gap_half_widths of another
+        tool's part (at that tool's entry half-width): a piece of that tool's shaft the
+        segmenter broke off at the rim, not a tool of its own."""
+        label = self.part_at(entry)
+        others = {self.part_at(t) for t in tools} - {0, label}
+        if not label or not others:
+            return False
+        labels = self.part_labels()
+        away = cv2.distanceTransform((~np.isin(labels, list(others))).astype(np.uint8),
+                                     cv2.DIST_L2, 3)
+        gap = float(away[labels == label].min())
+        return any(gap <= self.params.entering_gap_half_widths * self.hw(t) for t in tools
+                   if self.part_at(t) in others)
 
     def sides(self, entries: list[tuple[float, float]]) -> list[str]:
         """Left/right from the entry points (the paper's rule)."""
@@ -989,6 +1020,10 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
         tips = [tips[0]] + [tp for tp in tips[1:]
                             if tp[1] >= params.min_second_tip_path_fraction * tips[0][1]]
         kept.append((entry, tips[: max_tips]))
+    # a part that only enters the view beside another tool is a piece of it
+    tools = [g.pos[e] for e, _ in kept if e not in entering]
+    kept = [(e, tips) for e, tips in kept
+            if e not in entering or not pipe.beside_a_tool(g.pos[e], tools)]
     kept.sort(key=lambda et: -et[1][0][1])
     kept = kept[: max_instruments]
     points = [(float(g.pos[e][0]), float(g.pos[e][1])) for e, _ in kept]
