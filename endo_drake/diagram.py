@@ -185,6 +185,7 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
                 FrameToMeasurement,
                 StereoIntrinsics,
             )
+            from endo_drake.vision.tooltips import LocalizerParams
             # The fast path: masks stay at the localization size (the content disc found in
             # the frames when the camera does not know it). With true masks the U-Net is
             # never run (its input size sets the square's).
@@ -194,7 +195,9 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
                     camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline),
                 size=size, window=window,
                 stereo_consistency=scenario.camera.stereo_consistency or None,
-                stereo_shrink=scenario.camera.stereo_shrink_window)
+                stereo_shrink=scenario.camera.stereo_shrink_window,
+                localizer_params=LocalizerParams(
+                    entering_tips=scenario.camera.entering_tips))
         model_for_masks = pipeline or segment
         prefetcher = None
         if prefetch and scenario.measurement.delay_s > 0.0:

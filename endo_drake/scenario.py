@@ -146,6 +146,10 @@ class CameraConfig:
     # A masked stereo window the tool fills too little of shrinks about the tip before the
     # whole window is matched (stereo.match_disparity's shrink, on the loop's fast path; ours).
     stereo_shrink_window: bool = False
+    # A part of the tool mask that only enters the view (its skeleton never leaves the entry
+    # zone: a jaw's end inside the rim) gets a tip at its innermost pixel
+    # (tooltips.LocalizerParams.entering_tips, on the loop's fast path; ours).
+    entering_tips: bool = False
 
 
 @dataclasses.dataclass

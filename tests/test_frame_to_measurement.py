@@ -303,3 +303,25 @@ def test_a_given_true_mask_takes_the_segmenters_place_on_the_fast_path():
     missing = segment_frame(f2m, StereoFrame(1, 0.1, left, right), H, W, true_masks=True)
     assert missing.status.startswith("no true mask") and missing.square is None
     assert seg.calls == 0
+
+
+def test_the_localizers_opt_in_rules_reach_the_fast_path():
+    """FrameToMeasurement's localizer_params reach the localizer (camera.entering_tips in
+    the loop): a jaw's end just inside the rim is a tip only with entering_tips."""
+    from endo_drake.vision.tooltips import LocalizerParams
+    left, right, content, mask, _ = tool_scene()
+    mask = mask.copy()
+    mask[:, : W // 2] = 0  # the right tool alone, and
+    cx, cy, r = (W - 1) / 2, (H - 1) / 2, H / 2
+    # a jaw's end 12 px inside the rim at 9 o'clock (5.7 px in the 256 px square)
+    cv2.circle(mask, (round(cx - r - 10), round(cy)), 22, 255, -1)
+    counts = []
+    for params in (None, LocalizerParams(entering_tips=True)):
+        _, f2m = pipeline(content)
+        f2m.extend_jaws = False  # the textured background would carry the tip on
+        if params is not None:
+            f2m.localizer_params = params
+        result = f2m.localize(RectifiedPair(left, right), f2m.square_of_mask(left, mask > 0))
+        counts.append(sum(np.hypot(t.xy[0] - (cx - r + 12), t.xy[1] - cy) < 6
+                          for t in result.tips))
+    assert counts == [0, 1]

@@ -13,7 +13,7 @@ from endo_drake.vision.content import border_distance, content_from_circle, find
 from endo_drake.vision.metrics import evaluate_frames, match_frame
 from endo_drake.vision.skeleton_graph import build_graph, skeletonize_mask
 from endo_drake.vision.synthetic import SyntheticTool, draw_tool, random_scene
-from endo_drake.vision.tooltips import localize, localize_detailed
+from endo_drake.vision.tooltips import LocalizerParams, localize, localize_detailed
 
 
 def scene(size=256, circle=True):
@@ -305,12 +305,14 @@ def test_a_jaw_end_just_entering_the_view_is_a_tip_a_rim_of_noise_is_not():
     # A tool parked outside the view with only its jaws' end inside the rim (5 px deep at a
     # radius of 123 px): its skeleton never leaves the entry zone, yet it is a tip, at the
     # part's innermost pixel. A rim of noise thinner than a speck's radius is not.
+    entering = LocalizerParams(entering_tips=True)
     mask, content = scene()
     t = tool(mask, "right", (250, 128), (150, 128), opening=0.0)
     c, r = 128.0, 0.48 * 256
     depth = 5
     cv2.circle(mask, (int(round(c - r - 6)), 128), 11, 1, -1)  # reaches r - depth
-    inst = localize(mask & content, content)
+    assert [i.side for i in localize(mask & content, content)] == ["right"]  # off by default
+    inst = localize(mask & content, content, params=entering)
     left = [i for i in inst if i.side == "left"]
     assert len(left) == 1 and len(left[0].tips) == 1, inst
     assert math.dist(left[0].tips[0], (c - r + depth, 128)) <= 1.5, left[0].tips
@@ -322,7 +324,7 @@ def test_a_jaw_end_just_entering_the_view_is_a_tip_a_rim_of_noise_is_not():
     rim[:, 128:] = False
     rim[:40] = False
     mask[rim] = 1  # a 1.5 px rim along the left quarter
-    inst = localize(mask & content, content)
+    inst = localize(mask & content, content, params=entering)
     assert_found(inst, [t], mask.shape)
 
 
@@ -336,7 +338,7 @@ def test_a_piece_broken_off_a_shaft_at_the_rim_is_not_a_tool_entering():
     a = math.asin(30 / r)
     cv2.circle(mask, (round(c + (r + 5) * math.cos(a)), round(c + (r + 5) * math.sin(a))),
                11, 1, -1)
-    inst = localize(mask & content, content)
+    inst = localize(mask & content, content, params=LocalizerParams(entering_tips=True))
     assert_found(inst, [t], mask.shape)
 
 

@@ -19,6 +19,8 @@ camera:                       # Image1 S D3-LINK -> Epiphan DVI2PCIe Duo framegr
                               # matches differ by more than this fraction (ours); 0: off
   stereo_shrink_window: false # true: a masked window the tool fills too little of shrinks
                               # about the tip (ours); false: the whole window (paper)
+  entering_tips: false        # true: a tool mask's part that only enters the view (a jaw's
+                              # end inside the rim) gets a tip (ours); false: none (paper)
 
 measurement:
   delay_s: 0.34               # 230 ms framegrabber + 110 ms pipeline (GTX Titan X)

@@ -51,7 +51,12 @@ from endo_drake.vision.jaws import (
 from endo_drake.vision.pipeline import FrameResult, TipMeasurement
 from endo_drake.vision.preprocess import CropTransform, InterleavedRectifier, content_crop
 from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
-from endo_drake.vision.tooltips import Instrument, localize_detailed
+from endo_drake.vision.tooltips import (
+    DEFAULT_PARAMS,
+    Instrument,
+    LocalizerParams,
+    localize_detailed,
+)
 
 #: the status of a frame whose mask the localizer refused as noise
 NOISE_STATUS = "mask is noise"
@@ -171,6 +176,8 @@ class FrameToMeasurement:
         depth_range_m: (near, far) depths searched by stereo when no range is given.
         extend_jaws: look beyond each tip for jaws the segmenter lost (vision.jaws) in the
             full-resolution left view.
+        stereo_consistency, stereo_shrink: stereo.match_disparity's consistency and shrink.
+        localizer_params: the localizer's thresholds and opt-in rules (tooltips.LocalizerParams).
     """
 
     def __init__(self, segmenter, content: ContentArea | None,
@@ -178,8 +185,8 @@ class FrameToMeasurement:
                  rectifier: InterleavedRectifier | None = None, size: int = 256,
                  window: int = 64, depth_range_m: tuple[float, float] = (0.01, 0.5),
                  max_instruments: int = 2, max_tips: int = 2, extend_jaws: bool = True,
-                 stereo_consistency: float | None = None, stereo_shrink: bool = False
-                 ) -> None:
+                 stereo_consistency: float | None = None, stereo_shrink: bool = False,
+                 localizer_params: LocalizerParams = DEFAULT_PARAMS) -> None:
         near, far = depth_range_m
         if not 0.0 < near < far:
             raise ValueError(f"depth_range_m must be 0 < near < far, got {depth_range_m}")
@@ -190,6 +197,7 @@ class FrameToMeasurement:
         self.extend_jaws = extend_jaws
         # stereo.match_disparity's consistency and shrink
         self.stereo_consistency, self.stereo_shrink = stereo_consistency, stereo_shrink
+        self.localizer_params = localizer_params
         self.find_content = content is None
         self._shape: tuple[int, int] | None = None
         if content is not None:
@@ -311,7 +319,7 @@ class FrameToMeasurement:
                  ) -> FrameResult:
         """Tips from the square's mask, then stereo and 3D at full resolution."""
         loc = localize_detailed(square.mask, self.content_square, self.max_instruments,
-                                self.max_tips)
+                                self.max_tips, self.localizer_params)
         to_full, scale = self.crop.to_full, self.crop.scale
         instruments = []
         # a tip moved on to jaws the mask lost keeps where the mask ended: its disparity is

@@ -119,9 +119,13 @@ class LocalizerParams:
     min_jaw_cycle_half_widths: float = 2.0
     #: a second tip whose path is shorter than this fraction of the first's is a spur
     min_second_tip_path_fraction: float = 0.7
-    #: a part of the mask that only enters the view (no skeleton beyond the entry zone) this
-    #: close to another tool's part, in that tool's half-widths at its entry, is a piece of
-    #: that tool, not a tool of its own
+    #: a part of the mask that only enters the view (no skeleton beyond the entry zone: a
+    #: jaw's end inside the rim) gets a tip at its innermost pixel (ours; off by default:
+    #: with the shipped segmenter such parts are its false positives at the rim, README
+    #: "Tooltip localization and stereo")
+    entering_tips: bool = False
+    #: ... unless it lies this close to another tool's part, in that tool's half-widths at
+    #: its entry: a piece of that tool, not a tool of its own
     entering_gap_half_widths: float = 2.0
 
     # -- tips: multiples of the local half-width -------------------------------------------------
@@ -987,7 +991,7 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
             if far is None:
                 # nothing of the skeleton beyond the entry zone: a tool just entering the view
                 # (a jaw's end at the rim) has its tip at its part's innermost pixel
-                tip = pipe.entering_tip(g.pos[entry])
+                tip = pipe.entering_tip(g.pos[entry]) if params.entering_tips else None
                 if tip is not None:
                     entering[entry] = tip
                     found.append((entry, [(-1, tip[1])]))  # -1: no graph node
