@@ -86,7 +86,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 TrainConfig(epochs=args.epochs, lr=args.lr, halve_every=args.halve_every,
                             batch=args.batch, device=args.device, seed=args.seed,
                             optimizer=args.optimizer, augment=args.augment,
-                            distractors=args.distractors, keep_epochs=args.keep_epochs,
+                            distractors=args.distractors,
+                            tool_recolour=args.tool_recolour, keep_epochs=args.keep_epochs,
                             ema_decay=args.ema, soft_masks=args.soft_masks,
                             ce_weight=args.ce_weight, revive=args.revive),
                 val_images=val[0], val_masks=val[1], resume=args.resume,
@@ -260,6 +261,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tr.add_argument("--distractors", type=float, default=0.0, metavar="SHARE",
                     help="paint bright tissue (white fat, fascia, glare; labelled "
                          "background) over this share of the frames, 0-1 (default 0)")
+    tr.add_argument("--tool-recolour", type=float, default=0.0, metavar="SHARE",
+                    help="give the tools (or a part of them: jaws) of this share of the "
+                         "frames another colour, darker or brighter and tinted, 0-1 "
+                         "(default 0)")
     tr.add_argument("--keep-epochs", action="store_true",
                     help="also save every epoch's weights as --out/epoch_NN.pt")
     tr.add_argument("--ema", type=float, default=0.0, metavar="DECAY",

@@ -7,7 +7,10 @@ point (tools closer to the scope, larger than the renders make them). Photometri
 contrast, gamma, saturation (grey in some frames), a small hue rotation. The black surround
 stays black. Distractors (`endo-drake train --distractors SHARE`, `add_distractors`): bright
 tissue painted over the background of some frames, what a segmenter trained on renders takes
-for tools in real video (white fat, fascia, glare). Pure torch; images (N, 3, S, S) RGB float
+for tools in real video (white fat, fascia, glare). Tool recolouring (`endo-drake train
+--tool-recolour SHARE`, `recolour_tools`): the tool's pixels, or the part of them within a
+random disc (jaws of another material than the shaft), darkened or brightened and tinted, so
+that a model trained on silver jaws also takes black ones for tool. Pure torch; images (N, 3, S, S) RGB float
 in [0, 1], masks (N, S, S).
 """
 
@@ -19,7 +22,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["Augmentation", "Distractors", "add_distractors", "augment_batch"]
+__all__ = ["Augmentation", "Distractors", "ToolRecolour", "add_distractors", "augment_batch",
+           "recolour_tools"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,4 +165,55 @@ def add_distractors(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Ge
             texture = 0.75 + 0.25 * _smooth_noise(rng, 20, size, x.device)  # lobules
             paint = colour.view(3, 1, 1) * texture
             x[i] = x[i] * (1.0 - alpha) + paint * alpha
+    return x.clamp(0.0, 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class ToolRecolour:
+    """Another material for the tools of `share` of the frames: their pixels multiplied by a
+    factor drawn log-uniformly in `factor` (below 1: darker, black jaws; above: brighter) and
+    a per-channel tint within 1 +- `tint`; with `part_share`, only the tool pixels within a
+    disc round a random tool pixel, of radius `part_radius` times the square's side S (a
+    part of the tool: jaws, a wrist). The edge is blended over `edge_px` px."""
+
+    share: float = 0.5
+    factor: tuple[float, float] = (0.12, 1.3)
+    tint: float = 0.15
+    part_share: float = 0.5
+    part_radius: tuple[float, float] = (0.04, 0.2)
+    edge_px: int = 3
+
+
+def recolour_tools(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Generator,
+                   r: ToolRecolour | None = None) -> torch.Tensor:
+    """A copy of a batch (images (N, 3, S, S) RGB float in [0, 1], masks (N, S, S)) whose
+    tools have another colour in some frames (ToolRecolour); the background and the masks are
+    unchanged. Draws from rng only."""
+    r = r or ToolRecolour()
+    if images.ndim != 4 or images.shape[1] != 3 or masks.shape != (images.shape[0],
+                                                                    *images.shape[2:]):
+        raise ValueError(f"images must be (N, 3, S, S) and masks (N, S, S); got "
+                         f"{tuple(images.shape)} and {tuple(masks.shape)}")
+    x = images.float().clone()
+    size = x.shape[-1]
+    tool = (masks > 0).float()
+    k = 2 * max(0, int(r.edge_px) // 2) + 1
+    axis = torch.arange(size, dtype=torch.float32, device=x.device)
+    yy, xx = torch.meshgrid(axis, axis, indexing="ij")
+    for i in np.flatnonzero(rng.random(x.shape[0]) < r.share):
+        region = tool[i]
+        if not bool(region.any()):
+            continue
+        if rng.random() < r.part_share:
+            ys, xs = torch.nonzero(region, as_tuple=True)
+            j = int(rng.integers(len(xs)))
+            radius = rng.uniform(*r.part_radius) * size
+            region = region * (((xx - xs[j]) ** 2 + (yy - ys[j]) ** 2) <= radius ** 2).float()
+        # the edge blended inside the tool only: the background keeps its pixels
+        alpha = F.avg_pool2d(region[None, None], k, stride=1, padding=k // 2)[0, 0] * tool[i]
+        lo, hi = np.log(r.factor[0]), np.log(r.factor[1])
+        gain = float(np.exp(rng.uniform(lo, hi)))
+        tint = torch.from_numpy(rng.uniform(1.0 - r.tint, 1.0 + r.tint, 3)).float()
+        recoloured = x[i] * (gain * tint.to(x.device)).view(3, 1, 1)
+        x[i] = x[i] * (1.0 - alpha) + recoloured * alpha
     return x.clamp(0.0, 1.0)

@@ -20,7 +20,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from endo_drake.vision.augmentation import Distractors, add_distractors, augment_batch
+from endo_drake.vision.augmentation import (
+    Distractors,
+    ToolRecolour,
+    add_distractors,
+    augment_batch,
+    recolour_tools,
+)
 from endo_drake.vision.segmentation import save_weights
 from endo_drake.vision.unet import (
     COMPACT,
@@ -51,6 +57,9 @@ class TrainConfig:
     # > 0: this share of the frames gets bright tissue painted over its background
     # (vision.augmentation.add_distractors: white fat, fascia, glare; labelled background)
     distractors: float = 0.0
+    # share of the frames whose tools (or a part of them) get another colour
+    # (vision.augmentation.recolour_tools: black jaws on a silver tool, and the reverse)
+    tool_recolour: float = 0.0
     # also save each epoch's weights as epoch_NN.pt (to measure them on other data later)
     keep_epochs: bool = False
     # > 0: validate and save an exponential moving average of the weights (and BN
@@ -159,6 +168,9 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, cfg.halve_every, gamma=0.5)
     if not 0.0 <= cfg.distractors <= 1.0:
         raise ValueError(f"distractors is a share of the frames, 0-1, got {cfg.distractors}")
+    if not 0.0 <= cfg.tool_recolour <= 1.0:
+        raise ValueError(f"tool_recolour is a share of the frames, 0-1, got "
+                         f"{cfg.tool_recolour}")
     if not cfg.ce_weight >= 0.0:
         raise ValueError(f"ce_weight must be >= 0, got {cfg.ce_weight}")
     if not 0.0 <= cfg.ema_decay < 1.0:
@@ -190,6 +202,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
                 y[flip] = y[flip].flip(-1)
             if cfg.distractors > 0:
                 x = add_distractors(x, y, rng, Distractors(share=cfg.distractors))
+            if cfg.tool_recolour > 0:
+                x = recolour_tools(x, y, rng, ToolRecolour(share=cfg.tool_recolour))
             if cfg.augment:
                 x, y = augment_batch(x, y, rng)
             y = y.float().div_(255.0) if cfg.soft_masks else y.long()
