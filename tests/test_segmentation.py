@@ -473,6 +473,33 @@ def test_online_augmentation_moves_image_and_mask_together_and_keeps_the_disc():
         augment_batch(x, y[:, :32], np.random.default_rng(0))
 
 
+def test_tool_recolouring_changes_tool_pixels_only_and_sometimes_a_part_of_them():
+    """recolour_tools: in every frame with a tool (share 1) its pixels get another colour;
+    the background and the masks are unchanged; a part (jaws) recoloured leaves the rest of
+    the tool as it was; deterministic for a generator's state; share 0 changes nothing."""
+    from endo_drake.vision.augmentation import ToolRecolour, recolour_tools
+    X, Y = frames(8, size=96)
+    x, y = torch.from_numpy(X), torch.from_numpy(Y).long()
+    out = recolour_tools(x, y, np.random.default_rng(3), ToolRecolour(share=1.0, part_share=0.5))
+    tool = (y > 0)[:, None].expand_as(x)
+    assert out.shape == x.shape and torch.equal(out[~tool], x[~tool].float())
+    changed = (out - x).abs().amax(dim=1) > 0.02  # (N, S, S)
+    with_tools = (y > 0).any(dim=(1, 2))
+    assert bool(changed.any(dim=(1, 2))[with_tools].all())
+    # a part only: some frames keep most of their tool pixels as they were
+    share_changed = (changed & (y > 0)).sum(dim=(1, 2)) / (y > 0).sum(dim=(1, 2)).clamp(min=1)
+    assert (share_changed[with_tools] < 0.5).any() and (share_changed[with_tools] > 0.8).any()
+    again = recolour_tools(x, y, np.random.default_rng(3), ToolRecolour(share=1.0, part_share=0.5))
+    assert torch.equal(again, out)
+    assert torch.equal(recolour_tools(x, y, np.random.default_rng(3), ToolRecolour(share=0.0)),
+                       x.float())
+    with pytest.raises(ValueError, match="masks"):
+        recolour_tools(x, y[:, :32], np.random.default_rng(0))
+    with pytest.raises(ValueError, match="tool_recolour"):
+        train(X, Y, Path("unused"), TINY, TrainConfig(epochs=1, tool_recolour=-0.1),
+              progress=False)
+
+
 def test_distractors_paint_pale_tissue_on_the_background_only():
     """add_distractors: bright, low-saturation patches where the mask is 0 inside the disc;
     tool pixels, the black surround and the masks stay as they are; deterministic for a

@@ -10,8 +10,8 @@ tissue painted over the background of some frames, what a segmenter trained on r
 for tools in real video (white fat, fascia, glare). Tool recolouring (`endo-drake train
 --tool-recolour SHARE`, `recolour_tools`): the tool's pixels, or the part of them within a
 random disc (jaws of another material than the shaft), darkened or brightened and tinted, so
-that a model trained on silver jaws also takes black ones for tool. Pure torch; images (N, 3, S, S) RGB float
-in [0, 1], masks (N, S, S).
+that a model trained on silver jaws also takes black ones for tool. Pure torch; images
+(N, 3, S, S) RGB float in [0, 1], masks (N, S, S).
 """
 
 from __future__ import annotations
