@@ -26,6 +26,14 @@ __all__ = ["Augmentation", "Distractors", "ToolRecolour", "add_distractors", "au
            "recolour_tools"]
 
 
+def _check_batch(images: torch.Tensor, masks: torch.Tensor) -> None:
+    """Raise ValueError unless images are (N, 3, S, S) and masks (N, S, S)."""
+    if images.ndim != 4 or images.shape[1] != 3 or masks.shape != (images.shape[0],
+                                                                    *images.shape[2:]):
+        raise ValueError(f"images must be (N, 3, S, S) and masks (N, S, S); got "
+                         f"{tuple(images.shape)} and {tuple(masks.shape)}")
+
+
 @dataclasses.dataclass(frozen=True)
 class Augmentation:
     """Ranges of the online augmentation. Angles in radians; zoom: the side of the view
@@ -47,10 +55,7 @@ def augment_batch(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Gene
     """A randomly transformed copy of a batch: (images (N, 3, S, S) float in [0, 1], masks
     (N, S, S) of the masks' dtype). Draws from rng only (deterministic for its state)."""
     a = aug or Augmentation()
-    if images.ndim != 4 or images.shape[1] != 3 or masks.shape != (images.shape[0],
-                                                                    *images.shape[2:]):
-        raise ValueError(f"images must be (N, 3, S, S) and masks (N, S, S); got "
-                         f"{tuple(images.shape)} and {tuple(masks.shape)}")
+    _check_batch(images, masks)
     n = images.shape[0]
     x = images.float()
     inside = (x.amax(dim=1, keepdim=True) > 0.01).float()  # the content disc
@@ -148,10 +153,7 @@ def add_distractors(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Ge
     distractors painted where the mask is 0 inside the content disc; tool pixels and the
     black surround are unchanged, the masks stay as they are. Draws from rng only."""
     d = d or Distractors()
-    if images.ndim != 4 or images.shape[1] != 3 or masks.shape != (images.shape[0],
-                                                                    *images.shape[2:]):
-        raise ValueError(f"images must be (N, 3, S, S) and masks (N, S, S); got "
-                         f"{tuple(images.shape)} and {tuple(masks.shape)}")
+    _check_batch(images, masks)
     x = images.float().clone()
     size = x.shape[-1]
     free = ((masks == 0) & (x.amax(dim=1) > 0.01)).float()  # background inside the disc
@@ -190,10 +192,7 @@ def recolour_tools(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Gen
     tools have another colour in some frames (ToolRecolour); the background and the masks are
     unchanged. Draws from rng only."""
     r = r or ToolRecolour()
-    if images.ndim != 4 or images.shape[1] != 3 or masks.shape != (images.shape[0],
-                                                                    *images.shape[2:]):
-        raise ValueError(f"images must be (N, 3, S, S) and masks (N, S, S); got "
-                         f"{tuple(images.shape)} and {tuple(masks.shape)}")
+    _check_batch(images, masks)
     x = images.float().clone()
     size = x.shape[-1]
     tool = (masks > 0).float()
