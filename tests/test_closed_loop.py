@@ -49,6 +49,12 @@ def test_controller_ports_are_fixed():
     true_masks = MakeController(scenario, segment=TrueMasks())
     assert _ports(true_masks, "in") == {**expected_in, "left_true_mask": "abstract"}
     assert _ports(true_masks, "out") == CONTROLLER_OUTPUTS
+    # the scenario's camera.entering_tips reaches the fast path's localizer
+    entering = MakeController(load_scenario("default", overrides={"camera.entering_tips": True}),
+                              segment=TrueMasks())
+    for controller, flag in ((true_masks, False), (entering, True)):
+        pipeline = controller.GetSubsystemByName("localizer").pipeline
+        assert pipeline.localizer_params.entering_tips is flag
     oracle = MakeController(scenario, oracle="oracle-2d")
     assert _ports(oracle, "in") == {k: v for k, v in CONTROLLER_INPUTS.items()
                                     if k not in ("left_image", "right_image", "image_time",

@@ -317,10 +317,12 @@ def test_the_localizers_opt_in_rules_reach_the_fast_path():
     cv2.circle(mask, (round(cx - r - 10), round(cy)), 22, 255, -1)
     counts = []
     for params in (None, LocalizerParams(entering_tips=True)):
-        _, f2m = pipeline(content)
-        f2m.extend_jaws = False  # the textured background would carry the tip on
-        if params is not None:
-            f2m.localizer_params = params
+        seg = RedlessSegmenter()
+        f2m = FrameToMeasurement(seg, content, StereoIntrinsics(F, F, (W - 1) / 2, (H - 1) / 2,
+                                                                BASELINE),
+                                 window=32, extend_jaws=False,  # (the textured background
+                                 # would carry the tip on)
+                                 **({} if params is None else {"localizer_params": params}))
         result = f2m.localize(RectifiedPair(left, right), f2m.square_of_mask(left, mask > 0))
         counts.append(sum(np.hypot(t.xy[0] - (cx - r + 12), t.xy[1] - cy) < 6
                           for t in result.tips))

@@ -498,6 +498,24 @@ def test_tool_recolouring_changes_tool_pixels_only_and_sometimes_a_part_of_them(
     with pytest.raises(ValueError, match="tool_recolour"):
         train(X, Y, Path("unused"), TINY, TrainConfig(epochs=1, tool_recolour=-0.1),
               progress=False)
+    with pytest.raises(ValueError, match="ToolRecolour"):
+        ToolRecolour(factor=(0.0, 1.0))
+
+
+def test_training_with_tool_recolouring_sees_other_batches(tmp_path):
+    """train(tool_recolour=...) recolours the batches it learns from: the same seed with and
+    without it ends at different weights, and the CLI passes --tool-recolour on."""
+    from endo_drake.cli import build_parser
+    X, Y = frames(8)
+    losses = []
+    for share in (0.0, 1.0):
+        log = train(X, Y, tmp_path / f"r{share}", TINY,
+                    TrainConfig(epochs=1, batch=4, seed=0, tool_recolour=share),
+                    progress=False)
+        losses.append(log[-1]["loss"])
+    assert losses[0] != losses[1]
+    args = build_parser().parse_args(["train", "--data", "x", "--tool-recolour", "0.5"])
+    assert args.tool_recolour == 0.5
 
 
 def test_distractors_paint_pale_tissue_on_the_background_only():

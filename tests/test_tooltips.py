@@ -342,6 +342,26 @@ def test_a_piece_broken_off_a_shaft_at_the_rim_is_not_a_tool_entering():
     assert_found(inst, [t], mask.shape)
 
 
+def test_a_deep_region_at_the_rim_is_not_a_tool_entering_nor_displaces_one():
+    # A false-positive region over the top of the view (its skeleton stays near the border,
+    # but it reaches 0.6 of the radius in): no tool entering. Were it one, it would still
+    # rank after the graph's instruments, never taking a real tool's place.
+    import dataclasses
+    on = LocalizerParams(entering_tips=True)
+    mask, content = scene()
+    mask[:80] = 1
+    assert localize(mask & content, content, params=on) == []
+    mask, content = scene()
+    tools = [tool(mask, "left", (6, 150), (90, 140), opening=0.0),
+             tool(mask, "right", (250, 150), (170, 140), opening=0.0)]
+    mask[:80] = 1
+    deep = dataclasses.replace(on, entering_max_depth_radius_fraction=0.9)
+    for params in (on, deep):
+        assert_found(localize(mask & content, content, params=params), tools, mask.shape)
+    with pytest.raises(ValueError, match="entering_gap_half_widths"):
+        LocalizerParams(entering_gap_half_widths=-1.0)
+
+
 def test_a_window_at_the_front_of_a_closed_jaw_gives_the_front():
     """The window reaches almost to the front (CholecSeg8k frame 16): the skeleton ends in the
     loop round it, whose far junction is refined outwards to the tool's end."""

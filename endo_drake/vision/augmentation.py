@@ -185,6 +185,15 @@ class ToolRecolour:
     part_radius: tuple[float, float] = (0.04, 0.2)
     edge_px: int = 3
 
+    def __post_init__(self) -> None:
+        if not (0.0 < self.factor[0] <= self.factor[1] and 0.0 <= self.tint < 1.0
+                and 0.0 < self.part_radius[0] <= self.part_radius[1]
+                and 0.0 <= self.share <= 1.0 and 0.0 <= self.part_share <= 1.0
+                and self.edge_px >= 0):
+            raise ValueError(f"ToolRecolour: factor and part_radius must be 0 < lo <= hi, tint "
+                             f"in [0, 1), share and part_share in [0, 1], edge_px >= 0; got "
+                             f"{self}")
+
 
 def recolour_tools(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Generator,
                    r: ToolRecolour | None = None) -> torch.Tensor:

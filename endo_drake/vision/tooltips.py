@@ -27,7 +27,9 @@ __all__ = ["DEFAULT_PARAMS", "Instrument", "Localization", "LocalizerParams", "l
 
 @dataclasses.dataclass(frozen=True)
 class Instrument:
-    """One instrument: its side, entry point, tips (x, y) and longest entry->tip path (px)."""
+    """One instrument: its side, entry point, tips (x, y) and longest entry->tip path (px;
+    for a tool only entering the view, LocalizerParams.entering_tips, its tip's distance
+    from the content border)."""
 
     side: str
     entry: tuple[float, float]
@@ -127,6 +129,10 @@ class LocalizerParams:
     #: ... unless it lies this close to another tool's part, in that tool's half-widths at
     #: its entry: a piece of that tool, not a tool of its own
     entering_gap_half_widths: float = 2.0
+    #: ... or its innermost pixel lies deeper than this fraction of the radius: a jaw's end
+    #: pokes a few px into the view (0.02-0.07 of the radius in the simulated loop), a
+    #: region deeper than this whose skeleton stays near the border is not a tool entering
+    entering_max_depth_radius_fraction: float = 0.1
 
     # -- tips: multiples of the local half-width -------------------------------------------------
     #: a leaf's direction is measured over this many half-widths of its edge (at least the
@@ -161,6 +167,16 @@ class LocalizerParams:
     #: the two prongs' tips lie at most this many widths apart (and at least one): further
     #: apart is another tool touching this one's end
     max_jaw_tip_gap_half_widths: float = 2.5
+
+
+    def __post_init__(self) -> None:
+        if not self.entering_gap_half_widths >= 0.0:
+            raise ValueError(f"LocalizerParams.entering_gap_half_widths must be >= 0, got "
+                             f"{self.entering_gap_half_widths}")
+        if not self.entering_max_depth_radius_fraction > self.speck_radius_fraction:
+            raise ValueError(f"LocalizerParams.entering_max_depth_radius_fraction must be > "
+                             f"speck_radius_fraction ({self.speck_radius_fraction}), got "
+                             f"{self.entering_max_depth_radius_fraction}")
 
 
 #: the tuned parameters (the default of every function that takes `params`)
@@ -904,30 +920,37 @@ class _Pipeline:
         """The tip of a tool that only enters the view (its skeleton ends in the entry
         zone): the innermost pixel (farthest from the content border) of the mask's part at
         `entry`, and that distance (px); None when the part reaches no further in than a
-        speck's radius (a rim of noise, not a tool)."""
+        speck's radius (a rim of noise, not a tool) or further than
+        entering_max_depth_radius_fraction of the radius (a region, not a jaw's end)."""
         label = self.part_at(entry)
         if not label:
             return None
         depth = np.where(self.part_labels() == label, self.dist_border, -1.0)
-        iy, ix = np.unravel_index(int(np.argmax(depth)), depth.shape)
-        if depth[iy, ix] < self.params.speck_radius_fraction * self.radius:
+        deepest = float(depth.max())
+        prm = self.params
+        if not (prm.speck_radius_fraction * self.radius <= deepest
+                <= prm.entering_max_depth_radius_fraction * self.radius):
             return None
-        return (float(ix), float(iy)), float(depth[iy, ix])
+        ys, xs = np.nonzero(depth >= deepest - 0.5)  # a flat front: its middle
+        return (float(xs.mean()), float(ys.mean())), deepest
 
     def beside_a_tool(self, entry: np.ndarray, tools: list[np.ndarray]) -> bool:
         """Whether the mask's part at `entry` lies within entering_gap_half_widths of another
         tool's part (at that tool's entry half-width): a piece of that tool's shaft the
         segmenter broke off at the rim, not a tool of its own."""
         label = self.part_at(entry)
-        others = {self.part_at(t) for t in tools} - {0, label}
-        if not label or not others:
+        if not label:
             return False
         labels = self.part_labels()
-        away = cv2.distanceTransform((~np.isin(labels, list(others))).astype(np.uint8),
-                                     cv2.DIST_L2, 3)
-        gap = float(away[labels == label].min())
-        return any(gap <= self.params.entering_gap_half_widths * self.hw(t) for t in tools
-                   if self.part_at(t) in others)
+        piece = labels == label
+        for t in tools:
+            other = self.part_at(t)
+            if other in (0, label):
+                continue
+            away = cv2.distanceTransform((labels != other).astype(np.uint8), cv2.DIST_L2, 3)
+            if float(away[piece].min()) <= self.params.entering_gap_half_widths * self.hw(t):
+                return True
+        return False
 
     def sides(self, entries: list[tuple[float, float]]) -> list[str]:
         """Left/right from the entry points (the paper's rule)."""
@@ -1028,7 +1051,8 @@ def localize_detailed(mask: np.ndarray, content: np.ndarray | None = None,
     tools = [g.pos[e] for e, _ in kept if e not in entering]
     kept = [(e, tips) for e, tips in kept
             if e not in entering or not pipe.beside_a_tool(g.pos[e], tools)]
-    kept.sort(key=lambda et: -et[1][0][1])
+    # the longest chains first; a tool only entering the view (its depth is no chain) last
+    kept.sort(key=lambda et: (et[0] in entering, -et[1][0][1]))
     kept = kept[: max_instruments]
     points = [(float(g.pos[e][0]), float(g.pos[e][1])) for e, _ in kept]
     sides = pipe.sides(points)
