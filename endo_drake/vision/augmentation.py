@@ -205,7 +205,8 @@ def recolour_tools(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Gen
     x = images.float().clone()
     size = x.shape[-1]
     tool = (masks > 0).float()
-    k = 2 * max(0, int(r.edge_px) // 2) + 1
+    k = 2 * (int(r.edge_px) // 2) + 1  # odd, for a centred box
+    log_lo, log_hi = np.log(r.factor[0]), np.log(r.factor[1])
     axis = torch.arange(size, dtype=torch.float32, device=x.device)
     yy, xx = torch.meshgrid(axis, axis, indexing="ij")
     for i in np.flatnonzero(rng.random(x.shape[0]) < r.share):
@@ -219,8 +220,7 @@ def recolour_tools(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Gen
             region = region * (((xx - xs[j]) ** 2 + (yy - ys[j]) ** 2) <= radius ** 2).float()
         # the edge blended inside the tool only: the background keeps its pixels
         alpha = F.avg_pool2d(region[None, None], k, stride=1, padding=k // 2)[0, 0] * tool[i]
-        lo, hi = np.log(r.factor[0]), np.log(r.factor[1])
-        gain = float(np.exp(rng.uniform(lo, hi)))
+        gain = float(np.exp(rng.uniform(log_lo, log_hi)))
         tint = torch.from_numpy(rng.uniform(1.0 - r.tint, 1.0 + r.tint, 3)).float()
         recoloured = x[i] * (gain * tint.to(x.device)).view(3, 1, 1)
         x[i] = x[i] * (1.0 - alpha) + recoloured * alpha

@@ -168,7 +168,6 @@ class LocalizerParams:
     #: apart is another tool touching this one's end
     max_jaw_tip_gap_half_widths: float = 2.5
 
-
     def __post_init__(self) -> None:
         if not self.entering_gap_half_widths >= 0.0:
             raise ValueError(f"LocalizerParams.entering_gap_half_widths must be >= 0, got "
