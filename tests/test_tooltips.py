@@ -113,6 +113,44 @@ def test_hidden_leaf_with_two_neighbours_tips_touching():
         assert np.linalg.norm(np.subtract(inst.tips[0], meeting)) < 0.025 * 256
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_pinholes_in_a_shaft_do_not_break_tools_meeting_tip_to_tip(seed):
+    """EndoVis'15 dataset1: glints left out of the silver instrument's mask make small cycles
+    in its skeleton, and with the tools touching at the jaws each tool's tip landed on the
+    other's shaft. Holes smaller than a speck are filled first."""
+    rng = np.random.default_rng(seed)
+    mask, content = scene()
+    a = tool(mask, "left", (8, 180), (110, 126), opening=0.0, jaw=0.05)
+    b = tool(mask, "right", (248, 180), (140, 126), opening=0.0, jaw=0.05)
+    for _ in range(6):  # 2-px glints inside the left shaft
+        s = rng.uniform(0.3, 0.9)
+        x, y = int(8 + s * 102), int(180 - s * 54 + rng.uniform(-2, 2))
+        mask[y, x : x + 2] = 0
+    meeting = 0.5 * (np.array(a.tips[0]) + np.array(b.tips[0]))
+    for specks, found in ((1.0, True), (0.0, False)):  # with the rule, and without it
+        res = localize_detailed(mask & content, content,
+                                params=LocalizerParams(max_pinhole_specks=specks))
+        right = [i.side for i in res.instruments] == ["left", "right"] and all(
+            len(i.tips) == 1 and np.linalg.norm(np.subtract(i.tips[0], meeting)) < 0.025 * 256
+            for i in res.instruments)
+        assert right == found, (specks, res.instruments)
+
+
+def test_a_pocket_of_a_ragged_edge_is_not_a_pinhole():
+    """A hole that touches the outside at a corner is a notch of the mask's ragged edge, not
+    a glint: not filled (noise that closes the crotch between open jaws must not shorten
+    them; test_ragged_border_of_the_mask)."""
+    mask, content = scene()
+    cv2.line(mask, (0, 128), (200, 128), 1, 14)  # rows 121-135
+    mask[120, 101] = 1  # a pixel of noise above the upper edge ...
+    mask[121, 101] = 0  # ... closes a notch below it, open to the outside at its corners
+    mask[128, 150:152] = 0  # a 2-px glint in the middle
+    from endo_drake.vision.tooltips import _Pipeline
+    pipe = _Pipeline(mask.astype(bool) & content, content, 2, 2)
+    pipe.fill_pinholes()
+    assert not pipe.mask[121, 101] and pipe.mask[128, 150:152].all()
+
+
 def test_four_neighbour_overlap_crossing_shafts():
     mask, content = scene()
     a = tool(mask, "left", (10, 200), (190, 70), opening=0.0, shaft=0.05, jaw=0.06)

@@ -275,6 +275,40 @@ def test_evaluate_track_cli_scores_a_video_against_its_clicks(tmp_path, capsys):
     assert "tips precision" in capsys.readouterr().out
 
 
+def test_evaluate_track_with_the_true_masks(tmp_path, capsys):
+    """--true-masks: the video's own masks in place of the segmenter (the localizer's share
+    of the error); a missing mask is that frame's status, the run goes on."""
+    import shutil
+    cap = cv2.VideoCapture(str(ENDOVIS / "dataset2" / "video.avi"))
+    writer = cv2.VideoWriter(str(tmp_path / "video.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 25,
+                             (720, 576))
+    (tmp_path / "masks").mkdir()
+    for k in range(6):
+        writer.write(cap.read()[1])
+        if k != 3:
+            shutil.copy(ENDOVIS / "dataset2" / "masks" / f"{k:04d}.png", tmp_path / "masks")
+    writer.release()
+    clicks = json.loads((ENDOVIS / "dataset2" / "tips.json").read_text())
+    (tmp_path / "tips.json").write_text(json.dumps(
+        {"frames": {f"{k:04d}": clicks["frames"][f"{k:04d}"] for k in range(6)}}))
+    out, report = tmp_path / "out", tmp_path / "score.json"
+    assert main(["evaluate", "track", "--data", str(tmp_path / "video.avi"), "--true-masks",
+                 "--out", str(out), "--json", str(report), "--no-overlay"]) == 0
+    doc = json.loads(report.read_text())
+    (row,) = doc["sets"].values()
+    assert doc["weights"] == row["weights"] == "true masks"
+    assert row["tips"]["precision"] >= 0.9 and row["tips"]["frames_with_a_correct_tip"] >= 4 / 6
+    frames = json.loads((out / "tips.json").read_text())["frames"]
+    assert "0003.png" in frames[3]["status"] and frames[3]["instruments"] == []
+    assert all(f["status"] == "ok" for k, f in enumerate(frames) if k != 3)
+    capsys.readouterr()
+    assert main(["evaluate", "track", "--data", str(tmp_path / "video.avi"), "--true-masks",
+                 "--weights", "models/unet_endovis15.pt", "--out", str(out)]) == 2
+    assert "--weights has no use" in capsys.readouterr().err
+    with pytest.raises(track.TrackError, match="interleaved"):
+        track.Tracker(ColourSegmenter(), rectifier=object(), masks=lambda f: None)
+
+
 @pytest.mark.skipif(not (DVRK / "annotations.json").is_file(),
                     reason="../shared/realdata/dvrk-stereo-tips is not here")
 def test_evaluate_track_on_the_dvrk_pairs_meets_the_issue(tmp_path):

@@ -68,25 +68,29 @@ def score_track(track: dict | str | Path, truth: str | Path, width: int) -> dict
 
 def evaluate_video(video: str | Path, weights: str | Path | None, out: str | Path,
                    tips: str | Path | None = None, overlay: bool = True,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, true_masks: bool = False) -> dict:
     """Track a video (`run_track`) into `out` and score it against its tips file (default:
-    tips.json beside the video)."""
+    tips.json beside the video). `true_masks`: the video's own masks (masks/NNNN.png beside
+    it) in place of the segmenter (`Tracker(masks=)`): the localizer's share of the error."""
     from endo_drake.vision import track
     from endo_drake.vision.segmentation import Segmenter
     video = Path(video)
     tips = Path(tips) if tips else video.parent / "tips.json"
     if not tips.is_file():
         raise FileNotFoundError(f"{tips}: no tips file to score {video} against")
+    masks = track.mask_folder(video.parent / "masks") if true_masks else None
     source = track.open_frames(str(video))
     width = track.first_frame(source).shape[1]
-    tracker = track.Tracker(Segmenter.load(weights), fps=source.fps or 25.0)
+    tracker = track.Tracker(Segmenter.load(weights), fps=source.fps or 25.0, masks=masks)
     summary = track.run_track(source, tracker, out, overlay=overlay,
                               progress=_progress(video.parent.name) if progress else None,
-                              inputs={"left": str(video), "weights": str(weights)})
+                              inputs={"left": str(video), "weights": "true masks" if
+                                      true_masks else str(weights)})
     if progress:
         print(file=sys.stderr)
     score = score_track(Path(out) / "tips.json", tips, width)
-    return {"video": str(video), "weights": str(weights), "tips": score,
+    return {"video": str(video), "weights": "true masks" if true_masks else str(weights),
+            "tips": score,
             "timings_ms": summary["timings_ms"], "frames": summary["frames"]}
 
 

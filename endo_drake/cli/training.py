@@ -150,6 +150,8 @@ def _cmd_evaluate_track(args: argparse.Namespace) -> int:
     from endo_drake.analysis import track_eval
     if args.tips and len(args.data) != 1:
         raise ValueError("--tips goes with one --data (each video has its own tips.json)")
+    if args.true_masks and args.weights:
+        raise ValueError("--true-masks replaces the segmenter: --weights has no use with it")
     out = check_output_folder(args.out)
     rows = {}
     for data in args.data:
@@ -157,6 +159,8 @@ def _cmd_evaluate_track(args: argparse.Namespace) -> int:
         name = path.name if path.is_dir() else f"{path.parent.name}_{path.stem}"
         folder = out / name if len(args.data) > 1 else out
         if (path / "annotations.json").is_file():
+            if args.true_masks:
+                raise ValueError(f"{path}: the dVRK pairs have no masks for --true-masks")
             r = track_eval.evaluate_dvrk(path, args.weights, folder, overlay=args.overlay)
             print(f"{path}: {r['correct']}/{r['pairs']} left tips within "
                   f"{r['correct_within_px']:.1f} px (median error {r['median_error_px']:.1f} "
@@ -167,7 +171,7 @@ def _cmd_evaluate_track(args: argparse.Namespace) -> int:
         else:
             video = path / "video.avi" if path.is_dir() else path
             r = track_eval.evaluate_video(video, args.weights, folder, tips=args.tips,
-                                          overlay=args.overlay)
+                                          overlay=args.overlay, true_masks=args.true_masks)
             t = r["tips"]
             print(f"{video}: {r['frames']} frames: tips precision {t['precision']:.3f}, "
                   f"recall {t['recall']:.3f}, frames with a correct tip "
@@ -176,7 +180,8 @@ def _cmd_evaluate_track(args: argparse.Namespace) -> int:
                   f" ms a frame (median)")
         rows[str(path)] = r
     if args.json:
-        Path(args.json).write_text(json.dumps({"weights": str(args.weights or "shipped"),
+        weights = "true masks" if args.true_masks else str(args.weights or "shipped")
+        Path(args.json).write_text(json.dumps({"weights": weights,
                                                "sets": rows}, indent=1) + "\n")
     return 0
 
@@ -313,6 +318,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "folder (repeatable)", "(default: its tips.json)")
     et.add_argument("--no-overlay", dest="overlay", action="store_false",
                     help="do not write overlay videos")
+    et.add_argument("--true-masks", action="store_true",
+                    help="the video's own masks (masks/NNNN.png beside it, tool = label > 0) "
+                         "in place of the segmenter: what the localizer, stereo and EKF make "
+                         "of perfect masks (the lost-jaws rule off)")
     add_out(et, "evaluate_track")
     et.add_argument("--json", default=None, help="write the scores and per-pair rows here")
     et.set_defaults(func=_cmd_evaluate_track)

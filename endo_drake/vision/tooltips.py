@@ -86,6 +86,11 @@ class LocalizerParams:
     #: a speck: a disc of this radius; smaller islands are never bridged, and the noise test
     #: counts the content's area in specks
     speck_radius_fraction: float = 0.02
+    #: a hole in the mask smaller than this many specks' areas is a pinhole (a highlight or
+    #: a glint the segmenter, or an annotator, left out of the tool), not a gap between two
+    #: parts: it is filled, or its skeleton makes a cycle that splits the tool's own chain
+    #: (0: no filling)
+    max_pinhole_specks: float = 1.0
     #: passes of bridging islands (a second pass joins pieces to islands joined in the first)
     bridge_passes: int = 2
     #: an island is a shaft (bridged along its axis) when it is at least this many times as
@@ -279,8 +284,9 @@ class _Pipeline:
     # -- mask and entries ----------------------------------------------------------------------
 
     def clean_mask(self) -> None:
-        """Keep the mask's islands that touch the content border, and the pieces of a tool
-        whose mask the segmenter broke or ended short of the border:
+        """Fill the mask's pinholes (holes smaller than max_pinhole_specks specks), then keep
+        the mask's islands that touch the content border, and the pieces of a tool whose
+        mask the segmenter broke or ended short of the border:
         - an island that stops just short of the border (within a tenth of the radius: the
           segmenter lost the tool's last pixels at the dark rim, or tissue hides it there)
           and is not a speck: a bridge as wide as the island joins it to the border;
@@ -288,6 +294,7 @@ class _Pipeline:
           continued from one end, reaches the border or a kept island within the island's
           length: the bridge follows the axis (a shaft cut by a highlight, or ending
           short of the frame's edge in a bright scene)."""
+        self.fill_pinholes()
         ring = self.dist_border <= self.band
         mask8 = self.mask.astype(np.uint8)
         n, labels = cv2.connectedComponents(mask8, connectivity=8)
@@ -338,6 +345,39 @@ class _Pipeline:
         bridged = bool((keep & ~self.mask).any())
         self.mask = keep
         if bridged:
+            self._measure_widths()
+
+    def fill_pinholes(self) -> None:
+        """Fill the holes (4-connected background parts inside the content, not touching the
+        image's edge, nor the outside at a corner) smaller than max_pinhole_specks specks'
+        areas. A tool's shaft or jaw with a few glints left out then gets one skeleton
+        chain, not a ladder of small cycles whose junctions the traversal takes for other
+        tools' crossings (EndoVis'15: the silver instrument's windows and highlights)."""
+        specks = self.params.max_pinhole_specks
+        if specks <= 0 or not self.mask.any():
+            return
+        max_area = specks * np.pi * (self.params.speck_radius_fraction * self.radius) ** 2
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(
+            (~self.mask).astype(np.uint8), connectivity=4)
+        x, y, bw, bh, area = (stats[1:, k] for k in range(5))
+        small = (area < max_area) & (x > 0) & (y > 0) & (x + bw < self.w) & (y + bh < self.h)
+        if not small.any():
+            return
+        lut = np.zeros(n, bool)
+        lut[1:] = small
+        # a part of the content's outside is not a hole of the tool
+        lut[np.unique(labels[~self.content])] = False
+        lut[0] = False
+        holes = lut[labels]
+        # a hole that touches the outside at a corner is a notch of the mask's ragged edge,
+        # not a glint inside it
+        outside = (~self.mask & ~holes).astype(np.uint8)
+        near = cv2.dilate(outside, np.ones((3, 3), np.uint8)).astype(bool)
+        pockets = np.unique(labels[holes & near])
+        lut[pockets] = False
+        holes = lut[labels]
+        if holes.any():
+            self.mask = self.mask | holes
             self._measure_widths()
 
     def _axis_bridge(self, points: np.ndarray, width: int, keep: np.ndarray

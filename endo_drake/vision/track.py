@@ -47,6 +47,7 @@ __all__ = [
     "Tracker",
     "first_frame",
     "interleaved_rectifier",
+    "mask_folder",
     "open_frames",
     "parse_rectified",
     "run_track",
@@ -260,24 +261,33 @@ class Tracker:
     """Frames -> FrameRecords, the loop's perception path.
 
     Args:
-        segmenter: a `segmentation.Segmenter`.
+        segmenter: a `segmentation.Segmenter` (with `masks`, only its input size is used).
         intrinsics: the rectified left camera and baseline (None: no 3D, no EKF).
         rectifier: for raw interleaved grabs (None: rectified views).
         calibration: rectifies separate left/right views (None: they are rectified already).
         fps: frame rate of the recording, for time_s and the EKF's step.
         make_filter: dt -> TipEKF (default: the default scenario's estimation section).
+        masks: frame -> its true tool mask (bool, the left view's size; e.g. `mask_folder`)
+            in place of the segmenter, as the loop's true-mask runs do: what the localizer,
+            stereo and EKF make of perfect masks. The lost-jaws rule is off (such masks
+            have the jaws). Not for interleaved grabs.
     """
 
     def __init__(self, segmenter, intrinsics: StereoIntrinsics | None = None,
                  rectifier: InterleavedRectifier | None = None,
                  calibration: StereoCalibration | None = None, fps: float = 25.0,
-                 make_filter: Callable[[float], TipEKF] | None = None) -> None:
+                 make_filter: Callable[[float], TipEKF] | None = None,
+                 masks: Callable[[StereoFrame], np.ndarray] | None = None) -> None:
         if not (math.isfinite(fps) and fps > 0):
             raise TrackError(f"--fps must be > 0, got {fps}")
+        if masks is not None and rectifier is not None:
+            raise TrackError("true masks need rectified views, not interleaved grabs")
         self.fps, self.intrinsics = float(fps), intrinsics
-        self.calibration, self.rectifier = calibration, rectifier
+        self.calibration, self.rectifier, self.masks = calibration, rectifier, masks
         self.f2m = FrameToMeasurement(segmenter, None, intrinsics, rectifier,
                                       size=segmenter.model.config.input_size)
+        if masks is not None:
+            self.f2m.extend_jaws = False
         self.estimator = None
         if intrinsics is not None:
             if make_filter is None:
@@ -329,7 +339,14 @@ class Tracker:
                                  f"was {self._shape[1]}x{self._shape[0]}")
             t0 = time.perf_counter()
             views, (sq_img, crop, disc), view = self._views(frame)
-            square = self.f2m.segment(sq_img, crop, disc)
+            if self.masks is None:
+                square = self.f2m.segment(sq_img, crop, disc)
+            else:
+                mask = np.asarray(self.masks(frame), bool)
+                if mask.shape != view.shape[:2]:
+                    raise TrackError(f"mask {mask.shape[1]}x{mask.shape[0]} for a frame of "
+                                     f"{view.shape[1]}x{view.shape[0]}")
+                square = self.f2m.square_of_mask(view, mask)
             t1 = time.perf_counter()
             result = self.f2m.localize(views, square)
             t2 = time.perf_counter()
@@ -368,6 +385,23 @@ class Tracker:
         return FrameRecord(frame.index, frame.source, t, status, instruments, estimates,
                            timings, None if square is None else square.probability,
                            None if square is None else square.crop, view)
+
+
+def mask_folder(folder: str | Path) -> Callable[[StereoFrame], np.ndarray]:
+    """Frame -> its tool mask from `folder`/NNNN.png (the frame's index, 4 digits; tool =
+    label > 0), the EndoVis'15 layout (`masks/` beside `video.avi`). A missing or unreadable
+    mask raises TrackError naming the file (the frame's status; the run goes on)."""
+    root = Path(folder)
+    if not root.is_dir():
+        raise TrackError(f"{root}: no masks folder")
+
+    def read(frame: StereoFrame) -> np.ndarray:
+        path = root / f"{frame.index:04d}.png"
+        mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if mask is None:
+            raise TrackError(f"{path}: no readable mask for frame {frame.index}")
+        return mask > 0
+    return read
 
 
 # -- overlay ---------------------------------------------------------------------------------
