@@ -166,6 +166,28 @@ def test_evaluate_scores_iou_and_the_tips_from_the_masks(tmp_path, capsys):
     assert "tips" not in data and set(data["dead_relu_channels"]) >= {"down.0.1"}
 
 
+def test_evaluate_finds_a_truth_that_is_not_time_aligned_with_its_video(tmp_path, capsys):
+    """--truth-offsets: masks/NNNN.png drawn on frame NNNN + 2 (what dataset2's truth looks
+    like, README "Run it on your own video"); a segmenter that sees frame t matches the truth
+    of frame t - 2 best."""
+    root = _video_set(tmp_path / "shifted", frames=8)
+    for k in range(8):  # each mask replaced by the label of two frames later
+        cv2.imwrite(str(root / "masks" / f"{k:04d}.png"), _frame(k + 2)[1])
+
+    class DarkPixels:  # the tool is what is dark in the frame itself
+        def predict(self, bgr):
+            return bgr.max(axis=2) < 75
+
+    r = evaluate_folder(DarkPixels(), root, tips=False, truth_offsets=3)
+    assert set(r["truth_offsets"]) == set(range(-3, 4)) and r["best_truth_offset"] == -2
+    assert r["truth_offsets"][-2] > r["truth_offsets"][0] + 0.1
+    assert "truth_offsets" not in evaluate_folder(DarkPixels(), root, tips=False)
+    assert main(["evaluate", "segmentation", "--data", str(root), "--no-tips",
+                 "--truth-offsets", "2"]) == 0
+    assert "best at k = -2" in capsys.readouterr().out
+    assert main(["evaluate", "segmentation", "--data", str(root), "--truth-offsets", "-1"]) == 2
+
+
 def test_closed_jaws_are_one_tip():
     assert merge_close_tips([(10, 10), (14, 10), (60, 10)], 20) == [(12.0, 10.0), (60.0, 10.0)]
     assert merge_close_tips([(10, 10), (40, 10)], 20) == [(10.0, 10.0), (40.0, 10.0)]

@@ -204,6 +204,28 @@ def test_score_track_matches_frames_to_clicks(tmp_path):
     assert (s["tp"], s["fp"], s["fn"]) == (1, 1, 2)
     assert s["frames_scored"] == 2 and s["frames_without_clicks"] == 1
     assert s["frames_with_a_correct_tip"] == 0.5
+    # --truth-shift -1: frame k against the clicks of frame k - 1 (frame 1's tip at 100, 130
+    # is 30 px off frame 0's click; frame 2 has frame 1's clicks and no tip)
+    s = track_eval.score_track(run, clicks, 720, shift=-1)
+    assert s["truth_shift"] == -1 and s["frames_scored"] == 2 and s["frames_without_clicks"] == 1
+    assert (s["tp"], s["fp"], s["fn"]) == (0, 1, 3)
+    named = {"frames": [{"index": 0, "source": "a.png", "instruments": []}]}
+    with pytest.raises(ValueError, match="needs video frames"):
+        track_eval.score_track(named, clicks, 720, shift=1)
+
+
+def test_offset_ious_find_a_truth_drawn_on_frames_two_steps_ahead():
+    """A bar moving 3 px a frame; the 'truth' of frame t is the bar of frame t + 2: the
+    prediction of frame t matches the truth of frame t - 2 best."""
+    from endo_drake.analysis.segmentation_eval import offset_ious
+    frames = np.zeros((20, 40, 80), bool)
+    for t in range(20):
+        frames[t, 10:30, 3 * t: 3 * t + 12] = True
+    predicted, truth = frames[:18], frames[2:]
+    by_offset = offset_ious(predicted, truth, 3)
+    assert set(by_offset) == set(range(-3, 4))
+    assert max(by_offset, key=by_offset.get) == -2 and by_offset[-2] == 1.0
+    assert by_offset[0] < 0.7
 
 
 # -- real sets ---------------------------------------------------------------------------------

@@ -64,15 +64,33 @@ def tips_file_of(pairs: list[Pair]) -> Path | None:
     return candidate if candidate.is_file() else None
 
 
+def offset_ious(predicted: np.ndarray, truth: np.ndarray, max_offset: int
+                ) -> dict[int, float | None]:
+    """Pooled IoU of the predicted masks of frame t with the true masks of frame t + k, for
+    each k in -max_offset..max_offset (predicted, truth: (N, H, W) bool, one per frame in
+    order). A truth that is not time-aligned with its video (masks drawn on, or exported
+    from, frames a few steps off) peaks at k != 0: a segmenter sees only frame t."""
+    n = len(predicted)
+    out: dict[int, float | None] = {}
+    for k in range(-max_offset, max_offset + 1):
+        a, b = slice(max(0, -k), min(n, n - k)), slice(max(0, k), min(n, n + k))
+        inter = int((predicted[a] & truth[b]).sum())
+        union = int((predicted[a] | truth[b]).sum())
+        out[k] = inter / union if union else None
+    return out
+
+
 def evaluate_folder(segmenter: Segmenter, folder: str | Path | list[Pair],
                     tips: str | Path | bool | None = True, size: int = 256,
-                    progress: bool = False) -> dict:
+                    progress: bool = False, truth_offsets: int = 0) -> dict:
     """Tool IoU (mean over frames, pooled over pixels, per frame) of a set (a folder or video
     of any `datasets.find_pairs` layout, or its pairs) at full frame; and, where the set has
     tips (`tips`: a tips file, True: the set's own tips.json if any, False: none), the tips the
     localizer gets at `size` px from the predicted masks and from the true ones, scored within
     20 px at 720 px of width (`TIP_TOLERANCE_PX_AT_720`, scaled with the width) with closed
-    jaws (tips closer than that) as one tip, on the frames the tips file names."""
+    jaws (tips closer than that) as one tip, on the frames the tips file names.
+    `truth_offsets` > 0, for a video's consecutive frames: `offset_ious` of the masks (at a
+    quarter of the frame's size) as `truth_offsets`, and the best offset."""
     from endo_drake.vision.metrics import evaluate_frames
     from endo_drake.vision.pipeline import localize_frame
     pairs = folder if isinstance(folder, list) else find_pairs(folder)
@@ -80,9 +98,18 @@ def evaluate_folder(segmenter: Segmenter, folder: str | Path | list[Pair],
     truth_tips = read_tips(tips_path) if tips_path else None
     rows, inter, union = [], 0, 0
     scored: dict[str, list] = {"predicted_masks": [], "true_masks": []}
+    frames = [p.frame for p in pairs]
+    consecutive = bool(frames) and None not in frames and \
+        frames == list(range(frames[0], frames[0] + len(frames)))
+    small: dict[str, list[np.ndarray]] = {"predicted": [], "truth": []}
     for k, (pair, image, mask) in enumerate(iter_pairs(pairs)):
         truth = mask > 0
         pred = segmenter.predict(image)
+        if truth_offsets > 0 and consecutive:
+            quarter = (max(1, image.shape[1] // 4), max(1, image.shape[0] // 4))
+            for key, m in (("predicted", pred), ("truth", truth)):
+                small[key].append(cv2.resize(m.astype(np.uint8), quarter,
+                                             interpolation=cv2.INTER_NEAREST) > 0)
         i, u = int((pred & truth).sum()), int((pred | truth).sum())
         inter, union = inter + i, union + u
         row = {"frame": pair.label, "iou": None if u == 0 else i / u,
@@ -111,6 +138,12 @@ def evaluate_folder(segmenter: Segmenter, folder: str | Path | list[Pair],
               "pooled_iou": inter / union if union else None,
               "empty_frames_with_false_positives": sum(r["predicted_pixels"] > 0 for r in empty),
               "empty_frames": len(empty)}
+    if small["predicted"]:
+        by_offset = offset_ious(np.array(small["predicted"]), np.array(small["truth"]),
+                                truth_offsets)
+        result["truth_offsets"] = by_offset
+        valid = {k: v for k, v in by_offset.items() if v is not None}
+        result["best_truth_offset"] = max(valid, key=valid.get) if valid else None
     if truth_tips is not None:
         fraction = TIP_TOLERANCE_PX_AT_720 / 720.0
         result["tips_file"] = str(tips_path)

@@ -40,17 +40,25 @@ def frame_key(record: dict, names: set[str]) -> str | None:
     return next((c for c in candidates if c in names), None)
 
 
-def score_track(track: dict | str | Path, truth: str | Path, width: int) -> dict:
+def score_track(track: dict | str | Path, truth: str | Path, width: int,
+                shift: int = 0) -> dict:
     """Tips of a `track` run (its tips.json, or the dict) against a tips file, on the frames
     the file names: precision, recall, frames with a correct tip, side accuracy (within
     TIP_TOLERANCE_PX_AT_720 scaled to `width`, closed jaws one tip on both sides), and the
-    per-frame errors (px) of the matched tips."""
+    per-frame errors (px) of the matched tips. `shift` (a diagnostic for video whose truth is
+    not time-aligned with it, `evaluate segmentation --truth-offsets`): frame k is scored
+    against the clicks of frame k + shift."""
     if not isinstance(track, dict):
         track = json.loads(Path(track).read_text())
     clicks = read_tips(truth)
     radius = TIP_TOLERANCE_PX_AT_720 * width / 720.0
     frames, scored, missing = [], [], 0
     for record in track["frames"]:
+        if shift:
+            if ":" not in str(record["source"]):
+                raise ValueError(f"{record['source']}: a shift of the truth needs video "
+                                 "frames (numbered), not named images")
+            record = {**record, "index": int(record["index"]) + shift}
         key = frame_key(record, set(clicks))
         if key is None:
             missing += 1
@@ -63,15 +71,17 @@ def score_track(track: dict | str | Path, truth: str | Path, width: int) -> dict
         scored.append(key)
     counts = evaluate_frames(frames, "distance", TIP_TOLERANCE_PX_AT_720 / 720.0)
     return {**counts.summary(), "frames_scored": len(scored),
-            "frames_without_clicks": missing, "tolerance_px": radius}
+            "frames_without_clicks": missing, "tolerance_px": radius, "truth_shift": shift}
 
 
 def evaluate_video(video: str | Path, weights: str | Path | None, out: str | Path,
                    tips: str | Path | None = None, overlay: bool = True,
-                   progress: bool = True, true_masks: bool = False) -> dict:
+                   progress: bool = True, true_masks: bool = False,
+                   truth_shift: int = 0) -> dict:
     """Track a video (`run_track`) into `out` and score it against its tips file (default:
     tips.json beside the video). `true_masks`: the video's own masks (masks/NNNN.png beside
-    it) in place of the segmenter (`Tracker(masks=)`): the localizer's share of the error."""
+    it) in place of the segmenter (`Tracker(masks=)`): the localizer's share of the error.
+    `truth_shift`: score_track's `shift` (a diagnostic)."""
     from endo_drake.vision import track
     from endo_drake.vision.segmentation import Segmenter
     video = Path(video)
@@ -88,7 +98,7 @@ def evaluate_video(video: str | Path, weights: str | Path | None, out: str | Pat
                                       true_masks else str(weights)})
     if progress:
         print(file=sys.stderr)
-    score = score_track(Path(out) / "tips.json", tips, width)
+    score = score_track(Path(out) / "tips.json", tips, width, truth_shift)
     return {"video": str(video), "weights": "true masks" if true_masks else str(weights),
             "tips": score,
             "timings_ms": summary["timings_ms"], "frames": summary["frames"]}

@@ -109,6 +109,8 @@ def _cmd_evaluate_segmentation(args: argparse.Namespace) -> int:
     if args.tips and len(args.data) != 1:
         raise ValueError("--tips goes with one --data (each set of several has its own "
                          "tips.json)")
+    if args.truth_offsets < 0:
+        raise ValueError(f"--truth-offsets must be >= 0, got {args.truth_offsets}")
     from endo_drake.vision.unet import ReluActivity
     seg = Segmenter.load(args.weights)
     pairs = find_sets(args.data)
@@ -120,7 +122,8 @@ def _cmd_evaluate_segmentation(args: argparse.Namespace) -> int:
         for source in dict.fromkeys(p.source for p in pairs):
             results[source] = evaluate_folder(
                 seg, [p for p in pairs if p.source == source],
-                tips=False if args.no_tips else (args.tips or True), progress=True)
+                tips=False if args.no_tips else (args.tips or True), progress=True,
+                truth_offsets=args.truth_offsets)
     summary = ({"weights": str(args.weights or "shipped"), "sets": results}
                if len(results) > 1 else {"weights": str(args.weights or "shipped"),
                                          **next(iter(results.values()))})
@@ -138,6 +141,12 @@ def _cmd_evaluate_segmentation(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps(summary, indent=1) + "\n")
     print(format_table(results))
     for name, r in results.items():
+        if "truth_offsets" in r:
+            best = r["best_truth_offset"]
+            line = ", ".join(f"{k:+d}: {v:.3f}" for k, v in r["truth_offsets"].items()
+                             if v is not None)
+            print(f"{name}: pooled IoU of frame t's prediction with the truth of frame t+k "
+                  f"({line}); best at k = {best:+d}")
         if r["mean_iou"] is not None:
             print(f"{name}: {r['frames']} frames: mean tool IoU {r['mean_iou']:.3f}, pooled "
                   f"{r['pooled_iou']:.3f}")
@@ -159,8 +168,9 @@ def _cmd_evaluate_track(args: argparse.Namespace) -> int:
         name = path.name if path.is_dir() else f"{path.parent.name}_{path.stem}"
         folder = out / name if len(args.data) > 1 else out
         if (path / "annotations.json").is_file():
-            if args.true_masks:
-                raise ValueError(f"{path}: the dVRK pairs have no masks for --true-masks")
+            if args.true_masks or args.truth_shift:
+                raise ValueError(f"{path}: --true-masks and --truth-shift are for videos "
+                                 "with masks/ and tips.json, not the dVRK pairs")
             r = track_eval.evaluate_dvrk(path, args.weights, folder, overlay=args.overlay)
             print(f"{path}: {r['correct']}/{r['pairs']} left tips within "
                   f"{r['correct_within_px']:.1f} px (median error {r['median_error_px']:.1f} "
@@ -171,9 +181,12 @@ def _cmd_evaluate_track(args: argparse.Namespace) -> int:
         else:
             video = path / "video.avi" if path.is_dir() else path
             r = track_eval.evaluate_video(video, args.weights, folder, tips=args.tips,
-                                          overlay=args.overlay, true_masks=args.true_masks)
+                                          overlay=args.overlay, true_masks=args.true_masks,
+                                          truth_shift=args.truth_shift)
             t = r["tips"]
-            print(f"{video}: {r['frames']} frames: tips precision {t['precision']:.3f}, "
+            shifted = f" against the clicks of frame t{args.truth_shift:+d}" \
+                if args.truth_shift else ""
+            print(f"{video}: {r['frames']} frames{shifted}: tips precision {t['precision']:.3f}, "
                   f"recall {t['recall']:.3f}, frames with a correct tip "
                   f"{t['frames_with_a_correct_tip']:.3f}, sides {t['side_accuracy']:.3f} "
                   f"(within {t['tolerance_px']:.0f} px); {r['timings_ms']['total']['median']}"
@@ -305,6 +318,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     es.add_argument("--dead-channels", action="store_true",
                     help="also list the ReLU channels that never fire on these frames "
                          "(unet.dead_relu_channels)")
+    es.add_argument("--truth-offsets", type=int, default=0, metavar="N",
+                    help="for videos: the pooled IoU of each frame's prediction with the true "
+                         "masks of the frames up to N before and after it, to see whether the "
+                         "truth is time-aligned with the video (best at offset 0)")
     es.add_argument("--json", default=None)
     es.set_defaults(func=_cmd_evaluate_segmentation)
     et = ev_sub.add_parser(
@@ -322,6 +339,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="the video's own masks (masks/NNNN.png beside it, tool = label > 0) "
                          "in place of the segmenter: what the localizer, stereo and EKF make "
                          "of perfect masks (the lost-jaws rule off)")
+    et.add_argument("--truth-shift", type=int, default=0, metavar="K",
+                    help="a diagnostic: score frame t against the clicks of frame t+K, for "
+                         "truth that is not time-aligned with its video (see `evaluate "
+                         "segmentation --truth-offsets`); the figures that count use 0")
     add_out(et, "evaluate_track")
     et.add_argument("--json", default=None, help="write the scores and per-pair rows here")
     et.set_defaults(func=_cmd_evaluate_track)
