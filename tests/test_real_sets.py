@@ -188,6 +188,33 @@ def test_evaluate_finds_a_truth_that_is_not_time_aligned_with_its_video(tmp_path
     assert main(["evaluate", "segmentation", "--data", str(root), "--truth-offsets", "-1"]) == 2
 
 
+def test_truth_check_tells_a_missed_click_on_tissue_from_one_on_the_tool(tmp_path):
+    """analysis/truth_check.py: of two clicked jaws, the chain found the one on the tool; the
+    other click lies on the tissue (a jaw the video does not show), in frames 0-2, and on the
+    tool's shaft in frame 3."""
+    from endo_drake.analysis.truth_check import missed_jaw_clicks, unseen_jaw_sheet
+    root = _video_set(tmp_path / "set", frames=4)
+    frames, records = {}, []
+    for k in range(4):
+        tip = (40 + 4 * k, 30 + 2 * k)
+        # frame 3: on the shaft, which runs from (0, 20) to the tip
+        on_shaft = (20, round(20 + (tip[1] - 20) * 20 / tip[0]))
+        other = (tip[0] + 2, tip[1] - 14) if k < 3 else on_shaft
+        frames[f"{k:04d}"] = [{"side": "left", "tips": [list(tip), list(other)]}]
+        records.append({"index": k, "source": f"video.avi:{k}",
+                        "instruments": [{"side": "left", "tips": [list(tip)]}]})
+    (root / "tips.json").write_text(json.dumps({"frames": frames}))
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "tips.json").write_text(json.dumps({"frames": records}))
+    r = missed_jaw_clicks(root, tmp_path / "run" / "tips.json")
+    assert r["left"]["pairs_one_found"] == 4 and r["left"]["missed_on_tissue_like_pixels"] == 3
+    sheet = unseen_jaw_sheet(root, "left", [[0, 1], [2, 3]], tmp_path / "sheet.png",
+                             half_size=(20, 15))
+    assert cv2.imread(str(sheet)).shape[0] > 4 * 30
+    with pytest.raises(ValueError, match="no frames"):
+        unseen_jaw_sheet(root, "left", [[0, 9]], tmp_path / "bad.png")
+
+
 def test_closed_jaws_are_one_tip():
     assert merge_close_tips([(10, 10), (14, 10), (60, 10)], 20) == [(12.0, 10.0), (60.0, 10.0)]
     assert merge_close_tips([(10, 10), (40, 10)], 20) == [(10.0, 10.0), (40.0, 10.0)]
