@@ -274,19 +274,30 @@ def test_track_cli_on_cholecseg8k_frames(tmp_path):
     assert data["frames"] and all(f["status"] in ("ok", "no tips") for f in data["frames"])
 
 
+def _dataset2_snippet(folder: Path, frames: int = 6, masks: tuple[int, ...] = ()) -> Path:
+    """The first frames of dataset2 as a lab's own video would be laid out: video.avi, its
+    clicks in tips.json and the masks of the frames `masks` in masks/."""
+    import shutil
+    cap = cv2.VideoCapture(str(ENDOVIS / "dataset2" / "video.avi"))
+    writer = cv2.VideoWriter(str(folder / "video.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 25,
+                             (720, 576))
+    for _ in range(frames):
+        writer.write(cap.read()[1])
+    writer.release()
+    (folder / "masks").mkdir(exist_ok=True)
+    for k in masks:
+        shutil.copy(ENDOVIS / "dataset2" / "masks" / f"{k:04d}.png", folder / "masks")
+    clicks = json.loads((ENDOVIS / "dataset2" / "tips.json").read_text())
+    (folder / "tips.json").write_text(json.dumps(
+        {"frames": {f"{k:04d}": clicks["frames"][f"{k:04d}"] for k in range(frames)}}))
+    return folder / "video.avi"
+
+
 @pytest.mark.skipif(not (ENDOVIS / "dataset2" / "video.avi").is_file(),
                     reason="../shared/realdata/endovis15-robotic is not here")
 def test_evaluate_track_cli_scores_a_video_against_its_clicks(tmp_path, capsys):
-    """Six frames of dataset2 with their clicks, as a lab's own video would be laid out."""
-    cap = cv2.VideoCapture(str(ENDOVIS / "dataset2" / "video.avi"))
-    writer = cv2.VideoWriter(str(tmp_path / "video.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 25,
-                             (720, 576))
-    for _ in range(6):
-        writer.write(cap.read()[1])
-    writer.release()
-    clicks = json.loads((ENDOVIS / "dataset2" / "tips.json").read_text())
-    (tmp_path / "tips.json").write_text(json.dumps(
-        {"frames": {f"{k:04d}": clicks["frames"][f"{k:04d}"] for k in range(6)}}))
+    """Six frames of dataset2 with their clicks."""
+    _dataset2_snippet(tmp_path)
     out, report = tmp_path / "out", tmp_path / "score.json"
     assert main(["evaluate", "track", "--data", str(tmp_path / "video.avi"), "--weights",
                  "models/unet_endovis15.pt", "--out", str(out), "--json", str(report),
@@ -297,22 +308,12 @@ def test_evaluate_track_cli_scores_a_video_against_its_clicks(tmp_path, capsys):
     assert "tips precision" in capsys.readouterr().out
 
 
+@pytest.mark.skipif(not (ENDOVIS / "dataset2" / "video.avi").is_file(),
+                    reason="../shared/realdata/endovis15-robotic is not here")
 def test_evaluate_track_with_the_true_masks(tmp_path, capsys):
     """--true-masks: the video's own masks in place of the segmenter (the localizer's share
     of the error); a missing mask is that frame's status, the run goes on."""
-    import shutil
-    cap = cv2.VideoCapture(str(ENDOVIS / "dataset2" / "video.avi"))
-    writer = cv2.VideoWriter(str(tmp_path / "video.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 25,
-                             (720, 576))
-    (tmp_path / "masks").mkdir()
-    for k in range(6):
-        writer.write(cap.read()[1])
-        if k != 3:
-            shutil.copy(ENDOVIS / "dataset2" / "masks" / f"{k:04d}.png", tmp_path / "masks")
-    writer.release()
-    clicks = json.loads((ENDOVIS / "dataset2" / "tips.json").read_text())
-    (tmp_path / "tips.json").write_text(json.dumps(
-        {"frames": {f"{k:04d}": clicks["frames"][f"{k:04d}"] for k in range(6)}}))
+    _dataset2_snippet(tmp_path, masks=(0, 1, 2, 4, 5))
     out, report = tmp_path / "out", tmp_path / "score.json"
     assert main(["evaluate", "track", "--data", str(tmp_path / "video.avi"), "--true-masks",
                  "--out", str(out), "--json", str(report), "--no-overlay"]) == 0
