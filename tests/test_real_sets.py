@@ -186,6 +186,22 @@ def test_evaluate_finds_a_truth_that_is_not_time_aligned_with_its_video(tmp_path
                  "--truth-offsets", "2"]) == 0
     assert "best at k = -2" in capsys.readouterr().out
     assert main(["evaluate", "segmentation", "--data", str(root), "--truth-offsets", "-1"]) == 2
+    # a missing mask leaves a gap: no offsets, and it is said
+    (root / "masks" / "0004.png").unlink()
+    r = evaluate_folder(DarkPixels(), root, tips=False, truth_offsets=3)
+    assert "truth_offsets" not in r and "3 -> 5" in r["truth_offsets_skipped"]
+
+
+def test_offset_ious_of_short_and_toolless_clips():
+    from endo_drake.analysis.segmentation_eval import offset_ious
+    masks = np.zeros((4, 6, 6), bool)
+    masks[:, 2:4, 2:4] = True
+    by_offset = offset_ious(masks, masks, 5)  # offsets beyond the clip's length: no frames
+    assert by_offset[0] == 1.0 and by_offset[4] is None and by_offset[-5] is None
+    assert by_offset[3] == 1.0  # one frame against one
+    assert all(v is None for v in offset_ious(masks & False, masks & False, 2).values())
+    with pytest.raises(ValueError, match="4 predicted masks against 3"):
+        offset_ious(masks, masks[:3], 1)
 
 
 def test_truth_check_tells_a_missed_click_on_tissue_from_one_on_the_tool(tmp_path):
@@ -208,9 +224,14 @@ def test_truth_check_tells_a_missed_click_on_tissue_from_one_on_the_tool(tmp_pat
     (tmp_path / "run" / "tips.json").write_text(json.dumps({"frames": records}))
     r = missed_jaw_clicks(root, tmp_path / "run" / "tips.json")
     assert r["left"]["pairs_one_found"] == 4 and r["left"]["missed_on_tissue_like_pixels"] == 3
-    sheet = unseen_jaw_sheet(root, "left", [[0, 1], [2, 3]], tmp_path / "sheet.png",
-                             half_size=(20, 15))
-    assert cv2.imread(str(sheet)).shape[0] > 4 * 30
+    assert r["left"]["a_star_missed_median"] > r["left"]["a_star_found_median"] + 10
+    sheet = cv2.imread(str(unseen_jaw_sheet(root, "left", [[0, 1], [2, 3]],
+                                            tmp_path / "sheet.png", half_size=(20, 15))))
+    # a title of 30 px, two rows of frames of 2 x 30 px of crop at zoom 2 and 4 px of gap
+    assert sheet.shape[:2] == (30 + 2 * (2 * 2 * 30 + 4), 2 * (2 * 40 + 4))
+    green = (sheet[..., 1] > 200) & (sheet[..., 0] < 80) & (sheet[..., 2] < 80)
+    # frame 0's tile: no click drawn on the video above, its clicks below
+    assert not green[30: 30 + 60, :84].any() and green[30 + 60: 30 + 120, :84].any()
     with pytest.raises(ValueError, match="no frames"):
         unseen_jaw_sheet(root, "left", [[0, 9]], tmp_path / "bad.png")
 

@@ -136,6 +136,12 @@ def test_pinholes_in_a_shaft_do_not_break_tools_meeting_tip_to_tip(seed):
         assert right == found, (specks, res.instruments)
 
 
+def test_pinhole_parameter_is_checked():
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="max_pinhole_specks"):
+            LocalizerParams(max_pinhole_specks=bad)
+
+
 def test_a_pocket_of_a_ragged_edge_is_not_a_pinhole():
     """A hole that touches the outside at a corner is a notch of the mask's ragged edge, not
     a glint: not filled (noise that closes the crotch between open jaws must not shorten

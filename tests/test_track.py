@@ -330,6 +330,18 @@ def test_evaluate_track_with_the_true_masks(tmp_path, capsys):
     assert "--weights has no use" in capsys.readouterr().err
     with pytest.raises(track.TrackError, match="interleaved"):
         track.Tracker(ColourSegmenter(), rectifier=object(), masks=lambda f: None)
+    with pytest.raises(track.TrackError, match="calibration"):
+        track.Tracker(ColourSegmenter(), calibration=object(), masks=lambda f: None)
+    # a folder without masks of frame numbers is refused before the run, a mask of another
+    # size names its file and frame
+    (tmp_path / "nomasks").mkdir()
+    with pytest.raises(track.TrackError, match="no masks named by frame number"):
+        track.mask_folder(tmp_path / "nomasks")
+    cv2.imwrite(str(tmp_path / "nomasks" / "0000.png"), np.zeros((10, 12), np.uint8))
+    read = track.mask_folder(tmp_path / "nomasks")
+    frame = track.StereoFrame(0, "v.avi:0", np.zeros((20, 30, 3), np.uint8), None)
+    with pytest.raises(track.TrackError, match=r"0000.png: mask 12x10 for frame 0 of 30x20"):
+        read(frame)
 
 
 @pytest.mark.skipif(not (DVRK / "annotations.json").is_file(),

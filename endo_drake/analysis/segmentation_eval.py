@@ -10,6 +10,7 @@ blue, prediction green, both cyan), and the inference time of the compact and pa
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import sys
 import time
@@ -71,11 +72,16 @@ def offset_ious(predicted: np.ndarray, truth: np.ndarray, max_offset: int
     order). A truth that is not time-aligned with its video (masks drawn on, or exported
     from, frames a few steps off) peaks at k != 0: a segmenter sees only frame t."""
     n = len(predicted)
+    if len(truth) != n:
+        raise ValueError(f"{n} predicted masks against {len(truth)} true ones")
     out: dict[int, float | None] = {}
     for k in range(-max_offset, max_offset + 1):
-        a, b = slice(max(0, -k), min(n, n - k)), slice(max(0, k), min(n, n + k))
-        inter = int((predicted[a] & truth[b]).sum())
-        union = int((predicted[a] | truth[b]).sum())
+        lo, hi = max(0, -k), min(n, n - k)  # frames t with t + k among the frames too
+        if hi <= lo:
+            out[k] = None
+            continue
+        p, t = predicted[lo:hi], truth[lo + k: hi + k]
+        inter, union = int((p & t).sum()), int((p | t).sum())
         out[k] = inter / union if union else None
     return out
 
@@ -138,6 +144,11 @@ def evaluate_folder(segmenter: Segmenter, folder: str | Path | list[Pair],
               "pooled_iou": inter / union if union else None,
               "empty_frames_with_false_positives": sum(r["predicted_pixels"] > 0 for r in empty),
               "empty_frames": len(empty)}
+    if truth_offsets > 0 and not consecutive:
+        gap = next((f"{a} -> {b}" for a, b in itertools.pairwise(frames)
+                    if None not in (a, b) and b != a + 1), "frames without numbers")
+        result["truth_offsets_skipped"] = (f"not consecutive video frames ({gap}): no "
+                                           "offsets")
     if small["predicted"]:
         by_offset = offset_ious(np.array(small["predicted"]), np.array(small["truth"]),
                                 truth_offsets)

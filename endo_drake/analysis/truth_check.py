@@ -3,10 +3,11 @@
 
 - `missed_jaw_clicks`: where the chain found one jaw of a clicked open pair and missed the
   other, is the missed click on a pixel that looks like the tissue or like the tool? Each is
-  told by its CIELAB a* (red-green; 5x5 blurred) against the frame's medians of the true
-  mask's pixels (tool) and the rest (tissue): nearer the tissue's, the click lies where the
-  video shows tissue (a jaw hidden behind the tissue, or one the truth has and the video does
-  not), which no method that reads the image can find.
+  told by its CIELAB a* (red-green, -128..127; 5x5 blurred) against the frame's medians of
+  the true mask's pixels (tool) and the rest (tissue): nearer the tissue's, the click lies
+  where the video shows tissue (a jaw hidden behind the tissue, or one the truth has and the
+  video does not), which no method that reads the image can find. "Found" is as the scoring
+  has it: a tip of the run within the tolerance, of either instrument.
 - `unseen_jaw_sheet`: the video beside its true mask and clicks, crops round one instrument's
   clicks over a few frames (the picture of the above).
 
@@ -56,8 +57,14 @@ def missed_jaw_clicks(root: str | Path, track_tips: str | Path) -> dict[str, dic
         mask = cv2.imread(str(root / "masks" / f"{key}.png"), cv2.IMREAD_GRAYSCALE)
         if key not in clicks or record is None or mask is None:
             continue
+        if mask.shape != image.shape[:2]:
+            raise ValueError(f"{root / 'masks' / f'{key}.png'}: mask {mask.shape[1]}x"
+                             f"{mask.shape[0]} for frame {k} of {image.shape[1]}x"
+                             f"{image.shape[0]}")
         radius = TIP_TOLERANCE_PX_AT_720 * image.shape[1] / 720.0
-        a = cv2.cvtColor(cv2.GaussianBlur(image, (5, 5), 0), cv2.COLOR_BGR2LAB)[..., 1]
+        # OpenCV's 8-bit a is a* + 128
+        a = cv2.cvtColor(cv2.GaussianBlur(image, (5, 5), 0),
+                         cv2.COLOR_BGR2LAB)[..., 1].astype(np.float32) - 128.0
         tool = mask > 0
         if not tool.any() or tool.all():
             continue
@@ -111,6 +118,9 @@ def unseen_jaw_sheet(root: str | Path, side: str, rows: list[list[int]], out: st
         for k in row:
             image = frames[k]
             h, w = image.shape[:2]
+            if w < 2 * hw or h < 2 * hh:
+                raise ValueError(f"{root / 'video.avi'}: frames of {w}x{h} are smaller than "
+                                 f"the crops ({2 * hw}x{2 * hh})")
             x0, y0 = min(max(cx - hw, 0), w - 2 * hw), min(max(cy - hh, 0), h - 2 * hh)
             annotated = image.copy()
             mask = cv2.imread(str(root / "masks" / f"{k:04d}.png"), cv2.IMREAD_GRAYSCALE)

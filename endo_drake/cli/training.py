@@ -141,12 +141,15 @@ def _cmd_evaluate_segmentation(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps(summary, indent=1) + "\n")
     print(format_table(results))
     for name, r in results.items():
+        if "truth_offsets_skipped" in r:
+            print(f"{name}: --truth-offsets: {r['truth_offsets_skipped']}")
         if "truth_offsets" in r:
             best = r["best_truth_offset"]
             line = ", ".join(f"{k:+d}: {v:.3f}" for k, v in r["truth_offsets"].items()
                              if v is not None)
             print(f"{name}: pooled IoU of frame t's prediction with the truth of frame t+k "
-                  f"({line}); best at k = {best:+d}")
+                  f"({line or 'no tool in any frame'}); best at k = "
+                  + ("none" if best is None else f"{best:+d}"))
         if r["mean_iou"] is not None:
             print(f"{name}: {r['frames']} frames: mean tool IoU {r['mean_iou']:.3f}, pooled "
                   f"{r['pooled_iou']:.3f}")
@@ -161,6 +164,10 @@ def _cmd_evaluate_track(args: argparse.Namespace) -> int:
         raise ValueError("--tips goes with one --data (each video has its own tips.json)")
     if args.true_masks and args.weights:
         raise ValueError("--true-masks replaces the segmenter: --weights has no use with it")
+    for data in args.data:
+        if (args.true_masks or args.truth_shift) and (Path(data) / "annotations.json").is_file():
+            raise ValueError(f"{data}: --true-masks and --truth-shift are for videos with "
+                             "masks/ and tips.json, not the dVRK pairs")
     out = check_output_folder(args.out)
     rows = {}
     for data in args.data:
@@ -168,9 +175,6 @@ def _cmd_evaluate_track(args: argparse.Namespace) -> int:
         name = path.name if path.is_dir() else f"{path.parent.name}_{path.stem}"
         folder = out / name if len(args.data) > 1 else out
         if (path / "annotations.json").is_file():
-            if args.true_masks or args.truth_shift:
-                raise ValueError(f"{path}: --true-masks and --truth-shift are for videos "
-                                 "with masks/ and tips.json, not the dVRK pairs")
             r = track_eval.evaluate_dvrk(path, args.weights, folder, overlay=args.overlay)
             print(f"{path}: {r['correct']}/{r['pairs']} left tips within "
                   f"{r['correct_within_px']:.1f} px (median error {r['median_error_px']:.1f} "

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import heapq
+import math
 
 import cv2
 import numpy as np
@@ -174,6 +175,9 @@ class LocalizerParams:
     max_jaw_tip_gap_half_widths: float = 2.5
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.max_pinhole_specks) and self.max_pinhole_specks >= 0.0):
+            raise ValueError(f"LocalizerParams.max_pinhole_specks must be finite and >= 0, "
+                             f"got {self.max_pinhole_specks}")
         if not self.entering_gap_half_widths >= 0.0:
             raise ValueError(f"LocalizerParams.entering_gap_half_widths must be >= 0, got "
                              f"{self.entering_gap_half_widths}")

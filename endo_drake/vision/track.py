@@ -280,8 +280,9 @@ class Tracker:
                  masks: Callable[[StereoFrame], np.ndarray] | None = None) -> None:
         if not (math.isfinite(fps) and fps > 0):
             raise TrackError(f"--fps must be > 0, got {fps}")
-        if masks is not None and rectifier is not None:
-            raise TrackError("true masks need rectified views, not interleaved grabs")
+        if masks is not None and (rectifier is not None or calibration is not None):
+            raise TrackError("true masks need views that are rectified already (the masks' "
+                             "pixels), not interleaved grabs or a --calibration")
         self.fps, self.intrinsics = float(fps), intrinsics
         self.calibration, self.rectifier, self.masks = calibration, rectifier, masks
         self.f2m = FrameToMeasurement(segmenter, None, intrinsics, rectifier,
@@ -344,8 +345,9 @@ class Tracker:
             else:
                 mask = np.asarray(self.masks(frame), bool)
                 if mask.shape != view.shape[:2]:
-                    raise TrackError(f"mask {mask.shape[1]}x{mask.shape[0]} for a frame of "
-                                     f"{view.shape[1]}x{view.shape[0]}")
+                    raise TrackError(f"frame {frame.index}: mask {mask.shape[1]}x"
+                                     f"{mask.shape[0]} for a frame of {view.shape[1]}x"
+                                     f"{view.shape[0]}")
                 square = self.f2m.square_of_mask(view, mask)
             t1 = time.perf_counter()
             result = self.f2m.localize(views, square)
@@ -394,12 +396,18 @@ def mask_folder(folder: str | Path) -> Callable[[StereoFrame], np.ndarray]:
     root = Path(folder)
     if not root.is_dir():
         raise TrackError(f"{root}: no masks folder")
+    if not any(p.stem.isdigit() for p in root.glob("*.png")):
+        raise TrackError(f"{root}: no masks named by frame number (NNNN.png)")
 
     def read(frame: StereoFrame) -> np.ndarray:
         path = root / f"{frame.index:04d}.png"
         mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         if mask is None:
             raise TrackError(f"{path}: no readable mask for frame {frame.index}")
+        h, w = np.shape(frame.left)[:2]
+        if mask.shape != (h, w):
+            raise TrackError(f"{path}: mask {mask.shape[1]}x{mask.shape[0]} for frame "
+                             f"{frame.index} of {w}x{h}")
         return mask > 0
     return read
 
