@@ -197,7 +197,8 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
                 stereo_consistency=scenario.camera.stereo_consistency or None,
                 stereo_shrink=scenario.camera.stereo_shrink_window,
                 localizer_params=LocalizerParams(
-                    entering_tips=scenario.camera.entering_tips))
+                    entering_tips=scenario.camera.entering_tips),
+                stereo_min_score=scenario.camera.stereo_min_score)
         model_for_masks = pipeline or segment
         prefetcher = None
         if prefetch and scenario.measurement.delay_s > 0.0:

@@ -143,6 +143,9 @@ class CameraConfig:
     # their rim (the silhouette) are more than this fraction apart (stereo.match_disparity's
     # consistency, on the loop's fast path; ours); 0: no check, as the paper.
     stereo_consistency: float = _field(0.0, ge=0.0, le=1.0)
+    # A tip's disparity is refused ("no clear match") when the NCC peak is below this
+    # (stereo.match_disparity's min_score, on the loop's fast path).
+    stereo_min_score: float = _field(0.5, ge=-1.0, le=1.0)
     # A masked stereo window the tool fills too little of shrinks about the tip before the
     # whole window is matched (stereo.match_disparity's shrink, on the loop's fast path; ours).
     stereo_shrink_window: bool = False

@@ -55,6 +55,11 @@ def test_controller_ports_are_fixed():
     for controller, flag in ((true_masks, False), (entering, True)):
         pipeline = controller.GetSubsystemByName("localizer").pipeline
         assert pipeline.localizer_params.entering_tips is flag
+    # and camera.stereo_min_score its stereo
+    strict = MakeController(load_scenario("default", overrides={"camera.stereo_min_score": 0.7}),
+                            segment=TrueMasks())
+    for controller, score in ((true_masks, 0.5), (strict, 0.7)):
+        assert controller.GetSubsystemByName("localizer").pipeline.stereo_min_score == score
     oracle = MakeController(scenario, oracle="oracle-2d")
     assert _ports(oracle, "in") == {k: v for k, v in CONTROLLER_INPUTS.items()
                                     if k not in ("left_image", "right_image", "image_time",

@@ -125,6 +125,23 @@ def test_tips_disparity_and_3d_of_a_rectified_pair():
     assert mono.tips and all(t.disparity is None for t in mono.tips)
 
 
+def test_a_match_below_the_minimum_score_is_refused():
+    """camera.stereo_min_score: the same pair, its right view's texture noised so that the
+    matches score about 0.8, gives disparities at the default 0.5 and none at 0.95."""
+    left, right, content, _, _ = tool_scene()
+    rng = np.random.default_rng(0)
+    noisy = np.clip(right.astype(int) + rng.normal(0, 40, right.shape), 0, 255).astype(np.uint8)
+    scores = {}
+    for min_score in (0.5, 0.95):
+        f2m = FrameToMeasurement(RedlessSegmenter(), content, StereoIntrinsics(
+            F, F, (W - 1) / 2, (H - 1) / 2, BASELINE), window=32, stereo_min_score=min_score)
+        scores[min_score] = [t.disparity for t in f2m.pair(left, noisy).tips]
+    assert all(d.ok and abs(d.value - DISPARITY) < 0.5 and d.score < 0.95 for d in scores[0.5])
+    assert all(not d.ok and d.reason == "no clear match" for d in scores[0.95])
+    with pytest.raises(ValueError, match="stereo_min_score"):
+        FrameToMeasurement(RedlessSegmenter(), content, stereo_min_score=1.5)
+
+
 def test_interleaved_frame_gives_the_pairs_measurement():
     left, right, content, _, _ = tool_scene()
     rect = InterleavedRectifier(None, (W, H), H // 2)

@@ -19,6 +19,7 @@ camera:                       # Image1 S D3-LINK -> Epiphan DVI2PCIe Duo framegr
                               # matches differ by more than this fraction (ours); 0: off
   stereo_shrink_window: false # true: a masked window the tool fills too little of shrinks
                               # about the tip (ours); false: the whole window (paper)
+  stereo_min_score: 0.5       # an NCC peak below this is "no clear match": no disparity
   entering_tips: false        # true: a tool mask's part that only enters the view (a jaw's
                               # end inside the rim) gets a tip (ours); false: none (paper)
 

@@ -176,7 +176,8 @@ class FrameToMeasurement:
         depth_range_m: (near, far) depths searched by stereo when no range is given.
         extend_jaws: look beyond each tip for jaws the segmenter lost (vision.jaws) in the
             full-resolution left view.
-        stereo_consistency, stereo_shrink: stereo.match_disparity's consistency and shrink.
+        stereo_consistency, stereo_shrink, stereo_min_score: stereo.match_disparity's
+            consistency, shrink and min_score.
         localizer_params: the localizer's thresholds and opt-in rules (tooltips.LocalizerParams).
     """
 
@@ -186,7 +187,8 @@ class FrameToMeasurement:
                  window: int = 64, depth_range_m: tuple[float, float] = (0.01, 0.5),
                  max_instruments: int = 2, max_tips: int = 2, extend_jaws: bool = True,
                  stereo_consistency: float | None = None, stereo_shrink: bool = False,
-                 localizer_params: LocalizerParams = DEFAULT_PARAMS) -> None:
+                 localizer_params: LocalizerParams = DEFAULT_PARAMS,
+                 stereo_min_score: float = 0.5) -> None:
         near, far = depth_range_m
         if not 0.0 < near < far:
             raise ValueError(f"depth_range_m must be 0 < near < far, got {depth_range_m}")
@@ -197,6 +199,10 @@ class FrameToMeasurement:
         self.extend_jaws = extend_jaws
         # stereo.match_disparity's consistency and shrink
         self.stereo_consistency, self.stereo_shrink = stereo_consistency, stereo_shrink
+        if not -1.0 <= stereo_min_score <= 1.0:
+            raise ValueError(f"stereo_min_score must be an NCC value in [-1, 1], got "
+                             f"{stereo_min_score}")
+        self.stereo_min_score = float(stereo_min_score)
         self.localizer_params = localizer_params
         self.find_content = content is None
         self._shape: tuple[int, int] | None = None
@@ -409,6 +415,7 @@ class FrameToMeasurement:
         right = views.window(1, x0, y0, x1, y1)
         return match_disparity(left, right, (xy[0] - x0, xy[1] - y0), self.window_px,
                                max_disparity=d_max, min_disparity=d_min,
+                               min_score=self.stereo_min_score,
                                mask=square.window(x0, y0, x1, y1),
                                consistency=self.stereo_consistency,
                                shrink=self.stereo_shrink)
