@@ -323,6 +323,9 @@ def test_evaluate_track_with_the_true_masks(tmp_path, capsys):
     assert row["tips"]["precision"] >= 0.9 and row["tips"]["frames_with_a_correct_tip"] >= 4 / 6
     frames = json.loads((out / "tips.json").read_text())["frames"]
     assert "0003.png" in frames[3]["status"] and frames[3]["instruments"] == []
+    assert [f["index"] for f in row["failed_frames"]] == [3]
+    assert "1 of 6 frames failed, scored as without tips (the first: frame 3" in \
+        capsys.readouterr().out
     assert all(f["status"] == "ok" for k, f in enumerate(frames) if k != 3)
     capsys.readouterr()
     assert main(["evaluate", "track", "--data", str(tmp_path / "video.avi"), "--true-masks",

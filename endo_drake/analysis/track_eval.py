@@ -100,7 +100,7 @@ def evaluate_video(video: str | Path, weights: str | Path | None, out: str | Pat
         print(file=sys.stderr)
     score = score_track(Path(out) / "tips.json", tips, width, truth_shift)
     return {"video": str(video), "weights": "true masks" if true_masks else str(weights),
-            "tips": score,
+            "tips": score, "failed_frames": summary["failed_frames"],
             "timings_ms": summary["timings_ms"], "frames": summary["frames"]}
 
 

@@ -195,6 +195,11 @@ def _cmd_evaluate_track(args: argparse.Namespace) -> int:
                   f"{t['frames_with_a_correct_tip']:.3f}, sides {t['side_accuracy']:.3f} "
                   f"(within {t['tolerance_px']:.0f} px); {r['timings_ms']['total']['median']}"
                   f" ms a frame (median)")
+            if r["failed_frames"]:
+                first = r["failed_frames"][0]
+                print(f"{video}: {len(r['failed_frames'])} of {r['frames']} frames failed, "
+                      f"scored as without tips (the first: frame {first['index']}, "
+                      f"{first['status']})")
         rows[str(path)] = r
     if args.json:
         weights = "true masks" if args.true_masks else str(args.weights or "shipped")
