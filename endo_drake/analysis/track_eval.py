@@ -92,16 +92,16 @@ def evaluate_video(video: str | Path, weights: str | Path | None, out: str | Pat
     source = track.open_frames(str(video))
     width = track.first_frame(source).shape[1]
     tracker = track.Tracker(Segmenter.load(weights), fps=source.fps or 25.0, masks=masks)
+    label = "true masks" if true_masks else str(weights)
     summary = track.run_track(source, tracker, out, overlay=overlay,
                               progress=_progress(video.parent.name) if progress else None,
-                              inputs={"left": str(video), "weights": "true masks" if
-                                      true_masks else str(weights)})
+                              inputs={"left": str(video), "weights": label})
     if progress:
         print(file=sys.stderr)
     score = score_track(Path(out) / "tips.json", tips, width, truth_shift)
-    return {"video": str(video), "weights": "true masks" if true_masks else str(weights),
-            "tips": score, "failed_frames": summary["failed_frames"],
-            "timings_ms": summary["timings_ms"], "frames": summary["frames"]}
+    return {"video": str(video), "weights": label, "tips": score,
+            "failed_frames": summary["failed_frames"], "timings_ms": summary["timings_ms"],
+            "frames": summary["frames"]}
 
 
 def _progress(label: str):

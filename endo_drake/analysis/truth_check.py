@@ -24,22 +24,9 @@ import cv2
 import numpy as np
 
 from endo_drake.analysis.segmentation_eval import TIP_TOLERANCE_PX_AT_720, merge_close_tips
+from endo_drake.vision.track import open_frames
 
 __all__ = ["missed_jaw_clicks", "unseen_jaw_sheet"]
-
-
-def _frames(video: Path):
-    cap = cv2.VideoCapture(str(video))
-    if not cap.isOpened():
-        raise FileNotFoundError(f"{video}: not a video OpenCV can read")
-    try:
-        while True:
-            ok, image = cap.read()
-            if not ok:
-                return
-            yield image
-    finally:
-        cap.release()
 
 
 def missed_jaw_clicks(root: str | Path, track_tips: str | Path) -> dict[str, dict]:
@@ -52,10 +39,11 @@ def missed_jaw_clicks(root: str | Path, track_tips: str | Path) -> dict[str, dic
     records = {int(r["index"]): r for r in json.loads(Path(track_tips).read_text())["frames"]}
     out: dict[str, dict] = {}
     a_values: dict[str, list[tuple[float, float, bool]]] = {}
-    for k, image in enumerate(_frames(root / "video.avi")):
+    for frame in open_frames(str(root / "video.avi")):
+        k, image = frame.index, frame.left
         key, record = f"{k:04d}", records.get(k)
         mask = cv2.imread(str(root / "masks" / f"{key}.png"), cv2.IMREAD_GRAYSCALE)
-        if key not in clicks or record is None or mask is None:
+        if key not in clicks or record is None or mask is None or image is None:
             continue
         if mask.shape != image.shape[:2]:
             raise ValueError(f"{root / 'masks' / f'{key}.png'}: mask {mask.shape[1]}x"
@@ -102,7 +90,8 @@ def unseen_jaw_sheet(root: str | Path, side: str, rows: list[list[int]], out: st
     root = Path(root)
     clicks = json.loads((root / "tips.json").read_text())["frames"]
     wanted = {k for row in rows for k in row}
-    frames = {k: im for k, im in enumerate(_frames(root / "video.avi")) if k in wanted}
+    frames = {f.index: f.left for f in open_frames(str(root / "video.avi"))
+              if f.index in wanted and f.left is not None}
     missing = sorted(wanted - set(frames))
     if missing:
         raise ValueError(f"{root / 'video.avi'}: no frames {missing}")

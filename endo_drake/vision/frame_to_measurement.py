@@ -294,15 +294,18 @@ class FrameToMeasurement:
         return self._in_content_square(
             self.segmenter.probabilities_square(square_bgr).astype(np.float32), crop, disc)
 
-    def square_of_mask(self, left: np.ndarray, mask: np.ndarray) -> SquareMask:
+    def square_of_mask(self, left: np.ndarray, mask: np.ndarray,
+                       crop: CropTransform | None = None, disc: bool = False) -> SquareMask:
         """A given tool mask of a rectified left view (bool, its size; e.g. the simulator's
         own) as the segmenter's output would be: the segmentation square's share of tool per
         pixel (area-averaged), in the content's square, so that the localization after it is
-        the loop's."""
+        the loop's. `crop`, `disc`: the view's segmentation square as `left_square` gave them
+        (None: found here)."""
         mask = np.asarray(mask)
         if mask.shape != left.shape[:2]:
             raise ValueError(f"mask {mask.shape} for a left view {left.shape[:2]}")
-        _, crop, disc = self.left_square(left)
+        if crop is None:
+            _, crop, disc = self.left_square(left)
         return self._in_content_square(crop.of(mask.astype(np.float32)), crop, disc)
 
     def _in_content_square(self, p: np.ndarray, crop: CropTransform | None,

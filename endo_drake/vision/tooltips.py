@@ -371,7 +371,6 @@ class _Pipeline:
         lut[1:] = small
         # a part of the content's outside is not a hole of the tool
         lut[np.unique(labels[~self.content])] = False
-        lut[0] = False
         holes = lut[labels]
         # a hole that touches the outside at a corner is a notch of the mask's ragged edge,
         # not a glint inside it

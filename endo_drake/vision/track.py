@@ -348,7 +348,7 @@ class Tracker:
                     raise TrackError(f"frame {frame.index}: mask {mask.shape[1]}x"
                                      f"{mask.shape[0]} for a frame of {view.shape[1]}x"
                                      f"{view.shape[0]}")
-                square = self.f2m.square_of_mask(view, mask)
+                square = self.f2m.square_of_mask(view, mask, crop, disc)
             t1 = time.perf_counter()
             result = self.f2m.localize(views, square)
             t2 = time.perf_counter()
