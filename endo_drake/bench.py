@@ -561,14 +561,18 @@ register("baseline_fixture_damping_pinv_cholesky", fixture_damping,
 
 @stage("frame_to_measurement")
 def frame_to_measurement(ctx: BenchContext) -> Timed:
-    """A rendered 1920x540 grab -> the tips' 3D positions (FrameToMeasurement), s/frame."""
+    """A rendered 1920x540 grab -> the tips' 3D positions (FrameToMeasurement, with the
+    default scenario's shaft-width check), s/frame."""
+    from endo_drake.scenario import load_scenario
     from endo_drake.vision.frame_to_measurement import FrameToMeasurement, StereoIntrinsics
     from endo_drake.vision.preprocess import InterleavedRectifier
     from endo_drake.vision.segmentation import Segmenter
     cam = _Camera(ctx.frame_dir)
+    shaft_mm = load_scenario("default").camera.stereo_shaft_diameter_mm
     f2m = FrameToMeasurement(Segmenter.load(device=ctx.device), cam.content,
                              StereoIntrinsics(*cam.intrinsics),
-                             InterleavedRectifier(cam.calibration, (1920, 1080), 270))
+                             InterleavedRectifier(cam.calibration, (1920, 1080), 270),
+                             shaft_diameter_m=shaft_mm / 1000.0 or None)
     return lambda: f2m.interleaved(cam.grab), _check_tips
 
 

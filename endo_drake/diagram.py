@@ -198,7 +198,10 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
                 stereo_shrink=scenario.camera.stereo_shrink_window,
                 localizer_params=LocalizerParams(
                     entering_tips=scenario.camera.entering_tips),
-                stereo_min_score=scenario.camera.stereo_min_score)
+                stereo_min_score=scenario.camera.stereo_min_score,
+                shaft_diameter_m=(scenario.camera.stereo_shaft_diameter_mm / 1000.0
+                                  or None),
+                shaft_tolerance=scenario.camera.stereo_shaft_tolerance)
         model_for_masks = pipeline or segment
         prefetcher = None
         if prefetch and scenario.measurement.delay_s > 0.0:

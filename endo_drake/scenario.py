@@ -146,6 +146,12 @@ class CameraConfig:
     # A tip's disparity is refused ("no clear match") when the NCC peak is below this
     # (stereo.match_disparity's min_score, on the loop's fast path).
     stereo_min_score: float = _field(0.5, ge=-1.0, le=1.0)
+    # > 0: the instruments' shaft diameter (mm; 5: the simulated graspers'); a tip's
+    # disparity more than stereo_shaft_tolerance (a log ratio) from the one the shaft's
+    # apparent width implies is refused (vision.shaft_width, on the loop's fast path; ours);
+    # 0: no check, as the paper.
+    stereo_shaft_diameter_mm: float = _field(5.0, ge=0.0, le=30.0)
+    stereo_shaft_tolerance: float = _field(0.3, gt=0.0, le=3.0)
     # A masked stereo window the tool fills too little of shrinks about the tip before the
     # whole window is matched (stereo.match_disparity's shrink, on the loop's fast path; ours).
     stereo_shrink_window: bool = False
@@ -237,7 +243,10 @@ class EstimationConfig:
     # Velocity decay lambda_s = exp(-dt / this) per step.
     velocity_time_constant_s: float = _field(2.0, gt=0.0)
     pixel_noise_px: float = _field(2.0, gt=0.0)
-    disparity_noise_px: float = _field(2.0, gt=0.0)
+    # px of the scenario camera (scaled to the images measured): 0.5 with the shaft-width
+    # check, which leaves the disparities within about 10 % (README "Tooltip localization
+    # and stereo"); 2.0 before it (EKFNoise's default, the NCC's error with outliers).
+    disparity_noise_px: float = _field(0.5, gt=0.0)
     acceleration_noise_m_s2: float = _field(0.03, gt=0.0)
     position_noise_m_sqrt_s: float = _field(0.0005, gt=0.0)
     maneuver_speed_m_s: float = _field(0.02, gt=0.0)

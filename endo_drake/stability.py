@@ -349,8 +349,12 @@ def step_response(model: AnalysisModel, point: LoopPoint, offset_m=(0.02, 0.0, 0
         if not np.isfinite(e) or e > 0.2 or s[2] <= 0.0:
             diverged = True
             break
-        v = servo.GetOutputPort("tip_velocity_I").Eval(
-            servo.GetMyContextFromRoot(sim.get_context()))
+        try:
+            v = servo.GetOutputPort("tip_velocity_I").Eval(
+                servo.GetMyContextFromRoot(sim.get_context()))
+        except ValueError:  # the estimate (the servo's input) left the view: it diverged
+            diverged = True
+            break
         saturated.append(point.speed_limit_m_s is not None
                          and float(np.linalg.norm(v)) > point.speed_limit_m_s)
     errors_a = np.array(errors)

@@ -60,6 +60,18 @@ def test_controller_ports_are_fixed():
                             segment=TrueMasks())
     for controller, score in ((true_masks, 0.5), (strict, 0.7)):
         assert controller.GetSubsystemByName("localizer").pipeline.stereo_min_score == score
+    # and camera.stereo_shaft_diameter_mm / _tolerance its shaft-width check (default 5 mm,
+    # the simulated graspers'; 0: none)
+    default = true_masks.GetSubsystemByName("localizer").pipeline
+    assert default.shaft_diameter_m == pytest.approx(0.005) and default.shaft_tolerance == 0.3
+    shaft = MakeController(load_scenario("default", overrides={
+        "camera.stereo_shaft_diameter_mm": 8.0, "camera.stereo_shaft_tolerance": 0.4}),
+        segment=TrueMasks())
+    checked = shaft.GetSubsystemByName("localizer").pipeline
+    assert checked.shaft_diameter_m == pytest.approx(0.008) and checked.shaft_tolerance == 0.4
+    off = MakeController(load_scenario("default", overrides={
+        "camera.stereo_shaft_diameter_mm": 0.0}), segment=TrueMasks())
+    assert off.GetSubsystemByName("localizer").pipeline.shaft_diameter_m is None
     oracle = MakeController(scenario, oracle="oracle-2d")
     assert _ports(oracle, "in") == {k: v for k, v in CONTROLLER_INPUTS.items()
                                     if k not in ("left_image", "right_image", "image_time",

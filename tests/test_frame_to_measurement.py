@@ -142,6 +142,27 @@ def test_a_match_below_the_minimum_score_is_refused():
         FrameToMeasurement(RedlessSegmenter(), content, stereo_min_score=1.5)
 
 
+def test_a_disparity_the_shafts_width_contradicts_is_refused():
+    """camera.stereo_shaft_diameter_mm: the scene's tools are 24 px wide and 8 px of disparity
+    apart, as 4.8 mm shafts are (d = w b / D); told they are 9.6 mm thick (so twice as far, 4
+    px), the pipeline refuses their disparity; told 4.8 mm, it keeps it."""
+    left, right, content, _, _ = tool_scene()
+    found = {}
+    for diameter in (None, 0.0048, 0.0096):
+        f2m = FrameToMeasurement(RedlessSegmenter(), content, StereoIntrinsics(
+            F, F, (W - 1) / 2, (H - 1) / 2, BASELINE), window=32, shaft_diameter_m=diameter)
+        found[diameter] = [t.disparity for t in f2m.pair(left, right).tips]
+    for diameter in (None, 0.0048):
+        assert found[diameter] and all(d.ok and abs(d.value - DISPARITY) < 0.3
+                                       for d in found[diameter])
+    assert found[0.0096] and all(not d.ok and d.reason == FrameToMeasurement.SHAFT_DISAGREES
+                                 for d in found[0.0096])
+    with pytest.raises(ValueError, match="shaft_diameter_m"):
+        FrameToMeasurement(RedlessSegmenter(), content, shaft_diameter_m=0.0)
+    with pytest.raises(ValueError, match="shaft_tolerance"):
+        FrameToMeasurement(RedlessSegmenter(), content, shaft_tolerance=0.0)
+
+
 def test_interleaved_frame_gives_the_pairs_measurement():
     left, right, content, _, _ = tool_scene()
     rect = InterleavedRectifier(None, (W, H), H // 2)

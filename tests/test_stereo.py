@@ -93,6 +93,19 @@ def test_real_dvrk_pairs_meet_the_targets():
     assert result["rms_3d_ours_m"] < result["rms_3d_hand_clicks_m"]
 
 
+@pytest.mark.skipif(not (stereo_dvrk.DVRK_DIR / "annotations.json").is_file(),
+                    reason="../shared/realdata/dvrk-stereo-tips is absent")
+def test_the_dvrk_shafts_width_agrees_with_its_stereo():
+    """vision.shaft_width on real da Vinci frames (set on the simulated loop's frames, never
+    on these): the diameter that makes each tip's shaft width and NCC disparity agree is the
+    instrument's 8 mm, within the check's factor 1.35 for every tip."""
+    from endo_drake.analysis.shaft_check import dvrk_diameters
+    diameters = np.array([r["diameter_mm"] for r in dvrk_diameters()])
+    assert len(diameters) >= 45
+    assert 7.0 <= np.median(diameters) <= 9.0
+    assert np.all(np.abs(np.log(diameters / 8.0)) <= 0.3)
+
+
 def test_tool_mask_keeps_the_background_out_of_the_window():
     # A textured tool (disparity 6 px) in front of a textured background (disparity 2 px); the
     # window around the tool's tip holds mostly background.

@@ -264,6 +264,28 @@ def test_track_cli_on_dvrk_pairs_gives_3d(tmp_path):
     assert depths and all(0.05 < z < 0.3 for z in depths)  # the pairs are ~0.1-0.2 m away
 
 
+@pytest.mark.skipif(not (DVRK / "annotations.json").is_file(),
+                    reason="../shared/realdata/dvrk-stereo-tips is not here")
+def test_the_shaft_width_check_holds_on_the_dvrk_pairs(tmp_path):
+    """--shaft-diameter-mm on real da Vinci frames: with the instrument's 8 mm the stereo
+    depths stand (the width and the NCC agree); told 4 mm (each tip twice as near as the
+    width says), every disparity is refused."""
+    cal = json.loads((DVRK / "annotations.json").read_text())["calibration"]
+    rect = f"{cal['fx']},{cal['fy']},{cal['cx']},{cal['cy']},{cal['baseline_m']}"
+    depths = {}
+    for mm in ("8", "4"):
+        out = tmp_path / mm
+        assert main(["track", str(DVRK / "images" / "0[2-6]_left.jpg"), "--right",
+                     str(DVRK / "images" / "0[2-6]_right.jpg"), "--rectified", rect,
+                     "--shaft-diameter-mm", mm, "--out", str(out), "--no-overlay"]) == 0
+        data = json.loads((out / "tips.json").read_text())
+        assert data["inputs"]["shaft_diameter_mm"] == float(mm)
+        depths[mm] = [xyz[2] for f in data["frames"] for i in f["instruments"]
+                      for xyz in (i["tips_xyz_m"] or []) if xyz is not None]
+    assert len(depths["8"]) >= 4 and all(0.05 < z < 0.3 for z in depths["8"])
+    assert depths["4"] == []
+
+
 @pytest.mark.skipif(not (CHOLEC / "frames").is_dir(),
                     reason="../shared/realdata/cholecseg8k-video01 is not here")
 def test_track_cli_on_cholecseg8k_frames(tmp_path):

@@ -111,12 +111,14 @@ def _progress(label: str):
 
 
 def evaluate_dvrk(root: str | Path, weights: str | Path | None, out: str | Path,
-                  overlay: bool = True, progress: bool = True) -> dict:
+                  overlay: bool = True, progress: bool = True,
+                  shaft_diameter_mm: float | None = None) -> dict:
     """The dVRK pairs through `track` (left and right views, --rectified from
     annotations.json): per pair, the found tip nearest the clicked left tip, whether it lies
     within 20 px at 720 px (scaled to the width), its 3D position; and the RMS (mm) of a rigid
     fit of the correct tips' 3D positions to the robot's tip positions, beside the same fit
-    of the hand clicks triangulated."""
+    of the hand clicks triangulated. shaft_diameter_mm: `track --shaft-diameter-mm` (None: no
+    check)."""
     from endo_drake.vision import track
     from endo_drake.vision.segmentation import Segmenter
     from endo_drake.vision.stereo import triangulate
@@ -138,10 +140,13 @@ def evaluate_dvrk(root: str | Path, weights: str | Path | None, out: str | Path,
                                                                      .resolve())
     source = track.open_frames(str(lefts), str(rights))
     intrinsics = track.parse_rectified(",".join(str(v) for v in k))
-    tracker = track.Tracker(Segmenter.load(weights), intrinsics, fps=1.0)
+    tracker = track.Tracker(Segmenter.load(weights), intrinsics, fps=1.0,
+                            shaft_diameter_m=None if shaft_diameter_mm is None
+                            else shaft_diameter_mm / 1000.0)
     track.run_track(source, tracker, out, overlay=overlay,
                     progress=_progress("dvrk") if progress else None,
-                    inputs={"left": str(root), "weights": str(weights)})
+                    inputs={"left": str(root), "weights": str(weights),
+                            "shaft_diameter_mm": shaft_diameter_mm})
     if progress:
         print(file=sys.stderr)
     records = json.loads((out / "tips.json").read_text())["frames"]

@@ -105,7 +105,9 @@ def _cmd_track(args: argparse.Namespace) -> int:
         fps = args.fps or source.fps or 25.0
         segmenter = Segmenter.load(args.weights)
         tracker = track.Tracker(segmenter, intrinsics, rectifier,
-                                None if args.interleaved else calib, fps)
+                                None if args.interleaved else calib, fps,
+                                shaft_diameter_m=(args.shaft_diameter_mm / 1000.0
+                                                  if args.shaft_diameter_mm else None))
     except (track.TrackError, FrameSourceError, CalibrationError, WeightsError) as e:
         return fail(str(e))
     progress = Progress(None if source.count is None else -(-source.count // args.every),
@@ -117,7 +119,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
 
     inputs = {"left": args.left, "right": args.right, "interleaved": args.interleaved,
               "weights": args.weights or "models/unet_compact.pt",
-              "rectified": args.rectified, "calibration": args.calibration}
+              "rectified": args.rectified, "calibration": args.calibration,
+              "shaft_diameter_mm": args.shaft_diameter_mm}
     try:
         summary = track.run_track(source, tracker, args.out, overlay=args.overlay,
                                   every=args.every, progress=step, inputs=inputs)
@@ -215,6 +218,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                            "rectify the views and give 3D tips")
     trk.add_argument("--weights", help="segmenter weights (default: models/unet_compact.pt; "
                                        "models/unet_endovis15.pt for da Vinci instruments)")
+    trk.add_argument("--shaft-diameter-mm", type=positive, default=None, metavar="MM",
+                     help="the instruments' shaft diameter (e.g. 8 for da Vinci, 5 for most "
+                          "laparoscopic tools): a disparity more than a factor 1.35 from the "
+                          "one the shaft's apparent width implies is refused (default: no "
+                          "check)")
     trk.add_argument("--fps", type=positive, default=None,
                      help="frame rate (default: the video's, else 25)")
     trk.add_argument("--every", type=count(1, 10**9), default=1, metavar="N",

@@ -8,7 +8,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from endo_drake.cli.common import add_evaluation_data, add_out, check_output_folder
+from endo_drake.cli.common import add_evaluation_data, add_out, check_output_folder, positive
 
 
 def _cmd_dataset(args: argparse.Namespace) -> int:
@@ -175,7 +175,8 @@ def _cmd_evaluate_track(args: argparse.Namespace) -> int:
         name = path.name if path.is_dir() else f"{path.parent.name}_{path.stem}"
         folder = out / name if len(args.data) > 1 else out
         if (path / "annotations.json").is_file():
-            r = track_eval.evaluate_dvrk(path, args.weights, folder, overlay=args.overlay)
+            r = track_eval.evaluate_dvrk(path, args.weights, folder, overlay=args.overlay,
+                                         shaft_diameter_mm=args.shaft_diameter_mm)
             print(f"{path}: {r['correct']}/{r['pairs']} left tips within "
                   f"{r['correct_within_px']:.1f} px (median error {r['median_error_px']:.1f} "
                   f"px); 3D RMS after a rigid fit to the robot: "
@@ -348,6 +349,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="the video's own masks (masks/NNNN.png beside it, tool = label > 0) "
                          "in place of the segmenter: what the localizer, stereo and EKF make "
                          "of perfect masks (the lost-jaws rule off)")
+    et.add_argument("--shaft-diameter-mm", type=positive, default=None, metavar="MM",
+                    help="the dVRK pairs' stereo with `track --shaft-diameter-mm` (8: the "
+                         "da Vinci shaft); videos without a right view have no stereo to check")
     et.add_argument("--truth-shift", type=int, default=0, metavar="K",
                     help="a diagnostic: score frame t against the clicks of frame t+K, for "
                          "truth that is not time-aligned with its video (see `evaluate "

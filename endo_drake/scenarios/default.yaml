@@ -20,6 +20,9 @@ camera:                       # Image1 S D3-LINK -> Epiphan DVI2PCIe Duo framegr
   stereo_shrink_window: false # true: a masked window the tool fills too little of shrinks
                               # about the tip (ours); false: the whole window (paper)
   stereo_min_score: 0.5       # an NCC peak below this is "no clear match": no disparity
+  stereo_shaft_diameter_mm: 5.0  # the instruments' shaft (the simulated graspers'): refuse a
+  stereo_shaft_tolerance: 0.3    # disparity more than this log ratio off the one the shaft's
+                                 # width implies (ours); 0: no check (paper)
   entering_tips: false        # true: a tool mask's part that only enters the view (a jaw's
                               # end inside the rim) gets a tip (ours); false: none (paper)
 
@@ -53,7 +56,7 @@ estimation:                   # tip EKF; noise defaults explained in estimation.
   max_gap_s: 1.0              # the EKF bridges measurement gaps up to 1 s
   velocity_time_constant_s: 2.0   # lambda_s = exp(-dt / 2 s) per step (ours)
   pixel_noise_px: 2.0
-  disparity_noise_px: 2.0
+  disparity_noise_px: 0.5        # at 1080p; 2.0 before the shaft-width check (ours)
   acceleration_noise_m_s2: 0.03
   position_noise_m_sqrt_s: 0.0005
   maneuver_speed_m_s: 0.02    # outside the gate: re-tested as an abrupt start at this speed

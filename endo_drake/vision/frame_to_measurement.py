@@ -50,6 +50,7 @@ from endo_drake.vision.jaws import (
 )
 from endo_drake.vision.pipeline import FrameResult, TipMeasurement
 from endo_drake.vision.preprocess import CropTransform, InterleavedRectifier, content_crop
+from endo_drake.vision.shaft_width import disparity_disagrees, tip_width, width_disparity
 from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
 from endo_drake.vision.tooltips import (
     DEFAULT_PARAMS,
@@ -179,7 +180,13 @@ class FrameToMeasurement:
         stereo_consistency, stereo_shrink, stereo_min_score: stereo.match_disparity's
             consistency, shrink and min_score.
         localizer_params: the localizer's thresholds and opt-in rules (tooltips.LocalizerParams).
+        shaft_diameter_m: the instruments' shaft diameter (m): a tip's disparity more than
+            shaft_tolerance (a log ratio) from the one its shaft's apparent width implies is
+            refused ("disagrees with the shaft's width", vision.shaft_width); None: no check.
     """
+
+    #: Disparity.reason of a disparity the shaft's width refuses
+    SHAFT_DISAGREES = "disagrees with the shaft's width"
 
     def __init__(self, segmenter, content: ContentArea | None,
                  intrinsics: StereoIntrinsics | None = None,
@@ -188,7 +195,8 @@ class FrameToMeasurement:
                  max_instruments: int = 2, max_tips: int = 2, extend_jaws: bool = True,
                  stereo_consistency: float | None = None, stereo_shrink: bool = False,
                  localizer_params: LocalizerParams = DEFAULT_PARAMS,
-                 stereo_min_score: float = 0.5) -> None:
+                 stereo_min_score: float = 0.5, shaft_diameter_m: float | None = None,
+                 shaft_tolerance: float = 0.3) -> None:
         near, far = depth_range_m
         if not 0.0 < near < far:
             raise ValueError(f"depth_range_m must be 0 < near < far, got {depth_range_m}")
@@ -203,6 +211,12 @@ class FrameToMeasurement:
             raise ValueError(f"stereo_min_score must be an NCC value in [-1, 1], got "
                              f"{stereo_min_score}")
         self.stereo_min_score = float(stereo_min_score)
+        if shaft_diameter_m is not None and not shaft_diameter_m > 0.0:
+            raise ValueError(f"shaft_diameter_m must be > 0 m (or None: no check), got "
+                             f"{shaft_diameter_m}")
+        if not shaft_tolerance > 0.0:
+            raise ValueError(f"shaft_tolerance must be a log ratio > 0, got {shaft_tolerance}")
+        self.shaft_diameter_m, self.shaft_tolerance = shaft_diameter_m, float(shaft_tolerance)
         self.localizer_params = localizer_params
         self.find_content = content is None
         self._shape: tuple[int, int] | None = None
@@ -336,8 +350,16 @@ class FrameToMeasurement:
         # jaws; they lie at about the wrist's depth) and the clearer match is used
         anchors: dict[tuple[float, float], tuple[float, float]] = {}
         distance = mask_distance(loc.mask) if self.extend_jaws and loc.instruments else None
+        # the disparity each tip's shaft width implies (full-resolution px), by its tip
+        expected: dict[tuple[float, float], float] = {}
         for i in loc.instruments:
             tips = [to_full(t) for t in i.tips]
+            if self.shaft_diameter_m is not None and self.intrinsics is not None:
+                for t, xy in zip(i.tips, tips, strict=True):
+                    width = tip_width(square.mask, t, i.entry)
+                    if width is not None:
+                        expected[xy] = width_disparity(width / scale, self.intrinsics.baseline,
+                                                       self.shaft_diameter_m)
             if self.extend_jaws:
                 moved = [self.lost_jaws(views, square, loc.mask, i.entry, t, xy, distance)
                          for t, xy in zip(i.tips, tips, strict=True)]
@@ -358,6 +380,10 @@ class FrameToMeasurement:
                     d_anchor = self.disparity(views, square, anchor, d_range)
                     if d_anchor.ok and not (d.ok and d.score >= d_anchor.score):
                         d = d_anchor
+                d_width = expected.get(anchor)
+                if d.ok and d_width is not None and disparity_disagrees(
+                        d.value, d_width, self.shaft_tolerance):
+                    d = Disparity(math.nan, d.score, self.SHAFT_DISAGREES)
                 pos = None
                 if self.intrinsics is not None and d.ok:
                     k = self.intrinsics

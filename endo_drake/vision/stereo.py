@@ -30,8 +30,9 @@ class Disparity:
         value: x_left - x_right, px (sub-pixel); NaN when there is no trustworthy match.
         score: the NCC peak in [-1, 1] (NaN when not computed).
         reason: "ok", "outside the image", "window cut too small", "untextured",
-            "search range empty", "no clear match" or (with a mask) "silhouette and tool
-            disagree".
+            "search range empty", "no clear match", (with a mask) "silhouette and tool
+            disagree" or (frame_to_measurement's shaft check) "disagrees with the shaft's
+            width".
     """
 
     value: float

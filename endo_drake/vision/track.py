@@ -271,13 +271,17 @@ class Tracker:
             in place of the segmenter, as the loop's true-mask runs do: what the localizer,
             stereo and EKF make of perfect masks. The lost-jaws rule is off (such masks
             have the jaws). Not for interleaved grabs.
+        shaft_diameter_m: the instruments' shaft diameter (m): stereo disparities the
+            shafts' apparent width contradicts are refused (FrameToMeasurement's
+            shaft_diameter_m; None: no check).
     """
 
     def __init__(self, segmenter, intrinsics: StereoIntrinsics | None = None,
                  rectifier: InterleavedRectifier | None = None,
                  calibration: StereoCalibration | None = None, fps: float = 25.0,
                  make_filter: Callable[[float], TipEKF] | None = None,
-                 masks: Callable[[StereoFrame], np.ndarray] | None = None) -> None:
+                 masks: Callable[[StereoFrame], np.ndarray] | None = None,
+                 shaft_diameter_m: float | None = None) -> None:
         if not (math.isfinite(fps) and fps > 0):
             raise TrackError(f"--fps must be > 0, got {fps}")
         if masks is not None and (rectifier is not None or calibration is not None):
@@ -286,7 +290,8 @@ class Tracker:
         self.fps, self.intrinsics = float(fps), intrinsics
         self.calibration, self.rectifier, self.masks = calibration, rectifier, masks
         self.f2m = FrameToMeasurement(segmenter, None, intrinsics, rectifier,
-                                      size=segmenter.model.config.input_size)
+                                      size=segmenter.model.config.input_size,
+                                      shaft_diameter_m=shaft_diameter_m)
         if masks is not None:
             self.f2m.extend_jaws = False
         self.estimator = None

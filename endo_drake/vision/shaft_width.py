@@ -1,0 +1,161 @@
+"""A tool's shaft in one view -> the disparity its apparent width implies (a check on stereo).
+
+A cylinder of diameter D (m) at depth Z (m) looks about f D / Z px wide; its stereo disparity
+is f b / Z (b the baseline, m), so
+
+    disparity = width * b / D,
+
+whatever the focal length. Along the image of a straight shaft, 1 / Z is an affine function
+of the distance s from the tip (a 3D line's inverse depth is affine along its image), and so
+are the width and the disparity. The width is measured across the mask on lines normal to the
+tool's axis (the entry -> tip line) at points behind the tip, past the jaws and the wrist,
+and a robust line (Theil-Sen) through them is extrapolated to s = 0: the width the shaft would
+have at the tip's depth.
+
+The jaws themselves are not measured (they are narrower than the shaft, open or closed), and
+where the tip is the mask's end the result is that end's disparity, which is what the stereo
+window there measures too.
+
+Lengths are px of the localization square (`tooltips.localize_detailed`'s mask, 256 px across
+the content disc), so nothing depends on the full image's size. Pure numpy/OpenCV.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import cv2
+import numpy as np
+
+__all__ = ["DEFAULT_SHAFT_PARAMS", "ShaftWidthParams", "disparity_disagrees",
+           "shaft_widths", "tip_width", "width_disparity"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ShaftWidthParams:
+    """Where and how the shaft's width is measured (px of the localization square)."""
+
+    #: the widths are measured from this far behind the tip (past the jaws and the wrist)...
+    start_px: float = 14.0
+    #: ... to this far behind it...
+    end_px: float = 57.0
+    #: ... every this many px along the axis
+    step_px: float = 2.0
+    #: each normal line reaches this far to either side of the axis
+    across_px: float = 19.0
+    #: a normal line is sampled every this many px
+    sample_px: float = 0.25
+    #: the run of tool must cross the axis within this share of across_px
+    max_offset_share: float = 0.25
+    #: the probability that is the mask's edge
+    threshold: float = 0.5
+    #: at least this many widths make a fit
+    min_samples: int = 6
+    #: a width extrapolated below this (px) is no measurement
+    min_width_px: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.start_px < self.end_px:
+            raise ValueError(f"ShaftWidthParams: need 0 <= start_px < end_px, got "
+                             f"{self.start_px}, {self.end_px}")
+        for name in ("step_px", "across_px", "sample_px"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"ShaftWidthParams.{name} must be > 0, got "
+                                 f"{getattr(self, name)}")
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"ShaftWidthParams.threshold must be in (0, 1), got "
+                             f"{self.threshold}")
+        if self.min_samples < 2:
+            raise ValueError(f"ShaftWidthParams.min_samples must be >= 2, got "
+                             f"{self.min_samples}")
+
+
+DEFAULT_SHAFT_PARAMS = ShaftWidthParams()
+
+
+def _run_width(values: np.ndarray, offsets: np.ndarray, params: ShaftWidthParams
+               ) -> float | None:
+    """Width (px) of the run of values above the threshold nearest offset 0: the distance
+    between its two threshold crossings (linear); None when no run crosses near the axis or
+    the run reaches the line's ends."""
+    on = values > params.threshold
+    if not on.any():
+        return None
+    mid = len(values) // 2
+    idx = np.flatnonzero(on)
+    k = int(idx[np.argmin(np.abs(idx - mid))])
+    if abs(k - mid) * params.sample_px > params.max_offset_share * params.across_px:
+        return None
+    a, e = k, k
+    while a > 0 and on[a - 1]:
+        a -= 1
+    while e < len(values) - 1 and on[e + 1]:
+        e += 1
+    if a == 0 or e == len(values) - 1:
+        return None
+    t, s = params.threshold, params.sample_px
+    start = offsets[a] - s * (values[a] - t) / (values[a] - values[a - 1])
+    end = offsets[e] + s * (values[e] - t) / (values[e] - values[e + 1])
+    return float(end - start)
+
+
+def shaft_widths(probability: np.ndarray, tip: tuple[float, float],
+                 entry: tuple[float, float], params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The mask's width across the entry -> tip axis behind a tip: (s, width), both px, s the
+    distance behind the tip, for the normal lines whose run of tool could be measured.
+
+    Args:
+        probability: tool probability (or a 0/1 mask) of the localization square, (N, N).
+        tip, entry: the instrument's tip and entry point, px of that square.
+    """
+    p = np.ascontiguousarray(probability, np.float32)
+    t, e = np.asarray(tip, float), np.asarray(entry, float)
+    length = float(np.hypot(*(e - t)))
+    if length <= params.start_px:
+        return np.empty(0), np.empty(0)
+    axis = (e - t) / length
+    normal = np.array([-axis[1], axis[0]])
+    s = np.arange(params.start_px, min(params.end_px, length) + 1e-9, params.step_px)
+    offsets = np.arange(-params.across_px, params.across_px + 1e-9, params.sample_px)
+    # every normal line at once: rows are the lines, columns the samples along them
+    centres = t[None, :] + s[:, None] * axis[None, :]
+    pts = centres[:, None, :] + offsets[None, :, None] * normal[None, None, :]
+    values = cv2.remap(p, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
+                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    found = [(si, _run_width(row, offsets, params)) for si, row in zip(s, values, strict=True)]
+    found = [(si, w) for si, w in found if w is not None]
+    if not found:
+        return np.empty(0), np.empty(0)
+    return np.array([f[0] for f in found]), np.array([f[1] for f in found])
+
+
+def tip_width(probability: np.ndarray, tip: tuple[float, float], entry: tuple[float, float],
+              params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS) -> float | None:
+    """The shaft's width (px of the square) extrapolated to the tip: the Theil-Sen line
+    through shaft_widths at s = 0; None with fewer than params.min_samples widths or a width
+    below params.min_width_px."""
+    s, w = shaft_widths(probability, tip, entry, params)
+    if len(s) < params.min_samples:
+        return None
+    i, j = np.triu_indices(len(s), 1)
+    slope = float(np.median((w[j] - w[i]) / (s[j] - s[i])))
+    width = float(np.median(w - slope * s))
+    return width if width >= params.min_width_px else None
+
+
+def width_disparity(width_px: float, baseline_m: float, diameter_m: float) -> float:
+    """Disparity (px) of a shaft of diameter_m (m) that looks width_px wide (px of the same
+    image), for a stereo baseline of baseline_m (m)."""
+    if not (diameter_m > 0.0 and baseline_m > 0.0):
+        raise ValueError(f"need a diameter and a baseline > 0, got {diameter_m}, {baseline_m}")
+    return float(width_px) * baseline_m / diameter_m
+
+
+def disparity_disagrees(disparity: float, expected: float, tolerance: float) -> bool:
+    """Whether a stereo disparity lies more than `tolerance` (a log ratio: 0.3 is a factor of
+    1.35) from the disparity a shaft's width implies."""
+    if not (disparity > 0.0 and expected > 0.0):
+        return True
+    return abs(math.log(disparity / expected)) > tolerance

@@ -1,0 +1,103 @@
+"""vision.shaft_width: the shaft's width across its axis, extrapolated to the tip past narrower
+jaws, on hard and soft masks, and the disparity it implies."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from endo_drake.vision.shaft_width import (
+    ShaftWidthParams,
+    disparity_disagrees,
+    shaft_widths,
+    tip_width,
+    width_disparity,
+)
+
+N = 256
+
+
+def tapered_tool(tip, entry, width_tip, width_entry, jaw_px=0.0, jaw_width=0.0, blur=0.0,
+                 scale=8):
+    """A straight tool from entry to tip whose width grows linearly from width_tip at the tip
+    to width_entry at the entry (a shaft going away from the camera towards its tip), with
+    narrower jaws over its last jaw_px; drawn at `scale` times the size and area-averaged
+    down (a soft edge as the loop's masks have), optionally blurred."""
+    big = np.zeros((N * scale, N * scale), np.uint8)
+    t, e = np.asarray(tip, float), np.asarray(entry, float)
+    a = (e - t) / np.linalg.norm(e - t)
+    n = np.array([-a[1], a[0]])
+    start = t + jaw_px * a
+    poly = np.array([start + n * width_tip / 2, e + n * width_entry / 2,
+                     e - n * width_entry / 2, start - n * width_tip / 2])
+    cv2.fillPoly(big, [np.round((poly + 0.5) * scale - 0.5).astype(np.int32)], 1)
+    if jaw_px:
+        jaws = np.array([t + n * jaw_width / 2, start + n * jaw_width / 2,
+                         start - n * jaw_width / 2, t - n * jaw_width / 2])
+        cv2.fillPoly(big, [np.round((jaws + 0.5) * scale - 0.5).astype(np.int32)], 1)
+    mask = cv2.resize(big.astype(np.float32), (N, N), interpolation=cv2.INTER_AREA)
+    if blur:
+        mask = cv2.GaussianBlur(mask, (0, 0), blur)
+    return mask
+
+
+def test_a_straight_shaft_has_its_width_everywhere():
+    mask = tapered_tool((150.0, 120.0), (10.0, 200.0), 9.0, 9.0)
+    s, w = shaft_widths(mask, (150.0, 120.0), (10.0, 200.0))
+    assert len(s) > 15 and s.min() >= 14.0 and s.max() <= 57.0
+    assert np.all(np.abs(w - 9.0) < 0.25), w
+    assert tip_width(mask, (150.0, 120.0), (10.0, 200.0)) == pytest.approx(9.0, abs=0.2)
+
+
+def test_the_width_at_the_tip_is_extrapolated_past_narrower_jaws():
+    # a shaft that grows from 6 px, 10 px behind the tip, to 16 px at the entry (nearer the
+    # camera), with jaws 3 px wide over those last 10 px: the shaft's line, extrapolated to
+    # the tip, gives 6 - 10 * slope px there; the jaws do not pull it down
+    tip, entry = (180.0, 100.0), (30.0, 210.0)
+    slope = (16.0 - 6.0) / (math.dist(tip, entry) - 10.0)
+    mask = tapered_tool(tip, entry, 6.0, 16.0, jaw_px=10.0, jaw_width=3.0)
+    assert tip_width(mask, tip, entry) == pytest.approx(6.0 - 10.0 * slope, abs=0.3)
+    s, w = shaft_widths(mask, tip, entry)
+    assert np.polyfit(s, w, 1)[0] == pytest.approx(slope, rel=0.1)
+
+
+def test_a_blurred_edge_keeps_the_width_at_its_half_level():
+    tip, entry = (200.0, 60.0), (40.0, 230.0)
+    mask = tapered_tool(tip, entry, 8.0, 8.0, blur=1.5)
+    assert tip_width(mask, tip, entry) == pytest.approx(8.0, abs=0.3)
+
+
+def test_a_blob_beside_the_shaft_is_not_counted():
+    tip, entry = (180.0, 128.0), (20.0, 128.0)
+    mask = tapered_tool(tip, entry, 8.0, 8.0)
+    mask[128 + 8: 128 + 16, 60:180] = 1.0  # another structure 4 px beside the shaft's edge
+    assert tip_width(mask, tip, entry) == pytest.approx(8.0, abs=0.25)
+    touching = mask.copy()
+    touching[128 + 4: 128 + 8, 60:180] = 1.0  # the same, merged with the shaft: wider
+    assert tip_width(touching, tip, entry) > 12.0
+
+
+def test_no_width_without_enough_shaft():
+    tip, entry = (60.0, 128.0), (40.0, 128.0)  # 20 px of tool: a few normal lines only
+    mask = tapered_tool(tip, entry, 8.0, 8.0)
+    assert tip_width(mask, tip, entry) is None
+    assert tip_width(np.zeros((N, N), np.float32), (150.0, 128.0), (10.0, 128.0)) is None
+    # a tool wider than the normal lines reach has no edges to measure
+    wide = tapered_tool((180.0, 128.0), (10.0, 128.0), 60.0, 60.0)
+    assert tip_width(wide, (180.0, 128.0), (10.0, 128.0)) is None
+
+
+def test_width_disparity_and_the_check():
+    # 5 mm shaft 11.6 px wide, 1.6 mm baseline: 3.71 px, whatever the focal length
+    assert width_disparity(11.6, 0.0016, 0.005) == pytest.approx(3.712)
+    with pytest.raises(ValueError, match="diameter"):
+        width_disparity(10.0, 0.0016, 0.0)
+    assert not disparity_disagrees(3.7, 3.71, 0.3)
+    assert not disparity_disagrees(4.8, 3.71, 0.3)  # log 1.29 = 0.26
+    assert disparity_disagrees(1.85, 3.71, 0.3)      # the NCC's half-disparity peak
+    assert disparity_disagrees(0.0, 3.71, 0.3)
+    with pytest.raises(ValueError, match="start_px"):
+        ShaftWidthParams(start_px=60.0, end_px=57.0)
+    with pytest.raises(ValueError, match="threshold"):
+        ShaftWidthParams(threshold=1.0)
