@@ -51,15 +51,18 @@ def test_a_straight_shaft_has_its_width_everywhere():
 
 
 def test_the_width_at_the_tip_is_extrapolated_past_narrower_jaws():
-    # a shaft that grows from 6 px, 10 px behind the tip, to 16 px at the entry (nearer the
-    # camera), with jaws 3 px wide over those last 10 px: the shaft's line, extrapolated to
-    # the tip, gives 6 - 10 * slope px there; the jaws do not pull it down
+    # a shaft that grows from 6 px, 19 px behind the tip, to 16 px at the entry (nearer the
+    # camera), with jaws 3 px wide over those last 19 px, into the first widths measured
+    # (from 14 px): the shaft's line, extrapolated to the tip, gives 6 - 19 * slope px
+    # there; the jaws do not pull it down
     tip, entry = (180.0, 100.0), (30.0, 210.0)
-    slope = (16.0 - 6.0) / (math.dist(tip, entry) - 10.0)
-    mask = tapered_tool(tip, entry, 6.0, 16.0, jaw_px=10.0, jaw_width=3.0)
-    assert tip_width(mask, tip, entry) == pytest.approx(6.0 - 10.0 * slope, abs=0.3)
+    slope = (16.0 - 6.0) / (math.dist(tip, entry) - 19.0)
+    mask = tapered_tool(tip, entry, 6.0, 16.0, jaw_px=19.0, jaw_width=3.0)
+    assert shaft_widths(mask, tip, entry)[1][0] < 4.0  # the jaws are among the samples
+    assert tip_width(mask, tip, entry) == pytest.approx(6.0 - 19.0 * slope, abs=0.3)
     s, w = shaft_widths(mask, tip, entry)
-    assert np.polyfit(s, w, 1)[0] == pytest.approx(slope, rel=0.1)
+    shaft = s > 19.0
+    assert np.polyfit(s[shaft], w[shaft], 1)[0] == pytest.approx(slope, rel=0.1)
 
 
 def test_a_blurred_edge_keeps_the_width_at_its_half_level():

@@ -379,6 +379,16 @@ def test_evaluate_track_on_the_dvrk_pairs_meets_the_issue(tmp_path):
     assert r["rms_mm"] is not None and r["rms_mm"] <= 4.0 and r["correct_with_3d"] >= 40
 
 
+def test_a_shaft_diameter_without_stereo_is_an_error(tmp_path, capsys):
+    """--shaft-diameter-mm checks stereo: without the rectified camera it would check
+    nothing, so it is refused, saying what is missing."""
+    write_pairs(tmp_path, n=1)
+    assert main(["track", str(tmp_path / "left"), "--right", str(tmp_path / "right"),
+                 "--shaft-diameter-mm", "8", "--out", str(tmp_path / "out"),
+                 "--no-overlay"]) == 2
+    assert "--rectified or --calibration" in capsys.readouterr().err
+
+
 def test_a_calibration_rectifies_the_views_and_gives_3d(tmp_path):
     """--calibration: separate views rectified by the file (an ideal parallel rig here, so
     rectifying changes nothing) and its rectified camera for the 3D tips."""

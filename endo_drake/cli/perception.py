@@ -102,6 +102,11 @@ def _cmd_track(args: argparse.Namespace) -> int:
             raise track.TrackError(f"{args.calibration}: the calibration is for "
                                    f"{calib.image_size[0]}x{calib.image_size[1]} frames, "
                                    f"{args.left} has {first.shape[1]}x{first.shape[0]}")
+        if args.shaft_diameter_mm and (intrinsics is None
+                                        or not (args.right or args.interleaved)):
+            raise track.TrackError("--shaft-diameter-mm checks the stereo disparities: it "
+                                   "needs the right view (--right or --interleaved) and the "
+                                   "rectified camera (--rectified or --calibration)")
         fps = args.fps or source.fps or 25.0
         segmenter = Segmenter.load(args.weights)
         tracker = track.Tracker(segmenter, intrinsics, rectifier,

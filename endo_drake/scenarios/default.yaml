@@ -20,9 +20,10 @@ camera:                       # Image1 S D3-LINK -> Epiphan DVI2PCIe Duo framegr
   stereo_shrink_window: false # true: a masked window the tool fills too little of shrinks
                               # about the tip (ours); false: the whole window (paper)
   stereo_min_score: 0.5       # an NCC peak below this is "no clear match": no disparity
-  stereo_shaft_diameter_mm: 5.0  # the instruments' shaft (the simulated graspers'): refuse a
-  stereo_shaft_tolerance: 0.3    # disparity more than this log ratio off the one the shaft's
-                                 # width implies (ours); 0: no check (paper)
+  stereo_shaft_diameter_mm: 5.0  # the instruments' shaft (the simulated graspers'); 0: no
+                                 # check (paper). Goes with disparity_noise_px 0.5 (2.0 without)
+  stereo_shaft_tolerance: 0.3    # refuse a disparity more than this log ratio off the one the
+                                 # shaft's width implies (ours)
   entering_tips: false        # true: a tool mask's part that only enters the view (a jaw's
                               # end inside the rim) gets a tip (ours); false: none (paper)
 

@@ -8,9 +8,10 @@ is f b / Z (b the baseline, m), so
 whatever the focal length. Along the image of a straight shaft, 1 / Z is an affine function
 of the distance s from the tip (a 3D line's inverse depth is affine along its image), and so
 are the width and the disparity. The width is measured across the mask on lines normal to the
-tool's axis (the entry -> tip line) at points behind the tip, past the jaws and the wrist,
-and a robust line (Theil-Sen) through them is extrapolated to s = 0: the width the shaft would
-have at the tip's depth.
+tool's axis (the entry -> tip line) at points behind the tip, mostly past the jaws and the
+wrist (the simulated grasper's 23 mm of them reach about 20 px of the square at 8 cm, further
+on nearer tools: the robust line absorbs the first few samples), and a Theil-Sen line through
+them is extrapolated to s = 0: the width the shaft would have at the tip's depth.
 
 The jaws themselves are not measured (they are narrower than the shaft, open or closed), and
 where the tip is the mask's end the result is that end's disparity, which is what the stereo
@@ -36,7 +37,7 @@ __all__ = ["DEFAULT_SHAFT_PARAMS", "ShaftWidthParams", "disparity_disagrees",
 class ShaftWidthParams:
     """Where and how the shaft's width is measured (px of the localization square)."""
 
-    #: the widths are measured from this far behind the tip (past the jaws and the wrist)...
+    #: the widths are measured from this far behind the tip (mostly past the jaws and wrist)...
     start_px: float = 14.0
     #: ... to this far behind it...
     end_px: float = 57.0
