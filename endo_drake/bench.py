@@ -568,11 +568,10 @@ def frame_to_measurement(ctx: BenchContext) -> Timed:
     from endo_drake.vision.preprocess import InterleavedRectifier
     from endo_drake.vision.segmentation import Segmenter
     cam = _Camera(ctx.frame_dir)
-    shaft_mm = load_scenario("default").camera.stereo_shaft_diameter_mm
     f2m = FrameToMeasurement(Segmenter.load(device=ctx.device), cam.content,
                              StereoIntrinsics(*cam.intrinsics),
                              InterleavedRectifier(cam.calibration, (1920, 1080), 270),
-                             shaft_diameter_m=shaft_mm / 1000.0 or None)
+                             shaft_diameter_m=load_scenario("default").camera.shaft_diameter_m)
     return lambda: f2m.interleaved(cam.grab), _check_tips
 
 

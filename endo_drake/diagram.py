@@ -199,8 +199,7 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
                 localizer_params=LocalizerParams(
                     entering_tips=scenario.camera.entering_tips),
                 stereo_min_score=scenario.camera.stereo_min_score,
-                shaft_diameter_m=(scenario.camera.stereo_shaft_diameter_mm / 1000.0
-                                  or None),
+                shaft_diameter_m=scenario.camera.shaft_diameter_m,
                 shaft_tolerance=scenario.camera.stereo_shaft_tolerance)
         model_for_masks = pipeline or segment
         prefetcher = None

@@ -160,6 +160,11 @@ class CameraConfig:
     # (tooltips.LocalizerParams.entering_tips, on the loop's fast path; ours).
     entering_tips: bool = False
 
+    @property
+    def shaft_diameter_m(self) -> float | None:
+        """stereo_shaft_diameter_mm in m, as FrameToMeasurement takes it (None: no check)."""
+        return self.stereo_shaft_diameter_mm / 1000.0 or None
+
 
 @dataclasses.dataclass
 class MeasurementConfig:

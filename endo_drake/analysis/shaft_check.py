@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -22,77 +23,79 @@ import cv2
 import numpy as np
 
 from endo_drake.paths import REALDATA_DIR
+from endo_drake.vision.shaft_width import DEFAULT_TOLERANCE, disparity_disagrees
 
-__all__ = ["DVRK_DIR", "dvrk_diameters", "main"]
+__all__ = ["DA_VINCI_SHAFT_MM", "DVRK_DIR", "dvrk_diameters", "main"]
 
 DVRK_DIR = REALDATA_DIR / "dvrk-stereo-tips"
+#: the dVRK instruments' shaft diameter (mm)
+DA_VINCI_SHAFT_MM = 8.0
 
 
-def _pipeline(root: Path, weights: str | None):
-    from endo_drake.vision.frame_to_measurement import FrameToMeasurement, StereoIntrinsics
+def _measured_tips(root: Path, weights: str | None):
+    """Each pair's tips with a disparity and a shaft line, in the pairs' order: (pair's
+    annotation, left view, the square's mask, the crop, tip and entry (px of the square),
+    the TipMeasurement, (width at the tip, slope) of vision.shaft_width.shaft_line, the
+    baseline (m))."""
+    from endo_drake.vision.frame_to_measurement import (
+        FrameToMeasurement,
+        RectifiedPair,
+        StereoIntrinsics,
+    )
     from endo_drake.vision.segmentation import Segmenter
-    cal = json.loads((root / "annotations.json").read_text())["calibration"]
+    from endo_drake.vision.shaft_width import shaft_line
+    ann = json.loads((root / "annotations.json").read_text())
+    cal = ann["calibration"]
     k = StereoIntrinsics(cal["fx"], cal["fy"], cal["cx"], cal["cy"], cal["baseline_m"])
     segmenter = Segmenter.load(weights)
-    return FrameToMeasurement(segmenter, None, k, size=segmenter.model.config.input_size), k
-
-
-def dvrk_diameters(root: str | Path = DVRK_DIR, weights: str | None = None) -> list[dict]:
-    """Per pair and tip: the tip (px), its disparity (px), the shaft width at it (px) and the
-    diameter (mm) that makes them agree; pairs without a measured tip are left out."""
-    from endo_drake.vision.frame_to_measurement import RectifiedPair
-    from endo_drake.vision.shaft_width import tip_width
-    root = Path(root)
-    pairs = json.loads((root / "annotations.json").read_text())["pairs"]
-    f2m, k = _pipeline(root, weights)
-    rows = []
-    for pair in pairs:
+    f2m = FrameToMeasurement(segmenter, None, k, size=segmenter.model.config.input_size)
+    for pair in ann["pairs"]:
         left, right = (cv2.imread(str(root / pair[v])) for v in ("left", "right"))
         if left is None or right is None:
             raise FileNotFoundError(f"{root}: pair {pair['pair']}: cannot read its images")
         square = f2m.segment_left(left)
         result = f2m.localize(RectifiedPair(left, right), square)
-        loc, crop = result.localization, f2m.crop
         # result.tips follow the instruments' tips in order (moved onto lost jaws, maybe)
-        found = [(inst, tip) for inst in loc.instruments for tip in inst.tips]
+        found = [(inst, tip) for inst in result.localization.instruments for tip in inst.tips]
         for (inst, tip), measured in zip(found, result.tips, strict=True):
-            width = tip_width(square.mask, tip, inst.entry)
+            line = shaft_line(square.mask, tip, inst.entry)
             d = measured.disparity
-            if width is None or d is None or not d.ok:
-                continue
-            w_full = width / crop.scale
-            rows.append({"pair": pair["pair"],
-                         "tip_px": [round(measured.xy[0], 1), round(measured.xy[1], 1)],
-                         "disparity_px": round(d.value, 2), "width_px": round(w_full, 2),
-                         "diameter_mm": round(1e3 * w_full * k.baseline / d.value, 2)})
-    return rows
+            if line is not None and d is not None and d.ok:
+                yield pair, left, square.mask, f2m.crop, tip, inst.entry, measured, line, \
+                    k.baseline
+
+
+def _row(pair: dict, crop, measured, line: tuple[float, float], baseline: float) -> dict:
+    w_full = line[0] / crop.scale
+    d = measured.disparity.value
+    return {"pair": pair["pair"],
+            "tip_px": [round(measured.xy[0], 1), round(measured.xy[1], 1)],
+            "disparity_px": round(d, 2), "width_px": round(w_full, 2),
+            "diameter_mm": round(1e3 * w_full * baseline / d, 2)}
+
+
+def dvrk_diameters(root: str | Path = DVRK_DIR, weights: str | None = None) -> list[dict]:
+    """Per pair and tip: the tip (px), its disparity (px), the shaft width at it (px) and the
+    diameter (mm) that makes them agree; pairs without a measured tip are left out."""
+    return [_row(pair, crop, measured, line, baseline) for pair, _, _, crop, _, _, measured,
+            line, baseline in _measured_tips(Path(root), weights)]
 
 
 def _figure(root: Path, rows: list[dict], path: Path, weights: str | None) -> None:
+    """The first measured tip's widths and line (the first of `rows`), and every row's D."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from endo_drake.vision.shaft_width import DEFAULT_SHAFT_PARAMS, shaft_widths
-    from endo_drake.vision.tooltips import localize_detailed
-    pairs = json.loads((root / "annotations.json").read_text())["pairs"]
-    first = rows[0]["pair"]
-    pair = next(p for p in pairs if p["pair"] == first)
-    left = cv2.imread(str(root / pair["left"]))
-    f2m, _ = _pipeline(root, weights)
-    square = f2m.segment_left(left)
-    loc = localize_detailed(square.mask, f2m.content_square, 2, 2, f2m.localizer_params)
-    inst = loc.instruments[0]
-    tip, entry = inst.tips[0], inst.entry
-    s, w = shaft_widths(square.mask, tip, entry)
-    i, j = np.triu_indices(len(s), 1)
-    slope = float(np.median((w[j] - w[i]) / (s[j] - s[i])))
-    w0 = float(np.median(w - slope * s))
-    crop = f2m.crop
+    pair, left, mask, crop, tip, entry, measured, (w0, slope), baseline = next(
+        _measured_tips(root, weights))
+    row = _row(pair, crop, measured, (w0, slope), baseline)
+    s, w = shaft_widths(mask, tip, entry)
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
     ax = axes[0]
     ax.imshow(cv2.cvtColor(left, cv2.COLOR_BGR2RGB))
-    full = crop.to_frame(square.mask, left.shape[:2])
+    full = crop.to_frame(mask, left.shape[:2])
     ax.contour(full, levels=[0.5], colors="yellow", linewidths=0.8)
     t, e = np.asarray(tip, float), np.asarray(entry, float)
     a = (e - t) / np.linalg.norm(e - t)
@@ -106,7 +109,7 @@ def _figure(root: Path, rows: list[dict], path: Path, weights: str | None) -> No
     reach = 1.6 * float(s.max()) / crop.scale  # zoom on the measured part of the tool
     ax.set_xlim(tf[0] - reach, tf[0] + reach)
     ax.set_ylim(tf[1] + reach, tf[1] - reach)
-    ax.set_title(f"dVRK pair {first}: widths across the shaft (cyan), tip (red)")
+    ax.set_title(f"dVRK pair {pair['pair']}: widths across the shaft (cyan), tip (red)")
     ax.axis("off")
     ax = axes[1]
     scale = crop.scale
@@ -120,16 +123,17 @@ def _figure(root: Path, rows: list[dict], path: Path, weights: str | None) -> No
     ax.set_xlabel("distance behind the tip (px)")
     ax.set_ylabel("shaft width (px)")
     ax.legend(fontsize=8)
-    row = rows[0]
     ax.set_title(f"width {row['width_px']:.1f} px, disparity {row['disparity_px']:.1f} px"
                  f" -> D = w b / d = {row['diameter_mm']:.2f} mm")
     ax = axes[2]
     diam = np.array([r["diameter_mm"] for r in rows])
+    factor = math.exp(DEFAULT_TOLERANCE)
     ax.hist(diam, bins=np.arange(4.0, 12.01, 0.25), color="tab:gray")
-    ax.axvline(8.0, color="k", lw=1.5, label="the da Vinci shaft, 8 mm")
-    for f in (1 / 1.35, 1.35):
-        ax.axvline(8.0 * f, color="tab:red", ls="--", lw=1)
-    ax.plot([], [], color="tab:red", ls="--", label="the check's tolerance (x 1.35)")
+    ax.axvline(DA_VINCI_SHAFT_MM, color="k", lw=1.5,
+               label=f"the da Vinci shaft, {DA_VINCI_SHAFT_MM:g} mm")
+    for f in (1 / factor, factor):
+        ax.axvline(DA_VINCI_SHAFT_MM * f, color="tab:red", ls="--", lw=1)
+    ax.plot([], [], color="tab:red", ls="--", label=f"the check's tolerance (x {factor:.2f})")
     ax.set_xlabel("diameter that makes width and stereo agree (mm)")
     ax.set_ylabel("tips")
     ax.set_title(f"{len(diam)} tips of the 50 pairs: median {np.median(diam):.2f} mm")
@@ -156,11 +160,13 @@ def main(argv: list[str] | None = None) -> int:
         print("shaft_check: no tip had both a disparity and a shaft width", file=sys.stderr)
         return 1
     diam = np.array([r["diameter_mm"] for r in rows])
-    inside = np.abs(np.log(diam / 8.0)) <= 0.3
+    # the diameters' ratio is the disparities' (D = w b / d)
+    inside = sum(not disparity_disagrees(DA_VINCI_SHAFT_MM, float(v), DEFAULT_TOLERANCE)
+                 for v in diam)
     print(f"{len(rows)} tips of {len({r['pair'] for r in rows})} pairs: diameter that makes "
           f"width and stereo agree, mm: p5 {np.percentile(diam, 5):.2f}, median "
-          f"{np.median(diam):.2f}, p95 {np.percentile(diam, 95):.2f}; within a factor 1.35 "
-          f"of 8 mm: {int(inside.sum())}")
+          f"{np.median(diam):.2f}, p95 {np.percentile(diam, 95):.2f}; within a factor "
+          f"{math.exp(DEFAULT_TOLERANCE):.2f} of {DA_VINCI_SHAFT_MM:g} mm: {inside}")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
     if args.figure:

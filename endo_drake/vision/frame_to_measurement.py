@@ -50,7 +50,12 @@ from endo_drake.vision.jaws import (
 )
 from endo_drake.vision.pipeline import FrameResult, TipMeasurement
 from endo_drake.vision.preprocess import CropTransform, InterleavedRectifier, content_crop
-from endo_drake.vision.shaft_width import disparity_disagrees, tip_width, width_disparity
+from endo_drake.vision.shaft_width import (
+    DEFAULT_TOLERANCE,
+    disparity_disagrees,
+    tip_width,
+    width_disparity,
+)
 from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
 from endo_drake.vision.tooltips import (
     DEFAULT_PARAMS,
@@ -196,7 +201,7 @@ class FrameToMeasurement:
                  stereo_consistency: float | None = None, stereo_shrink: bool = False,
                  localizer_params: LocalizerParams = DEFAULT_PARAMS,
                  stereo_min_score: float = 0.5, shaft_diameter_m: float | None = None,
-                 shaft_tolerance: float = 0.3) -> None:
+                 shaft_tolerance: float = DEFAULT_TOLERANCE) -> None:
         near, far = depth_range_m
         if not 0.0 < near < far:
             raise ValueError(f"depth_range_m must be 0 < near < far, got {depth_range_m}")

@@ -29,8 +29,11 @@ import math
 import cv2
 import numpy as np
 
-__all__ = ["DEFAULT_SHAFT_PARAMS", "ShaftWidthParams", "disparity_disagrees",
-           "shaft_widths", "tip_width", "width_disparity"]
+__all__ = ["DEFAULT_SHAFT_PARAMS", "DEFAULT_TOLERANCE", "ShaftWidthParams",
+           "disparity_disagrees", "shaft_line", "shaft_widths", "tip_width", "width_disparity"]
+
+#: the log ratio beyond which a disparity disagrees with its shaft's width (a factor 1.35)
+DEFAULT_TOLERANCE = 0.3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,10 +135,11 @@ def shaft_widths(probability: np.ndarray, tip: tuple[float, float],
     return np.array([f[0] for f in found]), np.array([f[1] for f in found])
 
 
-def tip_width(probability: np.ndarray, tip: tuple[float, float], entry: tuple[float, float],
-              params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS) -> float | None:
-    """The shaft's width (px of the square) extrapolated to the tip: the Theil-Sen line
-    through shaft_widths at s = 0; None with fewer than params.min_samples widths or a width
+def shaft_line(probability: np.ndarray, tip: tuple[float, float],
+               entry: tuple[float, float], params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS
+               ) -> tuple[float, float] | None:
+    """The Theil-Sen line through shaft_widths: (width at the tip, px; its growth per px
+    behind the tip); None with fewer than params.min_samples widths or a width at the tip
     below params.min_width_px."""
     s, w = shaft_widths(probability, tip, entry, params)
     if len(s) < params.min_samples:
@@ -143,7 +147,15 @@ def tip_width(probability: np.ndarray, tip: tuple[float, float], entry: tuple[fl
     i, j = np.triu_indices(len(s), 1)
     slope = float(np.median((w[j] - w[i]) / (s[j] - s[i])))
     width = float(np.median(w - slope * s))
-    return width if width >= params.min_width_px else None
+    return (width, slope) if width >= params.min_width_px else None
+
+
+def tip_width(probability: np.ndarray, tip: tuple[float, float], entry: tuple[float, float],
+              params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS) -> float | None:
+    """The shaft's width (px of the square) extrapolated to the tip: shaft_line at s = 0
+    (None where it is None)."""
+    line = shaft_line(probability, tip, entry, params)
+    return None if line is None else line[0]
 
 
 def width_disparity(width_px: float, baseline_m: float, diameter_m: float) -> float:
