@@ -29,6 +29,7 @@ METHODS = ("ibvs", "ibvs_dc", "ibvs_3d", "pbvs", "hybrid")
 
 __all__ = [
     "METHODS",
+    "PointBehindCameraError",
     "ServoCommand",
     "hybrid_weight",
     "incision_jacobian",
@@ -41,10 +42,16 @@ __all__ = [
 ]
 
 
+class PointBehindCameraError(ValueError):
+    """A servo input point (s or s*) lies on or behind the camera's image plane (z <= 0): no
+    law is defined there. A ValueError, so callers that check inputs catch it as before."""
+
+
 def _point(name: str, s: ArrayLike) -> np.ndarray:
     s = as_finite_vector(name, s, 3)
     if s[2] <= 0.0:
-        raise ValueError(f"{name} must lie in front of the camera (z > 0), got z = {s[2]} m")
+        raise PointBehindCameraError(
+            f"{name} must lie in front of the camera (z > 0), got z = {s[2]} m")
     return s
 
 

@@ -29,8 +29,9 @@ import numpy as np
 from scipy.linalg import expm
 
 from endo_drake.estimation import TipEKF, project, triangulate
+from endo_drake.kinematics import ViewUnreachableError
 from endo_drake.scenario import Scenario
-from endo_drake.servo import servo_command
+from endo_drake.servo import PointBehindCameraError, servo_command
 from endo_drake.signals import ANALYSIS_CAMERA, CAMERA_TWIST
 from endo_drake.stations.fixture import critical_damping, task_inertia
 from endo_drake.stations.ideal import configuration, pivot_camera_twist
@@ -314,6 +315,11 @@ def max_stable_gain(model: AnalysisModel, point: LoopPoint, lo: float = 0.01,
     return lo
 
 
+# What a step response that diverges raises: the servo's input point (the target, or the
+# estimate of it) went behind the camera, or no camera pose can view it.
+_DIVERGED = (PointBehindCameraError, ViewUnreachableError)
+
+
 def step_response(model: AnalysisModel, point: LoopPoint, offset_m=(0.02, 0.0, 0.0),
                   duration: float = 20.0) -> dict:
     """Simulate the (nonlinear) analysis loop after the target jumps by offset_m (in {c} of
@@ -336,7 +342,7 @@ def step_response(model: AnalysisModel, point: LoopPoint, offset_m=(0.02, 0.0, 0
     for k in range(steps + 1):
         try:
             sim.AdvanceTo(k * T)
-        except (ValueError, RuntimeError):  # the target left the view: it diverged
+        except _DIVERGED:  # the target left the view: it diverged
             diverged = True
             break
         pctx = plant.GetMyContextFromRoot(sim.get_context())
@@ -352,7 +358,7 @@ def step_response(model: AnalysisModel, point: LoopPoint, offset_m=(0.02, 0.0, 0
         try:
             v = servo.GetOutputPort("tip_velocity_I").Eval(
                 servo.GetMyContextFromRoot(sim.get_context()))
-        except ValueError:  # the estimate (the servo's input) left the view: it diverged
+        except _DIVERGED:  # the estimate (the servo's input) left the view: it diverged
             diverged = True
             break
         saturated.append(point.speed_limit_m_s is not None

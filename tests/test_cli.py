@@ -55,11 +55,14 @@ def test_vs_methods_writes_figure_and_table(tmp_path, capsys):
     assert len(json.loads((out / "vs_methods.json").read_text())["results"]) == 10
 
 
-def test_bad_numeric_option_is_rejected(capsys):
+@pytest.mark.parametrize("value", ["-1", "0", "inf", "nan"])
+def test_bad_numeric_option_is_rejected(value, capsys):
+    # A duration of inf would run forever; --shaft-diameter-mm inf would refuse every
+    # disparity: a "positive" option takes finite numbers only.
     with pytest.raises(SystemExit) as info:
-        main(["analyze", "vs-methods", "--dt", "-1"])
+        main(["analyze", "vs-methods", "--dt", value])
     assert info.value.code == 2
-    assert "must be > 0" in capsys.readouterr().err
+    assert "must be a finite number > 0" in capsys.readouterr().err
 
 
 def test_instruct_parses_and_rejects(capsys):

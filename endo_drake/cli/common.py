@@ -5,6 +5,7 @@ of option values (argparse types), the output folder check and a progress bar.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -114,13 +115,13 @@ def localization_size(text: str) -> int:
 
 
 def positive(text: str) -> float:
-    """An argparse type: a number > 0."""
+    """An argparse type: a finite number > 0 (inf and nan are refused)."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0.0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {value}")
     return value
 
 
