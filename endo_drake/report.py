@@ -204,12 +204,13 @@ def false_corrections(times: np.ndarray, image: list[Zone | None], depth: list[Z
     return out
 
 
-def _estimated_tracked(sample: Sample) -> np.ndarray | None:
-    """The tracked point of the EKF's estimates in {c} (None: not estimated)."""
+def _estimated_tracked(sample: Sample, max_age_s: float = _NEVER_S) -> np.ndarray | None:
+    """The tracked point of the EKF's estimates in {c} from the sides estimated within
+    max_age_s (s; the supervisor's max_gap_s: what the loop acts on), None: none."""
     (left, left_age), (right, right_age) = (tip_estimate(sample.estimates, side)
                                             for side in ("left", "right"))
-    s, _ = tracked_point(sample.target, left if left_age < _NEVER_S else None,
-                         right if right_age < _NEVER_S else None, sample.dominance)
+    s, _ = tracked_point(sample.target, left if left_age <= max_age_s else None,
+                         right if right_age <= max_age_s else None, sample.dominance)
     return s
 
 
@@ -220,8 +221,11 @@ def belief_report(log: RunLog, config: SupervisorConfig,
                   baseline_m: float | None = None, outlier_mm: float = 5.0) -> dict:
     """What the loop believed against the truth (issue 28):
     - false_corrections: corrections whose zone-C trigger the truth does not confirm;
-    - estimate_error: the EKF's tracked point against the true one while the tool is in
-      view, px in the image (with `intrinsics` fx, fy, cx, cy) and mm in depth, median/p95;
+    - estimate_error: the tracked point the supervisor acts on (from the EKF's sides
+      estimated within config.max_gap_s, as the supervisor forms it) against the true one
+      while the tool is in view, px in the image (with `intrinsics` fx, fy, cx, cy) and mm
+      in depth, median/p95; "unestimated_s": the time the tool was in view and the loop had
+      no such point (it held: stale), which the errors leave out;
     - scope_path_m / scope_motion_s: the scope tip's path length and the time it moved faster
       than moving_m_s;
     - measurement_outliers: the share of measured tips farther than outlier_px from every
@@ -233,9 +237,13 @@ def belief_report(log: RunLog, config: SupervisorConfig,
     t = np.array([s.t for s in samples])
     image, depth = zones(samples, config)
     px, mm = [], []
-    for sample in samples:
-        truth, est = tracked_truth(sample), _estimated_tracked(sample)
-        if truth is None or est is None or truth[2] <= 0.0 or est[2] <= 0.0:
+    unestimated = np.zeros(len(samples), bool)
+    for k, sample in enumerate(samples):
+        truth, est = tracked_truth(sample), _estimated_tracked(sample, config.max_gap_s)
+        if truth is None or truth[2] <= 0.0:
+            continue
+        if est is None or est[2] <= 0.0:
+            unestimated[k] = True
             continue
         mm.append(1e3 * abs(est[2] - truth[2]))
         if intrinsics is not None:
@@ -279,7 +287,8 @@ def belief_report(log: RunLog, config: SupervisorConfig,
         "false_corrections": false_corrections(t, image, depth, list(transitions)),
         "estimate_error": {"image_px_median": px_med, "image_px_p95": px_p95,
                            "depth_mm_median": mm_med, "depth_mm_p95": mm_p95,
-                           "samples": len(mm)},
+                           "samples": len(mm),
+                           "unestimated_s": float(np.sum(dt[unestimated[:-1]]))},
         "scope_path_m": float(np.sum(step)),
         "scope_motion_s": float(np.sum(dt[moving])),
         "measurement_outliers": {

@@ -475,7 +475,8 @@ def _belief_lines(report: dict) -> list[str]:
     return [f"corrections the truth does not confirm: image {fc['image']}, depth "
             f"{fc['depth']}; estimate error: depth {mm(ee['depth_mm_median'])} mm median, "
             f"{mm(ee['depth_mm_p95'])} p95; image {mm(ee['image_px_median'])} px median, "
-            f"{mm(ee['image_px_p95'])} p95",
+            f"{mm(ee['image_px_p95'])} p95 (tool in view without an estimate to act on: "
+            f"{ee.get('unestimated_s', 0.0):.1f} s, left out)",
             f"scope path {1000 * report['scope_path_m']:.0f} mm, moving "
             f"{report['scope_motion_s']:.1f} s; measured tips more than "
             f"{report['measurement_outliers']['within_px']:.0f} px from the truth: "

@@ -122,6 +122,7 @@ def run_point(point: dict, settings: dict) -> dict:
         err = report["estimate_error"]
         row["depth_error_mm_median"] = err["depth_mm_median"]
         row["depth_error_mm_p95"] = err["depth_mm_p95"]
+        row["unestimated_s"] = err.get("unestimated_s")
         row["scope_path_m"] = report["scope_path_m"]
         row["error"] = ""
     except Exception as e:  # a failed point is a row, not the end of the sweep

@@ -123,6 +123,30 @@ def test_belief_against_truth_counts_unconfirmed_corrections_and_estimate_errors
     assert b["measurement_outliers"]["share"] == pytest.approx(0.5)  # 46 px off, 4 px off
 
 
+def test_the_estimate_error_is_of_the_point_the_supervisor_acts_on():
+    """A side's estimate older than the supervisor's max_gap_s is not what the loop acts
+    on (it holds, stale): the error leaves it out and counts the time as unestimated; a
+    fresh side is used alone, as the supervisor forms the tracked point."""
+    from endo_drake.report import belief_report
+    samples = []
+    for i in range(10):
+        s = sample(float(i), point(0.1))
+        s.target = Target.BETWEEN
+        s.truth["left"] = (point(0.1), True)  # both tools at the same true point
+        far = point(0.1, depth_error=0.05)  # 5 cm off
+        near = point(0.1, depth_error=0.002)
+        stale = i >= 6  # the right side goes stale after 6 s, the left after 8 s
+        s.estimates = TIP_ESTIMATES.pack(
+            s_left=near, age_left=0.2 if i < 8 else CONFIG.max_gap_s + 0.5,
+            s_right=far if stale else near, age_right=CONFIG.max_gap_s + 0.5 if stale else 0.1)
+        samples.append(s)
+    b = belief_report(RunLog(samples=samples), CONFIG)["estimate_error"]
+    # 0-7 s: a fresh side 2 mm off (the stale right one, 5 cm off, left out); 8-9 s: none
+    assert b["samples"] == 8 and b["depth_mm_p95"] == pytest.approx(2.0)
+    # samples 8 and 9: the interval from 8 to 9 s (the last sample ends the run)
+    assert b["unestimated_s"] == pytest.approx(1.0)
+
+
 def test_stereo_measurements_against_the_truth_in_3d():
     """measurement_outliers.share_3d: a measurement [u, v, d] triangulated more than 5 mm
     from the side's true tool point at capture is an outlier; measurement_rows puts each
