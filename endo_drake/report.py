@@ -16,7 +16,6 @@ import math
 import numpy as np
 
 from endo_drake.estimation import project, triangulate
-from endo_drake.signals import tip_estimate
 from endo_drake.supervision import (
     SupervisorConfig,
     Target,
@@ -31,16 +30,14 @@ from endo_drake.vision.metrics import DetectionCounts, count_tips, merge_close_t
 __all__ = ["LogChain", "MeasurementRecord", "RunLog", "Sample", "belief_report",
            "compute_report", "corrections", "false_corrections", "zone_presence"]
 
-#: an estimate with an age at or above this (s) was never measured (systems.estimator.NEVER)
-_NEVER_S = 1.0e8
-
 
 @dataclasses.dataclass
 class Sample:
     """The loop at one time t (s): q (4), the tip in {i} (m), the RCM deviation (m), the true
     tool points {side: (p in {c}, visible)}, the supervisor's mode/target/dominance/z*, the
-    commanded tip velocity (m/s), the tip estimates (signals.TIP_ESTIMATES) and the robot
-    link's state (a hardware loop's; "ok" otherwise)."""
+    commanded tip velocity (m/s), the tip estimates (signals.TIP_ESTIMATES), the robot
+    link's state (a hardware loop's; "ok" otherwise) and the supervisor's tracked point s in
+    {c} (m; None: it had none, e.g. stale), the point the loop acts on."""
 
     t: float
     q: np.ndarray
@@ -54,6 +51,7 @@ class Sample:
     command: np.ndarray
     estimates: np.ndarray
     link: str = "ok"
+    tracked_s: np.ndarray | None = None
 
 
 @dataclasses.dataclass
@@ -204,16 +202,6 @@ def false_corrections(times: np.ndarray, image: list[Zone | None], depth: list[Z
     return out
 
 
-def _estimated_tracked(sample: Sample, max_age_s: float = _NEVER_S) -> np.ndarray | None:
-    """The tracked point of the EKF's estimates in {c} from the sides estimated within
-    max_age_s (s; the supervisor's max_gap_s: what the loop acts on), None: none."""
-    (left, left_age), (right, right_age) = (tip_estimate(sample.estimates, side)
-                                            for side in ("left", "right"))
-    s, _ = tracked_point(sample.target, left if left_age <= max_age_s else None,
-                         right if right_age <= max_age_s else None, sample.dominance)
-    return s
-
-
 def belief_report(log: RunLog, config: SupervisorConfig,
                   transitions: list[tuple[float, str]] = (),
                   intrinsics: tuple[float, float, float, float] | None = None,
@@ -221,11 +209,12 @@ def belief_report(log: RunLog, config: SupervisorConfig,
                   baseline_m: float | None = None, outlier_mm: float = 5.0) -> dict:
     """What the loop believed against the truth (issue 28):
     - false_corrections: corrections whose zone-C trigger the truth does not confirm;
-    - estimate_error: the tracked point the supervisor acts on (from the EKF's sides
-      estimated within config.max_gap_s, as the supervisor forms it) against the true one
-      while the tool is in view, px in the image (with `intrinsics` fx, fy, cx, cy) and mm
-      in depth, median/p95; "unestimated_s": the time the tool was in view and the loop had
-      no such point (it held: stale), which the errors leave out;
+    - estimate_error: the supervisor's tracked point (Sample.tracked_s, formed from the
+      EKF's sides estimated within its max_gap_s: the point the loop acts on) against the
+      true one while the tool is in view, px in the image (with `intrinsics` fx, fy, cx, cy)
+      and mm in depth, median/p95; "unestimated_s": the time the tool was in view and the
+      supervisor had no such point (stale, or before the first measurement), which the
+      errors leave out;
     - scope_path_m / scope_motion_s: the scope tip's path length and the time it moved faster
       than moving_m_s;
     - measurement_outliers: the share of measured tips farther than outlier_px from every
@@ -239,11 +228,11 @@ def belief_report(log: RunLog, config: SupervisorConfig,
     px, mm = [], []
     unestimated = np.zeros(len(samples), bool)
     for k, sample in enumerate(samples):
-        truth, est = tracked_truth(sample), _estimated_tracked(sample, config.max_gap_s)
+        truth, est = tracked_truth(sample), sample.tracked_s
         if truth is None or truth[2] <= 0.0:
             continue
-        if est is None or est[2] <= 0.0:
-            unestimated[k] = True
+        if est is None or not np.all(np.isfinite(est)) or est[2] <= 0.0:
+            unestimated[k] = True  # no point (or none that projects) to act on
             continue
         mm.append(1e3 * abs(est[2] - truth[2]))
         if intrinsics is not None:
@@ -288,7 +277,8 @@ def belief_report(log: RunLog, config: SupervisorConfig,
         "estimate_error": {"image_px_median": px_med, "image_px_p95": px_p95,
                            "depth_mm_median": mm_med, "depth_mm_p95": mm_p95,
                            "samples": len(mm),
-                           "unestimated_s": float(np.sum(dt[unestimated[:-1]]))},
+                           "unestimated_s": float(np.sum(
+                               np.concatenate([dt, dt[-1:]])[unestimated]))},
         "scope_path_m": float(np.sum(step)),
         "scope_motion_s": float(np.sum(dt[moving])),
         "measurement_outliers": {

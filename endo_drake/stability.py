@@ -29,7 +29,6 @@ import numpy as np
 from scipy.linalg import expm
 
 from endo_drake.estimation import TipEKF, project, triangulate
-from endo_drake.kinematics import ViewUnreachableError
 from endo_drake.scenario import Scenario
 from endo_drake.servo import PointBehindCameraError, servo_command
 from endo_drake.signals import ANALYSIS_CAMERA, CAMERA_TWIST
@@ -316,8 +315,9 @@ def max_stable_gain(model: AnalysisModel, point: LoopPoint, lo: float = 0.01,
 
 
 # What a step response that diverges raises: the servo's input point (the target, or the
-# estimate of it) went behind the camera, or no camera pose can view it.
-_DIVERGED = (PointBehindCameraError, ViewUnreachableError)
+# estimate of it) went behind the camera. (A view no pose reaches is not an error there:
+# servo_command falls back to 3D IBVS.) Any other error is a fault and propagates.
+_DIVERGED = (PointBehindCameraError,)
 
 
 def step_response(model: AnalysisModel, point: LoopPoint, offset_m=(0.02, 0.0, 0.0),

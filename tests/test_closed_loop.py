@@ -108,6 +108,22 @@ def test_the_endoscope_recentres_a_tip_placed_in_zone_c(plant):
     assert report["safety_violations"] == 0
 
 
+def test_the_run_log_records_the_supervisors_tracked_point():
+    """Sample.tracked_s is the point the supervisor acts on (report.belief_report scores it):
+    none before the first measurement arrives (340 ms), then, with exact measurements
+    (oracle-3d), the true tracked point of a held tool in a still view."""
+    scenario = load_scenario("default", overrides={"surgeon.enabled": False})
+    loop, ctx = _run(scenario, 2.0, oracle="oracle-3d", plant="ideal",
+                     instructions=TRACK_RIGHT)
+    samples = loop.run_log(ctx).samples
+    from endo_drake.report import tracked_truth
+    assert all(s.tracked_s is None for s in samples if s.t < 0.3)
+    late = [s for s in samples if s.t > 1.0]
+    assert late and all(s.tracked_s is not None for s in late)
+    errors = [np.linalg.norm(s.tracked_s - tracked_truth(s)) for s in late]
+    assert max(errors) < 1e-4
+
+
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_safety_invariants_in_randomized_runs(seed):
     rng = np.random.default_rng(seed)

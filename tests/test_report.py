@@ -105,6 +105,7 @@ def test_belief_against_truth_counts_unconfirmed_corrections_and_estimate_errors
         est = point(f, depth_error=0.004)  # the EKF 4 mm deeper than the truth
         s.estimates = TIP_ESTIMATES.pack(s_left=np.zeros(3), age_left=1e9, s_right=est,
                                          age_right=0.1)
+        s.tracked_s = est  # the supervisor's tracked point: the right tool's estimate
         samples.append(s)
     log = RunLog(samples=samples, measurements=[
         MeasurementRecord(1.0, 0.9, 1, "ok", [("right", (100.0, 100.0))], (480, 640)),
@@ -124,27 +125,22 @@ def test_belief_against_truth_counts_unconfirmed_corrections_and_estimate_errors
 
 
 def test_the_estimate_error_is_of_the_point_the_supervisor_acts_on():
-    """A side's estimate older than the supervisor's max_gap_s is not what the loop acts
-    on (it holds, stale): the error leaves it out and counts the time as unestimated; a
-    fresh side is used alone, as the supervisor forms the tracked point."""
+    """estimate_error scores the supervisor's tracked point (Sample.tracked_s), not the EKF's
+    predictions: a sample where the supervisor had none (stale: the EKF still predicts, 5 cm
+    off) is left out of the errors and counted, with its interval, as unestimated time."""
     from endo_drake.report import belief_report
     samples = []
     for i in range(10):
         s = sample(float(i), point(0.1))
-        s.target = Target.BETWEEN
-        s.truth["left"] = (point(0.1), True)  # both tools at the same true point
-        far = point(0.1, depth_error=0.05)  # 5 cm off
-        near = point(0.1, depth_error=0.002)
-        stale = i >= 6  # the right side goes stale after 6 s, the left after 8 s
-        s.estimates = TIP_ESTIMATES.pack(
-            s_left=near, age_left=0.2 if i < 8 else CONFIG.max_gap_s + 0.5,
-            s_right=far if stale else near, age_right=CONFIG.max_gap_s + 0.5 if stale else 0.1)
+        far = point(0.1, depth_error=0.05)  # the EKF's stale prediction, 5 cm off
+        s.estimates = TIP_ESTIMATES.pack(s_left=np.zeros(3), age_left=1e9, s_right=far,
+                                         age_right=0.1 if i < 8 else 5.0)
+        s.tracked_s = point(0.1, depth_error=0.002) if i < 8 else None  # 2 mm off, then none
         samples.append(s)
     b = belief_report(RunLog(samples=samples), CONFIG)["estimate_error"]
-    # 0-7 s: a fresh side 2 mm off (the stale right one, 5 cm off, left out); 8-9 s: none
     assert b["samples"] == 8 and b["depth_mm_p95"] == pytest.approx(2.0)
-    # samples 8 and 9: the interval from 8 to 9 s (the last sample ends the run)
-    assert b["unestimated_s"] == pytest.approx(1.0)
+    # samples 8 and 9, 1 s each (the last sample counted as time_in_view_s counts it)
+    assert b["unestimated_s"] == pytest.approx(2.0)
 
 
 def test_stereo_measurements_against_the_truth_in_3d():

@@ -64,14 +64,22 @@ def test_stability_prediction_agrees_with_simulation(model):
             assert not r["converged"] and err[len(err) // 2:].max() > err[0]
 
 
-def test_a_step_that_puts_the_point_behind_the_camera_is_a_divergence(model):
-    # At ten times the paper's gain a step of 7 cm towards the lens overshoots through the
-    # image plane: the servo refuses the point (PointBehindCameraError), and the response
-    # reports a divergence instead of raising.
-    q = LoopPoint(gain_per_s=30.0)
+def test_a_step_that_puts_the_point_behind_the_camera_is_a_divergence(model, monkeypatch):
+    # A step of 7 cm towards the lens puts the target 1 cm in front of it; the EKF's estimate
+    # jumps behind the camera and the servo refuses it (PointBehindCameraError): the
+    # response reports a divergence instead of raising.
+    q = LoopPoint(gain_per_s=3.0)
     r = step_response(model, q, offset_m=(0.0, 0.0, -0.07), duration=25.0)
     assert r["diverged"] and not r["converged"]
     assert r["t"][-1] < 25.0  # stopped when it diverged
+    # any other error of the servo is a fault, not a divergence: it propagates
+    import endo_drake.stability as stability
+
+    def broken(*args, **kwargs):
+        raise ValueError("a bug in the servo law")
+    monkeypatch.setattr(stability, "servo_command", broken)
+    with pytest.raises(ValueError, match="a bug in the servo law"):
+        step_response(model, q, offset_m=(0.002, 0.0, 0.0), duration=1.0)
 
 
 def test_fixture_plant_is_slower_than_the_ideal_one(model):

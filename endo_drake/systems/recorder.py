@@ -132,7 +132,8 @@ class LoopRecorder(LeafSystem):
             command=np.array(self._command.Eval(context), float),
             estimates=np.array(self._estimates.Eval(context), float),
             link=(self._link.Eval(context).state.value
-                  if self._link.HasValue(context) else "ok")))
+                  if self._link.HasValue(context) else "ok"),
+            tracked_s=None if out.s is None else np.array(out.s, float)))
         measurements, last = record.measurements, record.last_frame
         m = self._measurements.Eval(context)
         if m.frame >= 0 and m.frame != last:
