@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from endo_drake.vision.shaft_width import (
+    Optics,
     ShaftWidthParams,
     disparity_disagrees,
     shaft_widths,
@@ -40,6 +41,53 @@ def tapered_tool(tip, entry, width_tip, width_entry, jaw_px=0.0, jaw_width=0.0, 
     if blur:
         mask = cv2.GaussianBlur(mask, (0, 0), blur)
     return mask
+
+
+def projected_cylinder(tip_c, axis_c, diameter, length, f, c, scale=8):
+    """The silhouette (soft 0-1 mask, N x N px) of a cylinder of `diameter` (m) from tip_c
+    (m, camera frame, z forward) `length` m along axis_c, through a pinhole of focal length
+    f px and principal point c: the convex hull of its projected surface points, drawn at
+    `scale` times the size and area-averaged down. Returns (mask, tip px, entry px)."""
+    a = np.asarray(axis_c, float) / np.linalg.norm(axis_c)
+    u = np.cross(a, [0.0, 0.0, 1.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(a, u)
+    ang = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+    along = np.linspace(0.0, length, 200)
+    pts = (np.asarray(tip_c, float)[None, None, :] + along[:, None, None] * a
+           + diameter / 2 * (np.cos(ang)[None, :, None] * u + np.sin(ang)[None, :, None] * v)
+           ).reshape(-1, 3)
+
+    def project(p):
+        return np.stack([f * p[..., 0] / p[..., 2] + c[0], f * p[..., 1] / p[..., 2] + c[1]],
+                        -1)
+    hull = cv2.convexHull(np.round((project(pts) + 0.5) * scale - 0.5).astype(np.int32))
+    big = np.zeros((N * scale, N * scale), np.uint8)
+    cv2.fillPoly(big, [hull], 1)
+    mask = cv2.resize(big.astype(np.float32), (N, N), interpolation=cv2.INTER_AREA)
+    return mask, tuple(project(np.asarray(tip_c, float))), \
+        tuple(project(np.asarray(tip_c, float) + length * a))
+
+
+def test_off_axis_the_width_is_corrected_for_the_wide_angle_stretch():
+    """A 5 mm shaft whose tip is 6 cm deep and 35 degrees off the optical axis, its image
+    across the radial direction: it looks about sqrt(1 + tan^2 35) = 1.22 times wider than
+    f D / Z; with the optics given, tip_width gives f D / Z (the check's disparity w b / D
+    is then the true one) to within 8 % (the drawn mask's edge adds about a quarter pixel),
+    as on the optical axis, where the correction changes nothing."""
+    f, c, D, Z = 74.0, (128.0, 128.0), 0.005, 0.06
+    optics = Optics(c[0], c[1], f)
+    expected = f * D / Z  # 6.2 px
+    off, tip, entry = projected_cylinder((Z * math.tan(math.radians(35)), 0.0, Z),
+                                         (0.0, -1.0, -0.3), D, 0.1, f, c)
+    assert tip_width(off, tip, entry) > 1.15 * expected
+    assert tip_width(off, tip, entry, optics=optics) == pytest.approx(expected, rel=0.08)
+    on, tip, entry = projected_cylinder((0.0, 0.0, Z), (0.0, -1.0, -0.3), D, 0.1, f, c)
+    assert tip_width(on, tip, entry, optics=optics) == pytest.approx(expected, rel=0.08)
+    assert tip_width(on, tip, entry, optics=optics) == pytest.approx(
+        tip_width(on, tip, entry), rel=0.01)
+    with pytest.raises(ValueError, match="Optics"):
+        Optics(0.0, 0.0, 0.0)
 
 
 def test_a_straight_shaft_has_its_width_everywhere():

@@ -36,7 +36,7 @@ def _measured_tips(root: Path, weights: str | None):
     """Each pair's tips with a disparity and a shaft line, in the pairs' order: (pair's
     annotation, left view, the square's mask, the crop, tip and entry (px of the square),
     the TipMeasurement, (width at the tip, slope) of vision.shaft_width.shaft_line, the
-    baseline (m))."""
+    baseline (m), the camera in the square's px (shaft_width.Optics))."""
     from endo_drake.vision.frame_to_measurement import (
         FrameToMeasurement,
         RectifiedPair,
@@ -58,11 +58,12 @@ def _measured_tips(root: Path, weights: str | None):
         # result.tips follow the instruments' tips in order (moved onto lost jaws, maybe)
         found = [(inst, tip) for inst in result.localization.instruments for tip in inst.tips]
         for (inst, tip), measured in zip(found, result.tips, strict=True):
-            line = shaft_line(square.mask, tip, inst.entry)
+            optics = f2m.square_optics()
+            line = shaft_line(square.mask, tip, inst.entry, optics=optics)
             d = measured.disparity
             if line is not None and d is not None and d.ok:
                 yield pair, left, square.mask, f2m.crop, tip, inst.entry, measured, line, \
-                    k.baseline
+                    k.baseline, optics
 
 
 def _row(pair: dict, crop, measured, line: tuple[float, float], baseline: float) -> dict:
@@ -78,7 +79,7 @@ def dvrk_diameters(root: str | Path = DVRK_DIR, weights: str | None = None) -> l
     """Per pair and tip: the tip (px), its disparity (px), the shaft width at it (px) and the
     diameter (mm) that makes them agree; pairs without a measured tip are left out."""
     return [_row(pair, crop, measured, line, baseline) for pair, _, _, crop, _, _, measured,
-            line, baseline in _measured_tips(Path(root), weights)]
+            line, baseline, _ in _measured_tips(Path(root), weights)]
 
 
 def _figure(root: Path, rows: list[dict], path: Path, weights: str | None) -> None:
@@ -88,10 +89,10 @@ def _figure(root: Path, rows: list[dict], path: Path, weights: str | None) -> No
     import matplotlib.pyplot as plt
 
     from endo_drake.vision.shaft_width import DEFAULT_SHAFT_PARAMS, shaft_widths
-    pair, left, mask, crop, tip, entry, measured, (w0, slope), baseline = next(
+    pair, left, mask, crop, tip, entry, measured, (w0, slope), baseline, optics = next(
         _measured_tips(root, weights))
     row = _row(pair, crop, measured, (w0, slope), baseline)
-    s, w = shaft_widths(mask, tip, entry)
+    s, w = shaft_widths(mask, tip, entry, optics=optics)
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
     ax = axes[0]
     ax.imshow(cv2.cvtColor(left, cv2.COLOR_BGR2RGB))
@@ -113,7 +114,7 @@ def _figure(root: Path, rows: list[dict], path: Path, weights: str | None) -> No
     ax.axis("off")
     ax = axes[1]
     scale = crop.scale
-    ax.plot(s / scale, w / scale, "o", color="tab:cyan", label="width across the mask")
+    ax.plot(s / scale, w / scale, "o", color="tab:cyan", label="width across the mask (off-axis stretch removed)")
     xs = np.linspace(0, s.max(), 50)
     ax.plot(xs / scale, (w0 + slope * xs) / scale, "-", color="tab:blue",
             label="Theil-Sen line, extrapolated to the tip")

@@ -52,6 +52,7 @@ from endo_drake.vision.pipeline import FrameResult, TipMeasurement
 from endo_drake.vision.preprocess import CropTransform, InterleavedRectifier, content_crop
 from endo_drake.vision.shaft_width import (
     DEFAULT_TOLERANCE,
+    Optics,
     disparity_disagrees,
     tip_width,
     width_disparity,
@@ -357,11 +358,12 @@ class FrameToMeasurement:
         distance = mask_distance(loc.mask) if self.extend_jaws and loc.instruments else None
         # the disparity each tip's shaft width implies (full-resolution px), by its tip
         expected: dict[tuple[float, float], float] = {}
+        optics = self.square_optics() if self.shaft_diameter_m is not None else None
         for i in loc.instruments:
             tips = [to_full(t) for t in i.tips]
-            if self.shaft_diameter_m is not None and self.intrinsics is not None:
+            if optics is not None:
                 for t, xy in zip(i.tips, tips, strict=True):
-                    width = tip_width(square.mask, t, i.entry)
+                    width = tip_width(square.mask, t, i.entry, optics=optics)
                     if width is not None:
                         expected[xy] = width_disparity(width / scale, self.intrinsics.baseline,
                                                        self.shaft_diameter_m)
@@ -396,6 +398,15 @@ class FrameToMeasurement:
                     pos = (float(p[0]), float(p[1]), float(p[2]))
                 tips.append(TipMeasurement(inst.side, xy, d, pos))
         return FrameResult(instruments, tips, self.content, self.crop, loc)
+
+    def square_optics(self) -> Optics | None:
+        """The rectified camera in px of the current localization square (for the shaft
+        width's off-axis stretch; square pixels: the mean of fx and fy), None without
+        intrinsics or before the first frame set the crop."""
+        k = self.intrinsics
+        if k is None or getattr(self, "crop", None) is None:
+            return None
+        return Optics(*self.crop.to_crop((k.cx, k.cy)), 0.5 * (k.fx + k.fy) * self.crop.scale)
 
     def lost_jaws(self, views, square: SquareMask, mask: np.ndarray,
                   entry: tuple[float, float], tip: tuple[float, float],

@@ -13,6 +13,12 @@ wrist (the simulated grasper's 23 mm of them reach about 20 px of the square at 
 on nearer tools: the robust line absorbs the first few samples), and a Theil-Sen line through
 them is extrapolated to s = 0: the width the shaft would have at the tip's depth.
 
+Off the optical axis a wide-angle view stretches what lies across the view ray: a cylinder at
+depth Z whose image normal is n, at px offset rho from the principal point (focal length f
+px), looks f D / Z * sqrt(1 + (n . rho)^2 / f^2) px wide (a factor 1.16 at 30 degrees off
+axis across the radial direction, 2 at 60). With the optics given (`Optics`), each width is
+divided by that factor before the fit, so that the line is f D / Z again.
+
 The jaws themselves are not measured (they are narrower than the shaft, open or closed), and
 where the tip is the mask's end the result is that end's disparity, which is what the stereo
 window there measures too.
@@ -29,7 +35,7 @@ import math
 import cv2
 import numpy as np
 
-__all__ = ["DEFAULT_SHAFT_PARAMS", "DEFAULT_TOLERANCE", "ShaftWidthParams",
+__all__ = ["DEFAULT_SHAFT_PARAMS", "DEFAULT_TOLERANCE", "Optics", "ShaftWidthParams",
            "disparity_disagrees", "shaft_line", "shaft_widths", "tip_width", "width_disparity"]
 
 #: the log ratio beyond which a disparity disagrees with its shaft's width (a factor 1.35)
@@ -78,6 +84,28 @@ class ShaftWidthParams:
 DEFAULT_SHAFT_PARAMS = ShaftWidthParams()
 
 
+@dataclasses.dataclass(frozen=True)
+class Optics:
+    """The rectified pinhole camera in px of the localization square: principal point (cx,
+    cy) and focal length f (square pixels)."""
+
+    cx: float
+    cy: float
+    f: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.cx) and math.isfinite(self.cy) and self.f > 0.0
+                and math.isfinite(self.f)):
+            raise ValueError(f"Optics: need a finite principal point and f > 0, got "
+                             f"{self.cx}, {self.cy}, {self.f}")
+
+    def stretch(self, points: np.ndarray, normal: np.ndarray) -> np.ndarray:
+        """How much wider than f D / Z a cylinder looks across `normal` (unit, image) at each
+        of `points` (n, 2): sqrt(1 + (normal . (p - c))^2 / f^2)."""
+        rho = (np.asarray(points, float) - (self.cx, self.cy)) @ np.asarray(normal, float)
+        return np.sqrt(1.0 + (rho / self.f) ** 2)
+
+
 def _run_width(values: np.ndarray, offsets: np.ndarray, params: ShaftWidthParams
                ) -> float | None:
     """Width (px) of the run of values above the threshold nearest offset 0: the distance
@@ -105,14 +133,16 @@ def _run_width(values: np.ndarray, offsets: np.ndarray, params: ShaftWidthParams
 
 
 def shaft_widths(probability: np.ndarray, tip: tuple[float, float],
-                 entry: tuple[float, float], params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 entry: tuple[float, float], params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS,
+                 optics: Optics | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The mask's width across the entry -> tip axis behind a tip: (s, width), both px, s the
     distance behind the tip, for the normal lines whose run of tool could be measured.
 
     Args:
         probability: tool probability (or a 0/1 mask) of the localization square, (N, N).
         tip, entry: the instrument's tip and entry point, px of that square.
+        optics: the camera in the square's px: each width is divided by its off-axis
+            stretch (Optics.stretch), so that it is f D / Z; None: as measured.
     """
     p = np.ascontiguousarray(probability, np.float32)
     t, e = np.asarray(tip, float), np.asarray(entry, float)
@@ -128,20 +158,23 @@ def shaft_widths(probability: np.ndarray, tip: tuple[float, float],
     pts = centres[:, None, :] + offsets[None, :, None] * normal[None, None, :]
     values = cv2.remap(p, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    found = [(si, _run_width(row, offsets, params)) for si, row in zip(s, values, strict=True)]
-    found = [(si, w) for si, w in found if w is not None]
-    if not found:
+    widths = [_run_width(row, offsets, params) for row in values]
+    keep = np.array([w is not None for w in widths], bool)
+    if not keep.any():
         return np.empty(0), np.empty(0)
-    return np.array([f[0] for f in found]), np.array([f[1] for f in found])
+    w = np.array([w for w in widths if w is not None], float)
+    if optics is not None:
+        w = w / optics.stretch(centres[keep], normal)
+    return s[keep], w
 
 
 def shaft_line(probability: np.ndarray, tip: tuple[float, float],
-               entry: tuple[float, float], params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS
-               ) -> tuple[float, float] | None:
+               entry: tuple[float, float], params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS,
+               optics: Optics | None = None) -> tuple[float, float] | None:
     """The Theil-Sen line through shaft_widths: (width at the tip, px; its growth per px
     behind the tip); None with fewer than params.min_samples widths or a width at the tip
     below params.min_width_px."""
-    s, w = shaft_widths(probability, tip, entry, params)
+    s, w = shaft_widths(probability, tip, entry, params, optics)
     if len(s) < params.min_samples:
         return None
     i, j = np.triu_indices(len(s), 1)
@@ -151,10 +184,11 @@ def shaft_line(probability: np.ndarray, tip: tuple[float, float],
 
 
 def tip_width(probability: np.ndarray, tip: tuple[float, float], entry: tuple[float, float],
-              params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS) -> float | None:
+              params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS, optics: Optics | None = None
+              ) -> float | None:
     """The shaft's width (px of the square) extrapolated to the tip: shaft_line at s = 0
-    (None where it is None)."""
-    line = shaft_line(probability, tip, entry, params)
+    (None where it is None); with `optics`, the width f D / Z it would have on the axis."""
+    line = shaft_line(probability, tip, entry, params, optics)
     return None if line is None else line[0]
 
 
