@@ -202,6 +202,13 @@ def false_corrections(times: np.ndarray, image: list[Zone | None], depth: list[Z
     return out
 
 
+def _sample_durations(t: np.ndarray) -> np.ndarray:
+    """The time (s) each sample at times t stands for: to the next sample, the last one as
+    long as the one before it (what time_in_view_s and unestimated_s sum)."""
+    dt = np.diff(t)
+    return np.concatenate([dt, dt[-1:]])
+
+
 def belief_report(log: RunLog, config: SupervisorConfig,
                   transitions: list[tuple[float, str]] = (),
                   intrinsics: tuple[float, float, float, float] | None = None,
@@ -277,8 +284,7 @@ def belief_report(log: RunLog, config: SupervisorConfig,
         "estimate_error": {"image_px_median": px_med, "image_px_p95": px_p95,
                            "depth_mm_median": mm_med, "depth_mm_p95": mm_p95,
                            "samples": len(mm),
-                           "unestimated_s": float(np.sum(
-                               np.concatenate([dt, dt[-1:]])[unestimated]))},
+                           "unestimated_s": float(np.sum(_sample_durations(t)[unestimated]))},
         "scope_path_m": float(np.sum(step)),
         "scope_motion_s": float(np.sum(dt[moving])),
         "measurement_outliers": {
@@ -343,7 +349,7 @@ def compute_report(log: RunLog, config: SupervisorConfig, speed_limit: float,
     bad |= ~finite
     episodes = int(np.sum(bad[1:] & ~bad[:-1]) + bad[0])
     visible = np.array([z is not None for z in image])
-    step = np.concatenate([dt, dt[-1:]])
+    step = _sample_durations(t)
     counts = localization_counts(log)
     statuses: dict[str, int] = {}
     for m in log.measurements:

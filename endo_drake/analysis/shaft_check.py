@@ -57,8 +57,8 @@ def _measured_tips(root: Path, weights: str | None):
         result = f2m.localize(RectifiedPair(left, right), square)
         # result.tips follow the instruments' tips in order (moved onto lost jaws, maybe)
         found = [(inst, tip) for inst in result.localization.instruments for tip in inst.tips]
+        optics = f2m.square_optics()  # this pair's square
         for (inst, tip), measured in zip(found, result.tips, strict=True):
-            optics = f2m.square_optics()
             line = shaft_line(square.mask, tip, inst.entry, optics=optics)
             d = measured.disparity
             if line is not None and d is not None and d.ok:
@@ -114,7 +114,8 @@ def _figure(root: Path, rows: list[dict], path: Path, weights: str | None) -> No
     ax.axis("off")
     ax = axes[1]
     scale = crop.scale
-    ax.plot(s / scale, w / scale, "o", color="tab:cyan", label="width across the mask (off-axis stretch removed)")
+    ax.plot(s / scale, w / scale, "o", color="tab:cyan",
+            label="width across the mask (off-axis stretch removed)")
     xs = np.linspace(0, s.max(), 50)
     ax.plot(xs / scale, (w0 + slope * xs) / scale, "-", color="tab:blue",
             label="Theil-Sen line, extrapolated to the tip")

@@ -402,9 +402,9 @@ class FrameToMeasurement:
     def square_optics(self) -> Optics | None:
         """The rectified camera in px of the current localization square (for the shaft
         width's off-axis stretch; square pixels: the mean of fx and fy), None without
-        intrinsics or before the first frame set the crop."""
+        intrinsics. The square is the last frame's (or the given content's)."""
         k = self.intrinsics
-        if k is None or getattr(self, "crop", None) is None:
+        if k is None:
             return None
         return Optics(*self.crop.to_crop((k.cx, k.cy)), 0.5 * (k.fx + k.fy) * self.crop.scale)
 
