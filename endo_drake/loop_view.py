@@ -25,7 +25,6 @@ from endo_drake.supervision import (
     Target,
     image_radius_fraction,
     image_zone,
-    tracked_point,
 )
 from endo_drake.vision.overlay import SIDE_COLORS
 from endo_drake.vision.preprocess import CropTransform
@@ -109,8 +108,8 @@ def draw_view(view: View, measurement: MeasurementRecord | None, sample: Sample 
         estimates = _estimates(sample, max_gap_s)
         for side, p in estimates.items():
             cv2.circle(out, pixel(p), 6 * s, SIDE_COLORS[side], s, cv2.LINE_AA)
-        tracked, _ = tracked_point(sample.target, estimates.get("left"), estimates.get("right"),
-                                   sample.dominance)
+        # the point the supervisor acted on (what the report scores), not one re-formed here
+        tracked = sample.tracked_s
         zone = "-"
         if tracked is not None:
             cv2.circle(out, pixel(tracked), 9 * s, (255, 255, 255), 2 * s, cv2.LINE_AA)

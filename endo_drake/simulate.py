@@ -34,7 +34,7 @@ from endo_drake.report import (
 )
 from endo_drake.scenario import Scenario
 from endo_drake.signals import tip_estimate
-from endo_drake.supervision import Target, TrackTool
+from endo_drake.supervision import TrackTool
 from endo_drake.systems.supervisor import TimedInstruction
 
 log = logging.getLogger(__name__)
@@ -556,9 +556,8 @@ def write_plots(run_log, config, scenario: Scenario, report: dict, out: Path) ->
 
     fig, ax = plt.subplots(figsize=(8, 3.5))
     z_true = np.array([p[2] if p is not None else np.nan for p in pts])
-    side = {Target.LEFT: "left", Target.RIGHT: "right"}
-    estimates = [tip_estimate(s.estimates, side.get(s.target, "right")) for s in samples]
-    z_est = np.array([p[2] if age < 1.0 else np.nan for p, age in estimates])
+    # the supervisor's tracked point, as the report scores it (none while it holds stale)
+    z_est = np.array([s.tracked_s[2] if s.tracked_s is not None else np.nan for s in samples])
     z_star = np.array([s.z_star for s in samples])
     half_a = config.depth_zone_a_half_width_m
     ax.fill_between(t, 100 * (z_star - half_a), 100 * (z_star + half_a), color="tab:green",
@@ -567,7 +566,7 @@ def write_plots(run_log, config, scenario: Scenario, report: dict, out: Path) ->
                     100 * (z_star + config.depth_violation_m), color="tab:orange", alpha=0.1,
                     label="zone B")
     ax.plot(t, 100 * z_true, lw=1.5, label="tracked tip, truth")
-    ax.plot(t, 100 * z_est, lw=1, ls="--", label="EKF estimate")
+    ax.plot(t, 100 * z_est, lw=1, ls="--", label="estimate the supervisor acts on")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("depth along the view (cm)")
     ax.set_title("depth of the tracked tip")

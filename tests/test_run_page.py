@@ -31,12 +31,14 @@ def _view(index: int, t: float) -> View:
     return View(index, t, jpeg.tobytes(), FULL, probability, crop, "ok")
 
 
-def _sample(t: float) -> Sample:
-    # right tool straight ahead at 8 cm (estimate and truth), left one to the side
+def _sample(t: float, tracked: bool = True) -> Sample:
+    # right tool straight ahead at 8 cm (estimate and truth), left one to the side; the
+    # supervisor tracks the right one's estimate (tracked=False: it has no point, e.g. stale)
     estimates = np.array([-0.03, 0.0, 0.08, 0.1, 0.0, 0.0, 0.08, 0.1])
     truth = {"right": (np.array([0.0, 0.0, 0.08]), True)}
     return Sample(t, np.zeros(4), np.zeros(3), 0.0, truth, "tracking", Target.RIGHT, 0.5,
-                  0.08, np.zeros(3), estimates)
+                  0.08, np.zeros(3), estimates,
+                  tracked_s=np.array([0.0, 0.0, 0.08]) if tracked else None)
 
 
 def test_the_view_shows_mask_tips_zones_estimate_and_truth():
@@ -56,6 +58,13 @@ def test_the_view_shows_mask_tips_zones_estimate_and_truth():
     # the right tool's estimate and truth at the centre: white ring and cross
     centre = out[135, 240]
     assert centre.min() > 200
+    # the white ring is the point the supervisor acts on (Sample.tracked_s): none without it,
+    # though the EKF's estimate of the side is still drawn
+    assert out[135, 249].min() > 200
+    untracked = draw_view(view, measurement, _sample(0.5, tracked=False), CONFIG, INTRINSICS,
+                          1.0)
+    assert untracked[135, 249].min() < 150
+    assert untracked[135, 246].max() > 150  # the right estimate's ring in its side colour
     # no sample: no estimate, still a picture
     bare = draw_view(view, None, None, CONFIG, INTRINSICS, 1.0)
     assert bare[135, 240].max() < 120

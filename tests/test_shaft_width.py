@@ -129,6 +129,21 @@ def test_a_blob_beside_the_shaft_is_not_counted():
     assert tip_width(touching, tip, entry) > 12.0
 
 
+def test_a_shaft_cut_by_the_views_edge_is_measured_inside_it():
+    # an 8 px shaft leaving the content disc (radius 100 px) obliquely within the window: the
+    # lines the disc's edge cuts look narrower and would tilt the line up at the tip; given
+    # the content area, they are not measured, and the width is the shaft's
+    yy, xx = np.mgrid[0:N, 0:N]
+    content = (xx - 127.5) ** 2 + (yy - 127.5) ** 2 <= 100.0 ** 2
+    for tip_x in (130.0, 140.0):
+        tip, entry = (tip_x, 215.0), (250.0, 215.0)
+        mask = tapered_tool(tip, entry, 8.0, 8.0) * content
+        assert tip_width(mask, tip, entry) > 9.5
+        assert tip_width(mask, tip, entry, content=content) == pytest.approx(8.0, abs=0.3)
+    with pytest.raises(ValueError, match="content area"):
+        shaft_widths(mask, tip, entry, content=content[:100])
+
+
 def test_no_width_without_enough_shaft():
     tip, entry = (60.0, 128.0), (40.0, 128.0)  # 20 px of tool: a few normal lines only
     mask = tapered_tool(tip, entry, 8.0, 8.0)

@@ -36,7 +36,8 @@ def _measured_tips(root: Path, weights: str | None):
     """Each pair's tips with a disparity and a shaft line, in the pairs' order: (pair's
     annotation, left view, the square's mask, the crop, tip and entry (px of the square),
     the TipMeasurement, (width at the tip, slope) of vision.shaft_width.shaft_line, the
-    baseline (m), the camera in the square's px (shaft_width.Optics))."""
+    baseline (m), the camera in the square's px (shaft_width.Optics), the square's content
+    area)."""
     from endo_drake.vision.frame_to_measurement import (
         FrameToMeasurement,
         RectifiedPair,
@@ -59,11 +60,12 @@ def _measured_tips(root: Path, weights: str | None):
         found = [(inst, tip) for inst in result.localization.instruments for tip in inst.tips]
         optics = f2m.square_optics()  # this pair's square
         for (inst, tip), measured in zip(found, result.tips, strict=True):
-            line = shaft_line(square.mask, tip, inst.entry, optics=optics)
+            line = shaft_line(square.mask, tip, inst.entry, optics=optics,
+                              content=f2m.content_square)
             d = measured.disparity
             if line is not None and d is not None and d.ok:
                 yield pair, left, square.mask, f2m.crop, tip, inst.entry, measured, line, \
-                    k.baseline, optics
+                    k.baseline, optics, f2m.content_square
 
 
 def _row(pair: dict, crop, measured, line: tuple[float, float], baseline: float) -> dict:
@@ -79,7 +81,7 @@ def dvrk_diameters(root: str | Path = DVRK_DIR, weights: str | None = None) -> l
     """Per pair and tip: the tip (px), its disparity (px), the shaft width at it (px) and the
     diameter (mm) that makes them agree; pairs without a measured tip are left out."""
     return [_row(pair, crop, measured, line, baseline) for pair, _, _, crop, _, _, measured,
-            line, baseline, _ in _measured_tips(Path(root), weights)]
+            line, baseline, _, _ in _measured_tips(Path(root), weights)]
 
 
 def _figure(root: Path, rows: list[dict], path: Path, weights: str | None) -> None:
@@ -89,10 +91,10 @@ def _figure(root: Path, rows: list[dict], path: Path, weights: str | None) -> No
     import matplotlib.pyplot as plt
 
     from endo_drake.vision.shaft_width import DEFAULT_SHAFT_PARAMS, shaft_widths
-    pair, left, mask, crop, tip, entry, measured, (w0, slope), baseline, optics = next(
-        _measured_tips(root, weights))
+    pair, left, mask, crop, tip, entry, measured, (w0, slope), baseline, optics, content = \
+        next(_measured_tips(root, weights))
     row = _row(pair, crop, measured, (w0, slope), baseline)
-    s, w = shaft_widths(mask, tip, entry, optics=optics)
+    s, w = shaft_widths(mask, tip, entry, optics=optics, content=content)
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
     ax = axes[0]
     ax.imshow(cv2.cvtColor(left, cv2.COLOR_BGR2RGB))

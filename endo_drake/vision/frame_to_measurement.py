@@ -363,7 +363,8 @@ class FrameToMeasurement:
             tips = [to_full(t) for t in i.tips]
             if optics is not None:
                 for t, xy in zip(i.tips, tips, strict=True):
-                    width = tip_width(square.mask, t, i.entry, optics=optics)
+                    width = tip_width(square.mask, t, i.entry, optics=optics,
+                                      content=self.content_square)
                     if width is not None:
                         expected[xy] = width_disparity(width / scale, self.intrinsics.baseline,
                                                        self.shaft_diameter_m)

@@ -19,6 +19,10 @@ px), looks f D / Z * sqrt(1 + (n . rho)^2 / f^2) px wide (a factor 1.16 at 30 de
 axis across the radial direction, 2 at 60). With the optics given (`Optics`), each width is
 divided by that factor before the fit, so that the line is f D / Z again.
 
+A normal line whose run of tool touches the edge of the content area (the view's disc, or
+the square's own edge) is not measured: there the mask ends with the view, not with the tool,
+and a shaft leaving the view obliquely looks narrower than it is, which would tilt the line.
+
 The jaws themselves are not measured (they are narrower than the shaft, open or closed), and
 where the tip is the mask's end the result is that end's disparity, which is what the stereo
 window there measures too.
@@ -106,11 +110,12 @@ class Optics:
         return np.sqrt(1.0 + (rho / self.f) ** 2)
 
 
-def _run_width(values: np.ndarray, offsets: np.ndarray, params: ShaftWidthParams
-               ) -> float | None:
+def _run_width(values: np.ndarray, offsets: np.ndarray, params: ShaftWidthParams,
+               inside: np.ndarray | None = None) -> float | None:
     """Width (px) of the run of values above the threshold nearest offset 0: the distance
-    between its two threshold crossings (linear); None when no run crosses near the axis or
-    the run reaches the line's ends."""
+    between its two threshold crossings (linear); None when no run crosses near the axis, the
+    run reaches the line's ends, or (`inside`: the content area's share at each sample) it
+    comes within a pixel of the content area's edge."""
     on = values > params.threshold
     if not on.any():
         return None
@@ -126,6 +131,10 @@ def _run_width(values: np.ndarray, offsets: np.ndarray, params: ShaftWidthParams
         e += 1
     if a == 0 or e == len(values) - 1:
         return None
+    if inside is not None:
+        margin = max(1, math.ceil(1.0 / params.sample_px))
+        if inside[max(0, a - margin): e + margin + 1].min() < 0.99:
+            return None
     t, s = params.threshold, params.sample_px
     start = offsets[a] - s * (values[a] - t) / (values[a] - values[a - 1])
     end = offsets[e] + s * (values[e] - t) / (values[e] - values[e + 1])
@@ -134,7 +143,8 @@ def _run_width(values: np.ndarray, offsets: np.ndarray, params: ShaftWidthParams
 
 def shaft_widths(probability: np.ndarray, tip: tuple[float, float],
                  entry: tuple[float, float], params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS,
-                 optics: Optics | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 optics: Optics | None = None, content: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """The mask's width across the entry -> tip axis behind a tip: (s, width), both px, s the
     distance behind the tip, for the normal lines whose run of tool could be measured.
 
@@ -143,6 +153,8 @@ def shaft_widths(probability: np.ndarray, tip: tuple[float, float],
         tip, entry: the instrument's tip and entry point, px of that square.
         optics: the camera in the square's px: each width is divided by its off-axis
             stretch (Optics.stretch), so that it is f D / Z; None: as measured.
+        content: the content area of the square (bool or 0/1, (N, N)): a run that comes
+            within a pixel of its edge is not measured; None: the whole square is content.
     """
     p = np.ascontiguousarray(probability, np.float32)
     t, e = np.asarray(tip, float), np.asarray(entry, float)
@@ -158,7 +170,14 @@ def shaft_widths(probability: np.ndarray, tip: tuple[float, float],
     pts = centres[:, None, :] + offsets[None, :, None] * normal[None, None, :]
     values = cv2.remap(p, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    widths = [_run_width(row, offsets, params) for row in values]
+    area = (np.ones(p.shape, np.float32) if content is None
+            else np.ascontiguousarray(content, np.float32))
+    if area.shape != p.shape:
+        raise ValueError(f"content area {area.shape} and probability {p.shape} differ in shape")
+    inside = cv2.remap(area, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
+                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    widths = [_run_width(row, offsets, params, into)
+              for row, into in zip(values, inside, strict=True)]
     keep = np.array([w is not None for w in widths], bool)
     if not keep.any():
         return np.empty(0), np.empty(0)
@@ -170,11 +189,12 @@ def shaft_widths(probability: np.ndarray, tip: tuple[float, float],
 
 def shaft_line(probability: np.ndarray, tip: tuple[float, float],
                entry: tuple[float, float], params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS,
-               optics: Optics | None = None) -> tuple[float, float] | None:
+               optics: Optics | None = None, content: np.ndarray | None = None
+               ) -> tuple[float, float] | None:
     """The Theil-Sen line through shaft_widths: (width at the tip, px; its growth per px
     behind the tip); None with fewer than params.min_samples widths or a width at the tip
     below params.min_width_px."""
-    s, w = shaft_widths(probability, tip, entry, params, optics)
+    s, w = shaft_widths(probability, tip, entry, params, optics, content)
     if len(s) < params.min_samples:
         return None
     i, j = np.triu_indices(len(s), 1)
@@ -184,11 +204,12 @@ def shaft_line(probability: np.ndarray, tip: tuple[float, float],
 
 
 def tip_width(probability: np.ndarray, tip: tuple[float, float], entry: tuple[float, float],
-              params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS, optics: Optics | None = None
-              ) -> float | None:
+              params: ShaftWidthParams = DEFAULT_SHAFT_PARAMS, optics: Optics | None = None,
+              content: np.ndarray | None = None) -> float | None:
     """The shaft's width (px of the square) extrapolated to the tip: shaft_line at s = 0
-    (None where it is None); with `optics`, the width f D / Z it would have on the axis."""
-    line = shaft_line(probability, tip, entry, params, optics)
+    (None where it is None); with `optics`, the width f D / Z it would have on the axis;
+    `content`: the square's content area (shaft_widths)."""
+    line = shaft_line(probability, tip, entry, params, optics, content)
     return None if line is None else line[0]
 
 
