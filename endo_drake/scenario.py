@@ -152,6 +152,9 @@ class CameraConfig:
     # 0: no check, as the paper.
     stereo_shaft_diameter_mm: float = _field(5.0, ge=0.0, le=30.0)
     stereo_shaft_tolerance: float = _field(0.3, gt=0.0, le=3.0)
+    # Each tip's disparity corrected for the tool behind the tip in its NCC window, by the
+    # shaft width's line (vision.shaft_width.disparity_at_tip, on the loop's fast path; ours).
+    stereo_shaft_correction: bool = False
     # A masked stereo window the tool fills too little of shrinks about the tip before the
     # whole window is matched (stereo.match_disparity's shrink, on the loop's fast path; ours).
     stereo_shrink_window: bool = False

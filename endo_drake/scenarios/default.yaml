@@ -24,6 +24,8 @@ camera:                       # Image1 S D3-LINK -> Epiphan DVI2PCIe Duo framegr
                                  # check (paper). Goes with disparity_noise_px 0.5 (2.0 without)
   stereo_shaft_tolerance: 0.3    # refuse a disparity more than this log ratio off the one the
                                  # shaft's width implies (ours)
+  stereo_shaft_correction: false # true: correct each disparity for the tool behind the tip
+                                 # in its window, by the shaft width's line (ours)
   entering_tips: false        # true: a tool mask's part that only enters the view (a jaw's
                               # end inside the rim) gets a tip (ours); false: none (paper)
 

@@ -53,9 +53,11 @@ from endo_drake.vision.preprocess import CropTransform, InterleavedRectifier, co
 from endo_drake.vision.shaft_width import (
     DEFAULT_TOLERANCE,
     Optics,
+    disparity_at_tip,
     disparity_disagrees,
-    tip_width,
+    shaft_line,
     width_disparity,
+    window_offset,
 )
 from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
 from endo_drake.vision.tooltips import (
@@ -189,6 +191,9 @@ class FrameToMeasurement:
         shaft_diameter_m: the instruments' shaft diameter (m): a tip's disparity more than
             shaft_tolerance (a log ratio) from the one its shaft's apparent width implies is
             refused ("disagrees with the shaft's width", vision.shaft_width); None: no check.
+        shaft_correction: correct each tip's disparity for the tool behind the tip in its
+            NCC window, by the shaft width's line (shaft_width.disparity_at_tip; a tip the
+            lost-jaws rule moved is left as measured), before the check.
     """
 
     #: Disparity.reason of a disparity the shaft's width refuses
@@ -202,7 +207,8 @@ class FrameToMeasurement:
                  stereo_consistency: float | None = None, stereo_shrink: bool = False,
                  localizer_params: LocalizerParams = DEFAULT_PARAMS,
                  stereo_min_score: float = 0.5, shaft_diameter_m: float | None = None,
-                 shaft_tolerance: float = DEFAULT_TOLERANCE) -> None:
+                 shaft_tolerance: float = DEFAULT_TOLERANCE,
+                 shaft_correction: bool = False) -> None:
         near, far = depth_range_m
         if not 0.0 < near < far:
             raise ValueError(f"depth_range_m must be 0 < near < far, got {depth_range_m}")
@@ -223,6 +229,7 @@ class FrameToMeasurement:
         if not shaft_tolerance > 0.0:
             raise ValueError(f"shaft_tolerance must be a log ratio > 0, got {shaft_tolerance}")
         self.shaft_diameter_m, self.shaft_tolerance = shaft_diameter_m, float(shaft_tolerance)
+        self.shaft_correction = bool(shaft_correction)
         self.localizer_params = localizer_params
         self.find_content = content is None
         self._shape: tuple[int, int] | None = None
@@ -356,17 +363,27 @@ class FrameToMeasurement:
         # jaws; they lie at about the wrist's depth) and the clearer match is used
         anchors: dict[tuple[float, float], tuple[float, float]] = {}
         distance = mask_distance(loc.mask) if self.extend_jaws and loc.instruments else None
-        # the disparity each tip's shaft width implies (full-resolution px), by its tip
+        # each tip's shaft width line (square px) and the disparity its width implies
+        # (full-resolution px), by its tip
+        lines: dict[tuple[float, float], tuple[float, float]] = {}
+        axes: dict[tuple[float, float], np.ndarray] = {}
         expected: dict[tuple[float, float], float] = {}
-        optics = self.square_optics() if self.shaft_diameter_m is not None else None
+        optics = self.square_optics() if (self.shaft_diameter_m is not None
+                                          or self.shaft_correction) else None
         for i in loc.instruments:
             tips = [to_full(t) for t in i.tips]
             if optics is not None:
                 for t, xy in zip(i.tips, tips, strict=True):
-                    width = tip_width(square.mask, t, i.entry, optics=optics,
+                    line = shaft_line(square.mask, t, i.entry, optics=optics,
                                       content=self.content_square)
-                    if width is not None:
-                        expected[xy] = width_disparity(width / scale, self.intrinsics.baseline,
+                    if line is None:
+                        continue
+                    lines[xy] = line
+                    towards = np.subtract(to_full(i.entry), xy)
+                    axes[xy] = towards / max(float(np.hypot(*towards)), 1e-9)
+                    if self.shaft_diameter_m is not None:
+                        expected[xy] = width_disparity(line[0] / scale,
+                                                       self.intrinsics.baseline,
                                                        self.shaft_diameter_m)
             if self.extend_jaws:
                 moved = [self.lost_jaws(views, square, loc.mask, i.entry, t, xy, distance)
@@ -388,6 +405,8 @@ class FrameToMeasurement:
                     d_anchor = self.disparity(views, square, anchor, d_range)
                     if d_anchor.ok and not (d.ok and d.score >= d_anchor.score):
                         d = d_anchor
+                if self.shaft_correction and d.ok and anchor == xy and xy in lines:
+                    d = self.corrected_at_tip(views, square, xy, d, lines[xy], axes[xy])
                 d_width = expected.get(anchor)
                 if d.ok and d_width is not None and disparity_disagrees(
                         d.value, d_width, self.shaft_tolerance):
@@ -399,6 +418,25 @@ class FrameToMeasurement:
                     pos = (float(p[0]), float(p[1]), float(p[2]))
                 tips.append(TipMeasurement(inst.side, xy, d, pos))
         return FrameResult(instruments, tips, self.content, self.crop, loc)
+
+    def corrected_at_tip(self, views, square: SquareMask, xy: tuple[float, float],
+                         d: Disparity, line: tuple[float, float], axis: np.ndarray
+                         ) -> Disparity:
+        """A tip's disparity corrected for where in its NCC window it was measured
+        (shaft_width.window_offset on the template's window: the window_px square about the
+        rounded tip, cut by the image; shaft_width.disparity_at_tip with its line)."""
+        h, w = views.shape
+        xi, yi = int(round(xy[0])), int(round(xy[1]))
+        half = self.window_px // 2
+        x0, x1, y0, y1 = max(0, xi - half), min(w, xi + half), max(0, yi - half), min(h, yi + half)
+        if x1 <= x0 or y1 <= y0:
+            return d
+        offset = window_offset(views.window(0, x0, y0, x1, y1), square.window(x0, y0, x1, y1),
+                               (xy[0] - x0, xy[1] - y0), (float(axis[0]), float(axis[1])))
+        if offset is None:
+            return d
+        value = disparity_at_tip(d.value, line, offset * self.crop.scale, self.shaft_tolerance)
+        return dataclasses.replace(d, value=value)
 
     def square_optics(self) -> Optics | None:
         """The rectified camera in px of the current localization square (for the shaft

@@ -27,6 +27,15 @@ The jaws themselves are not measured (they are narrower than the shaft, open or 
 where the tip is the mask's end the result is that end's disparity, which is what the stereo
 window there measures too.
 
+The same line corrects the stereo disparity for where it was measured. A masked NCC window
+centred at the tip holds the tool behind it too (the window's tool pixels lie a few px behind
+the tip on average), and along an inclined shaft the disparity there differs from the tip's
+by the factor the width differs: d(s) = d(0) (1 + k s), k = slope / width at the tip. A
+match's shift is set by the pixels whose horizontal gradient is strong (the NCC's sensitivity
+to a horizontal shift goes with the squared gradient), so the window measures d(s_g), s_g the
+squared-gradient-weighted mean distance behind the tip of its tool pixels and rim
+(`window_offset`), and `disparity_at_tip` divides that factor out.
+
 Lengths are px of the localization square (`tooltips.localize_detailed`'s mask, 256 px across
 the content disc), so nothing depends on the full image's size. Pure numpy/OpenCV.
 """
@@ -40,7 +49,8 @@ import cv2
 import numpy as np
 
 __all__ = ["DEFAULT_SHAFT_PARAMS", "DEFAULT_TOLERANCE", "Optics", "ShaftWidthParams",
-           "disparity_disagrees", "shaft_line", "shaft_widths", "tip_width", "width_disparity"]
+           "disparity_at_tip", "disparity_disagrees", "shaft_line", "shaft_widths", "tip_width",
+           "width_disparity", "window_offset"]
 
 #: the log ratio beyond which a disparity disagrees with its shaft's width (a factor 1.35)
 DEFAULT_TOLERANCE = 0.3
@@ -227,3 +237,49 @@ def disparity_disagrees(disparity: float, expected: float, tolerance: float) -> 
     if not (disparity > 0.0 and expected > 0.0):
         return True
     return abs(math.log(disparity / expected)) > tolerance
+
+
+def window_offset(gray: np.ndarray, mask: np.ndarray, tip: tuple[float, float],
+                  axis: tuple[float, float]) -> float | None:
+    """How far behind the tip (px of `gray`, along `axis`) a masked NCC window measures: the
+    mean of each pixel's distance behind `tip` along the unit `axis` (tip -> entry), weighted
+    by its squared horizontal gradient, over the window's tool pixels and a 1 px rim (the
+    pixels stereo.match_disparity's masked template counts).
+
+    Args:
+        gray: the window of the left view (grey or BGR), px.
+        mask: the tool mask of the same window (bool).
+        tip: the tip in the window's px; axis: unit vector from the tip towards the entry.
+
+    Returns None where the window has no tool pixel or no horizontal gradient on them.
+    """
+    g = np.asarray(gray)
+    if g.ndim == 3:
+        g = cv2.cvtColor(np.ascontiguousarray(g[..., :3]), cv2.COLOR_BGR2GRAY)
+    m = np.asarray(mask, bool)
+    if g.shape[:2] != m.shape:
+        raise ValueError(f"window {g.shape[:2]} and mask {m.shape} differ in shape")
+    if not m.any():
+        return None
+    counted = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    gx = cv2.Sobel(np.ascontiguousarray(g, np.float32), cv2.CV_32F, 1, 0, ksize=3)
+    ys, xs = np.nonzero(counted)
+    weight = gx[ys, xs].astype(float) ** 2
+    total = float(weight.sum())
+    if not total > 0.0:
+        return None
+    behind = (xs - tip[0]) * axis[0] + (ys - tip[1]) * axis[1]
+    return float(np.sum(weight * behind) / total)
+
+
+def disparity_at_tip(disparity: float, line: tuple[float, float], offset_px: float,
+                     tolerance: float = DEFAULT_TOLERANCE) -> float:
+    """The disparity at the tip of one measured `offset_px` behind it (px of the square, as
+    `line`, shaft_line's (width at the tip, slope)): disparity / (1 + slope / width *
+    offset_px). A correction larger than `tolerance` (a log ratio, the check's) is not
+    trusted (the line is then not the shaft's): the disparity is returned as it is."""
+    width, slope = line
+    factor = 1.0 + slope / width * offset_px
+    if not (factor > 0.0 and abs(math.log(factor)) <= tolerance):
+        return float(disparity)
+    return float(disparity) / factor
