@@ -64,11 +64,13 @@ def test_controller_ports_are_fixed():
     # the simulated graspers'; 0: none)
     default = true_masks.GetSubsystemByName("localizer").pipeline
     assert default.shaft_diameter_m == pytest.approx(0.005) and default.shaft_tolerance == 0.3
+    assert default.shaft_correction is False
     shaft = MakeController(load_scenario("default", overrides={
-        "camera.stereo_shaft_diameter_mm": 8.0, "camera.stereo_shaft_tolerance": 0.4}),
-        segment=TrueMasks())
+        "camera.stereo_shaft_diameter_mm": 8.0, "camera.stereo_shaft_tolerance": 0.4,
+        "camera.stereo_shaft_correction": True}), segment=TrueMasks())
     checked = shaft.GetSubsystemByName("localizer").pipeline
     assert checked.shaft_diameter_m == pytest.approx(0.008) and checked.shaft_tolerance == 0.4
+    assert checked.shaft_correction is True
     off = MakeController(load_scenario("default", overrides={
         "camera.stereo_shaft_diameter_mm": 0.0}), segment=TrueMasks())
     assert off.GetSubsystemByName("localizer").pipeline.shaft_diameter_m is None

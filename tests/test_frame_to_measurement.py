@@ -163,6 +163,57 @@ def test_a_disparity_the_shafts_width_contradicts_is_refused():
         FrameToMeasurement(RedlessSegmenter(), content, shaft_tolerance=0.0)
 
 
+def inclined_scene(k, d0=DISPARITY, w0=12.0, tip=(400.0, 270.0)):
+    """One tool from `tip` to the right past the content disc, inclined in depth: its width
+    w0 (1 + k s) and its disparity d0 (1 + k s) grow with the distance s (px) behind the tip
+    (1 / Z is affine along its image), and the right view is the left one warped by that
+    disparity. Returns left, right, content."""
+    content = content_from_circle((H, W), (W - 1) / 2, (H - 1) / 2, H / 2)
+    scale, (tx, ty), ex = 8, tip, 800.0
+    we = w0 * (1 + k * (ex - tx))
+    big = np.zeros((H * scale, W * scale), np.uint8)
+    poly = np.array([[tx, ty - w0 / 2], [ex, ty - we / 2], [ex, ty + we / 2],
+                     [tx, ty + w0 / 2]])
+    cv2.fillPoly(big, [np.round((poly + 0.5) * scale - 0.5).astype(np.int32)], 1)
+    mask = (cv2.resize(big.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA) > 0.5) \
+        & content.mask
+    left = textured(H, W, 3, 6)
+    left[mask] = textured(H, W, 4, 3)[mask]
+    left[mask, 2] = 0  # no red in the tool (RedlessSegmenter)
+    left[~content.mask] = 0
+    # x_r = x_l - d0 (1 + k (x_l - tx)), solved for x_l
+    xr = np.tile(np.arange(W, dtype=np.float32), (H, 1))
+    yr = np.tile(np.arange(H, dtype=np.float32)[:, None], (1, W))
+    right = cv2.remap(left, (xr + d0 - d0 * k * tx) / (1 - d0 * k), yr, cv2.INTER_LINEAR)
+    return left, right, content
+
+
+def test_the_disparity_is_corrected_for_the_tool_behind_the_tip():
+    """camera.stereo_shaft_correction: on a tool inclined in depth, the masked window about
+    the tip also holds the nearer tool behind it and measures too large a disparity; with
+    the correction the disparity is the tip's (within a quarter of the error); on a tool
+    parallel to the image nothing changes."""
+    tx = 400.0
+    for k in (0.0, 0.004):
+        left, right, content = inclined_scene(k, tip=(tx, 270.0))
+        out = {}
+        for correction in (False, True):
+            f2m = FrameToMeasurement(RedlessSegmenter(), content, StereoIntrinsics(
+                F, F, (W - 1) / 2, (H - 1) / 2, BASELINE), window=32,
+                shaft_correction=correction)
+            (tip,) = f2m.pair(left, right).tips
+            assert tip.disparity.ok
+            out[correction] = tip
+        truth = DISPARITY * (1 + k * (out[True].xy[0] - tx))
+        raw, corrected = out[False].disparity.value, out[True].disparity.value
+        if k:
+            assert raw - truth > 0.1  # the window's tool behind the tip
+            assert abs(corrected - truth) < 0.4 * (raw - truth)
+            assert out[True].position_m[2] == pytest.approx(F * BASELINE / corrected)
+        else:
+            assert corrected == pytest.approx(raw, abs=0.01)
+
+
 def test_interleaved_frame_gives_the_pairs_measurement():
     left, right, content, _, _ = tool_scene()
     rect = InterleavedRectifier(None, (W, H), H // 2)

@@ -10,10 +10,12 @@ import pytest
 from endo_drake.vision.shaft_width import (
     Optics,
     ShaftWidthParams,
+    disparity_at_tip,
     disparity_disagrees,
     shaft_widths,
     tip_width,
     width_disparity,
+    window_offset,
 )
 
 N = 256
@@ -167,3 +169,33 @@ def test_width_disparity_and_the_check():
         ShaftWidthParams(start_px=60.0, end_px=57.0)
     with pytest.raises(ValueError, match="threshold"):
         ShaftWidthParams(threshold=1.0)
+
+
+def test_the_window_measures_where_its_texture_is():
+    # a tool from the tip (x = 4) to the right across a 32 px window; its horizontal
+    # gradients (vertical stripes) only 16-20 px behind the tip: the NCC's shift is set there
+    gray = np.full((32, 32), 100.0, np.float32)
+    mask = np.zeros((32, 32), bool)
+    mask[12:20, 4:] = True
+    gray[12:20, 20:25:2] = 200.0
+    offset = window_offset(gray, mask, (4.0, 16.0), (1.0, 0.0))
+    assert offset == pytest.approx(18.0, abs=1.5)
+    # texture all along it: the middle of the tool pixels and their rim (columns 3-31),
+    # 13.5 px behind the tip
+    stripes = np.where((np.arange(32) // 2 % 2)[None, :].repeat(32, 0) == 1, 200.0, 100.0)
+    assert window_offset(stripes, mask, (4.0, 16.0), (1.0, 0.0)) == pytest.approx(13.5, abs=1.5)
+    # reversed axis: in front of the tip is negative
+    assert window_offset(stripes, mask, (4.0, 16.0), (-1.0, 0.0)) < -10.0
+    assert window_offset(gray * 0 + 50, mask, (4.0, 16.0), (1.0, 0.0)) is None  # no gradient
+    assert window_offset(gray, np.zeros_like(mask), (4.0, 16.0), (1.0, 0.0)) is None
+    with pytest.raises(ValueError, match="window"):
+        window_offset(gray, mask[:10], (4.0, 16.0), (1.0, 0.0))
+
+
+def test_the_disparity_is_carried_from_the_window_to_the_tip():
+    # width 5 px at the tip growing 0.05 px per px: 10 px behind it, 1.1 times the tip's
+    assert disparity_at_tip(3.3, (5.0, 0.05), 10.0) == pytest.approx(3.0)
+    assert disparity_at_tip(3.0, (5.0, 0.0), 10.0) == 3.0  # a shaft parallel to the image
+    # a correction beyond the check's tolerance (factor 1.35) is not the shaft's: as measured
+    assert disparity_at_tip(3.0, (5.0, 0.5), 10.0) == 3.0
+    assert disparity_at_tip(3.0, (5.0, -0.6), 10.0) == 3.0  # factor <= 0
