@@ -111,7 +111,7 @@ def draw_view(view: View, measurement: MeasurementRecord | None, sample: Sample 
         # the point the supervisor acted on (what the report scores), not one re-formed here
         tracked = sample.tracked_s
         zone = "-"
-        if tracked is not None:
+        if tracked is not None and tracked[2] > 0.0 and np.isfinite(tracked).all():
             cv2.circle(out, pixel(tracked), 9 * s, (255, 255, 255), 2 * s, cv2.LINE_AA)
             zone = image_zone(image_radius_fraction(tracked, config.image_radius),
                               config.image_target_fraction,

@@ -186,6 +186,10 @@ def test_the_window_measures_where_its_texture_is():
     assert window_offset(stripes, mask, (4.0, 16.0), (1.0, 0.0)) == pytest.approx(13.5, abs=1.5)
     # reversed axis: in front of the tip is negative
     assert window_offset(stripes, mask, (4.0, 16.0), (-1.0, 0.0)) < -10.0
+    assert window_offset(stripes[..., None], mask, (4.0, 16.0), (1.0, 0.0)) == pytest.approx(
+        13.5, abs=1.5)  # (H, W, 1), as stereo takes
+    # a tool that fills too little of the window (stereo then matches all of it): none
+    assert window_offset(stripes, mask, (4.0, 16.0), (1.0, 0.0), min_fraction=0.5) is None
     assert window_offset(gray * 0 + 50, mask, (4.0, 16.0), (1.0, 0.0)) is None  # no gradient
     assert window_offset(gray, np.zeros_like(mask), (4.0, 16.0), (1.0, 0.0)) is None
     with pytest.raises(ValueError, match="window"):
@@ -199,3 +203,4 @@ def test_the_disparity_is_carried_from_the_window_to_the_tip():
     # a correction beyond the check's tolerance (factor 1.35) is not the shaft's: as measured
     assert disparity_at_tip(3.0, (5.0, 0.5), 10.0) == 3.0
     assert disparity_at_tip(3.0, (5.0, -0.6), 10.0) == 3.0  # factor <= 0
+    assert disparity_at_tip(3.0, (0.0, 0.1), 10.0) == 3.0  # no width, no line

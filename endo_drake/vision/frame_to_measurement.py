@@ -59,7 +59,12 @@ from endo_drake.vision.shaft_width import (
     width_disparity,
     window_offset,
 )
-from endo_drake.vision.stereo import Disparity, match_disparity, triangulate
+from endo_drake.vision.stereo import (
+    MIN_MASKED_FRACTION,
+    Disparity,
+    match_disparity,
+    triangulate,
+)
 from endo_drake.vision.tooltips import (
     DEFAULT_PARAMS,
     Instrument,
@@ -192,8 +197,10 @@ class FrameToMeasurement:
             shaft_tolerance (a log ratio) from the one its shaft's apparent width implies is
             refused ("disagrees with the shaft's width", vision.shaft_width); None: no check.
         shaft_correction: correct each tip's disparity for the tool behind the tip in its
-            NCC window, by the shaft width's line (shaft_width.disparity_at_tip; a tip the
-            lost-jaws rule moved is left as measured), before the check.
+            NCC window, by the shaft width's line (shaft_width.disparity_at_tip), before the
+            check; left as measured: a tip the lost-jaws rule moved, a window the tool fills
+            too little of (stereo matched all of it) or with stereo_shrink, and everything
+            without intrinsics (no optics, no line).
     """
 
     #: Disparity.reason of a disparity the shaft's width refuses
@@ -425,6 +432,8 @@ class FrameToMeasurement:
         """A tip's disparity corrected for where in its NCC window it was measured
         (shaft_width.window_offset on the template's window: the window_px square about the
         rounded tip, cut by the image; shaft_width.disparity_at_tip with its line)."""
+        if self.stereo_shrink:  # the window stereo matched may be a smaller one
+            return d
         h, w = views.shape
         xi, yi = int(round(xy[0])), int(round(xy[1]))
         half = self.window_px // 2
@@ -432,7 +441,8 @@ class FrameToMeasurement:
         if x1 <= x0 or y1 <= y0:
             return d
         offset = window_offset(views.window(0, x0, y0, x1, y1), square.window(x0, y0, x1, y1),
-                               (xy[0] - x0, xy[1] - y0), (float(axis[0]), float(axis[1])))
+                               (xy[0] - x0, xy[1] - y0), (float(axis[0]), float(axis[1])),
+                               MIN_MASKED_FRACTION)
         if offset is None:
             return d
         value = disparity_at_tip(d.value, line, offset * self.crop.scale, self.shaft_tolerance)

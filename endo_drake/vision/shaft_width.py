@@ -240,28 +240,35 @@ def disparity_disagrees(disparity: float, expected: float, tolerance: float) -> 
 
 
 def window_offset(gray: np.ndarray, mask: np.ndarray, tip: tuple[float, float],
-                  axis: tuple[float, float]) -> float | None:
+                  axis: tuple[float, float], min_fraction: float = 0.0) -> float | None:
     """How far behind the tip (px of `gray`, along `axis`) a masked NCC window measures: the
     mean of each pixel's distance behind `tip` along the unit `axis` (tip -> entry), weighted
     by its squared horizontal gradient, over the window's tool pixels and a 1 px rim (the
-    pixels stereo.match_disparity's masked template counts).
+    pixels stereo.match_disparity's masked template counts where they fill at least
+    `min_fraction` of the window; below that it matches the whole window, and so this gives
+    None).
 
     Args:
-        gray: the window of the left view (grey or BGR), px.
+        gray: the window of the left view (grey (H, W) or (H, W, 1), or BGR), px.
         mask: the tool mask of the same window (bool).
         tip: the tip in the window's px; axis: unit vector from the tip towards the entry.
 
-    Returns None where the window has no tool pixel or no horizontal gradient on them.
+    Returns None where the window has no tool pixel, too few, or no horizontal gradient on
+    them.
     """
     g = np.asarray(gray)
     if g.ndim == 3:
-        g = cv2.cvtColor(np.ascontiguousarray(g[..., :3]), cv2.COLOR_BGR2GRAY)
+        g = g[..., 0] if g.shape[2] == 1 else cv2.cvtColor(
+            np.ascontiguousarray(np.clip(g[..., :3], 0, 255).astype(np.uint8)),
+            cv2.COLOR_BGR2GRAY)
     m = np.asarray(mask, bool)
     if g.shape[:2] != m.shape:
         raise ValueError(f"window {g.shape[:2]} and mask {m.shape} differ in shape")
     if not m.any():
         return None
     counted = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    if counted.sum() < min_fraction * counted.size:
+        return None
     gx = cv2.Sobel(np.ascontiguousarray(g, np.float32), cv2.CV_32F, 1, 0, ksize=3)
     ys, xs = np.nonzero(counted)
     weight = gx[ys, xs].astype(float) ** 2
@@ -279,6 +286,8 @@ def disparity_at_tip(disparity: float, line: tuple[float, float], offset_px: flo
     offset_px). A correction larger than `tolerance` (a log ratio, the check's) is not
     trusted (the line is then not the shaft's): the disparity is returned as it is."""
     width, slope = line
+    if not width > 0.0:
+        return float(disparity)
     factor = 1.0 + slope / width * offset_px
     if not (factor > 0.0 and abs(math.log(factor)) <= tolerance):
         return float(disparity)
