@@ -64,6 +64,7 @@ from endo_drake.vision.stereo import (
     Disparity,
     match_disparity,
     triangulate,
+    window_bounds,
 )
 from endo_drake.vision.tooltips import (
     DEFAULT_PARAMS,
@@ -373,7 +374,7 @@ class FrameToMeasurement:
         # each tip's shaft width line (square px) and the disparity its width implies
         # (full-resolution px), by its tip
         lines: dict[tuple[float, float], tuple[float, float]] = {}
-        axes: dict[tuple[float, float], np.ndarray] = {}
+        entries: dict[tuple[float, float], tuple[float, float]] = {}
         expected: dict[tuple[float, float], float] = {}
         optics = self.square_optics() if (self.shaft_diameter_m is not None
                                           or self.shaft_correction) else None
@@ -385,9 +386,7 @@ class FrameToMeasurement:
                                       content=self.content_square)
                     if line is None:
                         continue
-                    lines[xy] = line
-                    towards = np.subtract(to_full(i.entry), xy)
-                    axes[xy] = towards / max(float(np.hypot(*towards)), 1e-9)
+                    lines[xy], entries[xy] = line, to_full(i.entry)
                     if self.shaft_diameter_m is not None:
                         expected[xy] = width_disparity(line[0] / scale,
                                                        self.intrinsics.baseline,
@@ -413,7 +412,7 @@ class FrameToMeasurement:
                     if d_anchor.ok and not (d.ok and d.score >= d_anchor.score):
                         d = d_anchor
                 if self.shaft_correction and d.ok and anchor == xy and xy in lines:
-                    d = self.corrected_at_tip(views, square, xy, d, lines[xy], axes[xy])
+                    d = self.corrected_at_tip(views, square, xy, d, lines[xy], entries[xy])
                 d_width = expected.get(anchor)
                 if d.ok and d_width is not None and disparity_disagrees(
                         d.value, d_width, self.shaft_tolerance):
@@ -427,21 +426,23 @@ class FrameToMeasurement:
         return FrameResult(instruments, tips, self.content, self.crop, loc)
 
     def corrected_at_tip(self, views, square: SquareMask, xy: tuple[float, float],
-                         d: Disparity, line: tuple[float, float], axis: np.ndarray
+                         d: Disparity, line: tuple[float, float], entry: tuple[float, float]
                          ) -> Disparity:
-        """A tip's disparity corrected for where in its NCC window it was measured
-        (shaft_width.window_offset on the template's window: the window_px square about the
-        rounded tip, cut by the image; shaft_width.disparity_at_tip with its line)."""
-        if self.stereo_shrink:  # the window stereo matched may be a smaller one
+        """A tip's disparity (tip `xy` and its instrument's `entry`, full-resolution px)
+        corrected for where in its NCC window it was measured (shaft_width.window_offset on
+        the template's window, stereo's window_px square about the rounded tip cut by the
+        image; shaft_width.disparity_at_tip with its line)."""
+        towards = np.subtract(entry, xy)
+        length = float(np.hypot(*towards))
+        if self.stereo_shrink or not length > 0.0:  # shrink: stereo may match a smaller one
             return d
         h, w = views.shape
-        xi, yi = int(round(xy[0])), int(round(xy[1]))
-        half = self.window_px // 2
-        x0, x1, y0, y1 = max(0, xi - half), min(w, xi + half), max(0, yi - half), min(h, yi + half)
+        x0, x1, y0, y1 = window_bounds(int(round(xy[0])), int(round(xy[1])), self.window_px,
+                                       w, h)
         if x1 <= x0 or y1 <= y0:
             return d
         offset = window_offset(views.window(0, x0, y0, x1, y1), square.window(x0, y0, x1, y1),
-                               (xy[0] - x0, xy[1] - y0), (float(axis[0]), float(axis[1])),
+                               (xy[0] - x0, xy[1] - y0), tuple(towards / length),
                                MIN_MASKED_FRACTION)
         if offset is None:
             return d

@@ -48,6 +48,8 @@ import math
 import cv2
 import numpy as np
 
+from endo_drake.vision import stereo
+
 __all__ = ["DEFAULT_SHAFT_PARAMS", "DEFAULT_TOLERANCE", "Optics", "ShaftWidthParams",
            "disparity_at_tip", "disparity_disagrees", "shaft_line", "shaft_widths", "tip_width",
            "width_disparity", "window_offset"]
@@ -257,10 +259,7 @@ def window_offset(gray: np.ndarray, mask: np.ndarray, tip: tuple[float, float],
     them.
     """
     g = np.asarray(gray)
-    if g.ndim == 3:
-        g = g[..., 0] if g.shape[2] == 1 else cv2.cvtColor(
-            np.ascontiguousarray(np.clip(g[..., :3], 0, 255).astype(np.uint8)),
-            cv2.COLOR_BGR2GRAY)
+    g = stereo.gray(g[..., 0] if g.ndim == 3 and g.shape[2] == 1 else g)
     m = np.asarray(mask, bool)
     if g.shape[:2] != m.shape:
         raise ValueError(f"window {g.shape[:2]} and mask {m.shape} differ in shape")
@@ -269,7 +268,7 @@ def window_offset(gray: np.ndarray, mask: np.ndarray, tip: tuple[float, float],
     counted = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     if counted.sum() < min_fraction * counted.size:
         return None
-    gx = cv2.Sobel(np.ascontiguousarray(g, np.float32), cv2.CV_32F, 1, 0, ksize=3)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     ys, xs = np.nonzero(counted)
     weight = gx[ys, xs].astype(float) ** 2
     total = float(weight.sum())

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-__all__ = ["Disparity", "match_disparity", "triangulate"]
+__all__ = ["Disparity", "gray", "match_disparity", "triangulate", "window_bounds"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,13 +74,13 @@ def _match_checked(left: np.ndarray, right: np.ndarray, x: float, y: float, wind
     return with_rim
 
 
-def _window_bounds(xi: int, yi: int, size: int, w: int, h: int) -> tuple[int, int, int, int]:
+def window_bounds(xi: int, yi: int, size: int, w: int, h: int) -> tuple[int, int, int, int]:
     """(x0, x1, y0, y1) of a size x size window about (xi, yi), cut by the image."""
     half = size // 2
     return max(0, xi - half), min(w, xi + half), max(0, yi - half), min(h, yi + half)
 
 
-def _gray(patch: np.ndarray) -> np.ndarray:
+def gray(patch: np.ndarray) -> np.ndarray:
     """A patch as float32 gray (colour patches: OpenCV's BGR weights)."""
     if patch.ndim == 3:
         p = patch[..., :3]
@@ -111,7 +111,7 @@ def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: 
         # quarter of it).
         size = window
         while True:
-            x0, x1, y0, y1 = _window_bounds(xi, yi, size, w, h)
+            x0, x1, y0, y1 = window_bounds(xi, yi, size, w, h)
             m = np.ascontiguousarray(mask[y0:y1, x0:x1], dtype=np.uint8)
             if rim_px > 0:
                 m = cv2.dilate(m, np.ones((2 * rim_px + 1, 2 * rim_px + 1), np.uint8))
@@ -124,10 +124,10 @@ def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: 
                     return Disparity(float("nan"), float("nan"), "too little tool")
                 break
             size = smaller
-    x0, x1, y0, y1 = _window_bounds(xi, yi, window, w, h)
+    x0, x1, y0, y1 = window_bounds(xi, yi, window, w, h)
     if (x1 - x0) * (y1 - y0) < 0.3 * window * window or min(x1 - x0, y1 - y0) < 4:
         return Disparity(float("nan"), float("nan"), "window cut too small")
-    template = _gray(left[y0:y1, x0:x1])
+    template = gray(left[y0:y1, x0:x1])
     texture = template[weights > 0] if weights is not None else template
     if float(texture.std()) < min_texture:
         return Disparity(float("nan"), float("nan"), "untextured")
@@ -138,7 +138,7 @@ def _match_one(left: np.ndarray, right: np.ndarray, x: float, y: float, window: 
     c_lo, c_hi = max(c_lo, 0), min(c_hi, w - (x1 - x0))
     if c_hi < c_lo:
         return Disparity(float("nan"), float("nan"), "search range empty")
-    strip = _gray(right[y0:y1, c_lo:c_hi + (x1 - x0)])
+    strip = gray(right[y0:y1, c_lo:c_hi + (x1 - x0)])
     if weights is None:
         scores = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED).ravel()
     else:
