@@ -117,6 +117,11 @@ class LocalizerParams:
     #: ... at its narrowest stretch when that is at most this fraction of the shafts' median
     #: half-width (the jaws meet there), else half way
     bridge_narrowing_ratio: float = 0.8
+    #: ... unless each tool's shaft leaves its straight line before the other's does: a path
+    #: that runs further than this many of the shaft's half-widths from the line of its first
+    #: third has turned off the shaft (onto a false blob or the other tool's end, at another
+    #: depth), and the tool's tip is the corner where it turned (ours, 2026-12-25)
+    bridge_departure_half_widths: float = 3.0
     #: the narrowest stretch: half-widths within this fraction of the narrowest (and at least
     #: narrow_run_tolerance_min_px px) of it
     narrow_run_tolerance_fraction: float = 0.15
@@ -552,7 +557,9 @@ class _Pipeline:
     def split_bridges(self, g: SkeletonGraph, entries: set[int]) -> None:
         """An edge from one entry straight to another is two tools meeting tip to tip (the
         paper's pin passing; every entry is an instrument): cut it into two leaves at its
-        narrowest stretch (the jaws), or halfway when it is equally wide throughout."""
+        narrowest stretch (the jaws), or halfway when it is equally wide throughout. Where
+        each shaft turns off its straight line before the other's (bridge_corners), each
+        tool ends at its own corner and the piece between them is left out."""
         prm = self.params
         for eid, e in list(g.edges.items()):
             if e.u == e.v or e.u not in entries or e.v not in entries or len(e.path) < 5:
@@ -564,6 +571,18 @@ class _Pipeline:
             inner = np.flatnonzero((along > margin * widths[0])
                                    & (along < along[-1] - margin * widths[-1]))
             if not inner.size:
+                continue
+            corners = self.bridge_corners(e.path, widths, along)
+            if corners is not None:
+                a, b = corners
+                self.hidden.append((float(e.path[a][0]), float(e.path[a][1])))
+                if b != a:
+                    self.hidden.append((float(e.path[b][0]), float(e.path[b][1])))
+                g.remove_edge(eid)
+                na, nb = g.add_node(e.path[a]), g.add_node(e.path[b])
+                self.split_nodes |= {na, nb}
+                g.add_edge(e.u, na, e.path[: a + 1])
+                g.add_edge(nb, e.v, e.path[b:])
                 continue
             narrow = widths[inner].min()
             shafts = min(np.median(widths[: max(2, inner[0])]),
@@ -582,6 +601,54 @@ class _Pipeline:
             self.split_nodes |= {a, b}
             g.add_edge(e.u, a, e.path[: k + 1])
             g.add_edge(b, e.v, e.path[k:])
+
+    def bridge_corners(self, path: np.ndarray, widths: np.ndarray, along: np.ndarray
+                       ) -> tuple[int, int] | None:
+        """Where each of two tools joined end to end leaves its shaft's straight line: the
+        indices (a, b) into `path` (from the first entry) of the first tool's corner and the
+        second's, a <= b, both inside the path; None when either path stays within
+        bridge_departure_half_widths of its line (collinear shafts, or a turn too slight
+        to tell from jaws on a wrist) or the corners overlap (the lines run past each
+        other). `widths`: the half-width at each path point, `along` its arc length, px."""
+        first = self._corner(path, widths, along)
+        if first is None:
+            return None
+        last = self._corner(path[::-1], widths[::-1], along[-1] - along[::-1])
+        if last is None:
+            return None
+        a, b = first, len(path) - 1 - last
+        return (a, b) if 0 < a <= b < len(path) - 1 else None
+
+    def _corner(self, path: np.ndarray, widths: np.ndarray, along: np.ndarray) -> int | None:
+        """The index at which a path from an entry turns off its shaft: once a point lies
+        more than bridge_departure_half_widths of the shaft's (median) half-widths off the
+        line of the path's first third, the path up to it is simplified (Douglas-Peucker,
+        one half-width) and its first corner returned; None where no point is that far
+        off."""
+        prm = self.params
+        fit = np.flatnonzero((along >= prm.bridge_end_margin_half_widths * widths[0])
+                             & (along <= along[-1] / 3.0))
+        if fit.size < 5:
+            return None
+        pts = np.asarray(path, float)
+        centre = pts[fit].mean(axis=0)
+        _, _, vt = np.linalg.svd(pts[fit] - centre, full_matrices=False)
+        normal = np.array([-vt[0][1], vt[0][0]])
+        off = np.abs((pts - centre) @ normal)
+        half_width = float(np.median(widths[fit]))
+        beyond = np.flatnonzero((off > prm.bridge_departure_half_widths * half_width)
+                                & (np.arange(len(pts)) > fit[-1]))
+        if not beyond.size:
+            return None
+        k = int(beyond[0])
+        while k > 1:
+            chord = pts[k] - pts[0]
+            n = np.array([-chord[1], chord[0]]) / max(float(np.linalg.norm(chord)), 1e-9)
+            dev = np.abs((pts[1:k] - pts[0]) @ n)
+            if float(dev.max()) <= half_width:
+                break
+            k = 1 + int(np.argmax(dev))
+        return k
 
     # -- traversal -----------------------------------------------------------------------------
 
