@@ -113,6 +113,49 @@ def test_hidden_leaf_with_two_neighbours_tips_touching():
         assert np.linalg.norm(np.subtract(inst.tips[0], meeting)) < 0.025 * 256
 
 
+@pytest.mark.parametrize("blob", [5, 7, 9])
+@pytest.mark.parametrize("right_tip", [(152, 150), (156, 160)])
+def test_tools_joined_by_a_bent_piece_each_end_at_their_own_corner(blob, right_tip):
+    """The simulated loop, seed 26 at 44 s: the right tool's pale end over the white board and
+    a false blob from it up to the left tool's end, 7 cm behind it, make one skeleton path
+    from entry to entry, a bridge. Cut at its narrowest stretch, both tools got the same tip,
+    on the left tool (the right one read 3.5 cm too far). Each shaft leaves its own line at
+    its end: each tool ends at its own corner, and the bent piece between them is left out."""
+    mask, content = scene()
+    ends = []
+    for entry, end, width in (((10, 188), (140, 128), 10), ((246, 190), right_tip, 14)):
+        cv2.line(mask, entry, end, 1, width)
+        axis = np.subtract(end, entry) / np.hypot(*np.subtract(end, entry))
+        ends.append(np.add(end, 0.5 * width * axis))  # the round cap's extreme
+    cv2.line(mask, right_tip, (140, 128), 1, blob)  # the bent piece (not along either shaft)
+    for k, found in ((3.0, True), (math.inf, False)):  # with the rule, and without it
+        res = localize_detailed(mask & content, content,
+                                params=LocalizerParams(bridge_departure_half_widths=k))
+        assert [i.side for i in res.instruments] == ["left", "right"]
+        right = all(len(i.tips) == 1 and np.linalg.norm(np.subtract(i.tips[0], end))
+                    < 0.025 * 256 for i, end in zip(res.instruments, ends, strict=True))
+        assert right == found, (k, res.instruments, ends)
+
+
+def test_collinear_tools_meeting_tip_to_tip_are_still_cut_at_the_jaws():
+    """Shafts on one line (the paper's pin passing) never leave it: the narrowest stretch
+    (the jaws) cuts the bridge, as before the corner rule."""
+    mask, content = scene()
+    cv2.line(mask, (8, 128), (118, 128), 1, 14)
+    cv2.line(mask, (248, 128), (138, 128), 1, 14)
+    cv2.line(mask, (110, 128), (146, 128), 1, 5)  # the jaws, thin, meeting at x = 128
+    res = localize_detailed(mask & content, content)
+    assert [i.side for i in res.instruments] == ["left", "right"]
+    for i in res.instruments:
+        assert len(i.tips) == 1 and abs(i.tips[0][0] - 128) < 0.025 * 256, res.instruments
+
+
+def test_bridge_departure_parameter_is_checked():
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="bridge_departure_half_widths"):
+            LocalizerParams(bridge_departure_half_widths=bad)
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_pinholes_in_a_shaft_do_not_break_tools_meeting_tip_to_tip(seed):
     """EndoVis'15 dataset1: glints left out of the silver instrument's mask make small cycles

@@ -183,6 +183,9 @@ class LocalizerParams:
         if not (math.isfinite(self.max_pinhole_specks) and self.max_pinhole_specks >= 0.0):
             raise ValueError(f"LocalizerParams.max_pinhole_specks must be finite and >= 0, "
                              f"got {self.max_pinhole_specks}")
+        if not self.bridge_departure_half_widths > 0.0:  # (inf: the rule off)
+            raise ValueError(f"LocalizerParams.bridge_departure_half_widths must be > 0, got "
+                             f"{self.bridge_departure_half_widths}")
         if not self.entering_gap_half_widths >= 0.0:
             raise ValueError(f"LocalizerParams.entering_gap_half_widths must be >= 0, got "
                              f"{self.entering_gap_half_widths}")
@@ -275,7 +278,12 @@ class _Pipeline:
         self.hidden: list[tuple[float, float]] = []
         self._parts: np.ndarray | None = None  # part_labels of the cleaned mask
         self.split_nodes: set[int] = set()  # copies made by splitting: tips where they are
-        self.loop_direction: dict[int, np.ndarray] = {}  # far end of a loop -> outward
+        # node -> the unit direction its tip lies in (the far end of a loop: away from its
+        # base; a bridge's corner: along its shaft)
+        self.outward: dict[int, np.ndarray] = {}
+        # a bridge's corner -> the other tool's part of the bridge (n, 2): its walk stops
+        # where that is nearer than the corner itself
+        self.beyond_corner: dict[int, np.ndarray] = {}
 
     def _measure_widths(self) -> None:
         """Distance to the tool's sides, the content's exterior counting as tool (the tool
@@ -525,7 +533,7 @@ class _Pipeline:
                         g.add_edge(e.u, far, e.path[: k + 1])
                         g.add_edge(far, e.u, e.path[k:])
                         d = e.path[k] - g.pos[e.u]
-                        self.loop_direction[far] = d / max(np.linalg.norm(d), 1e-9)
+                        self.outward[far] = d / max(np.linalg.norm(d), 1e-9)
                     changed = True
                     continue
                 du, dv = g.degree(e.u), g.degree(e.v)
@@ -574,13 +582,16 @@ class _Pipeline:
                 continue
             corners = self.bridge_corners(e.path, widths, along)
             if corners is not None:
-                a, b = corners
+                (a, out_a), (b, out_b) = corners
                 self.hidden.append((float(e.path[a][0]), float(e.path[a][1])))
                 if b != a:
                     self.hidden.append((float(e.path[b][0]), float(e.path[b][1])))
                 g.remove_edge(eid)
                 na, nb = g.add_node(e.path[a]), g.add_node(e.path[b])
                 self.split_nodes |= {na, nb}
+                self.outward[na], self.outward[nb] = out_a, out_b  # each along its shaft
+                self.beyond_corner[na] = np.asarray(e.path[b:], float)
+                self.beyond_corner[nb] = np.asarray(e.path[: a + 1], float)
                 g.add_edge(e.u, na, e.path[: a + 1])
                 g.add_edge(nb, e.v, e.path[b:])
                 continue
@@ -603,10 +614,11 @@ class _Pipeline:
             g.add_edge(b, e.v, e.path[k:])
 
     def bridge_corners(self, path: np.ndarray, widths: np.ndarray, along: np.ndarray
-                       ) -> tuple[int, int] | None:
+                       ) -> tuple[tuple[int, np.ndarray], tuple[int, np.ndarray]] | None:
         """Where each of two tools joined end to end leaves its shaft's straight line: the
-        indices (a, b) into `path` (from the first entry) of the first tool's corner and the
-        second's, a <= b, both inside the path; None when either path stays within
+        indices a <= b into `path` (from the first entry) of the first tool's corner and the
+        second's, both inside the path, each with its shaft's unit direction towards its
+        corner: ((a, direction), (b, direction)); None when either path stays within
         bridge_departure_half_widths of its line (collinear shafts, or a turn too slight
         to tell from jaws on a wrist) or the corners overlap (the lines run past each
         other). `widths`: the half-width at each path point, `along` its arc length, px."""
@@ -616,15 +628,16 @@ class _Pipeline:
         last = self._corner(path[::-1], widths[::-1], along[-1] - along[::-1])
         if last is None:
             return None
-        a, b = first, len(path) - 1 - last
-        return (a, b) if 0 < a <= b < len(path) - 1 else None
+        a, b = first[0], len(path) - 1 - last[0]
+        return (first, (b, last[1])) if 0 < a <= b < len(path) - 1 else None
 
-    def _corner(self, path: np.ndarray, widths: np.ndarray, along: np.ndarray) -> int | None:
+    def _corner(self, path: np.ndarray, widths: np.ndarray, along: np.ndarray
+                ) -> tuple[int, np.ndarray] | None:
         """The index at which a path from an entry turns off its shaft: once a point lies
         more than bridge_departure_half_widths of the shaft's (median) half-widths off the
         line of the path's first third, the path up to it is simplified (Douglas-Peucker,
-        one half-width) and its first corner returned; None where no point is that far
-        off."""
+        one half-width) and its first corner returned, with that line's unit direction
+        along the path; None where no point is that far off."""
         prm = self.params
         fit = np.flatnonzero((along >= prm.bridge_end_margin_half_widths * widths[0])
                              & (along <= along[-1] / 3.0))
@@ -633,7 +646,8 @@ class _Pipeline:
         pts = np.asarray(path, float)
         centre = pts[fit].mean(axis=0)
         _, _, vt = np.linalg.svd(pts[fit] - centre, full_matrices=False)
-        normal = np.array([-vt[0][1], vt[0][0]])
+        direction = vt[0] if float((pts[fit[-1]] - pts[fit[0]]) @ vt[0]) >= 0.0 else -vt[0]
+        normal = np.array([-direction[1], direction[0]])
         off = np.abs((pts - centre) @ normal)
         half_width = float(np.median(widths[fit]))
         beyond = np.flatnonzero((off > prm.bridge_departure_half_widths * half_width)
@@ -648,7 +662,7 @@ class _Pipeline:
             if float(dev.max()) <= half_width:
                 break
             k = 1 + int(np.argmax(dev))
-        return k
+        return k, direction
 
     # -- traversal -----------------------------------------------------------------------------
 
@@ -830,9 +844,9 @@ class _Pipeline:
         """A tip at the far junction of a loop (all its edges go back to one node): it
         is refined outwards, away from that node, like the far end of a self-loop."""
         others = {g.edges[eid].other(node) for eid in g.adj[node]}
-        if g.degree(node) >= 2 and len(others) == 1 and node not in self.loop_direction:
+        if g.degree(node) >= 2 and len(others) == 1 and node not in self.outward:
             d = g.pos[node] - g.pos[others.pop()]
-            self.loop_direction[node] = d / max(np.linalg.norm(d), 1e-9)
+            self.outward[node] = d / max(np.linalg.norm(d), 1e-9)
 
     @staticmethod
     def _nearest_entry(g: SkeletonGraph, entries: set[int]) -> dict[int, int]:
@@ -878,12 +892,14 @@ class _Pipeline:
     def refine_tip(self, g: SkeletonGraph, leaf: int) -> tuple[float, float]:
         """The skeleton ends inside the tool: go on along its direction to the mask's edge
         (for a leaf, along its edge; for the far end of a loop, away from the loop's base).
-        Split nodes and junctions stay where they are (the tip lies on the other tool)."""
+        Split nodes and junctions stay where they are (the tip lies on the other tool),
+        but for a bridge's corners (split_bridges), which go on along their shaft until the
+        other tool's part of the bridge is nearer than the corner."""
         prm = self.params
         p = g.pos[leaf]
         direction = None
-        if leaf in self.loop_direction:
-            direction = self.loop_direction[leaf]
+        if leaf in self.outward:
+            direction = self.outward[leaf]
         elif leaf not in self.split_nodes and g.degree(leaf) == 1:
             path = g.edges[g.adj[leaf][0]].path_from(leaf)
             hooked = self._hook(path)
@@ -898,10 +914,13 @@ class _Pipeline:
         if direction is not None:
             reach = prm.tip_reach_half_widths * self.hw(p) + prm.tip_reach_extra_px
             step_px = prm.tip_walk_step_px
+            other = self.beyond_corner.get(leaf)
             for step in np.arange(prm.tip_walk_start_px, reach, step_px):
                 q = p + step * direction
                 x, y = int(round(q[0])), int(round(q[1]))
-                if not (0 <= x < self.w and 0 <= y < self.h) or not self.mask[y, x]:
+                if not (0 <= x < self.w and 0 <= y < self.h) or not self.mask[y, x] or (
+                        other is not None
+                        and float(np.min(np.linalg.norm(other - q, axis=1))) < step):
                     p = p + (step - step_px) * direction  # the last step inside the mask
                     break
             else:
