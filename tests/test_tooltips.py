@@ -128,13 +128,15 @@ def test_tools_joined_by_a_bent_piece_each_end_at_their_own_corner(blob, right_t
         axis = np.subtract(end, entry) / np.hypot(*np.subtract(end, entry))
         ends.append(np.add(end, 0.5 * width * axis))  # the round cap's extreme
     cv2.line(mask, right_tip, (140, 128), 1, blob)  # the bent piece (not along either shaft)
-    for k, found in ((3.0, True), (math.inf, False)):  # with the rule, and without it
-        res = localize_detailed(mask & content, content,
-                                params=LocalizerParams(bridge_departure_half_widths=k))
+    # with the rule; without it; with the piece between the corners required to be longer
+    for params, found in ((LocalizerParams(), True),
+                          (LocalizerParams(bridge_departure_half_widths=math.inf), False),
+                          (LocalizerParams(bridge_piece_half_widths=100.0), False)):
+        res = localize_detailed(mask & content, content, params=params)
         assert [i.side for i in res.instruments] == ["left", "right"]
         right = all(len(i.tips) == 1 and np.linalg.norm(np.subtract(i.tips[0], end))
                     < 0.025 * 256 for i, end in zip(res.instruments, ends, strict=True))
-        assert right == found, (k, res.instruments, ends)
+        assert right == found, (params, res.instruments, ends)
 
 
 def test_collinear_tools_meeting_tip_to_tip_are_still_cut_at_the_jaws():
@@ -150,10 +152,11 @@ def test_collinear_tools_meeting_tip_to_tip_are_still_cut_at_the_jaws():
         assert len(i.tips) == 1 and abs(i.tips[0][0] - 128) < 0.025 * 256, res.instruments
 
 
-def test_bridge_departure_parameter_is_checked():
-    for bad in (0.0, -1.0, float("nan")):
-        with pytest.raises(ValueError, match="bridge_departure_half_widths"):
-            LocalizerParams(bridge_departure_half_widths=bad)
+def test_bridge_corner_parameters_are_checked():
+    for name in ("bridge_departure_half_widths", "bridge_piece_half_widths"):
+        for bad in (0.0, -1.0, float("nan")):
+            with pytest.raises(ValueError, match=name):
+                LocalizerParams(**{name: bad})
 
 
 @pytest.mark.parametrize("seed", range(4))

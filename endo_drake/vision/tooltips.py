@@ -117,11 +117,14 @@ class LocalizerParams:
     #: ... at its narrowest stretch when that is at most this fraction of the shafts' median
     #: half-width (the jaws meet there), else half way
     bridge_narrowing_ratio: float = 0.8
-    #: ... unless each tool's shaft leaves its straight line before the other's does: a path
-    #: that runs further than this many of the shaft's half-widths from the line of its first
-    #: third has turned off the shaft (onto a false blob or the other tool's end, at another
-    #: depth), and the tool's tip is the corner where it turned (ours, 2026-12-25)
+    #: ... unless each tool's shaft leaves its straight line at its own corner: a path that
+    #: runs further than this many of the shaft's half-widths from the line of its first
+    #: third has turned off the shaft (ours, 2026-12-25) ...
     bridge_departure_half_widths: float = 3.0
+    #: ... and the two corners lie more than this many of the shafts' half-widths apart
+    #: along it: the piece between (a false blob, or the other tool's end at another depth)
+    #: is neither tool's, and each tool's tip is its corner
+    bridge_piece_half_widths: float = 2.0
     #: the narrowest stretch: half-widths within this fraction of the narrowest (and at least
     #: narrow_run_tolerance_min_px px) of it
     narrow_run_tolerance_fraction: float = 0.15
@@ -183,9 +186,10 @@ class LocalizerParams:
         if not (math.isfinite(self.max_pinhole_specks) and self.max_pinhole_specks >= 0.0):
             raise ValueError(f"LocalizerParams.max_pinhole_specks must be finite and >= 0, "
                              f"got {self.max_pinhole_specks}")
-        if not self.bridge_departure_half_widths > 0.0:  # (inf: the rule off)
-            raise ValueError(f"LocalizerParams.bridge_departure_half_widths must be > 0, got "
-                             f"{self.bridge_departure_half_widths}")
+        for name in ("bridge_departure_half_widths", "bridge_piece_half_widths"):
+            if not getattr(self, name) > 0.0:  # (inf: the corner rule off)
+                raise ValueError(f"LocalizerParams.{name} must be > 0, got "
+                                 f"{getattr(self, name)}")
         if not self.entering_gap_half_widths >= 0.0:
             raise ValueError(f"LocalizerParams.entering_gap_half_widths must be >= 0, got "
                              f"{self.entering_gap_half_widths}")
@@ -565,9 +569,11 @@ class _Pipeline:
     def split_bridges(self, g: SkeletonGraph, entries: set[int]) -> None:
         """An edge from one entry straight to another is two tools meeting tip to tip (the
         paper's pin passing; every entry is an instrument): cut it into two leaves at its
-        narrowest stretch (the jaws), or halfway when it is equally wide throughout. Where
-        each shaft turns off its straight line before the other's (bridge_corners), each
-        tool ends at its own corner and the piece between them is left out."""
+        narrowest stretch (the jaws), or halfway when it is equally wide throughout. But
+        where each shaft turns off its straight line at its own corner (bridge_corners), more
+        than bridge_piece_half_widths of the shafts' half-width apart, the piece between
+        them lies on neither tool's line (a false blob, or the other tool's end at another
+        depth): each tool ends at its own corner and the piece is left out."""
         prm = self.params
         for eid, e in list(g.edges.items()):
             if e.u == e.v or e.u not in entries or e.v not in entries or len(e.path) < 5:
@@ -580,8 +586,20 @@ class _Pipeline:
                                    & (along < along[-1] - margin * widths[-1]))
             if not inner.size:
                 continue
+            narrow = widths[inner].min()
+            shafts = min(np.median(widths[: max(2, inner[0])]),
+                         np.median(widths[inner[-1]:]))
+            if narrow <= prm.bridge_narrowing_ratio * shafts:
+                # The middle of the narrowest stretch: where the two (thin) jaws meet.
+                tolerance = max(prm.narrow_run_tolerance_min_px,
+                                prm.narrow_run_tolerance_fraction * narrow)
+                run = inner[widths[inner] <= narrow + tolerance]
+            else:
+                run = np.flatnonzero(along >= 0.5 * along[-1])[:1]
+            k = int(run[len(run) // 2])
             corners = self.bridge_corners(e.path, widths, along)
-            if corners is not None:
+            if corners is not None and (along[corners[1][0]] - along[corners[0][0]]
+                                        > prm.bridge_piece_half_widths * shafts):
                 (a, out_a), (b, out_b) = corners
                 self.hidden.append((float(e.path[a][0]), float(e.path[a][1])))
                 if b != a:
@@ -595,17 +613,6 @@ class _Pipeline:
                 g.add_edge(e.u, na, e.path[: a + 1])
                 g.add_edge(nb, e.v, e.path[b:])
                 continue
-            narrow = widths[inner].min()
-            shafts = min(np.median(widths[: max(2, inner[0])]),
-                         np.median(widths[inner[-1]:]))
-            if narrow <= prm.bridge_narrowing_ratio * shafts:
-                # The middle of the narrowest stretch: where the two (thin) jaws meet.
-                tolerance = max(prm.narrow_run_tolerance_min_px,
-                                prm.narrow_run_tolerance_fraction * narrow)
-                run = inner[widths[inner] <= narrow + tolerance]
-            else:
-                run = np.flatnonzero(along >= 0.5 * along[-1])[:1]
-            k = int(run[len(run) // 2])
             self.hidden.append((float(e.path[k][0]), float(e.path[k][1])))
             g.remove_edge(eid)
             a, b = g.add_node(e.path[k]), g.add_node(e.path[k])
