@@ -122,11 +122,9 @@ def test_tools_joined_by_a_bent_piece_each_end_at_their_own_corner(blob, right_t
     on the left tool (the right one read 3.5 cm too far). Each shaft leaves its own line at
     its end: each tool ends at its own corner, and the bent piece between them is left out."""
     mask, content = scene()
-    ends = []
-    for entry, end, width in (((10, 188), (140, 128), 10), ((246, 190), right_tip, 14)):
+    ends = [(140, 128), right_tip]
+    for entry, end, width in (((10, 188), ends[0], 10), ((246, 190), ends[1], 14)):
         cv2.line(mask, entry, end, 1, width)
-        axis = np.subtract(end, entry) / np.hypot(*np.subtract(end, entry))
-        ends.append(np.add(end, 0.5 * width * axis))  # the round cap's extreme
     cv2.line(mask, right_tip, (140, 128), 1, blob)  # the bent piece (not along either shaft)
     # with the rule; without it; with the piece between the corners required to be longer
     for params, found in ((LocalizerParams(), True),

@@ -125,6 +125,9 @@ class LocalizerParams:
     #: along it: the piece between (a false blob, or the other tool's end at another depth)
     #: is neither tool's, and each tool's tip is its corner
     bridge_piece_half_widths: float = 2.0
+    #: a corner's tip goes on along its shaft at most this many half-widths (the skeleton
+    #: cuts a corner about one half-width inside the mask; further on lies the piece)
+    bridge_corner_reach_half_widths: float = 1.0
     #: the narrowest stretch: half-widths within this fraction of the narrowest (and at least
     #: narrow_run_tolerance_min_px px) of it
     narrow_run_tolerance_fraction: float = 0.15
@@ -900,8 +903,9 @@ class _Pipeline:
         """The skeleton ends inside the tool: go on along its direction to the mask's edge
         (for a leaf, along its edge; for the far end of a loop, away from the loop's base).
         Split nodes and junctions stay where they are (the tip lies on the other tool),
-        but for a bridge's corners (split_bridges), which go on along their shaft until the
-        other tool's part of the bridge is nearer than the corner."""
+        but for a bridge's corners (split_bridges), which go on along their shaft for up to
+        bridge_corner_reach_half_widths, until the other tool's part of the bridge is nearer
+        than the corner."""
         prm = self.params
         p = g.pos[leaf]
         direction = None
@@ -920,8 +924,10 @@ class _Pipeline:
                 direction = -_tangent(path, window)
         if direction is not None:
             reach = prm.tip_reach_half_widths * self.hw(p) + prm.tip_reach_extra_px
-            step_px = prm.tip_walk_step_px
             other = self.beyond_corner.get(leaf)
+            if other is not None:
+                reach = prm.bridge_corner_reach_half_widths * self.hw(p)
+            step_px = prm.tip_walk_step_px
             for step in np.arange(prm.tip_walk_start_px, reach, step_px):
                 q = p + step * direction
                 x, y = int(round(q[0])), int(round(q[1]))
