@@ -150,11 +150,36 @@ def test_collinear_tools_meeting_tip_to_tip_are_still_cut_at_the_jaws():
         assert len(i.tips) == 1 and abs(i.tips[0][0] - 128) < 0.025 * 256, res.instruments
 
 
+@pytest.mark.parametrize("angle_deg", [45, 60, 90, 120])
+def test_straight_tools_meeting_at_an_angle_keep_their_touching_tips(angle_deg):
+    """Two straight shafts whose tips touch at an angle (a V): both lines turn at one point,
+    no piece lies between, and both tips stay where they touch, as without the corner rule
+    (a narrower V, 30 degrees, merges the shafts into one region before they meet: not a
+    bridge)."""
+    mask, content = scene()
+    meet = np.array([128.0, 120.0])
+    for sign in (-1, 1):
+        a = math.radians(90 + sign * angle_deg / 2)
+        entry = meet + 200 * np.array([math.cos(a), math.sin(a)])
+        cv2.line(mask, tuple(int(v) for v in entry), tuple(int(v) for v in meet), 1, 12)
+    res = localize_detailed(mask & content, content)
+    off = localize_detailed(mask & content, content,
+                            params=LocalizerParams(bridge_departure_half_widths=math.inf))
+    assert [i.side for i in res.instruments] == ["left", "right"]
+    assert [i.tips for i in res.instruments] == [i.tips for i in off.instruments]
+    for i in res.instruments:
+        assert len(i.tips) == 1 and np.linalg.norm(np.subtract(i.tips[0], meet)) < 0.04 * 256, \
+            res.instruments
+
+
 def test_bridge_corner_parameters_are_checked():
-    for name in ("bridge_departure_half_widths", "bridge_piece_half_widths"):
-        for bad in (0.0, -1.0, float("nan")):
+    for name, bads in (("bridge_departure_half_widths", (0.0, -1.0, math.nan)),
+                       ("bridge_piece_half_widths", (0.0, -1.0, math.nan)),
+                       ("bridge_corner_reach_half_widths", (-1.0, math.nan, math.inf))):
+        for bad in bads:
             with pytest.raises(ValueError, match=name):
                 LocalizerParams(**{name: bad})
+    LocalizerParams(bridge_departure_half_widths=math.inf, bridge_corner_reach_half_widths=0)
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -193,6 +193,10 @@ class LocalizerParams:
             if not getattr(self, name) > 0.0:  # (inf: the corner rule off)
                 raise ValueError(f"LocalizerParams.{name} must be > 0, got "
                                  f"{getattr(self, name)}")
+        reach = self.bridge_corner_reach_half_widths
+        if not (math.isfinite(reach) and reach >= 0.0):
+            raise ValueError(f"LocalizerParams.bridge_corner_reach_half_widths must be finite "
+                             f"and >= 0, got {reach}")
         if not self.entering_gap_half_widths >= 0.0:
             raise ValueError(f"LocalizerParams.entering_gap_half_widths must be >= 0, got "
                              f"{self.entering_gap_half_widths}")
@@ -604,9 +608,7 @@ class _Pipeline:
             if corners is not None and (along[corners[1][0]] - along[corners[0][0]]
                                         > prm.bridge_piece_half_widths * shafts):
                 (a, out_a), (b, out_b) = corners
-                self.hidden.append((float(e.path[a][0]), float(e.path[a][1])))
-                if b != a:
-                    self.hidden.append((float(e.path[b][0]), float(e.path[b][1])))
+                self.hidden += [(float(e.path[i][0]), float(e.path[i][1])) for i in (a, b)]
                 g.remove_edge(eid)
                 na, nb = g.add_node(e.path[a]), g.add_node(e.path[b])
                 self.split_nodes |= {na, nb}
@@ -631,15 +633,17 @@ class _Pipeline:
         corner: ((a, direction), (b, direction)); None when either path stays within
         bridge_departure_half_widths of its line (collinear shafts, or a turn too slight
         to tell from jaws on a wrist) or the corners overlap (the lines run past each
-        other). `widths`: the half-width at each path point, `along` its arc length, px."""
+        other). `widths`: the half-width at each path point, `along` its arc length, px.
+        Each line is fitted to the first third of the whole bridge: a tool shorter than
+        that (just entering the view) rarely gets a corner, and the narrowest cut stands."""
         first = self._corner(path, widths, along)
         if first is None:
             return None
         last = self._corner(path[::-1], widths[::-1], along[-1] - along[::-1])
         if last is None:
             return None
-        a, b = first[0], len(path) - 1 - last[0]
-        return (first, (b, last[1])) if 0 < a <= b < len(path) - 1 else None
+        a, b = first[0], len(path) - 1 - last[0]  # (_corner's index is at least 1)
+        return (first, (b, last[1])) if a <= b else None
 
     def _corner(self, path: np.ndarray, widths: np.ndarray, along: np.ndarray
                 ) -> tuple[int, np.ndarray] | None:
@@ -928,16 +932,20 @@ class _Pipeline:
             if other is not None:
                 reach = prm.bridge_corner_reach_half_widths * self.hw(p)
             step_px = prm.tip_walk_step_px
-            for step in np.arange(prm.tip_walk_start_px, reach, step_px):
+            steps = np.arange(prm.tip_walk_start_px, reach, step_px)
+            for step in steps:
                 q = p + step * direction
                 x, y = int(round(q[0])), int(round(q[1]))
                 if not (0 <= x < self.w and 0 <= y < self.h) or not self.mask[y, x] or (
                         other is not None
                         and float(np.min(np.linalg.norm(other - q, axis=1))) < step):
-                    p = p + (step - step_px) * direction  # the last step inside the mask
+                    # the last step inside the mask (and nearer its corner than the other
+                    # tool's part)
+                    p = p + (step - step_px) * direction
                     break
             else:
-                p = p + (reach - step_px) * direction
+                if steps.size:  # (a reach shorter than the first step: no walk)
+                    p = p + (reach - step_px) * direction
         x = float(np.clip(p[0], 0, self.w - 1))
         y = float(np.clip(p[1], 0, self.h - 1))
         return x, y
