@@ -2,6 +2,7 @@
 edge cases, resolutions, and a property test on random masks."""
 
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -135,6 +136,28 @@ def test_tools_joined_by_a_bent_piece_each_end_at_their_own_corner(blob, right_t
         right = all(len(i.tips) == 1 and np.linalg.norm(np.subtract(i.tips[0], end))
                     < 0.025 * 256 for i, end in zip(res.instruments, ends, strict=True))
         assert right == found, (params, res.instruments, ends)
+
+
+def test_the_loop_frame_where_a_blob_joined_the_tools_gets_two_tips():
+    """The closed loop's own case (seed 26, 44.67 s, `compact5_loop/best.pt`): the mask the
+    segmenter gave at 256 px (tests/data, with the square's content area) and the truth
+    projected into it. Cut at the narrowest stretch, both tools got the far left tool's
+    end; with the corner rule the right tool ends at its own end."""
+    data = Path(__file__).parent / "data"
+    mask = cv2.imread(str(data / "loop_seed26_44.67s_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    content = cv2.imread(str(data / "loop_seed26_44.67s_content.png"),
+                         cv2.IMREAD_GRAYSCALE) > 0
+    truth = {"left": (144.7, 133.5), "right": (150.9, 145.4)}  # square px, the jaws' tips
+    on = localize_detailed(mask, content)
+    off = localize_detailed(mask, content,
+                            params=LocalizerParams(bridge_departure_half_widths=math.inf))
+    for res, found in ((on, True), (off, False)):
+        assert [i.side for i in res.instruments] == ["left", "right"]
+        right = res.instruments[1].tips[0]
+        assert (np.linalg.norm(np.subtract(right, truth["right"])) < 0.025 * 256) == found
+    left, right = on.instruments[0].tips[0], on.instruments[1].tips[0]
+    assert np.linalg.norm(np.subtract(left, right)) > 0.025 * 256  # two tips, not one
+    assert np.linalg.norm(np.subtract(left, truth["left"])) < 0.04 * 256
 
 
 def test_collinear_tools_meeting_tip_to_tip_are_still_cut_at_the_jaws():
