@@ -603,27 +603,22 @@ class _Pipeline:
                 run = inner[widths[inner] <= narrow + tolerance]
             else:
                 run = np.flatnonzero(along >= 0.5 * along[-1])[:1]
-            k = int(run[len(run) // 2])
+            a = b = int(run[len(run) // 2])  # one cut: both tools end there
             corners = self.bridge_corners(e.path, widths, along)
-            if corners is not None and (along[corners[1][0]] - along[corners[0][0]]
-                                        > prm.bridge_piece_half_widths * shafts):
+            at_corners = corners is not None and (along[corners[1][0]] - along[corners[0][0]]
+                                                  > prm.bridge_piece_half_widths * shafts)
+            if at_corners:
                 (a, out_a), (b, out_b) = corners
-                self.hidden += [(float(e.path[i][0]), float(e.path[i][1])) for i in (a, b)]
-                g.remove_edge(eid)
-                na, nb = g.add_node(e.path[a]), g.add_node(e.path[b])
-                self.split_nodes |= {na, nb}
-                self.outward[na], self.outward[nb] = out_a, out_b  # each along its shaft
+            self.hidden += [(float(e.path[i][0]), float(e.path[i][1])) for i in sorted({a, b})]
+            g.remove_edge(eid)
+            na, nb = g.add_node(e.path[a]), g.add_node(e.path[b])
+            self.split_nodes |= {na, nb}
+            if at_corners:  # each goes on along its shaft; the piece between is neither's
+                self.outward[na], self.outward[nb] = out_a, out_b
                 self.beyond_corner[na] = np.asarray(e.path[b:], float)
                 self.beyond_corner[nb] = np.asarray(e.path[: a + 1], float)
-                g.add_edge(e.u, na, e.path[: a + 1])
-                g.add_edge(nb, e.v, e.path[b:])
-                continue
-            self.hidden.append((float(e.path[k][0]), float(e.path[k][1])))
-            g.remove_edge(eid)
-            a, b = g.add_node(e.path[k]), g.add_node(e.path[k])
-            self.split_nodes |= {a, b}
-            g.add_edge(e.u, a, e.path[: k + 1])
-            g.add_edge(b, e.v, e.path[k:])
+            g.add_edge(e.u, na, e.path[: a + 1])
+            g.add_edge(nb, e.v, e.path[b:])
 
     def bridge_corners(self, path: np.ndarray, widths: np.ndarray, along: np.ndarray
                        ) -> tuple[tuple[int, np.ndarray], tuple[int, np.ndarray]] | None:
