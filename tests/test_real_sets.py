@@ -128,6 +128,7 @@ def test_fine_tune_cli_records_its_frames_and_holds_out_a_video(tmp_path, capsys
     assert [(r["source"], r["frames"]) for r in data["validated_on"]] == [
         ("dataset2", ["0000", "0001", "0002"])]
     assert data["init"].endswith("unet_compact.pt") and "val_iou" in data["log"][-1]
+    assert data["augmentation"] is None  # no --augment
     # the file's config is kept (options left out take the --init file's values)
     assert Segmenter.load(out / "best.pt").model.config == Segmenter.load().model.config
     assert "on 6 frames: dataset1 (4), other (2); validating on 3: dataset2 (3)" in (
@@ -322,3 +323,25 @@ def test_the_shipped_endovis_file_loads_and_segments_its_videos():
     picks = [pairs[i] for i in np.linspace(0, len(pairs) - 1, 12).round().astype(int)]
     result = evaluate_folder(seg, picks, tips=False)
     assert result["pooled_iou"] > 0.8
+
+
+def test_train_cli_takes_the_online_augmentations_ranges(tmp_path, capsys):
+    """--zoom-share, --max-zoom, --max-rotation-deg and --no-photometric set the ranges of
+    --augment, which the checkpoint records; without --augment they are an error."""
+    _video_set(tmp_path / "other", frames=2)
+    common = ["train", "--data", str(tmp_path / "other"), "--block", "bn_relu", "--levels", "3",
+              "--epochs", "1"]
+    assert main([*common, "--augment", "--zoom-share", "0.5", "--max-zoom", "2.5",
+                 "--max-rotation-deg", "0", "--no-photometric", "--out",
+                 str(tmp_path / "z")]) == 0
+    aug = torch.load(tmp_path / "z" / "best.pt", weights_only=True)["augmentation"]
+    assert aug["zoom_share"] == 0.5 and aug["max_zoom"] == 2.5 and aug["max_rotation"] == 0.0
+    assert tuple(aug["brightness"]) == (1.0, 1.0) and aug["max_hue"] == 0.0
+    assert main([*common, "--augment", "--out", str(tmp_path / "d")]) == 0
+    default = torch.load(tmp_path / "d" / "best.pt", weights_only=True)["augmentation"]
+    assert default["max_zoom"] == 1.6 and tuple(default["brightness"]) == (0.75, 1.3)
+    capsys.readouterr()
+    assert main([*common, "--max-zoom", "2", "--out", str(tmp_path / "e")]) == 2
+    assert "--max-zoom set(s) the online augmentation: add --augment" in capsys.readouterr().err
+    assert main([*common, "--augment", "--max-zoom", "0.5", "--out", str(tmp_path / "f")]) == 2
+    assert "max_zoom must be >= 1" in capsys.readouterr().err

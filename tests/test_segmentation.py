@@ -471,6 +471,31 @@ def test_online_augmentation_moves_image_and_mask_together_and_keeps_the_disc():
     assert torch.equal(same, y) and (changed - x).abs().mean() > 0.01
     with pytest.raises(ValueError, match="masks"):
         augment_batch(x, y[:, :32], np.random.default_rng(0))
+    # geometric_only() is that geometry: the same draws, no photometry
+    same_geometry, _ = augment_batch(x, y, np.random.default_rng(3),
+                                     Augmentation().geometric_only())
+    assert torch.equal(same_geometry, xa)
+
+
+def test_the_zoom_range_makes_the_scene_larger():
+    """Augmentation(zoom_share, max_zoom): every frame zoomed in (share 1) by up to 2.5
+    makes a pattern of stripes coarser; share 0 leaves it as it was; bad ranges are refused."""
+    from endo_drake.vision.augmentation import Augmentation, augment_batch
+    n, size = 16, 64
+    stripes = torch.from_numpy(np.tile((np.arange(size) // 4) % 2, (n, size, 1))).long()
+    x = stripes[:, None].float().expand(n, 3, size, size).contiguous()
+    def edges(masks):  # 0/1 changes along the rows, per frame
+        return (masks[:, :, 1:] != masks[:, :, :-1]).sum(dim=(1, 2)).float()
+    still = Augmentation(zoom_share=0.0, max_rotation=0.0).geometric_only()
+    _, y0 = augment_batch(x, stripes, np.random.default_rng(1), still)
+    assert torch.equal(y0, stripes)
+    zoom = Augmentation(zoom_share=1.0, max_zoom=2.5, max_rotation=0.0).geometric_only()
+    _, y1 = augment_batch(x, stripes, np.random.default_rng(1), zoom)
+    assert (edges(y1) <= edges(stripes)).all() and edges(y1).mean() < 0.75 * edges(stripes).mean()
+    for bad, match in (({"zoom_share": 1.5}, "zoom_share"), ({"max_zoom": 0.9}, "max_zoom"),
+                       ({"max_rotation": -1.0}, "max_rotation")):
+        with pytest.raises(ValueError, match=match):
+            Augmentation(**bad)
 
 
 def test_tool_recolouring_changes_tool_pixels_only_and_sometimes_a_part_of_them():

@@ -74,9 +74,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     size = model_config.input_size
     X, Y = load_set(pairs, size, coverage=args.soft_masks, progress=True)
     val = load_set(val_pairs, size, progress=True) if val_pairs else (None, None)
+    augmentation = _augmentation(args)
     record = {"trained_on": _frames_record(pairs),
               "validated_on": _frames_record(val_pairs),
-              "init": None if args.init is None else str(args.init)}
+              "init": None if args.init is None else str(args.init),
+              "augmentation": (dataclasses.asdict(augmentation) if args.augment else None)}
     sets = ", ".join(f"{r['source']} ({len(r['frames'])})" for r in record["trained_on"])
     print(f"training {args.config} on {len(X)} frames: {sets}"
           + (f"; validating on {len(val_pairs)}: " + ", ".join(
@@ -86,6 +88,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 TrainConfig(epochs=args.epochs, lr=args.lr, halve_every=args.halve_every,
                             batch=args.batch, device=args.device, seed=args.seed,
                             optimizer=args.optimizer, augment=args.augment,
+                            augmentation=augmentation,
                             distractors=args.distractors,
                             tool_recolour=args.tool_recolour, keep_epochs=args.keep_epochs,
                             ema_decay=args.ema, soft_masks=args.soft_masks,
@@ -97,6 +100,28 @@ def _cmd_train(args: argparse.Namespace) -> int:
           + (f", validation IoU {last['val_iou']:.3f}" if "val_iou" in last else "")
           + f"; weights: {Path(args.out) / 'best.pt'}")
     return 0
+
+
+def _augmentation(args: argparse.Namespace):
+    """The online augmentation's ranges of `train`'s flags (ValueError: a range without
+    --augment, or out of its bounds)."""
+    import math
+
+    from endo_drake.vision.augmentation import Augmentation
+    given = [flag for flag, value in (("--zoom-share", args.zoom_share),
+                                      ("--max-zoom", args.max_zoom),
+                                      ("--max-rotation-deg", args.max_rotation_deg),
+                                      ("--no-photometric", args.no_photometric or None))
+             if value is not None]
+    if given and not args.augment:
+        raise ValueError(f"{', '.join(given)} set(s) the online augmentation: add --augment")
+    base = Augmentation()
+    aug = Augmentation(
+        zoom_share=base.zoom_share if args.zoom_share is None else args.zoom_share,
+        max_zoom=base.max_zoom if args.max_zoom is None else args.max_zoom,
+        max_rotation=(base.max_rotation if args.max_rotation_deg is None
+                      else math.radians(args.max_rotation_deg)))
+    return aug.geometric_only() if args.no_photometric else aug
 
 
 def _cmd_evaluate_segmentation(args: argparse.Namespace) -> int:
@@ -286,6 +311,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tr.add_argument("--augment", action="store_true",
                     help="online augmentation of every batch: rotation about the disc's "
                          "centre, zoom, brightness, contrast, gamma, saturation, hue")
+    tr.add_argument("--zoom-share", type=float, default=None, metavar="S",
+                    help="with --augment: the share of frames zoomed in, 0-1 (default 0.3)")
+    tr.add_argument("--max-zoom", type=float, default=None, metavar="Z",
+                    help="with --augment: the largest zoom, the view's side over the zoomed "
+                         "view's (default 1.6; 2.5: tools up to 2.5 times as large)")
+    tr.add_argument("--max-rotation-deg", type=float, default=None, metavar="DEG",
+                    help="with --augment: rotations of up to +-DEG about the disc's centre "
+                         "(default 180; 0: none)")
+    tr.add_argument("--no-photometric", action="store_true",
+                    help="with --augment: rotation and zoom only, no brightness, contrast, "
+                         "gamma, saturation or hue change")
     tr.add_argument("--distractors", type=float, default=0.0, metavar="SHARE",
                     help="paint bright tissue (white fat, fascia, glare; labelled "
                          "background) over this share of the frames, 0-1 (default 0)")

@@ -49,6 +49,21 @@ class Augmentation:
     grey_share: float = 0.1
     max_hue: float = 0.25
 
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.zoom_share <= 1.0:
+            raise ValueError(f"zoom_share must be a share in [0, 1], got {self.zoom_share}")
+        if not (np.isfinite(self.max_zoom) and self.max_zoom >= 1.0):
+            raise ValueError(f"max_zoom must be >= 1 (1: no zoom), got {self.max_zoom}")
+        if not (np.isfinite(self.max_rotation) and self.max_rotation >= 0.0):
+            raise ValueError(f"max_rotation must be >= 0 rad, got {self.max_rotation}")
+
+    def geometric_only(self) -> Augmentation:
+        """The same rotation and zoom without the photometry (every photometric range
+        neutral: the random draws, hence the geometry of a seed, stay the same)."""
+        return dataclasses.replace(self, brightness=(1.0, 1.0), contrast=(1.0, 1.0),
+                                   gamma=(1.0, 1.0), saturation=(1.0, 1.0), grey_share=0.0,
+                                   max_hue=0.0)
+
 
 def augment_batch(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Generator,
                   aug: Augmentation | None = None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from endo_drake.vision.augmentation import (
+    Augmentation,
     Distractors,
     ToolRecolour,
     add_distractors,
@@ -54,6 +55,8 @@ class TrainConfig:
     optimizer: str = "sgd"  # "sgd" (with momentum) or "adam"
     flips: bool = True
     augment: bool = False  # online rotation, zoom and photometry (vision.augmentation)
+    # the online augmentation's ranges (with augment; vision.augmentation.Augmentation)
+    augmentation: Augmentation = dataclasses.field(default_factory=Augmentation)
     # > 0: this share of the frames gets bright tissue painted over its background
     # (vision.augmentation.add_distractors: white fat, fascia, glare; labelled background)
     distractors: float = 0.0
@@ -205,7 +208,7 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
             if cfg.tool_recolour > 0:
                 x = recolour_tools(x, y, rng, ToolRecolour(share=cfg.tool_recolour))
             if cfg.augment:
-                x, y = augment_batch(x, y, rng)
+                x, y = augment_batch(x, y, rng, cfg.augmentation)
             y = y.float().div_(255.0) if cfg.soft_masks else y.long()
             x = x.contiguous(memory_format=torch.channels_last)
             optimizer.zero_grad()
