@@ -345,3 +345,7 @@ def test_train_cli_takes_the_online_augmentations_ranges(tmp_path, capsys):
     assert "--max-zoom set(s) the online augmentation: add --augment" in capsys.readouterr().err
     assert main([*common, "--augment", "--max-zoom", "0.5", "--out", str(tmp_path / "f")]) == 2
     assert "max_zoom must be >= 1" in capsys.readouterr().err
+    # checked before any frame is read: a missing set is not what it reports
+    assert main(["train", "--data", str(tmp_path / "missing"), "--zoom-share", "0.5", "--out",
+                 str(tmp_path / "g")]) == 2
+    assert "--zoom-share set(s) the online augmentation" in capsys.readouterr().err

@@ -7,8 +7,12 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from endo_drake.cli.common import add_evaluation_data, add_out, check_output_folder, positive
+
+if TYPE_CHECKING:
+    from endo_drake.vision.augmentation import Augmentation
 
 
 def _cmd_dataset(args: argparse.Namespace) -> int:
@@ -54,6 +58,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from endo_drake.vision.datasets import find_sets, load_set, split_sources
     from endo_drake.vision.train import TrainConfig, train
     from endo_drake.vision.unet import CONFIGS
+    augmentation = _augmentation(args)  # its ranges checked before any frame is read
     # each option left out keeps the --init file's value, or without one the config's
     base = CONFIGS[args.config]
     if args.init is not None:
@@ -74,7 +79,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
     size = model_config.input_size
     X, Y = load_set(pairs, size, coverage=args.soft_masks, progress=True)
     val = load_set(val_pairs, size, progress=True) if val_pairs else (None, None)
-    augmentation = _augmentation(args)
     record = {"trained_on": _frames_record(pairs),
               "validated_on": _frames_record(val_pairs),
               "init": None if args.init is None else str(args.init),
@@ -102,7 +106,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _augmentation(args: argparse.Namespace):
+def _augmentation(args: argparse.Namespace) -> Augmentation:
     """The online augmentation's ranges of `train`'s flags (ValueError: a range without
     --augment, or out of its bounds)."""
     import math
