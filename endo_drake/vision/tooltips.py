@@ -922,10 +922,9 @@ class _Pipeline:
                              int(round(prm.tip_direction_half_widths * self.hw(p))))
                 direction = -_tangent(path, window)
         if direction is not None:
-            reach = prm.tip_reach_half_widths * self.hw(p) + prm.tip_reach_extra_px
             other = self.beyond_corner.get(leaf)
-            if other is not None:
-                reach = prm.bridge_corner_reach_half_widths * self.hw(p)
+            reach = (prm.tip_reach_half_widths * self.hw(p) + prm.tip_reach_extra_px
+                     if other is None else prm.bridge_corner_reach_half_widths * self.hw(p))
             step_px = prm.tip_walk_step_px
             steps = np.arange(prm.tip_walk_start_px, reach, step_px)
             for step in steps:
