@@ -21,7 +21,9 @@ Stages (the JSON maps each name to {"median_s", "p90_s", "max_s", "peak_rss_mb"}
   full-resolution pixels stereo needs are made later, per tip).
 - segmentation_compact_256 / segmentation_paper_256: the shipped inference path;
   segmentation_compact_bn_relu_256: the same compact U-Net with Conv-BN-ReLU blocks, the
-  BatchNorm folded (unet_endovis15.pt's architecture).
+  BatchNorm folded (unet_endovis15.pt's architecture); segmentation_compact5_context_256 and
+  segmentation_compact5_context_thin_256: 5 levels with the bottleneck's context, with two
+  and with one convolution in the full-resolution blocks.
 - mask_to_tips_256: tooltips.localize on synthetic masks; skeleton_graph_256: its graph step.
 - stereo_two_tips_1080p: NCC of two tips on rectified 1920x1080 views, the search bounded by
   the depth range.
@@ -30,7 +32,8 @@ Stages (the JSON maps each name to {"median_s", "p90_s", "max_s", "peak_rss_mb"}
   tips' 3D positions (`FrameToMeasurement.interleaved`).
 - track_720x576: `endo-drake track` per frame of a 720x576 MJPG video (the rendered frame's
   left view) without overlays: decoding, segmentation area, U-Net, localization at 256 and
-  the tip EKF (`vision.track.Tracker.step`); the issue's target is 25 frames/s (40 ms).
+  the tip EKF (`vision.track.Tracker.step`); the issue's target is 25 frames/s (40 ms);
+  track_720x576_at_320: the same at 320 px, the size of `unet_endovis15.pt`.
 - closed_loop_vision / closed_loop_oracle_arm / closed_loop_oracle_ideal: `simulate` (the
   `endo-drake simulate` code path; vision with its replay and plots); the unit is one
   simulated second: median_s is the wall time per simulated second over 0.5 s chunks (the
@@ -325,13 +328,14 @@ def preprocess_full(ctx: BenchContext) -> Timed:
 
 
 def segmentation(ctx: BenchContext, config_name: str, levels: int | None = None,
-                 context_bins: tuple[int, ...] | None = None, block: str | None = None
-                 ) -> Timed:
+                 context_bins: tuple[int, ...] | None = None, block: str | None = None,
+                 full_res_convs: int | None = None) -> Timed:
     """A config's U-Net via `Segmenter` on a 256x256 square (cuda: a pair), seconds/call.
 
     The shipped inference path; random weights (the time does not depend on them), with
-    `levels`, `context_bins` and `block` changed when given (the candidates and
-    unet_endovis15.pt's bn_relu order, run BatchNorm-folded, in models/README.md)."""
+    `levels`, `context_bins`, `block` and `full_res_convs` changed when given (the
+    candidates and unet_endovis15.pt's bn_relu order, run BatchNorm-folded, in
+    models/README.md)."""
     import dataclasses
 
     import torch
@@ -342,7 +346,8 @@ def segmentation(ctx: BenchContext, config_name: str, levels: int | None = None,
     config = dataclasses.replace(
         config, levels=config.levels if levels is None else levels,
         context_bins=config.context_bins if context_bins is None else context_bins,
-        block=config.block if block is None else block)
+        block=config.block if block is None else block,
+        full_res_convs=config.full_res_convs if full_res_convs is None else full_res_convs)
     seg = Segmenter(UNet(config), device=ctx.device)
     rng = np.random.default_rng(0)
     squares = [rng.integers(0, 255, (256, 256, 3), dtype=np.uint8) for _ in range(2)]
@@ -370,6 +375,10 @@ register("segmentation_compact_context_256", segmentation,
 register("segmentation_compact5_context_256", segmentation,
          "The compact U-Net at 5 levels with context bins (1, 2, 4), seconds per 256x256 "
          "square.", config_name="compact", levels=5, context_bins=(1, 2, 4))
+register("segmentation_compact5_context_thin_256", segmentation,
+         "The compact U-Net at 5 levels with context bins (1, 2, 4) and one convolution in "
+         "each full-resolution block, seconds per 256x256 square.", config_name="compact",
+         levels=5, context_bins=(1, 2, 4), full_res_convs=1)
 register("segmentation_compact_bn_relu_256", segmentation,
          "The compact U-Net with Conv-BN-ReLU blocks, BatchNorm folded (unet_endovis15.pt's "
          "architecture), seconds per 256x256 square.", config_name="compact", block="bn_relu")
@@ -595,15 +604,18 @@ def frame_to_measurement_full(ctx: BenchContext) -> Timed:
     return run, _check_tips
 
 
-@stage("track_720x576")
-def track_720x576(ctx: BenchContext) -> Timed:
+def track_720x576(ctx: BenchContext, input_size: int | None = None) -> Timed:
     """`endo-drake track` on a 720x576 MJPG video, no overlays, seconds per frame.
 
     Decode the next frame (an MJPG video of the rendered frame's left view), then
     `vision.track.Tracker.step` (segmentation area, U-Net at 256, localization at 256, tip
-    EKF)."""
+    EKF); with `input_size`, the shipped weights run at that size (U-Net and localization),
+    as a file trained at it (`train --input-size`) does."""
+    import dataclasses
+
     from endo_drake.vision import track
     from endo_drake.vision.segmentation import Segmenter
+    from endo_drake.vision.unet import UNet
     cam = _Camera(ctx.frame_dir)
     view = cv2.resize(cam.grab[0::2], (1920, 1080), interpolation=cv2.INTER_LINEAR)
     left = cv2.resize(view[:, 285:1635], (720, 576), interpolation=cv2.INTER_AREA)  # 5:4
@@ -612,7 +624,12 @@ def track_720x576(ctx: BenchContext) -> Timed:
     for k in range(16):
         writer.write(np.roll(left, k, axis=1))
     writer.release()
-    tracker = track.Tracker(Segmenter.load(device=ctx.device), fps=25.0)
+    segmenter = Segmenter.load(device=ctx.device)
+    if input_size is not None:  # the same weights at another size (they do not depend on it)
+        model = UNet(dataclasses.replace(segmenter.model.config, input_size=input_size))
+        model.load_state_dict(segmenter.model.state_dict())
+        segmenter = Segmenter(model, device=ctx.device)
+    tracker = track.Tracker(segmenter, fps=25.0)
     state = {"frames": iter(()), "index": 0}
 
     def run():
@@ -625,6 +642,12 @@ def track_720x576(ctx: BenchContext) -> Timed:
         return tracker.step(frame)
     return run, lambda r: _check(r.status == "ok" and bool(r.instruments),
                                  f"tracked frame status {r.status!r}")
+
+
+register("track_720x576", track_720x576)
+register("track_720x576_at_320", track_720x576,
+         "`endo-drake track` on a 720x576 MJPG video, no overlays, the U-Net and the "
+         "localization at 320 (unet_endovis15.pt's size), seconds per frame.", input_size=320)
 
 
 def closed_loop(ctx: BenchContext, oracle: str | None, plant: str, duration: float,

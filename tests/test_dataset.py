@@ -343,3 +343,17 @@ def test_train_and_evaluate_cli(small_set, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["train", "--data", str(out), "--context", "1,x", "--out", str(tmp_path / "b")])
     assert "--context: expected 'none' or integers" in capsys.readouterr().err
+    # --input-size and --full-res-convs: a file of another size and with two full-resolution
+    # convolutions starts one at 96 px with one; the segmenter then works at 96 px
+    assert main(["train", "--data", str(out), "--epochs", "1", "--init", str(run / "best.pt"),
+                 "--input-size", "96", "--full-res-convs", "1", "--out",
+                 str(tmp_path / "big")]) == 0
+    seg = Segmenter.load(tmp_path / "big" / "best.pt")
+    assert seg.model.config.input_size == 96 and seg.model.config.full_res_convs == 1
+    assert seg.probabilities_square(np.zeros((50, 50, 3), np.uint8)).shape == (96, 96)
+    with pytest.raises(SystemExit):  # out of 32..1024 px
+        main(["train", "--data", str(out), "--input-size", "0", "--out", str(tmp_path / "z")])
+    capsys.readouterr()
+    assert main(["train", "--data", str(out), "--input-size", "100", "--out",  # 2^(4-1) = 8
+                 str(tmp_path / "z")]) == 2
+    assert "input_size must be a multiple of 8" in capsys.readouterr().err

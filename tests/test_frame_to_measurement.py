@@ -421,3 +421,26 @@ def test_the_localizers_opt_in_rules_reach_the_fast_path():
         counts.append(sum(np.hypot(t.xy[0] - (cx - r + 12), t.xy[1] - cy) < 6
                           for t in result.tips))
     assert counts == [0, 1]
+
+
+class LargerSquareSegmenter(RedlessSegmenter):
+    """RedlessSegmenter working at 320 px, as a file trained with `--input-size 320`: the
+    256 px square resized up, its probability at 320."""
+
+    def probabilities_square(self, square):
+        self.calls += 1
+        big = cv2.resize(square, (320, 320), interpolation=cv2.INTER_LINEAR)
+        return (big[..., 2] < 15).astype(np.float32)
+
+
+def test_a_segmenter_of_another_input_size_gives_the_same_tips():
+    """The loop localizes at its own size (256): a segmenter whose probability comes at
+    another size (a 320 px file in the simulated loop) is resized to it, not refused."""
+    left, right, content, _, _ = tool_scene()
+    _, f2m = pipeline(content)
+    big = FrameToMeasurement(LargerSquareSegmenter(), content, StereoIntrinsics(
+        F, F, (W - 1) / 2, (H - 1) / 2, BASELINE), window=32)
+    a, b = f2m.pair(left, right), big.pair(left, right)
+    assert len(a.tips) == len(b.tips) >= 2
+    for ta, tb in zip(a.tips, b.tips, strict=True):
+        assert np.hypot(ta.xy[0] - tb.xy[0], ta.xy[1] - tb.xy[1]) < 3

@@ -20,8 +20,10 @@ from endo_drake.vision.unet import (
     cross_entropy_loss,
     dead_channels,
     deepen,
+    fused_for_inference,
     revive_dead_channels,
     soft_iou_loss,
+    thin_full_res,
     widen,
 )
 
@@ -178,6 +180,49 @@ def test_deepen_places_a_trained_model_in_one_with_more_levels(tmp_path):
     log = train(X, Y, tmp_path / "deep", deeper, TrainConfig(epochs=1), progress=False,
                 init_weights=path)
     assert len(log) == 1 and Segmenter.load(tmp_path / "deep" / "best.pt").model.config == deeper
+
+
+def test_one_full_res_convolution_thins_the_two_outer_blocks_only(tmp_path):
+    """full_res_convs=1: one 3x3 convolution in the first encoder block and the last decoder
+    block, two in the others; it fuses as the two-convolution model does, and a trained file
+    with two starts it (its other layers copied) through train(init_weights=...)."""
+    thin_cfg = dataclasses.replace(TINY, full_res_convs=1)
+    model = UNet(thin_cfg)
+    convs = [sum(isinstance(m, torch.nn.Conv2d) for m in b) for b in (*model.down, *model.merge)]
+    assert convs == [1, 2, 2, 2, 1]
+
+    def full_res_weights(m: UNet) -> int:
+        return sum(b[i].weight.numel() for b in (m.down[0], m.merge[-1]) for i in (0, 3)
+                   if len(b) > i)
+    # the two 4 -> 4 channel 3x3 convolutions at full resolution are gone
+    assert full_res_weights(UNet(TINY)) - full_res_weights(model) == 2 * 4 * 4 * 9
+    x = torch.rand(2, 3, 64, 64)
+    assert model(x).shape == (2, 2, 64, 64)
+    with pytest.raises(ValueError, match="full_res_convs"):
+        UNetConfig("tiny", 4, 3, input_size=64, full_res_convs=3)
+    bn_relu = UNet(dataclasses.replace(thin_cfg, block="bn_relu")).eval()
+    with torch.no_grad():
+        for m in bn_relu.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+        assert torch.allclose(fused_for_inference(bn_relu)(x), bn_relu(x), atol=1e-5)
+    torch.manual_seed(3)
+    source = UNet(TINY)
+    state = thin_full_res(source.state_dict(), TINY, thin_cfg)
+    src = source.state_dict()
+    assert all(torch.equal(v, src[k]) for k, v in state.items())
+    assert "down.0.3.weight" in src and "down.0.3.weight" not in state
+    assert torch.equal(state["merge.0.3.weight"], src["merge.0.3.weight"])  # not full-res
+    assert "merge.1.3.weight" not in state
+    with pytest.raises(ValueError, match="cannot thin"):
+        thin_full_res(src, TINY, dataclasses.replace(thin_cfg, levels=4))
+    X, Y = frames(4)
+    path = save_weights(source.eval(), tmp_path / "two.pt")
+    train(X, Y, tmp_path / "thin", thin_cfg, TrainConfig(epochs=1), progress=False,
+          init_weights=path)
+    tuned = Segmenter.load(tmp_path / "thin" / "best.pt").model
+    assert tuned.config == thin_cfg and len(tuned.down[0]) == 3
 
 
 def test_widen_keeps_the_function_and_the_new_channels_learn(tmp_path):

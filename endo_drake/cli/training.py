@@ -9,7 +9,13 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from endo_drake.cli.common import add_evaluation_data, add_out, check_output_folder, positive
+from endo_drake.cli.common import (
+    add_evaluation_data,
+    add_out,
+    check_output_folder,
+    count,
+    positive,
+)
 
 if TYPE_CHECKING:
     from endo_drake.vision.augmentation import Augmentation
@@ -70,7 +76,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         context_bins=base.context_bins if args.context is None else args.context,
         bottleneck_blocks=(base.bottleneck_blocks if args.bottleneck_blocks is None
                            else args.bottleneck_blocks),
-        block=args.block or base.block)
+        block=args.block or base.block,
+        full_res_convs=args.full_res_convs or base.full_res_convs,
+        input_size=args.input_size or base.input_size)
     pairs, held = split_sources(find_sets(args.data), args.hold_out or [])
     if not pairs:
         raise ValueError("--hold-out leaves no frames to train on")
@@ -304,6 +312,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="N residual blocks (dilations 1, 2, 4, ...) at the bottleneck after "
                          "the context (default: the config's, none); with --init from a file "
                          "with fewer, the new ones start as the identity")
+    tr.add_argument("--full-res-convs", type=int, choices=(1, 2), default=None,
+                    help="3x3 convolutions of the two full-resolution blocks (default: the "
+                         "config's, 2; 1: a 5-level compact model at about the 4-level one's "
+                         "time); with --init from a file with 2, its other layers are kept")
+    tr.add_argument("--input-size", type=count(32, 1024), default=None, metavar="PX",
+                    help="the side of the square the model segments, px (default: the "
+                         "config's, 256, or the --init file's; a multiple of 2^(levels - 1)): "
+                         "larger resolves thinner jaws at more time a frame")
     tr.add_argument("--epochs", type=int, default=100)
     tr.add_argument("--lr", type=float, default=1e-2)
     tr.add_argument("--halve-every", type=int, default=10)

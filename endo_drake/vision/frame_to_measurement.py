@@ -325,9 +325,13 @@ class FrameToMeasurement:
     def segment(self, square_bgr: np.ndarray, crop: CropTransform | None = None,
                 disc: bool = False) -> SquareMask:
         """The tool probability of a segmentation square (`crop`: where it lies; None: the
-        content's square), in the content's square."""
-        return self._in_content_square(
-            self.segmenter.probabilities_square(square_bgr).astype(np.float32), crop, disc)
+        content's square), in the content's square; at the localization's size whatever the
+        segmenter's input size (a file trained at 320 px in a loop that localizes at 256)."""
+        p = self.segmenter.probabilities_square(square_bgr).astype(np.float32)
+        if p.shape != (self.size, self.size):
+            p = cv2.resize(p, (self.size, self.size), interpolation=(
+                cv2.INTER_AREA if p.shape[0] > self.size else cv2.INTER_LINEAR))
+        return self._in_content_square(p, crop, disc)
 
     def square_of_mask(self, left: np.ndarray, mask: np.ndarray,
                        crop: CropTransform | None = None, disc: bool = False) -> SquareMask:

@@ -37,6 +37,7 @@ from endo_drake.vision.unet import (
     deepen,
     revive_dead_channels,
     soft_iou_loss,
+    thin_full_res,
     widen,
 )
 
@@ -133,7 +134,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         # of a shallower one of it
         from endo_drake.vision.segmentation import Segmenter
         start_model = Segmenter.load(init_weights).model
-        source = start_model.config
+        # the weights do not depend on the input's size (convolutions, adaptive pooling)
+        source = dataclasses.replace(start_model.config, input_size=model_config.input_size)
         if source == model_config:
             model.load_state_dict(start_model.state_dict())
         elif dataclasses.replace(source, levels=model_config.levels,
@@ -144,14 +146,20 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
             # blocks: its levels, and new ones below them / the (new bottleneck's) context and
             # blocks starting as the identity
             model.load_state_dict(deepen(start_model.state_dict(), source, model_config))
+        elif (dataclasses.replace(source, full_res_convs=model_config.full_res_convs)
+              == model_config and source.full_res_convs > model_config.full_res_convs):
+            # one convolution less at full resolution: the rest of the file's layers
+            model.load_state_dict(thin_full_res(start_model.state_dict(), source,
+                                                model_config))
         elif (dataclasses.replace(source, base_channels=model_config.base_channels)
               == model_config and source.base_channels < model_config.base_channels):
             # a narrower model of this config: the same function, with new channels to learn
             model.load_state_dict(widen(start_model.state_dict(), source, model_config))
         else:
             raise ValueError(f"{init_weights}: weights of config {source}, not {model_config} "
-                             f"(or a shallower or narrower one of it, or one without its "
-                             f"context or with fewer residual blocks)")
+                             f"(or a shallower or narrower one of it, one without its "
+                             f"context or with fewer residual blocks, or one with two "
+                             f"full-resolution convolutions)")
     if cfg.revive and not resume:
         if init_weights is None:
             raise ValueError("revive needs init_weights (a trained model to revive)")

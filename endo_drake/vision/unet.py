@@ -20,6 +20,11 @@ model given it starts as the same function and learns to use it. A 4-level compa
 about 100 pixels of its 256-pixel input around each pixel: the inside of a shaft close to the
 lens has no edge that near.
 
+Optionally (`full_res_convs=1`, ours) the two blocks at the input's full resolution (the first
+encoder block and the last decoder block) have one 3x3 convolution instead of two: a 5-level
+compact model then costs about what the 4-level one does (the full-resolution level, 8 channels
+at 256 x 256, is a third of its time), with the 5-level model's depth and field of view.
+
 Optionally (`bottleneck_blocks`, ours) the bottleneck, after its context, gets residual blocks
 x + conv(BN(ReLU(conv_d(x)))) with dilations 1, 2, 4, 1, ... and the second convolution
 zero-initialized (the identity at the start): capacity where a feature sees the whole image,
@@ -37,7 +42,8 @@ from torch import nn
 
 __all__ = ["BLOCKS", "COMPACT", "CONFIGS", "PAPER", "ReluActivity", "UNet", "UNetConfig",
            "cross_entropy_loss", "dead_channels", "dead_relu_channels", "deepen",
-           "fused_for_inference", "revive_dead_channels", "soft_iou_loss", "widen"]
+           "fused_for_inference", "revive_dead_channels", "soft_iou_loss", "thin_full_res",
+           "widen"]
 
 
 # each block's layer order: "relu_bn" Conv -> ReLU -> BatchNorm (the paper's), "bn_relu"
@@ -51,7 +57,8 @@ class UNetConfig:
     by 2 ** (levels - 1)), dropout probability in layers with >= dropout_from channels, the
     side of the square input the model works at, and the cells per side of the bottleneck's
     pyramid pooling (empty: none, the paper's U-Net), the residual blocks after it (0: none,
-    the paper's), and the order in each block's layers (`BLOCKS`)."""
+    the paper's), the order in each block's layers (`BLOCKS`), and the 3x3 convolutions of the
+    two full-resolution blocks (2, the paper's, or 1)."""
 
     name: str
     base_channels: int
@@ -62,10 +69,13 @@ class UNetConfig:
     context_bins: tuple[int, ...] = ()
     bottleneck_blocks: int = 0
     block: str = "relu_bn"
+    full_res_convs: int = 2
 
     def __post_init__(self) -> None:
         if self.block not in BLOCKS:
             raise ValueError(f"block must be one of {', '.join(BLOCKS)}, got {self.block!r}")
+        if self.full_res_convs not in (1, 2):
+            raise ValueError(f"full_res_convs must be 1 or 2, got {self.full_res_convs!r}")
         object.__setattr__(self, "context_bins", tuple(int(b) for b in self.context_bins))
         if any(b < 1 for b in self.context_bins):
             raise ValueError(f"context_bins must be >= 1, got {self.context_bins}")
@@ -92,9 +102,13 @@ CONFIGS = {c.name: c for c in (PAPER, COMPACT)}
 
 
 class _Block(nn.Sequential):
-    def __init__(self, cin: int, cout: int, dropout: float, order: str = "relu_bn") -> None:
+    """`convs` (1 or 2) Conv3x3 layers, each with a ReLU and a BatchNorm in `order`, then
+    dropout if > 0: the convolutions are layers 0 and 3."""
+
+    def __init__(self, cin: int, cout: int, dropout: float, order: str = "relu_bn",
+                 convs: int = 2) -> None:
         layers: list[nn.Module] = []
-        for c in (cin, cout):
+        for c in (cin, cout)[:convs]:
             act, norm = nn.ReLU(inplace=True), nn.BatchNorm2d(cout)
             layers += [nn.Conv2d(c, cout, 3, padding=1),
                        *((act, norm) if order == "relu_bn" else (norm, act))]
@@ -155,8 +169,9 @@ class UNet(nn.Module):
 
         self.down = nn.ModuleList()
         cin = 3
-        for c in ch:
-            self.down.append(_Block(cin, c, drop(c), config.block))
+        full = config.full_res_convs  # convolutions of the full-resolution blocks
+        for i, c in enumerate(ch):
+            self.down.append(_Block(cin, c, drop(c), config.block, full if i == 0 else 2))
             cin = c
         self.pool = nn.MaxPool2d(2)
         self.context = _Context(cin, config.context_bins) if config.context_bins else None
@@ -164,9 +179,10 @@ class UNet(nn.Module):
                                         for i in range(config.bottleneck_blocks)))
         self.up = nn.ModuleList()
         self.merge = nn.ModuleList()
-        for c in reversed(ch[:-1]):
+        for i, c in enumerate(reversed(ch[:-1])):
             self.up.append(nn.ConvTranspose2d(cin, c, 2, stride=2))
-            self.merge.append(_Block(2 * c, c, drop(c), config.block))
+            self.merge.append(_Block(2 * c, c, drop(c), config.block,
+                                     full if i == len(ch) - 2 else 2))
             cin = c
         self.head = nn.Conv2d(cin, 2, 1)
 
@@ -195,7 +211,7 @@ def fused_for_inference(model: UNet) -> UNet:
     if model.config.block != "bn_relu":
         return out
     for block in [*out.down, *out.merge]:
-        for i in (0, 3):
+        for i in (0, 3)[:sum(isinstance(m, nn.Conv2d) for m in block)]:
             block[i] = fuse_conv_bn_eval(block[i], block[i + 1])
             block[i + 1] = nn.Identity()
     return out
@@ -234,6 +250,26 @@ def deepen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
             raise ValueError(f"{key}: shape {tuple(value.shape)} does not fit "
                              f"{tuple(out[key].shape)}")
         out[key] = value.clone()
+    return out
+
+
+def thin_full_res(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
+    """Weights of a `source` U-Net with two convolutions in its full-resolution blocks placed
+    in a `target` of the same config with one (`full_res_convs=1`): every layer is copied but
+    the second convolution of those two blocks and its BatchNorm, which the target lacks. The
+    target computes another function (each full-resolution block's output is now its first
+    layer's), a start for fine-tuning, not a trained model. Returns the target's state dict
+    (a new one)."""
+    if (dataclasses.replace(source, full_res_convs=target.full_res_convs) != target
+            or (source.full_res_convs, target.full_res_convs) != (2, 1)):
+        raise ValueError(f"cannot thin {source} into {target}: the same config with 2 and 1 "
+                         f"full-resolution convolutions needed")
+    out = UNet(target).state_dict()
+    for key in out:
+        if state_dict[key].shape != out[key].shape:
+            raise ValueError(f"{key}: shape {tuple(state_dict[key].shape)} does not fit "
+                             f"{tuple(out[key].shape)}")
+        out[key] = state_dict[key].clone()
     return out
 
 
@@ -366,6 +402,9 @@ def revive_dead_channels(model: UNet, tol: float = 1e-4, seed: int = 0) -> list[
     revived = []
     blocks = [(f"down.{i}", b) for i, b in enumerate(model.down)]
     blocks += [(f"merge.{i}", b) for i, b in enumerate(model.merge)]
+    # a block with one convolution (`full_res_convs=1`) has no second one to take the dead
+    # channel's constant: left as it is
+    blocks = [(name, b) for name, b in blocks if len(b) > 3 and isinstance(b[3], nn.Conv2d)]
     if model.config.block != "relu_bn":
         raise ValueError(f"revive_dead_channels works on the paper's block order (relu_bn), "
                          f"not {model.config.block!r} (whose channels do not die)")
