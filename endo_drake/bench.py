@@ -33,7 +33,8 @@ Stages (the JSON maps each name to {"median_s", "p90_s", "max_s", "peak_rss_mb"}
 - track_720x576: `endo-drake track` per frame of a 720x576 MJPG video (the rendered frame's
   left view) without overlays: decoding, segmentation area, U-Net, localization at 256 and
   the tip EKF (`vision.track.Tracker.step`); the issue's target is 25 frames/s (40 ms);
-  track_720x576_at_320: the same at 320 px, the size of `unet_endovis15.pt`.
+  track_720x576_at_320: the same at 320 px (`train --input-size 320`, tried for the EndoVis'15
+  files: models/README.md).
 - closed_loop_vision / closed_loop_oracle_arm / closed_loop_oracle_ideal: `simulate` (the
   `endo-drake simulate` code path; vision with its replay and plots); the unit is one
   simulated second: median_s is the wall time per simulated second over 0.5 s chunks (the
@@ -647,7 +648,8 @@ def track_720x576(ctx: BenchContext, input_size: int | None = None) -> Timed:
 register("track_720x576", track_720x576)
 register("track_720x576_at_320", track_720x576,
          "`endo-drake track` on a 720x576 MJPG video, no overlays, the U-Net and the "
-         "localization at 320 (unet_endovis15.pt's size), seconds per frame.", input_size=320)
+         "localization at 320 (a file trained with --input-size 320), seconds per frame.",
+         input_size=320)
 
 
 def closed_loop(ctx: BenchContext, oracle: str | None, plant: str, duration: float,

@@ -24,6 +24,8 @@ Optionally (`full_res_convs=1`, ours) the two blocks at the input's full resolut
 encoder block and the last decoder block) have one 3x3 convolution instead of two: a 5-level
 compact model then costs about what the 4-level one does (the full-resolution level, 8 channels
 at 256 x 256, is a third of its time), with the 5-level model's depth and field of view.
+Tried (models/README.md): a better tool IoU than the default's, worse tips, whose thin ends
+the second full-resolution convolution resolves.
 
 Optionally (`bottleneck_blocks`, ours) the bottleneck, after its context, gets residual blocks
 x + conv(BN(ReLU(conv_d(x)))) with dilations 1, 2, 4, 1, ... and the second convolution
