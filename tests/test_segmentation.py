@@ -460,13 +460,15 @@ def test_shipped_weights_segment_a_rendered_frame_of_the_default_scene():
     from endo_drake.stations.sim import MakeSimStation, body_labels, fix_inputs
     seg = Segmenter.load()  # models/unet_compact.pt, committed
     # the candidates (models/README.md): with context, with context and 5 levels, that
-    # fine-tuned on the closed loop's own look, and that with the augmentation's zoom
+    # fine-tuned on the closed loop's own look, that with the augmentation's zoom, and that
+    # with one convolution in each full-resolution block
     candidates = [Segmenter.load(MODELS_DIR / f) for f in (
         "unet_compact_context.pt", "unet_compact5_context.pt", "training/compact5_loop/best.pt",
-        "training/compact5_zoom/best.pt")]
+        "training/compact5_zoom/best.pt", "training/compact5_thin/best.pt")]
     assert not seg.model.config.context_bins
     assert [(c.model.config.levels, bool(c.model.config.context_bins)) for c in candidates] == [
-        (4, True), (5, True), (5, True), (5, True)]
+        (4, True), (5, True), (5, True), (5, True), (5, True)]
+    assert [c.model.config.full_res_convs for c in candidates] == [2, 2, 2, 2, 1]
     station = MakeSimStation(load_scenario("default", overrides={"surgeon.enabled": False}))
     sim = Simulator(station)
     ctx = sim.get_mutable_context()
@@ -483,7 +485,7 @@ def test_shipped_weights_segment_a_rendered_frame_of_the_default_scene():
     # metal shafts, which scored 0.8+ on those): the misses are the thin shafts' edges in the
     # dark rim
     assert (pred & truth).sum() / (pred | truth).sum() >= 0.75
-    for candidate in candidates:  # 0.859, 0.902, 0.884 and 0.916 measured
+    for candidate in candidates:  # 0.859, 0.902, 0.884, 0.916 and 0.873 measured
         pred = candidate.predict(image)
         assert (pred & truth).sum() / (pred | truth).sum() >= 0.75
 
