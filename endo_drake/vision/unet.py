@@ -24,8 +24,8 @@ Optionally (`full_res_convs=1`, ours) the two blocks at the input's full resolut
 encoder block and the last decoder block) have one 3x3 convolution instead of two: a 5-level
 compact model then costs about what the 4-level one does (the full-resolution level, 8 channels
 at 256 x 256, is a third of its time), with the 5-level model's depth and field of view.
-Tried (models/README.md): a better tool IoU than the default's, worse tips, whose thin ends
-the second full-resolution convolution resolves.
+`models/training/compact5_thin/best.pt` is such a model (models/README.md: fine-tuned from a
+two-convolution file, its tips lag until the thinned layers relearn the tools' thin ends).
 
 Optionally (`bottleneck_blocks`, ours) the bottleneck, after its context, gets residual blocks
 x + conv(BN(ReLU(conv_d(x)))) with dilations 1, 2, 4, 1, ... and the second convolution
@@ -266,13 +266,7 @@ def thin_full_res(state_dict: dict, source: UNetConfig, target: UNetConfig) -> d
             or (source.full_res_convs, target.full_res_convs) != (2, 1)):
         raise ValueError(f"cannot thin {source} into {target}: the same config with 2 and 1 "
                          f"full-resolution convolutions needed")
-    out = UNet(target).state_dict()
-    for key in out:
-        if state_dict[key].shape != out[key].shape:
-            raise ValueError(f"{key}: shape {tuple(state_dict[key].shape)} does not fit "
-                             f"{tuple(out[key].shape)}")
-        out[key] = state_dict[key].clone()
-    return out
+    return {key: state_dict[key].clone() for key in UNet(target).state_dict()}
 
 
 def widen(state_dict: dict, source: UNetConfig, target: UNetConfig) -> dict:
