@@ -5,6 +5,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from endo_drake.cli import main
 from endo_drake.stations.dataset import augment, generate
@@ -357,3 +358,13 @@ def test_train_and_evaluate_cli(small_set, tmp_path, capsys):
     assert main(["train", "--data", str(out), "--input-size", "100", "--out",  # 2^(4-1) = 8
                  str(tmp_path / "z")]) == 2
     assert "input_size must be a multiple of 8" in capsys.readouterr().err
+    # the small parts' weight is recorded with the loss; without the cross-entropy it is
+    # refused by name
+    assert main(["train", "--data", str(out), "--epochs", "1", "--ce-weight", "1",
+                 "--small-part-weight", "20", "--out", str(tmp_path / "sp")]) == 0
+    loss = torch.load(tmp_path / "sp" / "best.pt", weights_only=True)["loss"]
+    assert loss == {"ce_weight": 1.0, "small_part_weight": 20.0, "small_part_fraction": 0.005}
+    capsys.readouterr()
+    assert main(["train", "--data", str(out), "--small-part-weight", "20", "--out",
+                 str(tmp_path / "sp2")]) == 2
+    assert "needs ce_weight" in capsys.readouterr().err

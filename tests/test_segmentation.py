@@ -11,7 +11,7 @@ import torch
 from endo_drake.paths import MODELS_DIR
 from endo_drake.vision.segmentation import Segmenter, WeightsError, save_weights
 from endo_drake.vision.synthetic import random_scene
-from endo_drake.vision.train import TrainConfig, tool_iou, train
+from endo_drake.vision.train import TrainConfig, small_part_weights, tool_iou, train
 from endo_drake.vision.unet import (
     COMPACT,
     PAPER,
@@ -79,8 +79,66 @@ def test_training_with_cross_entropy_added_learns(tmp_path):
     log = train(X, Y, tmp_path, TINY, TrainConfig(epochs=12, lr=0.05, ce_weight=1.0),
                 val_images=X, val_masks=Y, progress=False)
     assert log[-1]["loss"] < 0.6 * log[0]["loss"] and log[-1]["val_iou"] > 0.6
+    # without validation the best epoch is the lowest loss, which the cross-entropy can put
+    # above 1: the first epoch is saved all the same
+    log = train(X, Y, tmp_path / "noval", TINY, TrainConfig(epochs=1, ce_weight=5.0),
+                progress=False)
+    assert log[0]["loss"] > 1.0 and (tmp_path / "noval" / "best.pt").is_file()
     with pytest.raises(ValueError, match="ce_weight"):
         train(X, Y, tmp_path / "bad", TINY, TrainConfig(epochs=1, ce_weight=-1.0),
+              progress=False)
+
+
+def test_small_tool_parts_weigh_more_in_the_cross_entropy():
+    """The pixels of a tool part below the area share (a jaw's end at the rim) get the
+    weight, those of a large part and the background 1; the same parts at twice the
+    resolution (scale-free); the weighted cross-entropy's gradient on a small part's pixel is
+    the weight times a large part's."""
+    m = np.zeros((2, 64, 64), bool)
+    m[0, 10:40, 10:40] = True  # 900 px: large
+    m[0, 0:2, 60:63] = True  # 6 px at the edge: small
+    m[1, 5:7, 5:7] = True
+    w = small_part_weights(m, fraction=0.005, weight=10.0)
+    assert w.dtype == np.float32 and w.shape == m.shape
+    assert (w[0][m[0]] == 10.0).sum() == 6 and w[0, 20, 20] == 1.0 and w[0, 50, 5] == 1.0
+    assert (w[1] == 10.0).sum() == 4
+    big = np.repeat(np.repeat(m, 2, axis=1), 2, axis=2)
+    assert ((small_part_weights(big, 0.005, 10.0) == 10.0).sum() == 4 * (w == 10.0).sum())
+    with pytest.raises(ValueError, match=r"\(N, H, W\)"):
+        small_part_weights(m[0])
+    t = torch.from_numpy(m[:1].astype(np.int64))
+    logits = torch.zeros(1, 2, 64, 64, requires_grad=True)
+    cross_entropy_loss(logits, t, torch.from_numpy(w[:1])).backward()
+    g = logits.grad[0, 1]
+    assert g[0, 61].item() == pytest.approx(10.0 * g[20, 20].item(), rel=1e-5)
+    with pytest.raises(ValueError, match="weight"):
+        cross_entropy_loss(logits, t, torch.ones(1, 32, 32))
+
+
+def test_weighting_small_parts_teaches_a_part_the_plain_loss_leaves_out(tmp_path):
+    """Frames whose only dark-grey tool is a 3x3 px part at the left or right edge (the rest
+    of the tool bright): trained alike, the model with the small parts weighted gives those
+    pixels a tool probability near 1 (0.99 measured), the one without near 0 (2e-4)."""
+    rng = np.random.default_rng(3)
+    X, Y = frames(12)
+    for img, mask in zip(X, Y, strict=True):
+        r, c = int(rng.integers(10, 50)), int(rng.integers(0, 2)) * 61
+        img[:, r:r + 3, c:c + 3] = np.array([0.35, 0.35, 0.38], np.float32)[:, None, None]
+        mask[r:r + 3, c:c + 3] = 1
+    small = small_part_weights(Y.astype(bool), 0.005, 2.0) > 1
+    assert small.sum() >= 6 * 9  # most of them (one may touch the tool)
+    probs = {}
+    for weight in (1.0, 30.0):
+        train(X, Y, tmp_path / str(weight), TINY,
+              TrainConfig(epochs=20, lr=0.05, ce_weight=1.0, small_part_weight=weight,
+                          seed=1), progress=False)
+        seg = Segmenter.load(tmp_path / str(weight) / "best.pt")
+        with torch.no_grad():
+            p = torch.softmax(seg.model.eval()(torch.from_numpy(X)), dim=1)[:, 1].numpy()
+        probs[weight] = float(np.median(p[small]))
+    assert probs[30.0] > 0.8 and probs[1.0] < 0.2, probs
+    with pytest.raises(ValueError, match="needs ce_weight"):
+        train(X, Y, tmp_path / "bad", TINY, TrainConfig(epochs=1, small_part_weight=5.0),
               progress=False)
 
 

@@ -65,6 +65,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from endo_drake.vision.train import TrainConfig, train
     from endo_drake.vision.unet import CONFIGS
     augmentation = _augmentation(args)  # its ranges checked before any frame is read
+    if args.small_part_weight != 1.0 and args.ce_weight == 0.0:
+        raise ValueError("--small-part-weight weighs the cross-entropy: it needs ce_weight "
+                         "> 0 (--ce-weight W)")
     # each option left out keeps the --init file's value, or without one the config's
     base = CONFIGS[args.config]
     if args.init is not None:
@@ -90,7 +93,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     record = {"trained_on": _frames_record(pairs),
               "validated_on": _frames_record(val_pairs),
               "init": None if args.init is None else str(args.init),
-              "augmentation": (dataclasses.asdict(augmentation) if args.augment else None)}
+              "augmentation": (dataclasses.asdict(augmentation) if args.augment else None),
+              "loss": {"ce_weight": args.ce_weight, "small_part_weight": args.small_part_weight,
+                       "small_part_fraction": args.small_part_fraction}}
     sets = ", ".join(f"{r['source']} ({len(r['frames'])})" for r in record["trained_on"])
     print(f"training {args.config} on {len(X)} frames: {sets}"
           + (f"; validating on {len(val_pairs)}: " + ", ".join(
@@ -104,7 +109,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
                             distractors=args.distractors,
                             tool_recolour=args.tool_recolour, keep_epochs=args.keep_epochs,
                             ema_decay=args.ema, soft_masks=args.soft_masks,
-                            ce_weight=args.ce_weight, revive=args.revive),
+                            ce_weight=args.ce_weight,
+                            small_part_weight=args.small_part_weight,
+                            small_part_fraction=args.small_part_fraction,
+                            revive=args.revive),
                 val_images=val[0], val_masks=val[1], resume=args.resume,
                 init_weights=args.init, record=record)
     last = log[-1]
@@ -360,6 +368,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tr.add_argument("--ce-weight", type=float, default=0.0, metavar="W",
                     help="add W times the per-pixel cross-entropy to the soft IoU loss "
                          "(default 0: the paper's loss alone)")
+    tr.add_argument("--small-part-weight", type=float, default=1.0, metavar="W",
+                    help="with --ce-weight: the pixels of small tool parts (a jaw's end at "
+                         "the rim, a tool entering the view) weigh W in the cross-entropy "
+                         "(default 1: as every pixel)")
+    tr.add_argument("--small-part-fraction", type=float, default=0.005, metavar="F",
+                    help="a tool part is small below this share of the image's area "
+                         "(default 0.005: 328 px at 256x256)")
     tr.add_argument("--init", default=None, metavar="WEIGHTS",
                     help="start from this weights file (fine-tuning)")
     tr.add_argument("--revive", action="store_true",

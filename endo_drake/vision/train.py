@@ -13,10 +13,12 @@ import copy
 import csv
 import dataclasses
 import json
+import math
 import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -41,7 +43,7 @@ from endo_drake.vision.unet import (
     widen,
 )
 
-__all__ = ["TrainConfig", "tool_iou", "train"]
+__all__ = ["TrainConfig", "small_part_weights", "tool_iou", "train"]
 
 
 @dataclasses.dataclass
@@ -77,6 +79,13 @@ class TrainConfig:
     # (`unet.cross_entropy_loss`; ours, not the paper's): the soft IoU alone hardly moves
     # pixels the model is confidently wrong about
     ce_weight: float = 0.0
+    # > 1: in that cross-entropy, the pixels of each small tool part (a connected part of the
+    # target's tool mask smaller than small_part_fraction of the image: a jaw's end at the
+    # rim of the view, a tool only entering it) weigh this much (`small_part_weights`): in
+    # the pooled soft IoU and the plain mean they count for almost nothing, and the models
+    # learnt to give them p < 1e-4
+    small_part_weight: float = 1.0
+    small_part_fraction: float = 0.005
     # revive the dead ReLU channels of the blocks' first convolutions of the --init model
     # (`unet.revive_dead_channels`) before training
     revive: bool = False
@@ -90,6 +99,26 @@ def tool_iou(logits: torch.Tensor, target: torch.Tensor) -> float:
     t = target.bool()
     union = (pred | t).sum().item()
     return 1.0 if union == 0 else (pred & t).sum().item() / union
+
+
+def small_part_weights(masks: np.ndarray, fraction: float = 0.005,
+                       weight: float = 10.0) -> np.ndarray:
+    """Per-pixel loss weights (N, H, W) float32 of bool tool masks (N, H, W): `weight` on the
+    pixels of each tool part (8-connected) whose area is below `fraction` of the image's,
+    1 elsewhere. Scale-free: the same parts are small at any resolution."""
+    masks = np.asarray(masks, dtype=bool)
+    if masks.ndim != 3:
+        raise ValueError(f"masks must be (N, H, W), got shape {masks.shape}")
+    out = np.ones(masks.shape, np.float32)
+    limit = fraction * masks.shape[1] * masks.shape[2]
+    for k, m in enumerate(masks):
+        if not m.any():
+            continue
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(m.view(np.uint8), connectivity=8)
+        small = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] < limit) + 1
+        if small.size:
+            out[k][np.isin(labels, small)] = weight
+    return out
 
 
 def _batches(n: int, size: int, rng: np.random.Generator):
@@ -184,10 +213,19 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
                          f"{cfg.tool_recolour}")
     if not cfg.ce_weight >= 0.0:
         raise ValueError(f"ce_weight must be >= 0, got {cfg.ce_weight}")
+    if not cfg.small_part_weight >= 1.0:
+        raise ValueError(f"small_part_weight must be >= 1 (1: no weighting), got "
+                         f"{cfg.small_part_weight}")
+    if cfg.small_part_weight > 1.0 and cfg.ce_weight == 0.0:
+        raise ValueError("small_part_weight weighs the cross-entropy: it needs ce_weight > 0")
+    if not 0.0 < cfg.small_part_fraction < 1.0:
+        raise ValueError(f"small_part_fraction is a share of the image, in (0, 1), got "
+                         f"{cfg.small_part_fraction}")
     if not 0.0 <= cfg.ema_decay < 1.0:
         raise ValueError(f"ema_decay must be in [0, 1), got {cfg.ema_decay}")
     log: list[dict] = []
-    start, best, ema_state = 0, -1.0, None
+    # -inf: a loss above 1 (the soft IoU plus a cross-entropy) still saves its first epoch
+    start, best, ema_state = 0, -math.inf, None
     last = out / "last.pt"
     if resume and last.is_file():
         state = torch.load(last, map_location=device, weights_only=False)
@@ -223,7 +261,13 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
             logits = model(x)
             loss = soft_iou_loss(logits, y)
             if cfg.ce_weight > 0:
-                loss = loss + cfg.ce_weight * cross_entropy_loss(logits, y)
+                weight = None
+                if cfg.small_part_weight > 1.0:
+                    hard = (y >= 0.5) if cfg.soft_masks else y.bool()
+                    weight = torch.from_numpy(small_part_weights(
+                        hard.cpu().numpy(), cfg.small_part_fraction,
+                        cfg.small_part_weight)).to(device)
+                loss = loss + cfg.ce_weight * cross_entropy_loss(logits, y, weight)
             loss.backward()
             optimizer.step()
             if ema is not None:

@@ -440,17 +440,26 @@ def soft_iou_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1e-6)
     return 1.0 - torch.stack(losses).mean()
 
 
-def cross_entropy_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def cross_entropy_loss(logits: torch.Tensor, target: torch.Tensor,
+                       weight: torch.Tensor | None = None) -> torch.Tensor:
     """Per-pixel cross-entropy of the two classes, averaged over the batch's pixels (ours, not
     the paper's: `TrainConfig.ce_weight` adds it to the soft IoU loss).
 
     logits: (N, 2, H, W); target: (N, H, W), 0/1 integers, or floats in [0, 1] (each pixel's
-    tool share: the cross-entropy towards that probability). The soft IoU's gradient with
-    respect to a logit carries the softmax's p (1 - p), so a pixel the model is sure of and
-    wrong about (a whole missed shaft at p = 0.01) barely moves it; the cross-entropy's
+    tool share: the cross-entropy towards that probability); weight: (N, H, W) per-pixel
+    weights (None: all 1), the mean taken over weight x cross-entropy. The soft IoU's gradient
+    with respect to a logit carries the softmax's p (1 - p), so a pixel the model is sure of
+    and wrong about (a whole missed shaft at p = 0.01) barely moves it; the cross-entropy's
     gradient there is p - y, about -1.
     """
     if target.is_floating_point():
         t = target.clamp(0.0, 1.0)
-        return nn.functional.cross_entropy(logits, torch.stack([1.0 - t, t], dim=1))
-    return nn.functional.cross_entropy(logits, target.long())
+        ce = nn.functional.cross_entropy(logits, torch.stack([1.0 - t, t], dim=1),
+                                         reduction="none")
+    else:
+        ce = nn.functional.cross_entropy(logits, target.long(), reduction="none")
+    if weight is None:
+        return ce.mean()
+    if weight.shape != ce.shape:
+        raise ValueError(f"weight {tuple(weight.shape)} for targets {tuple(ce.shape)}")
+    return (weight * ce).mean()
