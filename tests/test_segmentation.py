@@ -142,6 +142,42 @@ def test_weighting_small_parts_teaches_a_part_the_plain_loss_leaves_out(tmp_path
               progress=False)
 
 
+def test_weights_files_average_into_one_that_loads(tmp_path, capsys):
+    """The average of two files of one config: each floating-point tensor (weights and
+    BatchNorm statistics) the mean of the two, the batch counters the first's; it loads and
+    segments; a file averaged with itself is that file; other configs, one file and a folder
+    as --out are refused by name."""
+    from endo_drake.cli import main
+    from endo_drake.vision.segmentation import average_weights
+    X, Y = frames(4)
+    a = Path(save_weights(UNet(TINY), tmp_path / "a.pt"))
+    train(X, Y, tmp_path / "b", TINY, TrainConfig(epochs=1, lr=0.05), progress=False,
+          init_weights=a)
+    b = tmp_path / "b" / "best.pt"
+    assert main(["average-weights", str(a), str(b), "--out", str(tmp_path / "ab.pt")]) == 0
+    sa, sb = (Segmenter.load(f).model.state_dict() for f in (a, b))
+    avg = Segmenter.load(tmp_path / "ab.pt").model.state_dict()
+    for k, v in avg.items():
+        if v.is_floating_point():
+            assert torch.allclose(v, (sa[k] + sb[k]) / 2, atol=1e-6), k
+        else:
+            assert torch.equal(v, sa[k]), k
+    assert any(not torch.equal(sa[k], sb[k]) for k in sa if sa[k].is_floating_point())
+    assert torch.load(tmp_path / "ab.pt", weights_only=True)["averaged"] == [str(a), str(b)]
+    same = Segmenter.load(average_weights([b, b], tmp_path / "bb.pt")).model.state_dict()
+    assert all(torch.allclose(same[k].float(), sb[k].float()) for k in sb)
+    assert Segmenter.load(tmp_path / "ab.pt").predict(np.zeros((40, 60, 3), np.uint8)).shape \
+        == (40, 60)
+    other = save_weights(UNet(UNetConfig("other", 8, 3, input_size=64)), tmp_path / "o.pt")
+    with pytest.raises(WeightsError, match="config"):
+        average_weights([a, other], tmp_path / "x.pt")
+    capsys.readouterr()
+    assert main(["average-weights", str(a), "--out", str(tmp_path / "x.pt")]) == 2
+    assert "at least two" in capsys.readouterr().err
+    assert main(["average-weights", str(a), str(b), "--out", str(tmp_path)]) == 2
+    assert "a folder" in capsys.readouterr().err
+
+
 def frames(n, size=64, seed=0):
     """Images of synthetic tools (bright metal on tissue red) and their masks."""
     rng = np.random.default_rng(seed)

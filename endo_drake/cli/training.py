@@ -58,6 +58,16 @@ def _bins(text: str) -> tuple[int, ...]:
     return bins
 
 
+def _cmd_average_weights(args: argparse.Namespace) -> int:
+    from endo_drake.vision.segmentation import average_weights
+    out = Path(args.out)
+    if out.is_dir():
+        raise ValueError(f"--out {out}: a folder; give the weights file to write")
+    path = average_weights(args.weights, out)
+    print(f"{path}: the average of {len(args.weights)} weights files")
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -255,7 +265,7 @@ def _cmd_evaluate_track(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `dataset`, `train` and `evaluate`."""
+    """Add `dataset`, `train`, `average-weights` and `evaluate`."""
     ds = subparsers.add_parser(
         "dataset", help="render a synthetic segmentation set from the simulated station",
         description="Random endoscope and instrument poses in the simulated trainer (about 40 % "
@@ -382,6 +392,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                          "new weights before training (unet.revive_dead_channels)")
     add_out(tr, "train")
     tr.set_defaults(func=_cmd_train)
+
+    av = subparsers.add_parser(
+        "average-weights", help="average weights files of one config (the epochs of a run)",
+        description="Write the average of two or more weights files of one U-Net config "
+                    "(every weight and BatchNorm statistic averaged): e.g. the --keep-epochs "
+                    "files of a fine-tune and the file it started from. The result loads as "
+                    "any weights file (--weights).")
+    av.add_argument("weights", nargs="+", metavar="WEIGHTS", help="weights files (two or more)")
+    av.add_argument("--out", required=True, metavar="FILE", help="the averaged weights file")
+    av.set_defaults(func=_cmd_average_weights)
 
     ev = subparsers.add_parser("evaluate", help="evaluate a stage on a labelled set",
                                description="Evaluations on labelled data.")

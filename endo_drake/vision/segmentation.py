@@ -19,7 +19,8 @@ from endo_drake.vision.content import segmentation_area
 from endo_drake.vision.preprocess import content_crop
 from endo_drake.vision.unet import UNet, UNetConfig, fused_for_inference
 
-__all__ = ["DEFAULT_WEIGHTS", "FORMAT", "Segmenter", "WeightsError", "save_weights"]
+__all__ = ["DEFAULT_WEIGHTS", "FORMAT", "Segmenter", "WeightsError", "average_weights",
+           "save_weights"]
 
 FORMAT = "endo_drake.unet/1"
 DEFAULT_WEIGHTS = MODELS_DIR / "unet_compact.pt"
@@ -36,6 +37,34 @@ def save_weights(model: UNet, path: str | Path, extra: dict | None = None) -> Pa
     torch.save({"format": FORMAT, "config": model.config.__dict__,
                 "state_dict": model.state_dict(), **(extra or {})}, path)
     return path
+
+
+def average_weights(paths: list[str | Path], out: str | Path) -> Path:
+    """Write the average of weights files of one config (a "soup": the epochs of a run, or
+    runs from one file) to `out`: every floating-point tensor (weights, BatchNorm statistics)
+    averaged, integer ones (batch counters) from the first file; the sources recorded as
+    `averaged`. The epochs of one fine-tune swing by several points of loop precision; their
+    average lies between them in weight space and is often better than each.
+
+    Raises:
+        WeightsError: a file that `Segmenter.load` refuses, or files of different configs.
+        ValueError: fewer than two files.
+    """
+    if len(paths) < 2:
+        raise ValueError(f"averaging needs at least two weights files, got {len(paths)}")
+    models = [Segmenter.load(p).model for p in paths]
+    first = models[0].config
+    for p, m in zip(paths, models, strict=True):
+        if m.config != first:
+            raise WeightsError(f"{p}: config {m.config} differs from {paths[0]}'s {first}; "
+                               "only files of one config average")
+    states = [m.state_dict() for m in models]
+    mean = {k: (torch.stack([s[k].float() for s in states]).mean(0).to(v.dtype)
+                if v.is_floating_point() else v.clone())
+            for k, v in states[0].items()}
+    model = UNet(first)
+    model.load_state_dict(mean)
+    return save_weights(model, out, {"averaged": [str(p) for p in paths]})
 
 
 def _bgr_uint8(image: np.ndarray, what: str = "the frame") -> np.ndarray:
