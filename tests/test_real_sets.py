@@ -300,8 +300,11 @@ def test_inference_folds_the_batchnorm_into_the_convolutions():
     with torch.no_grad():
         want = torch.softmax(model.eval()(x), dim=1)[0, 1].numpy()
     np.testing.assert_allclose(seg.probabilities_square(square), want, atol=1e-5)
-    shipped = Segmenter.load()
-    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in shipped.network.modules()) == 14
+    shipped = Segmenter.load()  # relu_bn: nothing to fold, every BatchNorm runs
+    assert shipped.model.config.block == "relu_bn"
+    n_bn = sum(isinstance(m, torch.nn.BatchNorm2d) for m in shipped.model.modules())
+    assert n_bn >= 14 and sum(isinstance(m, torch.nn.BatchNorm2d)
+                              for m in shipped.network.modules()) == n_bn
 
 
 ENDOVIS = REALDATA_DIR / "endovis15-robotic"
