@@ -368,3 +368,8 @@ def test_train_and_evaluate_cli(small_set, tmp_path, capsys):
     assert main(["train", "--data", str(out), "--small-part-weight", "20", "--out",
                  str(tmp_path / "sp2")]) == 2
     assert "needs ce_weight" in capsys.readouterr().err
+    for flag, value, said in (("--small-part-weight", "0.5", "must be >= 1"),
+                              ("--small-part-fraction", "2", "in (0, 1)")):
+        assert main(["train", "--data", str(out), "--ce-weight", "1", flag, value, "--out",
+                     str(tmp_path / "sp3")]) == 2
+        assert said in capsys.readouterr().err

@@ -75,9 +75,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from endo_drake.vision.train import TrainConfig, train
     from endo_drake.vision.unet import CONFIGS
     augmentation = _augmentation(args)  # its ranges checked before any frame is read
+    if not args.small_part_weight >= 1.0:
+        raise ValueError(f"--small-part-weight must be >= 1 (1: no weighting), got "
+                         f"{args.small_part_weight}")
     if args.small_part_weight != 1.0 and args.ce_weight == 0.0:
         raise ValueError("--small-part-weight weighs the cross-entropy: it needs ce_weight "
                          "> 0 (--ce-weight W)")
+    if not 0.0 < args.small_part_fraction < 1.0:
+        raise ValueError(f"--small-part-fraction is a share of the image, in (0, 1), got "
+                         f"{args.small_part_fraction}")
     # each option left out keeps the --init file's value, or without one the config's
     base = CONFIGS[args.config]
     if args.init is not None:
