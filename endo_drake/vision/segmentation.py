@@ -44,7 +44,8 @@ def average_weights(paths: list[str | Path], out: str | Path) -> Path:
     runs from one file) to `out`: every floating-point tensor (weights, BatchNorm statistics)
     averaged, integer ones (batch counters) from the first file; the sources recorded as
     `averaged`. The epochs of one fine-tune swing by several points of loop precision; their
-    average lies between them in weight space and is often better than each.
+    average lies between them in weight space (models/README.md: tried on the loop's files,
+    steadier offline, not better in the loop).
 
     Raises:
         WeightsError: a file that `Segmenter.load` refuses, or files of different configs.
