@@ -75,15 +75,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from endo_drake.vision.train import TrainConfig, train
     from endo_drake.vision.unet import CONFIGS
     augmentation = _augmentation(args)  # its ranges checked before any frame is read
-    if not args.small_part_weight >= 1.0:
-        raise ValueError(f"--small-part-weight must be >= 1 (1: no weighting), got "
-                         f"{args.small_part_weight}")
-    if args.small_part_weight != 1.0 and args.ce_weight == 0.0:
-        raise ValueError("--small-part-weight weighs the cross-entropy: it needs ce_weight "
-                         "> 0 (--ce-weight W)")
-    if not 0.0 < args.small_part_fraction < 1.0:
-        raise ValueError(f"--small-part-fraction is a share of the image, in (0, 1), got "
-                         f"{args.small_part_fraction}")
+    # and the loss's and the schedule's (TrainConfig refuses values out of range)
+    config = TrainConfig(epochs=args.epochs, lr=args.lr, halve_every=args.halve_every,
+                         batch=args.batch, device=args.device, seed=args.seed,
+                         optimizer=args.optimizer, augment=args.augment,
+                         augmentation=augmentation, distractors=args.distractors,
+                         tool_recolour=args.tool_recolour, keep_epochs=args.keep_epochs,
+                         ema_decay=args.ema, soft_masks=args.soft_masks,
+                         ce_weight=args.ce_weight, small_part_weight=args.small_part_weight,
+                         small_part_fraction=args.small_part_fraction, revive=args.revive)
     # each option left out keeps the --init file's value, or without one the config's
     base = CONFIGS[args.config]
     if args.init is not None:
@@ -117,18 +117,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
           + (f"; validating on {len(val_pairs)}: " + ", ".join(
               f"{r['source']} ({len(r['frames'])})" for r in record["validated_on"])
              if val_pairs else ""), file=sys.stderr)
-    log = train(X, Y, args.out, model_config,
-                TrainConfig(epochs=args.epochs, lr=args.lr, halve_every=args.halve_every,
-                            batch=args.batch, device=args.device, seed=args.seed,
-                            optimizer=args.optimizer, augment=args.augment,
-                            augmentation=augmentation,
-                            distractors=args.distractors,
-                            tool_recolour=args.tool_recolour, keep_epochs=args.keep_epochs,
-                            ema_decay=args.ema, soft_masks=args.soft_masks,
-                            ce_weight=args.ce_weight,
-                            small_part_weight=args.small_part_weight,
-                            small_part_fraction=args.small_part_fraction,
-                            revive=args.revive),
+    log = train(X, Y, args.out, model_config, config,
                 val_images=val[0], val_masks=val[1], resume=args.resume,
                 init_weights=args.init, record=record)
     last = log[-1]

@@ -92,6 +92,26 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
 
+    def __post_init__(self) -> None:
+        """Refuse values out of range when the config is made (before any frame is read)."""
+        if not 0.0 <= self.distractors <= 1.0:
+            raise ValueError(f"distractors is a share of the frames, 0-1, got {self.distractors}")
+        if not 0.0 <= self.tool_recolour <= 1.0:
+            raise ValueError(f"tool_recolour is a share of the frames, 0-1, got "
+                             f"{self.tool_recolour}")
+        if not self.ce_weight >= 0.0:
+            raise ValueError(f"ce_weight must be >= 0, got {self.ce_weight}")
+        if not self.small_part_weight >= 1.0:
+            raise ValueError(f"small_part_weight must be >= 1 (1: no weighting), got "
+                             f"{self.small_part_weight}")
+        if self.small_part_weight > 1.0 and self.ce_weight == 0.0:
+            raise ValueError("small_part_weight weighs the cross-entropy: it needs ce_weight > 0")
+        if not 0.0 < self.small_part_fraction < 1.0:
+            raise ValueError(f"small_part_fraction is a share of the image, in (0, 1), got "
+                             f"{self.small_part_fraction}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+
 
 def tool_iou(logits: torch.Tensor, target: torch.Tensor) -> float:
     """IoU of the tool class of thresholded predictions over a batch (1.0 if both empty)."""
@@ -206,23 +226,6 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
     else:
         raise ValueError(f"optimizer must be 'sgd' or 'adam', got {cfg.optimizer!r}")
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, cfg.halve_every, gamma=0.5)
-    if not 0.0 <= cfg.distractors <= 1.0:
-        raise ValueError(f"distractors is a share of the frames, 0-1, got {cfg.distractors}")
-    if not 0.0 <= cfg.tool_recolour <= 1.0:
-        raise ValueError(f"tool_recolour is a share of the frames, 0-1, got "
-                         f"{cfg.tool_recolour}")
-    if not cfg.ce_weight >= 0.0:
-        raise ValueError(f"ce_weight must be >= 0, got {cfg.ce_weight}")
-    if not cfg.small_part_weight >= 1.0:
-        raise ValueError(f"small_part_weight must be >= 1 (1: no weighting), got "
-                         f"{cfg.small_part_weight}")
-    if cfg.small_part_weight > 1.0 and cfg.ce_weight == 0.0:
-        raise ValueError("small_part_weight weighs the cross-entropy: it needs ce_weight > 0")
-    if not 0.0 < cfg.small_part_fraction < 1.0:
-        raise ValueError(f"small_part_fraction is a share of the image, in (0, 1), got "
-                         f"{cfg.small_part_fraction}")
-    if not 0.0 <= cfg.ema_decay < 1.0:
-        raise ValueError(f"ema_decay must be in [0, 1), got {cfg.ema_decay}")
     log: list[dict] = []
     # -inf: a loss above 1 (the soft IoU plus a cross-entropy) still saves its first epoch
     start, best, ema_state = 0, -math.inf, None
