@@ -361,9 +361,12 @@ def test_train_and_evaluate_cli(small_set, tmp_path, capsys):
     # the small parts' weight is recorded with the loss; without the cross-entropy it is
     # refused by name
     assert main(["train", "--data", str(out), "--epochs", "1", "--ce-weight", "1",
-                 "--small-part-weight", "20", "--out", str(tmp_path / "sp")]) == 0
-    loss = torch.load(tmp_path / "sp" / "best.pt", weights_only=True)["loss"]
-    assert loss == {"ce_weight": 1.0, "small_part_weight": 20.0, "small_part_fraction": 0.005}
+                 "--small-part-weight", "20", "--surfaces", "0.5", "--out",
+                 str(tmp_path / "sp")]) == 0
+    checkpoint = torch.load(tmp_path / "sp" / "best.pt", weights_only=True)
+    assert checkpoint["loss"] == {"ce_weight": 1.0, "small_part_weight": 20.0,
+                                  "small_part_fraction": 0.005}
+    assert checkpoint["painted"] == {"surfaces": 0.5, "distractors": 0.0, "tool_recolour": 0.0}
     capsys.readouterr()
     assert main(["train", "--data", str(out), "--small-part-weight", "20", "--out",
                  str(tmp_path / "sp2")]) == 2

@@ -717,6 +717,76 @@ def test_distractors_paint_pale_tissue_on_the_background_only():
               progress=False)
 
 
+def test_surfaces_repaint_the_background_in_many_colours_and_keep_the_tools():
+    """repaint_surfaces: every frame's background inside the disc is painted anew (share 1),
+    in colours that differ from frame to frame; the tools (but for a matte at their edge), the
+    black surround and the masks stay; a structured surface keeps the old background's
+    structure (a bright board stays apart from the wall), a fresh one does not; with a shadow
+    and no shift, the background next to a tool is darker than the same surface without the
+    shadow; deterministic for a generator's state; share 0 changes nothing; bad ranges and
+    shares are refused."""
+    from endo_drake.vision.augmentation import Surfaces, repaint_surfaces
+    X, Y = frames(8, size=96)
+    yy, xx = np.mgrid[:96, :96]
+    disc = torch.from_numpy((xx - 47.5) ** 2 + (yy - 47.5) ** 2 <= 45.0 ** 2)
+    board = torch.from_numpy((yy > 60) & (yy < 80)) & disc  # a white board on the wall
+    x = torch.from_numpy(X).clone()
+    x[:, :, board] = torch.where(torch.from_numpy(Y)[:, None, board] > 0, x[:, :, board], 0.95)
+    x = x * disc
+    y = torch.from_numpy(Y).long() * disc
+    s = Surfaces(share=1.0, shadow_share=0.0)
+    out = repaint_surfaces(x, y, np.random.default_rng(5), s)
+    inner = torch.from_numpy(np.stack([cv2.erode(m.astype(np.uint8), np.ones((9, 9), np.uint8))
+                                       for m in Y]) > 0)[:, None].expand_as(x)
+    assert out.shape == x.shape and torch.equal(out[inner], x[inner].float())
+    assert out[:, :, ~disc].max() == 0.0
+    background = (y == 0) & disc  # (N, S, S)
+    changed = ((out - x).abs().amax(dim=1) > 0.03) & background
+    assert (changed.sum(dim=(1, 2)) > 0.8 * background.sum(dim=(1, 2))).all()
+    means = torch.stack([out[i][:, background[i]].mean(dim=1) for i in range(len(out))])
+    assert float(means.std(dim=0).mean()) > 0.08  # the frames' surfaces differ in colour
+    assert torch.equal(repaint_surfaces(x, y, np.random.default_rng(5), s), out)
+    assert torch.equal(repaint_surfaces(x, y, np.random.default_rng(5), Surfaces(share=0.0)),
+                       x.float())
+
+    def board_kept(structure_share: float) -> float:
+        """The median over frames of |correlation| of the repainted background's luminance
+        with the old one's (the board on the wall)."""
+        o = repaint_surfaces(x, y, np.random.default_rng(9), dataclasses.replace(
+            s, structure_share=structure_share, grain=0.0)).mean(dim=1)
+        old = x.mean(dim=1)
+        return float(np.median([abs(np.corrcoef(o[i][background[i]], old[i][background[i]])[0, 1])
+                                for i in range(len(o))]))
+    assert board_kept(1.0) > 0.95 and board_kept(0.0) < 0.8  # fresh: only the light is kept
+    # the shadow: the same draws with the tools' mask (unshifted, blurred) darkening it
+    shade = dataclasses.replace(s, shadow_share=1.0, shadow_shift=0.0, shadow_depth=(0.6, 0.6),
+                                shadow_blur_px=(3.0, 3.0), grain=0.0)
+    lit = repaint_surfaces(x, y, np.random.default_rng(2),
+                           dataclasses.replace(shade, shadow_depth=(0.0, 0.0)))
+    dark = repaint_surfaces(x, y, np.random.default_rng(2), shade)
+    near = torch.from_numpy(np.stack([cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8))
+                                      for m in Y]) > 0) & background
+    assert float(dark.sum(dim=1)[near].mean()) < 0.85 * float(lit.sum(dim=1)[near].mean())
+    with pytest.raises(ValueError, match="masks"):
+        repaint_surfaces(x, y[:, :32], np.random.default_rng(0))
+    for bad in ({"share": 1.5}, {"value": (0.9, 0.2)}, {"shadow_blur_px": (-1.0, 2.0)},
+                {"grain": -0.1}, {"structure_share": -0.5}, {"edge_px": -1.0}):
+        with pytest.raises(ValueError, match="Surfaces"):
+            Surfaces(**bad)
+    with pytest.raises(ValueError, match="surfaces is a share"):
+        TrainConfig(surfaces=2.0)
+
+
+def test_training_with_surfaces_sees_other_batches(tmp_path):
+    """train(surfaces=...) learns from repainted backgrounds: the same seed with and without
+    them ends at different losses."""
+    X, Y = frames(8)
+    losses = [train(X, Y, tmp_path / f"s{share}", TINY,
+                    TrainConfig(epochs=1, batch=4, seed=0, surfaces=share),
+                    progress=False)[-1]["loss"] for share in (0.0, 1.0)]
+    assert losses[0] != losses[1]
+
+
 def test_training_with_online_augmentation_learns(tmp_path):
     X, Y = frames(8)
     log = train(X, Y, tmp_path, TINY, TrainConfig(epochs=12, lr=0.05, augment=True),

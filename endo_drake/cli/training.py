@@ -80,7 +80,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                          batch=args.batch, device=args.device, seed=args.seed,
                          optimizer=args.optimizer, augment=args.augment,
                          augmentation=augmentation, distractors=args.distractors,
-                         tool_recolour=args.tool_recolour, keep_epochs=args.keep_epochs,
+                         tool_recolour=args.tool_recolour, surfaces=args.surfaces,
+                         keep_epochs=args.keep_epochs,
                          ema_decay=args.ema, soft_masks=args.soft_masks,
                          ce_weight=args.ce_weight, small_part_weight=args.small_part_weight,
                          small_part_fraction=args.small_part_fraction, revive=args.revive)
@@ -111,7 +112,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
               "init": None if args.init is None else str(args.init),
               "augmentation": (dataclasses.asdict(augmentation) if args.augment else None),
               "loss": {"ce_weight": args.ce_weight, "small_part_weight": args.small_part_weight,
-                       "small_part_fraction": args.small_part_fraction}}
+                       "small_part_fraction": args.small_part_fraction},
+              "painted": {"surfaces": args.surfaces, "distractors": args.distractors,
+                          "tool_recolour": args.tool_recolour}}
     sets = ", ".join(f"{r['source']} ({len(r['frames'])})" for r in record["trained_on"])
     print(f"training {args.config} on {len(X)} frames: {sets}"
           + (f"; validating on {len(val_pairs)}: " + ", ".join(
@@ -362,6 +365,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="give the tools (or a part of them: jaws) of this share of the "
                          "frames another colour, darker or brighter and tinted, 0-1 "
                          "(default 0)")
+    tr.add_argument("--surfaces", type=float, default=0.0, metavar="SHARE",
+                    help="paint the background of this share of the frames anew: a random "
+                         "surface of any colour under the render's light, some with the "
+                         "tools' shadow, 0-1 (default 0)")
     tr.add_argument("--keep-epochs", action="store_true",
                     help="also save every epoch's weights as --out/epoch_NN.pt")
     tr.add_argument("--ema", type=float, default=0.0, metavar="DECAY",

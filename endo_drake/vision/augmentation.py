@@ -10,8 +10,12 @@ tissue painted over the background of some frames, what a segmenter trained on r
 for tools in real video (white fat, fascia, glare). Tool recolouring (`endo-drake train
 --tool-recolour SHARE`, `recolour_tools`): the tool's pixels, or the part of them within a
 random disc (jaws of another material than the shaft), darkened or brightened and tinted, so
-that a model trained on silver jaws also takes black ones for tool. Pure torch; images
-(N, 3, S, S) RGB float in [0, 1], masks (N, S, S).
+that a model trained on silver jaws also takes black ones for tool. Surfaces (`endo-drake
+train --surfaces SHARE`, `repaint_surfaces`): the whole background of some frames painted
+anew, its own structure in random colours or a fresh random surface (one or two tones,
+textured) under the render's light fall-off, in some the tools' soft shadow on it, so that
+a model trained on one scene's walls does not take "dark on that wall" for "tool". Pure torch;
+images (N, 3, S, S) RGB float in [0, 1], masks (N, S, S).
 """
 
 from __future__ import annotations
@@ -22,8 +26,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["Augmentation", "Distractors", "ToolRecolour", "add_distractors", "augment_batch",
-           "recolour_tools"]
+__all__ = ["Augmentation", "Distractors", "Surfaces", "ToolRecolour", "add_distractors",
+           "augment_batch", "recolour_tools", "repaint_surfaces"]
 
 
 def _check_batch(images: torch.Tensor, masks: torch.Tensor) -> None:
@@ -240,3 +244,139 @@ def recolour_tools(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Gen
         recoloured = x[i] * (gain * tint.to(x.device)).view(3, 1, 1)
         x[i] = x[i] * (1.0 - alpha) + recoloured * alpha
     return x.clamp(0.0, 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Surfaces:
+    """A new background for `share` of the frames. In `structure_share` of them the old
+    background's luminance (its walls, board, pegs, folds, and the light on them), in half of
+    those inverted, through a ramp between two random colours; in the others a fresh surface:
+    a base colour, with `two_tone_share` a second one blended in by a smooth field, a coarse
+    texture of relative amplitude up to `coarse`, a fine one up to `fine`, lit by the image's
+    own smoothed luminance (the light's fall-off), flattened towards uniform light by a
+    random share up to `flatten`. Colours of any hue, HSV saturation in `saturation`, value
+    in `value`; per-pixel grain up to `grain` (sigma); with `shadow_share` the tools' mask,
+    shifted by up to `shadow_shift` of the side S and blurred by `shadow_blur_px`, darkens
+    it by a factor in `shadow_depth`; the tools' edge pixels take some of it through a matte
+    blurred by `edge_px` (px). The saturation stays above 0.35: a greyer surface is what steel
+    tools look like (models/README.md, "Surfaces")."""
+
+    share: float = 0.5
+    saturation: tuple[float, float] = (0.35, 0.8)
+    value: tuple[float, float] = (0.25, 0.95)
+    two_tone_share: float = 0.4
+    coarse: float = 0.3
+    fine: float = 0.15
+    grain: float = 0.03
+    flatten: float = 0.8
+    shadow_share: float = 0.4
+    shadow_shift: float = 0.12
+    shadow_blur_px: tuple[float, float] = (2.0, 10.0)
+    shadow_depth: tuple[float, float] = (0.25, 0.7)
+    edge_px: float = 1.0
+    structure_share: float = 0.5
+
+    def __post_init__(self) -> None:
+        shares = (self.share, self.two_tone_share, self.flatten, self.shadow_share,
+                  self.structure_share)
+        ranges = (self.saturation, self.value, self.shadow_depth)
+        if not (all(0.0 <= v <= 1.0 for v in shares)
+                and all(0.0 <= lo <= hi <= 1.0 for lo, hi in ranges)
+                and 0.0 <= self.shadow_blur_px[0] <= self.shadow_blur_px[1]
+                and min(self.coarse, self.fine, self.grain, self.shadow_shift,
+                        self.edge_px) >= 0.0):
+            raise ValueError(f"Surfaces: shares and the saturation, value and shadow_depth "
+                             f"ranges must lie in [0, 1] (lo <= hi), the amplitudes, the shift "
+                             f"and the blur be >= 0; got {self}")
+
+
+def _hsv_to_rgb(h: float, s: float, v: float) -> torch.Tensor:
+    """(3,) RGB in [0, 1] of a colour given as hue [0, 1), saturation and value in [0, 1]."""
+    k = (np.array([5.0, 3.0, 1.0]) + 6.0 * h) % 6.0
+    rgb = v - v * s * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
+    return torch.from_numpy(rgb).float()
+
+
+def _blur(img: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(C, S, S) Gaussian-blurred with sigma (px; separable, reflected edges)."""
+    if sigma <= 0.0:
+        return img
+    r = max(1, int(3.0 * sigma))
+    t = torch.arange(-r, r + 1, dtype=torch.float32, device=img.device)
+    k = torch.exp(-0.5 * (t / sigma) ** 2)
+    k = k / k.sum()
+    c = img.shape[0]
+    x = F.pad(img[None], (r, r, 0, 0), mode="reflect")
+    x = F.conv2d(x, k.view(1, 1, 1, -1).repeat(c, 1, 1, 1), groups=c)
+    x = F.pad(x, (0, 0, r, r), mode="reflect")
+    return F.conv2d(x, k.view(1, 1, -1, 1).repeat(c, 1, 1, 1), groups=c)[0]
+
+
+def repaint_surfaces(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Generator,
+                     s: Surfaces | None = None) -> torch.Tensor:
+    """A copy of a batch (images (N, 3, S, S) RGB float in [0, 1], masks (N, S, S)) whose
+    background inside the content disc (mask 0, any channel above 0.01) is a new random
+    surface in some frames (Surfaces); the tool pixels, the black surround and the masks are
+    unchanged. Draws from rng only."""
+    s = s or Surfaces()
+    _check_batch(images, masks)
+    x = images.float().clone()
+    size = x.shape[-1]
+    lum_w = torch.tensor([0.299, 0.587, 0.114], device=x.device).view(3, 1, 1)
+    for i in np.flatnonzero(rng.random(x.shape[0]) < s.share):
+        inside = x[i].amax(dim=0) > 0.01
+        free = (masks[i] == 0) & inside
+        if not bool(free.any()):
+            continue
+        # the render's light: its luminance smoothed, scaled to 1 at its bright end
+        light = _blur((x[i] * lum_w).sum(dim=0, keepdim=True), size / 10.0)[0]
+        light = light / light[inside].quantile(0.98).clamp(min=0.05)
+        flat = rng.uniform(0.0, s.flatten)
+        light = (1.0 - flat) * light.clamp(0.0, 1.0) + flat
+
+        def colour() -> torch.Tensor:
+            return _hsv_to_rgb(rng.random(), rng.uniform(*s.saturation),
+                               rng.uniform(*s.value)).to(x.device).view(3, 1, 1)
+
+        if rng.random() < s.structure_share:
+            # the old background's structure (walls, board, pegs, tissue folds) through a
+            # random two-colour ramp of its luminance, in some frames inverted: a dark wall
+            # becomes a light one
+            lum = (x[i] * lum_w).sum(dim=0)
+            lo, hi = lum[free].quantile(0.02), lum[free].quantile(0.98)
+            t = ((lum - lo) / (hi - lo).clamp(min=0.02)).clamp(0.0, 1.0)
+            if rng.random() < 0.5:
+                t = 1.0 - t
+            t = t ** rng.uniform(0.6, 1.6)
+            low, high = colour(), colour()  # the ramp's ends, each of any hue and value
+            paint = low + (high - low) * t
+        else:
+            paint = _fresh_surface(rng, s, size, light, colour, x.device)
+        if rng.random() < s.shadow_share and bool((masks[i] > 0).any()):
+            dy, dx = (rng.uniform(-s.shadow_shift, s.shadow_shift, 2) * size).astype(int)
+            shadow = torch.roll((masks[i] > 0).float(), (int(dy), int(dx)), dims=(0, 1))
+            shadow = _blur(shadow[None], rng.uniform(*s.shadow_blur_px))[0].clamp(0.0, 1.0)
+            paint = paint * (1.0 - rng.uniform(*s.shadow_depth) * shadow)
+        grain = torch.from_numpy(rng.normal(0.0, rng.uniform(0.0, s.grain),
+                                            (3, size, size))).float().to(x.device)
+        # a matte, not a cut: the tool's edge pixels, which hold some of the old background,
+        # take some of the new one (a pasted edge is a cue real frames never have)
+        alpha = torch.where(free, 1.0, _blur(free[None].float(), s.edge_px)[0]) * inside
+        x[i] = x[i] * (1.0 - alpha) + (paint + grain).clamp(0.0, 1.0) * alpha
+    return x.clamp(0.0, 1.0)
+
+
+def _fresh_surface(rng: np.random.Generator, s: Surfaces, size: int, light: torch.Tensor,
+                   colour, device: torch.device | str) -> torch.Tensor:
+    """(3, S, S) a new surface: one or two random colours (`colour()` draws one, (3, 1, 1)),
+    coarse and fine texture, under `light` (S, S)."""
+    paint = colour().expand(3, size, size)
+    if rng.random() < s.two_tone_share:
+        field = _smooth_noise(rng, int(rng.integers(2, 6)), size, device)
+        blend = ((field - rng.uniform(0.3, 0.7)) * rng.uniform(3.0, 12.0) + 0.5).clamp(0.0, 1.0)
+        paint = paint * (1.0 - blend) + colour() * blend
+    texture = (1.0 + rng.uniform(0.0, s.coarse) * 2.0
+               * (_smooth_noise(rng, int(rng.integers(3, 9)), size, device) - 0.5)
+               + rng.uniform(0.0, s.fine) * 2.0
+               * (_smooth_noise(rng, int(rng.integers(20, 61)), size, device) - 0.5))
+    return paint * texture * light

@@ -25,10 +25,12 @@ import torch
 from endo_drake.vision.augmentation import (
     Augmentation,
     Distractors,
+    Surfaces,
     ToolRecolour,
     add_distractors,
     augment_batch,
     recolour_tools,
+    repaint_surfaces,
 )
 from endo_drake.vision.segmentation import save_weights
 from endo_drake.vision.unet import (
@@ -66,6 +68,9 @@ class TrainConfig:
     # share of the frames whose tools (or a part of them) get another colour
     # (vision.augmentation.recolour_tools: black jaws on a silver tool, and the reverse)
     tool_recolour: float = 0.0
+    # share of the frames whose background is painted anew, a random surface under the
+    # render's light, some with the tools' shadow (vision.augmentation.repaint_surfaces)
+    surfaces: float = 0.0
     # also save each epoch's weights as epoch_NN.pt (to measure them on other data later)
     keep_epochs: bool = False
     # > 0: validate and save an exponential moving average of the weights (and BN
@@ -99,6 +104,8 @@ class TrainConfig:
         if not 0.0 <= self.tool_recolour <= 1.0:
             raise ValueError(f"tool_recolour is a share of the frames, 0-1, got "
                              f"{self.tool_recolour}")
+        if not 0.0 <= self.surfaces <= 1.0:
+            raise ValueError(f"surfaces is a share of the frames, 0-1, got {self.surfaces}")
         if not self.ce_weight >= 0.0:
             raise ValueError(f"ce_weight must be >= 0, got {self.ce_weight}")
         if not self.small_part_weight >= 1.0:
@@ -252,6 +259,8 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
                 flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
                 x[flip] = x[flip].flip(-1)
                 y[flip] = y[flip].flip(-1)
+            if cfg.surfaces > 0:
+                x = repaint_surfaces(x, y, rng, Surfaces(share=cfg.surfaces))
             if cfg.distractors > 0:
                 x = add_distractors(x, y, rng, Distractors(share=cfg.distractors))
             if cfg.tool_recolour > 0:
