@@ -176,6 +176,20 @@ def test_weights_files_average_into_one_that_loads(tmp_path, capsys):
     assert "at least two" in capsys.readouterr().err
     assert main(["average-weights", str(a), str(b), "--out", str(tmp_path)]) == 2
     assert "a folder" in capsys.readouterr().err
+    # weighted: 2,1 is two thirds of a and one third of b, recorded; bad coefficients refused
+    assert main(["average-weights", str(a), str(b), "--coefficients", "2,1", "--out",
+                 str(tmp_path / "a2b.pt")]) == 0
+    mix = Segmenter.load(tmp_path / "a2b.pt").model.state_dict()
+    for k, v in mix.items():
+        if v.is_floating_point():
+            assert torch.allclose(v, (2 * sa[k] + sb[k]) / 3, atol=1e-6), k
+    assert torch.load(tmp_path / "a2b.pt", weights_only=True)["coefficients"] == \
+        pytest.approx([2 / 3, 1 / 3])
+    for bad in ("1", "1,-1", "1,x", "0,1"):
+        capsys.readouterr()
+        assert main(["average-weights", str(a), str(b), "--coefficients", bad, "--out",
+                     str(tmp_path / "bad.pt")]) == 2
+        assert "coefficients" in capsys.readouterr().err, bad
 
 
 def frames(n, size=64, seed=0):

@@ -63,8 +63,16 @@ def _cmd_average_weights(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.is_dir():
         raise ValueError(f"--out {out}: a folder; give the weights file to write")
-    path = average_weights(args.weights, out)
-    print(f"{path}: the average of {len(args.weights)} weights files")
+    coefficients = None
+    if args.coefficients is not None:
+        try:
+            coefficients = [float(c) for c in args.coefficients.split(",")]
+        except ValueError:
+            raise ValueError(f"--coefficients {args.coefficients!r}: give numbers separated "
+                             f"by commas, one per weights file") from None
+    path = average_weights(args.weights, out, coefficients)
+    how = "" if coefficients is None else f" (coefficients {args.coefficients})"
+    print(f"{path}: the average of {len(args.weights)} weights files{how}")
     return 0
 
 
@@ -403,6 +411,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "any weights file (--weights).")
     av.add_argument("weights", nargs="+", metavar="WEIGHTS", help="weights files (two or more)")
     av.add_argument("--out", required=True, metavar="FILE", help="the averaged weights file")
+    av.add_argument("--coefficients", metavar="W,W,...",
+                    help="one positive weight per file, normalized to sum 1 (default: equal; "
+                         "2,1: two thirds of the first file, one third of the second)")
     av.set_defaults(func=_cmd_average_weights)
 
     ev = subparsers.add_parser("evaluate", help="evaluate a stage on a labelled set",

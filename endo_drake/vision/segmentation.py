@@ -39,20 +39,32 @@ def save_weights(model: UNet, path: str | Path, extra: dict | None = None) -> Pa
     return path
 
 
-def average_weights(paths: list[str | Path], out: str | Path) -> Path:
+def average_weights(paths: list[str | Path], out: str | Path,
+                    coefficients: list[float] | None = None) -> Path:
     """Write the average of weights files of one config (a "soup": the epochs of a run, or
     runs from one file) to `out`: every floating-point tensor (weights, BatchNorm statistics)
     averaged, integer ones (batch counters) from the first file; the sources recorded as
-    `averaged`. The epochs of one fine-tune swing by several points of loop precision; their
-    average lies between them in weight space (models/README.md: tried on the loop's files,
-    steadier offline, not better in the loop).
+    `averaged` (and the coefficients as `coefficients`). `coefficients`: one positive weight
+    per file, normalized to sum 1 (default: equal), e.g. [2, 1] for two thirds of a file and
+    one third of its fine-tune (an interpolation between a model and its fine-tune keeps
+    more of the first's transfer than the fine-tune does; models/README.md, "The default and
+    its fine-tune, interpolated"). The epochs of one fine-tune swing by several points of
+    loop precision; their average lies between them in weight space.
 
     Raises:
         WeightsError: a file that `Segmenter.load` refuses, or files of different configs.
-        ValueError: fewer than two files.
+        ValueError: fewer than two files, or coefficients not one positive number per file.
     """
     if len(paths) < 2:
         raise ValueError(f"averaging needs at least two weights files, got {len(paths)}")
+    if coefficients is None:
+        coefficients = [1.0] * len(paths)
+    if len(coefficients) != len(paths) or not all(
+            np.isfinite(c) and c > 0 for c in coefficients):
+        raise ValueError(f"coefficients must be one positive number per file ({len(paths)}), "
+                         f"got {list(coefficients)}")
+    w = torch.tensor([float(c) for c in coefficients], dtype=torch.float64)
+    w = w / w.sum()
     models = [Segmenter.load(p).model for p in paths]
     first = models[0].config
     for p, m in zip(paths, models, strict=True):
@@ -60,12 +72,14 @@ def average_weights(paths: list[str | Path], out: str | Path) -> Path:
             raise WeightsError(f"{p}: config {m.config} differs from {paths[0]}'s {first}; "
                                "only files of one config average")
     states = [m.state_dict() for m in models]
-    mean = {k: (torch.stack([s[k].float() for s in states]).mean(0).to(v.dtype)
+    mean = {k: ((torch.stack([s[k].double() for s in states])
+                 * w.view(-1, *([1] * v.dim()))).sum(0).to(v.dtype)
                 if v.is_floating_point() else v.clone())
             for k, v in states[0].items()}
     model = UNet(first)
     model.load_state_dict(mean)
-    return save_weights(model, out, {"averaged": [str(p) for p in paths]})
+    return save_weights(model, out, {"averaged": [str(p) for p in paths],
+                                     "coefficients": [float(c) for c in w]})
 
 
 def _bgr_uint8(image: np.ndarray, what: str = "the frame") -> np.ndarray:
