@@ -374,9 +374,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                          "frames another colour, darker or brighter and tinted, 0-1 "
                          "(default 0)")
     tr.add_argument("--surfaces", type=float, default=0.0, metavar="SHARE",
-                    help="paint the background of this share of the frames anew: a random "
-                         "surface of any colour under the render's light, some with the "
-                         "tools' shadow, 0-1 (default 0)")
+                    help="paint the background of this share of the frames anew: its own "
+                         "structure in random colours, or a fresh random surface under the "
+                         "render's light, some with the tools' shadow, 0-1 (default 0)")
     tr.add_argument("--keep-epochs", action="store_true",
                     help="also save every epoch's weights as --out/epoch_NN.pt")
     tr.add_argument("--ema", type=float, default=0.0, metavar="DECAY",

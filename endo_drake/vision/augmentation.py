@@ -316,8 +316,8 @@ def repaint_surfaces(images: torch.Tensor, masks: torch.Tensor, rng: np.random.G
                      s: Surfaces | None = None) -> torch.Tensor:
     """A copy of a batch (images (N, 3, S, S) RGB float in [0, 1], masks (N, S, S)) whose
     background inside the content disc (mask 0, any channel above 0.01) is a new random
-    surface in some frames (Surfaces); the tool pixels, the black surround and the masks are
-    unchanged. Draws from rng only."""
+    surface in some frames (Surfaces); the tool pixels (but for the matte at their edge), the
+    black surround and the masks are unchanged. Draws from rng only."""
     s = s or Surfaces()
     _check_batch(images, masks)
     x = images.float().clone()
@@ -328,11 +328,8 @@ def repaint_surfaces(images: torch.Tensor, masks: torch.Tensor, rng: np.random.G
         free = (masks[i] == 0) & inside
         if not bool(free.any()):
             continue
-        # the render's light: its luminance smoothed, scaled to 1 at its bright end
-        light = _blur((x[i] * lum_w).sum(dim=0, keepdim=True), size / 10.0)[0]
-        light = light / light[inside].quantile(0.98).clamp(min=0.05)
-        flat = rng.uniform(0.0, s.flatten)
-        light = (1.0 - flat) * light.clamp(0.0, 1.0) + flat
+        lum = (x[i] * lum_w).sum(dim=0)
+        flat = rng.uniform(0.0, s.flatten)  # drawn for every frame: a seed's draws stay put
 
         def colour() -> torch.Tensor:
             return _hsv_to_rgb(rng.random(), rng.uniform(*s.saturation),
@@ -342,7 +339,6 @@ def repaint_surfaces(images: torch.Tensor, masks: torch.Tensor, rng: np.random.G
             # the old background's structure (walls, board, pegs, tissue folds) through a
             # random two-colour ramp of its luminance, in some frames inverted: a dark wall
             # becomes a light one
-            lum = (x[i] * lum_w).sum(dim=0)
             lo, hi = lum[free].quantile(0.02), lum[free].quantile(0.98)
             t = ((lum - lo) / (hi - lo).clamp(min=0.02)).clamp(0.0, 1.0)
             if rng.random() < 0.5:
@@ -351,6 +347,11 @@ def repaint_surfaces(images: torch.Tensor, masks: torch.Tensor, rng: np.random.G
             low, high = colour(), colour()  # the ramp's ends, each of any hue and value
             paint = low + (high - low) * t
         else:
+            # the render's light: its luminance smoothed, scaled to 1 at its bright end,
+            # flattened towards uniform light by `flat`
+            light = _blur(lum[None], size / 10.0)[0]
+            light = light / light[inside].quantile(0.98).clamp(min=0.05)
+            light = (1.0 - flat) * light.clamp(0.0, 1.0) + flat
             paint = _fresh_surface(rng, s, size, light, colour, x.device)
         if rng.random() < s.shadow_share and bool((masks[i] > 0).any()):
             dy, dx = (rng.uniform(-s.shadow_shift, s.shadow_shift, 2) * size).astype(int)

@@ -68,8 +68,9 @@ class TrainConfig:
     # share of the frames whose tools (or a part of them) get another colour
     # (vision.augmentation.recolour_tools: black jaws on a silver tool, and the reverse)
     tool_recolour: float = 0.0
-    # share of the frames whose background is painted anew, a random surface under the
-    # render's light, some with the tools' shadow (vision.augmentation.repaint_surfaces)
+    # share of the frames whose background is painted anew, its own structure in random
+    # colours or a fresh surface, some with the tools' shadow (vision.augmentation.
+    # repaint_surfaces)
     surfaces: float = 0.0
     # also save each epoch's weights as epoch_NN.pt (to measure them on other data later)
     keep_epochs: bool = False
