@@ -79,7 +79,31 @@ def average_weights(paths: list[str | Path], out: str | Path,
     model = UNet(first)
     model.load_state_dict(mean)
     return save_weights(model, out, {"averaged": [str(p) for p in paths],
-                                     "coefficients": [float(c) for c in w]})
+                                     "coefficients": [float(c) for c in w],
+                                     **_shared_record(paths)})
+
+
+def _shared_record(paths: list[str | Path]) -> dict:
+    """What the files record of their training, for their average: `trained_on` and
+    `validated_on` merged (each source's frames, in the order first seen), and `init`,
+    `augmentation`, `loss` and `painted` where every file records the same value."""
+    records = [torch.load(p, map_location="cpu", weights_only=True) for p in paths]
+    out: dict = {}
+    for key in ("trained_on", "validated_on"):
+        if not any(key in r for r in records):
+            continue
+        merged: dict[tuple, dict] = {}  # (source, path) -> its frames, as an ordered set
+        for r in records:
+            for entry in r.get(key) or []:
+                frames = merged.setdefault((entry.get("source"), entry.get("path")), {})
+                frames.update(dict.fromkeys(entry.get("frames", [])))
+        out[key] = [{"source": s, "path": p, "frames": list(f)}
+                    for (s, p), f in merged.items()]
+    for key in ("init", "augmentation", "loss", "painted"):
+        values = [r.get(key, "absent") for r in records]
+        if values[0] != "absent" and all(v == values[0] for v in values):
+            out[key] = values[0]
+    return out
 
 
 def _bgr_uint8(image: np.ndarray, what: str = "the frame") -> np.ndarray:
