@@ -352,18 +352,3 @@ def test_train_cli_takes_the_online_augmentations_ranges(tmp_path, capsys):
     assert main(["train", "--data", str(tmp_path / "missing"), "--zoom-share", "0.5", "--out",
                  str(tmp_path / "g")]) == 2
     assert "--zoom-share set(s) the online augmentation" in capsys.readouterr().err
-
-
-def test_train_cli_averages_the_last_epochs(tmp_path, capsys):
-    """--average-last N writes average.pt (the last N epochs, with the frames it trained on),
-    says so, and refuses N above --epochs before reading a frame."""
-    _video_set(tmp_path / "v", frames=3)
-    common = ["train", "--data", str(tmp_path / "v"), "--val", str(tmp_path / "v"), "--block",
-              "bn_relu", "--levels", "3", "--epochs", "2"]
-    assert main([*common, "--average-last", "2", "--out", str(tmp_path / "a")]) == 0
-    saved = torch.load(tmp_path / "a" / "average.pt", weights_only=True)
-    assert saved["averaged_epochs"] == [1, 2]
-    assert [len(r["frames"]) for r in saved["trained_on"]] == [3]
-    assert "the last 2 epochs averaged (validation IoU" in capsys.readouterr().out
-    assert main([*common, "--average-last", "3", "--out", str(tmp_path / "b")]) == 2
-    assert "average_last" in capsys.readouterr().err

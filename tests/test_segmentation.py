@@ -808,41 +808,6 @@ def test_training_with_online_augmentation_learns(tmp_path):
     assert log[-1]["loss"] < 0.8 * log[0]["loss"] and log[-1]["val_iou"] > 0.3
 
 
-def test_the_last_epochs_average_is_saved_validated_and_resumed(tmp_path, capsys):
-    """average_last=2 of 3 epochs: average.pt is the mean of epochs 2 and 3 (each saved file's
-    weights and BN statistics), records them and the training's record, and is validated; a
-    run stopped after epoch 2 and resumed writes the same file; out of range is refused."""
-    X, Y = frames(6)
-    cfg = TrainConfig(epochs=3, lr=0.05, keep_epochs=True, average_last=2)
-    log = train(X, Y, tmp_path / "a", TINY, cfg, val_images=X, val_masks=Y, progress=False,
-                record={"trained_on": [{"source": "s", "path": "p", "frames": ["0", "1"]}]})
-    e2, e3 = (Segmenter.load(tmp_path / "a" / f"epoch_0{k}.pt").model.state_dict()
-              for k in (2, 3))
-    avg = Segmenter.load(tmp_path / "a" / "average.pt").model.state_dict()
-    for k, v in avg.items():
-        if v.is_floating_point():
-            assert torch.allclose(v, (e2[k] + e3[k]) / 2, atol=1e-6), k
-    assert any(not torch.equal(e2[k], e3[k]) for k in e2 if e2[k].is_floating_point())
-    saved = torch.load(tmp_path / "a" / "average.pt", weights_only=True)
-    assert saved["averaged_epochs"] == [2, 3] and saved["trained_on"][0]["frames"] == ["0", "1"]
-    assert "average_val_iou" not in log[0] and 0.0 <= log[2]["average_val_iou"] <= 1.0
-    # stopped after epoch 2 (averaging 1 and 2 then), resumed to 3 epochs with the last 2
-    # averaged: epochs 2 and 3 of that run
-    train(X, Y, tmp_path / "b", TINY, dataclasses.replace(cfg, epochs=2), progress=False)
-    assert torch.load(tmp_path / "b" / "average.pt", weights_only=True)["averaged_epochs"] == [
-        1, 2]
-    train(X, Y, tmp_path / "b", TINY, cfg, resume=True, progress=False)
-    assert torch.load(tmp_path / "b" / "average.pt", weights_only=True)["averaged_epochs"] == [
-        2, 3]
-    b2, b3, resumed = (Segmenter.load(tmp_path / "b" / f).model.state_dict()
-                       for f in ("epoch_02.pt", "epoch_03.pt", "average.pt"))
-    for k, v in resumed.items():
-        if v.is_floating_point():
-            assert torch.allclose(v, (b2[k] + b3[k]) / 2, atol=1e-6), k
-    with pytest.raises(ValueError, match="average_last"):
-        TrainConfig(epochs=3, average_last=4)
-
-
 def test_averaged_files_keep_what_their_training_recorded(tmp_path):
     """average_weights merges the sources' trained_on / validated_on (per set, frames in order,
     each once) and keeps a setting every file shares; one that differs is left out."""

@@ -90,8 +90,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                          augmentation=augmentation, distractors=args.distractors,
                          tool_recolour=args.tool_recolour, surfaces=args.surfaces,
                          keep_epochs=args.keep_epochs,
-                         ema_decay=args.ema, average_last=args.average_last,
-                         soft_masks=args.soft_masks,
+                         ema_decay=args.ema, soft_masks=args.soft_masks,
                          ce_weight=args.ce_weight, small_part_weight=args.small_part_weight,
                          small_part_fraction=args.small_part_fraction, revive=args.revive)
     # each option left out keeps the --init file's value, or without one the config's
@@ -135,11 +134,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     last = log[-1]
     print(f"epoch {last['epoch']}: loss {last['loss']:.4f}"
           + (f", validation IoU {last['val_iou']:.3f}" if "val_iou" in last else "")
-          + f"; weights: {Path(args.out) / 'best.pt'}"
-          + (f"; the last {args.average_last} epochs averaged"
-             + (f" (validation IoU {last['average_val_iou']:.3f})"
-                if "average_val_iou" in last else "")
-             + f": {Path(args.out) / 'average.pt'}" if args.average_last else ""))
+          + f"; weights: {Path(args.out) / 'best.pt'}")
     return 0
 
 
@@ -387,10 +382,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tr.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
                     help="validate and save an exponential moving average of the weights, "
                          "decay per step (e.g. 0.999; default 0: the weights themselves)")
-    tr.add_argument("--average-last", type=int, default=0, metavar="N",
-                    help="also write --out/average.pt, the average of the last N epochs' "
-                         "weights, validated like an epoch (default 0: none; the EndoVis'15 "
-                         "recipe averages its last 7 of 16)")
     tr.add_argument("--soft-masks", action="store_true",
                     help="train towards each pixel's tool coverage (masks averaged to the "
                          "model's resolution) instead of the 0/1 mask")

@@ -44,12 +44,14 @@ def average_weights(paths: list[str | Path], out: str | Path,
     """Write the average of weights files of one config (a "soup": the epochs of a run, or
     runs from one file) to `out`: every floating-point tensor (weights, BatchNorm statistics)
     averaged, integer ones (batch counters) from the first file; the sources recorded as
-    `averaged` (and the coefficients as `coefficients`). `coefficients`: one positive weight
-    per file, normalized to sum 1 (default: equal), e.g. [2, 1] for two thirds of a file and
-    one third of its fine-tune (an interpolation between a model and its fine-tune keeps
-    more of the first's transfer than the fine-tune does; models/README.md, "The default and
-    its fine-tune, interpolated"). The epochs of one fine-tune swing by several points of
-    loop precision; their average lies between them in weight space.
+    `averaged` (and the coefficients as `coefficients`), with the frames they trained and
+    validated on and the settings they share (`_shared_record`). `coefficients`: one
+    positive weight per file, normalized to sum 1 (default: equal), e.g. [2, 1] for two
+    thirds of a file and one third of its fine-tune (an interpolation between a model and
+    its fine-tune keeps more of the first's transfer than the fine-tune does;
+    models/README.md, "The default and its fine-tune, interpolated"). The epochs of one
+    fine-tune swing by several points of loop precision; their average lies between them in
+    weight space.
 
     Raises:
         WeightsError: a file that `Segmenter.load` refuses, or files of different configs.

@@ -77,12 +77,6 @@ class TrainConfig:
     # > 0: validate and save an exponential moving average of the weights (and BN
     # statistics), updated every step with this decay (0.999: a horizon of about 1000 steps)
     ema_decay: float = 0.0
-    # > 0: also write average.pt, the uniform average of the last average_last epochs'
-    # weights and BN statistics (what is saved each epoch: with ema_decay, the moving
-    # average), validated like an epoch; the averaged epochs are recorded in it. Within one
-    # run the late epochs lie in one basin, and their mean generalizes better than any of
-    # them (models/README.md, "The last epochs averaged")
-    average_last: int = 0
     # the training masks are each pixel's tool coverage, 0..255 (`load_pair_8bit(coverage=
     # True)`), and the loss's target is coverage / 255: an edge pixel half covered asks for
     # p = 0.5 instead of a hard 0 or 1 (validation masks stay 0/1)
@@ -125,9 +119,6 @@ class TrainConfig:
                              f"{self.small_part_fraction}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
-        if not 0 <= self.average_last <= self.epochs:
-            raise ValueError(f"average_last is a number of the last epochs, 0-{self.epochs} "
-                             f"(epochs), got {self.average_last}")
 
 
 def tool_iou(logits: torch.Tensor, target: torch.Tensor) -> float:
@@ -245,7 +236,7 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, cfg.halve_every, gamma=0.5)
     log: list[dict] = []
     # -inf: a loss above 1 (the soft IoU plus a cross-entropy) still saves its first epoch
-    start, best, ema_state, average_state = 0, -math.inf, None, None
+    start, best, ema_state = 0, -math.inf, None
     last = out / "last.pt"
     if resume and last.is_file():
         state = torch.load(last, map_location=device, weights_only=False)
@@ -255,9 +246,7 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         start, best, log = state["epoch"], state["best"], state["log"]
         rng = np.random.default_rng(cfg.seed + start)
         ema_state = state.get("ema")  # None: a checkpoint without one starts at its weights
-        average_state = state.get("epoch_average")
     ema = _WeightAverage(model, cfg.ema_decay, ema_state) if cfg.ema_decay > 0 else None
-    epoch_average = _EpochAverage(average_state)
     X = _image_tensor(images)
     Y = torch.from_numpy(np.ascontiguousarray(masks, dtype=np.uint8))
     for epoch in range(start, cfg.epochs):
@@ -320,61 +309,13 @@ def train(images: np.ndarray, masks: np.ndarray, out_dir: str | Path,
         if cfg.keep_epochs:
             save_weights(kept, out / f"epoch_{epoch + 1:02d}.pt",
                          {"epoch": epoch + 1, "log": log, **(record or {})})
-        if cfg.average_last and epoch + 1 > cfg.epochs - cfg.average_last:
-            epoch_average.add(kept, epoch + 1, first=cfg.epochs - cfg.average_last + 1)
-            averaged = epoch_average.model(kept)
-            if val_images is not None and val_masks is not None:
-                row["average_val_iou"] = evaluate(averaged, val_images, val_masks, device)
-                if progress:
-                    print(f"  average of epochs {epoch_average.epochs[0]}-{epoch + 1}: val "
-                          f"IoU {row['average_val_iou']:.3f}", file=sys.stderr, flush=True)
-            save_weights(averaged, out / "average.pt",
-                         {"epoch": epoch + 1, "averaged_epochs": list(epoch_average.epochs),
-                          "log": log, **(record or {})})
         torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                     "schedule": schedule.state_dict(), "epoch": epoch + 1, "best": best,
                     "log": log, **(record or {}),
-                    **({} if ema is None else {"ema": ema.model.state_dict()}),
-                    **({} if not epoch_average.epochs else
-                       {"epoch_average": epoch_average.state()})},
+                    **({} if ema is None else {"ema": ema.model.state_dict()})},
                    last)
         _write_log(log, out)
     return log
-
-
-class _EpochAverage:
-    """The uniform average of the weights and BN statistics saved at the end of some epochs
-    (each epoch's floating-point tensors kept; integer buffers from the model it is applied
-    to)."""
-
-    def __init__(self, state: dict | None = None) -> None:
-        self.states: dict[int, dict[str, torch.Tensor]] = dict(state or {})
-
-    @property
-    def epochs(self) -> list[int]:
-        return sorted(self.states)
-
-    @torch.no_grad()
-    def add(self, model: UNet, epoch: int, first: int) -> None:
-        """Keep `epoch`'s weights; forget those before epoch `first` (a run resumed with
-        another schedule)."""
-        self.states[epoch] = {k: v.detach().cpu().clone()
-                              for k, v in model.state_dict().items() if v.is_floating_point()}
-        for e in [e for e in self.states if e < first]:
-            del self.states[e]
-
-    @torch.no_grad()
-    def model(self, like: UNet) -> UNet:
-        """A copy of `like` (eval mode) holding the average."""
-        out = copy.deepcopy(like).eval()
-        kept = list(self.states.values())
-        out.load_state_dict({k: (torch.stack([s[k].double() for s in kept]).mean(0).to(v.dtype)
-                                 if k in kept[0] else v)
-                             for k, v in out.state_dict().items()})
-        return out
-
-    def state(self) -> dict:
-        return dict(self.states)
 
 
 class _WeightAverage:
