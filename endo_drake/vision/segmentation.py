@@ -39,6 +39,41 @@ def save_weights(model: UNet, path: str | Path, extra: dict | None = None) -> Pa
     return path
 
 
+def _read_weights(path: Path) -> tuple[UNet, dict]:
+    """(the U-Net of a weights file, checked; the file's whole record).
+
+    Raises:
+        WeightsError: the file is missing, unreadable or truncated, not a weights file of
+            this project, its weights do not fit its config, or some are not finite.
+    """
+    if not path.is_file():
+        raise WeightsError(f"{path}: no such weights file"
+                           + (" (the shipped weights come with the segmentation issue; "
+                              "train with `endo-drake train`)" if path == DEFAULT_WEIGHTS
+                              else ""))
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several types for bad files
+        raise WeightsError(f"{path}: not a readable weights file (truncated or corrupt?): "
+                           f"{type(e).__name__}: {e}") from None
+    found = data.get("format") if isinstance(data, dict) else None
+    if found != FORMAT:
+        raise WeightsError(f"{path}: not an endo-drake U-Net weights file "
+                           f"(format {found!r}, expected {FORMAT!r})")
+    try:
+        model = UNet(UNetConfig(**data["config"]))
+        model.load_state_dict(data["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise WeightsError(f"{path}: weights do not fit the model: {e}") from None
+    bad = [name for name, t in data["state_dict"].items()
+           if torch.is_tensor(t) and t.is_floating_point() and not torch.isfinite(t).all()]
+    if bad:
+        raise WeightsError(f"{path}: non-finite values (NaN or inf) in {len(bad)} tensor(s), "
+                           f"first {bad[0]!r}: the training diverged; use another "
+                           "checkpoint")
+    return model, data
+
+
 def average_weights(paths: list[str | Path], out: str | Path,
                     coefficients: list[float] | None = None) -> Path:
     """Write the average of weights files of one config (a "soup": the epochs of a run, or
@@ -54,7 +89,8 @@ def average_weights(paths: list[str | Path], out: str | Path,
     weight space.
 
     Raises:
-        WeightsError: a file that `Segmenter.load` refuses, or files of different configs.
+        WeightsError: a file that `Segmenter.load` refuses (`_read_weights`), or files of
+            different configs.
         ValueError: fewer than two files, or coefficients not one positive number per file.
     """
     if len(paths) < 2:
@@ -67,7 +103,8 @@ def average_weights(paths: list[str | Path], out: str | Path,
                          f"got {list(coefficients)}")
     w = torch.tensor([float(c) for c in coefficients], dtype=torch.float64)
     w = w / w.sum()
-    models = [Segmenter.load(p).model for p in paths]
+    read = [_read_weights(Path(p)) for p in paths]  # each file read once, nothing fused
+    models = [model for model, _ in read]
     first = models[0].config
     for p, m in zip(paths, models, strict=True):
         if m.config != first:
@@ -82,14 +119,14 @@ def average_weights(paths: list[str | Path], out: str | Path,
     model.load_state_dict(mean)
     return save_weights(model, out, {"averaged": [str(p) for p in paths],
                                      "coefficients": [float(c) for c in w],
-                                     **_shared_record(paths)})
+                                     **_shared_record([data for _, data in read])})
 
 
-def _shared_record(paths: list[str | Path]) -> dict:
-    """What the files record of their training, for their average: `trained_on` and
-    `validated_on` merged (each source's frames, in the order first seen), and `init`,
-    `augmentation`, `loss` and `painted` where every file records the same value."""
-    records = [torch.load(p, map_location="cpu", weights_only=True) for p in paths]
+def _shared_record(records: list[dict]) -> dict:
+    """What weights files record of their training (their read records), for their
+    average: `trained_on` and `validated_on` merged (each source's frames, in the order first
+    seen), and `init`, `augmentation`, `loss` and `painted` where every file records the
+    same value."""
     out: dict = {}
     for key in ("trained_on", "validated_on"):
         if not any(key in r for r in records):
@@ -151,32 +188,7 @@ class Segmenter:
             WeightsError: the file is missing, unreadable or truncated, or not a weights file
                 of this project.
         """
-        path = Path(path) if path is not None else DEFAULT_WEIGHTS
-        if not path.is_file():
-            raise WeightsError(f"{path}: no such weights file"
-                               + (" (the shipped weights come with the segmentation issue; "
-                                  "train with `endo-drake train`)" if path == DEFAULT_WEIGHTS
-                                  else ""))
-        try:
-            data = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as e:  # torch raises several types for bad files
-            raise WeightsError(f"{path}: not a readable weights file (truncated or corrupt?): "
-                               f"{type(e).__name__}: {e}") from None
-        found = data.get("format") if isinstance(data, dict) else None
-        if found != FORMAT:
-            raise WeightsError(f"{path}: not an endo-drake U-Net weights file "
-                               f"(format {found!r}, expected {FORMAT!r})")
-        try:
-            model = UNet(UNetConfig(**data["config"]))
-            model.load_state_dict(data["state_dict"])
-        except (KeyError, TypeError, ValueError, RuntimeError) as e:
-            raise WeightsError(f"{path}: weights do not fit the model: {e}") from None
-        bad = [name for name, t in data["state_dict"].items()
-               if torch.is_tensor(t) and t.is_floating_point() and not torch.isfinite(t).all()]
-        if bad:
-            raise WeightsError(f"{path}: non-finite values (NaN or inf) in {len(bad)} tensor(s), "
-                               f"first {bad[0]!r}: the training diverged; use another "
-                               "checkpoint")
+        model, _ = _read_weights(Path(path) if path is not None else DEFAULT_WEIGHTS)
         return cls(model, device=device)
 
     @torch.inference_mode()
