@@ -569,20 +569,31 @@ register("baseline_fixture_damping_pinv_cholesky", fixture_damping,
          compared_to="fixture_damping", two_step=True)
 
 
-@stage("frame_to_measurement")
-def frame_to_measurement(ctx: BenchContext) -> Timed:
+def frame_to_measurement(ctx: BenchContext, complete_masks: bool | None = None) -> Timed:
     """A rendered 1920x540 grab -> the tips' 3D positions (FrameToMeasurement, with the
-    default scenario's shaft-width check), s/frame."""
+    default scenario's shaft-width check and mask completion), s/frame. `complete_masks`:
+    False leaves the completion out (None: the default scenario's `camera.complete_masks`)."""
     from endo_drake.scenario import load_scenario
     from endo_drake.vision.frame_to_measurement import FrameToMeasurement, StereoIntrinsics
     from endo_drake.vision.preprocess import InterleavedRectifier
     from endo_drake.vision.segmentation import Segmenter
     cam = _Camera(ctx.frame_dir)
+    camera = load_scenario("default").camera
     f2m = FrameToMeasurement(Segmenter.load(device=ctx.device), cam.content,
                              StereoIntrinsics(*cam.intrinsics),
                              InterleavedRectifier(cam.calibration, (1920, 1080), 270),
-                             shaft_diameter_m=load_scenario("default").camera.shaft_diameter_m)
+                             shaft_diameter_m=camera.shaft_diameter_m,
+                             complete_masks=(camera.complete_masks if complete_masks is None
+                                             else complete_masks))
     return lambda: f2m.interleaved(cam.grab), _check_tips
+
+
+register("frame_to_measurement", frame_to_measurement,
+         "A rendered 1920x540 grab -> the tips' 3D positions (FrameToMeasurement, with the "
+         "default scenario's shaft-width check and mask completion), s/frame.")
+register("frame_to_measurement_without_completion", frame_to_measurement,
+         "`frame_to_measurement` without the mask completion (`camera.complete_masks: "
+         "false`), s/frame.", compared_to="frame_to_measurement", complete_masks=False)
 
 
 @stage("baseline_frame_to_measurement_full_frames", compared_to="frame_to_measurement",

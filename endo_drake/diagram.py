@@ -201,7 +201,8 @@ def MakeController(scenario: Scenario, oracle: str | None = None, method: str | 
                 stereo_min_score=scenario.camera.stereo_min_score,
                 shaft_diameter_m=scenario.camera.shaft_diameter_m,
                 shaft_tolerance=scenario.camera.stereo_shaft_tolerance,
-                shaft_correction=scenario.camera.stereo_shaft_correction)
+                shaft_correction=scenario.camera.stereo_shaft_correction,
+                complete_masks=scenario.camera.complete_masks)
         model_for_masks = pipeline or segment
         prefetcher = None
         if prefetch and scenario.measurement.delay_s > 0.0:

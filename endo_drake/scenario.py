@@ -162,6 +162,10 @@ class CameraConfig:
     # zone: a jaw's end inside the rim) gets a tip at its innermost pixel
     # (tooltips.LocalizerParams.entering_tips, on the loop's fast path; ours).
     entering_tips: bool = False
+    # Each part of the segmenter's mask grown into the pixels beside it of its colour and
+    # not its surround's (vision.mask_completion, on the loop's fast path; ours): a shaft
+    # the segmenter marked in strips, whole. False: the segmenter's mask as it is (paper).
+    complete_masks: bool = True
 
     @property
     def shaft_diameter_m(self) -> float | None:

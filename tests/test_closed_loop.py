@@ -71,6 +71,11 @@ def test_controller_ports_are_fixed():
     checked = shaft.GetSubsystemByName("localizer").pipeline
     assert checked.shaft_diameter_m == pytest.approx(0.008) and checked.shaft_tolerance == 0.4
     assert checked.shaft_correction is True
+    # and camera.complete_masks the mask completion (on by default)
+    assert default.complete_masks is True
+    plain = MakeController(load_scenario("default", overrides={
+        "camera.complete_masks": False}), segment=TrueMasks())
+    assert plain.GetSubsystemByName("localizer").pipeline.complete_masks is False
     off = MakeController(load_scenario("default", overrides={
         "camera.stereo_shaft_diameter_mm": 0.0}), segment=TrueMasks())
     assert off.GetSubsystemByName("localizer").pipeline.shaft_diameter_m is None

@@ -434,3 +434,29 @@ def test_a_frame_whose_mask_is_noise_is_reported_as_such(tmp_path):
     assert data["frames"][1]["instruments"] == []
     assert summary["status"] == {"ok": 1, "mask is noise": 1}
     assert "1 with a mask of noise" in (tmp_path / "out" / "summary.txt").read_text()
+
+
+@pytest.mark.skipif(not (DVRK / "annotations.json").is_file(),
+                    reason="../shared/realdata/dvrk-stereo-tips is not here")
+def test_completed_masks_give_the_wide_dvrk_shafts_tips(tmp_path):
+    """`track` (its mask completion on by default) on real dVRK pairs 13, 15 and 16, with a
+    file fine-tuned on the loop's thin, far shafts (compact5_thin), which marks the wide,
+    near black shaft in a few strips: no tip within 17.8 px (20 at 720) of the click with
+    `--no-complete-masks`, all three with the completion."""
+    ann = json.loads((DVRK / "annotations.json").read_text())
+    cal, clicks = ann["calibration"], {p["pair"]: p["tip_left_px"] for p in ann["pairs"]}
+    rect = f"{cal['fx']},{cal['fy']},{cal['cx']},{cal['cy']},{cal['baseline_m']}"
+    weights = Path(__file__).resolve().parents[1] / "models/training/compact5_thin/best.pt"
+    found = {}
+    for extra in (["--no-complete-masks"], []):
+        out = tmp_path / ("off" if extra else "on")
+        assert main(["track", str(DVRK / "images" / "1[356]_left.jpg"), "--right",
+                     str(DVRK / "images" / "1[356]_right.jpg"), "--rectified", rect,
+                     "--weights", str(weights), *extra, "--out", str(out),
+                     "--no-overlay"]) == 0
+        data = json.loads((out / "tips.json").read_text())
+        assert data["inputs"]["complete_masks"] is not extra
+        found[not extra] = [
+            any(math.dist(t, clicks[int(f["source"][:2])]) <= 17.8
+                for i in f["instruments"] for t in i["tips"]) for f in data["frames"]]
+    assert found == {False: [False, False, False], True: [True, True, True]}

@@ -77,11 +77,12 @@ def score_track(track: dict | str | Path, truth: str | Path, width: int,
 def evaluate_video(video: str | Path, weights: str | Path | None, out: str | Path,
                    tips: str | Path | None = None, overlay: bool = True,
                    progress: bool = True, true_masks: bool = False,
-                   truth_shift: int = 0) -> dict:
+                   truth_shift: int = 0, complete_masks: bool = True) -> dict:
     """Track a video (`run_track`) into `out` and score it against its tips file (default:
     tips.json beside the video). `true_masks`: the video's own masks (masks/NNNN.png beside
     it) in place of the segmenter (`Tracker(masks=)`): the localizer's share of the error.
-    `truth_shift`: score_track's `shift` (a diagnostic)."""
+    `truth_shift`: score_track's `shift` (a diagnostic). `complete_masks`: False for
+    `track --no-complete-masks`."""
     from endo_drake.vision import track
     from endo_drake.vision.segmentation import Segmenter
     video = Path(video)
@@ -91,7 +92,8 @@ def evaluate_video(video: str | Path, weights: str | Path | None, out: str | Pat
     masks = track.mask_folder(video.parent / "masks") if true_masks else None
     source = track.open_frames(str(video))
     width = track.first_frame(source).shape[1]
-    tracker = track.Tracker(Segmenter.load(weights), fps=source.fps or 25.0, masks=masks)
+    tracker = track.Tracker(Segmenter.load(weights), fps=source.fps or 25.0, masks=masks,
+                            complete_masks=complete_masks)
     label = "true masks" if true_masks else str(weights)
     summary = track.run_track(source, tracker, out, overlay=overlay,
                               progress=_progress(video.parent.name) if progress else None,
@@ -112,13 +114,14 @@ def _progress(label: str):
 
 def evaluate_dvrk(root: str | Path, weights: str | Path | None, out: str | Path,
                   overlay: bool = True, progress: bool = True,
-                  shaft_diameter_mm: float | None = None) -> dict:
+                  shaft_diameter_mm: float | None = None,
+                  complete_masks: bool = True) -> dict:
     """The dVRK pairs through `track` (left and right views, --rectified from
     annotations.json): per pair, the found tip nearest the clicked left tip, whether it lies
     within 20 px at 720 px (scaled to the width), its 3D position; and the RMS (mm) of a rigid
     fit of the correct tips' 3D positions to the robot's tip positions, beside the same fit
     of the hand clicks triangulated. shaft_diameter_mm: `track --shaft-diameter-mm` (None: no
-    check)."""
+    check). complete_masks: False for `track --no-complete-masks`."""
     from endo_drake.vision import track
     from endo_drake.vision.segmentation import Segmenter
     from endo_drake.vision.stereo import triangulate
@@ -142,7 +145,8 @@ def evaluate_dvrk(root: str | Path, weights: str | Path | None, out: str | Path,
     intrinsics = track.parse_rectified(",".join(str(v) for v in k))
     tracker = track.Tracker(Segmenter.load(weights), intrinsics, fps=1.0,
                             shaft_diameter_m=None if shaft_diameter_mm is None
-                            else shaft_diameter_mm / 1000.0)
+                            else shaft_diameter_mm / 1000.0,
+                            complete_masks=complete_masks)
     track.run_track(source, tracker, out, overlay=overlay,
                     progress=_progress("dvrk") if progress else None,
                     inputs={"left": str(root), "weights": str(weights),

@@ -112,7 +112,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
         tracker = track.Tracker(segmenter, intrinsics, rectifier,
                                 None if args.interleaved else calib, fps,
                                 shaft_diameter_m=(args.shaft_diameter_mm / 1000.0
-                                                  if args.shaft_diameter_mm else None))
+                                                  if args.shaft_diameter_mm else None),
+                                complete_masks=args.complete_masks)
     except (track.TrackError, FrameSourceError, CalibrationError, WeightsError) as e:
         return fail(str(e))
     progress = Progress(None if source.count is None else -(-source.count // args.every),
@@ -125,7 +126,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
     inputs = {"left": args.left, "right": args.right, "interleaved": args.interleaved,
               "weights": args.weights or "models/unet_compact.pt",
               "rectified": args.rectified, "calibration": args.calibration,
-              "shaft_diameter_mm": args.shaft_diameter_mm}
+              "shaft_diameter_mm": args.shaft_diameter_mm,
+              "complete_masks": args.complete_masks}
     try:
         summary = track.run_track(source, tracker, args.out, overlay=args.overlay,
                                   every=args.every, progress=step, inputs=inputs)
@@ -228,6 +230,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                           "laparoscopic tools): a disparity more than a factor 1.35 from the "
                           "one the shaft's apparent width implies is refused (default: no "
                           "check)")
+    trk.add_argument("--complete-masks", action=argparse.BooleanOptionalAction, default=True,
+                     help="grow each part of the segmenter's mask into the pixels beside it "
+                          "of its colour and not its surround's (vision.mask_completion: a "
+                          "wide shaft the segmenter marked in strips; the default, as in the "
+                          "loop's camera.complete_masks); --no-complete-masks: the mask as "
+                          "the segmenter gives it")
     trk.add_argument("--fps", type=positive, default=None,
                      help="frame rate (default: the video's, else 25)")
     trk.add_argument("--every", type=count(1, 10**9), default=1, metavar="N",

@@ -237,7 +237,8 @@ def _cmd_evaluate_track(args: argparse.Namespace) -> int:
         folder = out / name if len(args.data) > 1 else out
         if (path / "annotations.json").is_file():
             r = track_eval.evaluate_dvrk(path, args.weights, folder, overlay=args.overlay,
-                                         shaft_diameter_mm=args.shaft_diameter_mm)
+                                         shaft_diameter_mm=args.shaft_diameter_mm,
+                                         complete_masks=args.complete_masks)
             print(f"{path}: {r['correct']}/{r['pairs']} left tips within "
                   f"{r['correct_within_px']:.1f} px (median error {r['median_error_px']:.1f} "
                   f"px); 3D RMS after a rigid fit to the robot: "
@@ -248,7 +249,8 @@ def _cmd_evaluate_track(args: argparse.Namespace) -> int:
             video = path / "video.avi" if path.is_dir() else path
             r = track_eval.evaluate_video(video, args.weights, folder, tips=args.tips,
                                           overlay=args.overlay, true_masks=args.true_masks,
-                                          truth_shift=args.truth_shift)
+                                          truth_shift=args.truth_shift,
+                                          complete_masks=args.complete_masks)
             t = r["tips"]
             shifted = f" against the clicks of frame t{args.truth_shift:+d}" \
                 if args.truth_shift else ""
@@ -456,6 +458,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     et.add_argument("--shaft-diameter-mm", type=positive, default=None, metavar="MM",
                     help="the dVRK pairs' stereo with `track --shaft-diameter-mm` (8: the "
                          "da Vinci shaft); videos without a right view have no stereo to check")
+    et.add_argument("--complete-masks", action=argparse.BooleanOptionalAction, default=True,
+                    help="`track --complete-masks` (the default): each part of the "
+                         "segmenter's mask grown into the pixels beside it of its colour; "
+                         "--no-complete-masks: the mask as the segmenter gives it")
     et.add_argument("--truth-shift", type=int, default=0, metavar="K",
                     help="a diagnostic: score frame t against the clicks of frame t+K, for "
                          "truth that is not time-aligned with its video (see `evaluate "

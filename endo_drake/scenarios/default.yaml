@@ -28,6 +28,9 @@ camera:                       # Image1 S D3-LINK -> Epiphan DVI2PCIe Duo framegr
                                  # in its window, by the shaft width's line (ours)
   entering_tips: false        # true: a tool mask's part that only enters the view (a jaw's
                               # end inside the rim) gets a tip (ours); false: none (paper)
+  complete_masks: true        # true: grow each part of the segmenter's mask into the pixels
+                              # beside it of its colour, not its surround's (ours); false:
+                              # the segmenter's mask as it is (paper)
 
 measurement:
   delay_s: 0.34               # 230 ms framegrabber + 110 ms pipeline (GTX Titan X)

@@ -48,6 +48,11 @@ from endo_drake.vision.jaws import (
     mask_distance,
     window_around,
 )
+from endo_drake.vision.mask_completion import (
+    DEFAULT_COMPLETION_PARAMS,
+    CompletionParams,
+    complete_mask,
+)
 from endo_drake.vision.pipeline import FrameResult, TipMeasurement
 from endo_drake.vision.preprocess import CropTransform, InterleavedRectifier, content_crop
 from endo_drake.vision.shaft_width import (
@@ -202,6 +207,10 @@ class FrameToMeasurement:
             check; left as measured: a tip the lost-jaws rule moved, a window the tool fills
             too little of (stereo matched all of it) or with stereo_shrink, and everything
             without intrinsics (no optics, no line).
+        complete_masks: grow each part of the segmenter's mask into the pixels beside it of
+            its colour and not its surround's (vision.mask_completion), before the
+            localization; given masks (`square_of_mask`) are left as they are.
+        completion_params: mask_completion's thresholds.
     """
 
     #: Disparity.reason of a disparity the shaft's width refuses
@@ -216,7 +225,8 @@ class FrameToMeasurement:
                  localizer_params: LocalizerParams = DEFAULT_PARAMS,
                  stereo_min_score: float = 0.5, shaft_diameter_m: float | None = None,
                  shaft_tolerance: float = DEFAULT_TOLERANCE,
-                 shaft_correction: bool = False) -> None:
+                 shaft_correction: bool = False, complete_masks: bool = False,
+                 completion_params: CompletionParams = DEFAULT_COMPLETION_PARAMS) -> None:
         near, far = depth_range_m
         if not 0.0 < near < far:
             raise ValueError(f"depth_range_m must be 0 < near < far, got {depth_range_m}")
@@ -238,6 +248,7 @@ class FrameToMeasurement:
             raise ValueError(f"shaft_tolerance must be a log ratio > 0, got {shaft_tolerance}")
         self.shaft_diameter_m, self.shaft_tolerance = shaft_diameter_m, float(shaft_tolerance)
         self.shaft_correction = bool(shaft_correction)
+        self.complete_masks, self.completion_params = bool(complete_masks), completion_params
         self.localizer_params = localizer_params
         self.find_content = content is None
         self._shape: tuple[int, int] | None = None
@@ -331,7 +342,30 @@ class FrameToMeasurement:
         if p.shape != (self.size, self.size):
             p = cv2.resize(p, (self.size, self.size), interpolation=(
                 cv2.INTER_AREA if p.shape[0] > self.size else cv2.INTER_LINEAR))
-        return self._in_content_square(p, crop, disc)
+        square = self._in_content_square(p, crop, disc)
+        return self.completed(square, square_bgr, crop) if self.complete_masks else square
+
+    #: the probability given to the pixels mask completion adds (above the mask's 0.5)
+    COMPLETED_PROBABILITY = 0.75
+
+    def completed(self, square: SquareMask, square_bgr: np.ndarray,
+                  crop: CropTransform | None = None) -> SquareMask:
+        """`square` with its mask grown by mask_completion on the segmentation square's
+        pixels (`square_bgr`, at `crop`; None: the content's square), moved into the
+        content's square as the probability was."""
+        img = np.ascontiguousarray(np.asarray(square_bgr)[..., :3])
+        if img.shape[:2] != (self.size, self.size):
+            img = cv2.resize(img, (self.size, self.size), interpolation=cv2.INTER_AREA)
+        if crop is not None and crop != self.crop:
+            M = crop.affine_from(self.crop.x0, self.crop.y0, self.crop.scale)
+            img = cv2.warpAffine(img, M, (self.size, self.size),
+                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                 borderMode=cv2.BORDER_CONSTANT)
+        before = square.mask
+        after = complete_mask(img, before, self.content_square, self.completion_params)
+        p = np.where(after & ~before, np.float32(self.COMPLETED_PROBABILITY),
+                     square.probability)
+        return SquareMask(p.astype(np.float32), square.crop)
 
     def square_of_mask(self, left: np.ndarray, mask: np.ndarray,
                        crop: CropTransform | None = None, disc: bool = False) -> SquareMask:

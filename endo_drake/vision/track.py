@@ -274,6 +274,9 @@ class Tracker:
         shaft_diameter_m: the instruments' shaft diameter (m): stereo disparities the
             shafts' apparent width contradicts are refused (FrameToMeasurement's
             shaft_diameter_m; None: no check).
+        complete_masks: grow the segmenter's mask into the pixels beside it of its colour
+            (FrameToMeasurement's complete_masks, on as in the default scenario; never
+            with true masks).
     """
 
     def __init__(self, segmenter, intrinsics: StereoIntrinsics | None = None,
@@ -281,7 +284,8 @@ class Tracker:
                  calibration: StereoCalibration | None = None, fps: float = 25.0,
                  make_filter: Callable[[float], TipEKF] | None = None,
                  masks: Callable[[StereoFrame], np.ndarray] | None = None,
-                 shaft_diameter_m: float | None = None) -> None:
+                 shaft_diameter_m: float | None = None,
+                 complete_masks: bool = True) -> None:
         if not (math.isfinite(fps) and fps > 0):
             raise TrackError(f"--fps must be > 0, got {fps}")
         if masks is not None and (rectifier is not None or calibration is not None):
@@ -291,7 +295,8 @@ class Tracker:
         self.calibration, self.rectifier, self.masks = calibration, rectifier, masks
         self.f2m = FrameToMeasurement(segmenter, None, intrinsics, rectifier,
                                       size=segmenter.model.config.input_size,
-                                      shaft_diameter_m=shaft_diameter_m)
+                                      shaft_diameter_m=shaft_diameter_m,
+                                      complete_masks=complete_masks and masks is None)
         if masks is not None:
             self.f2m.extend_jaws = False
         self.estimator = None
