@@ -89,6 +89,25 @@ def test_a_growth_into_a_board_of_the_tools_colour_is_refused():
     assert np.array_equal(complete_mask(img, part), part)
 
 
+def test_a_ragged_blob_is_no_bar():
+    """A region 2.4 times as long as wide, holed every 40 px (what a part grows into on
+    textured tissue of its colour: CholecSeg8k video01 frame 6, the liver): its largest
+    inscribed circle is small for its area, but its area over its length, its mean width,
+    is not, so it is no straight bar; a solid bar of the same length is one."""
+    from endo_drake.vision.mask_completion import _straight_bar
+    blob = np.zeros((256, 256), bool)
+    blob[40:208, 90:160] = True  # 168 x 70 px
+    for y in range(60, 208, 40):
+        for x in range(110, 160, 40):
+            blob[y - 1:y + 2, x - 1:x + 2] = False
+    inscribed = cv2.distanceTransform(np.pad(blob, 1).astype(np.uint8), cv2.DIST_L2, 3)
+    assert 168 >= 3 * 2 * inscribed.max()  # by its inscribed circle alone: a bar
+    assert not _straight_bar(blob, 3.0, 1.5)
+    bar = np.zeros_like(blob)
+    bar[40:208, 110:134] = True  # 168 x 24 px
+    assert _straight_bar(bar, 3.0, 1.5)
+
+
 def test_specks_and_parts_outside_the_allowed_area():
     img, shaft, strip = wide_shaft()
     speck = np.zeros_like(strip)

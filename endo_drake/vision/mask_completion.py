@@ -164,9 +164,11 @@ def complete_mask(bgr: np.ndarray, mask: np.ndarray, allowed: np.ndarray | None 
 
 def _straight_bar(region: np.ndarray, min_elongation: float, max_spread: float) -> bool:
     """Whether a region is a straight bar: its length along the principal axis (sqrt(12)
-    standard deviations: a solid bar's length) at least min_elongation times its thickness
-    (twice its largest inscribed radius), and its width across the axis (the same of the
-    second axis) at most max_spread times that thickness."""
+    standard deviations: a solid bar's length) at least min_elongation times its thickness,
+    and its width across the axis (the same of the second axis) at most max_spread times
+    that thickness. The thickness is the larger of twice its largest inscribed radius and
+    its area over its length (a solid bar's width either way; a ragged blob full of holes
+    has a small inscribed radius but not a small area)."""
     ys, xs = np.nonzero(region)
     if xs.size < 3:
         return False
@@ -174,5 +176,5 @@ def _straight_bar(region: np.ndarray, min_elongation: float, max_spread: float) 
     cov = np.cov(pts, rowvar=False)
     minor, major = np.sqrt(np.maximum(np.linalg.eigvalsh(cov), 0.0) * 12.0)
     inside = cv2.distanceTransform(np.pad(region, 1).astype(np.uint8), cv2.DIST_L2, 3)
-    thickness = 2.0 * float(inside.max())
+    thickness = max(2.0 * float(inside.max()), xs.size / max(major, 1.0))
     return major >= min_elongation * thickness and minor <= max_spread * thickness
