@@ -356,11 +356,7 @@ class FrameToMeasurement:
         img = np.ascontiguousarray(np.asarray(square_bgr)[..., :3])
         if img.shape[:2] != (self.size, self.size):
             img = cv2.resize(img, (self.size, self.size), interpolation=cv2.INTER_AREA)
-        if crop is not None and crop != self.crop:
-            M = crop.affine_from(self.crop.x0, self.crop.y0, self.crop.scale)
-            img = cv2.warpAffine(img, M, (self.size, self.size),
-                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                 borderMode=cv2.BORDER_CONSTANT)
+        img = self._warp_to_content_square(img, crop)
         before = square.mask
         after = complete_mask(img, before, self.content_square, self.completion_params)
         p = np.where(after & ~before, np.float32(self.COMPLETED_PROBABILITY),
@@ -388,13 +384,21 @@ class FrameToMeasurement:
         if disc:  # outside the segmentation area's disc: no tool (as Segmenter.probabilities)
             n = self.size
             p = p * content_from_circle((n, n), (n - 1) / 2, (n - 1) / 2, n / 2).mask
-        if crop is not None and crop != self.crop:
-            # content-square pixel -> segmentation-square pixel
-            M = crop.affine_from(self.crop.x0, self.crop.y0, self.crop.scale)
-            p = cv2.warpAffine(p, M, (self.size, self.size),
-                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                               borderMode=cv2.BORDER_CONSTANT)
+        p = self._warp_to_content_square(p, crop)
         return SquareMask(np.where(self.content_square, p, 0.0).astype(np.float32), self.crop)
+
+    def _warp_to_content_square(self, image: np.ndarray, crop: CropTransform | None
+                                ) -> np.ndarray:
+        """An image of a segmentation square (at the localization's size; `crop`: where it
+        lies, None: the content's square) resampled into the content's square (bilinear,
+        zero outside)."""
+        if crop is None or crop == self.crop:
+            return image
+        # content-square pixel -> segmentation-square pixel
+        M = crop.affine_from(self.crop.x0, self.crop.y0, self.crop.scale)
+        return cv2.warpAffine(image, M, (self.size, self.size),
+                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_CONSTANT)
 
     def localize(self, views, square: SquareMask,
                  disparity_ranges: Mapping[str, tuple[float, float]] | None = None

@@ -108,12 +108,6 @@ def complete_mask(bgr: np.ndarray, mask: np.ndarray, allowed: np.ndarray | None 
     inside = cv2.distanceTransform(np.pad(m, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
     # distance of every pixel to the mask (px)
     to_mask = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 3)
-    # a pixel of each part (its first in row order)
-    flat = labels.ravel()
-    order = np.flatnonzero(flat)
-    parts, first = np.unique(flat[order], return_index=True)
-    labels_first = {int(k): divmod(int(order[i]), m.shape[1])
-                    for k, i in zip(parts, first, strict=True)}
     out = m.copy()
     p = params
     allowed_px = float(ok.sum())
@@ -152,8 +146,7 @@ def complete_mask(bgr: np.ndarray, mask: np.ndarray, allowed: np.ndarray | None 
         like |= box_part
         # the like pixels connected to the part (which is connected: one piece holds it)
         _, pieces = cv2.connectedComponents(like.astype(np.uint8), connectivity=8)
-        py, px = labels_first[k]
-        grown = pieces == pieces[py - y0, px - x0]
+        grown = pieces == pieces[box_part][0]
         if grown.sum() > min(p.max_growth * area, p.max_area_fraction * allowed_px):
             continue
         if not _straight_bar(grown, p.min_elongation, p.max_spread_thickness):
